@@ -1,0 +1,41 @@
+"""torchmimesis: HMM proto-symbol mimesis from one monocular camera, in PyTorch.
+
+Public names are imported lazily so that ``import torchmimesis`` stays cheap and a
+module's own imports (pytorch-kinematics, matplotlib, ...) are paid only when used.
+"""
+from importlib import import_module
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS = {
+    "Humanoid": "kinematics",
+    "Camera": "camera",
+    "cartesian_to_spherical": "camera",
+    "pose_to_matrix": "rigid",
+    "matrix_to_pose": "rigid",
+    "GaussianMixtureHMM": "hmm",
+    "ProtoSymbols": "symbols",
+    "estimate_pose": "pose",
+    "Mimesis": "mimesis",
+    "Imitation": "mimesis",
+    "observe": "mimesis",
+    "load_beh": "data",
+    "load_motion_dir": "data",
+    "synthetic_motions": "data",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'torchmimesis' has no attribute {name!r}")
+    value = getattr(import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
