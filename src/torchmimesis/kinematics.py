@@ -1,0 +1,615 @@
+"""Forward kinematics of the demonstrator: joint angles -> marker positions in {D}.
+
+`Humanoid` wraps a tree URDF (the bundled 20-DOF, 16-marker humanoid by default) twice:
+
+* through pytorch-kinematics (`forward_kinematics_tensor`, frame-major ``[F, B, 4, 4]``), the
+  reference implementation, and
+* through a positions-only, frame-major FK written here in plain torch (`_FastTree`): joint
+  frames are composed level by level over the tree (all joints at the same depth in one batched
+  product), each joint's local rotation by Rodrigues' formula with pre-multiplied constants. It is
+  the default path of `Humanoid.marker_positions` and of `Humanoid.marker_jacobian` (forward-mode
+  autograd through it with ``torch.func``), and the tests keep it equal to pytorch-kinematics.
+
+Frame {D}: the URDF root link; for the bundled humanoid its origin is the waist marker, x forward,
+y to the demonstrator's left, z up; metres and radians.
+
+URDF text is checked before anything parses it: it must be UTF-8 and may not contain a DOCTYPE
+or an ENTITY declaration, so no XML entity (external or internal) is ever expanded.
+"""
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Sequence
+
+import torch
+
+__all__ = ["Humanoid"]
+
+MARKER_NAMES = (
+    "waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip",
+    "l_elbow", "r_elbow", "l_wrist", "r_wrist",
+    "l_knee", "r_knee", "l_ankle", "r_ankle", "l_toe", "r_toe",
+)
+STATIC_MARKER_NAMES = MARKER_NAMES[:6]
+_MOVABLE = ("revolute", "continuous", "prismatic")
+
+
+# ----------------------------------------------------------------------------- URDF parsing
+@dataclass
+class _Joint:
+    name: str
+    type: str
+    parent: str
+    child: str
+    xyz: tuple
+    rpy: tuple
+    axis: tuple
+    lower: float
+    upper: float
+
+
+@dataclass
+class _Urdf:
+    text: str
+    links: list
+    joints: list                              # in document order
+    root: str
+    parent_joint: dict = field(default_factory=dict)   # link -> _Joint (absent for the root)
+
+
+def _urdf_text(data: bytes, argname: str) -> str:
+    """Decode URDF bytes and refuse anything that could expand an XML entity."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{argname}: URDF must be UTF-8 text ({exc})") from None
+    upper = text.upper()
+    for token in ("<!DOCTYPE", "<!ENTITY"):
+        if token in upper:
+            raise ValueError(
+                f"{argname}: URDF contains a {token[2:]} declaration; DTDs and XML entities are "
+                "refused so that loading never reads other files")
+    return text
+
+
+def _floats(s, n, default, what):
+    if s is None:
+        return default
+    try:
+        v = tuple(float(x) for x in s.split())
+    except ValueError:
+        raise ValueError(f"urdf: {what} must be {n} numbers, got {s!r}") from None
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"urdf: {what} must be {n} finite numbers, got {s!r}")
+    return v
+
+
+def _parse_urdf(text: str, argname: str) -> _Urdf:
+    """Parse and validate URDF text as a kinematic tree (entities were refused before)."""
+    try:
+        root_el = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise ValueError(f"{argname}: not well-formed XML ({exc})") from None
+    if root_el.tag != "robot":
+        raise ValueError(f"{argname}: root element must be <robot>, got <{root_el.tag}>")
+    links = []
+    for el in root_el.findall("link"):
+        name = el.get("name")
+        if not name:
+            raise ValueError(f"{argname}: a <link> has no name")
+        if name in links:
+            raise ValueError(f"{argname}: link {name!r} is declared twice")
+        links.append(name)
+    if not links:
+        raise ValueError(f"{argname}: URDF declares no <link>")
+    joints, names, parent_joint = [], set(), {}
+    for el in root_el.findall("joint"):
+        name, jtype = el.get("name"), el.get("type")
+        if not name:
+            raise ValueError(f"{argname}: a <joint> has no name")
+        if name in names:
+            raise ValueError(f"{argname}: joint {name!r} is declared twice")
+        names.add(name)
+        if jtype not in _MOVABLE + ("fixed",):
+            raise ValueError(f"{argname}: joint {name!r} has type {jtype!r}; supported: "
+                             "revolute, continuous, prismatic, fixed")
+        p_el, c_el = el.find("parent"), el.find("child")
+        if p_el is None or c_el is None:
+            raise ValueError(f"{argname}: joint {name!r} needs <parent link=...> and <child link=...>")
+        parent, child = p_el.get("link"), c_el.get("link")
+        for role, ln in (("parent", parent), ("child", child)):
+            if ln not in links:
+                raise ValueError(f"{argname}: joint {name!r} names {role} link {ln!r}, which is not declared")
+        if child in parent_joint:
+            raise ValueError(f"{argname}: link {child!r} has two parent joints "
+                             f"({parent_joint[child].name!r}, {name!r}); URDF must be a tree")
+        o_el, a_el, l_el = el.find("origin"), el.find("axis"), el.find("limit")
+        xyz = _floats(None if o_el is None else o_el.get("xyz"), 3, (0.0, 0.0, 0.0), f"joint {name!r} origin xyz")
+        rpy = _floats(None if o_el is None else o_el.get("rpy"), 3, (0.0, 0.0, 0.0), f"joint {name!r} origin rpy")
+        axis = _floats(None if a_el is None else a_el.get("xyz"), 3, (1.0, 0.0, 0.0), f"joint {name!r} axis")
+        norm = math.sqrt(sum(a * a for a in axis))
+        if jtype != "fixed" and norm < 1e-12:
+            raise ValueError(f"{argname}: joint {name!r} has a zero axis")
+        axis = tuple(a / norm for a in axis) if norm > 0 else axis
+        lower, upper = -math.inf, math.inf
+        if jtype in ("revolute", "prismatic") and l_el is not None:
+            lower = float(l_el.get("lower", "-inf"))
+            upper = float(l_el.get("upper", "inf"))
+            if not lower <= upper:
+                raise ValueError(f"{argname}: joint {name!r} has lower limit {lower} > upper {upper}")
+        j = _Joint(name, jtype, parent, child, xyz, rpy, axis, lower, upper)
+        joints.append(j)
+        parent_joint[child] = j
+    roots = [ln for ln in links if ln not in parent_joint]
+    if len(roots) != 1:
+        raise ValueError(f"{argname}: URDF must be one tree with exactly one root link, found roots {roots}")
+    root = roots[0]
+    for ln in links:          # every link must reach the root (no cycles, no detached pieces)
+        seen, cur = set(), ln
+        while cur != root:
+            if cur in seen:
+                raise ValueError(f"{argname}: joints form a cycle through link {cur!r}; URDF must be a tree")
+            seen.add(cur)
+            cur = parent_joint[cur].parent
+    return _Urdf(text, links, joints, root, parent_joint)
+
+
+def _rpy_matrix(rpy):
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll), as nested lists."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr]]
+
+
+# ----------------------------------------------------------------------------- fast FK
+class _FastTree:
+    """Positions-only FK over a URDF tree, frame-major, in plain torch.
+
+    Every movable joint j has a parent movable joint (or the root), a constant transform
+    (R0_j, t0_j) from the parent joint's moving frame to j's frame at zero angle (fixed joints in
+    between folded in), and a unit axis k_j. Its frame is R_j = R_parent R0_j Rot(k_j, q_j),
+    o_j = o_parent + R_parent t0_j. With K = [k]x, R0 Rot(k, q) = A + sin(q) B + (1 - cos q) C for
+    A = R0, B = R0 K, C = R0 K^2 (precomputed). Joints at the same depth share one batched product.
+    A marker is an offset t_m in its nearest movable ancestor's frame: p_m = o_j + R_j t_m.
+    """
+
+    def __init__(self, urdf: _Urdf, joint_names, marker_links, dtype, device):
+        jidx = {n: i for i, n in enumerate(joint_names)}
+        jobj = {j.name: j for j in urdf.joints}
+
+        def anchor(link):
+            """(i, R, t): the nearest movable joint i whose child frame is `link`'s frame or an
+            ancestor of it through fixed joints only (-1 = root), and the constant transform from
+            that frame to `link`'s frame, as float64 tensors."""
+            R = torch.eye(3, dtype=torch.float64)
+            t = torch.zeros(3, dtype=torch.float64)
+            cur = link
+            while True:
+                j = urdf.parent_joint.get(cur)
+                if j is None:
+                    return -1, R, t
+                if j.type in _MOVABLE:
+                    return jidx[j.name], R, t
+                Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
+                t = torch.tensor(j.xyz, dtype=torch.float64) + Rj @ t
+                R = Rj @ R
+                cur = j.parent
+
+        n = len(joint_names)
+        parent = [0] * n
+        A = torch.zeros(n, 3, 3, dtype=torch.float64)
+        Bm = torch.zeros_like(A)
+        Cm = torch.zeros_like(A)
+        t0 = torch.zeros(n, 3, dtype=torch.float64)
+        axis = torch.zeros(n, 3, dtype=torch.float64)
+        prismatic = [False] * n
+        for name, i in jidx.items():
+            j = jobj[name]
+            pidx, R, t = anchor(j.parent)
+            Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
+            R0 = R @ Rj
+            t0[i] = t + R @ torch.tensor(j.xyz, dtype=torch.float64)
+            k = torch.tensor(j.axis, dtype=torch.float64)
+            K = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
+            A[i], Bm[i], Cm[i] = R0, R0 @ K, R0 @ K @ K
+            axis[i] = R0 @ k
+            parent[i] = pidx
+            prismatic[i] = j.type == "prismatic"
+        if any(prismatic):   # prismatic: R0 only, displacement along R0 k
+            for i in range(n):
+                if prismatic[i]:
+                    Bm[i] = 0.0
+                    Cm[i] = 0.0
+        depth = [0] * n
+        for i in range(n):
+            d, p = 0, parent[i]
+            while p >= 0:
+                d += 1
+                p = parent[p]
+            depth[i] = d
+        levels = sorted(set(depth))
+        marker_body, marker_off = [], []
+        for ln in marker_links:
+            pidx, R, t = anchor(ln)
+            marker_body.append(pidx)
+            marker_off.append(t)
+        self.n_joints = n
+        self.n_markers = len(marker_links)
+        fk = dict(dtype=dtype, device=device)
+        self.levels = []
+        out_pos = 0
+        order = []                      # marker index for each produced output row
+        for d in levels:
+            js = [i for i in range(n) if depth[i] == d]
+            pos_in_prev = None
+            if d > 0:
+                prev = self.levels[-1]["joints"]
+                pos_in_prev = torch.tensor([prev.index(parent[i]) for i in js], device=device)
+            mk = [m for m in range(self.n_markers) if marker_body[m] in js]
+            lvl = {
+                "joints": js,
+                "jidx": torch.tensor(js, device=device),
+                "parent_pos": pos_in_prev,
+                "A": A[js].to(**fk), "B": Bm[js].to(**fk), "C": Cm[js].to(**fk),
+                "t0": t0[js].to(**fk),
+                "prismatic": torch.tensor([prismatic[i] for i in js], device=device) if any(prismatic) else None,
+                "axis": axis[js].to(**fk),
+                "m_pos": torch.tensor([js.index(marker_body[m]) for m in mk], device=device),
+                "m_off": (torch.stack([marker_off[m] for m in mk]) if mk else torch.zeros(0, 3, dtype=torch.float64)).to(**fk),
+            }
+            order += mk
+            self.levels.append(lvl)
+        root_mk = [m for m in range(self.n_markers) if marker_body[m] == -1]
+        self.root_pos = (torch.stack([marker_off[m] for m in root_mk]) if root_mk
+                         else torch.zeros(0, 3, dtype=torch.float64)).to(**fk)
+        order = root_mk + order
+        inv = [0] * self.n_markers
+        for row, m in enumerate(order):
+            inv[m] = row
+        self.out_perm = torch.tensor(inv, device=device)
+        # levels must be consecutive (a joint's parent lives in the previous level)
+        assert levels == list(range(len(levels)))
+
+    def marker_positions_fm(self, q):
+        """q [J, B] (frame-major) -> marker positions [K, B, 3]."""
+        B = q.shape[1]
+        outs = [self.root_pos[:, None, :].expand(-1, B, -1)] if self.root_pos.shape[0] else []
+        R_prev = o_prev = None
+        for lvl in self.levels:
+            qj = q[lvl["jidx"]]                                   # [n, B]
+            s = torch.sin(qj)[..., None, None]
+            c1 = (1.0 - torch.cos(qj))[..., None, None]
+            M = lvl["A"][:, None] + s * lvl["B"][:, None] + c1 * lvl["C"][:, None]   # [n, B, 3, 3]
+            t0 = lvl["t0"]
+            if lvl["prismatic"] is not None:
+                disp = torch.where(lvl["prismatic"][:, None, None], qj[..., None] * lvl["axis"][:, None, :],
+                                   torch.zeros((), dtype=q.dtype, device=q.device))
+            else:
+                disp = None
+            if R_prev is None:
+                R = M
+                o = t0[:, None, :].expand(-1, B, -1)
+            else:
+                Rp = R_prev[lvl["parent_pos"]]                      # [n, B, 3, 3]
+                op = o_prev[lvl["parent_pos"]]                      # [n, B, 3]
+                R = Rp @ M
+                o = op + (Rp @ t0[:, None, :, None]).squeeze(-1)
+            if disp is not None:
+                o = o + (disp if R_prev is None else (Rp @ disp[..., None]).squeeze(-1))
+            if lvl["m_pos"].numel():
+                Rm = R[lvl["m_pos"]]
+                outs.append(o[lvl["m_pos"]] + (Rm @ lvl["m_off"][:, None, :, None]).squeeze(-1))
+            R_prev, o_prev = R, o
+        return torch.cat(outs, 0)[self.out_perm]
+
+
+
+# ----------------------------------------------------------------------------- Humanoid
+def _bones(urdf: _Urdf, markers, positions0):
+    """Default drawing segments: the root-body markers joined by a minimum spanning tree (at the
+    zero pose), every other marker to the nearest marker that sits on an ancestor body, or on its
+    own body closer to that body's origin."""
+    names = list(markers)
+    anchors = {}
+    for ln in names:
+        chain, cur = [], ln
+        while cur in urdf.parent_joint:
+            j = urdf.parent_joint[cur]
+            if j.type in _MOVABLE:
+                chain.append(j.name)
+            cur = j.parent
+        anchors[ln] = chain           # movable joints from the marker up to the root
+    p = positions0
+    root = [i for i, n in enumerate(names) if not anchors[n]]
+    bones = []
+    if root:                           # Prim's MST over the root-body markers
+        inside = [root[0]]
+        rest = root[1:]
+        while rest:
+            best = min(((a, b) for a in inside for b in rest), key=lambda ab: float((p[ab[0]] - p[ab[1]]).norm()))
+            bones.append((names[best[0]], names[best[1]]))
+            inside.append(best[1])
+            rest.remove(best[1])
+    for i, n in enumerate(names):
+        ch = anchors[n]
+        if not ch:
+            continue
+        cands = [k for k, m in enumerate(names) if k != i and (
+            not anchors[m]                                   # on the root body
+            or anchors[m][0] in ch[1:]                       # on an ancestor body
+            or (anchors[m] == ch and _offset(urdf, m) < _offset(urdf, n)))]   # own body, nearer its origin
+        if cands:
+            k = min(cands, key=lambda k: float((p[k] - p[i]).norm()))
+            bones.append((names[k], n))
+    return bones
+
+
+def _offset(urdf, ln):
+    """Length of the fixed-joint offsets between link `ln` and its body's moving frame."""
+    d, cur = 0.0, ln
+    while cur in urdf.parent_joint and urdf.parent_joint[cur].type == "fixed":
+        d += math.sqrt(sum(x * x for x in urdf.parent_joint[cur].xyz))
+        cur = urdf.parent_joint[cur].parent
+    return d
+
+
+class Humanoid:
+    """A kinematic tree with named point markers; the demonstrator model of the paper (Fig. 2).
+
+    Build it with `Humanoid.default()` (the bundled 20-DOF, 16-marker humanoid) or
+    `Humanoid.from_urdf(path, markers, static_markers)`. Joints are the URDF's movable joints in
+    document order (for the bundled humanoid: the column order of the .beh files); markers are
+    link origins. Positions are in the root link's frame ({D} for the humanoid).
+
+    Attributes:
+        joint_names (list[str]): [J] movable joints in theta's column order.
+        marker_names (list[str]): [K] marker links in output order.
+        static_marker_names (list[str]): [S] markers rigid with the root link.
+        static_marker_indices (LongTensor): [S] their indices in `marker_names`.
+        n_joints, n_markers (int); dtype (torch.dtype); device (torch.device).
+    """
+
+    def __init__(self, urdf_text: str, markers: Sequence[str], static_markers: Sequence[str], *,
+                 bones=None, head: str | None = None, dtype=torch.float64, device="cpu",
+                 _argname: str = "urdf"):
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
+        try:
+            device = torch.empty(0, device=device).device
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device: cannot use {device!r} ({exc})") from None
+        urdf = _parse_urdf(urdf_text, _argname)
+        self._urdf = urdf
+        if isinstance(markers, str) or not all(isinstance(m, str) for m in markers):
+            raise TypeError("markers: expected a sequence of link names (str)")
+        if isinstance(static_markers, str) or not all(isinstance(m, str) for m in static_markers):
+            raise TypeError("static_markers: expected a sequence of link names (str)")
+        markers, static_markers = list(markers), list(static_markers)
+        if not markers:
+            raise ValueError("markers: expected at least one marker link name")
+        for m in markers:
+            if m not in urdf.links:
+                raise ValueError(f"markers: unknown link {m!r}; the URDF declares {urdf.links}")
+        if len(set(markers)) != len(markers):
+            raise ValueError("markers: names must be distinct")
+        for m in static_markers:
+            if m not in markers:
+                raise ValueError(f"static_markers: {m!r} is not one of markers")
+            cur = m
+            while cur in urdf.parent_joint:
+                j = urdf.parent_joint[cur]
+                if j.type in _MOVABLE:
+                    raise ValueError(f"static_markers: {m!r} moves with joint {j.name!r}; static markers "
+                                     "must be rigidly attached to the root link")
+                cur = j.parent
+        if head is not None and head not in urdf.links:
+            raise ValueError(f"head: unknown link {head!r}")
+        self._head = head
+        self.joint_names = [j.name for j in urdf.joints if j.type in _MOVABLE]
+        if not self.joint_names:
+            raise ValueError(f"{_argname}: URDF has no movable joint")
+        self.marker_names = markers
+        self.static_marker_names = static_markers
+        self.n_joints = len(self.joint_names)
+        self.n_markers = len(markers)
+        self.dtype = dtype
+        self.device = device
+        self.static_marker_indices = torch.tensor([markers.index(m) for m in static_markers],
+                                                  dtype=torch.long, device=device)
+        jobj = {j.name: j for j in urdf.joints}
+        self._lower = torch.tensor([jobj[n].lower for n in self.joint_names], dtype=dtype, device=device)
+        self._upper = torch.tensor([jobj[n].upper for n in self.joint_names], dtype=dtype, device=device)
+        self._fast = _FastTree(urdf, self.joint_names, markers, dtype, device)
+        self._pk = None                 # pytorch-kinematics chain, built on first use
+        self._bones_arg = bones
+        if bones is None:
+            p0 = self._fast.marker_positions_fm(torch.zeros(self.n_joints, 1, dtype=torch.float64, device=device)
+                                                .to(dtype))[:, 0].double().cpu()
+            bones = _bones(urdf, markers, p0)
+        else:
+            bones = [tuple(b) for b in bones]
+            for b in bones:
+                if len(b) != 2 or any(x not in markers for x in b):
+                    raise ValueError(f"bones: each bone must be a pair of marker names, got {b!r}")
+        self.bones = bones
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def default(cls, dtype=torch.float64, device="cpu") -> "Humanoid":
+        """The bundled humanoid: 20 revolute joints (.beh column order), 16 markers, about 1.70 m."""
+        data = resources.files("torchmimesis").joinpath("data", "humanoid.urdf").read_bytes()
+        text = _urdf_text(data, "humanoid.urdf")
+        bones = [("waist", "chest"), ("waist", "l_hip"), ("waist", "r_hip"),
+                 ("chest", "l_shoulder"), ("chest", "r_shoulder"),
+                 ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
+                 ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"),
+                 ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("l_ankle", "l_toe"),
+                 ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("r_ankle", "r_toe")]
+        return cls(text, MARKER_NAMES, STATIC_MARKER_NAMES, bones=bones, head="head",
+                   dtype=dtype, device=device, _argname="humanoid.urdf")
+
+    @classmethod
+    def from_urdf(cls, path, markers: Sequence[str], static_markers: Sequence[str] = (), *,
+                  bones=None, head: str | None = None, dtype=torch.float64, device="cpu") -> "Humanoid":
+        """Load any tree URDF.
+
+        Args:
+            path: URDF file (str or os.PathLike).
+            markers: [K] link names whose origins are the markers, in output order.
+            static_markers: [S] subset of `markers` rigidly attached to the root link.
+            bones: optional list of (marker_a, marker_b) drawing segments (derived when None).
+            head: optional link name returned by `head_position()`.
+            dtype, device: of every tensor the model makes and accepts.
+
+        Raises:
+            TypeError / ValueError naming the argument: unreadable path, DOCTYPE/ENTITY in the
+            file, not a tree, unknown link names, static markers that move.
+        """
+        if not isinstance(path, (str, os.PathLike)):
+            raise TypeError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as exc:
+            raise ValueError(f"path: cannot read URDF {os.fspath(path)!r} ({exc})") from None
+        text = _urdf_text(data, "path")
+        return cls(text, markers, static_markers, bones=bones, head=head, dtype=dtype, device=device,
+                   _argname="path")
+
+    def to(self, device=None, dtype=None) -> "Humanoid":
+        """A copy on another device and/or dtype (self is unchanged)."""
+        return Humanoid(self._urdf.text, self.marker_names, self.static_marker_names, bones=self.bones,
+                        head=self._head, dtype=self.dtype if dtype is None else dtype,
+                        device=self.device if device is None else device)
+
+    def __repr__(self):
+        return (f"Humanoid(n_joints={self.n_joints}, n_markers={self.n_markers}, dtype={self.dtype}, "
+                f"device={self.device})")
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def joint_limits(self):
+        """(lower [J], upper [J]) in radians (metres for prismatic joints); +-inf where unlimited."""
+        return self._lower.clone(), self._upper.clone()
+
+    @property
+    def chain(self):
+        """The pytorch-kinematics `Chain` of the same URDF (built on first use)."""
+        if self._pk is None:
+            import pytorch_kinematics as pk
+            chain = pk.build_chain_from_urdf(self._urdf.text.encode("utf-8"))
+            chain = chain.to(dtype=self.dtype, device=self.device)
+            names = chain.get_joint_parameter_names()
+            perm = torch.tensor([self.joint_names.index(n) for n in names], device=self.device)
+            frames = chain.get_frame_indices(*self.marker_names).to(self.device)
+            self._pk = (chain, perm, frames)
+        return self._pk[0]
+
+    # ---------------------------------------------------------------- checks
+    def _check_theta(self, theta, argname="theta"):
+        if not isinstance(theta, torch.Tensor):
+            raise TypeError(f"{argname}: expected a torch.Tensor, got {type(theta).__name__}")
+        if theta.dim() == 0 or theta.shape[-1] != self.n_joints:
+            raise ValueError(f"{argname}: expected shape [..., {self.n_joints}] (one column per joint), "
+                             f"got {list(theta.shape)}")
+        if theta.dtype != self.dtype:
+            raise TypeError(f"{argname}: dtype {theta.dtype} does not match the model's {self.dtype} "
+                            "(use Humanoid.to(dtype=...) or theta.to(...))")
+        if theta.device.type != self.device.type or (
+                self.device.index is not None and theta.device.index != self.device.index):
+            raise ValueError(f"{argname}: device {theta.device} does not match the model's {self.device}")
+        if not bool(torch.isfinite(theta).all()):
+            raise ValueError(f"{argname}: contains NaN or inf joint angles")
+
+    # ---------------------------------------------------------------- kinematics
+    def _positions_fast(self, theta):
+        """Unchecked fast FK: theta [..., J] -> [..., K, 3]."""
+        lead = theta.shape[:-1]
+        q = theta.reshape(-1, self.n_joints).transpose(0, 1)          # [J, B] frame-major
+        p = self._fast.marker_positions_fm(q)                          # [K, B, 3]
+        return p.permute(1, 0, 2).reshape(*lead, self.n_markers, 3)
+
+    def _positions_pk(self, theta):
+        """Unchecked pytorch-kinematics FK: theta [..., J] -> [..., K, 3]."""
+        chain = self.chain
+        _, perm, frames = self._pk
+        lead = theta.shape[:-1]
+        th = theta.reshape(-1, self.n_joints)[:, perm]
+        T = chain.forward_kinematics_tensor(th)                        # [F, B, 4, 4]
+        p = T[frames, :, :3, 3]                                        # [K, B, 3]
+        return p.permute(1, 0, 2).reshape(*lead, self.n_markers, 3)
+
+    def marker_positions(self, theta: torch.Tensor, method: str = "fast") -> torch.Tensor:
+        """Marker positions in the root frame ({D}).
+
+        Args:
+            theta: [..., J] joint angles (radians), the model's dtype and device.
+            method: "fast" (the plain-torch frame-major FK, default) or "pytorch_kinematics".
+
+        Returns:
+            [..., K, 3] marker positions in metres; differentiable.
+        """
+        self._check_theta(theta)
+        if method == "fast":
+            return self._positions_fast(theta)
+        if method == "pytorch_kinematics":
+            return self._positions_pk(theta)
+        raise ValueError(f"method: expected 'fast' or 'pytorch_kinematics', got {method!r}")
+
+    def marker_jacobian(self, theta: torch.Tensor, method: str = "fast") -> torch.Tensor:
+        """Jacobian of the 3K marker coordinates (marker-major x, y, z) with respect to theta.
+
+        Args:
+            theta: [..., J] joint angles, the model's dtype and device.
+            method: "fast": forward-mode autograd (`torch.func.jacfwd` under `vmap`) through the
+                plain-torch FK (default); "pytorch_kinematics": reverse mode,
+                `torch.autograd.functional.jacobian` through `forward_kinematics_tensor`.
+
+        Returns:
+            [..., 3K, J].
+        """
+        self._check_theta(theta)
+        lead = theta.shape[:-1]
+        th = theta.reshape(-1, self.n_joints)
+        K3 = 3 * self.n_markers
+        if method == "fast":
+            def f(q):                                                  # [J] -> [3K]
+                return self._positions_fast(q[None])[0].reshape(K3)
+            J = torch.func.vmap(torch.func.jacfwd(f))(th)              # [B, 3K, J]
+        elif method == "pytorch_kinematics":
+            def g(q):                                                  # [B, J] -> [3K, B]; samples independent
+                return self._positions_pk(q).reshape(-1, K3).transpose(0, 1)
+            # d g[r, b] / d q[b', j] is zero unless b == b'; sum over b keeps the diagonal blocks
+            Jfull = torch.autograd.functional.jacobian(lambda q: g(q).sum(1), th)   # [3K, B, J]
+            J = Jfull.permute(1, 0, 2)
+        else:
+            raise ValueError(f"method: expected 'fast' or 'pytorch_kinematics', got {method!r}")
+        return J.reshape(*lead, K3, self.n_joints)
+
+    def static_marker_positions(self) -> torch.Tensor:
+        """[S, 3] static markers in {D} (independent of theta)."""
+        zero = torch.zeros(self.n_joints, dtype=self.dtype, device=self.device)
+        return self._positions_fast(zero)[self.static_marker_indices]
+
+    def head_position(self):
+        """[3] the head point in {D} (a point above the chest for drawing and occlusion), or None
+        when the model has no head link."""
+        if self._head is None:
+            return None
+        R = torch.eye(3, dtype=torch.float64)
+        t = torch.zeros(3, dtype=torch.float64)
+        cur = self._head
+        while cur in self._urdf.parent_joint:
+            j = self._urdf.parent_joint[cur]
+            if j.type in _MOVABLE:
+                raise ValueError(f"head: link {self._head!r} moves with joint {j.name!r}")
+            Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
+            t = torch.tensor(j.xyz, dtype=torch.float64) + Rj @ t
+            cur = j.parent
+        return t.to(dtype=self.dtype, device=self.device)
