@@ -1,0 +1,387 @@
+"""Pure HMM inference on log-emission tensors: forward, backward, posteriors, Viterbi.
+
+Every function works on a batch of ``B`` sequences scored against ``K`` HMMs of ``N`` states at
+once (the ``K`` proto-symbols share one shape), in log space throughout (never scaled alpha),
+with per-sequence ``lengths`` for padded batches.
+
+Shapes:
+    log_b   ``[B, T, K, N]``  log p(x_t | state n of model k), one entry per frame.
+    log_pi  ``[K, N]``        log initial-state probabilities.
+    log_A   ``[K, N, N]``     log transition probabilities, ``log_A[k, i, j] = log P(j | i)``.
+    lengths ``[B]``           integer lengths in ``[1, T]``; ``None`` means every sequence has ``T``.
+
+Padding: frames ``t >= lengths[b]`` are ignored (their ``log_b`` may hold anything, NaN included);
+``log_alpha``, ``log_beta`` and ``log_gamma`` are ``-inf`` there and Viterbi paths are ``-1``.
+The log-likelihood of sequence ``b`` is read at its own last frame ``lengths[b] - 1``.
+
+Speed: the time loop is sequential, but each step is one batched op over ``B, K, N``. Forward
+and backward use the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) + max a``
+(a ``bmm`` instead of an ``[.., N, N]`` logsumexp). Where that product underflows for a state
+that is reachable (its dominant terms lie below the float range, which happens when the
+currently likely states cannot reach a state that the data will need), the step falls back to
+the exact logsumexp for those entries, so the result equals the logsumexp recursion. Viterbi is
+a max-plus recursion and has no such shortcut. Expected transition counts are computed without a
+time loop: ``exp(log_alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + log_beta_{t+1}(j) - loglik)`` is a
+probability (at most 1), so it never overflows, summed over time in chunks.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence, Tuple, Union
+
+import torch
+from torch import Tensor
+
+__all__ = ["forward", "backward", "posteriors", "viterbi", "check_lengths"]
+
+LengthsLike = Union[Tensor, Sequence[int], None]
+
+
+# ----------------------------------------------------------------------------- checks
+def _check_float(name: str, t, ndim: int) -> None:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
+    if t.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
+
+
+def check_lengths(lengths: LengthsLike, B: int, T: int, device) -> Tensor:
+    """Validate ``lengths`` and return it as a LongTensor ``[B]`` on ``device``.
+
+    Args:
+        lengths: ``[B]`` integers in ``[1, T]``, a sequence of ints, or ``None`` (all ``T``).
+        B: batch size.
+        T: padded number of frames.
+        device: target device.
+
+    Raises:
+        ValueError: wrong shape, a length below 1 or above ``T``.
+        TypeError: a floating-point or non-integer ``lengths``.
+    """
+    if lengths is None:
+        return torch.full((B,), T, dtype=torch.long, device=device)
+    if not isinstance(lengths, Tensor):
+        try:
+            lengths = torch.as_tensor(list(lengths))
+        except (TypeError, ValueError) as e:  # pragma: no cover - exotic input
+            raise TypeError(f"lengths must be a 1-D integer tensor or sequence of ints: {e}") from None
+    if lengths.is_floating_point() or lengths.is_complex() or lengths.dtype == torch.bool:
+        raise TypeError(f"lengths must hold integers, got dtype {lengths.dtype}")
+    if lengths.dim() != 1 or lengths.shape[0] != B:
+        raise ValueError(f"lengths must have shape [{B}] (one per sequence), got {tuple(lengths.shape)}")
+    lengths = lengths.to(device=device, dtype=torch.long)
+    if B > 0:
+        lo, hi = int(lengths.min()), int(lengths.max())
+        if lo < 1:
+            raise ValueError(f"lengths must be >= 1, got a length of {lo}")
+        if hi > T:
+            raise ValueError(f"lengths must be <= T = {T} (the padded number of frames), got {hi}")
+    return lengths
+
+
+def _check_model(log_b: Tensor, log_pi: Optional[Tensor], log_A: Tensor) -> Tuple[int, int, int, int]:
+    _check_float("log_b", log_b, 4)
+    B, T, K, N = log_b.shape
+    if T < 1:
+        raise ValueError(f"log_b must have at least one frame, got shape {tuple(log_b.shape)}")
+    _check_float("log_A", log_A, 3)
+    if tuple(log_A.shape) != (K, N, N):
+        raise ValueError(f"log_A must have shape [K, N, N] = [{K}, {N}, {N}] to match log_b, "
+                         f"got {tuple(log_A.shape)}")
+    params = [("log_A", log_A)]
+    if log_pi is not None:
+        _check_float("log_pi", log_pi, 2)
+        if tuple(log_pi.shape) != (K, N):
+            raise ValueError(f"log_pi must have shape [K, N] = [{K}, {N}] to match log_b, "
+                             f"got {tuple(log_pi.shape)}")
+        params.append(("log_pi", log_pi))
+    for name, p in params:
+        if p.dtype != log_b.dtype:
+            raise TypeError(f"{name} has dtype {p.dtype} but log_b has {log_b.dtype}")
+        if p.device != log_b.device:
+            raise ValueError(f"{name} is on {p.device} but log_b is on {log_b.device}")
+        if torch.isnan(p).any() or (p == math.inf).any():
+            raise ValueError(f"{name} contains NaN or +inf")
+    return B, T, K, N
+
+
+def _prepare(log_b: Tensor, lengths: LengthsLike):
+    """Checks ``log_b`` on valid frames, zeroes padding; returns (lb [T, K, B, N], lengths, valid [B, T])."""
+    B, T, K, N = log_b.shape
+    lengths = check_lengths(lengths, B, T, log_b.device)
+    valid = torch.arange(T, device=log_b.device)[None, :] < lengths[:, None]  # [B, T]
+    bad = torch.isnan(log_b) | (log_b == math.inf)
+    if bad.any():
+        if (bad & valid[:, :, None, None]).any():
+            raise ValueError("log_b contains NaN or +inf on a frame inside lengths")
+        log_b = torch.where(bad, torch.zeros((), dtype=log_b.dtype, device=log_b.device), log_b)
+    if not bool(valid.all()):
+        log_b = torch.where(valid[:, :, None, None], log_b, torch.zeros((), dtype=log_b.dtype,
+                                                                      device=log_b.device))
+    lb = log_b.permute(1, 2, 0, 3)  # [T, K, B, N]
+    return lb, lengths, valid
+
+
+# ----------------------------------------------------------------------------- kernels
+def _safe_log(s: Tensor) -> Tensor:
+    """log(s) with log(0) = -inf and a zero (not NaN) gradient there."""
+    pos = s > 0
+    return torch.where(pos, torch.log(torch.where(pos, s, torch.ones_like(s))),
+                       torch.full_like(s, -math.inf))
+
+
+def _shift(a: Tensor) -> Tensor:
+    """Row max of ``a [..., N]`` (detached), 0 where the row is all -inf."""
+    m = a.detach().amax(-1, keepdim=True)
+    return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+
+
+def _log_matmul(a: Tensor, log_M: Tensor, M: Tensor, reach: Tensor, transpose: bool) -> Tensor:
+    """``logsumexp_i(a[k, b, i] + log_M[k, i, j])`` for ``a [K, B, N]`` (``log_M`` transposed if asked).
+
+    Fast path: ``log(exp(a - max) @ M) + max``. Entries whose linear sum fell below
+    ``sqrt(tiny)`` although some finite path reaches them are recomputed with the exact
+    logsumexp, so precision never depends on the float range.
+    """
+    m = _shift(a)
+    p = torch.exp(a - m)
+    s = torch.bmm(p, M.transpose(1, 2) if transpose else M)
+    out = _safe_log(s) + m
+    thresh = math.sqrt(torch.finfo(s.dtype).tiny)
+    low = s.detach() < thresh
+    if bool(low.any()):
+        # reachable: some finite a_i with a finite transition (a boolean matmul)
+        fin = torch.isfinite(a.detach()).to(s.dtype)
+        reachable = torch.bmm(fin, reach.transpose(1, 2) if transpose else reach) > 0
+        redo = low & reachable
+        if bool(redo.any()):
+            lm = log_M.transpose(1, 2) if transpose else log_M
+            exact = torch.logsumexp(a.unsqueeze(-1) + lm.unsqueeze(1), dim=-2)  # [K, B, N]
+            out = torch.where(redo, exact, out)
+    return out
+
+
+# ----------------------------------------------------------------------------- recursions
+def _acc_dtype(dtype):
+    return torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
+
+
+def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor):
+    """Max-normalized forward pass on ``lb [T, K, B, N]``.
+
+    Returns ``alpha_hat [T, K, B, N]`` (each row's max is 0, or all -inf) and the per-step
+    shifts ``m [T, K, B]`` so that ``log_alpha_t = alpha_hat_t + sum_{s <= t} m_s``. Keeping
+    alpha_hat O(1) is what keeps float32 posteriors exact at T = 10,000 (absolute log-alpha
+    values reach 1e5 there, where float32 resolves only ~0.01).
+    """
+    A = torch.exp(log_A)
+    reach = torch.isfinite(log_A).to(lb.dtype)
+    a = log_pi.unsqueeze(1) + lb[0]
+    m = _shift(a)
+    a = a - m
+    hats, shifts = [a], [m.squeeze(-1)]
+    for t in range(1, lb.shape[0]):
+        a = _log_matmul(a, log_A, A, reach, transpose=False) + lb[t]
+        m = _shift(a)
+        a = a - m
+        hats.append(a)
+        shifts.append(m.squeeze(-1))
+    return torch.stack(hats, 0), torch.stack(shifts, 0)
+
+
+def _backward_hat(lb: Tensor, log_A: Tensor, lengths: Tensor):
+    """Max-normalized backward pass: ``log_beta_t = beta_hat_t + sum_{s >= t} S_s``.
+
+    Returns ``beta_hat [T, K, B, N]`` (0 at and after each sequence's last frame) and ``S [T, K, B]``
+    (0 at and after the last frame).
+    """
+    T, K, B, N = lb.shape
+    A = torch.exp(log_A)
+    reach = torch.isfinite(log_A).to(lb.dtype)
+    zero = torch.zeros((), dtype=lb.dtype, device=lb.device)
+    at_end = (torch.arange(T, device=lb.device)[:, None] >= (lengths - 1)[None, :])  # [T, B]
+    bt = torch.zeros((K, B, N), dtype=lb.dtype, device=lb.device)
+    hats, shifts = [bt], [torch.zeros((K, B), dtype=lb.dtype, device=lb.device)]
+    for t in range(T - 2, -1, -1):
+        raw = _log_matmul(lb[t + 1] + bt, log_A, A, reach, transpose=True)
+        S = _shift(raw)
+        end = at_end[t][None, :, None]
+        bt = torch.where(end, zero, raw - S)
+        hats.append(bt)
+        shifts.append(torch.where(end, zero, S).squeeze(-1))
+    hats.reverse()
+    shifts.reverse()
+    return torch.stack(hats, 0), torch.stack(shifts, 0)
+
+
+def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
+    acc = x.to(_acc_dtype(x.dtype))
+    if reverse:
+        acc = acc.flip(dim).cumsum(dim).flip(dim)
+    else:
+        acc = acc.cumsum(dim)
+    return acc.to(x.dtype)
+
+
+# ----------------------------------------------------------------------------- public API
+def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
+            lengths: LengthsLike = None) -> Tuple[Tensor, Tensor]:
+    """Forward recursion in log space.
+
+    ``log_alpha[b, t, k, n] = log p(x_0..x_t, s_t = n | model k)``.
+
+    Args:
+        log_b: ``[B, T, K, N]`` log emission densities.
+        log_pi: ``[K, N]`` log initial-state probabilities.
+        log_A: ``[K, N, N]`` log transition matrix (row = from, column = to).
+        lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+
+    Returns:
+        (log_alpha ``[B, T, K, N]`` (-inf on padding), loglik ``[B, K]``), where
+        ``loglik[b, k] = logsumexp_n log_alpha[b, lengths[b] - 1, k, n]``.
+        Differentiable; ``d loglik / d log_b`` equals the state posteriors.
+
+    Raises:
+        ValueError / TypeError: shape, dtype or device mismatch, bad lengths, NaN on a valid frame.
+    """
+    B, T, K, N = _check_model(log_b, log_pi, log_A)
+    lb, lengths, valid = _prepare(log_b, lengths)
+    hat, m = _forward_hat(lb, log_pi, log_A)
+    C = _cumsum(m, 0)  # [T, K, B]
+    ar = torch.arange(B, device=log_b.device)
+    last = lengths - 1
+    loglik = (torch.logsumexp(hat[last, :, ar], -1) + C[last, :, ar]).to(log_b.dtype)  # [B, K]
+    log_alpha = (hat + C.unsqueeze(-1)).permute(2, 0, 1, 3)  # [B, T, K, N]
+    ninf = torch.full((), -math.inf, dtype=log_b.dtype, device=log_b.device)
+    log_alpha = torch.where(valid[:, :, None, None], log_alpha, ninf)
+    return log_alpha, loglik
+
+
+def backward(log_b: Tensor, log_A: Tensor, lengths: LengthsLike = None) -> Tensor:
+    """Backward recursion in log space.
+
+    ``log_beta[b, t, k, n] = log p(x_{t+1}..x_{L-1} | s_t = n, model k)`` with ``L = lengths[b]``
+    (so ``log_beta`` is 0 at each sequence's last frame).
+
+    Args:
+        log_b: ``[B, T, K, N]`` log emission densities.
+        log_A: ``[K, N, N]`` log transition matrix.
+        lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+
+    Returns:
+        log_beta ``[B, T, K, N]``, -inf on padding.
+    """
+    B, T, K, N = _check_model(log_b, None, log_A)
+    lb, lengths, valid = _prepare(log_b, lengths)
+    hat, S = _backward_hat(lb, log_A, lengths)
+    # log_beta_t = beta_hat_t + sum_{s >= t} S_s
+    C = _cumsum(S, 0, reverse=True)
+    log_beta = (hat + C.unsqueeze(-1)).permute(2, 0, 1, 3)
+    ninf = torch.full((), -math.inf, dtype=log_b.dtype, device=log_b.device)
+    return torch.where(valid[:, :, None, None], log_beta, ninf)
+
+
+def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
+               lengths: LengthsLike = None, *, chunk_elems: int = 1 << 24
+               ) -> Tuple[Tensor, Tensor, Tensor]:
+    """State posteriors and expected transition counts (the E-step of Baum-Welch).
+
+    Computed from the max-normalized recursions, so every quantity is O(1) in log space and
+    float32 stays exact for long sequences.
+
+    Args:
+        log_b: ``[B, T, K, N]`` log emission densities.
+        log_pi: ``[K, N]`` log initial-state probabilities.
+        log_A: ``[K, N, N]`` log transition matrix.
+        lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+        chunk_elems: memory bound (elements) of the ``[B, chunk, K, N, N]`` block used for xi.
+
+    Returns:
+        log_gamma ``[B, T, K, N]``: ``log P(s_t = n | x, model k)``, -inf on padding;
+        xi_sum ``[B, K, N, N]``: ``sum_{t < L-1} P(s_t = i, s_{t+1} = j | x, model k)`` (linear space);
+        loglik ``[B, K]``.
+        A sequence that model ``k`` cannot produce (loglik = -inf) gets log_gamma = -inf and
+        xi_sum = 0 for that ``k`` (it contributes no statistics).
+    """
+    B, T, K, N = _check_model(log_b, log_pi, log_A)
+    lb, lengths, valid = _prepare(log_b, lengths)
+    dtype, device = log_b.dtype, log_b.device
+    ahat, m = _forward_hat(lb, log_pi, log_A)
+    bhat, S = _backward_hat(lb, log_A, lengths)
+    ar = torch.arange(B, device=device)
+    last = lengths - 1
+    C = _cumsum(m, 0)
+    loglik = (torch.logsumexp(ahat[last, :, ar], -1) + C[last, :, ar]).to(dtype)  # [B, K]
+    finite = torch.isfinite(loglik)
+    ninf = torch.full((), -math.inf, dtype=dtype, device=device)
+    # gamma_t is proportional to alpha_hat_t * beta_hat_t; normalize per frame
+    g = ahat + bhat  # [T, K, B, N]
+    G = torch.logsumexp(g, -1, keepdim=True)  # [T, K, B, 1]
+    G = torch.where(torch.isfinite(G), G, torch.zeros_like(G))
+    log_gamma = (g - G).permute(2, 0, 1, 3)
+    ok = valid[:, :, None, None] & finite[:, None, :, None]
+    log_gamma = torch.where(ok, log_gamma, ninf)
+
+    xi_sum = torch.zeros((B, K, N, N), dtype=dtype, device=device)
+    if T > 1:
+        # xi_t(i, j) = exp(alpha_hat_t(i) + log_A(i, j) + b_{t+1}(j) + beta_hat_{t+1}(j) - G_t - S_t),
+        # a probability (<= 1): no overflow. Only transitions t -> t+1 with t + 1 < L count.
+        ok_next = (torch.arange(1, T, device=device)[:, None] < lengths[None, :])[:, None, :] \
+            & finite.t()[None]  # [T-1, K, B]
+        shift = (G[:-1].squeeze(-1) + S[:-1])  # [T-1, K, B]
+        a = torch.where(ok_next[..., None], ahat[:-1] - shift[..., None], ninf)  # [T-1, K, B, N]
+        v = lb[1:] + bhat[1:]  # [T-1, K, B, N]
+        lA = log_A[None, :, None]  # [1, K, 1, N, N]
+        per_t = B * K * N * N
+        step = max(1, int(chunk_elems // max(per_t, 1)))
+        acc = torch.zeros((K, B, N, N), dtype=dtype, device=device)
+        for s in range(0, T - 1, step):
+            e = min(T - 1, s + step)
+            lx = a[s:e, :, :, :, None] + lA + v[s:e, :, :, None, :]  # [c, K, B, N, N]
+            acc = acc + torch.exp(lx).sum(0)
+        xi_sum = acc.permute(1, 0, 2, 3)
+    return log_gamma, xi_sum, loglik
+
+
+def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
+            lengths: LengthsLike = None) -> Tuple[Tensor, Tensor]:
+    """Most likely state path (max-plus recursion) for every sequence against every model.
+
+    Args:
+        log_b: ``[B, T, K, N]`` log emission densities.
+        log_pi: ``[K, N]`` log initial-state probabilities.
+        log_A: ``[K, N, N]`` log transition matrix.
+        lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+
+    Returns:
+        path ``[B, K, T]`` (long; ``-1`` on padding) and best_log_prob ``[B, K]``
+        (the joint log-probability of the path and the observations; -inf when model ``k``
+        cannot produce the sequence, in which case the path is arbitrary but valid-shaped).
+        Ties are broken towards the lowest state index.
+    """
+    B, T, K, N = _check_model(log_b, log_pi, log_A)
+    lb, lengths, valid = _prepare(log_b, lengths)
+    device = log_b.device
+    idx_dtype = torch.int16 if N < 2 ** 15 else torch.int64
+    delta = log_pi.unsqueeze(1) + lb[0]  # [K, B, N]
+    lA = log_A.unsqueeze(1)  # [K, 1, N, N]
+    last = (lengths - 1)  # [B]
+    final = torch.where((last == 0)[None, :, None], delta, torch.zeros_like(delta))
+    psis = []
+    for t in range(1, T):
+        scores = delta.unsqueeze(-1) + lA  # [K, B, N(from), N(to)]
+        best, arg = scores.max(dim=-2)
+        psis.append(arg.to(idx_dtype))
+        delta = best + lb[t]
+        final = torch.where((last == t)[None, :, None], delta, final)
+    best_log_prob, state = final.max(dim=-1)  # [K, B]
+    path = torch.full((T, K, B), -1, dtype=torch.long, device=device)
+    for t in range(T - 1, -1, -1):
+        # before a sequence's last frame follow the back-pointers; at or after it keep the argmax
+        if t < T - 1:
+            prev = psis[t].gather(-1, state.unsqueeze(-1)).squeeze(-1).long()  # [K, B]
+            state = torch.where((t < last)[None, :], prev, state)
+        path[t] = torch.where((t <= last)[None, :], state, torch.full_like(state, -1))
+    return path.permute(2, 1, 0).contiguous(), best_log_prob.transpose(0, 1).contiguous()

@@ -1,0 +1,278 @@
+"""inference.py against brute-force enumeration of every state path (tiny models)."""
+import itertools
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from torchmimesis.inference import backward, forward, posteriors, viterbi
+
+NINF = -math.inf
+
+
+def _random_model(K, N, seed, left_to_right=False, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    pi = torch.rand(K, N, generator=g, dtype=dtype) + 0.05
+    A = torch.rand(K, N, N, generator=g, dtype=dtype) + 0.05
+    if left_to_right:
+        tri = torch.triu(torch.ones(N, N, dtype=torch.bool)) & ~torch.triu(torch.ones(N, N, dtype=torch.bool), 2)
+        A = A * tri
+        pi = torch.zeros(K, N, dtype=dtype)
+        pi[:, 0] = 1
+    pi = pi / pi.sum(-1, keepdim=True)
+    A = A / A.sum(-1, keepdim=True)
+    return pi.log(), A.log()
+
+
+def _brute(log_b, log_pi, log_A, lengths):
+    """Enumerate every path: loglik [B,K], gamma [B,T,K,N], xi_sum [B,K,N,N], best path and score."""
+    B, T, K, N = log_b.shape
+    ll = torch.full((B, K), NINF, dtype=torch.float64)
+    gamma = torch.zeros(B, T, K, N, dtype=torch.float64)
+    xi = torch.zeros(B, K, N, N, dtype=torch.float64)
+    best = torch.full((B, K), NINF, dtype=torch.float64)
+    bpath = torch.full((B, K, T), -1, dtype=torch.long)
+    lb, lp, lA = log_b.double(), log_pi.double(), log_A.double()
+    for b in range(B):
+        L = int(lengths[b])
+        for k in range(K):
+            scores, paths = [], []
+            for path in itertools.product(range(N), repeat=L):
+                s = lp[k, path[0]] + lb[b, 0, k, path[0]]
+                for t in range(1, L):
+                    s = s + lA[k, path[t - 1], path[t]] + lb[b, t, k, path[t]]
+                scores.append(s)
+                paths.append(path)
+            sc = torch.stack(scores)
+            ll[b, k] = torch.logsumexp(sc, 0)
+            w = torch.exp(sc - ll[b, k])
+            for wi, path in zip(w, paths):
+                for t in range(L):
+                    gamma[b, t, k, path[t]] += wi
+                for t in range(L - 1):
+                    xi[b, k, path[t], path[t + 1]] += wi
+            i = int(torch.argmax(sc))
+            best[b, k] = sc[i]
+            bpath[b, k, :L] = torch.tensor(paths[i])
+    return ll, gamma, xi, best, bpath
+
+
+@settings(max_examples=25, deadline=None)
+@given(B=st.integers(1, 3), T=st.integers(1, 5), K=st.integers(1, 2), N=st.integers(1, 3),
+       seed=st.integers(0, 10_000), ltr=st.booleans(), pad=st.booleans())
+def test_against_brute_force(B, T, K, N, seed, ltr, pad):
+    g = torch.Generator().manual_seed(seed + 1)
+    log_pi, log_A = _random_model(K, N, seed, left_to_right=ltr)
+    log_b = torch.randn(B, T, K, N, generator=g, dtype=torch.float64) * 2
+    if pad:
+        lengths = torch.randint(1, T + 1, (B,), generator=g)
+        # garbage (even NaN) on padding must be ignored
+        for b in range(B):
+            log_b[b, int(lengths[b]):] = float("nan")
+    else:
+        lengths = torch.full((B,), T)
+    ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
+    la, ll = forward(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(ll, ll_ref, rtol=1e-10, atol=1e-10)
+    lg, xi, ll2 = posteriors(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(ll2, ll_ref, rtol=1e-10, atol=1e-10)
+    finite = torch.isfinite(ll_ref)
+    gam = torch.exp(lg)
+    torch.testing.assert_close(gam * finite[:, None, :, None], gamma_ref * finite[:, None, :, None],
+                               rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(xi * finite[..., None, None], xi_ref * finite[..., None, None],
+                               rtol=1e-9, atol=1e-10)
+    path, best = viterbi(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(best, best_ref, rtol=1e-10, atol=1e-10)
+    assert torch.equal(path[finite], path_ref[finite])
+    # padding conventions
+    for b in range(B):
+        L = int(lengths[b])
+        assert torch.all(path[b, :, L:] == -1)
+        assert torch.all(la[b, L:] == NINF) and torch.all(lg[b, L:] == NINF)
+        assert torch.all(la[b, :L].isfinite().any(-1) | ~finite[b][None, :])
+
+
+def test_backward_last_frame_zero_and_identity():
+    """beta is 0 at each sequence's last frame; alpha_t + beta_t gives loglik at every t."""
+    log_pi, log_A = _random_model(2, 3, 0)
+    log_b = torch.randn(3, 6, 2, 3, dtype=torch.float64)
+    lengths = torch.tensor([6, 4, 1])
+    la, ll = forward(log_b, log_pi, log_A, lengths)
+    lbeta = backward(log_b, log_A, lengths)
+    for b, L in enumerate(lengths.tolist()):
+        assert torch.all(lbeta[b, L - 1] == 0)
+        for t in range(L):
+            torch.testing.assert_close(torch.logsumexp(la[b, t] + lbeta[b, t], -1), ll[b])
+
+
+def test_masked_emissions_brute_force():
+    """An all-masked frame (log_b = 0 for every state) is handled like any other frame."""
+    log_pi, log_A = _random_model(1, 3, 3, left_to_right=True)
+    log_b = torch.randn(2, 5, 1, 3, dtype=torch.float64)
+    log_b[0, 2] = 0.0  # frame fully masked: contributes 0 for every state
+    lengths = torch.tensor([5, 3])
+    ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(forward(log_b, log_pi, log_A, lengths)[1], ll_ref)
+    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(lg.exp(), gamma_ref)
+    torch.testing.assert_close(xi, xi_ref)
+
+
+def test_impossible_sequence_left_to_right():
+    """Strict left-to-right chain that must end in the last state: too-short sequences are -inf."""
+    N = 3
+    log_pi = torch.tensor([[0.0, NINF, NINF]], dtype=torch.float64)
+    A = torch.tensor([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    log_A = A.log()[None]
+    log_b = torch.zeros(2, 4, 1, N, dtype=torch.float64)
+    log_b[0, 2, 0, :2] = NINF  # seq 0: only state 2 may emit frame 2 (reachable: 0, 1, 2)
+    log_b[1, 1, 0, :2] = NINF  # seq 1: only state 2 may emit frame 1 (unreachable in one step)
+    lengths = torch.tensor([4, 2])
+    _, ll = forward(log_b, log_pi, log_A, lengths)
+    ll_ref = _brute(log_b, log_pi, log_A, lengths)[0]
+    torch.testing.assert_close(ll, ll_ref)
+    assert ll[1, 0] == NINF and torch.isfinite(ll[0, 0])
+    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths)
+    assert torch.isfinite(xi).all() and torch.all(xi[1] == 0)
+    assert not torch.isnan(lg).any()
+
+
+def test_underflow_fallback_matches_logsumexp():
+    """Likely states that cannot reach the state the data needs: the matmul shortcut underflows
+    (float32 range is ~88 nats) and must fall back to the exact logsumexp."""
+    N, T = 4, 6
+    A = torch.zeros(N, N, dtype=torch.float64)
+    for i in range(N):
+        A[i, i] = 0.9 if i < N - 1 else 1.0
+        if i < N - 1:
+            A[i, i + 1] = 0.1
+    log_A = A.log()[None]
+    log_pi = torch.log(torch.tensor([[0.7, 0.3, 1e-300, 1e-300]], dtype=torch.float64)).clamp_min(-700)
+    log_b = torch.zeros(1, T, 1, N, dtype=torch.float64)
+    log_b[0, :3, 0, 0] = 0.0
+    log_b[0, :3, 0, 1:] = -150.0  # state 1 is 150 nats less likely while state 0 dominates
+    log_b[0, 3:, 0, :2] = -1000.0  # later only states 2/3 explain the data
+    for dt in (torch.float32, torch.float64):
+        lb, lp, lA = log_b.to(dt), log_pi.to(dt), log_A.to(dt)
+        ll = forward(lb, lp, lA)[1]
+        # reference: plain logsumexp recursion in float64
+        a = lp.double()[0] + lb.double()[0, 0, 0]
+        for t in range(1, T):
+            a = torch.logsumexp(a[:, None] + lA.double()[0], 0) + lb.double()[0, t, 0]
+        ref = torch.logsumexp(a, 0)
+        assert torch.isfinite(ll).all()
+        torch.testing.assert_close(ll[0, 0].double(), ref, rtol=1e-5, atol=1e-3)
+        lbeta = backward(lb, lA)
+        torch.testing.assert_close(torch.logsumexp(lbeta[0, 0, 0].double() + lp.double()[0]
+                                                   + lb.double()[0, 0, 0], 0), ref, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_float32_stable_long_sequence():
+    """T = 10,000 in float32: finite and equal to float64 to 1e-3 relative."""
+    T, K, N = 10_000, 2, 5
+    g = torch.Generator().manual_seed(0)
+    log_pi, log_A = _random_model(K, N, 1, left_to_right=True)
+    log_b = torch.randn(2, T, K, N, generator=g, dtype=torch.float64) * 3 - 20
+    lengths = torch.tensor([T, T - 1234])
+    ll64 = forward(log_b, log_pi, log_A, lengths)[1]
+    ll32 = forward(log_b.float(), log_pi.float(), log_A.float(), lengths)[1]
+    assert torch.isfinite(ll32).all()
+    torch.testing.assert_close(ll32.double(), ll64, rtol=1e-3, atol=0)
+    lg, xi, ll = posteriors(log_b.float(), log_pi.float(), log_A.float(), lengths)
+    assert torch.isfinite(xi).all()
+    torch.testing.assert_close(xi.sum((-1, -2)).double(), (lengths - 1).double()[:, None].expand(2, K),
+                               rtol=1e-3, atol=0)
+    gsum = lg.exp().sum(-1)
+    for b, L in enumerate(lengths.tolist()):
+        torch.testing.assert_close(gsum[b, :L], torch.ones(L, K), rtol=1e-3, atol=1e-3)
+    _, best64 = viterbi(log_b, log_pi, log_A, lengths)
+    _, best32 = viterbi(log_b.float(), log_pi.float(), log_A.float(), lengths)
+    torch.testing.assert_close(best32.double(), best64, rtol=1e-3, atol=0)
+
+
+def test_gradients_finite_and_equal_gamma():
+    """d loglik / d log_b is the state posterior, finite even with -inf transitions."""
+    log_pi, log_A = _random_model(2, 3, 5, left_to_right=True)
+    log_b = torch.randn(2, 5, 2, 3, dtype=torch.float64, requires_grad=True)
+    lengths = torch.tensor([5, 3])
+    _, ll = forward(log_b, log_pi, log_A, lengths)
+    ll.sum().backward()
+    assert torch.isfinite(log_b.grad).all()
+    lg = posteriors(log_b.detach(), log_pi, log_A, lengths)[0]
+    torch.testing.assert_close(log_b.grad, lg.exp())
+
+
+def test_float32_agrees_float64():
+    log_pi, log_A = _random_model(3, 4, 7)
+    log_b = torch.randn(4, 30, 3, 4, dtype=torch.float64) * 5
+    lengths = torch.tensor([30, 12, 1, 29])
+    for fn in (forward, viterbi):
+        r64 = fn(log_b, log_pi, log_A, lengths)[1]
+        r32 = fn(log_b.float(), log_pi.float(), log_A.float(), lengths)[1]
+        torch.testing.assert_close(r32.double(), r64, rtol=1e-5, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- bad input
+def _ok():
+    log_pi, log_A = _random_model(2, 3, 0)
+    return torch.randn(2, 4, 2, 3, dtype=torch.float64), log_pi, log_A
+
+
+def test_bad_lengths_too_long():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="lengths"):
+        forward(lb, lp, lA, torch.tensor([5, 4]))
+
+
+def test_bad_lengths_below_one():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="lengths"):
+        viterbi(lb, lp, lA, torch.tensor([0, 4]))
+
+
+def test_bad_lengths_shape():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="lengths"):
+        posteriors(lb, lp, lA, torch.tensor([4, 4, 4]))
+
+
+def test_bad_lengths_float():
+    lb, lp, lA = _ok()
+    with pytest.raises(TypeError, match="lengths"):
+        forward(lb, lp, lA, torch.tensor([4.0, 4.0]))
+
+
+def test_bad_log_A_shape():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="log_A"):
+        forward(lb, lp, lA[:, :2])
+
+
+def test_bad_log_pi_shape():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="log_pi"):
+        forward(lb, lp[:1], lA)
+
+
+def test_bad_log_b_ndim():
+    lb, lp, lA = _ok()
+    with pytest.raises(ValueError, match="log_b"):
+        forward(lb[0], lp, lA)
+
+
+def test_bad_dtype_mismatch():
+    lb, lp, lA = _ok()
+    with pytest.raises(TypeError, match="log_A"):
+        backward(lb, lA.float())
+
+
+def test_nan_on_valid_frame():
+    lb, lp, lA = _ok()
+    lb[0, 1, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="log_b"):
+        forward(lb, lp, lA)
+    # the same NaN on a padded frame is fine
+    forward(lb, lp, lA, torch.tensor([1, 4]))
