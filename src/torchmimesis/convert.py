@@ -1,0 +1,973 @@
+"""Moving proto-symbols' output distributions between spaces (paper sections IV and V-B).
+
+Two layers:
+
+* **Moment propagation** (pure functions): every Gaussian ``N(mu_theta, Sigma_theta)`` of a batch
+  ``means [G, J]``, ``covars [G, J, J]`` is pushed through a batched nonlinear map
+  ``f: [..., J] -> [..., D]`` at once, by
+
+  - :func:`propagate_linearized` (eq 9-11): ``mu = f(mu_theta)``, ``Sigma = J Sigma_theta J^T``;
+  - :func:`propagate_monte_carlo` (eq 12-14): ``n_samples`` particles per Gaussian, all of them
+    through ``f`` in memory-bounded chunks;
+  - :func:`propagate_unscented`: the 2J+1 sigma points of the scaled unscented transform.
+
+  Each returns ``(mu [G, D], Sigma [G, D, D], cross [G, J, D])`` where ``cross = Cov(theta, x)``:
+  the imitation step conditions the joint angles on the observed markers with it.
+
+* **Symbol conversions**: :func:`symbols_to_cartesian` (joint space -> 48-D marker space {D}),
+  :func:`symbols_transform` (the rigid map {D} -> {C}, eq 23-25, exact),
+  :func:`symbols_to_image` (32-D pixels through the distorted projection),
+  :func:`symbols_to_spherical` (eq 8 per marker, or the well-conditioned ray form) and the
+  one-call :func:`convert_for_view`. A, pi and the mixture weights c never change
+  (``symbols.with_emissions``). Every converted set keeps the joint-space Gaussians
+  (``joint_means``, ``joint_covars``) and ``cross_covars = Cov(theta, x)``, and carries an explicit
+  measurement-noise covariance ``noise_covar`` (metres, pixels or radians) that the scorer adds to
+  every covariance: a converted covariance is rank-deficient (20 joints drive 48 or 32 dims, and
+  the static markers do not move at all), the noise makes each emission a proper density.
+
+Caching: what does not depend on the view is computed once. ``symbols_to_cartesian`` with
+``method="monte_carlo"`` or ``"unscented"`` keeps the joint particles (sigma points) and their
+{D} marker positions on the returned set (in memory only, never saved); ``transform`` records the
+rigid map; ``to_image`` / ``to_spherical`` then only rigidly move and project the cached particles,
+so a new view never runs forward kinematics again. For the linearized method the composed Jacobian
+``J_proj(mu_C) R J_D`` gives ``J_proj Sigma_C J_proj^T`` exactly, so the moments suffice.
+
+Shapes: ``K`` symbols, ``N`` states, ``M`` mixture components, ``G = K * N * M`` Gaussians,
+``J`` joints (20), ``S`` particles per Gaussian, marker-major vectors (DESIGN section 3).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "propagate_linearized",
+    "propagate_monte_carlo",
+    "propagate_unscented",
+    "propagate",
+    "batched_jacobian",
+    "psd_sqrt",
+    "sample_gaussians",
+    "sigma_points",
+    "weighted_moments",
+    "check_rigid",
+    "rigid_transform_moments",
+    "markers_to_spherical",
+    "markers_to_ray",
+    "symbols_to_cartesian",
+    "symbols_transform",
+    "symbols_to_image",
+    "symbols_to_spherical",
+    "convert_for_view",
+    "METHODS",
+    "DEFAULT_NOISE_M",
+    "DEFAULT_NOISE_PX",
+    "DEFAULT_NOISE_RAD",
+]
+
+METHODS = ("jacobian", "monte_carlo", "unscented")
+DEFAULT_NOISE_M = 0.01     # 1 cm marker noise in {D} / {C}
+DEFAULT_NOISE_PX = 2.0     # 2 px in the image
+DEFAULT_NOISE_RAD = 0.005  # 5 mrad on angles / ray slopes (about 2 px at f = 400 px)
+DEFAULT_CHUNK = 1 << 15    # configurations per call of f
+
+_SPACES = ("joint", "cartesian", "camera", "image", "spherical", "ray")
+
+
+# --------------------------------------------------------------------------------------------
+# checks
+# --------------------------------------------------------------------------------------------
+
+def _check_gaussians(means: Tensor, covars: Tensor, name: str = "means") -> None:
+    if not isinstance(means, Tensor) or not isinstance(covars, Tensor):
+        raise TypeError(f"{name} and covars must be tensors, got {type(means).__name__} and "
+                        f"{type(covars).__name__}")
+    if means.dim() != 2:
+        raise ValueError(f"{name} must be [G, J], got shape {tuple(means.shape)}")
+    G, J = means.shape
+    if covars.shape != (G, J, J):
+        raise ValueError(f"covars must be [G, J, J] = {(G, J, J)} to match {name}, got "
+                         f"{tuple(covars.shape)}")
+    if not means.is_floating_point():
+        raise ValueError(f"{name} must be a floating tensor, got {means.dtype}")
+    if covars.dtype != means.dtype or covars.device != means.device:
+        raise ValueError(f"covars ({covars.dtype}, {covars.device}) must have the dtype and device "
+                         f"of {name} ({means.dtype}, {means.device})")
+    if not (torch.isfinite(means).all() and torch.isfinite(covars).all()):
+        raise ValueError(f"{name} and covars must be finite (found NaN or inf)")
+
+
+def _check_output(y: Tensor, rows: int, what: str = "f") -> Tensor:
+    if not isinstance(y, Tensor) or y.dim() != 2 or y.shape[0] != rows:
+        shape = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
+        raise ValueError(f"{what} must map [B, J] to [B, D]; for B = {rows} it returned {shape}")
+    return y
+
+
+def _tol(dtype: torch.dtype) -> float:
+    return 1e-6 if dtype == torch.float64 else 1e-4
+
+
+# --------------------------------------------------------------------------------------------
+# small linear algebra
+# --------------------------------------------------------------------------------------------
+
+def psd_sqrt(covars: Tensor) -> Tensor:
+    """A square root ``L`` with ``L L^T = covars`` for (possibly singular) PSD matrices.
+
+    Cholesky where it succeeds; a symmetric eigendecomposition with negative eigenvalues clamped
+    to zero elsewhere (rank-deficient converted covariances, zero-variance static markers).
+
+    Args:
+        covars: ``[..., J, J]`` symmetric positive semi-definite.
+
+    Returns:
+        ``[..., J, J]``.
+    """
+    sym = 0.5 * (covars + covars.mT)
+    L, info = torch.linalg.cholesky_ex(sym)
+    bad = info != 0
+    if bool(bad.any()):
+        w, V = torch.linalg.eigh(sym[bad])
+        L = L.clone()
+        L[bad] = V * w.clamp_min(0).sqrt().unsqueeze(-2)
+    return L
+
+
+def _symmetrize(S: Tensor) -> Tensor:
+    return 0.5 * (S + S.mT)
+
+
+def _map_chunked(f: Callable[[Tensor], Tensor], x: Tensor, chunk_size: int,
+                 progress: bool = False, desc: str = "propagate") -> Tensor:
+    """``f`` on the rows of ``x [B, J]`` in chunks of at most ``chunk_size`` rows -> ``[B, D]``."""
+    B = x.shape[0]
+    if B <= chunk_size:
+        return _check_output(f(x), B)
+    starts = range(0, B, chunk_size)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc=desc, unit="chunk", leave=False)
+    parts = []
+    for s in starts:
+        xs = x[s:s + chunk_size]
+        parts.append(_check_output(f(xs), xs.shape[0]))
+    return torch.cat(parts, 0)
+
+
+def batched_jacobian(f: Callable[[Tensor], Tensor], x: Tensor, chunk_size: int = DEFAULT_CHUNK) -> Tensor:
+    """Per-row Jacobians of a row-wise map by reverse-mode autograd.
+
+    ``f`` must treat rows independently (``f(x)[b]`` depends on ``x[b]`` only), as forward
+    kinematics and projections do; then ``d sum_b f(x)[b, d] / d x`` is row ``d`` of every
+    Jacobian at once. One batched backward pass (``is_grads_batched``) when ``f`` supports vmap,
+    else D backward passes.
+
+    Args:
+        f: ``[B, J] -> [B, D]``.
+        x: ``[B, J]``.
+
+    Returns:
+        ``[B, D, J]``.
+    """
+    out = []
+    for s in range(0, x.shape[0], chunk_size):
+        xs = x[s:s + chunk_size].detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            y = _check_output(f(xs), xs.shape[0])
+            D = y.shape[1]
+            eye = torch.eye(D, dtype=y.dtype, device=y.device)
+            grads = eye[:, None, :].expand(D, xs.shape[0], D)
+            try:
+                (g,) = torch.autograd.grad(y, xs, grads, retain_graph=True, is_grads_batched=True,
+                                           allow_unused=True)
+                if g is None:
+                    g = torch.zeros(D, *xs.shape, dtype=xs.dtype, device=xs.device)
+            except Exception:  # map not vmap-friendly (e.g. pytorch-kinematics): D passes
+                rows = []
+                for d in range(D):
+                    (gd,) = torch.autograd.grad(y[:, d].sum(), xs, retain_graph=d < D - 1,
+                                                allow_unused=True)
+                    rows.append(torch.zeros_like(xs) if gd is None else gd)
+                g = torch.stack(rows, 0)
+        out.append(g.permute(1, 0, 2).detach())
+    return torch.cat(out, 0)
+
+
+def weighted_moments(theta: Tensor, y: Tensor, wm: Optional[Tensor] = None, wc: Optional[Tensor] = None,
+                     theta_mean: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Mean, covariance and cross-covariance of paired point sets.
+
+    Args:
+        theta: ``[G, S, J]`` input points.
+        y: ``[G, S, D]`` their images.
+        wm, wc: ``[S]`` mean / covariance weights; ``None`` = ``1/S`` (eq 13-14).
+        theta_mean: ``[G, J]`` the input mean to centre ``theta`` on; ``None`` = weighted mean.
+
+    Returns:
+        ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D] = sum_i wc_i (theta_i - theta_mean)
+        (y_i - mu)^T``.
+    """
+    S = y.shape[1]
+    if wm is None:
+        wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
+    if wc is None:
+        wc = wm
+    mu = torch.einsum("s,gsd->gd", wm, y)
+    yc = y - mu[:, None, :]
+    Sigma = _symmetrize(torch.einsum("s,gsd,gse->gde", wc, yc, yc))
+    if theta_mean is None:
+        theta_mean = torch.einsum("s,gsj->gj", wm, theta)
+    tc = theta - theta_mean[:, None, :]
+    cross = torch.einsum("s,gsj,gsd->gjd", wc, tc, yc)
+    return mu, Sigma, cross
+
+
+# --------------------------------------------------------------------------------------------
+# moment propagation
+# --------------------------------------------------------------------------------------------
+
+def propagate_linearized(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor, *,
+                         jacobian: Optional[Callable[[Tensor], Tensor]] = None,
+                         chunk_size: int = DEFAULT_CHUNK, return_jacobian: bool = False):
+    """First-order propagation (eq 9-11): ``mu = f(m)``, ``Sigma = J S J^T``, ``cross = S J^T``.
+
+    Args:
+        f: batched map ``[B, J] -> [B, D]`` treating rows independently.
+        means: ``[G, J]``.
+        covars: ``[G, J, J]``.
+        jacobian: optional ``[B, J] -> [B, D, J]`` (for example ``Humanoid.marker_jacobian``);
+            default: autograd of ``f`` (:func:`batched_jacobian`).
+        chunk_size: rows per call of ``f``.
+        return_jacobian: also return ``J [G, D, J]``.
+
+    Returns:
+        ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and ``J`` if asked).
+    """
+    _check_gaussians(means, covars)
+    with torch.no_grad():
+        mu = _map_chunked(f, means, chunk_size)
+    if jacobian is None:
+        Jac = batched_jacobian(f, means, chunk_size)
+    else:
+        Jac = jacobian(means)
+        if not isinstance(Jac, Tensor) or Jac.shape != (means.shape[0], mu.shape[1], means.shape[1]):
+            raise ValueError(f"jacobian must return [G, D, J] = {(means.shape[0], mu.shape[1], means.shape[1])}, "
+                             f"got {tuple(Jac.shape) if isinstance(Jac, Tensor) else type(Jac).__name__}")
+        Jac = Jac.detach()
+    cross = covars @ Jac.mT
+    Sigma = _symmetrize(Jac @ cross)
+    return (mu, Sigma, cross, Jac) if return_jacobian else (mu, Sigma, cross)
+
+
+def _moment_match(z: Tensor) -> Tensor:
+    """Standardize ``z [G, S, J]`` so each Gaussian's sample mean is 0 and (1/S) sample cov is I."""
+    zc = z - z.mean(1, keepdim=True)
+    C = zc.mT @ zc / z.shape[1]
+    L = torch.linalg.cholesky(C)
+    return torch.linalg.solve_triangular(L, zc.mT, upper=False).mT
+
+
+def sample_gaussians(means: Tensor, covars: Tensor, n_samples: int, generator: Optional[torch.Generator] = None,
+                     moment_match: bool = True) -> Tensor:
+    """``n_samples`` particles of every Gaussian, drawn Gaussian by Gaussian (chunk independent).
+
+    Args:
+        means: ``[G, J]``; covars: ``[G, J, J]`` PSD (singular allowed).
+        n_samples: particles per Gaussian.
+        generator: a ``torch.Generator`` on ``means.device`` for reproducible draws.
+        moment_match: shift and whiten the standard-normal draws so that every Gaussian's particle
+            mean and (1/S-normalised) covariance equal ``means`` and ``covars`` exactly (needs
+            ``n_samples > J``). Linear maps are then propagated exactly, and the error for smooth
+            maps drops (the first two moments carry no sampling noise).
+
+    Returns:
+        ``[G, n_samples, J]``.
+    """
+    G, J = means.shape
+    if moment_match and n_samples <= J:
+        raise ValueError(f"moment_match needs n_samples > J = {J}, got n_samples={n_samples}")
+    z = torch.stack([torch.randn(n_samples, J, generator=generator, dtype=means.dtype, device=means.device)
+                     for _ in range(G)], 0) if G else means.new_zeros(0, n_samples, J)
+    if moment_match and G:
+        z = _moment_match(z)
+    L = psd_sqrt(covars)
+    return means[:, None, :] + z @ L.mT
+
+
+def propagate_monte_carlo(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor,
+                          n_samples: int = 1000, generator: Optional[torch.Generator] = None, *,
+                          chunk_size: int = DEFAULT_CHUNK, moment_match: bool = True,
+                          progress: bool = False, return_particles: bool = False):
+    """Monte Carlo propagation (eq 12-14): particles of every Gaussian through ``f``.
+
+    Gaussians are processed in groups of ``max(1, chunk_size // n_samples)``; ``f`` sees at most
+    ``chunk_size`` configurations per call, so memory stays bounded (about ``chunk_size`` FK
+    evaluations at a time, plus the particles of one group unless ``return_particles``).
+    Covariances use the paper's ``1/nS`` normalisation (eq 14).
+
+    Args:
+        f: batched map ``[B, J] -> [B, D]``.
+        means: ``[G, J]``; covars: ``[G, J, J]``.
+        n_samples: particles per Gaussian (nS).
+        generator: seeds the draws (``torch.Generator(device=means.device).manual_seed(s)``).
+        chunk_size: configurations per call of ``f``.
+        moment_match: see :func:`sample_gaussians`; ``False`` gives plain Monte Carlo.
+        progress: a tqdm bar over the groups.
+        return_particles: also return ``(theta [G, S, J], y [G, S, D])`` (for caching).
+
+    Returns:
+        ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the particles if asked).
+    """
+    _check_gaussians(means, covars)
+    if not isinstance(n_samples, int) or n_samples < 2:
+        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    G, J = means.shape
+    group = max(1, chunk_size // n_samples)
+    starts = range(0, G, group)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc="monte carlo", unit="group", leave=False)
+    mus, Sigmas, crosses, thetas, ys = [], [], [], [], []
+    with torch.no_grad():
+        for s in starts:
+            m, C = means[s:s + group], covars[s:s + group]
+            theta = sample_gaussians(m, C, n_samples, generator, moment_match)
+            g = theta.shape[0]
+            y = _map_chunked(f, theta.reshape(g * n_samples, J), chunk_size).reshape(g, n_samples, -1)
+            mu, Sigma, cross = weighted_moments(theta, y, theta_mean=m if moment_match else None)
+            mus.append(mu); Sigmas.append(Sigma); crosses.append(cross)
+            if return_particles:
+                thetas.append(theta); ys.append(y)
+    if G == 0:
+        raise ValueError("means must hold at least one Gaussian (G >= 1)")
+    out = (torch.cat(mus), torch.cat(Sigmas), torch.cat(crosses))
+    if return_particles:
+        return out + ((torch.cat(thetas), torch.cat(ys)),)
+    return out
+
+
+def sigma_points(means: Tensor, covars: Tensor, alpha: float = 1.0, beta: float = 2.0,
+                 kappa: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+    """Scaled unscented-transform sigma points (2J+1 per Gaussian) and weights.
+
+    ``lambda = alpha^2 (J + kappa) - J``; points ``m`` and ``m +- sqrt(J + lambda) L[:, i]``;
+    ``wm_0 = lambda / (J + lambda)``, ``wc_0 = wm_0 + 1 - alpha^2 + beta``, others
+    ``1 / (2 (J + lambda))``.
+
+    Returns:
+        ``points [G, 2J+1, J]``, ``wm [2J+1]``, ``wc [2J+1]``.
+    """
+    G, J = means.shape
+    if not (alpha > 0):
+        raise ValueError(f"alpha must be > 0, got {alpha}")
+    lam = alpha ** 2 * (J + kappa) - J
+    if not (J + lam > 0):
+        raise ValueError(f"alpha^2 (J + kappa) must be > 0 (J = {J}), got alpha={alpha}, kappa={kappa}")
+    L = psd_sqrt(covars) * math.sqrt(J + lam)         # columns are the offsets
+    off = L.mT                                         # [G, J(i), J]
+    pts = torch.cat([means[:, None, :], means[:, None, :] + off, means[:, None, :] - off], 1)
+    wm = torch.full((2 * J + 1,), 0.5 / (J + lam), dtype=means.dtype, device=means.device)
+    wc = wm.clone()
+    wm[0] = lam / (J + lam)
+    wc[0] = lam / (J + lam) + (1 - alpha ** 2 + beta)
+    return pts, wm, wc
+
+
+def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor, alpha: float = 1.0,
+                        beta: float = 2.0, kappa: float = 0.0, *, chunk_size: int = DEFAULT_CHUNK,
+                        return_points: bool = False):
+    """Unscented transform: the 2J+1 sigma points of every Gaussian through ``f``.
+
+    Exact for linear (affine) maps, second-order accurate for the mean of smooth maps.
+
+    Args:
+        f: batched map ``[B, J] -> [B, D]``.
+        means: ``[G, J]``; covars: ``[G, J, J]``.
+        alpha, beta, kappa: the scaled-UT parameters (defaults: ``lambda = 0``, ``beta = 2`` is
+            optimal for Gaussian inputs).
+        chunk_size: configurations per call of ``f``.
+        return_points: also return ``(points [G, 2J+1, J], y [G, 2J+1, D], wm, wc)``.
+
+    Returns:
+        ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the points if asked).
+    """
+    _check_gaussians(means, covars)
+    G, J = means.shape
+    if G == 0:
+        raise ValueError("means must hold at least one Gaussian (G >= 1)")
+    pts, wm, wc = sigma_points(means, covars, alpha, beta, kappa)
+    with torch.no_grad():
+        y = _map_chunked(f, pts.reshape(G * (2 * J + 1), J), chunk_size).reshape(G, 2 * J + 1, -1)
+    mu, Sigma, cross = weighted_moments(pts, y, wm, wc, theta_mean=means)
+    if return_points:
+        return mu, Sigma, cross, (pts, y, wm, wc)
+    return mu, Sigma, cross
+
+
+def propagate(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor, method: str = "jacobian", *,
+              n_samples: int = 1000, generator: Optional[torch.Generator] = None,
+              chunk_size: int = DEFAULT_CHUNK, progress: bool = False, **kwargs):
+    """Dispatch to one of the three propagators by name (``"jacobian"``, ``"monte_carlo"``,
+    ``"unscented"``); returns ``(mu, Sigma, cross)``."""
+    method = _check_method(method)
+    if method == "jacobian":
+        return propagate_linearized(f, means, covars, chunk_size=chunk_size, **kwargs)
+    if method == "monte_carlo":
+        return propagate_monte_carlo(f, means, covars, n_samples, generator, chunk_size=chunk_size,
+                                     progress=progress, **kwargs)
+    return propagate_unscented(f, means, covars, chunk_size=chunk_size, **kwargs)
+
+
+def _check_method(method: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    return method
+
+
+# --------------------------------------------------------------------------------------------
+# rigid map and marker-space maps
+# --------------------------------------------------------------------------------------------
+
+def check_rigid(T_CD, dtype: Optional[torch.dtype] = None, device=None, name: str = "T_CD") -> Tensor:
+    """Validate a rigid homogeneous transform ``[4, 4]`` (orthonormal R with det +1, last row
+    0 0 0 1, finite) and return it as a tensor. Raises ValueError saying what was found."""
+    if not isinstance(T_CD, Tensor):
+        T_CD = torch.as_tensor(T_CD, dtype=dtype or torch.float64, device=device)
+    if T_CD.shape != (4, 4):
+        raise ValueError(f"{name} must be a [4, 4] homogeneous transform, got shape {tuple(T_CD.shape)}")
+    if dtype is not None and T_CD.dtype != dtype:
+        raise ValueError(f"{name} has dtype {T_CD.dtype} but the symbols are {dtype}; pass "
+                         f"{name}.to({dtype})")
+    if device is not None and T_CD.device != torch.device(device):
+        raise ValueError(f"{name} is on {T_CD.device} but the symbols are on {device}")
+    if not torch.isfinite(T_CD).all():
+        raise ValueError(f"{name} must be finite, found NaN or inf")
+    tol = _tol(T_CD.dtype) * 10
+    R = T_CD[:3, :3]
+    I = torch.eye(3, dtype=T_CD.dtype, device=T_CD.device)
+    err = (R.mT @ R - I).abs().max().item()
+    det = torch.linalg.det(R).item()
+    bottom = T_CD[3]
+    if err > tol or abs(det - 1) > tol or (bottom - I.new_tensor([0, 0, 0, 1])).abs().max().item() > tol:
+        raise ValueError(f"{name} must be rigid (R^T R = I, det R = +1, last row [0, 0, 0, 1]); found "
+                         f"max|R^T R - I| = {err:.3g}, det R = {det:.6g}, last row {bottom.tolist()}")
+    return T_CD
+
+
+def rigid_transform_moments(T: Tensor, mu: Tensor, Sigma: Tensor, cross: Optional[Tensor] = None):
+    """Eq 23-25 for marker-major vectors: ``mu_i -> R mu_i + t`` per marker, ``Sigma -> B Sigma B^T``
+    and ``cross -> cross B^T`` with ``B = blockdiag(R, ..., R)``. Exact (the map is affine).
+
+    Args:
+        T: ``[4, 4]`` rigid.  mu: ``[..., 3K]``.  Sigma: ``[..., 3K, 3K]``.  cross: ``[..., J, 3K]``.
+    """
+    R, t = T[:3, :3], T[:3, 3]
+    K = mu.shape[-1] // 3
+    mu_out = (mu.unflatten(-1, (K, 3)) @ R.mT + t).flatten(-2)
+    B = torch.block_diag(*([R] * K))
+    Sigma_out = _symmetrize(B @ Sigma @ B.mT)
+    cross_out = None if cross is None else cross @ B.mT
+    return mu_out, Sigma_out, cross_out
+
+
+def _rigid_points(T: Tensor, x: Tensor) -> Tensor:
+    """``x [..., 3K]`` marker-major -> per-marker ``R p + t``."""
+    K = x.shape[-1] // 3
+    return (x.unflatten(-1, (K, 3)) @ T[:3, :3].mT + T[:3, 3]).flatten(-2)
+
+
+def markers_to_spherical(x: Tensor, lon_ref: Optional[Tensor] = None) -> Tensor:
+    """Eq 8 per marker: ``[..., 3K]`` camera coordinates -> ``[..., 3K]`` (rho, theta, phi).
+
+    ``rho = |p|``, longitude ``theta = atan2(y, x)`` in (-pi, pi], colatitude
+    ``phi = atan2(sqrt(x^2 + y^2), z)`` (H3's ``cartesian_to_spherical``). With ``lon_ref
+    [..., K]`` the longitude is unwrapped into ``(lon_ref - pi, lon_ref + pi]`` so that particles
+    straddling the +-pi cut average correctly.
+    """
+    from .camera import cartesian_to_spherical
+    K = x.shape[-1] // 3
+    s = cartesian_to_spherical(x.unflatten(-1, (K, 3)))
+    if lon_ref is not None:
+        lon = s[..., 1]
+        lon = lon_ref + torch.remainder(lon - lon_ref + math.pi, 2 * math.pi) - math.pi
+        s = torch.stack([s[..., 0], lon, s[..., 2]], -1)
+    return s.flatten(-2)
+
+
+def markers_to_ray(x: Tensor) -> Tensor:
+    """Ray slopes per marker: ``[..., 3K]`` camera coordinates -> ``[..., 2K]`` ``(x/z, y/z)``.
+
+    The undistorted normalised image coordinates: what ``Camera.backproject(uv) / focal`` gives
+    for the observations. Smooth and well-conditioned near the optical axis (unlike the longitude
+    of eq 8) and linear in the projective sense; needs ``z > 0``.
+    """
+    K = x.shape[-1] // 3
+    p = x.unflatten(-1, (K, 3))
+    return (p[..., :2] / p[..., 2:3]).flatten(-2)
+
+
+def _project_fn(camera) -> Callable[[Tensor], Tensor]:
+    def proj(x: Tensor) -> Tensor:
+        K = x.shape[-1] // 3
+        return camera.project(x.unflatten(-1, (K, 3))).flatten(-2)
+    return proj
+
+
+def _check_in_front(x: Tensor, what: str) -> None:
+    """``x [..., 3K]`` camera coordinates: every marker must be in front of the camera."""
+    z = x.unflatten(-1, (x.shape[-1] // 3, 3))[..., 2]
+    n_bad = int((z <= 0).sum())
+    if n_bad:
+        raise ValueError(f"{what}: {n_bad} marker position(s) lie on or behind the camera plane "
+                         f"(z <= 0, min z = {z.min().item():.3g} m); the view T_CD must put the "
+                         f"demonstrator in front of the camera (z > 0)")
+
+
+# --------------------------------------------------------------------------------------------
+# caching of view-independent work
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class ConversionCache:
+    """What a converted set keeps in memory (never saved): the joint particles / sigma points and
+    their {D} marker positions, and the rigid map applied since ({D} -> {C}).
+
+    Attributes:
+        method: ``"monte_carlo"`` or ``"unscented"``.
+        theta: ``[G, S, J]`` particles or sigma points.
+        x_D: ``[G, S, 48]`` their marker positions in {D}.
+        wm, wc: ``[S]`` weights (``None`` = uniform 1/S).
+        theta_mean: ``[G, J]`` what the cross-covariance is centred on.
+        T: ``[4, 4]`` rigid map applied to ``x_D`` (``None`` = identity, i.e. still in {D}).
+        owner: ``(data_ptr, shape, device)`` of the means it belongs to (stale-cache guard).
+    """
+    method: str
+    theta: Tensor
+    x_D: Tensor
+    wm: Optional[Tensor]
+    wc: Optional[Tensor]
+    theta_mean: Tensor
+    T: Optional[Tensor] = None
+    owner: tuple = field(default=())
+
+    def points(self, chunk: slice) -> Tensor:
+        x = self.x_D[chunk]
+        return x if self.T is None else _rigid_points(self.T, x)
+
+
+_CACHE_ATTR = "_conversion_cache"
+
+
+def _owner_key(t: Tensor) -> tuple:
+    return (t.data_ptr(), tuple(t.shape), str(t.device), t.dtype)
+
+
+def get_cache(symbols) -> Optional[ConversionCache]:
+    """The in-memory particle cache of a converted set, or ``None`` (none made, or stale because
+    the set was moved to another device/dtype)."""
+    cache = getattr(symbols, _CACHE_ATTR, None)
+    if cache is None:
+        return None
+    if cache.owner != _owner_key(symbols.means):
+        return None
+    return cache
+
+
+def _set_cache(symbols, cache: Optional[ConversionCache]) -> None:
+    if cache is not None:
+        cache = replace(cache, owner=_owner_key(symbols.means))
+    object.__setattr__(symbols, _CACHE_ATTR, cache)
+
+
+# --------------------------------------------------------------------------------------------
+# symbol conversions
+# --------------------------------------------------------------------------------------------
+
+def _check_symbols(symbols, allowed: tuple, op: str, hint: str) -> None:
+    space = getattr(symbols, "space", None)
+    if space is None or not hasattr(symbols, "with_emissions"):
+        raise TypeError(f"{op} expects a ProtoSymbols, got {type(symbols).__name__}")
+    if space not in allowed:
+        raise ValueError(f"{op} needs symbols in space {' or '.join(repr(a) for a in allowed)}, but "
+                         f"these are in space {space!r}; {hint}")
+
+
+def _noise(noise, D: int, dtype, device, name: str) -> Tensor:
+    """float std | Tensor [D] stds | Tensor [D, D] covariance -> [D, D] covariance."""
+    if isinstance(noise, Tensor):
+        noise = noise.to(dtype=dtype, device=device)
+        if noise.shape == (D,):
+            if (noise < 0).any():
+                raise ValueError(f"{name} standard deviations must be >= 0")
+            return torch.diag(noise ** 2)
+        if noise.shape == (D, D):
+            if not torch.allclose(noise, noise.mT) or torch.linalg.eigvalsh(noise).min() < -1e-12:
+                raise ValueError(f"{name} as a [D, D] matrix must be a symmetric PSD covariance")
+            return noise.clone()
+        raise ValueError(f"{name} must be a float std, a [{D}] tensor of stds or a [{D}, {D}] "
+                         f"covariance, got shape {tuple(noise.shape)}")
+    noise = float(noise)
+    if not (noise >= 0) or not math.isfinite(noise):
+        raise ValueError(f"{name} must be a finite std >= 0, got {noise}")
+    return torch.eye(D, dtype=dtype, device=device) * noise ** 2
+
+
+def _joint_params(symbols):
+    """(joint_means [G, J], joint_covars [G, J, J], cross [G, J, D] or None) of a set."""
+    lead = tuple(symbols.means.shape[:-1])
+    if symbols.space == "joint":
+        jm, jc, cr = symbols.means, symbols.covars, None
+    else:
+        jm, jc, cr = symbols.joint_means, symbols.joint_covars, symbols.cross_covars
+        if jm is None or jc is None or cr is None:
+            raise ValueError(f"symbols in space {symbols.space!r} carry no joint_means/joint_covars/"
+                             f"cross_covars; convert from joint space with symbols_to_cartesian")
+    J = jm.shape[-1]
+    G = math.prod(lead)
+    return (jm.reshape(G, J), jc.reshape(G, J, J),
+            None if cr is None else cr.reshape(G, J, cr.shape[-1])), lead
+
+
+def _meta(symbols, step: dict) -> dict:
+    meta = dict(getattr(symbols, "meta", None) or {})
+    meta["conversions"] = list(meta.get("conversions", [])) + [step]
+    return meta
+
+
+def _emit(symbols, lead, mu, Sigma, cross, jm, jc, space, noise_covar, step):
+    D = mu.shape[-1]
+    J = jm.shape[-1]
+    return symbols.with_emissions(
+        means=mu.reshape(*lead, D), covars=Sigma.reshape(*lead, D, D), space=space,
+        noise_covar=noise_covar, joint_means=jm.reshape(*lead, J), joint_covars=jc.reshape(*lead, J, J),
+        cross_covars=cross.reshape(*lead, J, D), meta=_meta(symbols, step))
+
+
+def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m=DEFAULT_NOISE_M,
+                         n_samples: int = 1000, generator: Optional[torch.Generator] = None,
+                         chunk_size: int = DEFAULT_CHUNK, moment_match: bool = True,
+                         alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
+                         progress: bool = False, cache: bool = True):
+    """Joint-space symbols -> 48-D marker space {D} (space ``"cartesian"``), eq 9-14.
+
+    Args:
+        symbols: ``ProtoSymbols`` in space ``"joint"`` (means ``[K, N, M, J]``).
+        humanoid: ``Humanoid`` (``marker_positions``, optionally ``marker_jacobian``) of the
+            symbols' dtype and device.
+        method: ``"jacobian"`` (eq 9-11), ``"monte_carlo"`` (eq 12-14) or ``"unscented"``.
+        noise_m: measurement noise in metres: a std, ``[48]`` stds or a ``[48, 48]`` covariance
+            (stored as ``noise_covar``; the converted ``covars`` themselves stay noise-free).
+        n_samples, generator, chunk_size, moment_match, progress: Monte Carlo options
+            (:func:`propagate_monte_carlo`).
+        alpha, beta, kappa: unscented options.
+        cache: keep the particles / sigma points in memory on the result for later views.
+
+    Returns:
+        ``ProtoSymbols`` in space ``"cartesian"`` with ``joint_means``, ``joint_covars`` and
+        ``cross_covars [K, N, M, J, 48]``.
+    """
+    _check_symbols(symbols, ("joint",), "to_cartesian",
+                   "to_cartesian converts joint-space symbols only (a converted set already is in marker space)")
+    method = _check_method(method)
+    means, covars = symbols.means, symbols.covars
+    if not hasattr(humanoid, "marker_positions"):
+        raise TypeError(f"humanoid must be a Humanoid (with marker_positions), got {type(humanoid).__name__}")
+    J = means.shape[-1]
+    if getattr(humanoid, "n_joints", J) != J:
+        raise ValueError(f"the symbols have {J} joint dimensions but the humanoid has "
+                         f"{humanoid.n_joints} joints")
+    h_dtype = getattr(humanoid, "dtype", means.dtype)
+    h_device = getattr(humanoid, "device", means.device)
+    if h_dtype != means.dtype or torch.device(h_device) != means.device:
+        raise ValueError(f"the humanoid is {h_dtype} on {h_device} but the symbols are {means.dtype} "
+                         f"on {means.device}; use humanoid.to(device=..., dtype=...)")
+    lead = tuple(means.shape[:-1])
+    G = math.prod(lead)
+    m, C = means.reshape(G, J), covars.reshape(G, J, J)
+
+    def fk(theta: Tensor) -> Tensor:
+        return humanoid.marker_positions(theta).flatten(-2)
+
+    K3 = 3 * getattr(humanoid, "n_markers", 16)
+    noise_covar = _noise(noise_m, K3, means.dtype, means.device, "noise_m")
+    step = {"to": "cartesian", "method": method, "noise_m": _noise_repr(noise_m)}
+    new_cache = None
+    if method == "jacobian":
+        jac = None
+        if hasattr(humanoid, "marker_jacobian"):
+            jac = humanoid.marker_jacobian
+        mu, Sigma, cross = propagate_linearized(fk, m, C, jacobian=jac, chunk_size=chunk_size)
+    elif method == "monte_carlo":
+        mu, Sigma, cross, (theta, x) = propagate_monte_carlo(
+            fk, m, C, n_samples, generator, chunk_size=chunk_size, moment_match=moment_match,
+            progress=progress, return_particles=True)
+        step.update(n_samples=n_samples, moment_match=moment_match)
+        if cache:
+            new_cache = ConversionCache("monte_carlo", theta, x, None, None,
+                                        m if moment_match else theta.mean(1))
+    else:
+        mu, Sigma, cross, (pts, x, wm, wc) = propagate_unscented(fk, m, C, alpha, beta, kappa,
+                                                                 chunk_size=chunk_size, return_points=True)
+        step.update(alpha=alpha, beta=beta, kappa=kappa)
+        if cache:
+            new_cache = ConversionCache("unscented", pts, x, wm, wc, m)
+    out = _emit(symbols, lead, mu, Sigma, cross, m, C, "cartesian", noise_covar, step)
+    _set_cache(out, new_cache)
+    return out
+
+
+def _noise_repr(noise):
+    if isinstance(noise, Tensor):
+        return f"tensor{tuple(noise.shape)}"
+    return float(noise)
+
+
+def symbols_transform(symbols, T_CD):
+    """{D} marker-space symbols -> camera frame {C} (space ``"camera"``), eq 23-25, exact.
+
+    Per marker ``mu_i -> R mu_i + t``; the full 48x48 covariance ``Sigma -> B Sigma B^T`` with
+    ``B = blockdiag(R, ..., R)`` (cross-marker blocks rotate too); ``cross -> cross B^T``; the
+    noise covariance rotates the same way (an isotropic one is unchanged). A particle cache is
+    carried over with the map recorded (nothing recomputed).
+
+    Args:
+        symbols: ``ProtoSymbols`` in space ``"cartesian"``.
+        T_CD: ``[4, 4]`` rigid transform, ``p_C = R p_D + t``, the symbols' dtype and device.
+    """
+    _check_symbols(symbols, ("cartesian",), "transform",
+                   "transform maps {D} marker-space symbols; convert joint-space symbols with "
+                   "to_cartesian(humanoid) first")
+    means = symbols.means
+    T = check_rigid(T_CD, dtype=means.dtype, device=means.device)
+    if means.shape[-1] % 3:
+        raise ValueError(f"cartesian symbols must have 3K dimensions, got D = {means.shape[-1]}")
+    (jm, jc, cr), lead = _joint_params(symbols)
+    D = means.shape[-1]
+    G = math.prod(lead)
+    mu, Sigma, cross = rigid_transform_moments(T, means.reshape(G, D), symbols.covars.reshape(G, D, D), cr)
+    noise = symbols.noise_covar
+    if noise is not None:
+        B = torch.block_diag(*([T[:3, :3]] * (D // 3)))
+        noise = _symmetrize(B @ noise @ B.mT)
+    step = {"to": "camera", "T_CD": T.tolist()}
+    out = _emit(symbols, lead, mu, Sigma, cross, jm, jc, "camera", noise, step)
+    cache = get_cache(symbols)
+    if cache is not None:
+        T_total = T if cache.T is None else T @ cache.T
+        cache = replace(cache, T=T_total)
+    _set_cache(out, cache)
+    return out
+
+
+def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samples: int,
+                  generator, chunk_size: int, progress: bool, what: str, moment_match: bool = True,
+                  alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0):
+    """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
+
+    ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
+    positions (the spherical form unwraps longitudes around them); ``g`` maps ``[g, S, D] ->
+    [g, S, D']``.
+
+    * With a matching particle cache: ``g`` on the cached particles, moved by the recorded rigid
+      map; no forward kinematics.
+    * Otherwise the joint Gaussian of ``z = (theta, x_C)`` (mean ``[joint_means, means]``,
+      covariance ``[[joint_covars, cross], [cross^T, covars]]``) is propagated through
+      ``z -> g(x)`` with ``method`` (default Monte Carlo); the first J rows of the resulting
+      cross-covariance are ``Cov(theta, y)``. ``"jacobian"`` linearizes ``g`` at ``mu_C``:
+      ``P Sigma_C P^T`` and ``cross P^T``.
+
+    Returns:
+        ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache was used.
+    """
+    cache = get_cache(symbols)
+    (jm, jc, cr), lead = _joint_params(symbols)
+    D = symbols.means.shape[-1]
+    G = math.prod(lead)
+    J = jm.shape[-1]
+    mu_C = symbols.means.reshape(G, D)
+    Sig_C = symbols.covars.reshape(G, D, D)
+    if method is not None:
+        _check_method(method)
+    use_cache = cache is not None and (method is None or method == cache.method)
+    method = cache.method if use_cache else (method or _source_method(symbols))
+    if not use_cache and method == "monte_carlo" and (not isinstance(n_samples, int) or n_samples < 2):
+        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+    if use_cache:
+        S = cache.x_D.shape[1]
+    elif method == "jacobian":
+        S = 1
+    elif method == "monte_carlo":
+        S = n_samples
+    else:
+        S = 2 * (J + D) + 1
+    group = max(1, chunk_size // S)
+    starts = range(0, G, group)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc=what, unit="group", leave=False)
+    mm = moment_match and n_samples > J + D
+    mus, Sigmas, crosses = [], [], []
+    with torch.no_grad():
+        _check_in_front(mu_C, what)
+        for s in starts:
+            sl = slice(s, s + group)
+            g = g_factory(mu_C[sl])
+            if use_cache:
+                x = cache.points(sl)                                   # [g, S, D] in {C}
+                _check_in_front(x, what)
+                y = g(x)
+                res = weighted_moments(cache.theta[sl], y, cache.wm, cache.wc, theta_mean=cache.theta_mean[sl])
+            elif method == "jacobian":
+                x0 = mu_C[sl]
+                y = g(x0[:, None, :])[:, 0]
+                P = batched_jacobian(lambda x: g(x[:, None, :])[:, 0], x0, chunk_size=x0.shape[0])
+                res = (y, _symmetrize(P @ Sig_C[sl] @ P.mT), cr[sl] @ P.mT)
+            else:
+                z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
+                z_cov = torch.cat([torch.cat([jc[sl], cr[sl]], -1),
+                                   torch.cat([cr[sl].mT, Sig_C[sl]], -1)], -2)
+                if method == "monte_carlo":
+                    pts = sample_gaussians(z_mean, z_cov, n_samples, generator, moment_match=mm)
+                    wm = wc = None
+                else:
+                    pts, wm, wc = sigma_points(z_mean, z_cov, alpha, beta, kappa)
+                x = pts[..., J:]
+                _check_in_front(x, what)
+                y = g(x)
+                m_, S_, c_ = weighted_moments(pts, y, wm, wc, theta_mean=z_mean if (mm or wm is not None) else None)
+                res = (m_, S_, c_[:, :J])
+            if not all(torch.isfinite(r).all() for r in res):
+                raise ValueError(f"{what}: the map gave non-finite values (points outside the "
+                                 f"camera's valid domain, e.g. beyond the distortion's limit)")
+            mus.append(res[0]); Sigmas.append(res[1]); crosses.append(res[2])
+    return (torch.cat(mus), torch.cat(Sigmas), torch.cat(crosses)), method, use_cache
+
+
+def _source_method(symbols) -> str:
+    """The method of the set's joint -> {D} conversion (from its meta), default Monte Carlo."""
+    steps = (getattr(symbols, "meta", None) or {}).get("conversions", [])
+    for step in reversed(steps):
+        if step.get("to") == "cartesian" and step.get("method") in METHODS:
+            return step["method"]
+    return "monte_carlo"
+
+
+def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=DEFAULT_NOISE_PX,
+                     n_samples: int = 1000, generator: Optional[torch.Generator] = None,
+                     chunk_size: int = DEFAULT_CHUNK, progress: bool = False):
+    """Camera-space symbols -> 32-D pixels ``(u0, v0, u1, ...)`` through the distorted projection
+    (eq 2-4; space ``"image"``): the paper's Strategy I.
+
+    With a particle cache (a Monte Carlo / unscented ``to_cartesian`` followed by ``transform``)
+    the cached particles are projected: no forward kinematics. ``method="jacobian"`` linearizes
+    the projection at the mean: ``P Sigma_C P^T`` with ``P = d proj / d x (mu_C)``, which equals
+    ``(P B J_D) Sigma_theta (P B J_D)^T`` for a Jacobian-converted set.
+
+    Args:
+        symbols: ``ProtoSymbols`` in space ``"camera"``.
+        camera: ``Camera`` (``project``).
+        method: ``None`` = the cache's method, or Monte Carlo without a cache.
+        noise_px: pixel noise: a std, ``[32]`` stds or a ``[32, 32]`` covariance.
+        n_samples, generator, chunk_size, progress: Monte Carlo options when no cache is used.
+    """
+    _check_symbols(symbols, ("camera",), "to_image",
+                   "to_image projects camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
+    if not hasattr(camera, "project"):
+        raise TypeError(f"camera must be a Camera (with project), got {type(camera).__name__}")
+    D = symbols.means.shape[-1]
+    proj = _project_fn(camera)
+    (mu, Sigma, cross), used, cached = _view_moments(
+        symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
+        chunk_size=chunk_size, progress=progress, what="to_image")
+    (jm, jc, _), lead = _joint_params(symbols)
+    noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
+    step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px)}
+    return _emit(symbols, lead, mu, Sigma, cross, jm, jc, "image", noise, step)
+
+
+def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str] = None, *,
+                         noise_rad=DEFAULT_NOISE_RAD, noise_rho_m=DEFAULT_NOISE_M, n_samples: int = 1000,
+                         generator: Optional[torch.Generator] = None, chunk_size: int = DEFAULT_CHUNK,
+                         progress: bool = False):
+    """Camera-space symbols -> per-marker directions: the paper's Strategy II.
+
+    ``param="spherical"`` (eq 8, space ``"spherical"``, 48-D ``(rho, theta, phi)`` per marker; the
+    scorer treats rho as missing): longitudes of particles are unwrapped around the longitude
+    of the Gaussian's mean marker position, and the resulting mean is wrapped back into
+    (-pi, pi]. The longitude about the optical axis is ill-conditioned near the image centre
+    (``d theta / d p ~ 1 / sqrt(x^2 + y^2)``), so ``param="ray"`` (space ``"ray"``, 32-D
+    ``(x/z, y/z)`` per marker: the undistorted normalised image coordinates) is offered as the
+    well-conditioned alternative (see bench/convert.py for the comparison).
+
+    Args:
+        symbols: ``ProtoSymbols`` in space ``"camera"``.
+        param: ``"spherical"`` or ``"ray"``.
+        method: ``None`` = the cache's method, or Monte Carlo without a cache.
+        noise_rad: angle / slope noise: a std, or a ``[D]`` / ``[D, D]`` tensor (then it is the
+            whole noise and ``noise_rho_m`` is ignored).
+        noise_rho_m: the std of rho (metres) in the spherical form.
+    """
+    _check_symbols(symbols, ("camera",), "to_spherical",
+                   "to_spherical needs camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
+    if param not in ("spherical", "ray"):
+        raise ValueError(f"param must be 'spherical' or 'ray', got {param!r}")
+    D = symbols.means.shape[-1]
+    K = D // 3
+    dtype, device = symbols.means.dtype, symbols.means.device
+    if param == "ray":
+        def factory(mu_C):
+            return markers_to_ray
+        noise = _noise(noise_rad, 2 * K, dtype, device, "noise_rad")
+    else:
+        def factory(mu_C):
+            ref = markers_to_spherical(mu_C).unflatten(-1, (K, 3))[..., 1]   # [g, K] mean longitudes
+            return lambda x: markers_to_spherical(x, ref[:, None, :])
+        if isinstance(noise_rad, Tensor) and noise_rad.dim() == 2:
+            noise = _noise(noise_rad, D, dtype, device, "noise_rad")
+        else:
+            std = torch.empty(K, 3, dtype=dtype, device=device)
+            std[:, 0] = float(noise_rho_m)
+            if isinstance(noise_rad, Tensor) and noise_rad.dim() == 1:
+                if noise_rad.shape != (2 * K,):
+                    raise ValueError(f"noise_rad as stds must be [{2 * K}] (theta, phi per marker), "
+                                     f"got {tuple(noise_rad.shape)}")
+                std[:, 1:] = noise_rad.to(dtype=dtype, device=device).reshape(K, 2)
+            else:
+                std[:, 1:] = float(noise_rad)
+            noise = _noise(std.flatten(), D, dtype, device, "noise_rad")
+    (mu, Sigma, cross), used, cached = _view_moments(
+        symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
+        progress=progress, what=f"to_spherical({param!r})")
+    if param == "spherical":   # wrap the mean longitude back into (-pi, pi]
+        mu = mu.unflatten(-1, (K, 3))
+        lon = mu[..., 1]
+        lon = math.pi - torch.remainder(math.pi - lon, 2 * math.pi)
+        mu = torch.stack([mu[..., 0], lon, mu[..., 2]], -1).flatten(-2)
+    (jm, jc, _), lead = _joint_params(symbols)
+    step = {"to": param, "method": used, "cached": cached, "noise_rad": _noise_repr(noise_rad)}
+    if param == "spherical":
+        step["noise_rho_m"] = float(noise_rho_m)
+    return _emit(symbols, lead, mu, Sigma, cross, jm, jc, param, noise, step)
+
+
+def convert_for_view(cartesian_symbols, T_CD, camera=None, space: str = "image", **kwargs):
+    """One call for a view: ``transform(T_CD)`` then ``to_image(camera)`` (``space="image"``),
+    ``to_spherical("spherical")`` or ``to_spherical("ray")``. Keyword arguments go to the last
+    step. With a particle cache on ``cartesian_symbols`` no forward kinematics runs."""
+    if space not in ("image", "spherical", "ray", "camera"):
+        raise ValueError(f"space must be 'image', 'spherical', 'ray' or 'camera', got {space!r}")
+    cam_symbols = symbols_transform(cartesian_symbols, T_CD)
+    if space == "camera":
+        return cam_symbols
+    if space == "image":
+        if camera is None:
+            raise ValueError("space='image' needs a camera")
+        return symbols_to_image(cam_symbols, camera, **kwargs)
+    return symbols_to_spherical(cam_symbols, param=space, **kwargs)
