@@ -1,0 +1,669 @@
+"""ProtoSymbols: K Gaussian-mixture HMMs of one shape, stacked, scored and decoded together.
+
+A proto-symbol (paper section II) is ``lambda = {A, pi, c, mu, Sigma}``. A, pi and c are shared
+by a symbol in every space; conversions (``torchmimesis.convert``) only replace (mu, Sigma) and
+keep the joint-space moments (``joint_means``, ``joint_covars``, ``cross_covars``) beside them,
+so a state path found in image space indexes the joint-space Gaussians directly.
+
+File format (:meth:`ProtoSymbols.save`): one safetensors file (tensors only, so loading never
+executes code) whose ``__metadata__`` holds ``format = "torchmimesis.ProtoSymbols"``,
+``format_version``, JSON ``names``, ``space``, ``shapes``, ``meta`` and the SHA-256 of the
+tensor bytes, written atomically (temp file in the same folder, then ``os.replace``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .hmm import (GaussianMixtureHMM, allowed_transitions, check_covars, check_sequences,
+                  check_stochastic, expected_state_path, fit_em, init_params, min_frames,
+                  sample_hmm, _check_topology)
+
+FORMAT = "torchmimesis.ProtoSymbols"
+FORMAT_VERSION = 1
+SPACES = ("joint", "cartesian", "camera", "image", "spherical", "ray")
+_OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")
+
+
+class ProtoSymbols(nn.Module):
+    """K proto-symbols (HMMs with full-covariance Gaussian-mixture outputs), stacked.
+
+    Args:
+        startprob: ``[K, N]``.  transmat: ``[K, N, N]``.  weights: ``[K, N, M]``.
+        means: ``[K, N, M, D]``.  covars: ``[K, N, M, D, D]``.
+        names: K distinct symbol names.
+        space: tag of the output space (``"joint"``, ``"cartesian"``, ``"camera"``, ``"image"``,
+            ``"spherical"``, ``"ray"``).
+        noise_covar: ``[D, D]`` measurement noise added to every covariance when scoring
+            (None = zeros, e.g. joint space).
+        joint_means ``[K, N, M, J]``, joint_covars ``[K, N, M, J, J]``, cross_covars
+            ``[K, N, M, J, D]`` (= Cov(theta, x)): joint-space moments carried by converted sets.
+        meta: JSON-serialisable dict (conversion history, marker names, ...).
+
+    All parameters are buffers (``.to(device)`` moves them). Scoring goes through
+    ``torchmimesis.emissions`` and ``torchmimesis.inference``.
+    """
+
+    def __init__(self, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
+                 covars: Tensor, names: Sequence[str], space: str = "joint",
+                 noise_covar: Tensor | None = None, joint_means: Tensor | None = None,
+                 joint_covars: Tensor | None = None, cross_covars: Tensor | None = None,
+                 meta: dict | None = None):
+        super().__init__()
+        if not isinstance(means, Tensor) or means.dim() != 4:
+            raise ValueError(f"means must be a tensor [K, N, M, D], got "
+                             f"{getattr(means, 'shape', type(means).__name__)}")
+        if not means.is_floating_point():
+            raise TypeError(f"means must be floating point, got {means.dtype}")
+        K, N, M, D = means.shape
+        f = dict(dtype=means.dtype, device=means.device)
+        req = {"startprob": (startprob, (K, N)), "transmat": (transmat, (K, N, N)),
+               "weights": (weights, (K, N, M)), "means": (means, (K, N, M, D)),
+               "covars": (covars, (K, N, M, D, D))}
+        for name, (v, shape) in req.items():
+            _check_tensor(v, name, shape, means)
+        check_stochastic(startprob, "startprob")
+        check_stochastic(transmat, "transmat")
+        check_stochastic(weights, "weights")
+        names = [str(n) for n in names]
+        if len(names) != K:
+            raise ValueError(f"names has {len(names)} entries, expected K = {K}")
+        if len(set(names)) != K:
+            raise ValueError(f"names must be distinct, got {names}")
+        if space not in SPACES:
+            raise ValueError(f"space must be one of {SPACES}, got {space!r}")
+        if noise_covar is not None:
+            _check_tensor(noise_covar, "noise_covar", (D, D), means)
+        J = None
+        if joint_means is not None:
+            if joint_means.dim() != 4 or tuple(joint_means.shape[:3]) != (K, N, M):
+                raise ValueError(f"joint_means must have shape [K, N, M, J] = [{K}, {N}, {M}, J], "
+                                 f"got {list(joint_means.shape)}")
+            J = joint_means.shape[-1]
+            _check_tensor(joint_means, "joint_means", (K, N, M, J), means)
+        if joint_covars is not None:
+            if J is None:
+                raise ValueError("joint_covars given without joint_means")
+            _check_tensor(joint_covars, "joint_covars", (K, N, M, J, J), means)
+        if cross_covars is not None:
+            if J is None:
+                raise ValueError("cross_covars given without joint_means")
+            _check_tensor(cross_covars, "cross_covars", (K, N, M, J, D), means)
+        if meta is not None:
+            try:
+                json.dumps(meta)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"meta must be JSON-serialisable: {e}") from None
+        self.register_buffer("startprob", startprob.to(**f))
+        self.register_buffer("transmat", transmat.to(**f))
+        self.register_buffer("weights", weights.to(**f))
+        self.register_buffer("means", means)
+        self.register_buffer("covars", covars.to(**f))
+        for name, v in zip(_OPTIONAL, (noise_covar, joint_means, joint_covars, cross_covars)):
+            self.register_buffer(name, None if v is None else v.to(**f))
+        self.names = names
+        self.space = space
+        self.meta = dict(meta) if meta else {}
+        self.fit_history: list[float] = []
+        self.fit_history_per_symbol: Tensor | None = None
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def n_symbols(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def n_states(self) -> int:
+        return self.means.shape[1]
+
+    @property
+    def n_mix(self) -> int:
+        return self.means.shape[2]
+
+    @property
+    def dim(self) -> int:
+        return self.means.shape[3]
+
+    def extra_repr(self) -> str:
+        return (f"names={self.names}, space={self.space!r}, n_states={self.n_states}, "
+                f"n_mix={self.n_mix}, dim={self.dim}")
+
+    # ------------------------------------------------------------------ construction
+    def with_emissions(self, means: Tensor, covars: Tensor, space: str,
+                       noise_covar: Tensor | None = None, joint_means: Tensor | None = None,
+                       joint_covars: Tensor | None = None, cross_covars: Tensor | None = None,
+                       meta: dict | None = None) -> "ProtoSymbols":
+        """Same A, pi, c; new output distributions (how conversions build their result)."""
+        dt, dev = means.dtype, means.device
+        return ProtoSymbols(self.startprob.to(dtype=dt, device=dev).clone(),
+                            self.transmat.to(dtype=dt, device=dev).clone(),
+                            self.weights.to(dtype=dt, device=dev).clone(), means, covars,
+                            list(self.names), space=space, noise_covar=noise_covar,
+                            joint_means=joint_means, joint_covars=joint_covars,
+                            cross_covars=cross_covars,
+                            meta=dict(self.meta) if meta is None else meta)
+
+    @classmethod
+    def from_hmms(cls, hmms: Sequence[GaussianMixtureHMM], names: Sequence[str],
+                  space: str = "joint", meta: dict | None = None) -> "ProtoSymbols":
+        """Stack K HMMs of one shape (n_states, n_mix, dim) into one ProtoSymbols."""
+        hmms = list(hmms)
+        if not hmms:
+            raise ValueError("hmms is empty: expected at least one GaussianMixtureHMM")
+        shape = (hmms[0].n_states, hmms[0].n_mix, hmms[0].dim)
+        for i, h in enumerate(hmms):
+            if not isinstance(h, GaussianMixtureHMM):
+                raise TypeError(f"hmms[{i}] must be a GaussianMixtureHMM, got {type(h).__name__}")
+            if (h.n_states, h.n_mix, h.dim) != shape:
+                raise ValueError(f"hmms[{i}] has (n_states, n_mix, dim) = "
+                                 f"{(h.n_states, h.n_mix, h.dim)}, expected {shape}")
+        st = lambda a: torch.stack([getattr(h, a) for h in hmms])  # noqa: E731
+        meta = dict(meta or {})
+        meta.setdefault("topology", hmms[0].topology)
+        meta.setdefault("max_jump", hmms[0].max_jump)
+        return cls(st("startprob"), st("transmat"), st("weights"), st("means"), st("covars"),
+                   names, space=space, meta=meta)
+
+    def index(self, name: str) -> int:
+        """Index of a symbol name (ValueError listing the names when unknown)."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise ValueError(f"unknown symbol {name!r}; known: {self.names}") from None
+
+    def hmm(self, name: str | int) -> GaussianMixtureHMM:
+        """One symbol as a :class:`GaussianMixtureHMM` (a copy). Its covariances are the
+        scoring ones, ``covars + noise_covar``, so its log-likelihood equals this set's."""
+        k = name if isinstance(name, int) else self.index(name)
+        if not 0 <= k < self.n_symbols:
+            raise ValueError(f"symbol index {k} outside 0..{self.n_symbols - 1}")
+        return GaussianMixtureHMM.from_params(
+            self.startprob[k], self.transmat[k], self.weights[k], self.means[k],
+            self.scoring_covars()[k],
+            topology=self.meta.get("topology"), max_jump=int(self.meta.get("max_jump", 1)))
+
+    def scoring_covars(self) -> Tensor:
+        """``covars + noise_covar`` ``[K, N, M, D, D]`` (the covariances used for scoring)."""
+        if self.noise_covar is None:
+            return self.covars
+        return self.covars + self.noise_covar
+
+    # ------------------------------------------------------------------ training
+    @classmethod
+    def fit(cls, dataset: dict, n_states: int = 20, n_mix: int = 3,
+            topology: str = "left-to-right", max_jump: int = 1, n_iter: int = 20,
+            tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-6, progress: bool = True,
+            space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None
+            ) -> "ProtoSymbols":
+        """Train one HMM per class, all K together in one batched EM pass per iteration.
+
+        Args:
+            dataset: ``{name: [Tensor[T_i, D], ...]}`` (one D for every sequence).
+            n_states, n_mix: N and M.  topology, max_jump: see :class:`GaussianMixtureHMM`.
+            n_iter: maximum iterations.  tol: relative tolerance on the total log-likelihood.
+            seed: k-means seed (same seed -> same model).  reg_covar: added to covariance
+                diagonals.  progress: tqdm bar.  dtype/device: of the model (default float64,
+                the data's device).
+
+        Returns:
+            ProtoSymbols with ``.fit_history`` (total log-likelihood per iteration) and
+            ``.fit_history_per_symbol [iterations, K]``.
+        """
+        if not isinstance(dataset, dict):
+            raise TypeError(f"dataset must be a dict {{name: [Tensor[T, D], ...]}}, got "
+                            f"{type(dataset).__name__}")
+        if len(dataset) == 0:
+            raise ValueError("dataset is empty: expected at least one class")
+        _check_topology(topology, max_jump, n_states)
+        if not isinstance(n_mix, int) or n_mix < 1:
+            raise ValueError(f"n_mix must be an int >= 1, got {n_mix!r}")
+        names = list(dataset)
+        seqs, syms, D = [], [], None
+        for k, name in enumerate(names):
+            items = dataset[name]
+            if isinstance(items, Tensor) and items.dim() == 2:
+                items = [items]
+            if len(items) == 0:
+                raise ValueError(f"dataset[{name!r}] is empty: every class needs at least one "
+                                 f"sequence")
+            cs = check_sequences(items, f"dataset[{name!r}]", D)
+            D = cs[0].shape[1]
+            need = min_frames(n_states, topology, max_jump)
+            short = min(s.shape[0] for s in cs)
+            if short < need:
+                raise ValueError(
+                    f"n_states={n_states} needs sequences of at least {need} frames with a "
+                    f"left-to-right topology and max_jump={max_jump} (it cannot skip states), "
+                    f"but dataset[{name!r}] has one of {short}: use fewer states, a larger "
+                    f"max_jump or topology='ergodic'")
+            seqs += cs
+            syms += [k] * len(cs)
+        device = device if device is not None else seqs[0].device
+        params = init_params(seqs, syms, len(names), n_states, n_mix, topology, max_jump,
+                             seed=seed, reg_covar=reg_covar, dtype=dtype, device=device)
+        params, hist, hist_k, conv = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
+                                            reg_covar=reg_covar, progress=progress,
+                                            desc=f"EM {len(names)} symbols")
+        m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
+             "seed": seed, "reg_covar": reg_covar, "converged": conv,
+             "n_sequences": {n: len(dataset[n]) if not isinstance(dataset[n], Tensor) else 1
+                             for n in names}}
+        m.update(meta or {})
+        out = cls(*params, names=names, space=space, meta=m)
+        out.fit_history = hist
+        out.fit_history_per_symbol = hist_k
+        return out
+
+    # ------------------------------------------------------------------ scoring
+    def _check_obs(self, x: Tensor, mask: Tensor | None, lengths) -> tuple[Tensor, Tensor | None,
+                                                                          Tensor | None]:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"x must be a torch.Tensor [B, T, D], got {type(x).__name__}")
+        if x.dim() != 3:
+            raise ValueError(f"x must have shape [B, T, D], got {list(x.shape)}")
+        B, T, D = x.shape
+        if D != self.dim:
+            raise ValueError(f"x has D = {D} but the symbols have D = {self.dim} "
+                             f"(space {self.space!r})")
+        if not x.is_floating_point():
+            raise TypeError(f"x must be floating point, got {x.dtype}")
+        if x.device != self.means.device:
+            raise ValueError(f"x is on {x.device} but the symbols are on {self.means.device}")
+        if T < 1 or B < 1:
+            raise ValueError(f"x must have B >= 1 and T >= 1, got {list(x.shape)}")
+        if lengths is not None:
+            lengths = torch.as_tensor(lengths, device=x.device)
+            if lengths.dtype.is_floating_point or lengths.dtype == torch.bool:
+                raise TypeError(f"lengths must be integers, got {lengths.dtype}")
+            if tuple(lengths.shape) != (B,):
+                raise ValueError(f"lengths must have shape [B] = [{B}], got {list(lengths.shape)}")
+            if bool((lengths < 1).any()) or bool((lengths > T).any()):
+                raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got min "
+                                 f"{int(lengths.min())}, max {int(lengths.max())}")
+            lengths = lengths.long()
+            valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
+        else:
+            valid = None
+        if mask is not None:
+            if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+                raise TypeError(f"mask must be a bool tensor [B, T, D] (True = observed), got "
+                                f"{getattr(mask, 'dtype', type(mask).__name__)}")
+            if tuple(mask.shape) != (B, T, D):
+                raise ValueError(f"mask must have shape [B, T, D] = [{B}, {T}, {D}], got "
+                                 f"{list(mask.shape)}")
+            if mask.device != x.device:
+                raise ValueError(f"mask is on {mask.device} but x is on {x.device}")
+            bad = ~torch.isfinite(x) & mask
+        else:
+            bad = ~torch.isfinite(x)
+        if valid is not None:
+            bad = bad & valid[..., None]
+        if bool(bad.any()):
+            b, t, d = (int(i) for i in bad.nonzero()[0])
+            where = "where mask says observed" if mask is not None else "(pass a mask to mark " \
+                                                                         "missing dimensions)"
+            raise ValueError(f"x contains NaN or inf {where}, first at [{b}, {t}, {d}]")
+        if mask is not None or valid is not None:
+            keep = torch.isfinite(x)
+            if not bool(keep.all()):
+                x = torch.where(keep, x, torch.zeros_like(x))
+        if mask is not None and bool(mask.all()):
+            mask = None
+        return x.to(self.means.dtype), mask, lengths
+
+    def log_emissions(self, x: Tensor, mask: Tensor | None = None, symbols: Tensor | None = None,
+                      missing: str = "marginal") -> Tensor:
+        """Log output densities ``[B, T, K, N]`` (or ``[B, T, K', N]`` for a subset ``symbols``)."""
+        from .emissions import gmm_log_prob
+        cov = self.scoring_covars()
+        w, mu = self.weights, self.means
+        if symbols is not None:
+            w, mu, cov = w[symbols], mu[symbols], cov[symbols]
+        return gmm_log_prob(x, w, mu, cov, mask=mask, missing=missing)
+
+    def log_likelihood(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
+                       missing: str = "marginal") -> Tensor:
+        """Masked forward algorithm against every symbol.
+
+        Args:
+            x: ``[B, T, D]``; entries where ``mask`` is False may be anything (NaN included).
+            mask: ``[B, T, D]`` bool, True = observed; missing dims are marginalized out exactly
+                (``missing="paper"``: the paper's x - mu = 0 rule). A frame with every dimension
+                masked contributes log-probability 0.
+            lengths: ``[B]`` in ``[1, T]``; frames beyond are padding and ignored.
+
+        Returns:
+            ``[B, K]`` log p(x | lambda_k).
+        """
+        from .inference import forward
+        x, mask, lengths = self._check_obs(x, mask, lengths)
+        log_b = self.log_emissions(x, mask, missing=missing)
+        _, ll = forward(log_b, torch.log(self.startprob), torch.log(self.transmat), lengths)
+        return ll
+
+    def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
+                  missing: str = "marginal") -> tuple[Tensor, Tensor]:
+        """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods."""
+        scores = self.log_likelihood(x, mask, lengths, missing=missing)
+        return scores.argmax(-1), scores
+
+    def _symbol_index(self, symbol, B: int, device) -> Tensor:
+        if isinstance(symbol, str):
+            symbol = [self.index(symbol)] * B
+        elif isinstance(symbol, int):
+            symbol = [symbol] * B
+        elif isinstance(symbol, (list, tuple)):
+            symbol = [self.index(s) if isinstance(s, str) else int(s) for s in symbol]
+        symbol = torch.as_tensor(symbol, device=device)
+        if symbol.dtype.is_floating_point or symbol.dtype == torch.bool:
+            raise TypeError(f"symbol must hold integer indices or names, got {symbol.dtype}")
+        if tuple(symbol.shape) != (B,):
+            raise ValueError(f"symbol must have shape [B] = [{B}], got {list(symbol.shape)}")
+        if bool((symbol < 0).any()) or bool((symbol >= self.n_symbols).any()):
+            raise ValueError(f"symbol indices must lie in [0, {self.n_symbols - 1}]")
+        return symbol.long()
+
+    def viterbi(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
+                symbol=None, missing: str = "marginal") -> Tensor:
+        """Most likely state path of each sequence under one symbol.
+
+        Args:
+            x, mask, lengths: as :meth:`log_likelihood`.
+            symbol: ``[B]`` indices (or one index / name, or a list of names); None = the
+                recognized symbol of each sequence.
+
+        Returns:
+            ``[B, T]`` long state indices, -1 on padding.
+        """
+        return self._viterbi(x, mask, lengths, symbol, missing)[0]
+
+    def _viterbi(self, x, mask, lengths, symbol, missing):
+        from .inference import viterbi
+        x, mask, lengths = self._check_obs(x, mask, lengths)
+        B = x.shape[0]
+        if symbol is None:
+            symbol = self.recognize(x, mask, lengths, missing=missing)[0]
+        symbol = self._symbol_index(symbol, B, x.device)
+        uniq, pos = torch.unique(symbol, return_inverse=True)
+        log_b = self.log_emissions(x, mask, symbols=uniq, missing=missing)
+        path, _ = viterbi(log_b, torch.log(self.startprob[uniq]), torch.log(self.transmat[uniq]),
+                          lengths)                                          # [B, K', T]
+        path = path[torch.arange(B, device=x.device), pos]
+        return path, symbol, x, mask, lengths
+
+    # ------------------------------------------------------------------ generation
+    def _emit_params(self, emit: str, means: Tensor | None, covars: Tensor | None,
+                     cross_covars: Tensor | None):
+        """(means', covars', cross') of the space to emit in; cross' = Cov(y, x_scored)."""
+        if means is not None:
+            if means.dim() != 4 or tuple(means.shape[:3]) != tuple(self.means.shape[:3]):
+                raise ValueError(f"means must have shape [K, N, M, D'] with [K, N, M] = "
+                                 f"{list(self.means.shape[:3])}, got {list(means.shape)}")
+            return means, covars, cross_covars
+        if emit in ("scored", "same", self.space):
+            return self.means, self.covars, self.covars
+        if emit == "joint":
+            if self.joint_means is None:
+                raise ValueError("emit='joint' needs joint_means: these symbols (space "
+                                 f"{self.space!r}) carry no joint-space moments")
+            return self.joint_means, self.joint_covars, self.cross_covars
+        raise ValueError(f"emit must be 'scored', {self.space!r} or 'joint' (or pass means=...), "
+                         f"got {emit!r}")
+
+    def sample(self, symbol, n_frames: int, generator: torch.Generator | None = None,
+               emit: str = "scored", means: Tensor | None = None, covars: Tensor | None = None
+               ) -> tuple[Tensor, Tensor]:
+        """Classical generation g(lambda) by sampling: ``(y [T, D'], states [T])``.
+
+        States from pi and A, components from c, outputs from (mu, Sigma) of the ``emit`` space
+        (``"scored"``, ``"joint"``, or explicit ``means [K, N, M, D']`` and ``covars``).
+        Scored-space samples include ``noise_covar``.
+        """
+        k = self._symbol_index(symbol, 1, self.means.device)[0]
+        mu, cov, _ = self._emit_params(emit, means, covars, None)
+        if cov is None:
+            raise ValueError("sampling needs covars for the given means")
+        if mu is self.means:
+            cov = self.scoring_covars()
+        return sample_hmm(self.startprob[k], self.transmat[k], self.weights[k], mu[k], cov[k],
+                          n_frames, generator)
+
+    def expected_trajectory(self, symbol, n_frames: int | None = None, emit: str = "scored",
+                            means: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Deterministic classical generation g(lambda): the state durations that A implies
+        (``1 / (1 - a_ii)``) and each state's mixture mean ``sum_m c_m mu_m``.
+
+        Returns:
+            ``(y [T, D'], states [T])``.
+        """
+        k = self._symbol_index(symbol, 1, self.means.device)[0]
+        mu, _, _ = self._emit_params(emit, means, None, None)
+        states = expected_state_path(self.startprob[k], self.transmat[k], n_frames)
+        y = (self.weights[k][..., None] * mu[k]).sum(-2)[states]
+        return y, states
+
+    def generate(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
+                 symbol=None, emit: str = "scored", method: str = "responsibility",
+                 means: Tensor | None = None, cross_covars: Tensor | None = None,
+                 missing: str = "marginal") -> tuple[Tensor, Tensor]:
+        """Observation-conditioned generation g(lambda, x) (paper eq 31).
+
+        The Viterbi path of the (masked) observation under ``symbol`` (None = recognized), then
+        each frame's output from its state's distribution, in the ``emit`` space: the same
+        A, pi, c with another (mu, Sigma) set (``emit="joint"`` uses ``joint_means`` of a
+        converted set; or pass ``means [K, N, M, D']`` explicitly).
+
+        Args:
+            method: ``"mean"``: the state's mixture mean ``sum_m c_m mu'_m`` (the paper);
+                ``"responsibility"``: ``sum_m r_m mu'_m`` with r the component posteriors given
+                the observed dims of the frame (r = c when nothing is observed);
+                ``"conditional"``: ``sum_m r_m E[y | x_obs, m]`` by Gaussian conditioning,
+                ``mu'_m + C_m S_m^-1 (x_obs - mu_m)`` with ``C = cross_covars`` (Cov(y, x))
+                and ``S`` the scoring covariance's observed block.
+
+        Returns:
+            ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
+        """
+        if method not in ("mean", "responsibility", "conditional"):
+            raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
+                             f"{method!r}")
+        path, sym, x, mask, lengths = self._viterbi(x, mask, lengths, symbol, missing)
+        mu_y, _, cross = self._emit_params(emit, means, None, cross_covars)
+        mu_y = mu_y.to(device=x.device, dtype=x.dtype)
+        B, T, D = x.shape
+        s = path.clamp_min(0)                                              # [B, T]
+        kk = sym[:, None].expand(B, T)
+        c = self.weights[kk, s]                                            # [B, T, M]
+        if method == "mean":
+            r = c
+        else:
+            from .emissions import gmm_component_log_prob
+            uniq, pos = torch.unique(sym, return_inverse=True)
+            lc = gmm_component_log_prob(x, self.means[uniq], self.scoring_covars()[uniq],
+                                        mask=mask, missing=missing)        # [B, T, K', N, M]
+            lc = lc[torch.arange(B, device=x.device), :, pos]              # [B, T, N, M]
+            lc = lc.gather(2, s[:, :, None, None].expand(B, T, 1, self.n_mix))[:, :, 0]
+            r = torch.softmax(lc + torch.log(c), dim=-1)
+        comp = mu_y[kk, s]                                                 # [B, T, M, D']
+        if method == "conditional":
+            if cross is None:
+                raise ValueError("method='conditional' needs cross_covars (Cov(y, x)) for the "
+                                 "emitted space")
+            C = cross.to(x.dtype)[kk, s]                                   # [B, T, M, D', D]
+            Sg = self.scoring_covars()[kk, s]                              # [B, T, M, D, D]
+            mx = self.means[kk, s]                                         # [B, T, M, D]
+            m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
+            mm = m[:, :, None, :, None] * m[:, :, None, None, :]
+            eye = torch.eye(D, dtype=x.dtype, device=x.device)
+            # observed block of S, identity on missing dims: the solve gives 0 there
+            S_obs = Sg * mm + eye * (1 - mm)
+            resid = (x[:, :, None] - mx) * m[:, :, None]
+            z = torch.linalg.solve(S_obs, resid[..., None])[..., 0]        # [B, T, M, D]
+            comp = comp + (C @ z[..., None])[..., 0]
+        y = (r[..., None] * comp).sum(-2)
+        if lengths is not None:
+            pad = path < 0
+            y = torch.where(pad[..., None], torch.full_like(y, float("nan")), y)
+        return y, path
+
+    # ------------------------------------------------------------------ conversions (H5)
+    def to_cartesian(self, humanoid, method: str = "jacobian", **kw) -> "ProtoSymbols":
+        """Joint space -> {D} Cartesian marker space; see ``convert.symbols_to_cartesian``."""
+        from .convert import symbols_to_cartesian
+        return symbols_to_cartesian(self, humanoid, method=method, **kw)
+
+    def transform(self, T_CD: Tensor, **kw) -> "ProtoSymbols":
+        """{D} -> {C} rigid transform; see ``convert.symbols_transform``."""
+        from .convert import symbols_transform
+        return symbols_transform(self, T_CD, **kw)
+
+    def to_image(self, camera, **kw) -> "ProtoSymbols":
+        """{C} -> image pixels; see ``convert.symbols_to_image``."""
+        from .convert import symbols_to_image
+        return symbols_to_image(self, camera, **kw)
+
+    def to_spherical(self, **kw) -> "ProtoSymbols":
+        """{C} -> spherical; see ``convert.symbols_to_spherical``."""
+        from .convert import symbols_to_spherical
+        return symbols_to_spherical(self, **kw)
+
+    # ------------------------------------------------------------------ save / load
+    def _tensors(self) -> dict[str, Tensor]:
+        t = {n: getattr(self, n) for n in ("startprob", "transmat", "weights", "means", "covars")}
+        for n in _OPTIONAL:
+            if getattr(self, n) is not None:
+                t[n] = getattr(self, n)
+        return {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
+
+    def save(self, path) -> Path:
+        """Write one safetensors file atomically (temp file in the same folder + os.replace)."""
+        from safetensors.torch import save as st_save
+        tensors = self._tensors()
+        md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+              "names": json.dumps(self.names), "space": self.space,
+              "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}),
+              "dtype": str(self.means.dtype).replace("torch.", ""),
+              "meta": json.dumps(self.meta)}
+        blob = st_save(tensors, metadata=md)
+        md["data_sha256"] = hashlib.sha256(_data_section(blob)).hexdigest()
+        blob2 = st_save(tensors, metadata=md)
+        assert _data_section(blob2) == _data_section(blob)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(blob2)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path, device=None, dtype=None) -> "ProtoSymbols":
+        """Read a file written by :meth:`save` (never executes code).
+
+        Raises:
+            ValueError: truncated or corrupt file, not a ProtoSymbols file, or a format version
+                newer than this library reads.
+        """
+        from safetensors.torch import load as st_load
+        path = Path(path)
+        blob = path.read_bytes()
+        header = _parse_header(blob, path)
+        md = header.get("__metadata__")
+        if not isinstance(md, dict) or md.get("format") != FORMAT:
+            raise ValueError(f"{path}: not a torchmimesis ProtoSymbols file (metadata format = "
+                             f"{None if not isinstance(md, dict) else md.get('format')!r})")
+        try:
+            version = int(md["format_version"])
+        except (KeyError, ValueError):
+            raise ValueError(f"{path}: corrupt metadata (format_version)") from None
+        if version > FORMAT_VERSION:
+            raise ValueError(f"{path}: format version {version} is newer than this torchmimesis "
+                             f"reads ({FORMAT_VERSION}); upgrade torchmimesis")
+        digest = md.get("data_sha256")
+        if digest is not None and hashlib.sha256(_data_section(blob)).hexdigest() != digest:
+            raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
+        try:
+            tensors = st_load(blob)
+            names = json.loads(md["names"])
+            meta = json.loads(md.get("meta", "{}"))
+            shapes = json.loads(md["shapes"])
+            space = md["space"]
+        except Exception as e:  # safetensors raises its own error types
+            raise ValueError(f"{path}: corrupt file ({type(e).__name__}: {e})") from None
+        for k, shp in shapes.items():
+            if k not in tensors or list(tensors[k].shape) != shp:
+                raise ValueError(f"{path}: corrupt file (tensor {k!r} missing or of wrong shape)")
+        f = {}
+        if device is not None:
+            f["device"] = device
+        if dtype is not None:
+            f["dtype"] = dtype
+        tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
+        try:
+            return cls(tensors["startprob"], tensors["transmat"], tensors["weights"],
+                       tensors["means"], tensors["covars"], names, space=space,
+                       **{n: tensors.get(n) for n in _OPTIONAL}, meta=meta)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ValueError(f"{path}: corrupt file ({e})") from None
+
+
+def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
+    if not isinstance(v, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape {list(shape)}, got "
+                        f"{type(v).__name__}")
+    if tuple(v.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(v.shape)}")
+    if v.dtype != ref.dtype:
+        raise TypeError(f"{name} has dtype {v.dtype}, expected {ref.dtype} (as means)")
+    if v.device != ref.device:
+        raise ValueError(f"{name} is on {v.device}, expected {ref.device} (as means)")
+    if not bool(torch.isfinite(v).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _parse_header(blob: bytes, path) -> dict:
+    if len(blob) < 8:
+        raise ValueError(f"{path}: truncated or corrupt file ({len(blob)} bytes)")
+    (n,) = struct.unpack("<Q", blob[:8])
+    if n > len(blob) - 8 or n > 100_000_000:
+        raise ValueError(f"{path}: truncated or corrupt file (header of {n} bytes, file of "
+                         f"{len(blob)})")
+    try:
+        header = json.loads(blob[8:8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: corrupt file (unreadable header)") from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: corrupt file (header is not an object)")
+    end = 0
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        try:
+            end = max(end, int(v["data_offsets"][1]))
+        except (TypeError, KeyError, ValueError, IndexError):
+            raise ValueError(f"{path}: corrupt file (bad entry {k!r})") from None
+    if 8 + n + end != len(blob):
+        raise ValueError(f"{path}: truncated or corrupt file (expected {8 + n + end} bytes, "
+                         f"found {len(blob)})")
+    return header
+
+
+def _data_section(blob: bytes) -> bytes:
+    (n,) = struct.unpack("<Q", blob[:8])
+    return blob[8 + n:]
