@@ -1,0 +1,215 @@
+"""Rigid transforms between the demonstrator frame {D} and the camera frame {C}.
+
+Frames: {D} has its origin at the waist marker, x forward, y to the demonstrator's left, z up;
+{C} has x right, y down, z forward along the optical axis. ``T_CD`` [4, 4] maps {D} coordinates to
+{C}: p_C = R p_D + t.
+
+Pose convention (the one place it is defined): a pose (x, y, z, alpha, beta, gamma), metres and
+degrees, is
+
+    t = (x, y, z)                                  the waist in {C}
+    R = (Ry(alpha) Rx(beta) Rz(gamma))^T  R0       R0 = [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]
+
+with Rx, Ry, Rz the right-handed elementary rotations. R0 is the demonstrator standing upright and
+facing the camera (D x -> C -z, D y -> C +x, D z -> C -y). The three angles read:
+
+* alpha: the demonstrator's yaw about his vertical axis z_D. alpha = 0 faces the camera;
+  alpha > 0 turns him to his left (counter-clockwise seen from above); alpha = 90 shows his right
+  side, his forward axis pointing to the image's right. (R0 Rz(alpha) = Ry(-alpha) R0.)
+* beta: the camera's pitch about its x axis, i.e. the elevation of the optical axis above the
+  demonstrator's horizontal plane; beta > 0 the camera looks up at him (his head leans away from
+  the camera), beta < 0 it looks down.
+* gamma: the camera's roll about its optical axis; gamma > 0 turns the camera's x axis towards its
+  y axis (clockwise seen from behind the camera), so the scene turns counter-clockwise in the
+  image.
+
+Equivalently M = R0 R^T = Ry(alpha) Rx(beta) Rz(gamma) is the camera's orientation relative to a
+level camera facing the demonstrator, as intrinsic pan (y), tilt (x), roll (z). Ranges returned by
+`matrix_to_pose`: alpha, gamma in (-180, 180], beta in [-90, 90]. At the gimbal lock |beta| = 90
+(camera looking straight up or down) alpha and gamma both turn about the optical axis; there
+gamma is set to 0 and alpha carries the whole angle.
+
+The paper's three views (`PAPER_VIEWS`): (0, 0.3, 1.0, -45, 0, 0) a level camera 1 m away, the
+demonstrator turned 45 deg to his right; (0, 0.3, 1.0, 90, -45, 0) his right side seen from above
+(camera looking down 45 deg); (-0.2, 0.1, 1.1, 90, 53, 0) his right side from below (camera
+looking up 53 deg, as a small humanoid does). No convention makes all three level (the paper's
+beta of -45 and +53 at the same yaw must tilt one view up and the other down); this one keeps the
+demonstrator upright in the image in all three.
+"""
+from __future__ import annotations
+
+
+import torch
+
+__all__ = ["pose_to_matrix", "matrix_to_pose", "transform_points", "invert_transform",
+           "check_rigid", "yaw_error_deg", "position_error", "nearest_rotation", "make_transform",
+           "R0_FACING", "PAPER_VIEWS"]
+
+#: Rotation of the demonstrator standing upright, facing the camera: D x -> C -z, D y -> C +x,
+#: D z -> C -y (columns are the images of D's axes).
+R0_FACING = ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0))
+
+#: The paper's three demonstrator poses (x, y, z [m], alpha, beta, gamma [deg]) in {C} (Figs. 5-7).
+PAPER_VIEWS = ((0.0, 0.3, 1.0, -45.0, 0.0, 0.0),
+               (0.0, 0.3, 1.0, 90.0, -45.0, 0.0),
+               (-0.2, 0.1, 1.1, 90.0, 53.0, 0.0))
+
+
+def _check_tensor(x, name, shape_tail):
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    n = len(shape_tail)
+    if x.ndim < n or tuple(x.shape[x.ndim - n:]) != tuple(shape_tail):
+        want = ", ".join(["..."] + [str(s) for s in shape_tail])
+        raise ValueError(f"{name}: expected shape [{want}], got {list(x.shape)}")
+
+
+def _rot(axis, ang):
+    c, s = torch.cos(ang), torch.sin(ang)
+    o, z = torch.ones_like(ang), torch.zeros_like(ang)
+    if axis == "x":
+        rows = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == "y":
+        rows = [[c, z, s], [z, o, z], [-s, z, c]]
+    else:
+        rows = [[c, -s, z], [s, c, z], [z, z, o]]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation and [..., 3] translation -> [..., 4, 4] homogeneous transform."""
+    shape = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = torch.zeros(*shape, 4, 4, dtype=R.dtype, device=R.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1
+    return T
+
+
+def pose_to_matrix(pose: torch.Tensor) -> torch.Tensor:
+    """(x, y, z, alpha, beta, gamma) in metres and degrees -> T_CD (module docstring convention).
+
+    Args:
+        pose: [..., 6].
+
+    Returns:
+        [..., 4, 4] T_CD, differentiable in `pose`.
+    """
+    _check_tensor(pose, "pose", (6,))
+    if not bool(torch.isfinite(pose).all()):
+        raise ValueError("pose: expected finite values, found NaN or inf")
+    a, b, g = torch.deg2rad(pose[..., 3:]).unbind(-1)
+    M = _rot("y", a) @ _rot("x", b) @ _rot("z", g)
+    R0 = torch.tensor(R0_FACING, dtype=pose.dtype, device=pose.device)
+    return make_transform(M.transpose(-1, -2) @ R0, pose[..., :3])
+
+
+def matrix_to_pose(T: torch.Tensor, check: bool = True) -> torch.Tensor:
+    """Inverse of `pose_to_matrix`: T_CD [..., 4, 4] -> [..., 6] (x, y, z, alpha, beta, gamma).
+
+    alpha, gamma in (-180, 180], beta in [-90, 90]; at the gimbal lock (|beta| = 90 within 1e-6
+    deg-ish) gamma is 0. With ``check`` the rotation must be rigid (`check_rigid`).
+    """
+    if check:
+        check_rigid(T, "T")
+    else:
+        _check_tensor(T, "T", (4, 4))
+    R0 = torch.tensor(R0_FACING, dtype=T.dtype, device=T.device)
+    M = R0 @ T[..., :3, :3].transpose(-1, -2)            # = Ry(a) Rx(b) Rz(g)
+    cb = torch.hypot(M[..., 1, 0], M[..., 1, 1])
+    b = torch.atan2(-M[..., 1, 2], cb)
+    lock = cb < 1e-9
+    a = torch.where(lock, torch.atan2(-M[..., 2, 0], M[..., 0, 0]), torch.atan2(M[..., 0, 2], M[..., 2, 2]))
+    g = torch.where(lock, torch.zeros_like(b), torch.atan2(M[..., 1, 0], M[..., 1, 1]))
+    ang = torch.rad2deg(torch.stack([a, b, g], -1))
+    ang = torch.where(ang <= -180, ang + 360, ang)        # (-180, 180]
+    return torch.cat([T[..., :3, 3], ang], -1)
+
+
+def transform_points(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Apply rigid transforms to points: R p + t.
+
+    Args:
+        T: [..., 4, 4].
+        p: [..., N, 3] (or [3] with T [4, 4]); T's batch dims broadcast against p's dims before N.
+
+    Returns:
+        [..., N, 3].
+    """
+    _check_tensor(T, "T", (4, 4))
+    _check_tensor(p, "p", (3,))
+    if p.ndim == 1:
+        return T[..., :3, :3] @ p + T[..., :3, 3]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    return p @ R.transpose(-1, -2) + t[..., None, :]
+
+
+def invert_transform(T: torch.Tensor) -> torch.Tensor:
+    """[..., 4, 4] rigid transform -> its inverse [R^T, -R^T t]."""
+    _check_tensor(T, "T", (4, 4))
+    Rt = T[..., :3, :3].transpose(-1, -2)
+    return make_transform(Rt, -(Rt @ T[..., :3, 3:])[..., 0])
+
+
+def check_rigid(T: torch.Tensor, name: str = "T", atol: float | None = None) -> torch.Tensor:
+    """Raise ValueError unless T [..., 4, 4] is a finite proper rigid transform.
+
+    Checks: last row (0, 0, 0, 1), R^T R = I and det R = +1, within `atol` (default 1e-6 for
+    float64, 1e-4 for lower precision). Returns T unchanged.
+    """
+    _check_tensor(T, name, (4, 4))
+    if not bool(torch.isfinite(T).all()):
+        raise ValueError(f"{name}: expected a finite rigid transform, found NaN or inf")
+    if atol is None:
+        atol = 1e-6 if T.dtype == torch.float64 else 1e-4
+    R = T[..., :3, :3]
+    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    orth = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
+    det = torch.linalg.det(R)
+    row = T[..., 3, :] - torch.tensor([0, 0, 0, 1], dtype=T.dtype, device=T.device)
+    row = row.abs().amax(-1)
+    problems = []
+    if orth.numel() and float(orth.max()) > atol:
+        problems.append(f"R^T R deviates from the identity by up to {float(orth.max()):.3g}")
+    if det.numel() and float((det - 1).abs().max()) > atol:
+        problems.append(f"det R is {float(det.flatten()[(det - 1).abs().flatten().argmax()]):.6g}")
+    if row.numel() and float(row.max()) > atol:
+        problems.append(f"the last row deviates from (0, 0, 0, 1) by up to {float(row.max()):.3g}")
+    if problems:
+        raise ValueError(f"{name}: not a rigid transform: " + "; ".join(problems)
+                         + f" (tolerance {atol:g}); need a proper rotation (R^T R = I, det R = +1) "
+                         "and last row (0, 0, 0, 1)")
+    return T
+
+
+def nearest_rotation(M: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] -> the closest proper rotation in the Frobenius norm (polar factor, via SVD)."""
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.ones(*M.shape[:-2], 3, dtype=M.dtype, device=M.device)
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vh
+
+
+def yaw_error_deg(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
+    """Yaw error (deg, [0, 180]) between two T_CD [..., 4, 4]: the angle, in the true
+    demonstrator's horizontal plane, between his true forward axis x_D and the estimated forward
+    axis projected onto that plane, i.e. |atan2(Q[1, 0], Q[0, 0])| with Q = R_true^T R_est.
+    For a pure difference in alpha (same beta, gamma) it is |alpha_est - alpha_true| wrapped.
+    """
+    _check_tensor(T_est, "T_est", (4, 4))
+    _check_tensor(T_true, "T_true", (4, 4))
+    Q = T_true[..., :3, :3].transpose(-1, -2) @ T_est[..., :3, :3]
+    return torch.rad2deg(torch.atan2(Q[..., 1, 0], Q[..., 0, 0]).abs())
+
+
+def position_error(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
+    """Distance (m) between the estimated and the true waist positions in {C}: [..., 4, 4] -> [...]."""
+    _check_tensor(T_est, "T_est", (4, 4))
+    _check_tensor(T_true, "T_true", (4, 4))
+    return torch.linalg.vector_norm(T_est[..., :3, 3] - T_true[..., :3, 3], dim=-1)
+
+
