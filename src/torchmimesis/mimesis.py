@@ -1,0 +1,925 @@
+"""Mimesis from one camera: observe a demonstrator, recognize the motion, imitate it in 3D.
+
+The pieces (paper sections II and VI, DESIGN sections 1, 2, 5 and 6):
+
+* :func:`observe` simulates what the onboard camera sees: the 16 markers of a joint-angle
+  trajectory, moved into the camera frame {C} by ``T_CD``, projected through the distorted
+  camera, hidden by self-occlusion (body parts as capsules), behind the camera or outside the
+  image, with seeded Gaussian pixel noise. Hidden markers get NaN pixels.
+* :class:`Mimesis` holds proto-symbols (joint space), the humanoid and the camera. It converts
+  the symbols once to the demonstrator's Cartesian marker space {D}; per view (the pose
+  ``T_CD`` estimated from the static markers) it converts them to the observation space and
+  caches the result. :meth:`Mimesis.imitate` recognizes a sequence of 2D marker observations
+  by the masked forward algorithm over all symbols and generates the imitation in joint
+  space: the paper's output (each Viterbi state's joint-space mixture mean) and the
+  conditional mean of the joint angles given the observed markers.
+
+Strategies (``strategy=``):
+
+* ``"I"`` (paper Strategy I): symbols in image space (32-D pixels), observations as they are.
+* ``"II"`` (paper Strategy II): observations backprojected to rays and written in camera
+  spherical coordinates (rho, theta, phi) of eq 8 with rho missing; symbols in the same space.
+* ``"ray"``: the well-conditioned ray parameterization of DESIGN section 5 (the undistorted
+  normalized image coordinates ``(x/z, y/z)`` of each marker), compared with eq 8.
+
+Occlusion model (:func:`body_capsules`): each bone of ``humanoid.bones`` whose end markers are
+not both static is a capsule along the segment between its two markers, with a radius from
+:data:`CAPSULE_RADII` by limb part; the trunk is three capsules (left hip to left shoulder,
+right hip to right shoulder, waist to above the chest) of radius :data:`TRUNK_RADIUS` and the
+head a sphere of radius :data:`HEAD_RADIUS`. A marker is hidden when the segment from the camera
+origin to the marker, shortened by :data:`SIGHT_MARGIN` metres at the marker end, passes closer
+than ``radius - OCCLUSION_TOL`` to the axis of a capsule that is not attached to it (a limb
+capsule is attached to its two end markers; a static marker to the trunk capsules it lies
+inside, and to a limb capsule that starts on the trunk when it lies inside it, so the trunk
+hides the far shoulder and hip in a side view). Markers sit on the
+skeleton (the body's mid-plane), so the trunk does not tell front from back: the chest marker is
+seen from behind as well.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "observe",
+    "body_capsules",
+    "segment_segment_distance",
+    "Mimesis",
+    "Imitation",
+    "yaw_error_deg",
+    "position_error_mm",
+    "CAPSULE_RADII",
+    "TRUNK_RADIUS",
+    "HEAD_RADIUS",
+    "SIGHT_MARGIN",
+    "OCCLUSION_TOL",
+]
+
+# --------------------------------------------------------------------------------------
+# Occlusion geometry
+# --------------------------------------------------------------------------------------
+
+#: Capsule radius (m) of a limb bone, chosen by the name of its distal marker.
+CAPSULE_RADII = {
+    "elbow": 0.055,   # upper arm
+    "wrist": 0.045,   # forearm
+    "knee": 0.075,    # thigh
+    "ankle": 0.055,   # shank
+    "toe": 0.045,     # foot
+}
+#: Radius (m) of a limb bone whose distal marker name is not in CAPSULE_RADII.
+DEFAULT_CAPSULE_RADIUS = 0.05
+#: Radius (m) of each of the three trunk capsules (a slab about 0.2 m deep).
+TRUNK_RADIUS = 0.10
+#: Radius (m) of the head sphere.
+HEAD_RADIUS = 0.10
+#: Height (m) of the head centre above the shoulder markers when the humanoid has no head point.
+HEAD_ABOVE_SHOULDERS = 0.22
+#: The sight segment stops this far (m) before the marker, so the body part a marker sits on
+#: (or touches) does not hide it.
+SIGHT_MARGIN = 0.02
+#: A sight line must pass this much (m) inside a capsule to count as blocked.
+OCCLUSION_TOL = 1e-3
+
+
+def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps: float = 1e-12) -> Tensor:
+    """Shortest distance between segments ``[p0, p1]`` and ``[q0, q1]`` (batched, broadcasting).
+
+    Ericson's closed form (Real-Time Collision Detection, 5.1.9) written branch-free with
+    ``torch.where`` so every pair of segments is handled in one vectorized pass. Degenerate
+    segments (points) are handled.
+
+    Args:
+        p0, p1: ``[..., 3]`` ends of the first segments.
+        q0, q1: ``[..., 3]`` ends of the second segments (broadcast against the first).
+
+    Returns:
+        ``[...]`` distances.
+    """
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = (d1 * d1).sum(-1)
+    e = (d2 * d2).sum(-1)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    a_safe = torch.where(a > eps, a, torch.ones_like(a))
+    e_safe = torch.where(e > eps, e, torch.ones_like(e))
+    denom = a * e - b * b
+    denom_ok = denom > eps * torch.clamp(a * e, min=eps)
+    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, torch.ones_like(denom))).clamp(0, 1),
+                    torch.zeros_like(denom))
+    t = (b * s + f) / e_safe
+    # clamp t and recompute s where t left [0, 1]
+    s_t0 = (-c / a_safe).clamp(0, 1)
+    s_t1 = ((b - c) / a_safe).clamp(0, 1)
+    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
+    t = t.clamp(0, 1)
+    # degenerate second segment (a point): t = 0, s from the projection of q0
+    s = torch.where(e > eps, s, s_t0)
+    t = torch.where(e > eps, t, torch.zeros_like(t))
+    # degenerate first segment: s = 0, t from the projection of p0
+    t = torch.where(a > eps, t, (f / e_safe).clamp(0, 1) * (e > eps))
+    s = torch.where(a > eps, s, torch.zeros_like(s))
+    cp = p0 + d1 * s.unsqueeze(-1)
+    cq = q0 + d2 * t.unsqueeze(-1)
+    return (cp - cq).norm(dim=-1)
+
+
+def _marker_index(humanoid, m) -> int:
+    if isinstance(m, str):
+        try:
+            return list(humanoid.marker_names).index(m)
+        except ValueError:
+            raise ValueError(f"humanoid.bones names an unknown marker {m!r}") from None
+    return int(m)
+
+
+def body_capsules(humanoid):
+    """The occluding body parts of a humanoid as capsules between marker points.
+
+    Returns:
+        dict with
+          ``a``, ``b``: LongTensor ``[C]`` indices into the extended point list
+            (the K markers, then the head centre (index K) and the neck (index K + 1));
+          ``radius``: ``[C]`` radii in metres (humanoid dtype/device);
+          ``attached``: bool ``[K, C]``, True where capsule c cannot hide marker k (a limb
+            capsule's two end markers; a static marker and the trunk capsules it lies inside);
+          ``names``: list of C capsule names;
+          ``extra_D``: ``[2, 3]`` head centre and neck in {D}.
+    """
+    names = list(humanoid.marker_names)
+    K = len(names)
+    static = set(int(i) for i in humanoid.static_marker_indices.tolist())
+    dev, dt = humanoid.device, humanoid.dtype
+
+    def idx(n):
+        return names.index(n) if n in names else None
+
+    caps_a, caps_b, radii, cap_names, attach = [], [], [], [], []
+    for bone in humanoid.bones:
+        ia, ib = _marker_index(humanoid, bone[0]), _marker_index(humanoid, bone[1])
+        if ia in static and ib in static:
+            continue  # covered by the trunk capsules
+        distal = ia if ib in static else ib
+        dname = names[distal]
+        r = DEFAULT_CAPSULE_RADIUS
+        for key, val in CAPSULE_RADII.items():
+            if key in dname:
+                r = val
+                break
+        caps_a.append(ia)
+        caps_b.append(ib)
+        radii.append(r)
+        cap_names.append(f"{names[ia]}-{names[ib]}")
+        attach.append({ia, ib})
+    # trunk: left side, right side, centre (waist to the head's base)
+    static_pts = humanoid.static_marker_positions()  # [S, 3]
+    sidx = [int(i) for i in humanoid.static_marker_indices.tolist()]
+    head_D = None
+    if hasattr(humanoid, "head_position"):
+        hp = humanoid.head_position()
+        if hp is not None:
+            head_D = torch.as_tensor(hp, dtype=dt, device=dev).reshape(3)
+    if head_D is None:
+        top = static_pts[:, 2].max()
+        head_D = torch.tensor([0.0, 0.0, 0.0], dtype=dt, device=dev)
+        head_D[2] = top + HEAD_ABOVE_SHOULDERS
+    trunk_pairs = [("l_hip", "l_shoulder"), ("r_hip", "r_shoulder")]
+    for na, nb in trunk_pairs:
+        ia, ib = idx(na), idx(nb)
+        if ia is not None and ib is not None:
+            caps_a.append(ia)
+            caps_b.append(ib)
+            radii.append(TRUNK_RADIUS)
+            cap_names.append(f"trunk:{na}-{nb}")
+            attach.append(set())
+    # centre capsule from the waist (or the static markers' lowest point) to the neck
+    waist = idx("waist")
+    neck_point = K + 1  # extra point: the neck (head centre minus a head radius)
+    caps_a.append(waist if waist is not None else sidx[0])
+    caps_b.append(neck_point)
+    radii.append(TRUNK_RADIUS)
+    cap_names.append("trunk:centre")
+    attach.append(set())
+    caps_a.append(K)
+    caps_b.append(K)
+    radii.append(HEAD_RADIUS)
+    cap_names.append("head")
+    attach.append(set())
+    C = len(caps_a)
+    attached = torch.zeros(K, C, dtype=torch.bool, device=dev)
+    for c, s_ in enumerate(attach):
+        for k in s_:
+            attached[k, c] = True
+    neck_D = head_D.clone()
+    neck_D[2] = head_D[2] - HEAD_RADIUS
+    # a static marker is attached to a trunk/head capsule only when it lies inside it (the
+    # body part it sits on); the others of the trunk can hide it (e.g. the far shoulder in a
+    # side view)
+    rest = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=dt, device=dev))  # [K, 3]
+    pts = torch.cat([rest, torch.stack([head_D, neck_D])])
+    a_t = torch.tensor(caps_a, dtype=torch.long, device=dev)
+    b_t = torch.tensor(caps_b, dtype=torch.long, device=dev)
+    r_t = torch.tensor(radii, dtype=dt, device=dev)
+    trunk = torch.tensor([n.startswith("trunk") or n == "head" for n in cap_names], dtype=torch.bool, device=dev)
+    sp_ = static_pts.unsqueeze(1)  # [S, 1, 3]
+    d_rest = segment_segment_distance(sp_, sp_, pts[a_t].unsqueeze(0), pts[b_t].unsqueeze(0))  # [S, C]
+    inside = d_rest < r_t + SIGHT_MARGIN
+    for j, k in enumerate(sidx):
+        attached[k, trunk] = inside[j, trunk]
+        for c in range(C):
+            if not bool(trunk[c]) and (caps_a[c] in static or caps_b[c] in static):
+                # a limb capsule starting on the trunk (thigh, upper arm): attached to its own
+                # end marker and to the static markers inside it at the joint (the waist between
+                # the hips)
+                attached[k, c] = attached[k, c] or bool(inside[j, c])
+    return {
+        "a": torch.tensor(caps_a, dtype=torch.long, device=dev),
+        "b": torch.tensor(caps_b, dtype=torch.long, device=dev),
+        "radius": torch.tensor(radii, dtype=dt, device=dev),
+        "attached": attached,
+        "names": cap_names,
+        "extra_D": torch.stack([head_D, neck_D]),  # [2, 3]: head centre (K), neck (K+1)
+    }
+
+
+def _transform(T: Tensor, p: Tensor) -> Tensor:
+    """p_C = R p + t for T [4,4] and p [..., 3]."""
+    return p @ T[:3, :3].transpose(-1, -2) + T[:3, 3]
+
+
+def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT_MARGIN,
+             tol: float = OCCLUSION_TOL) -> Tensor:
+    """Self-occlusion test of every marker against every capsule, vectorized.
+
+    Args:
+        p_C: ``[T, K, 3]`` markers in the camera frame.
+        extra_C: ``[T, 2, 3]`` the extra capsule points (head centre, neck) in the camera frame.
+        capsules: the output of :func:`body_capsules`.
+
+    Returns:
+        bool ``[T, K]``: True where some capsule not attached to the marker blocks the segment
+        from the camera origin to the marker.
+    """
+    pts = torch.cat([p_C, extra_C], dim=-2)  # [T, K+2, 3]
+    qa = pts[:, capsules["a"]]  # [T, C, 3]
+    qb = pts[:, capsules["b"]]
+    dist_m = p_C.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [T, K, 1]
+    end = p_C * (1.0 - margin / dist_m).clamp_min(0.0)  # shortened sight segment end
+    zero = torch.zeros_like(end)
+    d = segment_segment_distance(zero.unsqueeze(2), end.unsqueeze(2), qa.unsqueeze(1), qb.unsqueeze(1))  # [T,K,C]
+    blocked = d < (capsules["radius"] - tol)
+    blocked = blocked & ~capsules["attached"]
+    return blocked.any(-1)
+
+
+def _check_T(T_CD: Tensor, name: str = "T_CD") -> None:
+    if not isinstance(T_CD, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor [4, 4], got {type(T_CD).__name__}")
+    if T_CD.shape != (4, 4):
+        raise ValueError(f"{name} must have shape [4, 4], got {list(T_CD.shape)}")
+    if not torch.isfinite(T_CD).all():
+        raise ValueError(f"{name} must be finite")
+    R = T_CD[:3, :3]
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    if (R.transpose(0, 1) @ R - eye).abs().max() > 1e-5 or torch.det(R) < 0:
+        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation with det +1)")
+
+
+def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: float = 0.0,
+            occlusion: bool = True, generator: torch.Generator | None = None):
+    """Simulate the camera's view of a demonstrator performing ``joint_angles``.
+
+    Args:
+        humanoid: the :class:`~torchmimesis.kinematics.Humanoid` of the demonstrator.
+        joint_angles: ``[T, J]`` joint angles (radians).
+        T_CD: ``[4, 4]`` rigid transform from {D} to {C}.
+        camera: the :class:`~torchmimesis.camera.Camera`.
+        noise_px: standard deviation (pixels) of the Gaussian noise added to visible markers.
+        occlusion: apply the self-occlusion model (module docstring); markers behind the
+            camera or outside the image are always hidden.
+        generator: ``torch.Generator`` for the noise (reproducible when seeded).
+
+    Returns:
+        ``(uv [T, K, 2], visible [T, K])``: pixels (NaN where hidden) and the visibility mask.
+    """
+    if not isinstance(joint_angles, Tensor):
+        raise TypeError(f"joint_angles must be a torch.Tensor [T, {humanoid.n_joints}], got {type(joint_angles).__name__}")
+    if joint_angles.dim() != 2 or joint_angles.shape[-1] != humanoid.n_joints:
+        raise ValueError(f"joint_angles must have shape [T, {humanoid.n_joints}], got {list(joint_angles.shape)}")
+    _check_T(T_CD)
+    if noise_px < 0 or not math.isfinite(noise_px):
+        raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
+    theta = joint_angles.to(dtype=humanoid.dtype, device=humanoid.device)
+    T = T_CD.to(dtype=humanoid.dtype, device=humanoid.device)
+    p_D = humanoid.marker_positions(theta)  # [T, K, 3]
+    p_C = _transform(T, p_D)
+    visible = camera.in_view(p_C)
+    uv = camera.project(p_C)
+    visible = visible & torch.isfinite(uv).all(-1)
+    if occlusion:
+        caps = body_capsules(humanoid)
+        extra_C = _transform(T, caps["extra_D"]).unsqueeze(0).expand(p_C.shape[0], 2, 3)
+        visible = visible & ~occluded(p_C, extra_C, caps)
+    if noise_px > 0:
+        noise = torch.randn(uv.shape, generator=generator, dtype=uv.dtype,
+                            device=generator.device if generator is not None else uv.device)
+        uv = uv + noise_px * noise.to(uv.device)
+    uv = torch.where(visible.unsqueeze(-1), uv, torch.full_like(uv, float("nan")))
+    return uv, visible
+
+
+# --------------------------------------------------------------------------------------
+# Metrics (Table I)
+# --------------------------------------------------------------------------------------
+
+def position_error_mm(T_est: Tensor, T_true: Tensor) -> Tensor:
+    """Error of the demonstrator's estimated 3D position (the {D} origin in {C}), millimetres.
+
+    Args:
+        T_est, T_true: ``[..., 4, 4]``.
+
+    Returns:
+        ``[...]`` Euclidean distance between the translations, in mm.
+    """
+    return (T_est[..., :3, 3] - T_true[..., :3, 3]).norm(dim=-1) * 1000.0
+
+
+def yaw_error_deg(T_est: Tensor, T_true: Tensor) -> Tensor:
+    """The demonstrator's yaw error: the rotation about {D}'s vertical axis z, degrees.
+
+    The relative rotation ``R_rel = R_true^T R_est`` is expressed in {D}; its yaw is the angle
+    of the rotated x axis (forward) about z, ``atan2(R_rel[1, 0], R_rel[0, 0])``, folded to
+    ``[0, 180]``.
+
+    Args:
+        T_est, T_true: ``[..., 4, 4]``.
+
+    Returns:
+        ``[...]`` absolute yaw errors in degrees.
+    """
+    R_rel = T_true[..., :3, :3].transpose(-1, -2) @ T_est[..., :3, :3]
+    return torch.rad2deg(torch.atan2(R_rel[..., 1, 0], R_rel[..., 0, 0]).abs())
+
+
+# --------------------------------------------------------------------------------------
+# Mimesis
+# --------------------------------------------------------------------------------------
+
+STRATEGIES = ("I", "II", "ray")
+
+
+@dataclasses.dataclass
+class Imitation:
+    """The result of :meth:`Mimesis.imitate` for one sequence.
+
+    Attributes:
+        label: name of the recognized proto-symbol.
+        index: its index in ``symbols.names``.
+        scores: ``[K]`` log-likelihood of the observation under every symbol.
+        states: ``[T]`` Viterbi state path under the recognized symbol.
+        joint_angles: ``[T, J]`` generated joint angles: the conditional mean given the observed
+            markers (per mixture component, responsibility-weighted), optionally smoothed.
+        joint_angles_paper: ``[T, J]`` the paper's output: each path state's joint-space
+            mixture mean.
+        T_CD: ``[4, 4]`` the demonstrator pose estimated from the static markers.
+        diagnostics: dict (strategy, frames used by the pose, reprojection RMS, cache hit, ...).
+    """
+
+    label: str
+    index: int
+    scores: Tensor
+    states: Tensor
+    joint_angles: Tensor
+    joint_angles_paper: Tensor
+    T_CD: Tensor
+    diagnostics: dict = dataclasses.field(default_factory=dict)
+
+
+def _gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
+    """Gaussian temporal smoothing of ``x [B, T, J]`` within each sequence's length (edge-normalized)."""
+    if sigma <= 0:
+        return x
+    B, T, J = x.shape
+    half = max(1, int(math.ceil(3 * sigma)))
+    k = torch.arange(-half, half + 1, dtype=x.dtype, device=x.device)
+    w = torch.exp(-0.5 * (k / sigma) ** 2)
+    valid = (torch.arange(T, device=x.device).unsqueeze(0) < lengths.unsqueeze(1)).to(x.dtype)  # [B, T]
+    xv = (x * valid.unsqueeze(-1)).permute(0, 2, 1).reshape(B * J, 1, T)
+    num = torch.nn.functional.conv1d(torch.nn.functional.pad(xv, (half, half)), w.view(1, 1, -1))
+    den = torch.nn.functional.conv1d(torch.nn.functional.pad(valid.unsqueeze(1), (half, half)), w.view(1, 1, -1))
+    out = num.reshape(B, J, T).permute(0, 2, 1) / den.clamp_min(1e-12).permute(0, 2, 1)
+    return torch.where(valid.unsqueeze(-1) > 0, out, x)
+
+
+def condition_on_observed(mu_theta: Tensor, mu_x: Tensor, S_xx: Tensor, C_tx: Tensor, x: Tensor,
+                          mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Conditional mean of theta given the observed entries of x, for jointly Gaussian (theta, x).
+
+    ``E[theta | x_o] = mu_theta + C_tx[:, o] S_xx[o, o]^{-1} (x_o - mu_x[o])``, computed for all
+    leading dims at once: unobserved rows/columns of ``S_xx`` are replaced by the identity (and
+    their residual and cross-covariance columns by zero), which leaves the observed block's
+    inverse exact.
+
+    Args:
+        mu_theta: ``[..., J]``; mu_x: ``[..., D]``; S_xx: ``[..., D, D]`` (noise included);
+        C_tx: ``[..., J, D]`` = Cov(theta, x); x: ``[..., D]``; mask: bool ``[..., D]``.
+
+    Returns:
+        ``(mean [..., J], log_density [...])``: the conditional mean and the log-density of the
+        observed entries under the Gaussian's marginal (the component's responsibility term).
+    """
+    m = mask.to(S_xx.dtype)
+    r = torch.where(mask, x - mu_x, torch.zeros_like(mu_x))
+    S = S_xx * m.unsqueeze(-1) * m.unsqueeze(-2) + torch.diag_embed(1.0 - m)
+    L = torch.linalg.cholesky(S)
+    z = torch.cholesky_solve(r.unsqueeze(-1), L)  # [..., D, 1]
+    mean = mu_theta + (C_tx * m.unsqueeze(-2) @ z).squeeze(-1)
+    maha = (r.unsqueeze(-1) * z).sum((-1, -2))
+    logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    n_obs = m.sum(-1)
+    logp = -0.5 * (maha + logdet + n_obs * math.log(2 * math.pi))
+    return mean, logp
+
+
+def _call(fn, *args, **kwargs):
+    """Call ``fn`` with only the keyword arguments its signature accepts (None values dropped)."""
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        return fn(*args, **{k: v for k, v in kwargs.items() if v is not None})
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return fn(*args, **{k: v for k, v in kwargs.items() if v is not None})
+    return fn(*args, **{k: v for k, v in kwargs.items() if k in params and v is not None})
+
+
+def _static_frames_error(n_static: Tensor, lengths: Tensor | None = None) -> str:
+    frames = list(range(n_static.shape[0])) if lengths is None else list(range(int(lengths)))
+    counts = n_static[: len(frames)].tolist()
+    shown = ", ".join(f"{f}:{c}" for f, c in list(zip(frames, counts))[:20])
+    more = "" if len(frames) <= 20 else f", ... ({len(frames)} frames)"
+    return (f"visible: no frame has the 3 visible static markers the pose needs; "
+            f"frames (frame:visible static markers) {shown}{more}")
+
+
+class Mimesis:
+    """Recognize and imitate a demonstrator's motion from one camera's 2D marker observations.
+
+    The symbols are converted once from joint space to the demonstrator's Cartesian marker
+    space {D} (``conversion`` = "jacobian" (eq 9-11), "monte_carlo" (eq 12-14) or
+    "unscented"); for each view (the pose estimated from the static markers, rounded to
+    ``cache_resolution``) they are then moved into {C} (eq 23-25) and to the strategy's
+    observation space, and the result is cached (at most ``cache_size`` views).
+
+    Args:
+        symbols: :class:`~torchmimesis.symbols.ProtoSymbols` in joint space (or already in
+            "cartesian" space, with ``meta["marker_names"]`` and the joint moments).
+        humanoid: the :class:`~torchmimesis.kinematics.Humanoid` the symbols belong to.
+        camera: the :class:`~torchmimesis.camera.Camera` that made the observations.
+        strategy: default strategy of :meth:`imitate`: "I", "II" or "ray".
+        noise_px: measurement noise (pixels) assumed when scoring, at least ``min_noise_px``
+            so every emission is a proper density; in spherical and ray space it is converted
+            to radians by the focal length.
+        conversion: the joint-to-Cartesian conversion method.
+        view_conversion: the camera-to-observation-space method; None (default): "jacobian"
+            after a Jacobian conversion, else the particles / sigma points cached by the
+            Monte Carlo / unscented conversion are projected (no forward kinematics per view).
+        n_particles: particles per Gaussian for Monte Carlo conversions.
+        smoothing: std (frames) of the Gaussian temporal smoothing of the conditioned
+            generation (0: off).
+        pose_method: "refined" (default) or "paper", passed to ``estimate_pose``.
+        missing: "marginal" (exact) or "paper" (residual set to zero), the scoring rule.
+        cache_size: number of converted views kept.
+        cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this.
+        seed: seed of the Monte Carlo conversions.
+    """
+
+    def __init__(self, symbols, humanoid, camera, strategy: str = "I", noise_px: float = 1.0,
+                 conversion: str = "jacobian", view_conversion: str | None = None, n_particles: int = 2000,
+                 smoothing: float = 0.0, pose_method: str = "refined", missing: str = "marginal",
+                 cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
+                 min_noise_px: float = 0.5, seed: int = 0, progress: bool = False):
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        if conversion not in ("jacobian", "monte_carlo", "unscented"):
+            raise ValueError(f"conversion must be 'jacobian', 'monte_carlo' or 'unscented', got {conversion!r}")
+        if not (noise_px >= 0 and math.isfinite(noise_px)):
+            raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
+        self.humanoid = humanoid
+        self.camera = camera
+        self.strategy = strategy
+        self.noise_px = float(noise_px)
+        self.min_noise_px = float(min_noise_px)
+        self.conversion = conversion
+        self.view_conversion = view_conversion
+        self.n_particles = int(n_particles)
+        self.smoothing = float(smoothing)
+        self.pose_method = pose_method
+        self.missing = missing
+        self.cache_size = int(cache_size)
+        self.cache_resolution = cache_resolution
+        self.seed = int(seed)
+        self.progress = progress
+        self._cache: dict = {}
+        self.cache_hits = 0
+        self.cache_misses = 0
+        self.names = list(symbols.names)
+        self._check_symbols(symbols)
+        if symbols.space == "joint":
+            self.joint_symbols = symbols
+            self.cartesian = self._to_cartesian(symbols)
+        else:
+            self.joint_symbols = None
+            self.cartesian = symbols
+        for attr in ("joint_means", "joint_covars", "cross_covars"):
+            if getattr(self.cartesian, attr, None) is None:
+                raise ValueError(f"symbols: the cartesian symbols lack {attr} (needed for generation)")
+        self.dtype = self.cartesian.means.dtype
+        self.device = self.cartesian.means.device
+        # joint-space mixture means per state (the paper's output): [K, N, J]
+        w = self.cartesian.weights.to(self.dtype)
+        self.joint_state_means = (w.unsqueeze(-1) * self.cartesian.joint_means).sum(-2)
+        self.log_pi = torch.log(self.cartesian.startprob.to(self.dtype))
+        self.log_A = torch.log(self.cartesian.transmat.to(self.dtype))
+        self.log_w = torch.log(w)
+
+    # ----------------------------------------------------------------------------- checks
+    def _check_symbols(self, symbols) -> None:
+        h = self.humanoid
+        meta = getattr(symbols, "meta", None) or {}
+        if symbols.space == "joint":
+            if symbols.dim != h.n_joints:
+                raise ValueError(f"symbols: joint-space symbols have {symbols.dim} dims but the humanoid has "
+                                 f"{h.n_joints} joints (symbols from a different humanoid?)")
+        elif symbols.space == "cartesian":
+            if symbols.dim != 3 * h.n_markers:
+                raise ValueError(f"symbols: cartesian symbols have {symbols.dim} dims, expected 3 x {h.n_markers} "
+                                 f"markers (symbols from a different humanoid?)")
+        else:
+            raise ValueError(f"symbols: expected space 'joint' or 'cartesian', got {symbols.space!r}")
+        names = meta.get("marker_names")
+        if names is not None and list(names) != list(h.marker_names):
+            raise ValueError(f"symbols: converted for markers {list(names)} but the humanoid's markers are "
+                             f"{list(h.marker_names)} (symbols from a different humanoid)")
+        jn = meta.get("joint_names")
+        if jn is not None and len(jn) != h.n_joints:
+            raise ValueError(f"symbols: {len(jn)} joints in symbols.meta but the humanoid has {h.n_joints}")
+
+    def _check_obs(self, uv: Tensor, visible: Tensor, name="uv") -> None:
+        K = self.humanoid.n_markers
+        if not isinstance(uv, Tensor) or not isinstance(visible, Tensor):
+            raise TypeError(f"{name} and visible must be torch.Tensors")
+        if uv.dim() != 3 or uv.shape[-2:] != (K, 2):
+            raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
+        if visible.shape != uv.shape[:-1]:
+            raise ValueError(f"visible must have shape {list(uv.shape[:-1])} (= uv's [T, K]), got {list(visible.shape)}")
+        if visible.dtype != torch.bool:
+            raise TypeError(f"visible must be a bool tensor, got {visible.dtype}")
+        if uv.shape[0] < 1:
+            raise ValueError(f"{name} must have at least one frame")
+        if not visible.any():
+            raise ValueError("visible: every marker is hidden in every frame; nothing to recognize")
+        obs = uv[visible]
+        if not torch.isfinite(obs).all():
+            raise ValueError(f"{name}: NaN or inf pixels where visible is True")
+        size = getattr(self.camera, "image_size", None)
+        if size is not None:
+            W, H = (float(s) for s in (size.tolist() if isinstance(size, Tensor) else size))
+            tol = 0.05 * max(W, H) + 5.0 * self.noise_px
+            lo, hi = obs.min(0).values, obs.max(0).values
+            if lo[0] < -tol or lo[1] < -tol or hi[0] > W + tol or hi[1] > H + tol:
+                raise ValueError(
+                    f"{name}: visible pixels span u in [{lo[0]:.1f}, {hi[0]:.1f}], v in [{lo[1]:.1f}, {hi[1]:.1f}] "
+                    f"but the camera's image is {W:g} x {H:g}: camera does not match the observation")
+
+    # ------------------------------------------------------------------------ conversions
+    def _to_cartesian(self, symbols):
+        from . import convert
+
+        gen = torch.Generator(device=symbols.means.device).manual_seed(self.seed)
+        cart = _call(convert.symbols_to_cartesian, symbols, self.humanoid, method=self.conversion,
+                     n_samples=self.n_particles, generator=gen, progress=self.progress)
+        meta = dict(getattr(cart, "meta", None) or {})
+        if "marker_names" not in meta:
+            meta["marker_names"] = list(self.humanoid.marker_names)
+            try:
+                cart.meta = meta
+            except Exception:  # pragma: no cover
+                pass
+        return cart
+
+    def _noise_for(self, strategy: str) -> float:
+        """Measurement noise std in the strategy's units (pixels or radians)."""
+        npx = max(self.noise_px, self.min_noise_px)
+        if strategy == "I":
+            return npx
+        cam = self.camera
+        f = float(getattr(cam, "focal"))
+        s = getattr(cam, "pixel_size")
+        s = float(s[0] if isinstance(s, (tuple, list)) else (s.reshape(-1)[0] if isinstance(s, Tensor) else s))
+        return npx * s / f  # radians per pixel near the optical axis
+
+    def view_key(self, T_CD: Tensor) -> tuple:
+        """The cache key of a view: the pose (x, y, z, alpha, beta, gamma) rounded to ``cache_resolution``."""
+        from .rigid import matrix_to_pose
+
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        qm, qd = self.cache_resolution
+        q = torch.cat([torch.round(pose[:3] / qm), torch.round(pose[3:] / qd)])
+        return tuple(int(v) for v in q.tolist())
+
+    def _key_matrix(self, key: tuple) -> Tensor:
+        from .rigid import pose_to_matrix
+
+        qm, qd = self.cache_resolution
+        k = torch.tensor(key, dtype=torch.float64)
+        pose = torch.cat([k[:3] * qm, k[3:] * qd])
+        return pose_to_matrix(pose).to(dtype=self.dtype, device=self.device)
+
+    def symbols_for_view(self, T_CD: Tensor, strategy: str | None = None):
+        """The symbols converted to the strategy's observation space for the view ``T_CD`` (cached).
+
+        Returns:
+            ``(symbols, key, hit)``: the converted ProtoSymbols, the view key, and whether it
+            came from the cache.
+        """
+        strategy = strategy or self.strategy
+        key = self.view_key(T_CD)
+        ck = (strategy,) + key
+        if ck in self._cache:
+            self.cache_hits += 1
+            self._cache[ck] = self._cache.pop(ck)  # LRU: move to the end
+            return self._cache[ck], key, True
+        self.cache_misses += 1
+        from . import convert
+
+        T_view = self._key_matrix(key)
+        cam_syms = _call(convert.symbols_transform, self.cartesian, T_view)
+        noise = self._noise_for(strategy)
+        method = self.view_conversion
+        if method is None:
+            method = "jacobian" if self.conversion == "jacobian" else None  # None: the particle cache
+        gen = torch.Generator(device=self.device).manual_seed(self.seed + 1)
+        if strategy == "I":
+            out = _call(convert.symbols_to_image, cam_syms, self.camera, method=method, noise_px=noise,
+                        n_samples=self.n_particles, generator=gen, progress=False)
+        elif strategy == "II":
+            out = _call(convert.symbols_to_spherical, cam_syms, param="spherical", method=method,
+                        noise_rad=noise, n_samples=self.n_particles, generator=gen, progress=False)
+        else:
+            out = _call(convert.symbols_to_spherical, cam_syms, param="ray", method=method,
+                        noise_rad=noise, n_samples=self.n_particles, generator=gen, progress=False)
+        self._cache[ck] = out
+        while len(self._cache) > self.cache_size:
+            self._cache.pop(next(iter(self._cache)))
+        return out, key, False
+
+    # ------------------------------------------------------------------------ observations
+    def observation_features(self, uv: Tensor, visible: Tensor, strategy: str) -> tuple[Tensor, Tensor]:
+        """The observation in the strategy's space: ``(x [..., D], mask [..., D])``.
+
+        "I": pixels (32-D); "II": camera spherical (rho, theta, phi) of the backprojected rays,
+        rho always missing (48-D); "ray": ``(x/z, y/z)`` of the backprojected rays (32-D).
+        Hidden markers' entries are set to 0 and masked.
+        """
+        uv0 = torch.where(visible.unsqueeze(-1), uv, torch.zeros_like(uv)).to(self.dtype)
+        if strategy == "I":
+            x = uv0
+            m = visible.unsqueeze(-1).expand(*visible.shape, 2)
+        else:
+            # backproject a safe pixel for hidden markers (the image centre) so no NaN appears
+            size = getattr(self.camera, "image_size", None)
+            centre = getattr(self.camera, "center", None)
+            if centre is not None:
+                c = torch.as_tensor(centre.tolist() if isinstance(centre, Tensor) else centre, dtype=self.dtype,
+                                    device=uv0.device)
+                uv0 = torch.where(visible.unsqueeze(-1), uv0, c.expand_as(uv0))
+            rays = self.camera.backproject(uv0)
+            if strategy == "II":
+                from .camera import cartesian_to_spherical
+
+                x = cartesian_to_spherical(rays)
+                m = visible.unsqueeze(-1).expand(*visible.shape, 3).clone()
+                m[..., 0] = False
+            else:
+                x = rays[..., :2] / rays[..., 2:3]
+                m = visible.unsqueeze(-1).expand(*visible.shape, 2)
+        x = torch.where(m, x, torch.zeros_like(x))
+        return x.reshape(*x.shape[:-2], -1), m.reshape(*m.shape[:-2], -1)
+
+    # ------------------------------------------------------------------------------- pose
+    def estimate_sequence_pose(self, uv: Tensor, visible: Tensor) -> tuple[Tensor, dict]:
+        """One robust demonstrator pose for a sequence from its frames with >= 3 visible static markers.
+
+        Per-frame poses from ``estimate_pose`` are combined robustly: frames whose translation
+        lies more than 3 median absolute deviations (and 1 cm) from the median are dropped, then
+        the translations are averaged and the rotations averaged by their chordal mean (SVD
+        projection of the mean matrix onto SO(3)).
+
+        Args:
+            uv: ``[T, K, 2]``; visible: ``[T, K]``.
+
+        Returns:
+            ``(T_CD [4, 4], diagnostics)``.
+
+        Raises:
+            ValueError: no frame has three visible static markers (the message lists the frames).
+        """
+        from .pose import estimate_pose
+
+        h = self.humanoid
+        sidx = h.static_marker_indices.to(visible.device)
+        n_static = visible[:, sidx].sum(-1)
+        good = n_static >= 3
+        if not bool(good.any()):
+            raise ValueError(_static_frames_error(n_static.cpu()))
+        frames = torch.nonzero(good).squeeze(-1)
+        uv_g = torch.where(visible[frames].unsqueeze(-1), uv[frames], torch.zeros_like(uv[frames]))
+        res = _call(estimate_pose, uv_g.to(self.dtype), visible[frames], h, self.camera, method=self.pose_method)
+        diag: dict = {"pose_frames": int(frames.numel()), "pose_frames_skipped": int(good.numel() - frames.numel())}
+        if isinstance(res, tuple):
+            Ts = res[0]
+            if len(res) > 1 and isinstance(res[1], dict):
+                extra = res[1]
+                rms = extra.get("reprojection_rms", extra.get("rms"))
+                if isinstance(rms, Tensor):
+                    diag["pose_reprojection_rms_px"] = float(rms.float().median())
+        elif isinstance(res, dict):
+            Ts = res.get("T_CD")
+        else:
+            Ts = res
+        Ts = Ts.to(self.dtype)
+        if Ts.dim() == 2:
+            return Ts, diag
+        T_CD = robust_mean_pose(Ts)
+        return T_CD, diag
+
+    # ------------------------------------------------------------------ scoring + generation
+    def _run(self, syms, x: Tensor, mask: Tensor, lengths: Tensor):
+        """Score ``x [B, T, D]`` against all symbols, Viterbi-decode and generate, for one view."""
+        from .emissions import gmm_component_log_prob
+        from .inference import forward, viterbi
+
+        dt = self.dtype
+        means = syms.means.to(dt)
+        S = syms.covars.to(dt)
+        nc = getattr(syms, "noise_covar", None)
+        if nc is not None:
+            S = S + nc.to(dt)
+        B, T, D = x.shape
+        comp = gmm_component_log_prob(x, means, S, mask, missing=self.missing)  # [B, T, K, N, M]
+        t_idx = torch.arange(T, device=x.device)
+        pad = t_idx.unsqueeze(0) >= lengths.unsqueeze(1)  # [B, T]
+        comp = comp.masked_fill(pad[..., None, None, None], 0.0)
+        log_b = torch.logsumexp(comp + self.log_w, dim=-1)  # [B, T, K, N]
+        _, loglik = forward(log_b, self.log_pi, self.log_A, lengths)
+        index = loglik.argmax(-1)  # [B]
+        path, _ = viterbi(log_b, self.log_pi, self.log_A, lengths)  # [B, K, T]
+        states = path[torch.arange(B, device=x.device), index]  # [B, T], -1 on padding
+        s = states.clamp_min(0)
+        kk = index.view(B, 1).expand(B, T)
+        # gathered per-frame parameters of the path states: [B, T, M, ...]
+        cc = syms.cross_covars.to(dt)[kk, s]  # [B, T, M, J, D]
+        jm = syms.joint_means.to(dt)[kk, s]  # [B, T, M, J]
+        mx = means[kk, s]  # [B, T, M, D]
+        Sx = S[kk, s]  # [B, T, M, D, D]
+        M_ = mx.shape[2]
+        xb = x.unsqueeze(2).expand(B, T, M_, D)
+        mb = mask.unsqueeze(2).expand(B, T, M_, D)
+        cond, _ = condition_on_observed(jm, mx, Sx, cc, xb, mb)
+        comp_path = comp[torch.arange(B)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
+        resp = torch.softmax(comp_path + self.log_w[kk, s], dim=-1)  # [B, T, M]
+        theta_cond = (resp.unsqueeze(-1) * cond).sum(-2)
+        theta_paper = self.joint_state_means.to(dt)[kk, s]
+        theta_cond = _gaussian_smooth(theta_cond, lengths, self.smoothing)
+        return index, loglik, states, theta_cond, theta_paper
+
+    # ---------------------------------------------------------------------------- imitate
+    def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None) -> Imitation:
+        """Recognize one observed sequence and generate its imitation.
+
+        Args:
+            uv: ``[T, K, 2]`` marker pixels (anything where hidden).
+            visible: bool ``[T, K]``.
+            strategy: "I", "II" or "ray" (default: the constructor's).
+
+        Returns:
+            :class:`Imitation`.
+        """
+        return self.imitate_batch([uv], [visible], strategy=strategy)[0]
+
+    def imitate_batch(self, uv, visible, lengths: Tensor | None = None, strategy: str | None = None,
+                      T_CD: Sequence[Tensor] | Tensor | None = None) -> list[Imitation]:
+        """Recognize and imitate many sequences; sequences that share a view are scored together.
+
+        Args:
+            uv: list of ``[T_i, K, 2]`` or a padded ``[B, T, K, 2]`` tensor.
+            visible: list of ``[T_i, K]`` or ``[B, T, K]``.
+            lengths: ``[B]`` valid frames of a padded batch (default: all).
+            strategy: "I", "II" or "ray" (default: the constructor's).
+            T_CD: optional known poses ``[B, 4, 4]`` (skips the pose estimation; for studies).
+
+        Returns:
+            list of B :class:`Imitation`.
+        """
+        import time
+
+        strategy = strategy or self.strategy
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        if isinstance(uv, Tensor):
+            if uv.dim() != 4:
+                raise ValueError(f"uv must be a list of [T, K, 2] tensors or a padded [B, T, K, 2] tensor, got {list(uv.shape)}")
+            if not isinstance(visible, Tensor) or visible.shape != uv.shape[:-1]:
+                raise ValueError(f"visible must have shape {list(uv.shape[:-1])}")
+            Bn = uv.shape[0]
+            if lengths is None:
+                lengths = torch.full((Bn,), uv.shape[1], dtype=torch.long)
+            if lengths.shape != (Bn,) or (lengths < 1).any() or (lengths > uv.shape[1]).any():
+                raise ValueError(f"lengths must be [B] with 1 <= lengths <= T = {uv.shape[1]}")
+            seqs = [(uv[b, : int(lengths[b])], visible[b, : int(lengths[b])]) for b in range(Bn)]
+        else:
+            uv, visible = list(uv), list(visible)
+            if len(uv) != len(visible) or len(uv) == 0:
+                raise ValueError("uv and visible must be non-empty lists of the same length")
+            seqs = list(zip(uv, visible))
+        for i, (u, v) in enumerate(seqs):
+            self._check_obs(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
+        t0 = time.perf_counter()
+        poses, diags = [], []
+        for i, (u, v) in enumerate(seqs):
+            if T_CD is not None:
+                poses.append(T_CD[i].to(self.dtype))
+                diags.append({"pose": "given"})
+                continue
+            try:
+                Tp, d = self.estimate_sequence_pose(u, v)
+            except ValueError as exc:
+                raise ValueError(f"{'uv' if len(seqs) == 1 else f'uv[{i}]'}: {exc}") from None
+            poses.append(Tp)
+            diags.append(d)
+        t_pose = time.perf_counter() - t0
+        groups: dict = {}
+        for i, Tp in enumerate(poses):
+            groups.setdefault(self.view_key(Tp), []).append(i)
+        results: list = [None] * len(seqs)
+        for key, members in groups.items():
+            t1 = time.perf_counter()
+            syms, _, hit = self.symbols_for_view(poses[members[0]], strategy)
+            t_conv = time.perf_counter() - t1
+            t2 = time.perf_counter()
+            feats = [self.observation_features(seqs[i][0].to(self.device), seqs[i][1].to(self.device), strategy)
+                     for i in members]
+            Lm = torch.tensor([f[0].shape[0] for f in feats], dtype=torch.long, device=self.device)
+            Tm = int(Lm.max())
+            D = feats[0][0].shape[-1]
+            x = torch.zeros(len(members), Tm, D, dtype=self.dtype, device=self.device)
+            m = torch.zeros(len(members), Tm, D, dtype=torch.bool, device=self.device)
+            for j, (xf, mf) in enumerate(feats):
+                x[j, : xf.shape[0]] = xf
+                m[j, : mf.shape[0]] = mf
+            index, loglik, states, th_c, th_p = self._run(syms, x, m, Lm)
+            t_run = time.perf_counter() - t2
+            for j, i in enumerate(members):
+                L = int(Lm[j])
+                d = dict(diags[i])
+                d.update({"strategy": strategy, "view_key": key, "cache_hit": hit, "space": syms.space,
+                          "seconds_pose": t_pose / len(seqs), "seconds_conversion": t_conv,
+                          "seconds_recognition_generation": t_run / len(members),
+                          "log_likelihood": float(loglik[j, index[j]])})
+                results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
+                                       states=states[j, :L], joint_angles=th_c[j, :L],
+                                       joint_angles_paper=th_p[j, :L], T_CD=poses[i], diagnostics=d)
+        return results
+
+
+def robust_mean_pose(Ts: Tensor) -> Tensor:
+    """A robust mean of per-frame rigid transforms ``[F, 4, 4] -> [4, 4]``.
+
+    Translations farther than ``max(3 MAD, 1 cm)`` from the median are dropped; the remaining
+    translations are averaged and the rotations averaged by the chordal L2 mean (the mean matrix
+    projected onto SO(3) by SVD).
+    """
+    t = Ts[:, :3, 3]
+    med = t.median(0).values
+    dev = (t - med).norm(dim=-1)
+    mad = dev.median()
+    keep = dev <= torch.clamp(3 * mad, min=0.01)
+    if not bool(keep.any()):
+        keep = torch.ones_like(keep)
+    R = Ts[keep, :3, :3].mean(0)
+    U, _, Vh = torch.linalg.svd(R)
+    dfix = torch.ones(3, dtype=R.dtype, device=R.device)
+    dfix[2] = torch.sign(torch.det(U @ Vh))
+    out = torch.eye(4, dtype=Ts.dtype, device=Ts.device)
+    out[:3, :3] = U @ torch.diag(dfix) @ Vh
+    out[:3, 3] = t[keep].mean(0)
+    return out
