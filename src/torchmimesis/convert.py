@@ -142,6 +142,19 @@ def _symmetrize(S: Tensor) -> Tensor:
     return 0.5 * (S + S.mT)
 
 
+def _psd_project(S: Tensor) -> Tensor:
+    """Set negative eigenvalues of the symmetric ``S [..., D, D]`` to zero (only where there are
+    any, beyond round-off)."""
+    w = torch.linalg.eigvalsh(S)
+    tol = 1e3 * torch.finfo(S.dtype).eps * w.abs().amax(-1)
+    bad = w.amin(-1) < -tol
+    if bool(bad.any()):
+        wb, V = torch.linalg.eigh(S[bad])
+        S = S.clone()
+        S[bad] = _symmetrize((V * wb.clamp_min(0).unsqueeze(-2)) @ V.mT)
+    return S
+
+
 def _map_chunked(f: Callable[[Tensor], Tensor], x: Tensor, chunk_size: int,
                  progress: bool = False, desc: str = "propagate") -> Tensor:
     """``f`` on the rows of ``x [B, J]`` in chunks of at most ``chunk_size`` rows -> ``[B, D]``."""
@@ -217,8 +230,11 @@ def weighted_moments(theta: Tensor, y: Tensor, wm: Optional[Tensor] = None, wc: 
         wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
     if wc is None:
         wc = wm
-    mu = torch.einsum("s,gsd->gd", wm, y)
-    yc = y - mu[:, None, :]
+    y0 = y[:, :1, :]                       # shift by a point: exact zeros stay exact (static markers)
+    ys = y - y0
+    mus = torch.einsum("s,gsd->gd", wm, ys)
+    mu = y0[:, 0] + mus
+    yc = ys - mus[:, None, :]
     Sigma = _symmetrize(torch.einsum("s,gsd,gse->gde", wc, yc, yc))
     if theta_mean is None:
         theta_mean = torch.einsum("s,gsj->gj", wm, theta)
@@ -354,17 +370,20 @@ def propagate_monte_carlo(f: Callable[[Tensor], Tensor], means: Tensor, covars: 
 
 
 def sigma_points(means: Tensor, covars: Tensor, alpha: float = 1.0, beta: float = 2.0,
-                 kappa: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+                 kappa: Optional[float] = None) -> tuple[Tensor, Tensor, Tensor]:
     """Scaled unscented-transform sigma points (2J+1 per Gaussian) and weights.
 
     ``lambda = alpha^2 (J + kappa) - J``; points ``m`` and ``m +- sqrt(J + lambda) L[:, i]``;
     ``wm_0 = lambda / (J + lambda)``, ``wc_0 = wm_0 + 1 - alpha^2 + beta``, others
-    ``1 / (2 (J + lambda))``.
+    ``1 / (2 (J + lambda))``. ``kappa=None`` means ``3 - J`` (Julier's choice: the points then
+    reproduce the Gaussian's fourth moment along each axis, ``J + kappa = 3``).
 
     Returns:
         ``points [G, 2J+1, J]``, ``wm [2J+1]``, ``wc [2J+1]``.
     """
     G, J = means.shape
+    if kappa is None:
+        kappa = 3.0 - J
     if not (alpha > 0):
         raise ValueError(f"alpha must be > 0, got {alpha}")
     lam = alpha ** 2 * (J + kappa) - J
@@ -381,7 +400,7 @@ def sigma_points(means: Tensor, covars: Tensor, alpha: float = 1.0, beta: float 
 
 
 def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor, alpha: float = 1.0,
-                        beta: float = 2.0, kappa: float = 0.0, *, chunk_size: int = DEFAULT_CHUNK,
+                        beta: float = 2.0, kappa: Optional[float] = None, *, chunk_size: int = DEFAULT_CHUNK,
                         return_points: bool = False):
     """Unscented transform: the 2J+1 sigma points of every Gaussian through ``f``.
 
@@ -390,8 +409,13 @@ def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Te
     Args:
         f: batched map ``[B, J] -> [B, D]``.
         means: ``[G, J]``; covars: ``[G, J, J]``.
-        alpha, beta, kappa: the scaled-UT parameters (defaults: ``lambda = 0``, ``beta = 2`` is
-            optimal for Gaussian inputs).
+        alpha, beta, kappa: the scaled-UT parameters. ``kappa=None`` (default) is ``3 - J``
+            (points at ``+-sqrt(3)`` standard deviations); ``beta = 2`` is optimal for Gaussian
+            inputs. With J = 20, ``kappa = 0`` puts the points at ``+-sqrt(20) ~ 4.5`` standard
+            deviations and overweights the fourth-order terms: on the humanoid its covariance is
+            then worse than the linearization's (bench/convert.py). A negative central weight
+            can make a covariance indefinite; such covariances are projected onto the PSD cone
+            (negative eigenvalues set to zero).
         chunk_size: configurations per call of ``f``.
         return_points: also return ``(points [G, 2J+1, J], y [G, 2J+1, D], wm, wc)``.
 
@@ -406,6 +430,8 @@ def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Te
     with torch.no_grad():
         y = _map_chunked(f, pts.reshape(G * (2 * J + 1), J), chunk_size).reshape(G, 2 * J + 1, -1)
     mu, Sigma, cross = weighted_moments(pts, y, wm, wc, theta_mean=means)
+    if float(wc[0]) < 0:
+        Sigma = _psd_project(Sigma)
     if return_points:
         return mu, Sigma, cross, (pts, y, wm, wc)
     return mu, Sigma, cross
@@ -653,7 +679,7 @@ def _emit(symbols, lead, mu, Sigma, cross, jm, jc, space, noise_covar, step):
 def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m=DEFAULT_NOISE_M,
                          n_samples: int = 1000, generator: Optional[torch.Generator] = None,
                          chunk_size: int = DEFAULT_CHUNK, moment_match: bool = True,
-                         alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
+                         alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None,
                          progress: bool = False, cache: bool = True):
     """Joint-space symbols -> 48-D marker space {D} (space ``"cartesian"``), eq 9-14.
 
@@ -768,7 +794,7 @@ def symbols_transform(symbols, T_CD):
 
 def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samples: int,
                   generator, chunk_size: int, progress: bool, what: str, moment_match: bool = True,
-                  alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0):
+                  alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
     ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
@@ -843,6 +869,9 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                 y = g(x)
                 m_, S_, c_ = weighted_moments(pts, y, wm, wc, theta_mean=z_mean if (mm or wm is not None) else None)
                 res = (m_, S_, c_[:, :J])
+            w0 = cache.wc if use_cache else (wc if method == "unscented" else None)
+            if w0 is not None and float(w0[0]) < 0:
+                res = (res[0], _psd_project(res[1]), res[2])
             if not all(torch.isfinite(r).all() for r in res):
                 raise ValueError(f"{what}: the map gave non-finite values (points outside the "
                                  f"camera's valid domain, e.g. beyond the distortion's limit)")
