@@ -1,0 +1,437 @@
+"""Masked full-covariance Gaussian-mixture log-densities (the HMM output distributions).
+
+Shapes: ``x [B, T, D]`` frames, ``mask [B, T, D]`` bool (True = observed), components stacked
+as ``[K, N, M]`` (K symbols, N states, M mixtures): ``means [K, N, M, D]``,
+``covars [K, N, M, D, D]``, ``weights [K, N, M]``.
+
+Missing data (``missing=``):
+    ``"marginal"`` (default): exact marginalization. A frame with observed set ``O`` is scored
+        with the Gaussian ``N(x_O; mu_O, Sigma_OO)`` (the observed sub-block of the covariance,
+        normalized in ``|O|`` dimensions).
+    ``"paper"``: the paper's rule, kept for comparison: the residual of a missing dimension is
+        set to zero, ``r = mask * (x - mu)``, and scored with the FULL covariance and the full
+        ``D``-dimensional normalizer: ``-0.5 (r^T Sigma^{-1} r + log|Sigma| + D log 2 pi)``.
+    A frame with EVERY dimension masked contributes log-probability exactly 0 (for every
+    component and for the mixture) in both modes; masked values may hold anything, NaN included.
+
+Speed: frames are grouped by their distinct mask (one ``torch.unique`` over bit-packed rows);
+each group costs one batched Cholesky of its observed sub-block for all ``K*N*M`` components
+(parameter work, done in float64) and ONE matrix product: the log-density is a quadratic form,
+so with the features ``phi(x) = [x_i x_j (i <= j), x_i, 1]`` of the centred frame,
+``log N(x; mu_c, Sigma_c) = phi(x) @ W[:, c]`` for a precomputed ``W [D(D+1)/2 + D + 1, K*N*M]``.
+That is one large, well-shaped matmul ( ``[B*T, 561] x [561, 540]`` at D = 32 ), which runs near
+the matmul peak. Frames and means are centred on the mean of all component means first, and
+``W`` is built in float64, so float32 keeps ~1e-5 relative accuracy on realistic data;
+``method="whitened"`` evaluates the residual form ``|L^{-1}(x - mu)|^2`` instead (slower, the
+most accurate for extreme scales).
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "gmm_component_log_prob",
+    "gmm_log_prob",
+    "cholesky_safe",
+    "condition_gaussian",
+    "group_masks",
+]
+
+_LOG2PI = math.log(2.0 * math.pi)
+
+
+# ----------------------------------------------------------------------------- checks
+def _check_float(name: str, t, ndim: Optional[int] = None) -> None:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
+    if ndim is not None and t.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
+
+
+def _check_same(name: str, t: Tensor, ref: Tensor, ref_name: str) -> None:
+    if t.dtype != ref.dtype:
+        raise TypeError(f"{name} has dtype {t.dtype} but {ref_name} has {ref.dtype}")
+    if t.device != ref.device:
+        raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
+
+
+def _check_mask(mask, x: Tensor, name: str = "mask") -> Optional[Tensor]:
+    if mask is None:
+        return None
+    if not isinstance(mask, Tensor):
+        raise TypeError(f"{name} must be a bool torch.Tensor or None, got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"{name} must be a bool tensor (True = observed), got dtype {mask.dtype}")
+    if tuple(mask.shape) != tuple(x.shape):
+        raise ValueError(f"{name} must have the shape of x {tuple(x.shape)}, got {tuple(mask.shape)}")
+    if mask.device != x.device:
+        raise ValueError(f"{name} is on {mask.device} but x is on {x.device}")
+    return mask
+
+
+def _check_gmm(x, means, covars, mask, missing):
+    _check_float("x", x, 3)
+    _check_float("means", means, 4)
+    _check_float("covars", covars, 5)
+    D = x.shape[-1]
+    if means.shape[-1] != D:
+        raise ValueError(f"x has D = {D} dimensions but means has D = {means.shape[-1]} "
+                         f"(means must be [K, N, M, {D}])")
+    if tuple(covars.shape) != tuple(means.shape) + (D,):
+        raise ValueError(f"covars must have shape [K, N, M, D, D] = {list(means.shape) + [D]}, "
+                         f"got {list(covars.shape)}")
+    _check_same("means", means, x, "x")
+    _check_same("covars", covars, x, "x")
+    if missing not in ("marginal", "paper"):
+        raise ValueError(f"missing must be 'marginal' or 'paper', got {missing!r}")
+    mask = _check_mask(mask, x)
+    if torch.isnan(means).any() or torch.isinf(means).any():
+        raise ValueError("means contains NaN or inf")
+    if torch.isnan(covars).any() or torch.isinf(covars).any():
+        raise ValueError("covars contains NaN or inf")
+    bad = ~torch.isfinite(x)
+    if bad.any():
+        if mask is None or (bad & mask).any():
+            raise ValueError("x contains NaN or inf where the mask says observed "
+                             "(mask those entries, mask=False)")
+    return mask
+
+
+# ----------------------------------------------------------------------------- helpers
+def cholesky_safe(covars: Tensor, floor: float = 0.0, *, max_tries: int = 8) -> Tensor:
+    """Cholesky factor of a batch of covariances, adding jitter to the near-singular ones.
+
+    The matrices are symmetrized and ``floor * I`` is added to all of them first (a variance
+    floor; 0 by default). A matrix whose factorization still fails gets ``jitter * I`` added,
+    with ``jitter`` starting at ``1e-10`` (float64) / ``1e-6`` (float32) times its mean diagonal
+    (at least ``floor``) and growing 10x per try.
+
+    Args:
+        covars: ``[..., D, D]`` symmetric covariances.
+        floor: added to every diagonal (variance floor), in the data's squared units.
+        max_tries: jitter attempts before giving up.
+
+    Returns:
+        ``L [..., D, D]`` lower-triangular, ``L L^T = covars + floor I (+ jitter I where needed)``.
+
+    Raises:
+        ValueError: ``covars`` is not square, holds NaN/inf, or a matrix stays non-positive-definite
+            after ``max_tries`` jitter steps (the message gives the first failing index).
+    """
+    _check_float("covars", covars)
+    if covars.dim() < 2 or covars.shape[-1] != covars.shape[-2]:
+        raise ValueError(f"covars must be [..., D, D], got shape {tuple(covars.shape)}")
+    if not torch.isfinite(covars).all():
+        raise ValueError("covars contains NaN or inf")
+    D = covars.shape[-1]
+    if D == 0:
+        return covars.clone()
+    eye = torch.eye(D, dtype=covars.dtype, device=covars.device)
+    S = 0.5 * (covars + covars.transpose(-1, -2))
+    if floor:
+        S = S + floor * eye
+    L, info = torch.linalg.cholesky_ex(S)
+    if not bool((info != 0).any()):
+        return L
+    rel = 1e-10 if covars.dtype == torch.float64 else 1e-6
+    scale = S.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(S.dtype).tiny)
+    jitter = torch.maximum(rel * scale, torch.full_like(scale, float(floor)))
+    failed = info != 0
+    extra = torch.zeros_like(scale)
+    for _ in range(max_tries):
+        extra = torch.where(failed, jitter, extra)
+        L2, info = torch.linalg.cholesky_ex(S + extra[..., None, None] * eye)
+        L = torch.where(failed[..., None, None], L2, L)
+        failed = failed & (info != 0)
+        if not bool(failed.any()):
+            return L
+        jitter = jitter * 10.0
+    idx = [int(i) for i in failed.nonzero()[0]] if failed.dim() else []
+    raise ValueError(f"covars is not positive definite (first failing index {idx}) even after "
+                     f"adding {float(jitter.max() / 10):.3g} * I; raise the covariance floor")
+
+
+def group_masks(mask_rows: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Group rows by their distinct mask.
+
+    Args:
+        mask_rows: ``[R, D]`` bool.
+
+    Returns:
+        (unique ``[G, D]`` bool, order ``[R]`` long (row indices sorted by group),
+        counts ``[G]`` long): rows ``order[start_g : start_g + counts[g]]`` share ``unique[g]``.
+    """
+    R, D = mask_rows.shape
+    if D <= 62:
+        weights = (2 ** torch.arange(D, device=mask_rows.device, dtype=torch.long))
+        key = (mask_rows.long() * weights).sum(-1)
+        ukey, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+        bits = (ukey[:, None] // weights[None, :]) % 2
+        unique = bits.bool()
+    else:
+        unique, inverse, counts = torch.unique(mask_rows, dim=0, return_inverse=True, return_counts=True)
+    order = torch.argsort(inverse, stable=True)
+    return unique, order, counts
+
+
+def _tri_indices(d: int, device) -> Tuple[Tensor, Tensor]:
+    iu = torch.triu_indices(d, d, device=device)
+    return iu[0], iu[1]
+
+
+def _features(xc: Tensor, iu: Tuple[Tensor, Tensor]) -> Tensor:
+    """``phi(x) = [x_i x_j (i <= j), x_i, 1]`` for ``xc [R, d]`` -> ``[R, d(d+1)/2 + d + 1]``."""
+    ones = torch.ones(xc.shape[0], 1, dtype=xc.dtype, device=xc.device)
+    return torch.cat([xc[:, iu[0]] * xc[:, iu[1]], xc, ones], dim=1)
+
+
+def _quad_weights(mu: Tensor, P: Tensor, const: Tensor, iu: Tuple[Tensor, Tensor]) -> Tensor:
+    """``W [F, C]`` with ``phi(x) @ W = -0.5 ((x - mu)^T P (x - mu) + const)``.
+
+    Args: mu ``[C, d]``, P ``[C, d, d]`` (symmetric), const ``[C]``.
+    """
+    Pu = P[:, iu[0], iu[1]]  # [C, d(d+1)/2]
+    off = (iu[0] != iu[1]).to(P.dtype)
+    w_quad = -0.5 * Pu * (1.0 + off)  # x_i x_j appears twice off the diagonal
+    Pmu = torch.einsum("cij,cj->ci", P, mu)
+    w_lin = Pmu
+    w_c = -0.5 * ((mu * Pmu).sum(-1) + const)
+    return torch.cat([w_quad, w_lin, w_c[:, None]], dim=1).transpose(0, 1)  # [F, C]
+
+
+def _chol_inverse(S: Tensor, floor: float) -> Tuple[Tensor, Tensor, Tensor]:
+    """(L, P = S^{-1}, logdet) for ``S [C, d, d]``."""
+    L = cholesky_safe(S, floor)
+    P = torch.cholesky_inverse(L)
+    P = 0.5 * (P + P.transpose(-1, -2))
+    logdet = 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return L, P, logdet
+
+
+# ----------------------------------------------------------------------------- public API
+def gmm_component_log_prob(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor] = None,
+                           missing: str = "marginal", *, method: str = "quadratic",
+                           floor: float = 0.0, chunk_rows: int = 16384) -> Tensor:
+    """Log-density of every frame under every Gaussian component.
+
+    Args:
+        x: ``[B, T, D]`` frames (masked entries may hold anything, NaN included).
+        means: ``[K, N, M, D]`` component means.
+        covars: ``[K, N, M, D, D]`` full covariances (symmetric positive definite; near-singular
+            ones get jitter, see :func:`cholesky_safe`).
+        mask: ``[B, T, D]`` bool, True = observed, or ``None`` (all observed).
+        missing: ``"marginal"`` (exact, the observed sub-block) or ``"paper"`` (missing residual
+            set to zero, full covariance); see the module docstring.
+        method: ``"quadratic"`` (one feature matmul per mask group, fast) or ``"whitened"``
+            (residual form, slower, most accurate).
+        floor: variance floor added to every covariance diagonal before factorizing.
+        chunk_rows: frames per matmul block (memory bound).
+
+    Returns:
+        ``[B, T, K, N, M]`` log N(x_t; mu, Sigma) (0 for a frame with every dimension masked).
+
+    Raises:
+        ValueError: wrong D, shape mismatch, non-bool mask, NaN where observed, bad ``missing``.
+    """
+    mask = _check_gmm(x, means, covars, mask, missing)
+    if method not in ("quadratic", "whitened"):
+        raise ValueError(f"method must be 'quadratic' or 'whitened', got {method!r}")
+    B, T, D = x.shape
+    K, N, M = means.shape[:3]
+    C = K * N * M
+    dtype, device = x.dtype, x.device
+    pdtype = torch.float64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else dtype
+    mu = means.reshape(C, D).to(pdtype)
+    cov = covars.reshape(C, D, D).to(pdtype)
+    center = mu.mean(0)  # [D]
+    mu_c = mu - center
+    R = B * T
+    xr = x.reshape(R, D)
+    if mask is not None:
+        xr = torch.where(mask.reshape(R, D), xr, torch.zeros((), dtype=dtype, device=device))
+    xc = xr - center.to(dtype)
+
+    full = None  # (L, P, logdet) of the full covariances, shared by the unmasked group and "paper"
+
+    def _full():
+        nonlocal full
+        if full is None:
+            full = _chol_inverse(cov, floor)
+        return full
+
+    def _score(rows_x: Tensor, obs: Optional[Tensor]) -> Tensor:
+        """[r, d] centred observed sub-vectors -> [r, C] log-probs."""
+        d = rows_x.shape[1]
+        if missing == "paper" and obs is not None:
+            L, P_full, logdet = _full()
+            P = P_o = P_full[:, obs][:, :, obs]
+            const = logdet + D * _LOG2PI
+            m_o = mu_c[:, obs]
+            if method == "whitened":
+                # r_O^T P_OO r_O = |L'^{-1} r_O|^2 with L' L'^T = P_OO^{-1}
+                return _whitened(rows_x, m_o, cholesky_safe(torch.linalg.inv(P_o)), const)
+        else:
+            if obs is None:
+                L, P, logdet = _full()
+                m_o = mu_c
+            else:
+                S = cov[:, obs][:, :, obs]
+                L, P, logdet = _chol_inverse(S, floor)
+                m_o = mu_c[:, obs]
+            const = logdet + d * _LOG2PI
+            if method == "whitened":
+                return _whitened(rows_x, m_o, L, const)
+        iu = _tri_indices(d, device)
+        W = _quad_weights(m_o, P, const, iu).to(dtype)  # [F, C]
+        out = torch.empty(rows_x.shape[0], C, dtype=dtype, device=device)
+        for s in range(0, rows_x.shape[0], chunk_rows):
+            out[s:s + chunk_rows] = _features(rows_x[s:s + chunk_rows], iu) @ W
+        return out
+
+    def _whitened(rows_x, m_o, L, const):
+        out = torch.empty(rows_x.shape[0], C, dtype=dtype, device=device)
+        Lc = L.to(dtype)
+        step = max(1, chunk_rows // 16)
+        for s in range(0, rows_x.shape[0], step):
+            diff = rows_x[s:s + step, None, :] - m_o.to(dtype)[None]  # [r, C, d]
+            z = torch.linalg.solve_triangular(Lc[None], diff.unsqueeze(-1), upper=False).squeeze(-1)
+            out[s:s + step] = -0.5 * (z.square().sum(-1) + const.to(dtype))
+        return out
+
+    if mask is None or bool(mask.all()):
+        res = _score(xc, None)
+        return res.reshape(B, T, K, N, M)
+
+    unique, order, counts = group_masks(mask.reshape(R, D))
+    out = torch.empty(R, C, dtype=dtype, device=device)
+    start = 0
+    for g, n in enumerate(counts.tolist()):
+        idx = order[start:start + n]
+        start += n
+        m_g = unique[g]
+        d = int(m_g.sum())
+        if d == 0:
+            out[idx] = 0.0
+            continue
+        if d == D:
+            out[idx] = _score(xc[idx], None)
+            continue
+        obs = m_g.nonzero().squeeze(-1)
+        out[idx] = _score(xc[idx][:, obs], obs)
+    return out.reshape(B, T, K, N, M)
+
+
+def gmm_log_prob(x: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
+                 mask: Optional[Tensor] = None, missing: str = "marginal", **kwargs) -> Tensor:
+    """Log-density of every frame under every state's Gaussian mixture.
+
+    Args:
+        x: ``[B, T, D]``.
+        weights: ``[K, N, M]`` mixture weights (non-negative; each state's weights sum to 1).
+        means: ``[K, N, M, D]``.
+        covars: ``[K, N, M, D, D]``.
+        mask: ``[B, T, D]`` bool (True = observed) or ``None``.
+        missing: ``"marginal"`` or ``"paper"`` (see :func:`gmm_component_log_prob`).
+        **kwargs: ``method``, ``floor``, ``chunk_rows`` of :func:`gmm_component_log_prob`.
+
+    Returns:
+        ``[B, T, K, N]`` ``log sum_m w_m N(x; mu_m, Sigma_m)``; exactly 0 on a frame with every
+        dimension masked. This is the ``log_b`` that :mod:`torchmimesis.inference` takes.
+    """
+    _check_float("weights", weights, 3)
+    _check_float("means", means, 4)
+    if tuple(weights.shape) != tuple(means.shape[:3]):
+        raise ValueError(f"weights must have shape [K, N, M] = {list(means.shape[:3])}, "
+                         f"got {list(weights.shape)}")
+    _check_float("x", x, 3)
+    _check_same("weights", weights, x, "x")
+    if torch.isnan(weights).any() or (weights < 0).any():
+        raise ValueError("weights must be non-negative and not NaN")
+    comp = gmm_component_log_prob(x, means, covars, mask, missing, **kwargs)
+    lp = torch.logsumexp(comp + torch.log(weights), dim=-1)
+    if mask is not None:
+        none = ~mask.any(-1)  # [B, T]
+        if bool(none.any()):
+            lp = torch.where(none[..., None, None].expand_as(lp), torch.zeros((), dtype=lp.dtype,
+                                                                             device=lp.device), lp)
+    return lp
+
+
+def condition_gaussian(mean_a: Tensor, mean_b: Tensor, cov_ab: Tensor, cov_bb: Tensor, x_b: Tensor,
+                       mask_b: Optional[Tensor] = None, *, cov_aa: Optional[Tensor] = None,
+                       floor: float = 0.0) -> Tuple[Tensor, Tensor]:
+    """Condition a joint Gaussian over ``(a, b)`` on an observed (possibly partly masked) ``b``.
+
+    ``cond_mean = mean_a + cov_ab cov_bb^{-1} (x_b - mean_b)``, using only the observed
+    sub-block of ``b`` when ``mask_b`` is given (exact: missing dimensions are marginalized).
+
+    Args:
+        mean_a: ``[..., A]``.
+        mean_b: ``[..., Bd]``.
+        cov_ab: ``[..., A, Bd]`` (= Cov(a, b)).
+        cov_bb: ``[..., Bd, Bd]``.
+        x_b: ``[..., Bd]`` observation (masked entries may hold anything, NaN included).
+        mask_b: ``[..., Bd]`` bool (True = observed) or ``None``; broadcast against the rest.
+        cov_aa: ``[..., A, A]`` prior covariance of ``a``; optional.
+        floor: added to the observed block's diagonal before factorizing (measurement noise).
+
+    Returns:
+        (cond_mean ``[..., A]``, cond_cov ``[..., A, A]``). ``cond_cov`` is the posterior covariance
+        ``cov_aa - cov_ab cov_bb^{-1} cov_ba`` when ``cov_aa`` is given; without ``cov_aa`` it is the
+        REDUCTION term ``cov_ab cov_bb^{-1} cov_ba`` (subtract it from your prior covariance).
+        With every dimension of ``b`` masked the mean is ``mean_a`` and the reduction is 0.
+    """
+    for name, t in (("mean_a", mean_a), ("mean_b", mean_b), ("cov_ab", cov_ab), ("cov_bb", cov_bb),
+                    ("x_b", x_b)):
+        _check_float(name, t)
+    Bd = mean_b.shape[-1]
+    A = mean_a.shape[-1]
+    if cov_bb.shape[-2:] != (Bd, Bd):
+        raise ValueError(f"cov_bb must be [..., {Bd}, {Bd}], got {tuple(cov_bb.shape)}")
+    if cov_ab.shape[-2:] != (A, Bd):
+        raise ValueError(f"cov_ab must be [..., {A}, {Bd}], got {tuple(cov_ab.shape)}")
+    if x_b.shape[-1] != Bd:
+        raise ValueError(f"x_b must have {Bd} dims in its last axis, got {tuple(x_b.shape)}")
+    if cov_aa is not None:
+        _check_float("cov_aa", cov_aa)
+        if cov_aa.shape[-2:] != (A, A):
+            raise ValueError(f"cov_aa must be [..., {A}, {A}], got {tuple(cov_aa.shape)}")
+    dtype = mean_a.dtype
+    eye = torch.eye(Bd, dtype=dtype, device=mean_a.device)
+    if mask_b is not None:
+        if not isinstance(mask_b, Tensor) or mask_b.dtype != torch.bool:
+            raise ValueError("mask_b must be a bool tensor (True = observed)")
+        if mask_b.shape[-1] != Bd:
+            raise ValueError(f"mask_b must have {Bd} dims in its last axis, got {tuple(mask_b.shape)}")
+        if (~torch.isfinite(x_b) & mask_b).any():
+            raise ValueError("x_b contains NaN or inf where mask_b says observed")
+        m = mask_b.to(dtype)
+        # exact marginalization: decouple the missing dims (identity block, zero cross terms)
+        r = torch.where(mask_b, x_b - mean_b, torch.zeros((), dtype=dtype, device=x_b.device))
+        S = cov_bb * m[..., :, None] * m[..., None, :] + torch.diag_embed(1.0 - m)
+        Cab = cov_ab * m[..., None, :]
+    else:
+        if not torch.isfinite(x_b).all():
+            raise ValueError("x_b contains NaN or inf (pass mask_b to mark missing entries)")
+        r = x_b - mean_b
+        S = cov_bb
+        Cab = cov_ab
+    if floor:
+        S = S + floor * (eye if mask_b is None else torch.diag_embed(mask_b.to(dtype)))
+    L = cholesky_safe(S)
+    shape = torch.broadcast_shapes(L.shape[:-2], Cab.shape[:-2], r.shape[:-1])
+    L = L.expand(*shape, Bd, Bd)
+    # K^T = S^{-1} Cab^T
+    KT = torch.cholesky_solve(Cab.transpose(-1, -2).expand(*shape, Bd, A), L)  # [..., Bd, A]
+    cond_mean = mean_a + (KT.transpose(-1, -2) @ r.expand(*shape, Bd).unsqueeze(-1)).squeeze(-1)
+    red = Cab.expand(*shape, A, Bd) @ KT
+    red = 0.5 * (red + red.transpose(-1, -2))
+    if cov_aa is None:
+        return cond_mean, red
+    return cond_mean, cov_aa - red
