@@ -29,10 +29,101 @@ def _add_render(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="the paper's simulation: Table I (recognition and imitation from one camera)",
+                       description="Train (or load the bundled) proto-symbols, observe every held-out test pattern "
+                                   "from the paper's three views (or random ones), recognize and imitate it by "
+                                   "Strategy I and II, and print Table I beside the paper's numbers with a "
+                                   "confusion matrix.")
+    _common(p)
+    p.add_argument("--views", default="paper", help="'paper' (the paper's three views) or 'random:N' (default paper)")
+    p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise std (default 0)")
+    p.add_argument("--data", default=None, help="motion folder of .beh files, e.g. ../shared/data/mdb "
+                                                "(default: the bundled synthetic nine motions)")
+    p.add_argument("--strategy", choices=["I", "II", "ray", "both"], default="both",
+                   help="I (image space), II (camera spherical, eq 8), ray (DESIGN 5), or both I and II (default)")
+    p.add_argument("--out", default=None, help="folder for one PNG per motion (2D observation beside the 3D imitation)")
+    p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian",
+                   help="joint-to-Cartesian conversion of the symbols (default jacobian)")
+    p.add_argument("--smoothing", type=float, default=0.0,
+                   help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
+    p.add_argument("--symbols", default=None, help="a saved symbol file to use instead of training")
+    p.add_argument("--retrain", action="store_true", help="train even when the bundled symbols match")
+    p.add_argument("--train-fraction", type=float, default=2.0 / 3.0, help=argparse.SUPPRESS)
+    p.add_argument("--n-states", type=int, default=20, help=argparse.SUPPRESS)
+    p.add_argument("--n-mix", type=int, default=3, help=argparse.SUPPRESS)
+    p.add_argument("--n-iter", type=int, default=20, help=argparse.SUPPRESS)
+    p.add_argument("--max-patterns", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--motions", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+
+    def run(args):
+        from .simulate import cli_simulate
+        return cli_simulate(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train proto-symbols from a motion folder (or the synthetic set) and save them")
+    _common(p)
+    p.add_argument("--data", default=None, help="motion folder of .beh files (default: the synthetic nine motions)")
+    p.add_argument("--out", default=None, help="output .safetensors (default models/symbols.safetensors)")
+    p.add_argument("--n-states", type=int, default=20, help="HMM states per symbol (default 20)")
+    p.add_argument("--n-mix", type=int, default=3, help="mixture components per state (default 3)")
+    p.add_argument("--n-iter", type=int, default=20, help="EM iterations (default 20)")
+    p.add_argument("--train-fraction", type=float, default=1.0,
+                   help="train on a seeded fraction of each motion's patterns (default 1: all)")
+    p.add_argument("--max-patterns", type=int, default=None, help="use at most this many patterns per motion")
+    p.add_argument("--bundled", action="store_true",
+                   help="regenerate the bundled file src/torchmimesis/data/synthetic_symbols.safetensors "
+                        "(the configuration simulate looks for)")
+
+    def run(args):
+        from .simulate import cli_train
+        return cli_train(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_recognize(sub) -> None:
+    p = sub.add_parser("recognize", help="recognize and imitate one observed sequence (uv/visible file)")
+    _common(p)
+    p.add_argument("symbols", help="saved proto-symbols (.safetensors, joint space)")
+    p.add_argument("observation", help=".npz / .pt / .safetensors with uv [T, 16, 2] and visible [T, 16]")
+    p.add_argument("--strategy", choices=["I", "II", "ray"], default="I", help="default I")
+    p.add_argument("--noise-px", type=float, default=1.0, help="assumed pixel noise std (default 1)")
+    p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian")
+    p.add_argument("--out", default=None, help="write the generated joint angles to this .npz")
+
+    def run(args):
+        from .simulate import cli_recognize
+        return cli_recognize(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_export(sub) -> None:
+    p = sub.add_parser("export", help="export saved proto-symbols to JSON (.json) or NumPy (.npz)")
+    _common(p)
+    p.add_argument("symbols", help="saved proto-symbols (.safetensors)")
+    p.add_argument("out", help="output file ending in .json or .npz")
+
+    def run(args):
+        from .simulate import cli_export
+        return cli_export(args)
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchmimesis", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_render(sub)
+    _add_simulate(sub)
+    _add_train(sub)
+    _add_recognize(sub)
+    _add_export(sub)
     return parser
 
 

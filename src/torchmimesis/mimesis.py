@@ -544,6 +544,7 @@ class Mimesis:
                 raise ValueError(f"symbols: the cartesian symbols lack {attr} (needed for generation)")
         self.dtype = self.cartesian.means.dtype
         self.device = self.cartesian.means.device
+        self.camera_dtype = getattr(camera, "dtype", self.dtype)
         # joint-space mixture means per state (the paper's output): [K, N, J]
         w = self.cartesian.weights.to(self.dtype)
         self.joint_state_means = (w.unsqueeze(-1) * self.cartesian.joint_means).sum(-2)
@@ -743,29 +744,32 @@ class Mimesis:
             raise ValueError(_static_frames_error(n_static.cpu()))
         frames = torch.nonzero(good).squeeze(-1)
         uv_g = torch.where(visible[frames].unsqueeze(-1), uv[frames], torch.zeros_like(uv[frames]))
-        res = _call(estimate_pose, uv_g.to(self.dtype), visible[frames], h, self.camera, method=self.pose_method)
+        uv_g = uv_g.to(dtype=self.camera_dtype, device=self.device)
         diag: dict = {"pose_frames": int(frames.numel()), "pose_frames_skipped": int(good.numel() - frames.numel())}
-        if isinstance(res, tuple):
-            Ts = res[0]
-            if len(res) > 1 and isinstance(res[1], dict):
-                extra = res[1]
-                rms = extra.get("reprojection_rms", extra.get("rms"))
-                if isinstance(rms, Tensor):
-                    diag["pose_reprojection_rms_px"] = float(rms.float().median())
-        elif isinstance(res, dict):
-            Ts = res.get("T_CD")
-        else:
-            Ts = res
-        Ts = Ts.to(self.dtype)
-        if Ts.dim() == 2:
-            return Ts, diag
-        T_CD = robust_mean_pose(Ts)
-        return T_CD, diag
+        try:
+            T_CD, info = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self.pose_method,
+                                       reduce="sequence", return_info=True)
+            rms = getattr(info, "reprojection_rms_px", None)
+            if isinstance(rms, Tensor):
+                diag["pose_reprojection_rms_px"] = float(rms)
+        except (TypeError, RuntimeError, ValueError) as exc:
+            # per-frame poses (degenerate frames give NaN), combined by a robust mean
+            try:
+                Ts = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self.pose_method,
+                                   reduce="frame", on_invalid="nan")
+            except (TypeError, RuntimeError, ValueError):
+                raise ValueError(f"visible: the pose could not be estimated from the static markers ({exc})") from None
+            ok = torch.isfinite(Ts).flatten(-2).all(-1)
+            if not bool(ok.any()):
+                raise ValueError(f"visible: the pose could not be estimated in any frame ({exc})") from None
+            T_CD = robust_mean_pose(Ts[ok])
+            diag["pose_fallback"] = str(exc)[:200]
+        return T_CD.to(self.dtype), diag
 
     # ------------------------------------------------------------------ scoring + generation
     def _run(self, syms, x: Tensor, mask: Tensor, lengths: Tensor):
         """Score ``x [B, T, D]`` against all symbols, Viterbi-decode and generate, for one view."""
-        from .emissions import gmm_component_log_prob
+        from .emissions import condition_gaussian, gmm_component_log_prob
         from .inference import forward, viterbi
 
         dt = self.dtype
@@ -794,7 +798,7 @@ class Mimesis:
         M_ = mx.shape[2]
         xb = x.unsqueeze(2).expand(B, T, M_, D)
         mb = mask.unsqueeze(2).expand(B, T, M_, D)
-        cond, _ = condition_on_observed(jm, mx, Sx, cc, xb, mb)
+        cond, _ = condition_gaussian(jm, mx, cc, Sx, xb, mb)
         comp_path = comp[torch.arange(B)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
         resp = torch.softmax(comp_path + self.log_w[kk, s], dim=-1)  # [B, T, M]
         theta_cond = (resp.unsqueeze(-1) * cond).sum(-2)

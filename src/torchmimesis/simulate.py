@@ -63,11 +63,12 @@ def _progress_enabled(args) -> bool:
 def load_dataset(data: str | None, seed: int = 0, max_patterns: int | None = None,
                  motions: list[str] | None = None) -> dict:
     """The synthetic nine motions (``data=None`` or ``"synthetic"``) or a ``.beh`` motion folder."""
-    from .data import load_motion_dir, synthetic_motions
+    from . import data as _data
 
     if data in (None, "synthetic"):
-        ds = synthetic_motions(seed=seed)
+        ds = _data.synthetic_motions(seed=seed)
     else:
+        load_motion_dir = _data.load_motion_dir
         if not Path(data).is_dir():
             raise FileNotFoundError(f"--data: motion folder {data!r} not found")
         ds = load_motion_dir(data)
@@ -245,7 +246,8 @@ def observe_dataset(test: dict, views: Tensor, humanoid, camera, noise_px: float
     return items
 
 
-def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, batch: int = 64) -> dict:
+def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, batch: int = 64,
+             true_pose: bool = False) -> dict:
     """Run :meth:`Mimesis.imitate_batch` on observed items and compute Table I's metrics.
 
     Returns:
@@ -253,7 +255,8 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         ``joint_angle_error_deg`` (conditioned generation), ``joint_angle_error_paper_deg``
         (the paper's state means), ``recognition_rate``, ``confusion`` (rows true, columns
         recognized, in ``mim.names`` order), ``n_sequences``, ``n_failed`` (no pose) and
-        ``seconds_per_sequence``.
+        ``seconds_per_sequence``. ``true_pose=True`` gives the pipeline the true T_CD (a study of
+        recognition and generation alone).
     """
     from tqdm.auto import tqdm
 
@@ -277,7 +280,19 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
                 else:
                     ok.append(it)
             if ok:
-                res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat)
+                try:
+                    res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat,
+                                            T_CD=[it["T_CD"] for it in ok] if true_pose else None)
+                except ValueError:  # one sequence without a usable pose: go one by one
+                    res, kept = [], []
+                    for it in ok:
+                        try:
+                            res += mim.imitate_batch([it["uv"]], [it["visible"]], strategy=strat,
+                                                     T_CD=[it["T_CD"]] if true_pose else None)
+                            kept.append(it)
+                        except ValueError:
+                            failed += 1
+                    ok = kept
                 for it, r in zip(ok, res):
                     T_true = it["T_CD"].to(r.T_CD)
                     pos.append(float(position_error_mm(r.T_CD, T_true)))
