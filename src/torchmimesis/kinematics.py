@@ -36,6 +36,8 @@ MARKER_NAMES = (
 )
 STATIC_MARKER_NAMES = MARKER_NAMES[:6]
 _MOVABLE = ("revolute", "continuous", "prismatic")
+_CPU_CHUNK = 4096          # configurations per fast-FK pass on CPU (cache-sized)
+_CUDA_CHUNK = 1 << 20      # on CUDA: bounds memory only
 
 
 # ----------------------------------------------------------------------------- URDF parsing
@@ -171,15 +173,22 @@ def _rpy_matrix(rpy):
 class _FastTree:
     """Positions-only FK over a URDF tree, frame-major, in plain torch.
 
-    Every movable joint j has a parent movable joint (or the root), a constant transform
-    (R0_j, t0_j) from the parent joint's moving frame to j's frame at zero angle (fixed joints in
-    between folded in), and a unit axis k_j. Its frame is R_j = R_parent R0_j Rot(k_j, q_j),
-    o_j = o_parent + R_parent t0_j. With K = [k]x, R0 Rot(k, q) = A + sin(q) B + (1 - cos q) C for
-    A = R0, B = R0 K, C = R0 K^2 (precomputed). Joints at the same depth share one batched product.
-    A marker is an offset t_m in its nearest movable ancestor's frame: p_m = o_j + R_j t_m.
+    Every movable joint j has a parent movable joint p (or the root), a constant transform
+    (A_j, t0_j) from p's moving frame to j's frame at zero angle (fixed joints in between folded
+    in) and a unit axis k_j; the URDF gives R_j = R_p A_j Rot(k_j, q_j), o_j = o_p + R_p t0_j.
+    Each frame is kept in a basis whose z is the joint axis: G_j = R_j P_j with P_j e_z = k_j, so
+    G_j = G_p D_j Rz(q_j) with the constant D_j = P_p^T A_j P_j: one skinny GEMM ([n, 3, 3] x
+    [n, 3, 3B]) per tree level, after which Rz mixes two columns with cos/sin.
+    Positions: o_j = o_p + G_p u_j with u_j = P_p^T t0_j, and a marker fixed at offset t_m in j's
+    frame is o_j + G_j (P_j^T t_m). Joints at the same depth (the four limbs here) share one batched
+    product per level, so the 6-deep humanoid costs 6 steps whatever its number of joints. Tensors
+    are stored [n, 3 (column), 3 (row), B] so that the batch is innermost and contiguous; within a
+    level, joints are ordered by subtree height so a level's parents are a prefix of the level
+    before (a view, no gather) for chains. Prismatic joints: G_j = G_p D_j, o_j += q_j G_j e_z.
     """
 
     def __init__(self, urdf: _Urdf, joint_names, marker_links, dtype, device):
+        f64 = dict(dtype=torch.float64)
         jidx = {n: i for i, n in enumerate(joint_names)}
         jobj = {j.name: j for j in urdf.joints}
 
@@ -187,134 +196,167 @@ class _FastTree:
             """(i, R, t): the nearest movable joint i whose child frame is `link`'s frame or an
             ancestor of it through fixed joints only (-1 = root), and the constant transform from
             that frame to `link`'s frame, as float64 tensors."""
-            R = torch.eye(3, dtype=torch.float64)
-            t = torch.zeros(3, dtype=torch.float64)
-            cur = link
+            R, t, cur = torch.eye(3, **f64), torch.zeros(3, **f64), link
             while True:
                 j = urdf.parent_joint.get(cur)
                 if j is None:
                     return -1, R, t
                 if j.type in _MOVABLE:
                     return jidx[j.name], R, t
-                Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
-                t = torch.tensor(j.xyz, dtype=torch.float64) + Rj @ t
+                Rj = torch.tensor(_rpy_matrix(j.rpy), **f64)
+                t = torch.tensor(j.xyz, **f64) + Rj @ t
                 R = Rj @ R
                 cur = j.parent
 
         n = len(joint_names)
-        parent = [0] * n
-        A = torch.zeros(n, 3, 3, dtype=torch.float64)
-        Bm = torch.zeros_like(A)
-        Cm = torch.zeros_like(A)
-        t0 = torch.zeros(n, 3, dtype=torch.float64)
-        axis = torch.zeros(n, 3, dtype=torch.float64)
-        prismatic = [False] * n
+        parent, prismatic = [0] * n, [False] * n
+        A = torch.zeros(n, 3, 3, **f64)
+        t0 = torch.zeros(n, 3, **f64)
+        P = torch.zeros(n, 3, 3, **f64)
         for name, i in jidx.items():
             j = jobj[name]
             pidx, R, t = anchor(j.parent)
-            Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
-            R0 = R @ Rj
-            t0[i] = t + R @ torch.tensor(j.xyz, dtype=torch.float64)
-            k = torch.tensor(j.axis, dtype=torch.float64)
-            K = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
-            A[i], Bm[i], Cm[i] = R0, R0 @ K, R0 @ K @ K
-            axis[i] = R0 @ k
+            A[i] = R @ torch.tensor(_rpy_matrix(j.rpy), **f64)
+            t0[i] = t + R @ torch.tensor(j.xyz, **f64)
+            P[i] = _z_to(torch.tensor(j.axis, **f64))
             parent[i] = pidx
             prismatic[i] = j.type == "prismatic"
-        if any(prismatic):   # prismatic: R0 only, displacement along R0 k
-            for i in range(n):
-                if prismatic[i]:
-                    Bm[i] = 0.0
-                    Cm[i] = 0.0
-        depth = [0] * n
+        eye = torch.eye(3, **f64)
+        Pp = [eye if parent[i] < 0 else P[parent[i]] for i in range(n)]
+        DT = torch.stack([(Pp[i].T @ A[i] @ P[i]).T for i in range(n)])
+        u = torch.stack([Pp[i].T @ t0[i] for i in range(n)])
+        depth, height = [], [1] * n
         for i in range(n):
             d, p = 0, parent[i]
             while p >= 0:
-                d += 1
-                p = parent[p]
-            depth[i] = d
-        levels = sorted(set(depth))
+                d, p = d + 1, parent[p]
+            depth.append(d)
+        for i in sorted(range(n), key=lambda i: -depth[i]):        # deepest first
+            if parent[i] >= 0:
+                height[parent[i]] = max(height[parent[i]], height[i] + 1)
         marker_body, marker_off = [], []
         for ln in marker_links:
-            pidx, R, t = anchor(ln)
+            pidx, _, t = anchor(ln)
             marker_body.append(pidx)
-            marker_off.append(t)
-        self.n_joints = n
-        self.n_markers = len(marker_links)
+            marker_off.append(t if pidx < 0 else P[pidx].T @ t)
+        self.n_joints, self.n_markers = n, len(marker_links)
         fk = dict(dtype=dtype, device=device)
-        self.levels = []
-        out_pos = 0
-        order = []                      # marker index for each produced output row
-        for d in levels:
-            js = [i for i in range(n) if depth[i] == d]
-            pos_in_prev = None
-            if d > 0:
-                prev = self.levels[-1]["joints"]
-                pos_in_prev = torch.tensor([prev.index(parent[i]) for i in js], device=device)
+        self.levels, order, pieces = [], [], {}
+        prev = None
+        for d in range(max(depth) + 1):
+            pos = {} if prev is None else {j: k for k, j in enumerate(prev)}
+            js = sorted((i for i in range(n) if depth[i] == d),
+                        key=lambda i: (-height[i], pos.get(parent[i], -1), i))
+            pp = [pos[parent[i]] for i in js] if d else []
+            prefix = pp == list(range(len(js)))
             mk = [m for m in range(self.n_markers) if marker_body[m] in js]
-            lvl = {
-                "joints": js,
-                "jidx": torch.tensor(js, device=device),
-                "parent_pos": pos_in_prev,
-                "A": A[js].to(**fk), "B": Bm[js].to(**fk), "C": Cm[js].to(**fk),
-                "t0": t0[js].to(**fk),
-                "prismatic": torch.tensor([prismatic[i] for i in js], device=device) if any(prismatic) else None,
-                "axis": axis[js].to(**fk),
-                "m_pos": torch.tensor([js.index(marker_body[m]) for m in mk], device=device),
-                "m_off": (torch.stack([marker_off[m] for m in mk]) if mk else torch.zeros(0, 3, dtype=torch.float64)).to(**fk),
-            }
-            order += mk
-            self.levels.append(lvl)
-        root_mk = [m for m in range(self.n_markers) if marker_body[m] == -1]
-        self.root_pos = (torch.stack([marker_off[m] for m in root_mk]) if root_mk
-                         else torch.zeros(0, 3, dtype=torch.float64)).to(**fk)
-        order = root_mk + order
-        inv = [0] * self.n_markers
-        for row, m in enumerate(order):
-            inv[m] = row
-        self.out_perm = torch.tensor(inv, device=device)
-        # levels must be consecutive (a joint's parent lives in the previous level)
-        assert levels == list(range(len(levels)))
+            pr = [prismatic[i] for i in js]
+            for r, m in enumerate(mk):
+                pieces[m] = (d, r)
+            self.levels.append({
+                "start": len(order), "n": len(js),
+                "parent": None if d == 0 else (len(js) if prefix else torch.tensor(pp, device=device)),
+                "DT": DT[js].to(**fk),
+                "u": None if bool((u[js] == 0).all()) else u[js][:, None, :].to(**fk),     # [n, 1, 3]
+                "u0": u[js].to(**fk),
+                "prismatic": torch.tensor(pr, device=device)[:, None, None] if any(pr) else None,
+                "m_pos": torch.tensor([js.index(marker_body[m]) for m in mk], dtype=torch.long, device=device),
+                "m_off": None if not mk or all(bool((marker_off[m] == 0).all()) for m in mk)
+                         else torch.stack([marker_off[m] for m in mk])[:, None, :].to(**fk),   # [k, 1, 3]
+                "has_markers": bool(mk),
+            })
+            order += js
+            prev = js
+        self.joint_order = torch.tensor(order, device=device)
+        rank = [0] * n
+        for r, i in enumerate(order):
+            rank[i] = r
+        self.joint_rank = torch.tensor(rank, device=device)
+        # (marker, ancestor joint) pairs of the analytic Jacobian
+        pairs = []
+        for m, b in enumerate(marker_body):
+            while b >= 0:
+                pairs.append((m, b))
+                b = parent[b]
+        self.pair_marker = torch.tensor([m for m, _ in pairs], dtype=torch.long, device=device)
+        self.pair_joint = torch.tensor([j for _, j in pairs], dtype=torch.long, device=device)
+        self.pair_prismatic = (torch.tensor([prismatic[j] for _, j in pairs], device=device)[:, None, None]
+                               if any(prismatic) else None)
+        self.root_markers = [m for m in range(self.n_markers) if marker_body[m] == -1]
+        self.root_pos = (torch.stack([marker_off[m] for m in self.root_markers]).to(**fk)[..., None]
+                         if self.root_markers else None)                          # [r, 3, 1]
+        for r, m in enumerate(self.root_markers):
+            pieces[m] = (-1, r)
+        self.pieces = [pieces[m] for m in range(self.n_markers)]
 
-    def marker_positions_fm(self, q):
-        """q [J, B] (frame-major) -> marker positions [K, B, 3]."""
+    def marker_positions_fm(self, q, frames: bool = False):
+        """q [J, B] (frame-major, the model's joint order) -> marker positions [K, 3, B]; with
+        frames=True also each joint's world axis and origin, ([J, 3, B], [J, 3, B]) in the
+        model's joint order."""
         B = q.shape[1]
-        outs = [self.root_pos[:, None, :].expand(-1, B, -1)] if self.root_pos.shape[0] else []
-        R_prev = o_prev = None
+        q = q[self.joint_order]
+        level_out, axes, origins = [], [], []
+        G_prev = o_prev = None
         for lvl in self.levels:
-            qj = q[lvl["jidx"]]                                   # [n, B]
-            s = torch.sin(qj)[..., None, None]
-            c1 = (1.0 - torch.cos(qj))[..., None, None]
-            M = lvl["A"][:, None] + s * lvl["B"][:, None] + c1 * lvl["C"][:, None]   # [n, B, 3, 3]
-            t0 = lvl["t0"]
+            n = lvl["n"]
+            qj = q[lvl["start"]:lvl["start"] + n][:, None, :]              # [n, 1, B]
+            c, s = torch.cos(qj), torch.sin(qj)
             if lvl["prismatic"] is not None:
-                disp = torch.where(lvl["prismatic"][:, None, None], qj[..., None] * lvl["axis"][:, None, :],
-                                   torch.zeros((), dtype=q.dtype, device=q.device))
+                c = torch.where(lvl["prismatic"], torch.ones((), dtype=q.dtype, device=q.device), c)
+                s = torch.where(lvl["prismatic"], torch.zeros((), dtype=q.dtype, device=q.device), s)
+            if G_prev is None:                                              # G_root = I
+                X = lvl["DT"][..., None].expand(n, 3, 3, B)
+                o = lvl["u0"][..., None].expand(n, 3, B)
             else:
-                disp = None
-            if R_prev is None:
-                R = M
-                o = t0[:, None, :].expand(-1, B, -1)
+                par = lvl["parent"]
+                if isinstance(par, int):
+                    Gp, o = G_prev[:par], o_prev[:par]
+                else:
+                    Gp, o = G_prev[par], o_prev[par]
+                Gf = Gp.reshape(n, 3, 3 * B)
+                X = torch.matmul(lvl["DT"], Gf).reshape(n, 3, 3, B)      # G_p D_j
+                if lvl["u"] is not None:
+                    o = o + torch.matmul(lvl["u"], Gf).reshape(n, 3, B)  # o_p + G_p u_j
+            x0, x1, x2 = X[:, 0], X[:, 1], X[:, 2]                         # columns, [n, 3, B]
+            G = torch.stack((c * x0 + s * x1, c * x1 - s * x0, x2), dim=1)   # G_p D_j Rz(q_j)
+            if lvl["prismatic"] is not None:
+                o = o + torch.where(lvl["prismatic"], qj * x2, torch.zeros((), dtype=q.dtype, device=q.device))
+            if lvl["has_markers"]:
+                om = o[lvl["m_pos"]]
+                if lvl["m_off"] is not None:
+                    k = om.shape[0]
+                    om = om + torch.matmul(lvl["m_off"], G[lvl["m_pos"]].reshape(k, 3, 3 * B)).reshape(k, 3, B)
+                level_out.append(om)
             else:
-                Rp = R_prev[lvl["parent_pos"]]                      # [n, B, 3, 3]
-                op = o_prev[lvl["parent_pos"]]                      # [n, B, 3]
-                R = Rp @ M
-                o = op + (Rp @ t0[:, None, :, None]).squeeze(-1)
-            if disp is not None:
-                o = o + (disp if R_prev is None else (Rp @ disp[..., None]).squeeze(-1))
-            if lvl["m_pos"].numel():
-                Rm = R[lvl["m_pos"]]
-                outs.append(o[lvl["m_pos"]] + (Rm @ lvl["m_off"][:, None, :, None]).squeeze(-1))
-            R_prev, o_prev = R, o
-        return torch.cat(outs, 0)[self.out_perm]
+                level_out.append(None)
+            if frames:
+                axes.append(G[:, 2])
+                origins.append(o)
+            G_prev, o_prev = G, o
+        root = self.root_pos.expand(-1, 3, B) if self.root_pos is not None else None
+        parts = [root[r] if d < 0 else level_out[d][r] for d, r in self.pieces]
+        p = torch.stack(parts, 0)                                           # [K, 3, B]
+        if not frames:
+            return p
+        return p, torch.cat(axes, 0)[self.joint_rank], torch.cat(origins, 0)[self.joint_rank]
 
+
+def _z_to(k):
+    """A rotation matrix P with P e_z = k (k a unit 3-vector), float64."""
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    v = torch.linalg.cross(z, k)
+    cth = float(z @ k)
+    if float(v.norm()) < 1e-12:
+        return torch.eye(3, dtype=torch.float64) if cth > 0 else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    V = torch.tensor([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + V + V @ V / (1.0 + cth)
 
 
 # ----------------------------------------------------------------------------- Humanoid
 def _bones(urdf: _Urdf, markers, positions0):
     """Default drawing segments: the root-body markers joined by a minimum spanning tree (at the
-    zero pose), every other marker to the nearest marker that sits on an ancestor body, or on its
-    own body closer to that body's origin."""
+    zero pose); every other marker joined to a marker on its own body nearer that body's origin,
+    else on the nearest ancestor body (the root last), the closest one at the zero pose."""
     names = list(markers)
     anchors = {}
     for ln in names:
@@ -340,13 +382,22 @@ def _bones(urdf: _Urdf, markers, positions0):
         ch = anchors[n]
         if not ch:
             continue
-        cands = [k for k, m in enumerate(names) if k != i and (
-            not anchors[m]                                   # on the root body
-            or anchors[m][0] in ch[1:]                       # on an ancestor body
-            or (anchors[m] == ch and _offset(urdf, m) < _offset(urdf, n)))]   # own body, nearer its origin
+        cands = []                                       # (how many bodies up, distance, index)
+        for k, m in enumerate(names):
+            cm = anchors[m]
+            if k == i:
+                continue
+            if not cm:                                   # on the root body
+                rank = len(ch)
+            elif cm[0] in ch[1:]:                        # on an ancestor body
+                rank = ch.index(cm[0])
+            elif cm == ch and _offset(urdf, m) < _offset(urdf, n):   # own body, nearer its origin
+                rank = 0
+            else:
+                continue
+            cands.append((rank, float((p[k] - p[i]).norm()), k))
         if cands:
-            k = min(cands, key=lambda k: float((p[k] - p[i]).norm()))
-            bones.append((names[k], n))
+            bones.append((names[min(cands)[2]], n))
     return bones
 
 
@@ -529,11 +580,44 @@ class Humanoid:
 
     # ---------------------------------------------------------------- kinematics
     def _positions_fast(self, theta):
-        """Unchecked fast FK: theta [..., J] -> [..., K, 3]."""
+        """Unchecked fast FK: theta [..., J] -> [..., K, 3].
+
+        On CPU the batch is cut into chunks of `_CPU_CHUNK` configurations, which keeps each
+        level's working set in cache (about 3x faster than one pass at 10^5 configurations here).
+        """
         lead = theta.shape[:-1]
-        q = theta.reshape(-1, self.n_joints).transpose(0, 1)          # [J, B] frame-major
-        p = self._fast.marker_positions_fm(q)                          # [K, B, 3]
-        return p.permute(1, 0, 2).reshape(*lead, self.n_markers, 3)
+        th = theta.reshape(-1, self.n_joints)
+        B = th.shape[0]
+        chunk = _CPU_CHUNK if th.device.type == "cpu" else _CUDA_CHUNK
+        outs = []
+        for i in range(0, max(B, 1), chunk):
+            q = th[i:i + chunk].transpose(0, 1)                        # [J, b] frame-major
+            p = self._fast.marker_positions_fm(q)                      # [K, 3, b]
+            outs.append(p.permute(2, 0, 1))
+        p = outs[0] if len(outs) == 1 else torch.cat(outs, 0)
+        return p.reshape(*lead, self.n_markers, 3).contiguous()
+
+    def _jacobian_analytic(self, th):
+        """Unchecked joint-axis Jacobian through the fast FK: th [B, J] -> [B, 3K, J].
+
+        Column j of marker m is w_j x (p_m - o_j) (revolute) or w_j (prismatic) when joint j is an
+        ancestor of m, zero otherwise; w_j, o_j are the joint's world axis and origin."""
+        B, J, K = th.shape[0], self.n_joints, self.n_markers
+        chunk = _CPU_CHUNK if th.device.type == "cpu" else _CUDA_CHUNK
+        outs = []
+        ft = self._fast
+        for i in range(0, max(B, 1), chunk):
+            q = th[i:i + chunk].transpose(0, 1)
+            b = q.shape[1]
+            p, w, o = ft.marker_positions_fm(q, frames=True)           # [K,3,b], [J,3,b], [J,3,b]
+            wj = w[ft.pair_joint]
+            col = torch.linalg.cross(wj, p[ft.pair_marker] - o[ft.pair_joint], dim=1)   # [P, 3, b]
+            if ft.pair_prismatic is not None:
+                col = torch.where(ft.pair_prismatic, wj, col)
+            Jm = torch.zeros(K * J, 3, b, dtype=th.dtype, device=th.device)
+            Jm = Jm.index_put((ft.pair_marker * J + ft.pair_joint,), col)
+            outs.append(Jm.reshape(K, J, 3, b).permute(3, 0, 2, 1).reshape(b, 3 * K, J))
+        return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
 
     def _positions_pk(self, theta):
         """Unchecked pytorch-kinematics FK: theta [..., J] -> [..., K, 3]."""
@@ -582,6 +666,8 @@ class Humanoid:
             def f(q):                                                  # [J] -> [3K]
                 return self._positions_fast(q[None])[0].reshape(K3)
             J = torch.func.vmap(torch.func.jacfwd(f))(th)              # [B, 3K, J]
+        elif method == "analytic":
+            J = self._jacobian_analytic(th)
         elif method == "pytorch_kinematics":
             def g(q):                                                  # [B, J] -> [3K, B]; samples independent
                 return self._positions_pk(q).reshape(-1, K3).transpose(0, 1)
@@ -589,7 +675,7 @@ class Humanoid:
             Jfull = torch.autograd.functional.jacobian(lambda q: g(q).sum(1), th)   # [3K, B, J]
             J = Jfull.permute(1, 0, 2)
         else:
-            raise ValueError(f"method: expected 'fast' or 'pytorch_kinematics', got {method!r}")
+            raise ValueError(f"method: expected 'fast', 'analytic' or 'pytorch_kinematics', got {method!r}")
         return J.reshape(*lead, K3, self.n_joints)
 
     def static_marker_positions(self) -> torch.Tensor:

@@ -1,0 +1,562 @@
+"""Tests of torchmimesis.kinematics.Humanoid.
+
+References, all independent of the code under test:
+* `_ref_fk`: a per-configuration numpy FK over the URDF read here with ElementTree (4x4 products,
+  rotations from scipy's Rotation), following the URDF convention T_child = T_parent Origin Rot(axis, q);
+* closed forms for the planar two-link arm of tests/data/arm.urdf;
+* central finite differences, and the joint-axis Jacobian w_j x (p - o_j) built from
+  pytorch-kinematics' own frame transforms;
+* pytorch-kinematics `forward_kinematics_tensor` for the fast path (hypothesis over random angles).
+"""
+import math
+import os
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, HealthCheck
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from torchmimesis import kinematics as kin
+from torchmimesis.kinematics import Humanoid
+
+REPO = Path(__file__).resolve().parents[1]
+URDF = REPO / "src" / "torchmimesis" / "data" / "humanoid.urdf"
+ARM = Path(__file__).resolve().parent / "data" / "arm.urdf"
+ARM_MARKERS = ["base_mark", "tip", "fore", "rim", "carriage"]
+PK_TOL = 1e-6          # pytorch-kinematics keeps URDF constants at float32 precision (~2e-8 m here)
+
+CONTRACT_MARKERS = ["waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip",
+                    "l_elbow", "r_elbow", "l_wrist", "r_wrist",
+                    "l_knee", "r_knee", "l_ankle", "r_ankle", "l_toe", "r_toe"]
+
+
+@pytest.fixture(scope="module")
+def hum():
+    return Humanoid.default()
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return Humanoid.from_urdf(ARM, ARM_MARKERS, ["base_mark"])
+
+
+# ----------------------------------------------------------------------------- reference FK
+def _read_tree(path):
+    root = ET.parse(path).getroot()
+    joints = {}
+    for j in root.findall("joint"):
+        o = j.find("origin")
+        a = j.find("axis")
+        joints[j.find("child").get("link")] = dict(
+            name=j.get("name"), type=j.get("type"), parent=j.find("parent").get("link"),
+            xyz=np.array([float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]),
+            rpy=np.array([float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]),
+            axis=np.array([float(v) for v in (a.get("xyz") if a is not None else "1 0 0").split()]))
+    movable = [j.get("name") for j in root.findall("joint") if j.get("type") != "fixed"]
+    return joints, movable
+
+
+def _ref_fk(path, q, link):
+    """4x4 world transform of `link` for one configuration q (numpy, model joint order)."""
+    joints, movable = _read_tree(path)
+    qd = dict(zip(movable, q))
+    T = np.eye(4)
+    cur = link
+    chain = []
+    while cur in joints:
+        chain.append(joints[cur])
+        cur = joints[cur]["parent"]
+    for j in reversed(chain):
+        O = np.eye(4)
+        O[:3, :3] = Rotation.from_euler("xyz", j["rpy"]).as_matrix()   # extrinsic x, y, z = URDF rpy
+        O[:3, 3] = j["xyz"]
+        M = np.eye(4)
+        k = j["axis"] / np.linalg.norm(j["axis"])
+        if j["type"] in ("revolute", "continuous"):
+            M[:3, :3] = Rotation.from_rotvec(k * qd[j["name"]]).as_matrix()
+        elif j["type"] == "prismatic":
+            M[:3, 3] = k * qd[j["name"]]
+        T = T @ O @ M
+    return T
+
+
+def _ref_markers(path, q, markers):
+    return np.stack([_ref_fk(path, q, m)[:3, 3] for m in markers])
+
+
+def _rand_theta(h, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = h.joint_limits
+    lo = torch.where(torch.isfinite(lo), lo, torch.full_like(lo, -math.pi))
+    hi = torch.where(torch.isfinite(hi), hi, torch.full_like(hi, math.pi))
+    return lo + (hi - lo) * torch.rand(n, h.n_joints, generator=g, dtype=h.dtype)
+
+
+# ----------------------------------------------------------------------------- model and contract
+def test_default_dimensions(hum):
+    assert hum.n_joints == 20 and len(hum.joint_names) == 20 and len(set(hum.joint_names)) == 20
+    assert hum.marker_names == CONTRACT_MARKERS and hum.n_markers == 16
+    assert hum.static_marker_names == CONTRACT_MARKERS[:6]
+    assert hum.static_marker_indices.dtype == torch.long
+    assert hum.static_marker_indices.tolist() == [0, 1, 2, 3, 4, 5]
+    assert hum.dtype == torch.float64 and hum.device.type == "cpu"
+    lo, hi = hum.joint_limits
+    assert lo.shape == hi.shape == (20,) and bool((lo < hi).all())
+    _, movable = _read_tree(URDF)
+    assert movable == hum.joint_names          # theta columns = URDF document order
+    joints, _ = _read_tree(URDF)
+    assert all(j["type"] == "revolute" for j in joints.values() if j["name"] in movable)
+
+
+def test_bundled_urdf_is_safe_text():
+    data = URDF.read_bytes()
+    assert b"<!DOCTYPE" not in data.upper() and b"<!ENTITY" not in data.upper()
+
+
+def test_trunk_markers_follow_the_contract_frame(hum):
+    """{D}: origin at the waist, l_hip (0,+w,0), r_hip (0,-w,0), chest (0,0,+h), shoulders (0,+-s,h_s)."""
+    p = hum.static_marker_positions()
+    waist, chest, lsh, rsh, lhip, rhip = p
+    assert torch.equal(waist, torch.zeros(3, dtype=torch.float64))
+    w = float(lhip[1])
+    assert w > 0.05 and torch.allclose(lhip, torch.tensor([0.0, w, 0.0], dtype=torch.float64), atol=0)
+    assert torch.allclose(rhip, torch.tensor([0.0, -w, 0.0], dtype=torch.float64), atol=0)
+    assert chest[0] == 0 and chest[1] == 0 and chest[2] > 0.2
+    assert lsh[0] == 0 and rsh[0] == 0 and lsh[1] > 0 and float(rsh[1]) == -float(lsh[1])
+    assert float(lsh[2]) == float(rsh[2]) > float(chest[2])
+    head = hum.head_position()
+    assert head.shape == (3,) and float(head[2]) > float(lsh[2])
+    # static markers do not move with theta
+    th = _rand_theta(hum, 5)
+    assert torch.equal(hum.marker_positions(th)[:, hum.static_marker_indices], p.expand(5, 6, 3))
+
+
+def test_adult_proportions(hum):
+    """About 1.7 m from the lowest foot marker (plus a toe-to-sole allowance) to the head point;
+    straight legs at the zero pose, arms horizontal and mirror-symmetric."""
+    p = hum.marker_positions(torch.zeros(20, dtype=torch.float64))
+    i = {n: k for k, n in enumerate(hum.marker_names)}
+    assert torch.allclose(p[i["l_wrist"], 2], p[i["l_shoulder"], 2])            # arms horizontal
+    assert torch.allclose(p[i["r_wrist"], 2], p[i["r_shoulder"], 2])
+    leg = float(p[i["l_hip"], 2] - p[i["l_ankle"], 2])
+    arm = float((p[i["l_wrist"]] - p[i["l_shoulder"]]).norm())
+    assert 0.75 < leg < 0.95
+    assert 0.45 < arm < 0.65
+    assert torch.allclose(p[i["l_wrist"]] * torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64), p[i["r_wrist"]])
+    top = float(hum.head_position()[2]) + 0.11                                  # head point to crown
+    floor = float(p[:, 2].min()) - 0.03
+    assert 1.6 < top - floor < 1.8
+
+
+def test_zero_pose_matches_urdf_numbers(hum):
+    """Zero pose: every marker is the sum of the URDF origins along its chain (all rpy are 0)."""
+    joints, _ = _read_tree(URDF)
+    assert all(not j["rpy"].any() for j in joints.values())
+    expected = []
+    for m in hum.marker_names:
+        s, cur = np.zeros(3), m
+        while cur in joints:
+            s += joints[cur]["xyz"]
+            cur = joints[cur]["parent"]
+        expected.append(s)
+    got = hum.marker_positions(torch.zeros(20, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(got, np.array(expected), atol=1e-15)
+
+
+@pytest.mark.parametrize("j", range(20))
+def test_single_joint_rotation_by_hand(hum, j):
+    """Turning one joint by a: markers below it rotate about its axis through its origin
+    (Rodrigues by scipy from the URDF's axis at the zero pose); every other marker stays."""
+    joints, movable = _read_tree(URDF)
+    name = movable[j]
+    child = next(c for c, v in joints.items() if v["name"] == name)
+    origin = np.zeros(3)
+    cur = child
+    while cur in joints:
+        origin += joints[cur]["xyz"]
+        cur = joints[cur]["parent"]
+    axis = joints[child]["axis"] / np.linalg.norm(joints[child]["axis"])      # world = local at zero pose
+    a = 0.7 if j % 2 else -0.45
+    R = Rotation.from_rotvec(axis * a).as_matrix()
+    p0 = hum.marker_positions(torch.zeros(20, dtype=torch.float64)).numpy()
+    th = torch.zeros(20, dtype=torch.float64)
+    th[j] = a
+    got = hum.marker_positions(th).numpy()
+    for k, m in enumerate(hum.marker_names):
+        below, cur = False, m
+        while cur in joints:
+            below |= joints[cur]["name"] == name
+            cur = joints[cur]["parent"]
+        want = origin + R @ (p0[k] - origin) if below else p0[k]
+        np.testing.assert_allclose(got[k], want, atol=1e-12, err_msg=f"{name} -> {m}")
+
+
+def test_random_poses_against_reference_fk(hum):
+    th = _rand_theta(hum, 4, seed=1)
+    got = hum.marker_positions(th).numpy()
+    for b in range(4):
+        np.testing.assert_allclose(got[b], _ref_markers(URDF, th[b].numpy(), hum.marker_names), atol=1e-12)
+
+
+def test_second_urdf_closed_form(arm):
+    """Planar 2-link arm: tip = (0, 0, 0.1) + (l1 cos q1 + l2 cos(q1+q2), l1 sin q1 + l2 sin(q1+q2), 0)."""
+    assert arm.joint_names == ["shoulder", "slider", "elbow", "wheel_spin"]
+    assert arm.n_markers == 5 and arm.static_marker_names == ["base_mark"]
+    lo, hi = arm.joint_limits
+    assert lo.tolist()[:3] == [-3.0, -0.5, -2.5] and math.isinf(lo[3]) and math.isinf(hi[3])
+    th = torch.tensor([[0.3, 0.1, -1.1, 2.0], [-2.0, -0.4, 2.2, -5.0]], dtype=torch.float64)
+    p = arm.marker_positions(th)
+    for b in range(2):
+        q1, q2 = float(th[b, 0]), float(th[b, 2])
+        tip = [0.3 * math.cos(q1) + 0.2 * math.cos(q1 + q2), 0.3 * math.sin(q1) + 0.2 * math.sin(q1 + q2), 0.1]
+        fore = [0.3 * math.cos(q1), 0.3 * math.sin(q1), 0.1]
+        assert torch.allclose(p[b, 1], torch.tensor(tip, dtype=torch.float64), atol=1e-14)
+        assert torch.allclose(p[b, 2], torch.tensor(fore, dtype=torch.float64), atol=1e-14)
+        assert torch.allclose(p[b, 0], torch.tensor([0.05, 0, 0], dtype=torch.float64), atol=0)
+        # prismatic branch and continuous wheel with rpy offsets against the reference FK
+        np.testing.assert_allclose(p[b].numpy(), _ref_markers(ARM, th[b].numpy(), ARM_MARKERS), atol=1e-12)
+    assert set(arm.bones) == {("fore", "tip"), ("base_mark", "fore"), ("carriage", "rim"), ("base_mark", "carriage")}
+
+
+def test_joint_limits_contain_every_real_frame(hum, mdb_dir):
+    lo, hi = hum.joint_limits
+    files = sorted(Path(mdb_dir).glob("*/*.beh"))
+    assert files
+    n = 0
+    for f in files:
+        lines = f.read_text().splitlines()
+        n_poses = int(next(line.split()[1] for line in lines if line.startswith("#num_of_poses")))
+        rows = [line.split(",") for line in lines if line.strip() and not line.startswith("#")]
+        # the header's pose count; 10 ashibum files carry one uncounted trailing artefact row (a copy
+        # of the row before with r_shoulder_twist - 2 pi), which load_beh drops as well
+        assert len(rows) in (n_poses, n_poses + 1), f
+        q = torch.tensor([[float(v) for v in r[1:]] for r in rows[:n_poses]], dtype=torch.float64)
+        assert q.shape[1] == 20, f
+        assert bool((q >= lo).all() and (q <= hi).all()), f"{f}: frames outside the joint limits"
+        n += q.shape[0]
+    assert n > 6000
+
+
+# ----------------------------------------------------------------------------- fast path vs pytorch-kinematics
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 9))
+def test_fast_path_matches_pytorch_kinematics(hum, seed, n):
+    th = _rand_theta(hum, n, seed)
+    a = hum.marker_positions(th)
+    b = hum.marker_positions(th, method="pytorch_kinematics")
+    assert a.shape == b.shape == (n, 16, 3)
+    assert (a - b).abs().max() < PK_TOL
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_fast_path_matches_pytorch_kinematics_second_urdf(arm, seed):
+    th = _rand_theta(arm, 6, seed)
+    assert (arm.marker_positions(th) - arm.marker_positions(th, method="pytorch_kinematics")).abs().max() < PK_TOL
+
+
+def test_chunked_batches_equal_one_pass(hum, monkeypatch):
+    th = _rand_theta(hum, 23, seed=3)
+    whole = hum.marker_positions(th)
+    jac = hum.marker_jacobian(th, method="analytic")
+    monkeypatch.setattr(kin, "_CPU_CHUNK", 5)
+    assert torch.equal(hum.marker_positions(th), whole)
+    assert torch.equal(hum.marker_jacobian(th, method="analytic"), jac)
+    assert (whole - hum.marker_positions(th, method="pytorch_kinematics")).abs().max() < PK_TOL
+
+
+def test_batching_over_leading_dims(hum):
+    th = _rand_theta(hum, 24, seed=4)
+    p = hum.marker_positions(th)
+    J = hum.marker_jacobian(th)
+    th4 = th.reshape(2, 3, 4, 20)
+    assert torch.equal(hum.marker_positions(th4), p.reshape(2, 3, 4, 16, 3))
+    assert torch.allclose(hum.marker_jacobian(th4), J.reshape(2, 3, 4, 48, 20), atol=1e-15)
+    one = hum.marker_positions(th[5])
+    assert one.shape == (16, 3) and torch.allclose(one, p[5], atol=1e-15)
+    assert hum.marker_jacobian(th[5]).shape == (48, 20)
+    assert hum.marker_positions(th[:0]).shape == (0, 16, 3)
+    assert hum.marker_positions(th4, method="pytorch_kinematics").shape == (2, 3, 4, 16, 3)
+
+
+def test_float32_model(hum):
+    h32 = hum.to(dtype=torch.float32)
+    assert h32.dtype == torch.float32 and hum.dtype == torch.float64
+    th = _rand_theta(hum, 8, seed=5)
+    p32 = h32.marker_positions(th.float())
+    assert p32.dtype == torch.float32
+    assert (p32.double() - hum.marker_positions(th)).abs().max() < 1e-5
+    assert h32.joint_limits[0].dtype == torch.float32
+
+
+# ----------------------------------------------------------------------------- Jacobians
+def _fd_jacobian(h, th, eps=1e-6):
+    cols = []
+    for j in range(h.n_joints):
+        e = torch.zeros_like(th)
+        e[..., j] = eps
+        cols.append(((h.marker_positions(th + e) - h.marker_positions(th - e)) / (2 * eps)).reshape(*th.shape[:-1], -1))
+    return torch.stack(cols, -1)
+
+
+@pytest.mark.parametrize("method", ["fast", "analytic", "pytorch_kinematics"])
+def test_jacobian_matches_finite_differences(hum, method):
+    th = _rand_theta(hum, 3, seed=6)
+    J = hum.marker_jacobian(th, method=method)
+    assert J.shape == (3, 48, 20)
+    tol = 1e-7 if method != "pytorch_kinematics" else 1e-6
+    assert (J - _fd_jacobian(hum, th)).abs().max() < tol
+    assert (J[:, :18] == 0).all()              # the six static markers never move
+
+
+@pytest.mark.parametrize("method", ["fast", "analytic", "pytorch_kinematics"])
+def test_jacobian_second_urdf_finite_differences(arm, method):
+    th = _rand_theta(arm, 4, seed=7)
+    J = arm.marker_jacobian(th, method=method)
+    assert J.shape == (4, 15, 4)
+    assert (J - _fd_jacobian(arm, th)).abs().max() < 1e-6
+
+
+def _axis_jacobian_from_pk(h, th):
+    """Independent joint-axis Jacobian: column j of marker m is w_j x (p_m - o_j) for ancestor
+    joints, with the joint child-link frames from pytorch-kinematics and axes from the URDF file."""
+    joints, movable = _read_tree(URDF)
+    chain = h.chain
+    child_of = {v["name"]: c for c, v in joints.items()}
+    T = chain.forward_kinematics_tensor(th[:, [h.joint_names.index(n) for n in chain.get_joint_parameter_names()]])
+    idx = chain.frame_to_idx
+    B = th.shape[0]
+    J = torch.zeros(B, 16, 3, 20, dtype=th.dtype)
+    for k, m in enumerate(h.marker_names):
+        p = T[idx[m], :, :3, 3]
+        cur = m
+        while cur in joints:
+            jn = joints[cur]
+            if jn["type"] != "fixed":
+                Tj = T[idx[child_of[jn["name"]]]]
+                w = Tj[:, :3, :3] @ torch.tensor(jn["axis"] / np.linalg.norm(jn["axis"]), dtype=th.dtype)
+                J[:, k, :, movable.index(jn["name"])] = torch.linalg.cross(w, p - Tj[:, :3, 3], dim=-1)
+            cur = jn["parent"]
+    return J.reshape(B, 48, 20)
+
+
+def test_jacobian_matches_joint_axis_jacobian(hum):
+    th = _rand_theta(hum, 5, seed=8)
+    ref = _axis_jacobian_from_pk(hum, th)
+    for method in ("fast", "analytic", "pytorch_kinematics"):
+        assert (hum.marker_jacobian(th, method=method) - ref).abs().max() < PK_TOL, method
+
+
+def test_fast_path_gradcheck_and_functorch(arm, hum):
+    th = _rand_theta(arm, 2, seed=9).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: arm.marker_positions(t), (th,))
+    # the fast path also works under vmap / jacrev (pytorch-kinematics 0.10 does not)
+    q = _rand_theta(hum, 3, seed=10)
+    f = lambda t: hum._positions_fast(t).reshape(-1)
+    Jr = torch.func.vmap(torch.func.jacrev(f))(q)
+    assert torch.allclose(Jr, hum.marker_jacobian(q, method="analytic"), atol=1e-13)
+
+
+# ----------------------------------------------------------------------------- CUDA
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
+def test_cuda_matches_cpu(hum):
+    hc = hum.to(device="cuda")
+    assert hc.device.type == "cuda" and hc.static_marker_indices.device.type == "cuda"
+    th = _rand_theta(hum, 300, seed=11)
+    tc = th.cuda()
+    for method in ("fast", "pytorch_kinematics"):
+        p = hc.marker_positions(tc, method=method)
+        assert p.device.type == "cuda"
+        assert (p.cpu() - hum.marker_positions(th)).abs().max() < PK_TOL
+    for method in ("fast", "analytic", "pytorch_kinematics"):
+        J = hc.marker_jacobian(tc[:20], method=method)
+        assert J.device.type == "cuda"
+        assert (J.cpu() - hum.marker_jacobian(th[:20], method="analytic")).abs().max() < PK_TOL
+    assert hc.static_marker_positions().device.type == "cuda"
+    with pytest.raises(ValueError, match="theta.*device"):
+        hc.marker_positions(th)
+    big = torch.rand(2_000_000 // 4, 20, dtype=torch.float64, device="cuda")
+    assert hc.marker_positions(big).shape == (500_000, 16, 3)
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("fn", ["marker_positions", "marker_jacobian"])
+def test_wrong_last_dimension(hum, fn):
+    with pytest.raises(ValueError, match=r"theta.*\[\.\.\., 20\]"):
+        getattr(hum, fn)(torch.zeros(4, 19, dtype=torch.float64))
+    with pytest.raises(ValueError, match="theta"):
+        getattr(hum, fn)(torch.tensor(0.0, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("fn", ["marker_positions", "marker_jacobian"])
+def test_nonfinite_angles(hum, fn, bad):
+    th = torch.zeros(3, 20, dtype=torch.float64)
+    th[1, 7] = bad
+    with pytest.raises(ValueError, match="theta.*NaN or inf"):
+        getattr(hum, fn)(th)
+
+
+def test_dtype_mismatch(hum):
+    with pytest.raises(TypeError, match="theta.*dtype"):
+        hum.marker_positions(torch.zeros(20, dtype=torch.float32))
+    with pytest.raises(TypeError, match="theta.*dtype"):
+        hum.marker_jacobian(torch.zeros(20, dtype=torch.int64))
+
+
+def test_device_mismatch(hum):
+    with pytest.raises(ValueError, match="theta.*device"):
+        hum.marker_positions(torch.zeros(20, dtype=torch.float64, device="meta"))
+
+
+def test_not_a_tensor(hum):
+    with pytest.raises(TypeError, match="theta"):
+        hum.marker_positions([0.0] * 20)
+
+
+def test_unknown_method(hum):
+    with pytest.raises(ValueError, match="method"):
+        hum.marker_positions(torch.zeros(20, dtype=torch.float64), method="magic")
+    with pytest.raises(ValueError, match="method"):
+        hum.marker_jacobian(torch.zeros(20, dtype=torch.float64), method="magic")
+
+
+def test_unknown_marker_name():
+    with pytest.raises(ValueError, match="markers: unknown link 'nose'"):
+        Humanoid.from_urdf(ARM, ["tip", "nose"], [])
+    with pytest.raises(ValueError, match="static_markers"):
+        Humanoid.from_urdf(ARM, ["tip"], ["base_mark"])
+    with pytest.raises(ValueError, match="static_markers: 'tip' moves"):
+        Humanoid.from_urdf(ARM, ["tip", "base_mark"], ["tip"])
+    with pytest.raises(TypeError, match="markers"):
+        Humanoid.from_urdf(ARM, "tip", [])
+    with pytest.raises(ValueError, match="bones"):
+        Humanoid.from_urdf(ARM, ["tip", "fore"], [], bones=[("tip", "elbow_marker")])
+
+
+def _write(tmp_path, text, name="x.urdf"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+_TWO = """<robot name="r">
+  <link name="a"/><link name="b"/><link name="c"/>
+  {joints}
+</robot>"""
+
+
+def test_urdf_not_a_tree(tmp_path):
+    two_parents = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>
+      <joint name="j2" type="revolute"><parent link="c"/><child link="b"/><axis xyz="0 0 1"/></joint>""")
+    with pytest.raises(ValueError, match="path: link 'b' has two parent joints"):
+        Humanoid.from_urdf(_write(tmp_path, two_parents), ["b"], [])
+    cycle = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>
+      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/></joint>
+      <joint name="j3" type="revolute"><parent link="c"/><child link="a"/><axis xyz="0 0 1"/></joint>""")
+    with pytest.raises(ValueError, match="path: .*(root|cycle)"):
+        Humanoid.from_urdf(_write(tmp_path, cycle, "c.urdf"), ["b"], [])
+    forest = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>""")
+    with pytest.raises(ValueError, match="path: .*exactly one root"):
+        Humanoid.from_urdf(_write(tmp_path, forest, "f.urdf"), ["b"], [])
+
+
+def test_urdf_lacks_named_link(tmp_path):
+    missing = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="zz"/><axis xyz="0 0 1"/></joint>""")
+    with pytest.raises(ValueError, match="path: joint 'j1' names child link 'zz'"):
+        Humanoid.from_urdf(_write(tmp_path, missing), ["a"], [])
+
+
+def test_urdf_other_malformations(tmp_path):
+    with pytest.raises(ValueError, match="path: not well-formed"):
+        Humanoid.from_urdf(_write(tmp_path, "<robot><link name='a'>"), ["a"], [])
+    with pytest.raises(ValueError, match="path: cannot read"):
+        Humanoid.from_urdf(tmp_path / "absent.urdf", ["a"], [])
+    with pytest.raises(TypeError, match="path"):
+        Humanoid.from_urdf(123, ["a"], [])
+    floating = _TWO.format(joints="""
+      <joint name="j1" type="floating"><parent link="a"/><child link="b"/></joint>
+      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/></joint>""")
+    with pytest.raises(ValueError, match="path: joint 'j1' has type 'floating'"):
+        Humanoid.from_urdf(_write(tmp_path, floating, "fl.urdf"), ["b"], [])
+    bad_xyz = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><origin xyz="0 nan 0"/></joint>
+      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/></joint>""")
+    with pytest.raises(ValueError, match="origin xyz"):
+        Humanoid.from_urdf(_write(tmp_path, bad_xyz, "nx.urdf"), ["b"], [])
+    with pytest.raises(TypeError, match="dtype"):
+        Humanoid.default(dtype=torch.int32)
+
+
+def test_urdf_with_external_entity_is_refused_unread(tmp_path, monkeypatch):
+    """XXE: a URDF whose link name is an external entity on a local file must raise, and the
+    file must never be opened (neither by us nor by pytorch-kinematics' lxml parser)."""
+    secret = tmp_path / "secret.txt"
+    secret.write_text("TOPSECRET")
+    xxe = f"""<?xml version="1.0"?>
+<!DOCTYPE robot [<!ENTITY leak SYSTEM "file://{secret}">]>
+<robot name="r"><link name="a"/><link name="&leak;"/>
+  <joint name="j" type="revolute"><parent link="a"/><child link="&leak;"/><axis xyz="0 0 1"/></joint>
+</robot>"""
+    path = _write(tmp_path, xxe)
+    opened = []
+    real_open = open
+
+    def spy(file, *a, **k):
+        opened.append(os.fspath(file) if isinstance(file, (str, os.PathLike)) else file)
+        return real_open(file, *a, **k)
+
+    import builtins
+    import pytorch_kinematics as pk
+    monkeypatch.setattr(builtins, "open", spy)
+    monkeypatch.setattr(pk, "build_chain_from_urdf", lambda *a, **k: pytest.fail("URDF reached lxml"))
+    with pytest.raises(ValueError, match="path: .*DOCTYPE") as err:
+        Humanoid.from_urdf(path, ["a"], [])
+    assert "TOPSECRET" not in str(err.value)
+    assert str(secret) not in opened
+    # an internal entity (billion-laughs style) is refused the same way, also without DOCTYPE text case
+    internal = '<!doctype robot [<!ENTITY x "a">]><robot name="r"><link name="&x;"/></robot>'
+    with pytest.raises(ValueError, match="path: .*DOCTYPE"):
+        Humanoid.from_urdf(_write(tmp_path, internal, "i.urdf"), ["a"], [])
+    with pytest.raises(ValueError, match="path: .*UTF-8"):
+        p = tmp_path / "u16.urdf"
+        p.write_bytes(xxe.encode("utf-16"))
+        Humanoid.from_urdf(p, ["a"], [])
+
+
+# ----------------------------------------------------------------------------- installed wheel
+@pytest.mark.slow
+def test_installed_wheel_finds_the_urdf(tmp_path):
+    pytest.importorskip("build")
+    # build from a copy so that setuptools' build/ and *.egg-info never land in the checkout
+    src = tmp_path / "src_copy"
+    shutil.copytree(REPO / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        if (REPO / name).exists():
+            shutil.copy(REPO / name, src / name)
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(wheels), str(src)],
+                   check=True, capture_output=True, cwd=tmp_path)
+    (whl,) = wheels.glob("torchmimesis-*.whl")
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(target), str(whl)],
+                   check=True, capture_output=True)
+    code = ("import torchmimesis, torch; from torchmimesis import Humanoid; h = Humanoid.default(); "
+            "p = h.marker_positions(torch.zeros(20, dtype=torch.float64)); "
+            "print(torchmimesis.__file__); print(h.n_joints, h.n_markers, tuple(p.shape))")
+    env = dict(os.environ, PYTHONPATH=str(target))
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                         env=env, cwd=tmp_path).stdout.split("\n")
+    assert out[0].startswith(str(target))            # the installed copy, not the source tree
+    assert out[1] == "20 16 (16, 3)"
