@@ -203,10 +203,9 @@ class Camera:
         focal 0.9 mm, square 5 um pixels (focal = 180 px), principal point (319.5, 239.5) at the
         image centre, kappa = -1.8e5 1/m^2 (-4.5e-6 per px^2). Half fields of view: about 61 deg
         vertically, 73 deg horizontally, 83 deg to the corners; backprojection is valid out to
-        471 px from the centre, beyond the corners (400 px). A 1.7 m demonstrator at the paper's
-        three views (`PAPER_VIEWS` in `rigid.py`) is mostly in the image: all 16 markers at the
-        first two views; at the third (camera 1.1 m away looking up at 53 deg) the feet fall below
-        the image.
+        471 px from the centre, beyond the corners (400 px). A 1.7 m demonstrator (Humanoid.default)
+        at each of the paper's three views (`PAPER_VIEWS` in `rigid.py`) is in the image: all 16
+        markers at the zero pose, nearly all of them at random joint configurations.
         """
         return cls(focal=0.9e-3, pixel_size=(5e-6, 5e-6), center=(319.5, 239.5), kappa=-1.8e5,
                    image_size=(640, 480), dtype=dtype, device=device)

@@ -8,14 +8,16 @@ Pose convention (the one place it is defined): a pose (x, y, z, alpha, beta, gam
 degrees, is
 
     t = (x, y, z)                                  the waist in {C}
-    R = (Ry(alpha) Rx(beta) Rz(gamma))^T  R0       R0 = [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]
+    R = (Ry(alpha) Rx(beta) Rz(gamma))^T  R0       R0 = Rx(90 deg) = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
 
-with Rx, Ry, Rz the right-handed elementary rotations. R0 is the demonstrator standing upright and
-facing the camera (D x -> C -z, D y -> C +x, D z -> C -y). The three angles read:
+with Rx, Ry, Rz the right-handed elementary rotations. R0 is the demonstrator standing upright in
+profile, his forward axis pointing to the image's right (D x -> C +x, D y -> C +z, D z -> C -y):
+the camera sees his right side. The three angles read:
 
-* alpha: the demonstrator's yaw about his vertical axis z_D. alpha = 0 faces the camera;
-  alpha > 0 turns him to his left (counter-clockwise seen from above); alpha = 90 shows his right
-  side, his forward axis pointing to the image's right. (R0 Rz(alpha) = Ry(-alpha) R0.)
+* alpha: the demonstrator's yaw about his vertical axis z_D, counter-clockwise seen from above
+  (he turns to his left): alpha = 0 profile facing the image's right; alpha = 90 his back to the
+  camera; alpha = -90 facing the camera; 180 profile facing the image's left.
+  (R0 Rz(alpha) = Ry(-alpha) R0.)
 * beta: the camera's pitch about its x axis, i.e. the elevation of the optical axis above the
   demonstrator's horizontal plane; beta > 0 the camera looks up at him (his head leans away from
   the camera), beta < 0 it looks down.
@@ -24,17 +26,22 @@ facing the camera (D x -> C -z, D y -> C +x, D z -> C -y). The three angles read
   image.
 
 Equivalently M = R0 R^T = Ry(alpha) Rx(beta) Rz(gamma) is the camera's orientation relative to a
-level camera facing the demonstrator, as intrinsic pan (y), tilt (x), roll (z). Ranges returned by
-`matrix_to_pose`: alpha, gamma in (-180, 180], beta in [-90, 90]. At the gimbal lock |beta| = 90
-(camera looking straight up or down) alpha and gamma both turn about the optical axis; there
-gamma is set to 0 and alpha carries the whole angle.
+level camera looking at the demonstrator's right side, as intrinsic pan (y), tilt (x), roll (z).
+Ranges returned by `matrix_to_pose`: alpha, gamma in (-180, 180], beta in [-90, 90]. At the gimbal
+lock |beta| = 90 (camera looking straight up or down) alpha and gamma both turn about the optical
+axis; there gamma is set to 0 and alpha carries the whole angle.
 
-The paper's three views (`PAPER_VIEWS`): (0, 0.3, 1.0, -45, 0, 0) a level camera 1 m away, the
-demonstrator turned 45 deg to his right; (0, 0.3, 1.0, 90, -45, 0) his right side seen from above
-(camera looking down 45 deg); (-0.2, 0.1, 1.1, 90, 53, 0) his right side from below (camera
-looking up 53 deg, as a small humanoid does). No convention makes all three level (the paper's
-beta of -45 and +53 at the same yaw must tilt one view up and the other down); this one keeps the
-demonstrator upright in the image in all three.
+The paper's three views (`PAPER_VIEWS`), "with respect to camera coordinate":
+(0, 0.3, 1.0, -45, 0, 0) a level camera 1 m away, the demonstrator three-quarter facing it;
+(0, 0.3, 1.0, 90, -45, 0) his back seen from above (camera looking down 45 deg);
+(-0.2, 0.1, 1.1, 90, 53, 0) his back seen from below (camera looking up 53 deg, as a small
+humanoid standing behind him does). Why this convention: the six static markers are coplanar
+(the trunk plane x_D = 0), so any view whose trunk plane passes through the optical centre is
+degenerate (the markers image onto a line and the pose has a mirror ambiguity). With alpha = 0
+facing the camera the paper's second view would be exactly such a profile (x = 0, alpha = 90);
+with R0 in profile it is a back view. No convention keeps all three views level: beta = -45 and
++53 at the same yaw must tilt one view down and the other up; this one keeps the demonstrator
+upright in the image in all three.
 """
 from __future__ import annotations
 
@@ -43,11 +50,11 @@ import torch
 
 __all__ = ["pose_to_matrix", "matrix_to_pose", "transform_points", "invert_transform",
            "check_rigid", "yaw_error_deg", "position_error", "nearest_rotation", "make_transform",
-           "R0_FACING", "PAPER_VIEWS"]
+           "R0_PROFILE", "PAPER_VIEWS"]
 
-#: Rotation of the demonstrator standing upright, facing the camera: D x -> C -z, D y -> C +x,
-#: D z -> C -y (columns are the images of D's axes).
-R0_FACING = ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0))
+#: Rotation of the demonstrator standing upright in profile (alpha = beta = gamma = 0):
+#: D x -> C +x, D y -> C +z, D z -> C -y (columns are the images of D's axes) = Rx(90 deg).
+R0_PROFILE = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
 
 #: The paper's three demonstrator poses (x, y, z [m], alpha, beta, gamma [deg]) in {C} (Figs. 5-7).
 PAPER_VIEWS = ((0.0, 0.3, 1.0, -45.0, 0.0, 0.0),
@@ -102,7 +109,7 @@ def pose_to_matrix(pose: torch.Tensor) -> torch.Tensor:
         raise ValueError("pose: expected finite values, found NaN or inf")
     a, b, g = torch.deg2rad(pose[..., 3:]).unbind(-1)
     M = _rot("y", a) @ _rot("x", b) @ _rot("z", g)
-    R0 = torch.tensor(R0_FACING, dtype=pose.dtype, device=pose.device)
+    R0 = torch.tensor(R0_PROFILE, dtype=pose.dtype, device=pose.device)
     return make_transform(M.transpose(-1, -2) @ R0, pose[..., :3])
 
 
@@ -116,7 +123,7 @@ def matrix_to_pose(T: torch.Tensor, check: bool = True) -> torch.Tensor:
         check_rigid(T, "T")
     else:
         _check_tensor(T, "T", (4, 4))
-    R0 = torch.tensor(R0_FACING, dtype=T.dtype, device=T.device)
+    R0 = torch.tensor(R0_PROFILE, dtype=T.dtype, device=T.device)
     M = R0 @ T[..., :3, :3].transpose(-1, -2)            # = Ry(a) Rx(b) Rz(g)
     cb = torch.hypot(M[..., 1, 0], M[..., 1, 1])
     b = torch.atan2(-M[..., 1, 2], cb)
