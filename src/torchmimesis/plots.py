@@ -71,10 +71,10 @@ def skeleton_frames(theta: torch.Tensor, humanoid, ground="flat"):
     The model's base (the trunk, frame {D}) is fixed and the data carry no root motion, so a
     display has to choose where the floor is. ``ground`` picks it:
 
-    * ``"flat"`` (default): each frame is pitched about the waist (y axis) so that the support
-      foot (the lower one) has the sole direction it has in the zero pose, then shifted so that
-      the lowest foot marker is on the floor z = 0: a squat then leans the trunk forward over
-      flat feet, as people do.
+    * ``"flat"`` (default): each frame is pitched about the waist (y axis) so that a support
+      foot (ankle within 8 cm of the lower ankle; of two, the one needing less pitch) has the
+      sole direction it has in the zero pose, then shifted so that the lowest foot marker is on
+      the floor z = 0: a squat then leans the trunk forward over flat feet, as people do.
     * ``"floor"``: shifted only (the trunk stays upright).
     * ``"none"``: the {D} coordinates as they are.
 
@@ -107,12 +107,20 @@ def skeleton_frames(theta: torch.Tensor, humanoid, ground="flat"):
         return pts, head
     if ground == "flat" and all(n in names for n in _FOOT_MARKERS):
         la, ra, lt, rt = (names.index(n) for n in _FOOT_MARKERS)
-        low_left = (pts[:, la, 2] + pts[:, lt, 2]) <= (pts[:, ra, 2] + pts[:, rt, 2])  # [T]
-        ank = torch.where(low_left[:, None], pts[:, la], pts[:, ra])
-        toe = torch.where(low_left[:, None], pts[:, lt], pts[:, rt])
-        v = toe - ank
-        v0 = torch.where(low_left[:, None], (zero[lt] - zero[la]).expand(T, 3), (zero[rt] - zero[ra]).expand(T, 3))
-        alpha = torch.atan2(v[:, 2], v[:, 0]) - torch.atan2(v0[:, 2], v0[:, 0])
+
+        def level(a, t):  # pitch that gives foot (ankle a, toe t) its zero-pose sole direction
+            v, v0 = pts[:, t] - pts[:, a], zero[t] - zero[a]
+            return torch.atan2(v[:, 2], v[:, 0]) - torch.atan2(v0[2], v0[0])
+
+        al, ar = level(la, lt), level(ra, rt)
+        al, ar = torch.atan2(torch.sin(al), torch.cos(al)), torch.atan2(torch.sin(ar), torch.cos(ar))
+        # a foot supports when its ankle is within 8 cm of the lower ankle; of the supporting
+        # feet, the one that needs the smaller pitch is levelled
+        zl, zr = pts[:, la, 2], pts[:, ra, 2]
+        zmin = torch.minimum(zl, zr)
+        l_ok, r_ok = zl <= zmin + 0.08, zr <= zmin + 0.08
+        pick_left = l_ok & (~r_ok | (al.abs() <= ar.abs()))
+        alpha = torch.where(pick_left, al, ar)
         alpha = torch.atan2(torch.sin(alpha), torch.cos(alpha))
         pts = _pitch_y(pts, alpha)
         if head is not None:

@@ -31,7 +31,7 @@
   <link name="r_hip_yaw_link"/>
   <joint name="r_hip_yaw" type="revolute"><parent link="trunk"/><child link="r_hip_yaw_link"/><origin xyz="0 -0.09 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-1.52" upper="1.04" effort="100" velocity="10"/></joint>
   <link name="r_hip_roll_link"/>
-  <joint name="r_hip_roll" type="revolute"><parent link="r_hip_yaw_link"/><child link="r_hip_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-0.78" upper="0.33" effort="100" velocity="10"/></joint>
+  <joint name="r_hip_roll" type="revolute"><parent link="r_hip_yaw_link"/><child link="r_hip_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-0.80" upper="0.33" effort="100" velocity="10"/></joint>
   <link name="r_hip_pitch_link"/>
   <joint name="r_hip_pitch" type="revolute"><parent link="r_hip_roll_link"/><child link="r_hip_pitch_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2.75" upper="0.80" effort="100" velocity="10"/></joint>
   <link name="r_knee_link"/>
@@ -63,7 +63,7 @@
   <link name="l_hip_yaw_link"/>
   <joint name="l_hip_yaw" type="revolute"><parent link="trunk"/><child link="l_hip_yaw_link"/><origin xyz="0 0.09 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-0.83" upper="1.46" effort="100" velocity="10"/></joint>
   <link name="l_hip_roll_link"/>
-  <joint name="l_hip_roll" type="revolute"><parent link="l_hip_yaw_link"/><child link="l_hip_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-0.35" upper="0.62" effort="100" velocity="10"/></joint>
+  <joint name="l_hip_roll" type="revolute"><parent link="l_hip_yaw_link"/><child link="l_hip_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-0.35" upper="0.80" effort="100" velocity="10"/></joint>
   <link name="l_hip_pitch_link"/>
   <joint name="l_hip_pitch" type="revolute"><parent link="l_hip_roll_link"/><child link="l_hip_pitch_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2.68" upper="0.80" effort="100" velocity="10"/></joint>
   <link name="l_knee_link"/>
