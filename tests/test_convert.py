@@ -592,3 +592,53 @@ def test_bad_options_are_refused(humanoid, camera):
         convert_for_view(symbols_to_cartesian(sym, humanoid), view(), camera, space="joint")
     with pytest.raises(TypeError, match="expects a ProtoSymbols"):
         symbols_to_image(cam.means, camera)
+
+
+def camera_set_near_the_plane(std_z):
+    """Camera-space symbols: independent markers well in front, except marker 6 at z = 0.25 m
+    with standard deviation std_z (part of its mass lies behind the camera)."""
+    cart, _ = random_joint_gaussian_sample_set(K=1, N=1, S=200, seed=3)
+    mu = torch.zeros(16, 3, dtype=F64)
+    mu[:] = torch.tensor([0.1, 0.2, 3.0], dtype=F64)
+    mu[6] = torch.tensor([0.0, 0.0, 0.25], dtype=F64)
+    var = torch.full((16, 3), 1e-4, dtype=F64)
+    var[6, 2] = std_z ** 2
+    return cart.with_emissions(means=mu.reshape(1, 1, 1, 48), covars=torch.diag(var.flatten()).reshape(1, 1, 1, 48, 48),
+                               space="camera", joint_means=cart.joint_means, joint_covars=cart.joint_covars,
+                               cross_covars=torch.zeros(1, 1, 1, 3, 48, dtype=F64))
+
+
+def test_particles_behind_the_camera_are_dropped_and_counted():
+    cam = camera_set_near_the_plane(0.1)                  # P(z <= 0) = Phi(-2.5) = 0.62 %
+    out = symbols_to_spherical(cam, "ray", "monte_carlo", n_samples=20_000, generator=gen(0))
+    n = out.meta["conversions"][-1]["dropped_particles"]
+    assert 0.004 * 20_000 < n < 0.009 * 20_000
+    assert torch.isfinite(out.covars).all()
+    # the other markers are independent of marker 6: their ray moments are unaffected
+    torch.testing.assert_close(out.means[0, 0, 0, :2], torch.tensor([0.1 / 3.0, 0.2 / 3.0], dtype=F64), atol=1e-3, rtol=0)
+    assert torch.isfinite(symbols_to_spherical(cam, "ray", "unscented").covars).all()  # sqrt(3) sigma: in front
+
+
+def test_a_view_with_much_of_a_gaussian_behind_the_camera_is_refused(camera):
+    cam = camera_set_near_the_plane(0.2)                  # P(z <= 0) = 10.6 % > max_dropped
+    with pytest.raises(ValueError, match=r"of a Gaussian's particles lie behind the camera"):
+        symbols_to_image(cam, camera, "monte_carlo", n_samples=2000, generator=gen(0))
+    out = symbols_to_image(cam, camera, "monte_carlo", n_samples=2000, generator=gen(0), max_dropped=0.2)
+    assert out.meta["conversions"][-1]["dropped_particles"] > 0
+    with pytest.raises(ValueError, match=r"sigma points cannot be dropped"):     # at 0.25 - sqrt(3) 0.2 < 0
+        symbols_to_image(cam, camera, "unscented")
+
+
+def test_method_chain_on_proto_symbols_reuses_the_particles(humanoid, camera):
+    ch = CountingHumanoid(humanoid)
+    sym = joint_symbols(humanoid, K=1, N=1, var=0.015, seed=9)
+    cart = sym.to_cartesian(ch, method="monte_carlo", n_samples=200, generator=gen(0))
+    n = ch.calls
+    img = cart.transform(view()).to_image(camera)
+    assert ch.calls == n and img.space == "image" and img.meta["conversions"][-1]["cached"]
+
+
+def test_camera_of_another_dtype_is_refused(humanoid, camera):
+    cam_syms = symbols_transform(symbols_to_cartesian(joint_symbols(humanoid, K=1, N=1), humanoid), view())
+    with pytest.raises(ValueError, match="camera is torch.float32"):
+        symbols_to_image(cam_syms, camera.to(dtype=torch.float32))

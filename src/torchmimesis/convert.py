@@ -72,7 +72,7 @@ __all__ = [
 METHODS = ("jacobian", "monte_carlo", "unscented")
 DEFAULT_NOISE_M = 0.01     # 1 cm marker noise in {D} / {C}
 DEFAULT_NOISE_PX = 2.0     # 2 px in the image
-DEFAULT_NOISE_RAD = 0.005  # 5 mrad on angles / ray slopes (about 2 px at f = 400 px)
+DEFAULT_NOISE_RAD = 0.01   # 10 mrad on angles / ray slopes (about 2 px of Camera.default, f = 180 px)
 DEFAULT_CHUNK = 1 << 15    # configurations per call of f
 
 _SPACES = ("joint", "cartesian", "camera", "image", "spherical", "ray")
@@ -218,28 +218,29 @@ def weighted_moments(theta: Tensor, y: Tensor, wm: Optional[Tensor] = None, wc: 
     Args:
         theta: ``[G, S, J]`` input points.
         y: ``[G, S, D]`` their images.
-        wm, wc: ``[S]`` mean / covariance weights; ``None`` = ``1/S`` (eq 13-14).
+        wm, wc: ``[S]`` or ``[G, S]`` mean / covariance weights; ``None`` = ``1/S`` (eq 13-14).
         theta_mean: ``[G, J]`` the input mean to centre ``theta`` on; ``None`` = weighted mean.
 
     Returns:
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D] = sum_i wc_i (theta_i - theta_mean)
         (y_i - mu)^T``.
     """
-    S = y.shape[1]
+    G, S = y.shape[:2]
     if wm is None:
         wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
     if wc is None:
         wc = wm
+    wm, wc = wm.expand(G, S), wc.expand(G, S)
     y0 = y[:, :1, :]                       # shift by a point: exact zeros stay exact (static markers)
     ys = y - y0
-    mus = torch.einsum("s,gsd->gd", wm, ys)
+    mus = torch.einsum("gs,gsd->gd", wm, ys)
     mu = y0[:, 0] + mus
     yc = ys - mus[:, None, :]
-    Sigma = _symmetrize(torch.einsum("s,gsd,gse->gde", wc, yc, yc))
+    Sigma = _symmetrize(torch.einsum("gs,gsd,gse->gde", wc, yc, yc))
     if theta_mean is None:
-        theta_mean = torch.einsum("s,gsj->gj", wm, theta)
+        theta_mean = torch.einsum("gs,gsj->gj", wm, theta)
     tc = theta - theta_mean[:, None, :]
-    cross = torch.einsum("s,gsj,gsd->gjd", wc, tc, yc)
+    cross = torch.einsum("gs,gsj,gsd->gjd", wc, tc, yc)
     return mu, Sigma, cross
 
 
@@ -540,10 +541,24 @@ def markers_to_ray(x: Tensor) -> Tensor:
 
 
 def _project_fn(camera) -> Callable[[Tensor], Tensor]:
+    """Marker-major ``[..., 3K] -> [..., 2K]`` pixels; NaN (not an exception) outside the camera's
+    domain, so that such particles can be dropped."""
+    import inspect
+    try:
+        has_check = "check" in inspect.signature(camera.project).parameters
+    except (TypeError, ValueError):
+        has_check = False
+
     def proj(x: Tensor) -> Tensor:
         K = x.shape[-1] // 3
-        return camera.project(x.unflatten(-1, (K, 3))).flatten(-2)
+        p = x.unflatten(-1, (K, 3))
+        return (camera.project(p, check=False) if has_check else camera.project(p)).flatten(-2)
     return proj
+
+
+def _in_front(x: Tensor) -> Tensor:
+    """``x [..., 3K]`` -> bool ``[...]``: every marker has z > 0."""
+    return (x.unflatten(-1, (x.shape[-1] // 3, 3))[..., 2] > 0).all(-1)
 
 
 def _check_in_front(x: Tensor, what: str) -> None:
@@ -792,8 +807,52 @@ def symbols_transform(symbols, T_CD):
     return out
 
 
+def _particle_moments(theta: Tensor, x: Tensor, g: Callable, wm, wc, theta_mean, *, needs_front: bool,
+                      max_dropped: float, what: str, unscented: bool):
+    """Moments of ``g(x)`` over particles / sigma points, dropping those outside the map's domain.
+
+    A particle with a marker on or behind the camera plane (``needs_front``), or whose image is
+    not finite (outside the distortion's domain), would be invisible: Monte Carlo drops it and
+    re-weights the rest (the moments are then those of the visible part of the distribution);
+    more than ``max_dropped`` of a Gaussian's particles dropped means the view is wrong and raises.
+    Sigma points cannot be dropped: any invalid one raises (use Monte Carlo there).
+
+    Returns:
+        ``(mu, Sigma, cross)`` and the number of dropped particles.
+    """
+    G, S = x.shape[:2]
+    valid = _in_front(x) if needs_front else torch.ones(G, S, dtype=torch.bool, device=x.device)
+    if not bool(valid.all()):
+        # evaluate g on finite stand-ins (the first valid particle) so no NaN or exception arises
+        first = valid.float().argmax(1)
+        stand = x[torch.arange(G, device=x.device), first][:, None, :]
+        x = torch.where(valid[..., None], x, stand)
+    y = g(x)
+    valid = valid & torch.isfinite(y).all(-1)
+    n_bad = int((~valid).sum())
+    if n_bad == 0:
+        return weighted_moments(theta, y, wm, wc, theta_mean=theta_mean), 0
+    frac = 1.0 - valid.double().mean(1)
+    if unscented:
+        raise ValueError(f"{what}: {n_bad} sigma point(s) of {int((frac > 0).sum())} Gaussian(s) fall "
+                         f"behind the camera or outside the camera's domain; sigma points cannot be "
+                         f"dropped, use method='monte_carlo' for this view (or a view with the "
+                         f"demonstrator farther in front of the camera)")
+    if float(frac.max()) > max_dropped:
+        raise ValueError(f"{what}: up to {100 * float(frac.max()):.1f}% of a Gaussian's particles lie "
+                         f"behind the camera or outside the camera's domain (max_dropped = "
+                         f"{100 * max_dropped:.1f}%); the view T_CD must put the demonstrator in front "
+                         f"of the camera (z > 0)")
+    w = valid.to(y.dtype)
+    w = w / w.sum(1, keepdim=True)
+    first = valid.to(torch.float32).argmax(1)
+    ok = torch.where(valid[..., None], y, y[torch.arange(G, device=y.device), first][:, None, :])
+    return weighted_moments(theta, ok, w, w, theta_mean=None), n_bad
+
+
 def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samples: int,
-                  generator, chunk_size: int, progress: bool, what: str, moment_match: bool = True,
+                  generator, chunk_size: int, progress: bool, what: str, needs_front: bool,
+                  max_dropped: float = 0.05, moment_match: bool = True,
                   alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
@@ -805,12 +864,13 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
       map; no forward kinematics.
     * Otherwise the joint Gaussian of ``z = (theta, x_C)`` (mean ``[joint_means, means]``,
       covariance ``[[joint_covars, cross], [cross^T, covars]]``) is propagated through
-      ``z -> g(x)`` with ``method`` (default Monte Carlo); the first J rows of the resulting
-      cross-covariance are ``Cov(theta, y)``. ``"jacobian"`` linearizes ``g`` at ``mu_C``:
-      ``P Sigma_C P^T`` and ``cross P^T``.
+      ``z -> g(x)`` with ``method`` (default: the method of the set's ``to_cartesian``); the
+      first J rows of the resulting cross-covariance are ``Cov(theta, y)``. ``"jacobian"``
+      linearizes ``g`` at ``mu_C``: ``P Sigma_C P^T`` and ``cross P^T``.
 
     Returns:
-        ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache was used.
+        ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
+        was used, the number of dropped particles.
     """
     cache = get_cache(symbols)
     (jm, jc, cr), lead = _joint_params(symbols)
@@ -821,6 +881,8 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
     Sig_C = symbols.covars.reshape(G, D, D)
     if method is not None:
         _check_method(method)
+    if not (0 <= max_dropped < 1):
+        raise ValueError(f"max_dropped must be a fraction in [0, 1), got {max_dropped}")
     use_cache = cache is not None and (method is None or method == cache.method)
     method = cache.method if use_cache else (method or _source_method(symbols))
     if not use_cache and method == "monte_carlo" and (not isinstance(n_samples, int) or n_samples < 2):
@@ -840,20 +902,28 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
         starts = tqdm(starts, desc=what, unit="group", leave=False)
     mm = moment_match and n_samples > J + D
     mus, Sigmas, crosses = [], [], []
+    dropped = 0
     with torch.no_grad():
-        _check_in_front(mu_C, what)
+        if needs_front:
+            _check_in_front(mu_C, what)
         for s in starts:
             sl = slice(s, s + group)
             g = g_factory(mu_C[sl])
+            w0 = None
             if use_cache:
-                x = cache.points(sl)                                   # [g, S, D] in {C}
-                _check_in_front(x, what)
-                y = g(x)
-                res = weighted_moments(cache.theta[sl], y, cache.wm, cache.wc, theta_mean=cache.theta_mean[sl])
+                res, nb = _particle_moments(cache.theta[sl], cache.points(sl), g, cache.wm, cache.wc,
+                                            cache.theta_mean[sl], needs_front=needs_front,
+                                            max_dropped=max_dropped, what=what,
+                                            unscented=cache.method == "unscented")
+                dropped += nb
+                w0 = cache.wc
             elif method == "jacobian":
                 x0 = mu_C[sl]
                 y = g(x0[:, None, :])[:, 0]
                 P = batched_jacobian(lambda x: g(x[:, None, :])[:, 0], x0, chunk_size=x0.shape[0])
+                # undefined derivatives (the longitude of a marker exactly on the optical axis,
+                # e.g. a static trunk marker in a centred view) count as zero
+                P = torch.nan_to_num(P, nan=0.0, posinf=0.0, neginf=0.0)
                 res = (y, _symmetrize(P @ Sig_C[sl] @ P.mT), cr[sl] @ P.mT)
             else:
                 z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
@@ -864,19 +934,20 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                     wm = wc = None
                 else:
                     pts, wm, wc = sigma_points(z_mean, z_cov, alpha, beta, kappa)
-                x = pts[..., J:]
-                _check_in_front(x, what)
-                y = g(x)
-                m_, S_, c_ = weighted_moments(pts, y, wm, wc, theta_mean=z_mean if (mm or wm is not None) else None)
+                    w0 = wc
+                (m_, S_, c_), nb = _particle_moments(
+                    pts, pts[..., J:], g, wm, wc, z_mean if (mm or wm is not None) else None,
+                    needs_front=needs_front, max_dropped=max_dropped, what=what,
+                    unscented=method == "unscented")
+                dropped += nb
                 res = (m_, S_, c_[:, :J])
-            w0 = cache.wc if use_cache else (wc if method == "unscented" else None)
             if w0 is not None and float(w0[0]) < 0:
                 res = (res[0], _psd_project(res[1]), res[2])
-            if not all(torch.isfinite(r).all() for r in res):
+            if not all(bool(torch.isfinite(r).all()) for r in res):
                 raise ValueError(f"{what}: the map gave non-finite values (points outside the "
                                  f"camera's valid domain, e.g. beyond the distortion's limit)")
             mus.append(res[0]); Sigmas.append(res[1]); crosses.append(res[2])
-    return (torch.cat(mus), torch.cat(Sigmas), torch.cat(crosses)), method, use_cache
+    return (torch.cat(mus), torch.cat(Sigmas), torch.cat(crosses)), method, use_cache, dropped
 
 
 def _source_method(symbols) -> str:
@@ -890,7 +961,7 @@ def _source_method(symbols) -> str:
 
 def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=DEFAULT_NOISE_PX,
                      n_samples: int = 1000, generator: Optional[torch.Generator] = None,
-                     chunk_size: int = DEFAULT_CHUNK, progress: bool = False):
+                     chunk_size: int = DEFAULT_CHUNK, progress: bool = False, max_dropped: float = 0.05):
     """Camera-space symbols -> 32-D pixels ``(u0, v0, u1, ...)`` through the distorted projection
     (eq 2-4; space ``"image"``): the paper's Strategy I.
 
@@ -902,29 +973,44 @@ def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=
     Args:
         symbols: ``ProtoSymbols`` in space ``"camera"``.
         camera: ``Camera`` (``project``).
-        method: ``None`` = the cache's method, or Monte Carlo without a cache.
+        method: ``None`` = the cache's method, or without a cache the method of the set's
+            ``to_cartesian`` (its ``meta``), else Monte Carlo.
         noise_px: pixel noise: a std, ``[32]`` stds or a ``[32, 32]`` covariance.
         n_samples, generator, chunk_size, progress: Monte Carlo options when no cache is used.
+        max_dropped: particles with a marker behind the camera (invisible) are dropped and the
+            rest re-weighted (recorded as ``meta["conversions"][-1]["dropped_particles"]``);
+            more than this fraction of one Gaussian's particles raises ValueError.
+
+    Raises:
+        ValueError: symbols not in space ``"camera"``; a mean marker position on or behind the
+            camera plane; too many particles behind it; camera of another dtype / device.
     """
     _check_symbols(symbols, ("camera",), "to_image",
                    "to_image projects camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
     if not hasattr(camera, "project"):
         raise TypeError(f"camera must be a Camera (with project), got {type(camera).__name__}")
+    c_dtype = getattr(camera, "dtype", symbols.means.dtype)
+    c_device = getattr(camera, "device", symbols.means.device)
+    if c_dtype != symbols.means.dtype or torch.device(c_device) != symbols.means.device:
+        raise ValueError(f"the camera is {c_dtype} on {c_device} but the symbols are {symbols.means.dtype} "
+                         f"on {symbols.means.device}; use camera.to(device=..., dtype=...)")
     D = symbols.means.shape[-1]
     proj = _project_fn(camera)
-    (mu, Sigma, cross), used, cached = _view_moments(
+    (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
-        chunk_size=chunk_size, progress=progress, what="to_image")
+        chunk_size=chunk_size, progress=progress, what="to_image", needs_front=True,
+        max_dropped=max_dropped)
     (jm, jc, _), lead = _joint_params(symbols)
     noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
-    step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px)}
+    step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px),
+            "dropped_particles": dropped}
     return _emit(symbols, lead, mu, Sigma, cross, jm, jc, "image", noise, step)
 
 
 def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str] = None, *,
                          noise_rad=DEFAULT_NOISE_RAD, noise_rho_m=DEFAULT_NOISE_M, n_samples: int = 1000,
                          generator: Optional[torch.Generator] = None, chunk_size: int = DEFAULT_CHUNK,
-                         progress: bool = False):
+                         progress: bool = False, max_dropped: float = 0.05):
     """Camera-space symbols -> per-marker directions: the paper's Strategy II.
 
     ``param="spherical"`` (eq 8, space ``"spherical"``, 48-D ``(rho, theta, phi)`` per marker; the
@@ -938,7 +1024,10 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
     Args:
         symbols: ``ProtoSymbols`` in space ``"camera"``.
         param: ``"spherical"`` or ``"ray"``.
-        method: ``None`` = the cache's method, or Monte Carlo without a cache.
+        method: ``None`` = the cache's method, or without a cache the method of the set's
+            ``to_cartesian``, else Monte Carlo.
+        max_dropped: as in :func:`symbols_to_image` (ray form only; spherical coordinates are
+            defined everywhere).
         noise_rad: angle / slope noise: a std, or a ``[D]`` / ``[D, D]`` tensor (then it is the
             whole noise and ``noise_rho_m`` is ignored).
         noise_rho_m: the std of rho (metres) in the spherical form.
@@ -971,16 +1060,18 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
             else:
                 std[:, 1:] = float(noise_rad)
             noise = _noise(std.flatten(), D, dtype, device, "noise_rad")
-    (mu, Sigma, cross), used, cached = _view_moments(
+    (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
-        progress=progress, what=f"to_spherical({param!r})")
+        progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
+        max_dropped=max_dropped)
     if param == "spherical":   # wrap the mean longitude back into (-pi, pi]
         mu = mu.unflatten(-1, (K, 3))
         lon = mu[..., 1]
         lon = math.pi - torch.remainder(math.pi - lon, 2 * math.pi)
         mu = torch.stack([mu[..., 0], lon, mu[..., 2]], -1).flatten(-2)
     (jm, jc, _), lead = _joint_params(symbols)
-    step = {"to": param, "method": used, "cached": cached, "noise_rad": _noise_repr(noise_rad)}
+    step = {"to": param, "method": used, "cached": cached, "noise_rad": _noise_repr(noise_rad),
+            "dropped_particles": dropped}
     if param == "spherical":
         step["noise_rho_m"] = float(noise_rho_m)
     return _emit(symbols, lead, mu, Sigma, cross, jm, jc, param, noise, step)
