@@ -27,6 +27,14 @@ _EXPORTS = {
     "load_beh": "data",
     "load_motion_dir": "data",
     "synthetic_motions": "data",
+    "symbols_to_cartesian": "convert",
+    "symbols_transform": "convert",
+    "symbols_to_image": "convert",
+    "symbols_to_spherical": "convert",
+    "convert_for_view": "convert",
+    "propagate_linearized": "convert",
+    "propagate_monte_carlo": "convert",
+    "propagate_unscented": "convert",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
