@@ -642,3 +642,17 @@ def test_camera_of_another_dtype_is_refused(humanoid, camera):
     cam_syms = symbols_transform(symbols_to_cartesian(joint_symbols(humanoid, K=1, N=1), humanoid), view())
     with pytest.raises(ValueError, match="camera is torch.float32"):
         symbols_to_image(cam_syms, camera.to(dtype=torch.float32))
+
+
+def test_marker_space_symbols_without_joint_moments_convert_too(humanoid, camera):
+    # e.g. symbols trained directly on marker positions: no joint_means / cross_covars to carry
+    sym = joint_symbols(humanoid, K=1, N=2, var=1e-3, seed=4)
+    lin = symbols_to_cartesian(sym, humanoid)
+    bare = make_symbols(lin.means, lin.covars, space="cartesian")
+    assert bare.cross_covars is None
+    T = view(yaw=0.2)
+    for method in ("jacobian", "monte_carlo", "unscented"):
+        a = symbols_to_image(symbols_transform(bare, T), camera, method, n_samples=3000, generator=gen(0))
+        b = symbols_to_image(symbols_transform(lin, T), camera, method, n_samples=3000, generator=gen(0))
+        assert a.cross_covars is None and a.joint_means is None
+        assert rel(a.means, b.means) < 1e-3 and rel(a.covars, b.covars) < 0.05

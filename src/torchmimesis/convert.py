@@ -661,19 +661,18 @@ def _noise(noise, D: int, dtype, device, name: str) -> Tensor:
 
 
 def _joint_params(symbols):
-    """(joint_means [G, J], joint_covars [G, J, J], cross [G, J, D] or None) of a set."""
+    """(joint_means [G, J], joint_covars [G, J, J], cross [G, J, D]) of a set, each ``None`` when
+    the set has none (joint space: no cross; a set trained directly in marker space: nothing)."""
     lead = tuple(symbols.means.shape[:-1])
-    if symbols.space == "joint":
-        jm, jc, cr = symbols.means, symbols.covars, None
-    else:
-        jm, jc, cr = symbols.joint_means, symbols.joint_covars, symbols.cross_covars
-        if jm is None or jc is None or cr is None:
-            raise ValueError(f"symbols in space {symbols.space!r} carry no joint_means/joint_covars/"
-                             f"cross_covars; convert from joint space with symbols_to_cartesian")
-    J = jm.shape[-1]
     G = math.prod(lead)
-    return (jm.reshape(G, J), jc.reshape(G, J, J),
-            None if cr is None else cr.reshape(G, J, cr.shape[-1])), lead
+    if symbols.space == "joint":
+        J = symbols.means.shape[-1]
+        return (symbols.means.reshape(G, J), symbols.covars.reshape(G, J, J), None), lead
+    jm, jc, cr = symbols.joint_means, symbols.joint_covars, symbols.cross_covars
+    if jm is None or jc is None or cr is None:
+        return (None, None, None), lead
+    J = jm.shape[-1]
+    return (jm.reshape(G, J), jc.reshape(G, J, J), cr.reshape(G, J, cr.shape[-1])), lead
 
 
 def _meta(symbols, step: dict) -> dict:
@@ -684,11 +683,15 @@ def _meta(symbols, step: dict) -> dict:
 
 def _emit(symbols, lead, mu, Sigma, cross, jm, jc, space, noise_covar, step):
     D = mu.shape[-1]
-    J = jm.shape[-1]
+    if jm is None or cross is None:          # a set without joint-space moments stays without
+        joint = dict(joint_means=None, joint_covars=None, cross_covars=None)
+    else:
+        J = jm.shape[-1]
+        joint = dict(joint_means=jm.reshape(*lead, J), joint_covars=jc.reshape(*lead, J, J),
+                     cross_covars=cross.reshape(*lead, J, D))
     return symbols.with_emissions(
         means=mu.reshape(*lead, D), covars=Sigma.reshape(*lead, D, D), space=space,
-        noise_covar=noise_covar, joint_means=jm.reshape(*lead, J), joint_covars=jc.reshape(*lead, J, J),
-        cross_covars=cross.reshape(*lead, J, D), meta=_meta(symbols, step))
+        noise_covar=noise_covar, meta=_meta(symbols, step), **joint)
 
 
 def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m=DEFAULT_NOISE_M,
@@ -741,10 +744,9 @@ def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m
     step = {"to": "cartesian", "method": method, "noise_m": _noise_repr(noise_m)}
     new_cache = None
     if method == "jacobian":
-        jac = None
-        if hasattr(humanoid, "marker_jacobian"):
-            jac = humanoid.marker_jacobian
-        mu, Sigma, cross = propagate_linearized(fk, m, C, jacobian=jac, chunk_size=chunk_size)
+        # reverse-mode autograd of the composed map, one batched backward pass: measured 7x faster
+        # here than Humanoid.marker_jacobian's jacfwd-under-vmap for 540 Gaussians (0.25 s vs 1.8 s)
+        mu, Sigma, cross = propagate_linearized(fk, m, C, chunk_size=chunk_size)
     elif method == "monte_carlo":
         mu, Sigma, cross, (theta, x) = propagate_monte_carlo(
             fk, m, C, n_samples, generator, chunk_size=chunk_size, moment_match=moment_match,
@@ -876,9 +878,12 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
     (jm, jc, cr), lead = _joint_params(symbols)
     D = symbols.means.shape[-1]
     G = math.prod(lead)
-    J = jm.shape[-1]
     mu_C = symbols.means.reshape(G, D)
     Sig_C = symbols.covars.reshape(G, D, D)
+    has_joint = cr is not None
+    if not has_joint:                      # no joint-space moments: propagate x_C alone, no cross
+        jm, jc, cr = mu_C[:, :0], Sig_C[:, :0, :0], Sig_C[:, :0, :]
+    J = jm.shape[-1]
     if method is not None:
         _check_method(method)
     if not (0 <= max_dropped < 1):
@@ -943,11 +948,12 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                 res = (m_, S_, c_[:, :J])
             if w0 is not None and float(w0[0]) < 0:
                 res = (res[0], _psd_project(res[1]), res[2])
-            if not all(bool(torch.isfinite(r).all()) for r in res):
+            if not all(bool(torch.isfinite(r).all()) for r in res if r.numel()):
                 raise ValueError(f"{what}: the map gave non-finite values (points outside the "
                                  f"camera's valid domain, e.g. beyond the distortion's limit)")
             mus.append(res[0]); Sigmas.append(res[1]); crosses.append(res[2])
-    return (torch.cat(mus), torch.cat(Sigmas), torch.cat(crosses)), method, use_cache, dropped
+    cross = torch.cat(crosses) if has_joint else None
+    return (torch.cat(mus), torch.cat(Sigmas), cross), method, use_cache, dropped
 
 
 def _source_method(symbols) -> str:
