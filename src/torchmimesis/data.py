@@ -412,14 +412,15 @@ def _gen_kick(r, T, tau, sec):
     sem[:, k, FLEX] = _keys(tau, ts, [f0, flex_c, flex_e, flex_c * 0.6, f0])
     sem[:, k, KNEE] = _keys(tau, ts, [k0, knee_c, knee_e, knee_c * 0.8, k0])
     sem[:, k, PLANT] = _keys(tau, ts, [0.0, 0.2, r.u(0.3, 0.7), 0.2, 0.0])
-    sem[:, k, YAW] = sem[:, k, YAW] - r.u(0.0, 0.7) * _keys(tau, ts, [0, 0.5, 1, 0.5, 0])
+    sem[:, k, YAW] = sem[:, k, YAW] - r.u(0.2, 0.9) * _keys(tau, ts, [0, 0.5, 1, 0.5, 0])
     env = _keys(tau, ts, [0, 0.6, 1, 0.6, 0])
     lean = r.u(0.2, 0.5)
     sem[:, o, FLEX] = sem[:, o, FLEX] - lean * env
     sem[:, o, KNEE] = sem[:, o, KNEE] + r.u(0.0, 0.3) * env
     _flat_feet(sem, -lean * env, sides=(o,))
-    sem[:, k, SHP] = sem[:, k, SHP] + r.u(0.3, 1.0) * env  # same-side arm back
-    sem[:, o, SHP] = sem[:, o, SHP] - r.u(0.3, 1.2) * env  # other arm forward
+    sem[:, k, SHP] = sem[:, k, SHP] + r.u(0.4, 1.1) * env  # same-side arm back
+    sem[:, o, SHP] = sem[:, o, SHP] - r.u(0.6, 1.6) * env  # other arm forward, for balance
+    sem[:, k, TW] = sem[:, k, TW] + r.u(0.0, 1.2) * env
     sem[:, :, ELB] = sem[:, :, ELB] + r.u(0.2, 0.9) * env[:, None]
     sem[:, :, SHA] = sem[:, :, SHA] + r.u(0.0, 0.4) * env[:, None]
     return sem

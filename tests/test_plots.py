@@ -1,0 +1,99 @@
+"""Skeleton strips (render_motions) and the `torchmimesis render` command."""
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from torchmimesis.cli import main
+from torchmimesis.plots import render_motions, skeleton_frames
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def humanoid():
+    from torchmimesis.kinematics import Humanoid
+    return Humanoid.default()
+
+
+def _tiny():
+    t = torch.linspace(0, 1, 6, dtype=torch.float64)[:, None]
+    squat = torch.zeros(6, 20, dtype=torch.float64)
+    squat[:, [2, 12]] = -1.2 * t  # hips flex
+    squat[:, [3, 13]] = 1.2 * t   # knees flex
+    squat[:, [6, 16]] = 1.4       # arms hang
+    return {"squat": [squat], "zero": [torch.zeros(3, 20, dtype=torch.float64)]}
+
+
+def test_render_writes_one_png_per_motion(tmp_path, humanoid):
+    files = render_motions(_tiny(), humanoid, tmp_path / "out", n_frames=4, dpi=40, progress=False)
+    assert [f.name for f in files] == ["squat.png", "zero.png"]
+    for f in files:
+        data = f.read_bytes()
+        assert data[:8] == PNG_MAGIC and len(data) > 2000
+    assert not list((tmp_path / "out").glob(".tmp-*"))  # atomic write left nothing behind
+
+
+def test_skeleton_frames_ground_modes(humanoid):
+    theta = _tiny()["squat"][0]
+    raw, _ = skeleton_frames(theta, humanoid, ground="none")
+    torch.testing.assert_close(raw, humanoid.marker_positions(theta))
+    names = list(humanoid.marker_names)
+    feet = [names.index(n) for n in ("l_ankle", "r_ankle", "l_toe", "r_toe")]
+    floor, _ = skeleton_frames(theta, humanoid, ground="floor")
+    torch.testing.assert_close(floor[:, feet, 2].amin(1), torch.zeros(6, dtype=torch.float64))
+    torch.testing.assert_close(floor[..., :2], raw[..., :2])  # a vertical shift only
+    flat, _ = skeleton_frames(theta, humanoid, ground="flat")
+    # a symmetric squat with the ankles at zero tilts the foot by hip + knee = 0: no pitch
+    torch.testing.assert_close(flat, floor)
+    # a pure hip flexion of the legs is a forward lean of the trunk over flat feet: the
+    # chest ends up ahead of the waist by sin(lean) * chest height
+    lean = torch.zeros(1, 20, dtype=torch.float64)
+    lean[:, [2, 12]] = -0.5
+    pts, _ = skeleton_frames(lean, humanoid, ground="flat")
+    chest = pts[0, names.index("chest")] - pts[0, names.index("waist")]
+    h = float(humanoid.marker_positions(torch.zeros(20, dtype=torch.float64))[names.index("chest"), 2])
+    assert math.isclose(float(chest[0]), h * math.sin(0.5), abs_tol=1e-9)
+    assert math.isclose(float(chest[2]), h * math.cos(0.5), abs_tol=1e-9)
+
+
+def test_render_bad_input(tmp_path, humanoid):
+    with pytest.raises(ValueError, match="dataset"):
+        render_motions({}, humanoid, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="theta"):
+        render_motions({"a": [torch.zeros(5, 19)]}, humanoid, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="ground"):
+        skeleton_frames(torch.zeros(2, 20), humanoid, ground="sky")
+    with pytest.raises(ValueError, match="n_frames"):
+        render_motions(_tiny(), humanoid, tmp_path, n_frames=0, progress=False)
+    with pytest.raises(ValueError, match="no patterns"):
+        render_motions({"a": []}, humanoid, tmp_path, progress=False)
+
+
+def test_cli_render_help():
+    out = subprocess.run([sys.executable, "-m", "torchmimesis.cli", "render", "--help"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for opt in ("--data", "--out", "--seed", "--device", "--json"):
+        assert opt in out.stdout
+
+
+def test_cli_render_json_on_a_beh_folder(tmp_path, capsys):
+    d = tmp_path / "mdb" / "kick"
+    d.mkdir(parents=True)
+    rows = "".join("33," + ",".join(["0.1"] * 20) + "\n" for _ in range(4))
+    (d / "kick0.beh").write_text("#dof\t20\n#num_of_poses\t4\n#label\tkick\n" + rows)
+    rc = main(["render", "--data", str(tmp_path / "mdb"), "--out", str(tmp_path / "png"), "--json"])
+    assert rc == 0
+    files = json.loads(capsys.readouterr().out)
+    assert [p.endswith("kick.png") for p in files] == [True]
+    assert (tmp_path / "png" / "kick.png").stat().st_size > 2000
+
+
+def test_cli_render_bad_folder(tmp_path, capsys):
+    rc = main(["render", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "png")])
+    assert rc == 2
+    assert "directory" in capsys.readouterr().err
