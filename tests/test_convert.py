@@ -279,11 +279,12 @@ class CountingHumanoid:
     """The humanoid with a counter on forward kinematics."""
 
     def __init__(self, h):
-        self.h, self.calls = h, 0
+        self.h, self.calls, self.max_rows = h, 0, 0
         self.n_joints, self.n_markers, self.dtype, self.device = h.n_joints, h.n_markers, h.dtype, h.device
 
     def marker_positions(self, theta):
         self.calls += 1
+        self.max_rows = max(self.max_rows, theta.reshape(-1, theta.shape[-1]).shape[0])
         return self.h.marker_positions(theta)
 
 
@@ -384,10 +385,15 @@ def random_joint_gaussian_sample_set(K=2, N=2, J=3, S=40, seed=0):
     return cart, z
 
 
-def test_rigid_transform_of_symbols_equals_transforming_their_samples():
-    cart, z = random_joint_gaussian_sample_set()
+@settings(max_examples=10, deadline=None)
+@given(yaw=st.floats(-math.pi, math.pi), pitch=st.floats(-1.5, 1.5), roll=st.floats(-math.pi, math.pi),
+       t=st.lists(st.floats(-5, 5), min_size=3, max_size=3), seed=st.integers(0, 100))
+def test_rigid_transform_of_symbols_equals_transforming_their_samples(yaw, pitch, roll, t, seed):
+    cart, z = random_joint_gaussian_sample_set(seed=seed)
     J = 3
-    T = view(yaw=1.1)
+    T = torch.eye(4, dtype=F64)
+    T[:3, :3] = rot(yaw, pitch, roll)
+    T[:3, 3] = torch.tensor(t, dtype=F64)
     cam = symbols_transform(cart, T)
     R, t = T[:3, :3], T[:3, 3]
     xs = z[..., J:].unflatten(-1, (16, 3)) @ R.T + t                      # transform every sample
@@ -426,9 +432,9 @@ def test_to_image_linearized_is_the_composed_jacobian(humanoid, camera):
 def test_a_second_view_reuses_the_cached_particles(humanoid, camera):
     ch = CountingHumanoid(humanoid)
     sym = joint_symbols(humanoid, K=1, N=2, var=0.015, seed=2)
-    cart = symbols_to_cartesian(sym, ch, "monte_carlo", n_samples=500, generator=gen(4))
+    cart = symbols_to_cartesian(sym, ch, "monte_carlo", n_samples=500, generator=gen(4), chunk_size=256)
     n_fk = ch.calls
-    assert n_fk >= 1
+    assert n_fk >= 4 and ch.max_rows <= 256                              # memory-bounded FK calls
     views = [view(yaw=0.2), view(yaw=-0.7, dist=4.0)]
     imgs = [convert_for_view(cart, T, camera, space="image") for T in views]
     sph = convert_for_view(cart, views[1], space="spherical")
