@@ -77,7 +77,7 @@ def test_cli_render_help():
     out = subprocess.run([sys.executable, "-m", "torchmimesis.cli", "render", "--help"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0
-    for opt in ("--data", "--out", "--seed", "--device", "--json"):
+    for opt in ("--data", "--out", "--seed", "--device", "--json", "--pattern", "--frames"):
         assert opt in out.stdout
 
 
@@ -86,7 +86,8 @@ def test_cli_render_json_on_a_beh_folder(tmp_path, capsys):
     d.mkdir(parents=True)
     rows = "".join("33," + ",".join(["0.1"] * 20) + "\n" for _ in range(4))
     (d / "kick0.beh").write_text("#dof\t20\n#num_of_poses\t4\n#label\tkick\n" + rows)
-    rc = main(["render", "--data", str(tmp_path / "mdb"), "--out", str(tmp_path / "png"), "--json"])
+    rc = main(["render", "--data", str(tmp_path / "mdb"), "--out", str(tmp_path / "png"), "--json",
+               "--pattern", "3", "--frames", "2"])
     assert rc == 0
     files = json.loads(capsys.readouterr().out)
     assert [p.endswith("kick.png") for p in files] == [True]

@@ -21,6 +21,9 @@ def _add_render(sub) -> None:
     p.add_argument("--data", default=None,
                    help="motion folder of .beh files (default: the bundled synthetic motions)")
     p.add_argument("--out", default="out/render", help="output folder for the PNGs (default out/render)")
+    p.add_argument("--pattern", type=int, default=0,
+                   help="which pattern of each motion to draw (index, default 0)")
+    p.add_argument("--frames", type=int, default=8, help="poses per strip (default 8)")
 
     def run(args):
         from .plots import cli_render

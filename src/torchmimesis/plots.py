@@ -293,11 +293,13 @@ def render_motions(dataset: dict, humanoid, path, n_frames: int = 8, pattern: in
 
 
 def cli_render(args) -> int:
-    """The ``torchmimesis render`` subcommand: one PNG per motion into ``args.out``.
+    """The ``torchmimesis render`` subcommand: one PNG per motion (label) into ``args.out``.
 
     ``args.data``: a folder of ``.beh`` files (grouped by their label) or None for the bundled
     synthetic motions (``synthetic_motions(seed=args.seed)``); ``args.device``: where forward
-    kinematics runs; ``args.json``: print a JSON list of the files written.
+    kinematics runs; ``args.pattern``: which pattern of each motion (default 0);
+    ``args.frames``: poses per strip (default 8); ``args.json``: print a JSON list of the files
+    written (otherwise one path per line, with a tqdm bar on stderr).
     """
     from .data import load_motion_dir, synthetic_motions
     from .kinematics import Humanoid
@@ -308,7 +310,8 @@ def cli_render(args) -> int:
     else:
         dataset = synthetic_motions(seed=args.seed)
     humanoid = Humanoid.default(device=device)
-    files = render_motions(dataset, humanoid, args.out, progress=not args.json)
+    files = render_motions(dataset, humanoid, args.out, n_frames=getattr(args, "frames", 8),
+                           pattern=getattr(args, "pattern", 0), progress=not args.json)
     if args.json:
         print(json.dumps([str(f) for f in files]))
     else:
