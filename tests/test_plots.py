@@ -98,3 +98,81 @@ def test_cli_render_bad_folder(tmp_path, capsys):
     rc = main(["render", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "png")])
     assert rc == 2
     assert "directory" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the joint reading, in numbers
+def _reading(theta, h, motion):
+    """What a person reads off the strips, measured on the drawn (flat-grounded) skeleton."""
+    I = {n: i for i, n in enumerate(h.marker_names)}
+    p, hd = skeleton_frames(theta, h, ground="flat")
+    z = p[..., 2]
+    q = h.marker_positions(theta)
+    out = {}
+    if motion == "kick":  # a toe above the other knee
+        out["toe_over_knee"] = float(torch.maximum(z[:, I["r_toe"]] - z[:, I["l_knee"]],
+                                                   z[:, I["l_toe"]] - z[:, I["r_knee"]]).max())
+    if motion == "squat":  # the hips drop while both feet stay on the floor
+        k = int(z[:, I["waist"]].argmin())
+        out["waist_drop"] = float(z[0, I["waist"]] - z[k, I["waist"]])
+        out["ankles_at_depth"] = float(torch.maximum(z[k, I["l_ankle"]], z[k, I["r_ankle"]]))
+    if motion in ("banzai", "raise_arms"):  # both wrists above the head
+        out["wrists_over_head"] = float((torch.minimum(z[:, I["l_wrist"]], z[:, I["r_wrist"]])
+                                         - hd[:, 2]).max())
+    if motion in ("ashibum", "walk", "dance", "sumo_stomp"):  # the feet lift, in turn
+        l, r = z[:, I["l_ankle"]], z[:, I["r_ankle"]]
+        out["lift"] = float(torch.maximum(l.max() - l.min(), r.max() - r.min()))
+        out["lr_corr"] = float(torch.corrcoef(torch.stack([l, r]))[0, 1])
+    if motion in ("punch", "throw"):  # one arm extends forward, the other stays bent
+        fwd = {a: float((q[:, I[a + "_wrist"], 0] - q[:, I[a + "_shoulder"], 0]).max()) for a in "rl"}
+        a = max(fwd, key=fwd.get)
+        o = "l" if a == "r" else "r"
+        out["reach_forward"] = fwd[a]
+        out["other_arm_min_reach"] = float((q[:, I[o + "_wrist"]] - q[:, I[o + "_shoulder"]]).norm(dim=-1).min())
+    if motion == "bend_forward":  # the chest goes ahead of the waist
+        out["chest_ahead"] = float((p[:, I["chest"], 0] - p[:, I["waist"], 0]).max())
+    return out
+
+
+# thresholds; the values measured on every pattern are in the comments
+REAL_CHECKS = {
+    "kick": {"toe_over_knee": (0.2, None)},                                 # 0.34-0.50 m
+    "banzai": {"wrists_over_head": (0.15, None)},                           # 0.31-0.34 m
+    "squat": {"waist_drop": (0.4, None), "ankles_at_depth": (None, 0.1)},   # 0.55-0.63, 0.05-0.07
+    "ashibum": {"lift": (0.25, None), "lr_corr": (None, -0.3)},             # 0.40-0.46, -0.54..-0.49
+    "dance": {"lift": (0.5, None), "lr_corr": (None, -0.2)},                # 0.76-0.87, -0.44..-0.38
+    "punch": {"reach_forward": (0.4, None), "other_arm_min_reach": (None, 0.35)},  # 0.49-0.52, <0.19
+    "throw": {"reach_forward": (0.4, None), "other_arm_min_reach": (None, 0.35)},  # 0.46-0.53, <0.27
+}
+SYN_CHECKS = {
+    "walk": {"lift": (0.08, None), "lr_corr": (None, -0.3)},
+    "raise_arms": {"wrists_over_head": (0.1, None)},
+    "dance": {"lift": (0.2, None)},
+    "kick": {"toe_over_knee": (0.2, None)},
+    "punch": {"reach_forward": (0.4, None), "other_arm_min_reach": (None, 0.4)},
+    "sumo_stomp": {"lift": (0.2, None)},
+    "squat": {"waist_drop": (0.2, None), "ankles_at_depth": (None, 0.1)},
+    "throw": {"reach_forward": (0.4, None)},
+    "bend_forward": {"chest_ahead": (0.12, None)},
+}
+
+
+def _check(dataset, checks, humanoid):
+    bad = []
+    for motion, tests in checks.items():
+        for i, theta in enumerate(dataset[motion]):
+            got = _reading(theta, humanoid, motion)
+            for key, (lo, hi) in tests.items():
+                if (lo is not None and got[key] < lo) or (hi is not None and got[key] > hi):
+                    bad.append((motion, i, key, round(got[key], 3)))
+    assert not bad, bad
+
+
+def test_real_motions_read_as_their_names(mdb_dir, humanoid):
+    """The column reading of the URDF, checked on every real pattern (what the renders show)."""
+    from torchmimesis.data import load_motion_dir
+    _check(load_motion_dir(mdb_dir), REAL_CHECKS, humanoid)
+
+
+def test_synthetic_motions_read_as_their_names(humanoid):
+    from torchmimesis.data import synthetic_motions
+    _check(synthetic_motions(seed=0), SYN_CHECKS, humanoid)

@@ -307,8 +307,8 @@ def _gen_walk(r, T, tau, sec):
     sem = _base_pose(r, T)
     f = r.u(0.55, 0.9)  # gait cycles per second
     phi = r.u(0.0, 2 * math.pi)
-    march = r.u(0.0, 1.0)  # 1 = stepping in place, 0 = walking swing
-    a_hip, a_arm = r.u(0.6, 1.35), r.u(0.25, 0.8)
+    march = r.u(0.55, 1.0)  # 1 = stepping in place (the base is fixed), 0 = walking swing
+    a_hip, a_arm = r.u(0.75, 1.4), r.u(0.25, 0.8)
     a_knee = a_hip * r.u(1.1, 1.5)
     elb0 = r.u(0.15, 0.7)
     for s in (0, 1):
@@ -493,7 +493,7 @@ def _gen_sumo_stomp(r, T, tau, sec):
 
 def _gen_squat(r, T, tau, sec):
     sem = _base_pose(r, T)
-    depth = r.u(0.45, 1.0)
+    depth = r.u(0.6, 1.0)
     F = depth * r.u(1.7, 2.45)
     K = F * r.u(0.9, 1.08)
     lean = depth * r.u(0.15, 0.65)
