@@ -187,7 +187,8 @@ def main(argv=None):
     ap.add_argument("--ref-samples", type=int, default=None, help="reference particles (default 100,000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3, help="timing repeats (median)")
-    ap.add_argument("--no-timing", action="store_true")
+    ap.add_argument("--no-timing", action="store_true", help="skip the cost table")
+    ap.add_argument("--timing-only", action="store_true", help="only the cost table")
     args = ap.parse_args(argv)
     torch.manual_seed(args.seed)
     n_ref = args.ref_samples or (20_000 if args.quick else 100_000)
@@ -216,7 +217,7 @@ def main(argv=None):
           "medians over the Gaussians")
 
     rows = []
-    for mult in (1, 3):
+    for mult in (() if args.timing_only else (1, 3)):
         s = rescaled(sym, mult * PAPER_VAR)
         ref = reference(s, h, views, cam, n_ref, args.seed + 100)
         noise = errors(ref["h1"], ref["h2"])
@@ -234,7 +235,8 @@ def main(argv=None):
             rows.append((mult, name, errors(est, ref["full"])))
             print(f"  {mult}x {name}: done", file=sys.stderr)
 
-    for spaces in (("D", "v1 image"), ("v1 spherical", "v1 ray"), ("vc image", "vc spherical", "vc ray")):
+    for spaces in (() if args.timing_only else
+                   (("D", "v1 image"), ("v1 spherical", "v1 ray"), ("vc image", "vc spherical", "vc ray"))):
         print()
         print("| cov | method | " + " | ".join(
             f"{sp} mean {unit(sp)[1]} | {sp} cov | {sp} cross" for sp in spaces) + " |")

@@ -236,11 +236,12 @@ def weighted_moments(theta: Tensor, y: Tensor, wm: Optional[Tensor] = None, wc: 
     mus = torch.einsum("gs,gsd->gd", wm, ys)
     mu = y0[:, 0] + mus
     yc = ys - mus[:, None, :]
-    Sigma = _symmetrize(torch.einsum("gs,gsd,gse->gde", wc, yc, yc))
+    ycw = yc * wc[..., None]
+    Sigma = _symmetrize(ycw.mT @ yc)
     if theta_mean is None:
         theta_mean = torch.einsum("gs,gsj->gj", wm, theta)
     tc = theta - theta_mean[:, None, :]
-    cross = torch.einsum("gs,gsj,gsd->gjd", wc, tc, yc)
+    cross = tc.mT @ ycw
     return mu, Sigma, cross
 
 
