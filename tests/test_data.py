@@ -235,8 +235,8 @@ def test_no_single_joint_mean_separates_the_classes(syn):
         for j in range(20):
             single[j] += _nearest_mean_accuracy(feats, labels, test, [j]) / n_splits
     chance = 1 / len(MOTIONS)
-    assert float(single.max()) < 0.5, single  # measured 0.31 (column 5)
-    assert full > 3 * chance  # the mean posture does carry class information (measured 0.73)
+    assert float(single.max()) < 0.5, single  # measured 0.31 (column 3, right hip pitch)
+    assert full > 3 * chance  # the mean posture does carry class information (measured 0.75)
 
 
 def test_synthetic_bad_arguments():
@@ -258,3 +258,15 @@ def test_synthetic_subset_counts_dtype():
     assert list(d) == ["kick", "squat"] and len(d["kick"]) == 2
     assert len(d["squat"]) == DEFAULT_PATTERN_COUNTS["squat"]
     assert all(x.shape == (30, 20) and x.dtype == torch.float32 for v in d.values() for x in v)
+
+
+def test_bom_crlf_and_binary(tmp_path):
+    f = tmp_path / "w.beh"
+    f.write_bytes(b"\xef\xbb\xbf" + (HEADER.format(n=2) + _row([0.2] * 20) + "\n" + _row([0.3] * 20) + "\n")
+                  .replace("\n", "\r\n").encode())
+    label, x = load_beh(f)
+    assert label == "kick" and x.shape == (2, 20)
+    g = tmp_path / "b.beh"
+    g.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match="not UTF-8"):
+        load_beh(g)

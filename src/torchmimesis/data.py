@@ -16,6 +16,7 @@ Every header line is optional; a header that is present must be consistent with 
 """
 from __future__ import annotations
 
+import io
 import math
 import re
 from pathlib import Path
@@ -73,7 +74,11 @@ def load_beh(path, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
     n_poses_line = 0
     rows: list[list[float]] = []
     skip_next = False
-    with open(path, "r", encoding="utf-8", errors="strict") as fh:
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    with io.StringIO(text) as fh:
         for lineno, raw in enumerate(fh, start=1):
             where = f"{path}:{lineno}"
             line = raw.strip()
