@@ -156,6 +156,39 @@ def safe_cholesky(covars: Tensor) -> Tensor:
         jitter *= 100.0
 
 
+def _tri(D: int, device) -> tuple[Tensor, Tensor]:
+    return tuple(torch.triu_indices(D, D, device=device))
+
+
+def _own_log_prob_kfc(X: Tensor, means: Tensor, covars: Tensor):
+    """Core of :func:`own_component_log_prob` in the ``[K, F = S*T, C = N*M]`` layout.
+
+    Returns ``(log_comp [K, F, C], Xc [K, F, D], XXc [K, F, D(D+1)/2], centre [K, D])`` where
+    ``Xc = x - centre_k`` and ``XXc`` the upper triangle of its outer products (reused for the
+    statistics).
+    """
+    S, T, K, D = X.shape
+    _, N, M, _ = means.shape
+    C = N * M
+    iu, ju = _tri(D, X.device)
+    L = safe_cholesky(covars)                                              # [K, N, M, D, D]
+    P = torch.cholesky_inverse(L.reshape(-1, D, D)).reshape(K, C, D, D)
+    P = 0.5 * (P + P.transpose(-1, -2))
+    Ptri = P[..., iu, ju] * torch.where(iu == ju, 1.0, 2.0).to(P.dtype)    # [K, C, D(D+1)/2]
+    centre = means.reshape(K, C, D).mean(1)                                # [K, D]
+    muc = means.reshape(K, C, D) - centre[:, None]
+    Pmu = (P @ muc[..., None])[..., 0]                                     # [K, C, D]
+    const = (Pmu * muc).sum(-1)                                            # [K, C]
+    Xc = X.permute(2, 0, 1, 3).reshape(K, S * T, D) - centre[:, None]     # [K, F, D]
+    # upper triangle, row by row (slices + cat: much faster than a gather on CPU)
+    XXc = torch.cat([Xc[..., i:i + 1] * Xc[..., i:] for i in range(D)], -1)  # [K, F, D(D+1)/2]
+    maha = torch.baddbmm(const[:, None], XXc, Ptri.transpose(1, 2))
+    maha = torch.baddbmm(maha, Xc, Pmu.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1).reshape(K, C)
+    log_comp = (maha.add_(logdet[:, None]).add_(D * math.log(2.0 * math.pi))).mul_(-0.5)
+    return log_comp, Xc, XXc, centre
+
+
 def own_component_log_prob(X: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     """Component log-densities of every sequence slot under ITS OWN symbol only.
 
@@ -165,26 +198,59 @@ def own_component_log_prob(X: Tensor, means: Tensor, covars: Tensor) -> Tensor:
 
     Returns:
         ``[S, T, K, N, M]``: ``log N(X[s, t, k] | means[k, n, m], covars[k, n, m])``.
-        One batched matmul per symbol stack (``[K, S*T, D] x [K, D, N*M*D]``).
+
+    The Mahalanobis term is the quadratic form ``xc^T P xc - 2 (P muc)^T xc + muc^T P muc``
+    with ``P = Sigma^-1`` and every vector centred on its symbol's mean of means: two batched
+    matmuls per symbol stack (``[K, S*T, D*D] x [K, D*D, N*M]`` and ``[K, S*T, D] x
+    [K, D, N*M]``); nothing of size ``S*T*N*M*D`` is materialized.
     """
     S, T, K, D = X.shape
-    _, N, M, _ = means.shape
-    L = safe_cholesky(covars)
-    eye = torch.eye(D, dtype=X.dtype, device=X.device).expand_as(L)
-    Linv = torch.linalg.solve_triangular(L, eye, upper=False)              # [K, N, M, D, D]
-    shift = (Linv @ means[..., None])[..., 0]                              # [K, N, M, D]
-    Xk = X.permute(2, 0, 1, 3).reshape(K, S * T, D)
-    Z = torch.bmm(Xk, Linv.reshape(K, N * M * D, D).transpose(1, 2))      # [K, S*T, N*M*D]
-    Z = Z.view(K, S * T, N, M, D) - shift[:, None]
-    maha = (Z * Z).sum(-1)                                                 # [K, S*T, N, M]
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [K, N, M]
-    out = -0.5 * (D * math.log(2.0 * math.pi) + logdet[:, None] + maha)
-    return out.view(K, S, T, N, M).permute(1, 2, 0, 3, 4)
+    N, M = means.shape[1:3]
+    lc = _own_log_prob_kfc(X, means, covars)[0]
+    return lc.view(K, S, T, N, M).permute(1, 2, 0, 3, 4)
 
 
 # ----------------------------------------------------------------------------- E-step / M-step
 
 STAT_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames")
+
+
+def _band_offsets(transmat: Tensor) -> list[int] | None:
+    """Forward offsets ``j - i`` that carry probability when all are >= 0 and few (a
+    left-to-right band), else None (dense)."""
+    N = transmat.shape[-1]
+    i = torch.arange(N, device=transmat.device)
+    d = (i[None, :] - i[:, None]).expand_as(transmat)
+    nz = transmat > 0
+    if bool((d[nz] < 0).any()):
+        return None
+    offs = sorted(set(torch.unique(d[nz]).tolist()))
+    return offs if len(offs) <= max(1, N // 4) else None
+
+
+def _expected_transitions(log_alpha: Tensor, lbb: Tensor, log_A: Tensor, loglik: Tensor,
+                          valid_next: Tensor) -> Tensor:
+    """``sum_{s,t} xi_t(i, j)`` ``[K, N, N]`` in log space (exact at any dynamic range).
+
+    ``log xi_t(i,j) = log alpha_t(i) + log A_ij + log b_{t+1}(j) + log beta_{t+1}(j) - log P``;
+    ``lbb = log b + log beta`` ``[S, T, K, N]``; ``valid_next [S, T-1, K]`` marks t+1 inside
+    the sequence. Left-to-right bands only touch their few diagonals.
+    """
+    S, T, K, N = log_alpha.shape
+    ninf = torch.tensor(-math.inf, dtype=log_alpha.dtype, device=log_alpha.device)
+    la = torch.where(valid_next[..., None], log_alpha[:, :-1] - loglik[:, None, :, None], ninf)
+    lb1 = lbb[:, 1:]
+    offs = _band_offsets(torch.exp(log_A))
+    if offs is None:
+        lx = la[..., :, None] + lb1[..., None, :]                          # [S, T-1, K, N, N]
+        return torch.exp(torch.logsumexp(lx.flatten(0, 1), dim=0) + log_A)
+    out = torch.zeros(K, N, N, dtype=log_alpha.dtype, device=log_alpha.device)
+    i = torch.arange(N, device=log_alpha.device)
+    for o in offs:
+        n = N - o
+        lx = torch.logsumexp((la[..., :n] + lb1[..., o:]).flatten(0, 1), dim=0)   # [K, n]
+        out[:, i[:n], i[:n] + o] = torch.exp(lx + log_A[:, i[:n], i[:n] + o])
+    return out
 
 
 def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weights: Tensor,
@@ -206,11 +272,14 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
 
     S, T, K, D = X.shape
     N, M = weights.shape[1], weights.shape[2]
+    C = N * M
     t_idx = torch.arange(T, device=X.device)
     valid = t_idx[None, :, None] < lengths[:, None, :]                     # [S, T, K]
-    log_wc = own_component_log_prob(X, means, covars) + torch.log(weights)[None, None]
-    log_b = torch.logsumexp(log_wc, dim=-1)                                # [S, T, K, N]
-    log_b = torch.where(valid[..., None], log_b, torch.zeros_like(log_b))
+    log_comp, Xc, XXc, centre = _own_log_prob_kfc(X, means, covars)       # [K, F, C]
+    log_wc = (log_comp + torch.log(weights).reshape(K, 1, C)).view(K, S * T, N, M)
+    log_bk = torch.logsumexp(log_wc, dim=-1)                               # [K, F, N]
+    log_b = log_bk.view(K, S, T, N).permute(1, 2, 0, 3)                    # [S, T, K, N]
+    log_b = torch.where(valid[..., None], log_b, torch.zeros((), dtype=X.dtype, device=X.device))
     # log b = 0 on padding keeps alpha's total mass (rows of A sum to 1) and beta = 1 there, so
     # no per-slot lengths are needed by forward/backward; padded transitions are dropped below.
     log_pi = torch.log(startprob)
@@ -220,29 +289,35 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     has = lengths > 0                                                      # [S, K]
     loglik = torch.where(has, loglik, torch.zeros_like(loglik))
     log_gamma = log_alpha + log_beta - loglik[:, None, :, None]
-    gamma = torch.where(valid[..., None], torch.exp(log_gamma), torch.zeros_like(log_gamma))
-    # expected transitions t -> t + 1 inside each sequence
+    zero = torch.zeros((), dtype=X.dtype, device=X.device)
+    gamma = torch.where(valid[..., None], torch.exp(log_gamma), zero)     # [S, T, K, N]
     if T > 1:
-        log_xi = (log_alpha[:, :-1, :, :, None] + log_A[None, None]
-                  + (log_b + log_beta)[:, 1:, :, None, :] - loglik[:, None, :, None, None])
-        xi = torch.exp(log_xi) * valid[:, 1:, :, None, None].to(X.dtype)
-        trans = xi.sum(dim=(0, 1))
+        trans = _expected_transitions(log_alpha, log_b + log_beta, log_A, loglik, valid[:, 1:])
     else:
         trans = torch.zeros_like(transmat)
-    # component responsibilities r = gamma * softmax over components
-    R = gamma[..., None] * torch.exp(log_wc - torch.logsumexp(log_wc, -1, keepdim=True))
-    R = torch.where(valid[..., None, None], R, torch.zeros_like(R))        # [S, T, K, N, M]
-    Rk = R.permute(2, 0, 1, 3, 4).reshape(K, S * T, N * M)
-    Xk = X.permute(2, 0, 1, 3).reshape(K, S * T, D)
-    sum_x = torch.bmm(Rk.transpose(1, 2), Xk).view(K, N, M, D)
-    XX = (Xk[..., :, None] * Xk[..., None, :]).reshape(K, S * T, D * D)
-    sum_xx = torch.bmm(Rk.transpose(1, 2), XX).view(K, N, M, D, D)
+    # component responsibilities r = gamma * softmax over components, layout [K, F, C]
+    gk = gamma.permute(2, 0, 1, 3).reshape(K, S * T, N, 1)
+    Rk = (gk * torch.exp(log_wc - log_bk[..., None])).reshape(K, S * T, C)
+    post = Rk.sum(1)                                                       # [K, C]
+    RkT = Rk.transpose(1, 2)
+    sxc = torch.bmm(RkT, Xc)                                               # [K, C, D]
+    iu, ju = _tri(D, X.device)
+    sxxc = torch.zeros(K, C, D, D, dtype=X.dtype, device=X.device)
+    tri = torch.bmm(RkT, XXc)                                              # [K, C, D(D+1)/2]
+    sxxc[..., iu, ju] = tri
+    sxxc[..., ju, iu] = tri
+    # back to uncentred (additive, centre-free) statistics
+    c = centre[:, None]                                                    # [K, 1, D]
+    outer = sxc[..., :, None] * c[..., None, :]
+    sum_xx = (sxxc + outer + outer.transpose(-1, -2)
+              + post[..., None, None] * (c[..., :, None] * c[..., None, :]))
+    sum_x = sxc + post[..., None] * c
     return {
         "start": gamma[:, 0].sum(0),
         "trans": trans,
-        "post": Rk.sum(1).view(K, N, M),
-        "sum_x": sum_x,
-        "sum_xx": sum_xx,
+        "post": post.view(K, N, M),
+        "sum_x": sum_x.view(K, N, M, D),
+        "sum_xx": sum_xx.view(K, N, M, D, D),
         "loglik": loglik.sum(0),
         "n_seq": has.sum(0).to(X.dtype),
         "n_frames": lengths.sum(0).to(X.dtype),
