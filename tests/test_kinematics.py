@@ -267,7 +267,14 @@ def test_chunked_batches_equal_one_pass(hum, monkeypatch):
     whole = hum.marker_positions(th)
     jac = hum.marker_jacobian(th, method="analytic")
     monkeypatch.setattr(kin, "_CPU_CHUNK", 5)
+    monkeypatch.setattr(kin, "_JAC_CHUNK", 4)
     assert torch.equal(hum.marker_positions(th), whole)
+    tg = th.clone().requires_grad_(True)                      # the graph-keeping chunked branch
+    pg = hum.marker_positions(tg)
+    assert torch.equal(pg.detach(), whole)
+    (g,) = torch.autograd.grad(pg[:, 8, 0].sum(), tg)         # d l_wrist.x / d theta, row by row
+    assert torch.allclose(g, jac[:, 24, :], atol=1e-13)
+    assert torch.allclose(hum.marker_jacobian(th), jac, atol=1e-13)
     assert torch.equal(hum.marker_jacobian(th, method="analytic"), jac)
     assert (whole - hum.marker_positions(th, method="pytorch_kinematics")).abs().max() < PK_TOL
 
@@ -536,9 +543,14 @@ def test_urdf_with_external_entity_is_refused_unread(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- installed wheel
+def _run(cmd, **kw):
+    r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    assert r.returncode == 0, f"{cmd} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+    return r.stdout
+
+
 @pytest.mark.slow
 def test_installed_wheel_finds_the_urdf(tmp_path):
-    pytest.importorskip("build")
     # build from a copy so that setuptools' build/ and *.egg-info never land in the checkout
     src = tmp_path / "src_copy"
     shutil.copytree(REPO / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
@@ -546,17 +558,16 @@ def test_installed_wheel_finds_the_urdf(tmp_path):
         if (REPO / name).exists():
             shutil.copy(REPO / name, src / name)
     wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(wheels), str(src)],
-                   check=True, capture_output=True, cwd=tmp_path)
+    # pip wheel without build isolation: uses the installed setuptools, needs no index
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
+          "-w", str(wheels), str(src)], cwd=tmp_path)
     (whl,) = wheels.glob("torchmimesis-*.whl")
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(target), str(whl)],
-                   check=True, capture_output=True)
+    _run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(target), str(whl)])
     code = ("import torchmimesis, torch; from torchmimesis import Humanoid; h = Humanoid.default(); "
             "p = h.marker_positions(torch.zeros(20, dtype=torch.float64)); "
             "print(torchmimesis.__file__); print(h.n_joints, h.n_markers, tuple(p.shape))")
     env = dict(os.environ, PYTHONPATH=str(target))
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
-                         env=env, cwd=tmp_path).stdout.split("\n")
+    out = _run([sys.executable, "-c", code], env=env, cwd=tmp_path).split("\n")
     assert out[0].startswith(str(target))            # the installed copy, not the source tree
     assert out[1] == "20 16 (16, 3)"

@@ -38,6 +38,7 @@ STATIC_MARKER_NAMES = MARKER_NAMES[:6]
 _MOVABLE = ("revolute", "continuous", "prismatic")
 _CPU_CHUNK = 4096          # configurations per fast-FK pass on CPU (cache-sized)
 _CUDA_CHUNK = 1 << 20      # on CUDA: bounds memory only
+_JAC_CHUNK = 2048          # configurations per autograd-Jacobian pass
 
 
 # ----------------------------------------------------------------------------- URDF parsing
@@ -589,13 +590,18 @@ class Humanoid:
         th = theta.reshape(-1, self.n_joints)
         B = th.shape[0]
         chunk = _CPU_CHUNK if th.device.type == "cpu" else _CUDA_CHUNK
-        outs = []
-        for i in range(0, max(B, 1), chunk):
-            q = th[i:i + chunk].transpose(0, 1)                        # [J, b] frame-major
-            p = self._fast.marker_positions_fm(q)                      # [K, 3, b]
-            outs.append(p.permute(2, 0, 1))
-        p = outs[0] if len(outs) == 1 else torch.cat(outs, 0)
-        return p.reshape(*lead, self.n_markers, 3).contiguous()
+        if B <= chunk:
+            p = self._fast.marker_positions_fm(th.transpose(0, 1)).permute(2, 0, 1)   # [B, K, 3]
+            return p.reshape(*lead, self.n_markers, 3).contiguous()
+        if not (torch.is_grad_enabled() and th.requires_grad):
+            # no graph to keep: write each chunk straight into the output (one copy, no cat)
+            out = torch.empty(B, self.n_markers, 3, dtype=th.dtype, device=th.device)
+            for i in range(0, B, chunk):
+                out[i:i + chunk] = self._fast.marker_positions_fm(th[i:i + chunk].transpose(0, 1)).permute(2, 0, 1)
+            return out.reshape(*lead, self.n_markers, 3)
+        outs = [self._fast.marker_positions_fm(th[i:i + chunk].transpose(0, 1)).permute(2, 0, 1)
+                for i in range(0, B, chunk)]                            # [J, b] in, [K, 3, b] out
+        return torch.cat(outs, 0).reshape(*lead, self.n_markers, 3)
 
     def _jacobian_analytic(self, th):
         """Unchecked joint-axis Jacobian through the fast FK: th [B, J] -> [B, 3K, J].
@@ -665,7 +671,10 @@ class Humanoid:
         if method == "fast":
             def f(q):                                                  # [J] -> [3K]
                 return self._positions_fast(q[None])[0].reshape(K3)
-            J = torch.func.vmap(torch.func.jacfwd(f))(th)              # [B, 3K, J]
+            jf = torch.func.vmap(torch.func.jacfwd(f))
+            # chunks bound the memory of the J-fold batched dual tensors
+            J = (jf(th) if th.shape[0] <= _JAC_CHUNK else
+                 torch.cat([jf(th[i:i + _JAC_CHUNK]) for i in range(0, th.shape[0], _JAC_CHUNK)]))   # [B, 3K, J]
         elif method == "analytic":
             J = self._jacobian_analytic(th)
         elif method == "pytorch_kinematics":
