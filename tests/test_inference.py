@@ -6,7 +6,16 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+import torchmimesis.inference as inference
 from torchmimesis.inference import backward, forward, posteriors, viterbi
+
+MODES = [None, "band", "dense"]  # automatic, and each transition kernel forced
+
+
+@pytest.fixture(params=MODES, ids=["auto", "band", "dense"])
+def mode(request, monkeypatch):
+    monkeypatch.setattr(inference, "_FORCE", request.param)
+    return request.param
 
 NINF = -math.inf
 
@@ -62,6 +71,15 @@ def _brute(log_b, log_pi, log_A, lengths):
 @given(B=st.integers(1, 3), T=st.integers(1, 5), K=st.integers(1, 2), N=st.integers(1, 3),
        seed=st.integers(0, 10_000), ltr=st.booleans(), pad=st.booleans())
 def test_against_brute_force(B, T, K, N, seed, ltr, pad):
+    for m in MODES:
+        inference._FORCE = m
+        try:
+            _check_brute_force(B, T, K, N, seed, ltr, pad)
+        finally:
+            inference._FORCE = None
+
+
+def _check_brute_force(B, T, K, N, seed, ltr, pad):
     g = torch.Generator().manual_seed(seed + 1)
     log_pi, log_A = _random_model(K, N, seed, left_to_right=ltr)
     log_b = torch.randn(B, T, K, N, generator=g, dtype=torch.float64) * 2
@@ -94,7 +112,7 @@ def test_against_brute_force(B, T, K, N, seed, ltr, pad):
         assert torch.all(la[b, :L].isfinite().any(-1) | ~finite[b][None, :])
 
 
-def test_backward_last_frame_zero_and_identity():
+def test_backward_last_frame_zero_and_identity(mode):
     """beta is 0 at each sequence's last frame; alpha_t + beta_t gives loglik at every t."""
     log_pi, log_A = _random_model(2, 3, 0)
     log_b = torch.randn(3, 6, 2, 3, dtype=torch.float64)
@@ -107,7 +125,7 @@ def test_backward_last_frame_zero_and_identity():
             torch.testing.assert_close(torch.logsumexp(la[b, t] + lbeta[b, t], -1), ll[b])
 
 
-def test_masked_emissions_brute_force():
+def test_masked_emissions_brute_force(mode):
     """An all-masked frame (log_b = 0 for every state) is handled like any other frame."""
     log_pi, log_A = _random_model(1, 3, 3, left_to_right=True)
     log_b = torch.randn(2, 5, 1, 3, dtype=torch.float64)
@@ -120,7 +138,7 @@ def test_masked_emissions_brute_force():
     torch.testing.assert_close(xi, xi_ref)
 
 
-def test_impossible_sequence_left_to_right():
+def test_impossible_sequence_left_to_right(mode):
     """Strict left-to-right chain that must end in the last state: too-short sequences are -inf."""
     N = 3
     log_pi = torch.tensor([[0.0, NINF, NINF]], dtype=torch.float64)
@@ -139,7 +157,7 @@ def test_impossible_sequence_left_to_right():
     assert not torch.isnan(lg).any()
 
 
-def test_underflow_fallback_matches_logsumexp():
+def test_underflow_fallback_matches_logsumexp(mode):
     """Likely states that cannot reach the state the data needs: the matmul shortcut underflows
     (float32 range is ~88 nats) and must fall back to the exact logsumexp."""
     N, T = 4, 6
@@ -170,11 +188,13 @@ def test_underflow_fallback_matches_logsumexp():
 
 
 @pytest.mark.slow
-def test_float32_stable_long_sequence():
+@pytest.mark.parametrize("ltr", [True, False], ids=["left-to-right(band)", "ergodic(dense)"])
+def test_float32_stable_long_sequence(ltr):
     """T = 10,000 in float32: finite and equal to float64 to 1e-3 relative."""
     T, K, N = 10_000, 2, 5
     g = torch.Generator().manual_seed(0)
-    log_pi, log_A = _random_model(K, N, 1, left_to_right=True)
+    log_pi, log_A = _random_model(K, N, 1, left_to_right=ltr)
+    assert inference._Trans(log_A).mode == ("band" if ltr else "dense")
     log_b = torch.randn(2, T, K, N, generator=g, dtype=torch.float64) * 3 - 20
     lengths = torch.tensor([T, T - 1234])
     ll64 = forward(log_b, log_pi, log_A, lengths)[1]
@@ -193,7 +213,7 @@ def test_float32_stable_long_sequence():
     torch.testing.assert_close(best32.double(), best64, rtol=1e-3, atol=0)
 
 
-def test_gradients_finite_and_equal_gamma():
+def test_gradients_finite_and_equal_gamma(mode):
     """d loglik / d log_b is the state posterior, finite even with -inf transitions."""
     log_pi, log_A = _random_model(2, 3, 5, left_to_right=True)
     log_b = torch.randn(2, 5, 2, 3, dtype=torch.float64, requires_grad=True)
@@ -205,7 +225,7 @@ def test_gradients_finite_and_equal_gamma():
     torch.testing.assert_close(log_b.grad, lg.exp())
 
 
-def test_float32_agrees_float64():
+def test_float32_agrees_float64(mode):
     log_pi, log_A = _random_model(3, 4, 7)
     log_b = torch.randn(4, 30, 3, 4, dtype=torch.float64) * 5
     lengths = torch.tensor([30, 12, 1, 29])

@@ -30,6 +30,7 @@ import math
 from typing import Optional, Sequence, Tuple, Union
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["forward", "backward", "posteriors", "viterbi", "check_lengths"]
@@ -120,47 +121,166 @@ def _prepare(log_b: Tensor, lengths: LengthsLike):
     if not bool(valid.all()):
         log_b = torch.where(valid[:, :, None, None], log_b, torch.zeros((), dtype=log_b.dtype,
                                                                       device=log_b.device))
-    lb = log_b.permute(1, 2, 0, 3)  # [T, K, B, N]
+    lb = log_b.permute(1, 2, 0, 3).contiguous()  # [T, K, B, N]
     return lb, lengths, valid
 
 
 # ----------------------------------------------------------------------------- kernels
 def _safe_log(s: Tensor) -> Tensor:
-    """log(s) with log(0) = -inf and a zero (not NaN) gradient there."""
+    """log(s) with log(0) = -inf and, under autograd, a zero (not NaN) gradient there."""
+    if not s.requires_grad:
+        return torch.log(s)
     pos = s > 0
     return torch.where(pos, torch.log(torch.where(pos, s, torch.ones_like(s))),
                        torch.full_like(s, -math.inf))
 
 
-def _shift(a: Tensor) -> Tensor:
-    """Row max of ``a [..., N]`` (detached), 0 where the row is all -inf."""
-    m = a.detach().amax(-1, keepdim=True)
-    return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+def _shift(a: Tensor, dim: int = -1) -> Tensor:
+    """Max of ``a`` over ``dim`` (kept, detached), 0 where the slice is all -inf."""
+    return a.detach().amax(dim, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
 
 
-def _log_matmul(a: Tensor, log_M: Tensor, M: Tensor, reach: Tensor, transpose: bool) -> Tensor:
-    """``logsumexp_i(a[k, b, i] + log_M[k, i, j])`` for ``a [K, B, N]`` (``log_M`` transposed if asked).
+def _lse(x: Tensor, dim: int = -1) -> Tensor:
+    """logsumexp with -inf for all -inf slices and finite (zero) gradients there."""
+    m = _shift(x, dim)
+    return _safe_log(torch.exp(x - m).sum(dim)) + m.squeeze(dim)
 
-    Fast path: ``log(exp(a - max) @ M) + max``. Entries whose linear sum fell below
-    ``sqrt(tiny)`` although some finite path reaches them are recomputed with the exact
-    logsumexp, so precision never depends on the float range.
+
+# Transition strategy: None = automatic; tests force "band" or "dense" to cover both kernels.
+_FORCE: Optional[str] = None
+
+
+class _Trans:
+    """The transition step ``log_A`` as an operator on ``[K, B, N]`` log-vectors.
+
+    Two exact kernels:
+      * "band": log_A is -inf outside a band of diagonals ``dmin <= j - i <= dmax`` of width
+        ``W <= N / 2`` (left-to-right models with a maximum jump): each step is a logsumexp over
+        ``W`` shifted views, ``O(K B N W)`` work, exact at any dynamic range.
+      * "dense": the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) + max a``
+        (one bmm), with an exact logsumexp recomputation of the step wherever the product
+        underflowed for a reachable state.
     """
-    m = _shift(a)
-    p = torch.exp(a - m)
-    s = torch.bmm(p, M.transpose(1, 2) if transpose else M)
-    out = _safe_log(s) + m
-    thresh = math.sqrt(torch.finfo(s.dtype).tiny)
-    low = s.detach() < thresh
-    if bool(low.any()):
-        # reachable: some finite a_i with a finite transition (a boolean matmul)
-        fin = torch.isfinite(a.detach()).to(s.dtype)
-        reachable = torch.bmm(fin, reach.transpose(1, 2) if transpose else reach) > 0
-        redo = low & reachable
-        if bool(redo.any()):
-            lm = log_M.transpose(1, 2) if transpose else log_M
-            exact = torch.logsumexp(a.unsqueeze(-1) + lm.unsqueeze(1), dim=-2)  # [K, B, N]
-            out = torch.where(redo, exact, out)
-    return out
+
+    def __init__(self, log_A: Tensor):
+        K, N, _ = log_A.shape
+        self.log_A = log_A
+        self.N = N
+        fin = torch.isfinite(log_A).any(0)  # [N, N]
+        ii, jj = fin.nonzero(as_tuple=True)
+        offs = sorted(set((jj - ii).tolist())) or [0]
+        width = max(max(offs), 0) - min(min(offs), 0) + 1
+        mode = "band" if width * 2 <= N else "dense"
+        if _FORCE is not None:
+            mode = _FORCE
+        self.mode = mode
+        dev = log_A.device
+        ninf = torch.full((), -math.inf, dtype=log_A.dtype, device=dev)
+        if mode == "band":
+            # offsets d = j - i in [dmin, dmax] (0 included); W = band width
+            self.dmin, self.dmax = min(min(offs), 0), max(max(offs), 0)
+            W = self.W = self.dmax - self.dmin + 1
+            q = torch.arange(W, device=dev)
+            ar = torch.arange(N, device=dev)
+            # forward window q of destination j holds source i = j - dmax + q
+            i_f = ar[:, None] - self.dmax + q[None, :]
+            ok_f = (i_f >= 0) & (i_f < N)
+            self.Dfw = torch.where(ok_f, log_A[:, i_f.clamp(0, N - 1), ar[:, None].expand(N, W)], ninf)
+            # backward window q of source i holds destination j = i + dmin + q
+            j_b = ar[:, None] + self.dmin + q[None, :]
+            ok_b = (j_b >= 0) & (j_b < N)
+            self.Dbw = torch.where(ok_b, log_A[:, ar[:, None].expand(N, W), j_b.clamp(0, N - 1)], ninf)
+            self.Dfw = self.Dfw.permute(2, 0, 1).unsqueeze(2).contiguous()  # [W, K, 1, N]
+            self.Dbw = self.Dbw.permute(2, 0, 1).unsqueeze(2).contiguous()
+            self.i_f = i_f.clamp(0, N - 1)  # [N, W] source of each (j, q)
+            self.j_b = j_b.clamp(0, N - 1)  # [N, W] destination of each (i, q)
+        else:
+            self.A = torch.exp(log_A)
+            self.reach = torch.isfinite(log_A).to(log_A.dtype)
+
+    # -- band helpers: W slabs [..., N] (a loop over the band, each slab a contiguous op)
+    def _slabs_fw(self, a: Tensor):
+        """Slab q: ``a[..., j - dmax + q] + log_A[j - dmax + q, j]`` (-inf outside)."""
+        ap = F.pad(a, (self.dmax, -self.dmin), value=-math.inf)
+        N = self.N
+        return [ap[..., q:q + N] + self.Dfw[q] for q in range(self.W)]
+
+    def _slabs_bw(self, v: Tensor):
+        """Slab q: ``log_A[i, i + dmin + q] + v[..., i + dmin + q]`` (-inf outside)."""
+        vp = F.pad(v, (-self.dmin, self.dmax), value=-math.inf)
+        N = self.N
+        return [vp[..., q:q + N] + self.Dbw[q] for q in range(self.W)]
+
+    @staticmethod
+    def _lse_slabs(ys) -> Tensor:
+        m = ys[0].detach()
+        for y in ys[1:]:
+            m = torch.maximum(m, y.detach())
+        m = m.nan_to_num(nan=0.0, neginf=0.0)
+        s = torch.exp(ys[0] - m)
+        for y in ys[1:]:
+            s = s + torch.exp(y - m)
+        return _safe_log(s) + m
+
+    # -- operators
+    def fw(self, a: Tensor) -> Tensor:
+        """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` -> ``[K, B, N]``."""
+        if self.mode == "band":
+            return self._lse_slabs(self._slabs_fw(a))
+        return self._dense(a, transpose=False)
+
+    def bw(self, v: Tensor) -> Tensor:
+        """``logsumexp_j(log_A[k, i, j] + v[k, b, j])`` -> ``[K, B, N]``."""
+        if self.mode == "band":
+            return self._lse_slabs(self._slabs_bw(v))
+        return self._dense(v, transpose=True)
+
+    def vit(self, delta: Tensor) -> Tuple[Tensor, Tensor]:
+        """``max_i(delta_i + log_A[i, j])`` and the argmax ``i`` (lowest index on ties)."""
+        if self.mode == "band":
+            ys = self._slabs_fw(delta)  # q ascending = source ascending
+            best = ys[0]
+            q = torch.zeros(best.shape, dtype=torch.long, device=delta.device)
+            for k, y in enumerate(ys[1:], 1):
+                better = y > best
+                best = torch.where(better, y, best)
+                q = torch.where(better, torch.full_like(q, k), q)
+            src = torch.arange(self.N, device=delta.device) - self.dmax + q
+            return best, src
+        scores = delta.unsqueeze(-1) + self.log_A.unsqueeze(1)  # [K, B, N(from), N(to)]
+        return scores.max(dim=-2)
+
+    def xi_terms(self, a: Tensor, v: Tensor) -> Tensor:
+        """``exp(a_i + log_A_ij + v_j)`` summed over the leading (time) axis of ``a, v [c, K, B, N]``,
+        returned as ``[K, B, N, N]``."""
+        if self.mode == "band":
+            e = torch.stack([torch.exp(a + y).sum(0) for y in self._slabs_bw(v)], -1)  # [K, B, N, W]
+            K, B, N, W = e.shape
+            out = torch.zeros((K, B, N, N), dtype=e.dtype, device=e.device)
+            return out.scatter_add(-1, self.j_b.expand(K, B, N, W), e)
+        lx = a.unsqueeze(-1) + self.log_A[None, :, None] + v.unsqueeze(-2)  # [c, K, B, N, N]
+        return torch.exp(lx).sum(0)
+
+    def xi_chunk_cost(self) -> int:
+        return self.W if self.mode == "band" else self.N
+
+    def _dense(self, a: Tensor, transpose: bool) -> Tensor:
+        M = self.A.transpose(1, 2) if transpose else self.A
+        m = _shift(a)
+        s = torch.bmm(torch.exp(a - m), M)
+        out = _safe_log(s) + m
+        thresh = math.sqrt(torch.finfo(s.dtype).tiny)
+        low = s.detach() < thresh
+        if bool(low.any()):
+            # reachable: some finite a_i with a finite transition (a 0/1 matmul)
+            reach = self.reach.transpose(1, 2) if transpose else self.reach
+            reachable = torch.bmm(torch.isfinite(a.detach()).to(s.dtype), reach) > 0
+            redo = low & reachable
+            if bool(redo.any()):
+                lm = self.log_A.transpose(1, 2) if transpose else self.log_A
+                exact = _lse(a.unsqueeze(-1) + lm.unsqueeze(1), dim=-2)  # [K, B, N]
+                out = torch.where(redo, exact, out)
+        return out
 
 
 # ----------------------------------------------------------------------------- recursions
@@ -168,7 +288,7 @@ def _acc_dtype(dtype):
     return torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
 
 
-def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor):
+def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor, op: Optional[_Trans] = None):
     """Max-normalized forward pass on ``lb [T, K, B, N]``.
 
     Returns ``alpha_hat [T, K, B, N]`` (each row's max is 0, or all -inf) and the per-step
@@ -176,14 +296,13 @@ def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor):
     alpha_hat O(1) is what keeps float32 posteriors exact at T = 10,000 (absolute log-alpha
     values reach 1e5 there, where float32 resolves only ~0.01).
     """
-    A = torch.exp(log_A)
-    reach = torch.isfinite(log_A).to(lb.dtype)
+    op = op or _Trans(log_A)
     a = log_pi.unsqueeze(1) + lb[0]
     m = _shift(a)
     a = a - m
     hats, shifts = [a], [m.squeeze(-1)]
     for t in range(1, lb.shape[0]):
-        a = _log_matmul(a, log_A, A, reach, transpose=False) + lb[t]
+        a = op.fw(a) + lb[t]
         m = _shift(a)
         a = a - m
         hats.append(a)
@@ -191,21 +310,20 @@ def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor):
     return torch.stack(hats, 0), torch.stack(shifts, 0)
 
 
-def _backward_hat(lb: Tensor, log_A: Tensor, lengths: Tensor):
+def _backward_hat(lb: Tensor, log_A: Tensor, lengths: Tensor, op: Optional[_Trans] = None):
     """Max-normalized backward pass: ``log_beta_t = beta_hat_t + sum_{s >= t} S_s``.
 
     Returns ``beta_hat [T, K, B, N]`` (0 at and after each sequence's last frame) and ``S [T, K, B]``
     (0 at and after the last frame).
     """
     T, K, B, N = lb.shape
-    A = torch.exp(log_A)
-    reach = torch.isfinite(log_A).to(lb.dtype)
+    op = op or _Trans(log_A)
     zero = torch.zeros((), dtype=lb.dtype, device=lb.device)
     at_end = (torch.arange(T, device=lb.device)[:, None] >= (lengths - 1)[None, :])  # [T, B]
     bt = torch.zeros((K, B, N), dtype=lb.dtype, device=lb.device)
     hats, shifts = [bt], [torch.zeros((K, B), dtype=lb.dtype, device=lb.device)]
     for t in range(T - 2, -1, -1):
-        raw = _log_matmul(lb[t + 1] + bt, log_A, A, reach, transpose=True)
+        raw = op.bw(lb[t + 1] + bt)
         S = _shift(raw)
         end = at_end[t][None, :, None]
         bt = torch.where(end, zero, raw - S)
@@ -308,8 +426,9 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     B, T, K, N = _check_model(log_b, log_pi, log_A)
     lb, lengths, valid = _prepare(log_b, lengths)
     dtype, device = log_b.dtype, log_b.device
-    ahat, m = _forward_hat(lb, log_pi, log_A)
-    bhat, S = _backward_hat(lb, log_A, lengths)
+    op = _Trans(log_A)
+    ahat, m = _forward_hat(lb, log_pi, log_A, op)
+    bhat, S = _backward_hat(lb, log_A, lengths, op)
     ar = torch.arange(B, device=device)
     last = lengths - 1
     C = _cumsum(m, 0)
@@ -333,14 +452,12 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         shift = (G[:-1].squeeze(-1) + S[:-1])  # [T-1, K, B]
         a = torch.where(ok_next[..., None], ahat[:-1] - shift[..., None], ninf)  # [T-1, K, B, N]
         v = lb[1:] + bhat[1:]  # [T-1, K, B, N]
-        lA = log_A[None, :, None]  # [1, K, 1, N, N]
-        per_t = B * K * N * N
+        per_t = B * K * N * op.xi_chunk_cost()
         step = max(1, int(chunk_elems // max(per_t, 1)))
         acc = torch.zeros((K, B, N, N), dtype=dtype, device=device)
         for s in range(0, T - 1, step):
             e = min(T - 1, s + step)
-            lx = a[s:e, :, :, :, None] + lA + v[s:e, :, :, None, :]  # [c, K, B, N, N]
-            acc = acc + torch.exp(lx).sum(0)
+            acc = acc + op.xi_terms(a[s:e], v[s:e])
         xi_sum = acc.permute(1, 0, 2, 3)
     return log_gamma, xi_sum, loglik
 
@@ -366,13 +483,12 @@ def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     device = log_b.device
     idx_dtype = torch.int16 if N < 2 ** 15 else torch.int64
     delta = log_pi.unsqueeze(1) + lb[0]  # [K, B, N]
-    lA = log_A.unsqueeze(1)  # [K, 1, N, N]
+    op = _Trans(log_A)
     last = (lengths - 1)  # [B]
     final = torch.where((last == 0)[None, :, None], delta, torch.zeros_like(delta))
     psis = []
     for t in range(1, T):
-        scores = delta.unsqueeze(-1) + lA  # [K, B, N(from), N(to)]
-        best, arg = scores.max(dim=-2)
+        best, arg = op.vit(delta)
         psis.append(arg.to(idx_dtype))
         delta = best + lb[t]
         final = torch.where((last == t)[None, :, None], delta, final)
