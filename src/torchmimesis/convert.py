@@ -745,8 +745,9 @@ def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m
     step = {"to": "cartesian", "method": method, "noise_m": _noise_repr(noise_m)}
     new_cache = None
     if method == "jacobian":
-        # reverse-mode autograd of the composed map, one batched backward pass: measured 7x faster
-        # here than Humanoid.marker_jacobian's jacfwd-under-vmap for 540 Gaussians (0.25 s vs 1.8 s)
+        # reverse-mode autograd of the composed map, one batched backward pass (540 Gaussians:
+        # 0.35 s; Humanoid.marker_jacobian took 3.2 s on its first call, 0.13 s once warm; a
+        # conversion is done once, so the cold cost is the one that matters)
         mu, Sigma, cross = propagate_linearized(fk, m, C, chunk_size=chunk_size)
     elif method == "monte_carlo":
         mu, Sigma, cross, (theta, x) = propagate_monte_carlo(
