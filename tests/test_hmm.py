@@ -137,12 +137,13 @@ def _hmmlearn_em(params, seqs, n_iter):
     return ref
 
 
-def test_one_em_step_equals_hmmlearn():
+@pytest.mark.parametrize("N,topology", [(3, "ergodic"), (8, "left-to-right")])
+def test_one_em_step_equals_hmmlearn(N, topology):
     """hmmlearn (0.3.3) centres the full covariance statistic on the OLD means, i.e. its
     covariance is the exact ML one plus (mu_new - mu_old)(mu_new - mu_old)^T; the other
-    parameters and the E-step log-likelihood are identical."""
-    N, M, D = 3, 2, 3
-    params = random_model(N, M, D, 21)
+    parameters and the E-step log-likelihood are identical (dense and banded transitions)."""
+    M, D = 2, 3
+    params = random_model(N, M, D, 21, topology=topology)
     seqs = sample_seqs(to_hmmlearn(*params), [30, 25, 40], seed=4)
     ref = _hmmlearn_em(params, seqs, 1)
     t = [torch.as_tensor(p, **F64)[None] for p in params]

@@ -241,9 +241,12 @@ def _expected_transitions(log_alpha: Tensor, lbb: Tensor, log_A: Tensor, loglik:
     la = torch.where(valid_next[..., None], log_alpha[:, :-1] - loglik[:, None, :, None], ninf)
     lb1 = lbb[:, 1:]
     offs = _band_offsets(torch.exp(log_A))
-    if offs is None:
-        lx = la[..., :, None] + lb1[..., None, :]                          # [S, T-1, K, N, N]
-        return torch.exp(torch.logsumexp(lx.flatten(0, 1), dim=0) + log_A)
+    if offs is None:                       # dense: chunks of frames bound the [.., N, N] memory
+        la_f, lb_f = la.flatten(0, 1), lb1.flatten(0, 1)                   # [F, K, N]
+        step = max(1, (1 << 23) // (K * N * N))
+        parts = [torch.logsumexp(la_f[i:i + step, :, :, None] + lb_f[i:i + step, :, None, :], 0)
+                 for i in range(0, la_f.shape[0], step)]
+        return torch.exp(torch.logsumexp(torch.stack(parts), 0) + log_A)
     out = torch.zeros(K, N, N, dtype=log_alpha.dtype, device=log_alpha.device)
     i = torch.arange(N, device=log_alpha.device)
     for o in offs:
