@@ -52,7 +52,8 @@ class PoseInfo:
             and reprojected static markers (NaN where invalid).
         n_markers: [...] long, static markers used per frame ("frame") or in total ("sequence").
         markers_used: [..., S] bool per frame ("frame") or [..., T, S] ("sequence").
-        valid: [...] bool, False where no pose could be estimated (only with on_invalid="nan").
+        valid: [...] bool, False where no pose could be estimated (only with on_invalid="nan";
+            the transform is all NaN there).
         n_frames: [...] long, frames used per sequence ("sequence"), else None.
         T_paper: [..., 4, 4] the paper method's estimate (the refined one's start).
         sor_sweeps: SOR sweeps run; lm_iterations: LM iterations run (0 for "paper").
@@ -109,17 +110,21 @@ def _cubic_real_roots(A, B, C, D):
     return roots - b[..., None] / 3
 
 
-def sor_scales(rays, model_dist, mask, k0, omega=1.5, tol=1e-12, max_sweeps=1000, rescale=True):
+def sor_scales(rays, model_dist, mask, k0, omega=1.2, tol=1e-13, max_sweeps=1000, rescale=True,
+               exact_sweeps=10):
     """Per-marker scale factors by successive over-relaxation on W(h) (eq 17-18).
 
     Args:
         rays: [N, S, 3] rays (z = focal); model_dist: [S, S] model distances;
         mask: [N, S] bool visible; k0: [N] starting scale (eq 16) or [N, S] per marker.
-        omega: over-relaxation factor in (0, 2); tol: stop when max |h* - 1| < tol;
+        omega: over-relaxation factor in (0, 2); tol: stop when every |h* - 1| < tol;
         max_sweeps: sweep limit.
         rescale: after each sweep also take the exact common-scale step (all k_i times one s,
             the minimiser of the total W); this accelerates the slow common depth mode of the
             marker-wise relaxation and does not change its fixed points.
+        exact_sweeps: sweeps in which h* is the global minimiser of the quartic W(h) (roots of
+            its cubic derivative); later sweeps take three Newton steps from h = 1, which find
+            the same local minimiser once the iteration has settled.
 
     Returns:
         (k [N, S], sweeps run).
@@ -128,49 +133,58 @@ def sor_scales(rays, model_dist, mask, k0, omega=1.5, tol=1e-12, max_sweeps=1000
     k = (k0[:, None] if k0.ndim == 1 else k0).expand(N, S).clone()
     k = torch.where(mask, k, torch.ones_like(k))
     w = mask.to(rays.dtype)
+    G = rays @ rays.transpose(-1, -2)                                 # [N, S, S] ray Gram matrix
+    Gd = torch.diagonal(G, dim1=-2, dim2=-1)                          # [N, S]
     D2 = model_dist ** 2
-    pair = (mask[:, :, None] & mask[:, None]).to(rays.dtype)
+    pair = w[:, :, None] * w[:, None]
+    eyeS = torch.eye(S, dtype=rays.dtype, device=rays.device)
+    wjs = [w * (1 - eyeS[i]) for i in range(S)]
+    ns = [x.sum(-1) for x in wjs]
     sweeps = 0
     for sweeps in range(1, max_sweeps + 1):
         step = torch.zeros(N, dtype=rays.dtype, device=rays.device)
+        exact = sweeps <= exact_sweeps
         for i in range(S):
-            p = k[..., None] * rays                                   # [N, S, 3]
-            pi = p[:, i]
-            a = (pi * pi).sum(-1)                                     # [N]
-            bj = (p * pi[:, None]).sum(-1)                            # [N, S]
-            gj = (p * p).sum(-1) - D2[i]
-            wj = w.clone()
-            wj[:, i] = 0
-            n = wj.sum(-1)
+            wj, n = wjs[i], ns[i]
+            ki = k[:, i]
+            a = ki * ki * Gd[:, i]                                    # |p_i|^2
+            bj = ki[:, None] * k * G[:, i]                            # p_i . p_j
+            gj = k * k * Gd - D2[i]                                   # |p_j|^2 - D_ij^2
             A = n * a * a
             B = -3 * a * (wj * bj).sum(-1)
             C = (wj * (2 * bj * bj + a[:, None] * gj)).sum(-1)
             Dc = -(wj * bj * gj).sum(-1)
             act = mask[:, i] & (n > 0) & (a > 0)
             A1 = torch.where(act, A, torch.ones_like(A))
-            roots = _cubic_real_roots(A1, B, C, Dc)                   # [N, 3]
-            h = roots[..., :, None]
-            W = (wj[:, None] * (a[:, None, None] * h * h - 2 * bj[:, None] * h + gj[:, None]) ** 2).sum(-1)
-            W = torch.where(roots > 0, W, torch.full_like(W, math.inf))     # depths stay positive
-            hs = torch.gather(roots, 1, W.argmin(1, keepdim=True))[:, 0]
-            for _ in range(2):                                        # Newton polish of W'(h) = 0
-                f = ((A * hs + B) * hs + C) * hs + Dc
-                fp = (3 * A * hs + 2 * B) * hs + C
-                hs = torch.where(act & (fp > 0), hs - f / torch.where(fp > 0, fp, torch.ones_like(fp)), hs)
+            if exact:
+                roots = _cubic_real_roots(A1, B, C, Dc)               # [N, 3]
+                h = roots[..., :, None]
+                W = (wj[:, None] * (a[:, None, None] * h * h - 2 * bj[:, None] * h + gj[:, None]) ** 2).sum(-1)
+                W = torch.where(roots > 0, W, torch.full_like(W, math.inf))   # depths stay positive
+                hs = torch.gather(roots, 1, W.argmin(1, keepdim=True))[:, 0]
+                newton = 2
+            else:
+                hs = torch.ones_like(a)
+                newton = 3
+            for _ in range(newton):                                   # Newton on W'(h) = 0
+                f = ((A1 * hs + B) * hs + C) * hs + Dc
+                fp = (3 * A1 * hs + 2 * B) * hs + C
+                hs = torch.where(fp > 0, hs - f / torch.where(fp > 0, fp, torch.ones_like(fp)), hs)
             hs = torch.where(act & torch.isfinite(hs) & (hs > 0), hs, torch.ones_like(hs))
             fac = 1 + omega * (hs - 1)
-            k[:, i] = k[:, i] * torch.where(fac > 0.5 * hs, fac, hs)      # over-relax, keep k > 0
+            k[:, i] = ki * torch.where(fac > 0.5 * hs, fac, hs)       # over-relax, keep k > 0
             step = torch.maximum(step, (hs - 1).abs())
         if rescale:
             # common-mode step: the scale s minimising sum_ij (s^2 |p_i - p_j|^2 - D_ij^2)^2
-            p = k[..., None] * rays
-            d2 = ((p[:, :, None] - p[:, None]) ** 2).sum(-1) * pair
+            kk = k[:, :, None] * k[:, None]
+            d2 = (k * k * Gd)[:, :, None] + (k * k * Gd)[:, None] - 2 * kk * G
+            d2 = d2 * pair
             num, den = (d2 * D2).sum((1, 2)), (d2 * d2).sum((1, 2))
             s = torch.sqrt(torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)),
                                        torch.ones_like(den)))
             k = k * s[:, None]
             step = torch.maximum(step, (s - 1).abs())
-        if sweeps % 5 == 0 or sweeps == max_sweeps:
+        if sweeps % 2 == 0 or sweeps == max_sweeps:
             if not bool((step > tol).any()):
                 break
     return k, sweeps
@@ -299,8 +313,23 @@ def _lm_two_starts(R0, t0, R1, t1, invalid, model, uv, w, camera, iterations):
     R, t, cost, its = _lm(torch.cat([R0, R1]), torch.cat([t0, t1]), model, torch.cat([uv, uv]),
                           torch.cat([w, w]), camera, iterations)
     second = cost[n:] < cost[:n]
-    return (torch.where(second[:, None, None], R[n:], R[:n]), torch.where(second[:, None], t[n:], t[:n]),
-            torch.where(second, cost[n:], cost[:n]), its)
+    R = torch.where(second[:, None, None], R[n:], R[:n])
+    t = torch.where(second[:, None], t[n:], t[:n])
+    cost = torch.where(second, cost[n:], cost[:n])
+    # third start: the depth-flipped (Necker) image of the best refined pose, which holds the
+    # other local minimum of a nearly planar target's reprojection error
+    mask = w[:, 0] > 0
+    P = torch.einsum("nij,sj->nsi", R, model) + t[:, None]
+    c = (w[:, 0, :, None] * P).sum(1) / w[:, 0].sum(-1).clamp(min=1)[:, None]
+    nrm = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp(min=1e-300)
+    Pf = P - 2 * ((P - c[:, None]) * nrm[:, None]).sum(-1, keepdim=True) * nrm[:, None]
+    Rf, tf = kabsch(model, Pf, mask)
+    Rf = torch.where(invalid[:, None, None], eye, Rf)
+    tf = torch.where(invalid[:, None], t0, tf)
+    R2, t2, c2, its2 = _lm(Rf, tf, model, uv, w, camera, iterations)
+    third = c2 < cost
+    return (torch.where(third[:, None, None], R2, R), torch.where(third[:, None], t2, t),
+            torch.where(third, c2, cost), max(its, its2))
 
 
 # ---------------------------------------------------------------------------------- checks
@@ -329,8 +358,8 @@ def _spread_rank2(points, mask):
 # ---------------------------------------------------------------------------------- public
 def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Camera,
                   method: str = "refined", reduce: str = "frame", return_info: bool = False,
-                  on_invalid: str = "raise", omega: float = 1.2, sor_tol: float = 1e-13,
-                  max_sweeps: int = 300, lm_iterations: int = 50):
+                  on_invalid: str = "raise", omega: float = 1.2, sor_tol: float = 1e-10,
+                  max_sweeps: int | None = None, lm_iterations: int = 50):
     """Estimate T_CD from the pixels of the visible static markers.
 
     Args:
@@ -344,7 +373,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         return_info: also return a `PoseInfo`.
         on_invalid: "raise" (ValueError naming the frames) or "nan" (NaN transform, valid=False)
             for frames ("frame") / sequences ("sequence") without three usable static markers.
-        omega, sor_tol, max_sweeps: the SOR of eq 17-18.
+        omega, sor_tol, max_sweeps: the SOR of eq 17-18 (max_sweeps None: 1000 for "paper",
+            30 for "refined", whose LM needs only the right basin).
         lm_iterations: LM iteration limit (stops earlier once converged).
 
     Returns:
@@ -454,6 +484,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     use = visf & ~frame_invalid[:, None]
 
     # ---- paper method, every usable frame at once
+    if max_sweeps is None:
+        max_sweeps = 1000 if method == "paper" else 30
     k0 = rough_scale(rays, Dm, use)
     k0 = torch.where(torch.isfinite(k0), k0, torch.ones_like(k0))
     kA, sweeps = sor_scales(rays, Dm, use, k0, omega=omega, tol=sor_tol, max_sweeps=max_sweeps)
@@ -475,9 +507,10 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         Fm = frame_from_three(model[i0], model[i1], model[i2])
         if abs(float(torch.linalg.det(Fm))) < 1e-9:
             raise ValueError
-        Fo = frame_from_three(P[:, i0], P[:, i1], P[:, i2])
+        Ps = torch.where(have3[:, None, None], P, model.expand_as(P))      # safe where unused
+        Fo = frame_from_three(Ps[:, i0], Ps[:, i1], Ps[:, i2])
         R3 = nearest_rotation(Fo @ torch.linalg.inv(Fm))
-        t3 = P[:, i0] - (R3 @ model[i0])
+        t3 = Ps[:, i0] - (R3 @ model[i0])
         R_p = torch.where(have3[:, None, None], R3, Rk)
         t_p = torch.where(have3[:, None], t3, tk)
     except ValueError:
@@ -504,6 +537,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         nused = use.sum(-1)
         rms = torch.sqrt(cost / nused.clamp(min=1).to(dt))
         rms = torch.where(frame_invalid, torch.full_like(rms, float("nan")), rms)
+        T = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T)
+        T_paper = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T_paper)
         T = T.reshape(*batch, 4, 4)
         if not return_info:
             return T
@@ -565,7 +600,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     R = torch.where(seq_invalid[:, None, None], torch.full_like(R, float("nan")), R)
     t = torch.where(seq_invalid[:, None], torch.full_like(t, float("nan")), t)
     rms = torch.where(seq_invalid, torch.full_like(rms, float("nan")), rms)
-    T = make_transform(R, t).reshape(*sb, 4, 4)
+    T = make_transform(R, t)
+    T = torch.where(seq_invalid[:, None, None], torch.full_like(T, float("nan")), T).reshape(*sb, 4, 4)
     if not return_info:
         return T
     T_paper = torch.where(seq_invalid[:, None, None], torch.full_like(T_paper, float("nan")), T_paper)
