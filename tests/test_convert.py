@@ -662,3 +662,31 @@ def test_marker_space_symbols_without_joint_moments_convert_too(humanoid, camera
         b = symbols_to_image(symbols_transform(lin, T), camera, method, n_samples=3000, generator=gen(0))
         assert a.cross_covars is None and a.joint_means is None
         assert rel(a.means, b.means) < 1e-3 and rel(a.covars, b.covars) < 0.05
+
+
+def test_spherical_means_and_observations_share_one_longitude_window_per_marker():
+    # two Gaussians whose marker 5 sits just either side of the +-pi cut (left of the image centre)
+    cart, _ = random_joint_gaussian_sample_set(K=1, N=2, S=200, seed=3)
+    mu = torch.zeros(2, 16, 3, dtype=F64)
+    mu[:] = torch.tensor([0.3, 0.2, 3.0], dtype=F64)
+    mu[0, 5] = torch.tensor([-0.5, 0.01, 3.0], dtype=F64)      # longitude ~ +3.12
+    mu[1, 5] = torch.tensor([-0.5, -0.01, 3.0], dtype=F64)     # longitude ~ -3.12
+    cov = (1e-6 * torch.eye(48, dtype=F64)).expand(2, 48, 48)
+    cam = cart.with_emissions(means=mu.reshape(1, 2, 1, 48), covars=cov.reshape(1, 2, 1, 48, 48), space="camera",
+                              joint_means=cart.joint_means, joint_covars=cart.joint_covars,
+                              cross_covars=torch.zeros(1, 2, 1, 3, 48, dtype=F64))
+    sph = symbols_to_spherical(cam, "spherical", "jacobian")
+    lon = sph.means[0, :, 0, 16]
+    assert abs(float(lon[0] - lon[1])) < 0.05                   # same side of the window, not 2 pi apart
+    assert abs(abs(float(cv.longitude_center(sph)[5])) - math.pi) < 1e-6
+    obs = torch.tensor([[-0.5, -0.011, 3.0]] * 16, dtype=F64)
+    raw = torch.stack([obs.norm(dim=-1), torch.atan2(obs[:, 1], obs[:, 0]),
+                       torch.atan2(obs[:, :2].norm(dim=-1), obs[:, 2])], -1).flatten()
+    w = cv.wrap_spherical(raw, sph)
+    assert raw[16] < 0 and abs(float(w[16] - lon[1])) < 5e-3     # observation wrapped next to the means
+    torch.testing.assert_close(torch.remainder(w - raw, 2 * math.pi).reshape(16, 3)[:, 1].cos(),
+                               torch.ones(16, dtype=F64))
+    with pytest.raises(ValueError, match=r"x must be \[..., 48\]"):
+        cv.wrap_spherical(raw[:32], sph)
+    with pytest.raises(ValueError, match="needs symbols in space 'spherical'"):
+        cv.longitude_center(cam)

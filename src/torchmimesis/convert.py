@@ -63,6 +63,8 @@ __all__ = [
     "symbols_to_image",
     "symbols_to_spherical",
     "convert_for_view",
+    "wrap_spherical",
+    "longitude_center",
     "METHODS",
     "DEFAULT_NOISE_M",
     "DEFAULT_NOISE_PX",
@@ -1023,8 +1025,10 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
 
     ``param="spherical"`` (eq 8, space ``"spherical"``, 48-D ``(rho, theta, phi)`` per marker; the
     scorer treats rho as missing): longitudes of particles are unwrapped around the longitude
-    of the Gaussian's mean marker position, and the resulting mean is wrapped back into
-    (-pi, pi]. The longitude about the optical axis is ill-conditioned near the image centre
+    of the Gaussian's mean marker position; the mean longitudes are then put into one window
+    per marker, ``(c_k - pi, c_k + pi]`` with ``c_k`` the circular mean over the set's Gaussians
+    (``meta["conversions"][-1]["longitude_center"]``), and observations must be put into the
+    same windows with :func:`wrap_spherical` before scoring. The longitude about the optical axis is ill-conditioned near the image centre
     (``d theta / d p ~ 1 / sqrt(x^2 + y^2)``), so ``param="ray"`` (space ``"ray"``, 32-D
     ``(x/z, y/z)`` per marker: the undistorted normalised image coordinates) is offered as the
     well-conditioned alternative (see bench/convert.py for the comparison).
@@ -1072,17 +1076,67 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
         symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
         progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
         max_dropped=max_dropped)
-    if param == "spherical":   # wrap the mean longitude back into (-pi, pi]
+    center = None
+    if param == "spherical":
+        # one longitude window per marker for the whole set: centred on the circular mean of the
+        # Gaussians' mean longitudes, so that no state's mean sits across the +-pi cut from
+        # another's; observations go into the same window with wrap_spherical(x, symbols)
         mu = mu.unflatten(-1, (K, 3))
         lon = mu[..., 1]
-        lon = math.pi - torch.remainder(math.pi - lon, 2 * math.pi)
+        center = torch.atan2(torch.sin(lon).mean(0), torch.cos(lon).mean(0))          # [K]
+        lon = _wrap_to(lon, center)
         mu = torch.stack([mu[..., 0], lon, mu[..., 2]], -1).flatten(-2)
     (jm, jc, _), lead = _joint_params(symbols)
     step = {"to": param, "method": used, "cached": cached, "noise_rad": _noise_repr(noise_rad),
             "dropped_particles": dropped}
     if param == "spherical":
         step["noise_rho_m"] = float(noise_rho_m)
+        step["longitude_center"] = [float(c) for c in center]
     return _emit(symbols, lead, mu, Sigma, cross, jm, jc, param, noise, step)
+
+
+def _wrap_to(lon: Tensor, center: Tensor) -> Tensor:
+    """Longitudes into the window ``(center - pi, center + pi]``."""
+    return center - torch.remainder(center - lon + math.pi, 2 * math.pi) + math.pi
+
+
+def longitude_center(symbols) -> Tensor:
+    """``[K]`` per-marker centre of the longitude window of a spherical set (see
+    :func:`symbols_to_spherical`)."""
+    if getattr(symbols, "space", None) != "spherical":
+        raise ValueError(f"longitude_center needs symbols in space 'spherical', got "
+                         f"{getattr(symbols, 'space', type(symbols).__name__)!r}")
+    for step in reversed((symbols.meta or {}).get("conversions", [])):
+        if step.get("to") == "spherical" and "longitude_center" in step:
+            return torch.tensor(step["longitude_center"], dtype=symbols.means.dtype,
+                                device=symbols.means.device)
+    # no record (e.g. built by hand): the circular mean of the set's longitudes
+    lon = symbols.means.reshape(-1, symbols.means.shape[-1] // 3, 3)[..., 1]
+    return torch.atan2(torch.sin(lon).mean(0), torch.cos(lon).mean(0))
+
+
+def wrap_spherical(x: Tensor, symbols) -> Tensor:
+    """Put observed spherical coordinates into the longitude windows of a spherical symbol set.
+
+    eq 8's longitude jumps by 2 pi across its cut (x < 0, y = 0 in {C}: left of the image centre
+    on the centre row); a marker observed there and a state mean on the other side would differ
+    by about 2 pi. :func:`symbols_to_spherical` wraps every mean longitude into one window per
+    marker; this wraps observations the same way.
+
+    Args:
+        x: ``[..., 3K]`` (rho, theta, phi) per marker, as from ``cartesian_to_spherical``.
+        symbols: ``ProtoSymbols`` in space ``"spherical"``.
+
+    Returns:
+        ``[..., 3K]`` with every theta in ``(center_k - pi, center_k + pi]``.
+    """
+    c = longitude_center(symbols)
+    K = c.shape[0]
+    if not isinstance(x, Tensor) or x.shape[-1] != 3 * K:
+        raise ValueError(f"x must be [..., {3 * K}] spherical coordinates, got "
+                         f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
+    s = x.unflatten(-1, (K, 3))
+    return torch.stack([s[..., 0], _wrap_to(s[..., 1], c.to(x.dtype)), s[..., 2]], -1).flatten(-2)
 
 
 def convert_for_view(cartesian_symbols, T_CD, camera=None, space: str = "image", **kwargs):
