@@ -31,6 +31,20 @@ Caching: what does not depend on the view is computed once. ``symbols_to_cartesi
 rigid map; ``to_image`` / ``to_spherical`` then only rigidly move and project the cached particles,
 so a new view never runs forward kinematics again. For the linearized method the composed Jacobian
 ``J_proj(mu_C) R J_D`` gives ``J_proj Sigma_C J_proj^T`` exactly, so the moments suffice.
+Without a cache (a set loaded from disk, or moved to another device/dtype) a view propagates the
+joint Gaussian of ``(theta, x_C)`` (moments and ``cross_covars``) through the projection.
+
+Choices the paper leaves open (measured in bench/convert.py):
+
+* Monte Carlo particles are moment-matched by default: each Gaussian's standard-normal draws are
+  whitened so the particles' mean and (1/nS) covariance equal mu_theta and Sigma_theta exactly.
+  Linear maps are then exact, and on the humanoid nS = 100 matched particles are about as
+  accurate as nS = 10,000 plain ones. ``moment_match=False`` gives the paper's plain estimator.
+* The unscented transform uses ``kappa = 3 - J`` (points at +-sqrt(3) sigma); ``kappa = 0``
+  with J = 20 puts them at 4.5 sigma and its covariance is worse than the linearization's.
+* Particles with a marker behind the camera are dropped (they are invisible) and counted in
+  ``meta``; more than ``max_dropped`` (5 %) of one Gaussian's particles raises.
+* Spherical sets keep one longitude window per marker (:func:`wrap_spherical` for observations).
 
 Shapes: ``K`` symbols, ``N`` states, ``M`` mixture components, ``G = K * N * M`` Gaussians,
 ``J`` joints (20), ``S`` particles per Gaussian, marker-major vectors (DESIGN section 3).
