@@ -38,8 +38,9 @@ Choices the paper leaves open (measured in bench/convert.py):
 
 * Monte Carlo particles are moment-matched by default: each Gaussian's standard-normal draws are
   whitened so the particles' mean and (1/nS) covariance equal mu_theta and Sigma_theta exactly.
-  Linear maps are then exact, and on the humanoid nS = 100 matched particles are about as
-  accurate as nS = 10,000 plain ones. ``moment_match=False`` gives the paper's plain estimator.
+  Linear maps are then exact; on the humanoid nS = 1,000 matched particles give the covariance
+  as accurately as 10,000 plain ones, and 100 matched ones already beat 10,000 plain ones on the
+  mean. ``moment_match=False`` gives the paper's plain estimator.
 * The unscented transform uses ``kappa = 3 - J`` (points at +-sqrt(3) sigma); ``kappa = 0``
   with J = 20 puts them at 4.5 sigma and its covariance is worse than the linearization's.
 * Particles with a marker behind the camera are dropped (they are invisible) and counted in
