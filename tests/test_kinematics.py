@@ -500,8 +500,15 @@ def test_urdf_other_malformations(tmp_path):
     bad_xyz = _TWO.format(joints="""
       <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><origin xyz="0 nan 0"/></joint>
       <joint name="j2" type="revolute"><parent link="b"/><child link="c"/></joint>""")
-    with pytest.raises(ValueError, match="origin xyz"):
+    with pytest.raises(ValueError, match="path: joint 'j1' origin xyz"):
         Humanoid.from_urdf(_write(tmp_path, bad_xyz, "nx.urdf"), ["b"], [])
+    bad_limit = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><limit lower="x" upper="1"/></joint>
+      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/><limit lower="1" upper="-1"/></joint>""")
+    with pytest.raises(ValueError, match="path: joint 'j1' has a non-numeric <limit>"):
+        Humanoid.from_urdf(_write(tmp_path, bad_limit, "bl.urdf"), ["b"], [])
+    with pytest.raises(ValueError, match="path: joint 'j2' has lower limit"):
+        Humanoid.from_urdf(_write(tmp_path, bad_limit.replace('lower="x"', 'lower="0"'), "bl2.urdf"), ["b"], [])
     with pytest.raises(TypeError, match="dtype"):
         Humanoid.default(dtype=torch.int32)
 

@@ -6,9 +6,12 @@
   reference implementation, and
 * through a positions-only, frame-major FK written here in plain torch (`_FastTree`): joint
   frames are composed level by level over the tree (all joints at the same depth in one batched
-  product), each joint's local rotation by Rodrigues' formula with pre-multiplied constants. It is
-  the default path of `Humanoid.marker_positions` and of `Humanoid.marker_jacobian` (forward-mode
-  autograd through it with ``torch.func``), and the tests keep it equal to pytorch-kinematics.
+  GEMM), each kept in a basis whose z is the joint axis so that the joint's own rotation only mixes
+  two columns with cos/sin. It is the default path of `Humanoid.marker_positions` and of
+  `Humanoid.marker_jacobian` (forward-mode autograd through it with ``torch.func``; it also works
+  under vmap/jacrev, which pytorch-kinematics 0.10 does not), and the tests keep it equal to
+  pytorch-kinematics. `marker_jacobian(method="analytic")` gives the joint-axis Jacobian from the
+  same pass without autograd.
 
 Frame {D}: the URDF root link; for the bundled humanoid its origin is the waist marker, x forward,
 y to the demonstrator's left, z up; metres and radians.
@@ -85,9 +88,9 @@ def _floats(s, n, default, what):
     try:
         v = tuple(float(x) for x in s.split())
     except ValueError:
-        raise ValueError(f"urdf: {what} must be {n} numbers, got {s!r}") from None
+        raise ValueError(f"{what} must be {n} numbers, got {s!r}") from None
     if len(v) != n or not all(math.isfinite(x) for x in v):
-        raise ValueError(f"urdf: {what} must be {n} finite numbers, got {s!r}")
+        raise ValueError(f"{what} must be {n} finite numbers, got {s!r}")
     return v
 
 
@@ -131,17 +134,20 @@ def _parse_urdf(text: str, argname: str) -> _Urdf:
             raise ValueError(f"{argname}: link {child!r} has two parent joints "
                              f"({parent_joint[child].name!r}, {name!r}); URDF must be a tree")
         o_el, a_el, l_el = el.find("origin"), el.find("axis"), el.find("limit")
-        xyz = _floats(None if o_el is None else o_el.get("xyz"), 3, (0.0, 0.0, 0.0), f"joint {name!r} origin xyz")
-        rpy = _floats(None if o_el is None else o_el.get("rpy"), 3, (0.0, 0.0, 0.0), f"joint {name!r} origin rpy")
-        axis = _floats(None if a_el is None else a_el.get("xyz"), 3, (1.0, 0.0, 0.0), f"joint {name!r} axis")
+        xyz = _floats(None if o_el is None else o_el.get("xyz"), 3, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin xyz")
+        rpy = _floats(None if o_el is None else o_el.get("rpy"), 3, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin rpy")
+        axis = _floats(None if a_el is None else a_el.get("xyz"), 3, (1.0, 0.0, 0.0), f"{argname}: joint {name!r} axis")
         norm = math.sqrt(sum(a * a for a in axis))
         if jtype != "fixed" and norm < 1e-12:
             raise ValueError(f"{argname}: joint {name!r} has a zero axis")
         axis = tuple(a / norm for a in axis) if norm > 0 else axis
         lower, upper = -math.inf, math.inf
         if jtype in ("revolute", "prismatic") and l_el is not None:
-            lower = float(l_el.get("lower", "-inf"))
-            upper = float(l_el.get("upper", "inf"))
+            try:
+                lower = float(l_el.get("lower", "-inf"))
+                upper = float(l_el.get("upper", "inf"))
+            except ValueError:
+                raise ValueError(f"{argname}: joint {name!r} has a non-numeric <limit>") from None
             if not lower <= upper:
                 raise ValueError(f"{argname}: joint {name!r} has lower limit {lower} > upper {upper}")
         j = _Joint(name, jtype, parent, child, xyz, rpy, axis, lower, upper)
@@ -658,8 +664,10 @@ class Humanoid:
         Args:
             theta: [..., J] joint angles, the model's dtype and device.
             method: "fast": forward-mode autograd (`torch.func.jacfwd` under `vmap`) through the
-                plain-torch FK (default); "pytorch_kinematics": reverse mode,
-                `torch.autograd.functional.jacobian` through `forward_kinematics_tensor`.
+                plain-torch FK (default; the first call in a process pays about 2 s of functorch
+                start-up); "analytic": the joint-axis columns w_j x (p_m - o_j) from the fast FK's
+                frames, no autograd (about 10-20x faster, same values to 1e-15); "pytorch_kinematics":
+                reverse mode, `torch.autograd.functional.jacobian` through `forward_kinematics_tensor`.
 
         Returns:
             [..., 3K, J].

@@ -47,10 +47,10 @@
   <link name="r_toe"/>
   <joint name="r_toe_fixed" type="fixed"><parent link="r_ankle_roll_link"/><child link="r_toe"/><origin xyz="0.15 0 -0.05" rpy="0 0 0"/></joint>
   <!-- right arm: columns 7-10 -->
-  <link name="r_shoulder_roll_link"/>
-  <joint name="r_shoulder_roll" type="revolute"><parent link="trunk"/><child link="r_shoulder_roll_link"/><origin xyz="0 -0.19 0.48" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-1.99" upper="2.83" effort="100" velocity="10"/></joint>
+  <link name="r_shoulder_pitch_link"/>
+  <joint name="r_shoulder_pitch" type="revolute"><parent link="trunk"/><child link="r_shoulder_pitch_link"/><origin xyz="0 -0.19 0.48" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-1.99" upper="2.83" effort="100" velocity="10"/></joint>
   <link name="r_shoulder_yaw_link"/>
-  <joint name="r_shoulder_yaw" type="revolute"><parent link="r_shoulder_roll_link"/><child link="r_shoulder_yaw_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-1.27" upper="0.22" effort="100" velocity="10"/></joint>
+  <joint name="r_shoulder_yaw" type="revolute"><parent link="r_shoulder_pitch_link"/><child link="r_shoulder_yaw_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-1.27" upper="0.22" effort="100" velocity="10"/></joint>
   <link name="r_shoulder_twist_link"/>
   <joint name="r_shoulder_twist" type="revolute"><parent link="r_shoulder_yaw_link"/><child link="r_shoulder_twist_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-1.87" upper="1.82" effort="100" velocity="10"/></joint>
   <link name="r_elbow_link"/>
@@ -79,10 +79,10 @@
   <link name="l_toe"/>
   <joint name="l_toe_fixed" type="fixed"><parent link="l_ankle_roll_link"/><child link="l_toe"/><origin xyz="0.15 0 -0.05" rpy="0 0 0"/></joint>
   <!-- left arm: columns 17-20 -->
-  <link name="l_shoulder_roll_link"/>
-  <joint name="l_shoulder_roll" type="revolute"><parent link="trunk"/><child link="l_shoulder_roll_link"/><origin xyz="0 0.19 0.48" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-1.99" upper="3.00" effort="100" velocity="10"/></joint>
+  <link name="l_shoulder_pitch_link"/>
+  <joint name="l_shoulder_pitch" type="revolute"><parent link="trunk"/><child link="l_shoulder_pitch_link"/><origin xyz="0 0.19 0.48" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-1.99" upper="3.00" effort="100" velocity="10"/></joint>
   <link name="l_shoulder_yaw_link"/>
-  <joint name="l_shoulder_yaw" type="revolute"><parent link="l_shoulder_roll_link"/><child link="l_shoulder_yaw_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-0.59" upper="1.54" effort="100" velocity="10"/></joint>
+  <joint name="l_shoulder_yaw" type="revolute"><parent link="l_shoulder_pitch_link"/><child link="l_shoulder_yaw_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-0.59" upper="1.54" effort="100" velocity="10"/></joint>
   <link name="l_shoulder_twist_link"/>
   <joint name="l_shoulder_twist" type="revolute"><parent link="l_shoulder_yaw_link"/><child link="l_shoulder_twist_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-1.60" upper="2.20" effort="100" velocity="10"/></joint>
   <link name="l_elbow_link"/>
