@@ -212,7 +212,8 @@ def main(argv=None):
           f"rescaled to 1x / 3x of {PAPER_VAR}); reference: plain MC, {n_ref:,} particles per Gaussian; "
           f"trained in {time.perf_counter() - t0:.1f} s")
     print(f"views: v1 = PAPER_VIEWS[0] {PAPER_VIEWS[0]}; vc = facing the camera 2.5 m away, optical axis "
-          f"through the chest marker (longitude ill-conditioned near the image centre)")
+          f"through the (static) chest marker: markers near the image centre, where eq 8's longitude is "
+          f"ill-conditioned")
     print("errors: mean = RMS over the dims (mm / px / mrad), cov and cross = ||S - S_ref||_F / ||S_ref||_F; "
           "medians over the Gaussians")
 
