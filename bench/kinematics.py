@@ -1,6 +1,6 @@
 """Benchmark: marker positions and marker Jacobians per second, pytorch-kinematics vs the fast path.
 
-    python bench/kinematics.py [--device cpu|cuda] [--threads N] [--repeats R] [--sizes 1 1000 100000]
+    python bench/kinematics.py [--device cpu|cuda] [--threads 1] [--repeats R] [--sizes 1 1000 100000]
 
 For each number of configurations (uniform in the joint limits of `Humanoid.default()`, float64):
 * positions: `marker_positions(method="pytorch_kinematics")` (forward_kinematics_tensor, frame-major)
@@ -45,7 +45,9 @@ def rate(fn, theta, repeats, device):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (default 1: on a shared machine 2 threads made pytorch-kinematics' "
+                         "48 backward passes ~150x slower through pool contention; 0 = torch's default)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1000, 100000])
     ap.add_argument("--cap", type=float, default=4.0,
@@ -77,12 +79,12 @@ def main(argv=None):
                     reps = max(1, min(a.repeats, int(a.cap / max(est, 1e-9))))
                     if est > a.cap:                                     # subsample, keep >= 1000
                         n_eff = max(1000, min(n, int(a.cap * last[qty, m] / 1000) * 1000))
-                        mark = "*"
+                        mark = "*" if n_eff < n else ""
                 r, _ = rate(fn, theta[:n_eff], reps, dev)
                 last[qty, m] = r
                 res[m] = (r, mark, n_eff)
             pk = res["pytorch_kinematics"][0]
-            fmt = lambda m: (f"{res[m][0]:,.0f}" + (f" ({res[m][2]:,})" if res[m][1] else "")) if m in res else ""
+            fmt = lambda m: (f"{res[m][0]:,.0f}" if res[m][0] >= 100 else f"{res[m][0]:.1f}") + (f" ({res[m][2]:,})" if res[m][1] else "") if m in res else ""
             rows.append([f"{n:,}", qty, fmt("pytorch_kinematics"), fmt("fast"), f"{res['fast'][0] / pk:.1f}x",
                          fmt("analytic"), f"{res['analytic'][0] / pk:.1f}x" if "analytic" in res else ""])
     w = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
