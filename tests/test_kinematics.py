@@ -550,6 +550,17 @@ def test_urdf_with_external_entity_is_refused_unread(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- installed wheel
+def _no_isolation_flags():
+    import importlib.util
+    if importlib.util.find_spec("setuptools") is None:
+        return []
+    import setuptools
+    major, minor = (int(x) for x in setuptools.__version__.split(".")[:2])
+    if (major, minor) >= (70, 1) or importlib.util.find_spec("wheel") is not None:
+        return ["--no-build-isolation", "--no-index"]
+    return []
+
+
 def _run(cmd, **kw):
     r = subprocess.run(cmd, capture_output=True, text=True, **kw)
     assert r.returncode == 0, f"{cmd} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
@@ -565,9 +576,10 @@ def test_installed_wheel_finds_the_urdf(tmp_path):
         if (REPO / name).exists():
             shutil.copy(REPO / name, src / name)
     wheels = tmp_path / "wheels"
-    # pip wheel without build isolation: uses the installed setuptools, needs no index
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-          "-w", str(wheels), str(src)], cwd=tmp_path)
+    # without build isolation when this environment can build (setuptools >= 70.1 has bdist_wheel,
+    # older ones need `wheel`): no index needed; otherwise pip's isolated build (fetches the backend)
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", *_no_isolation_flags(), "-w", str(wheels), str(src)],
+         cwd=tmp_path)
     (whl,) = wheels.glob("torchmimesis-*.whl")
     target = tmp_path / "site"
     _run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(target), str(whl)])
