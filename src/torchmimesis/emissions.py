@@ -180,29 +180,39 @@ def group_masks(mask_rows: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     return unique, order, counts
 
 
-def _tri_indices(d: int, device) -> Tuple[Tensor, Tensor]:
-    iu = torch.triu_indices(d, d, device=device)
-    return iu[0], iu[1]
+def _n_features(d: int) -> int:
+    return d * (d + 1) // 2 + d + 1
 
 
-def _features(xc: Tensor, iu: Tuple[Tensor, Tensor]) -> Tensor:
-    """``phi(x) = [x_i x_j (i <= j), x_i, 1]`` for ``xc [R, d]`` -> ``[R, d(d+1)/2 + d + 1]``."""
-    ones = torch.ones(xc.shape[0], 1, dtype=xc.dtype, device=xc.device)
-    return torch.cat([xc[:, iu[0]] * xc[:, iu[1]], xc, ones], dim=1)
+def _features(xc: Tensor) -> Tensor:
+    """``phi(x) = [x_i x_j (i <= j, row-major upper triangle), x_i, 1]`` for ``xc [R, d]``."""
+    R, d = xc.shape
+    if xc.requires_grad:  # out= has no autograd: the same layout by concatenation
+        ones = torch.ones(R, 1, dtype=xc.dtype, device=xc.device)
+        return torch.cat([xc[:, i:i + 1] * xc[:, i:] for i in range(d)] + [xc, ones], dim=1)
+    F_ = torch.empty(R, _n_features(d), dtype=xc.dtype, device=xc.device)
+    off = 0
+    for i in range(d):
+        torch.mul(xc[:, i:i + 1], xc[:, i:], out=F_[:, off:off + d - i])
+        off += d - i
+    F_[:, off:off + d] = xc
+    F_[:, -1] = 1.0
+    return F_
 
 
-def _quad_weights(mu: Tensor, P: Tensor, const: Tensor, iu: Tuple[Tensor, Tensor]) -> Tensor:
+def _quad_weights(mu: Tensor, P: Tensor, const: Tensor) -> Tensor:
     """``W [F, C]`` with ``phi(x) @ W = -0.5 ((x - mu)^T P (x - mu) + const)``.
 
     Args: mu ``[C, d]``, P ``[C, d, d]`` (symmetric), const ``[C]``.
     """
-    Pu = P[:, iu[0], iu[1]]  # [C, d(d+1)/2]
+    d = mu.shape[-1]
+    iu = torch.triu_indices(d, d, device=mu.device)
+    Pu = P[:, iu[0], iu[1]]  # [C, d(d+1)/2], row-major like _features
     off = (iu[0] != iu[1]).to(P.dtype)
     w_quad = -0.5 * Pu * (1.0 + off)  # x_i x_j appears twice off the diagonal
     Pmu = torch.einsum("cij,cj->ci", P, mu)
-    w_lin = Pmu
     w_c = -0.5 * ((mu * Pmu).sum(-1) + const)
-    return torch.cat([w_quad, w_lin, w_c[:, None]], dim=1).transpose(0, 1)  # [F, C]
+    return torch.cat([w_quad, Pmu, w_c[:, None]], dim=1).transpose(0, 1)  # [F, C]
 
 
 def _chol_inverse(S: Tensor, floor: float) -> Tuple[Tensor, Tensor, Tensor]:
@@ -214,10 +224,118 @@ def _chol_inverse(S: Tensor, floor: float) -> Tuple[Tensor, Tensor, Tensor]:
     return L, P, logdet
 
 
+def _lse_slabs(Z: Tensor) -> Tensor:
+    """logsumexp over the middle axis of ``Z [r, M, KN]`` as M contiguous slabs -> ``[r, KN]``."""
+    M = Z.shape[1]
+    if M == 1:
+        return Z[:, 0]
+    m_raw = Z[:, 0].detach()
+    for j in range(1, M):
+        m_raw = torch.maximum(m_raw, Z[:, j].detach())
+    m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
+    # the max term contributes 1; flooring the other exponents at -cut changes nothing in the
+    # float result and keeps exp off the CPU's denormal/underflow path (~40x slower)
+    cut = 700.0 if Z.dtype == torch.float64 else 80.0
+    s = torch.exp((Z[:, 0] - m).clamp(min=-cut))
+    for j in range(1, M):
+        s = s + torch.exp((Z[:, j] - m).clamp(min=-cut))
+    return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
+
+
+def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], missing: str,
+              method: str, floor: float, chunk_rows: Optional[int], log_w: Optional[Tensor]) -> Tensor:
+    """Rows ``[R, K*N*M]`` of component log-densities, or ``[R, K*N]`` mixtures when ``log_w``."""
+    B, T, D = x.shape
+    K, N, M = means.shape[:3]
+    C, KN = K * N * M, K * N
+    if chunk_rows is None:
+        chunk_rows = 1024 if x.device.type == "cpu" else 65536
+    if int(chunk_rows) < 1:
+        raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
+    dtype, device = x.dtype, x.device
+    pdtype = torch.float64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else dtype
+    mu = means.reshape(C, D).to(pdtype)
+    cov = covars.reshape(C, D, D).to(pdtype)
+    lw = None if log_w is None else log_w.reshape(C).to(pdtype)
+    center = mu.mean(0)  # [D]: centring keeps the float32 quadratic form accurate
+    mu_c = mu - center
+    R = B * T
+    xr = x.reshape(R, D)
+    if mask is not None:
+        xr = torch.where(mask.reshape(R, D), xr, torch.zeros((), dtype=dtype, device=device))
+    xc = xr - center.to(dtype)
+    n_out = C if log_w is None else KN
+    full = []  # cached (L, P, logdet) of the full covariances
+
+    def _full():
+        if not full:
+            full.append(_chol_inverse(cov, floor))
+        return full[0]
+
+    def _params(obs: Optional[Tensor]):
+        """(m_o [C, d], P [C, d, d], L [C, d, d] or None, const [C]) for an observed index set."""
+        if obs is None:
+            L, P, logdet = _full()
+            return mu_c, P, L, logdet + D * _LOG2PI
+        d = obs.numel()
+        if missing == "paper":
+            _, P_full, logdet = _full()
+            P = P_full[:, obs][:, :, obs]
+            L = cholesky_safe(torch.linalg.inv(P)) if method == "whitened" else None
+            return mu_c[:, obs], P, L, logdet + D * _LOG2PI  # r_O^T P_OO r_O, full normalizer
+        L, P, logdet = _chol_inverse(cov[:, obs][:, :, obs], floor)
+        return mu_c[:, obs], P, L, logdet + d * _LOG2PI
+
+    def _score(rows_x: Tensor, obs: Optional[Tensor]) -> Tensor:
+        """``[r, d]`` centred observed sub-vectors -> ``[r, n_out]``."""
+        m_o, P, L, const = _params(obs)
+        r = rows_x.shape[0]
+        out = torch.empty(r, n_out, dtype=dtype, device=device)
+        if method == "whitened":
+            Lc, mc, cc = L.to(dtype), m_o.to(dtype), const.to(dtype)
+            step = max(1, chunk_rows // 16)
+            for s in range(0, r, step):
+                diff = rows_x[s:s + step, None, :] - mc[None]  # [r, C, d]
+                z = torch.linalg.solve_triangular(Lc[None], diff.unsqueeze(-1), upper=False).squeeze(-1)
+                comp = -0.5 * (z.square().sum(-1) + cc)
+                if lw is not None:
+                    comp = torch.logsumexp((comp + lw.to(dtype)).view(-1, KN, M), -1)
+                out[s:s + step] = comp
+            return out
+        W = _quad_weights(m_o, P, const)  # [F, C] in (K, N, M) column order
+        if lw is not None:
+            W = W.clone()
+            W[-1] += lw  # fold log weights into the constant feature
+            W = W.view(-1, KN, M).transpose(1, 2).reshape(-1, C)  # (M, K*N) column order
+        W = W.to(dtype)
+        for s in range(0, r, chunk_rows):
+            Z = _features(rows_x[s:s + chunk_rows]) @ W
+            out[s:s + chunk_rows] = Z if lw is None else _lse_slabs(Z.view(-1, M, KN))
+        return out
+
+    if mask is None or bool(mask.all()):
+        return _score(xc, None)
+    unique, order, counts = group_masks(mask.reshape(R, D))
+    out = torch.empty(R, n_out, dtype=dtype, device=device)
+    start = 0
+    for g, n in enumerate(counts.tolist()):
+        idx = order[start:start + n]
+        start += n
+        obs = unique[g].nonzero().squeeze(-1)
+        d = obs.numel()
+        if d == 0:
+            out[idx] = 0.0  # every dimension masked: log-probability 0 by definition
+        elif d == D:
+            out[idx] = _score(xc[idx], None)
+        else:
+            out[idx] = _score(xc[idx][:, obs], obs)
+    return out
+
+
 # ----------------------------------------------------------------------------- public API
 def gmm_component_log_prob(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor] = None,
                            missing: str = "marginal", *, method: str = "quadratic",
-                           floor: float = 0.0, chunk_rows: int = 16384) -> Tensor:
+                           floor: float = 0.0, chunk_rows: Optional[int] = None) -> Tensor:
     """Log-density of every frame under every Gaussian component.
 
     Args:
@@ -229,9 +347,10 @@ def gmm_component_log_prob(x: Tensor, means: Tensor, covars: Tensor, mask: Optio
         missing: ``"marginal"`` (exact, the observed sub-block) or ``"paper"`` (missing residual
             set to zero, full covariance); see the module docstring.
         method: ``"quadratic"`` (one feature matmul per mask group, fast) or ``"whitened"``
-            (residual form, slower, most accurate).
+            (residual form ``|L^{-1}(x - mu)|^2``, slower, most accurate).
         floor: variance floor added to every covariance diagonal before factorizing.
-        chunk_rows: frames per matmul block (memory bound).
+        chunk_rows: frames per matmul block; default 1024 on CPU (keeps each block in cache:
+            measured fastest here), 65536 on CUDA.
 
     Returns:
         ``[B, T, K, N, M]`` log N(x_t; mu, Sigma) (0 for a frame with every dimension masked).
@@ -242,94 +361,17 @@ def gmm_component_log_prob(x: Tensor, means: Tensor, covars: Tensor, mask: Optio
     mask = _check_gmm(x, means, covars, mask, missing)
     if method not in ("quadratic", "whitened"):
         raise ValueError(f"method must be 'quadratic' or 'whitened', got {method!r}")
-    B, T, D = x.shape
-    K, N, M = means.shape[:3]
-    C = K * N * M
-    dtype, device = x.dtype, x.device
-    pdtype = torch.float64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else dtype
-    mu = means.reshape(C, D).to(pdtype)
-    cov = covars.reshape(C, D, D).to(pdtype)
-    center = mu.mean(0)  # [D]
-    mu_c = mu - center
-    R = B * T
-    xr = x.reshape(R, D)
-    if mask is not None:
-        xr = torch.where(mask.reshape(R, D), xr, torch.zeros((), dtype=dtype, device=device))
-    xc = xr - center.to(dtype)
-
-    full = None  # (L, P, logdet) of the full covariances, shared by the unmasked group and "paper"
-
-    def _full():
-        nonlocal full
-        if full is None:
-            full = _chol_inverse(cov, floor)
-        return full
-
-    def _score(rows_x: Tensor, obs: Optional[Tensor]) -> Tensor:
-        """[r, d] centred observed sub-vectors -> [r, C] log-probs."""
-        d = rows_x.shape[1]
-        if missing == "paper" and obs is not None:
-            L, P_full, logdet = _full()
-            P = P_o = P_full[:, obs][:, :, obs]
-            const = logdet + D * _LOG2PI
-            m_o = mu_c[:, obs]
-            if method == "whitened":
-                # r_O^T P_OO r_O = |L'^{-1} r_O|^2 with L' L'^T = P_OO^{-1}
-                return _whitened(rows_x, m_o, cholesky_safe(torch.linalg.inv(P_o)), const)
-        else:
-            if obs is None:
-                L, P, logdet = _full()
-                m_o = mu_c
-            else:
-                S = cov[:, obs][:, :, obs]
-                L, P, logdet = _chol_inverse(S, floor)
-                m_o = mu_c[:, obs]
-            const = logdet + d * _LOG2PI
-            if method == "whitened":
-                return _whitened(rows_x, m_o, L, const)
-        iu = _tri_indices(d, device)
-        W = _quad_weights(m_o, P, const, iu).to(dtype)  # [F, C]
-        out = torch.empty(rows_x.shape[0], C, dtype=dtype, device=device)
-        for s in range(0, rows_x.shape[0], chunk_rows):
-            out[s:s + chunk_rows] = _features(rows_x[s:s + chunk_rows], iu) @ W
-        return out
-
-    def _whitened(rows_x, m_o, L, const):
-        out = torch.empty(rows_x.shape[0], C, dtype=dtype, device=device)
-        Lc = L.to(dtype)
-        step = max(1, chunk_rows // 16)
-        for s in range(0, rows_x.shape[0], step):
-            diff = rows_x[s:s + step, None, :] - m_o.to(dtype)[None]  # [r, C, d]
-            z = torch.linalg.solve_triangular(Lc[None], diff.unsqueeze(-1), upper=False).squeeze(-1)
-            out[s:s + step] = -0.5 * (z.square().sum(-1) + const.to(dtype))
-        return out
-
-    if mask is None or bool(mask.all()):
-        res = _score(xc, None)
-        return res.reshape(B, T, K, N, M)
-
-    unique, order, counts = group_masks(mask.reshape(R, D))
-    out = torch.empty(R, C, dtype=dtype, device=device)
-    start = 0
-    for g, n in enumerate(counts.tolist()):
-        idx = order[start:start + n]
-        start += n
-        m_g = unique[g]
-        d = int(m_g.sum())
-        if d == 0:
-            out[idx] = 0.0
-            continue
-        if d == D:
-            out[idx] = _score(xc[idx], None)
-            continue
-        obs = m_g.nonzero().squeeze(-1)
-        out[idx] = _score(xc[idx][:, obs], obs)
-    return out.reshape(B, T, K, N, M)
+    out = _evaluate(x, means, covars, mask, missing, method, floor, chunk_rows, None)
+    return out.reshape(*x.shape[:2], *means.shape[:3])
 
 
 def gmm_log_prob(x: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
-                 mask: Optional[Tensor] = None, missing: str = "marginal", **kwargs) -> Tensor:
+                 mask: Optional[Tensor] = None, missing: str = "marginal", *,
+                 method: str = "quadratic", floor: float = 0.0, chunk_rows: Optional[int] = None) -> Tensor:
     """Log-density of every frame under every state's Gaussian mixture.
+
+    The log weights are folded into the feature matmul and the mixture logsumexp runs on each
+    block while it is in cache, so this costs about the same as the component densities.
 
     Args:
         x: ``[B, T, D]``.
@@ -338,7 +380,7 @@ def gmm_log_prob(x: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
         covars: ``[K, N, M, D, D]``.
         mask: ``[B, T, D]`` bool (True = observed) or ``None``.
         missing: ``"marginal"`` or ``"paper"`` (see :func:`gmm_component_log_prob`).
-        **kwargs: ``method``, ``floor``, ``chunk_rows`` of :func:`gmm_component_log_prob`.
+        method, floor, chunk_rows: as in :func:`gmm_component_log_prob`.
 
     Returns:
         ``[B, T, K, N]`` ``log sum_m w_m N(x; mu_m, Sigma_m)``; exactly 0 on a frame with every
@@ -353,14 +395,11 @@ def gmm_log_prob(x: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
     _check_same("weights", weights, x, "x")
     if torch.isnan(weights).any() or (weights < 0).any():
         raise ValueError("weights must be non-negative and not NaN")
-    comp = gmm_component_log_prob(x, means, covars, mask, missing, **kwargs)
-    lp = torch.logsumexp(comp + torch.log(weights), dim=-1)
-    if mask is not None:
-        none = ~mask.any(-1)  # [B, T]
-        if bool(none.any()):
-            lp = torch.where(none[..., None, None].expand_as(lp), torch.zeros((), dtype=lp.dtype,
-                                                                             device=lp.device), lp)
-    return lp
+    mask = _check_gmm(x, means, covars, mask, missing)
+    if method not in ("quadratic", "whitened"):
+        raise ValueError(f"method must be 'quadratic' or 'whitened', got {method!r}")
+    out = _evaluate(x, means, covars, mask, missing, method, floor, chunk_rows, torch.log(weights))
+    return out.reshape(*x.shape[:2], *means.shape[:2])
 
 
 def condition_gaussian(mean_a: Tensor, mean_b: Tensor, cov_ab: Tensor, cov_bb: Tensor, x_b: Tensor,

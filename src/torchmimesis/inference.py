@@ -140,10 +140,33 @@ def _shift(a: Tensor, dim: int = -1) -> Tensor:
     return a.detach().amax(dim, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
 
 
+def _cut(dtype) -> float:
+    """Most negative exponent worth evaluating: below it ``exp`` is negligible next to 1 and
+    hits the very slow denormal/underflow path of the CPU (40x slower measured here)."""
+    return 700.0 if dtype == torch.float64 else 80.0
+
+
+def _expc(z: Tensor) -> Tensor:
+    """``exp(max(z, -cut))``: exact to ``exp(-cut)`` absolute, never denormal."""
+    return torch.exp(z.clamp(min=-_cut(z.dtype)))
+
+
+def _exp0(z: Tensor) -> Tensor:
+    """``exp(z)`` with every ``z < -cut`` (and -inf) giving exactly 0, on the fast path."""
+    c = _cut(z.dtype)
+    return torch.exp(z.clamp(min=-c)).masked_fill(z < -c, 0.0)
+
+
 def _lse(x: Tensor, dim: int = -1) -> Tensor:
-    """logsumexp with -inf for all -inf slices and finite (zero) gradients there."""
-    m = _shift(x, dim)
-    return _safe_log(torch.exp(x - m).sum(dim)) + m.squeeze(dim)
+    """logsumexp with -inf for all -inf slices and finite (zero) gradients there.
+
+    The max term contributes exactly 1 to the shifted sum, so flooring the other exponents at
+    ``-cut`` changes the result by less than the float epsilon.
+    """
+    m_raw = x.detach().amax(dim)
+    m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
+    out = torch.log(_expc(x - m.unsqueeze(dim)).sum(dim)) + m
+    return out.masked_fill(m_raw == -math.inf, -math.inf)
 
 
 # Transition strategy: None = automatic; tests force "band" or "dense" to cover both kernels.
@@ -213,14 +236,14 @@ class _Trans:
 
     @staticmethod
     def _lse_slabs(ys) -> Tensor:
-        m = ys[0].detach()
+        m_raw = ys[0].detach()
         for y in ys[1:]:
-            m = torch.maximum(m, y.detach())
-        m = m.nan_to_num(nan=0.0, neginf=0.0)
-        s = torch.exp(ys[0] - m)
+            m_raw = torch.maximum(m_raw, y.detach())
+        m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
+        s = _expc(ys[0] - m)
         for y in ys[1:]:
-            s = s + torch.exp(y - m)
-        return _safe_log(s) + m
+            s = s + _expc(y - m)
+        return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
 
     # -- operators
     def fw(self, a: Tensor) -> Tensor:
@@ -254,12 +277,12 @@ class _Trans:
         """``exp(a_i + log_A_ij + v_j)`` summed over the leading (time) axis of ``a, v [c, K, B, N]``,
         returned as ``[K, B, N, N]``."""
         if self.mode == "band":
-            e = torch.stack([torch.exp(a + y).sum(0) for y in self._slabs_bw(v)], -1)  # [K, B, N, W]
+            e = torch.stack([_exp0(a + y).sum(0) for y in self._slabs_bw(v)], -1)  # [K, B, N, W]
             K, B, N, W = e.shape
             out = torch.zeros((K, B, N, N), dtype=e.dtype, device=e.device)
             return out.scatter_add(-1, self.j_b.expand(K, B, N, W), e)
         lx = a.unsqueeze(-1) + self.log_A[None, :, None] + v.unsqueeze(-2)  # [c, K, B, N, N]
-        return torch.exp(lx).sum(0)
+        return _exp0(lx).sum(0)
 
     def xi_chunk_cost(self) -> int:
         return self.W if self.mode == "band" else self.N
@@ -267,14 +290,17 @@ class _Trans:
     def _dense(self, a: Tensor, transpose: bool) -> Tensor:
         M = self.A.transpose(1, 2) if transpose else self.A
         m = _shift(a)
-        s = torch.bmm(torch.exp(a - m), M)
+        # exponents floored at -cut (fast path): each adds at most exp(-cut) * A_ij to a sum
+        s = torch.bmm(_expc(a - m), M)
         out = _safe_log(s) + m
-        thresh = math.sqrt(torch.finfo(s.dtype).tiny)
+        # below thresh the floor (or true underflow) may matter: redo those entries exactly
+        thresh = self.N * math.exp(-_cut(s.dtype)) / torch.finfo(s.dtype).eps
         low = s.detach() < thresh
         if bool(low.any()):
             # reachable: some finite a_i with a finite transition (a 0/1 matmul)
             reach = self.reach.transpose(1, 2) if transpose else self.reach
             reachable = torch.bmm(torch.isfinite(a.detach()).to(s.dtype), reach) > 0
+            out = out.masked_fill(low & ~reachable, -math.inf)
             redo = low & reachable
             if bool(redo.any()):
                 lm = self.log_A.transpose(1, 2) if transpose else self.log_A
