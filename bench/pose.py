@@ -9,7 +9,7 @@ same views: random views (any yaw, camera pitch in [-20, 20] deg and roll in [-1
 configurations (only the six static markers enter the pose). Metrics: median position error of
 the waist (mm) and median yaw error (deg, rigid.yaw_error_deg); noise-free also the maximum.
 
-    python bench/pose.py [--n-random 300] [--n-paper 100] [--seed 0]
+    python bench/pose.py [--n-random 1000] [--n-paper 100] [--seed 0]
 """
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def solvepnp(uv, vis, model, cam, flag):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n-random", type=int, default=300)
+    ap.add_argument("--n-random", type=int, default=1000)
     ap.add_argument("--n-paper", type=int, default=100, help="noise draws per paper view")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -76,7 +76,7 @@ def main(argv=None):
         n = T.shape[0]
         theta = lo + (hi - lo) * torch.rand(n, lo.shape[0], generator=gen, dtype=torch.float64)
         pts = transform_points(T, hum.marker_positions(theta))            # [n, 16, 3]
-        uv0 = cam.project(pts)
+        uv0 = cam.project(pts, check=False)                              # limbs may leave the view
         vis = torch.zeros(n, hum.n_markers, dtype=torch.bool)
         vis[:, hum.static_marker_indices] = True                          # pose uses the six static
         for sigma in (0.0, 0.5, 1.0, 2.0):

@@ -241,3 +241,12 @@ def test_stand_in_model_with_any_static_markers():
     uv = CAM.project(transform_points(T, m.static_marker_positions()))
     Te = estimate_pose(uv, torch.ones(4, dtype=torch.bool), m, CAM)
     assert position_error(Te, T).item() < 1e-6 and yaw_error_deg(Te, T).item() < 1e-4
+
+
+def test_runs_on_device(device):
+    cam, hum = CAM.to(device=device), HUM.to(device=device)
+    T = pose_to_matrix(torch.tensor(PAPER_VIEWS, dtype=F64))
+    uv, vis = _observe(T)
+    Te, info = estimate_pose(uv.to(device), vis.to(device), hum, cam, return_info=True)
+    assert Te.device.type == device.type
+    assert bool((position_error(Te.cpu(), T) < 1e-6).all())

@@ -8,17 +8,23 @@ ray d_i = (dx_i, dy_i, focal) (eq 5-7, 15). The rough scale k = min_ij D_model(i
 over-relaxation: sweeping over the markers, h* = argmin_h W(h) = sum_j (|h p_i - p_j|^2 -
 D_model(i, j)^2)^2 (eq 17; the exact global minimiser of this quartic, from the roots of its
 cubic derivative) and k_i <- k_i (1 + omega (h* - 1)) (eq 18 over-relaxed), until every |h* - 1| is
-below `sor_tol`. The frame follows eq 19-22 from the waist, left hip and chest (made the nearest
+below `sor_tol`, plus after each sweep one exact common-scale step (the slow mode of the
+marker-wise relaxation). W has a second local minimum for the nearly planar trunk (the depth-
+flipped configuration), so the relaxation is restarted from the mirror image of its first
+solution and the smaller total W wins. The frame follows eq 19-22 from the waist, left hip and chest (made the nearest
 proper rotation, and mapped through the same frame of the model so that any model works); when one
 of those three is hidden, any three or more visible non-collinear static markers give the
 rotation and translation by Kabsch's least-squares fit between the model's static marker
 positions and the recovered 3D points.
 
-``method="refined"`` (default) starts from the paper's estimate and runs a Levenberg-Marquardt
-refinement of the full 6-DOF pose minimising the squared reprojection error of all visible static
-markers through the distorted camera (analytic Jacobians, right-multiplied so(3) x R^3 update,
-Marquardt damping, fixed iteration count with per-pose accept/reject): the maximum-likelihood
-pose under isotropic Gaussian pixel noise.
+``method="refined"`` (default) runs a Levenberg-Marquardt refinement of the full 6-DOF pose
+minimising the squared reprojection error of all visible static markers through the distorted
+camera (analytic Jacobians, right-multiplied so(3) x R^3 update, Marquardt damping, at most
+`lm_iterations` iterations with per-pose accept/reject): the maximum-likelihood pose under
+isotropic Gaussian pixel noise. The six static markers are coplanar (the trunk plane), whose
+reprojection error has a second, mirrored local minimum, so LM starts from three poses at once
+(the paper's estimate, the mirror SOR solution, the rough-scale fit of eq 16), keeps the lowest
+cost, and tries once more from the depth-flipped image of the best pose.
 
 ``reduce="sequence"`` treats the last batch dim of `uv` as the frames of one sequence with one
 fixed pose (the data has no root motion): frames with fewer than three usable static markers are
@@ -304,20 +310,43 @@ def _lm(R, t, model, uv, w, camera, iterations):
     return R, t, cost, it
 
 
-def _lm_two_starts(R0, t0, R1, t1, invalid, model, uv, w, camera, iterations):
-    """LM from the paper's pose and from the other (mirror) SOR solution; keep the lower cost."""
-    eye = torch.eye(3, dtype=R0.dtype, device=R0.device)
-    R1 = torch.where(invalid[:, None, None] | ~torch.isfinite(R1).all(-1).all(-1)[:, None, None], eye, R1)
-    t1 = torch.where(invalid[:, None] | ~torch.isfinite(t1).all(-1)[:, None], t0, t1)
-    n = R0.shape[0]
-    R, t, cost, its = _lm(torch.cat([R0, R1]), torch.cat([t0, t1]), model, torch.cat([uv, uv]),
-                          torch.cat([w, w]), camera, iterations)
-    second = cost[n:] < cost[:n]
-    R = torch.where(second[:, None, None], R[n:], R[:n])
-    t = torch.where(second[:, None], t[n:], t[:n])
-    cost = torch.where(second, cost[n:], cost[:n])
-    # third start: the depth-flipped (Necker) image of the best refined pose, which holds the
-    # other local minimum of a nearly planar target's reprojection error
+def _safe_start(R, t, model, uv, w, camera, c_obs):
+    """Replace non-finite starts, and starts that put a used marker behind the camera, by the
+    rotation R (or I) placed so the model's centroid sits at the rough 3D centroid c_obs."""
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    okR = torch.isfinite(R).all(-1).all(-1)
+    R = torch.where(okR[:, None, None], R, eye)
+    wm = w[:, 0]
+    mc = (wm[..., None] * model).sum(1) / wm.sum(-1).clamp(min=1)[:, None]
+    t_safe = c_obs - (R @ mc[..., None])[..., 0]
+    t = torch.where(torch.isfinite(t).all(-1)[:, None], t, t_safe)
+    cost = _residuals(R, t, model, uv, w, camera)[2]
+    bad = ~torch.isfinite(cost)
+    return R, torch.where(bad[:, None], t_safe, t)
+
+
+def _lm_multi_start(starts, invalid, model, uv, w, camera, iterations, c_obs):
+    """LM from several starts at once (the paper's pose, the mirror SOR solution, the rough-scale
+    fit); keep the lowest cost, then try once more from the depth-flipped (Necker) image of the
+    best pose, which holds the other local minimum of a nearly planar target's reprojection
+    error."""
+    eye = torch.eye(3, dtype=uv.dtype, device=uv.device)
+    n, m = uv.shape[0], len(starts)
+    Rs, ts = [], []
+    for R, t in starts:
+        R = torch.where(invalid[:, None, None], eye, R)
+        t = torch.where(invalid[:, None], c_obs, t)
+        R, t = _safe_start(R, t, model, uv, w, camera, c_obs)
+        Rs.append(R)
+        ts.append(t)
+    R, t, cost, its = _lm(torch.cat(Rs), torch.cat(ts), model, uv.repeat(m, 1, 1, 1),
+                          w.repeat(m, 1, 1), camera, iterations)
+    cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, math.inf)).reshape(m, n)
+    best = cost.argmin(0)
+    ar = torch.arange(n, device=uv.device)
+    R = R.reshape(m, n, 3, 3)[best, ar]
+    t = t.reshape(m, n, 3)[best, ar]
+    cost = cost[best, ar]
     mask = w[:, 0] > 0
     P = torch.einsum("nij,sj->nsi", R, model) + t[:, None]
     c = (w[:, 0, :, None] * P).sum(1) / w[:, 0].sum(-1).clamp(min=1)[:, None]
@@ -325,9 +354,10 @@ def _lm_two_starts(R0, t0, R1, t1, invalid, model, uv, w, camera, iterations):
     Pf = P - 2 * ((P - c[:, None]) * nrm[:, None]).sum(-1, keepdim=True) * nrm[:, None]
     Rf, tf = kabsch(model, Pf, mask)
     Rf = torch.where(invalid[:, None, None], eye, Rf)
-    tf = torch.where(invalid[:, None], t0, tf)
+    tf = torch.where(invalid[:, None], c_obs, tf)
+    Rf, tf = _safe_start(Rf, tf, model, uv, w, camera, c_obs)
     R2, t2, c2, its2 = _lm(Rf, tf, model, uv, w, camera, iterations)
-    third = c2 < cost
+    third = torch.isfinite(c2) & (c2 < cost)
     return (torch.where(third[:, None, None], R2, R), torch.where(third[:, None], t2, t),
             torch.where(third, c2, cost), max(its, its2))
 
@@ -465,11 +495,11 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         & visf[:, :, None] & visf[:, None] & ~torch.eye(S, dtype=torch.bool, device=dev)
     coincident = same.flatten(1).any(-1)
     frame_invalid = few | collinear | coincident
-    if bool(coincident.any()):
-        raise ValueError(f"uv: coincident static markers: two visible static markers share a "
-                         f"pixel at frames {_frames_str(coincident, batch)}; need distinct pixels")
     if reduce == "frame" and on_invalid == "raise" and bool(frame_invalid.any()):
         msg = []
+        if bool(coincident.any()):
+            msg.append(f"coincident static markers: two visible static markers share a pixel at "
+                       f"frames {_frames_str(coincident, batch)}")
         if bool(few.any()):
             msg.append(f"fewer than three visible static markers at frames {_frames_str(few, batch)} "
                        f"(found {sorted(set(nvis[few].tolist()))})")
@@ -501,6 +531,10 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     P = k[..., None] * rays                                                  # [N, S, 3]
     Rk, tk = kabsch(model, P, use)
     R_alt, t_alt = kabsch(model, k_alt[..., None] * rays, use)
+    P_rough = k0[:, None, None] * rays                                       # eq 16 points
+    R_rough, t_rough = kabsch(model, P_rough, use)
+    wu = use.to(dt)
+    c_rough = (wu[..., None] * P_rough).sum(1) / wu.sum(-1).clamp(min=1)[:, None]
     try:
         i0, i1, i2 = (names.index(n) for n in _PAPER_MARKERS)
         have3 = use[:, i0] & use[:, i1] & use[:, i2]
@@ -526,8 +560,9 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         if method == "refined":
             R0 = torch.where(frame_invalid[:, None, None], torch.eye(3, dtype=dt, device=dev), R_p)
             t0 = torch.where(frame_invalid[:, None], torch.tensor([0, 0, 1.0], dtype=dt, device=dev), t_p)
-            R, t, cost, its = _lm_two_starts(R0, t0, R_alt, t_alt, frame_invalid, model, uvg, w,
-                                             camera, lm_iterations)
+            R, t, cost, its = _lm_multi_start([(R0, t0), (R_alt, t_alt), (R_rough, t_rough)],
+                                              frame_invalid, model, uvg, w, camera, lm_iterations,
+                                              c_rough)
             R = torch.where(frame_invalid[:, None, None], nanR, R)
             t = torch.where(frame_invalid[:, None], torch.full_like(t, float("nan")), t)
             T = make_transform(R, t)
@@ -573,8 +608,9 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         # per-frame refinement, then the frame pose that best explains the whole sequence
         Rf0 = torch.where(fvalid.reshape(-1)[:, None, None], R_p, torch.eye(3, dtype=dt, device=dev))
         tf0 = torch.where(fvalid.reshape(-1)[:, None], t_p, torch.tensor([0, 0, 1.0], dtype=dt, device=dev))
-        Rf, tf, _, _ = _lm_two_starts(Rf0, tf0, R_alt, t_alt, frame_invalid, model, uvz[:, None],
-                                      use.to(dt)[:, None], camera, lm_iterations)
+        Rf, tf, _, _ = _lm_multi_start([(Rf0, tf0), (R_alt, t_alt), (R_rough, t_rough)],
+                                       frame_invalid, model, uvz[:, None], use.to(dt)[:, None],
+                                       camera, lm_iterations, c_rough)
         Rf, tf = Rf.reshape(G, Tn, 3, 3), tf.reshape(G, Tn, 3)
         C = min(Tn, 32)
         cand = torch.linspace(0, Tn - 1, C, device=dev).round().long()
