@@ -101,6 +101,7 @@ def _check_brute_force(B, T, K, N, seed, ltr, pad):
                                rtol=1e-9, atol=1e-10)
     torch.testing.assert_close(xi * finite[..., None, None], xi_ref * finite[..., None, None],
                                rtol=1e-9, atol=1e-10)
+    assert torch.all(xi[:, ~torch.isfinite(log_A)] == 0)
     path, best = viterbi(log_b, log_pi, log_A, lengths)
     torch.testing.assert_close(best, best_ref, rtol=1e-10, atol=1e-10)
     assert torch.equal(path[finite], path_ref[finite])
@@ -214,15 +215,27 @@ def test_float32_stable_long_sequence(ltr):
 
 
 def test_gradients_finite_and_equal_gamma(mode):
-    """d loglik / d log_b is the state posterior, finite even with -inf transitions."""
+    """d loglik / d log_b = gamma, d loglik / d log_pi = gamma_0, d loglik / d log_A = xi_sum
+    (Fisher's identities), finite even with -inf transitions."""
     log_pi, log_A = _random_model(2, 3, 5, left_to_right=True)
-    log_b = torch.randn(2, 5, 2, 3, dtype=torch.float64, requires_grad=True)
+    lb = torch.randn(2, 5, 2, 3, dtype=torch.float64)
     lengths = torch.tensor([5, 3])
-    _, ll = forward(log_b, log_pi, log_A, lengths)
+    log_b = lb.clone().requires_grad_(True)
+    lA = log_A.clone().requires_grad_(True)
+    _, ll = forward(log_b, log_pi, lA, lengths)
     ll.sum().backward()
     assert torch.isfinite(log_b.grad).all()
-    lg = posteriors(log_b.detach(), log_pi, log_A, lengths)[0]
+    lg, xi, _ = posteriors(lb, log_pi, log_A, lengths)
     torch.testing.assert_close(log_b.grad, lg.exp())
+    finite_A = torch.isfinite(log_A)
+    torch.testing.assert_close(torch.where(finite_A, lA.grad, 0.0), xi.sum(0))
+    assert torch.all(xi[:, ~finite_A] == 0)  # impossible transitions: exactly no counts
+    # initial-state identity on an ergodic model (finite log_pi)
+    log_pi2, log_A2 = _random_model(2, 3, 6)
+    lp = log_pi2.clone().requires_grad_(True)
+    forward(lb, lp, log_A2, lengths)[1].sum().backward()
+    lg2 = posteriors(lb, log_pi2, log_A2, lengths)[0]
+    torch.testing.assert_close(lp.grad, lg2[:, 0].exp().sum(0))
 
 
 def test_float32_agrees_float64(mode):
