@@ -265,3 +265,17 @@ def test_bad_dtype_mismatch():
     x, w, mu, cov = _ok()
     with pytest.raises(TypeError, match="means"):
         gmm_component_log_prob(x.float(), mu, cov)
+
+
+def test_zero_weight_component():
+    """A component with weight 0 drops out exactly (its -inf log weight rides in the matmul)."""
+    w, mu, cov = _params(1, 2, 3, 4, 8)
+    w = w.clone()
+    w[0, 0] = torch.tensor([0.0, 0.25, 0.75], dtype=torch.float64)
+    x = torch.randn(2, 3, 4, dtype=torch.float64)
+    ref = torch.logsumexp(_scipy_component(x, mu, cov, None) + w.log(), -1)
+    for dt in (torch.float64, torch.float32):
+        out = gmm_log_prob(x.to(dt), w.to(dt), mu.to(dt), cov.to(dt))
+        assert torch.isfinite(out).all()
+        torch.testing.assert_close(out.double(), ref, rtol=1e-5 if dt == torch.float32 else 1e-10,
+                                   atol=1e-4 if dt == torch.float32 else 1e-10)

@@ -272,7 +272,7 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
             full.append(_chol_inverse(cov, floor))
         return full[0]
 
-    def _params(obs: Optional[Tensor]):
+    def _params(obs: Optional[Tensor], obs_mask: Optional[Tensor] = None):
         """(m_o [C, d], P [C, d, d], L [C, d, d] or None, const [C]) for an observed index set."""
         if obs is None:
             L, P, logdet = _full()
@@ -283,12 +283,25 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
             P = P_full[:, obs][:, :, obs]
             L = cholesky_safe(torch.linalg.inv(P)) if method == "whitened" else None
             return mu_c[:, obs], P, L, logdet + D * _LOG2PI  # r_O^T P_OO r_O, full normalizer
+        hid = (~obs_mask).nonzero().squeeze(-1)
+        if method == "quadratic" and hid.numel() <= d:
+            # Schur complement of the full precision: (Sigma_OO)^-1 = P_OO - P_OH P_HH^-1 P_HO and
+            # log|Sigma_OO| = log|Sigma| + log|P_HH|; only the small hidden block is factorized
+            _, P_full, logdet = _full()
+            P_OO = P_full[:, obs][:, :, obs]
+            P_HO = P_full[:, hid][:, :, obs]
+            L_H = cholesky_safe(P_full[:, hid][:, :, hid])
+            X = torch.cholesky_solve(P_HO, L_H)  # P_HH^-1 P_HO
+            P = P_OO - P_HO.transpose(-1, -2) @ X
+            P = 0.5 * (P + P.transpose(-1, -2))
+            logdet_o = logdet + 2.0 * torch.log(L_H.diagonal(dim1=-2, dim2=-1)).sum(-1)
+            return mu_c[:, obs], P, None, logdet_o + d * _LOG2PI
         L, P, logdet = _chol_inverse(cov[:, obs][:, :, obs], floor)
         return mu_c[:, obs], P, L, logdet + d * _LOG2PI
 
-    def _score(rows_x: Tensor, obs: Optional[Tensor]) -> Tensor:
+    def _score(rows_x: Tensor, obs: Optional[Tensor], obs_mask: Optional[Tensor] = None) -> Tensor:
         """``[r, d]`` centred observed sub-vectors -> ``[r, n_out]``."""
-        m_o, P, L, const = _params(obs)
+        m_o, P, L, const = _params(obs, obs_mask)
         r = rows_x.shape[0]
         out = torch.empty(r, n_out, dtype=dtype, device=device)
         if method == "whitened":
@@ -316,19 +329,22 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
     if mask is None or bool(mask.all()):
         return _score(xc, None)
     unique, order, counts = group_masks(mask.reshape(R, D))
-    out = torch.empty(R, n_out, dtype=dtype, device=device)
+    xs = xc[order]  # rows sorted by group: each group is one contiguous block
+    outs = []
     start = 0
     for g, n in enumerate(counts.tolist()):
-        idx = order[start:start + n]
+        rows = xs[start:start + n]
         start += n
         obs = unique[g].nonzero().squeeze(-1)
         d = obs.numel()
-        if d == 0:
-            out[idx] = 0.0  # every dimension masked: log-probability 0 by definition
+        if d == 0:  # every dimension masked: log-probability 0 by definition
+            outs.append(torch.zeros(n, n_out, dtype=dtype, device=device))
         elif d == D:
-            out[idx] = _score(xc[idx], None)
+            outs.append(_score(rows, None))
         else:
-            out[idx] = _score(xc[idx][:, obs], obs)
+            outs.append(_score(rows[:, obs], obs, unique[g]))
+    out = torch.empty(R, n_out, dtype=dtype, device=device)
+    out[order] = torch.cat(outs, 0)
     return out
 
 
