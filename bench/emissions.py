@@ -13,6 +13,9 @@ over runs of frames), each as the median of several repeats.
 FLOP count: the quadratic-form evaluation is one matmul ``[rows, F] x [F, K*N*M]`` per mask group
 with ``F = d(d+1)/2 + d + 1`` features for ``d`` observed dimensions; we count ``2 * rows * F * C``
 (the feature construction and mixture logsumexp are O(rows * (F + C)) more and not counted).
+The "equivalent" column counts ``2 * rows * C * d^2`` instead, the work of the usual
+triangular-solve formulation ``|L^{-1}(x - mu)|^2`` (what bench/hmm.py counts): about 1.8x more
+FLOPs than we execute, so the same time reads as a higher rate.
 """
 from __future__ import annotations
 
@@ -105,6 +108,8 @@ def emission_gflops(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20, M
     F = d * (d + 1) // 2 + d + 1
     flops_masked = float((2 * counts * F * C).sum())
     flops_full = 2.0 * B * T * (D * (D + 1) // 2 + D + 1) * C
+    eq_full = 2.0 * B * T * C * D * D
+    eq_masked = float((2 * counts * C * d * d).sum())
     peak = matmul_peak(device, torch.float32, repeats=repeats)
     with torch.no_grad():
         t_full = _median_time(lambda: gmm_log_prob(x, weights, means, covars), device, repeats)
@@ -118,6 +123,7 @@ def emission_gflops(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20, M
         "peak_gflops": peak,
         "unmasked_s": t_full, "unmasked_gflops": flops_full / t_full / 1e9,
         "masked_s": t_mask, "masked_gflops": flops_masked / t_mask / 1e9,
+        "unmasked_equiv_gflops": eq_full / t_full / 1e9, "masked_equiv_gflops": eq_masked / t_mask / 1e9,
         "masked_over_unmasked": t_mask / t_full,
         "fraction_of_peak": flops_full / t_full / 1e9 / peak,
         "n_distinct_masks": int(unique.shape[0]),
@@ -138,12 +144,12 @@ def main(argv=None):
         return
     print(f"emission stage: {r['frames']} frames x {r['components']} components, D = {r['dim']}, "
           f"{r['dtype']} on {r['device']} ({torch.get_num_threads()} threads), median of {a.repeats}")
-    print(f"{'row':34s} {'seconds':>9s} {'GFLOP/s':>9s} {'of peak':>8s}")
-    print(f"{'float32 matmul peak':34s} {'':>9s} {r['peak_gflops']:9.1f} {'100%':>8s}")
-    print(f"{'emissions, unmasked':34s} {r['unmasked_s']:9.3f} {r['unmasked_gflops']:9.1f} "
-          f"{r['fraction_of_peak']:8.0%}")
-    print(f"{'emissions, masked':34s} {r['masked_s']:9.3f} {r['masked_gflops']:9.1f} "
-          f"{r['masked_gflops'] / r['peak_gflops']:8.0%}")
+    pk = r['peak_gflops']
+    print(f"{'row':26s} {'seconds':>8s} {'GFLOP/s':>8s} {'of peak':>8s} {'equiv GFLOP/s':>14s} {'of peak':>8s}")
+    print(f"{'float32 matmul peak':26s} {'':>8s} {pk:8.1f} {'100%':>8s}")
+    for name, key in (("emissions, unmasked", "unmasked"), ("emissions, masked", "masked")):
+        print(f"{name:26s} {r[key + '_s']:8.3f} {r[key + '_gflops']:8.1f} {r[key + '_gflops'] / pk:8.0%} "
+              f"{r[key + '_equiv_gflops']:14.1f} {r[key + '_equiv_gflops'] / pk:8.0%}")
     print(f"masked / unmasked time: {r['masked_over_unmasked']:.2f}x  ({r['n_distinct_masks']} distinct masks, "
           f"{r['hidden_fraction']:.0%} of dimensions hidden; all scores finite: {r['all_finite']})")
 

@@ -309,3 +309,46 @@ def test_nan_on_valid_frame():
         forward(lb, lp, lA)
     # the same NaN on a padded frame is fine
     forward(lb, lp, lA, torch.tensor([1, 4]))
+
+
+def test_masked_gmm_sequences_brute_force(mode):
+    """End to end: masked GMM emissions (scipy marginals as the reference densities) through
+    forward / posteriors / viterbi, with padding, against path enumeration."""
+    import numpy as np
+    from scipy.stats import multivariate_normal as mvn
+
+    from torchmimesis.emissions import gmm_log_prob
+
+    g = torch.Generator().manual_seed(11)
+    B, T, K, N, M, D = 3, 4, 2, 3, 2, 3
+    log_pi, log_A = _random_model(K, N, 2, left_to_right=True)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=torch.float64)
+    Q = torch.randn(K, N, M, D, D, generator=g, dtype=torch.float64)
+    cov = Q @ Q.transpose(-1, -2) + 0.5 * torch.eye(D, dtype=torch.float64)
+    w = torch.rand(K, N, M, generator=g, dtype=torch.float64) + 0.2
+    w = w / w.sum(-1, keepdim=True)
+    x = torch.randn(B, T, D, generator=g, dtype=torch.float64)
+    mask = torch.rand(B, T, D, generator=g) < 0.6
+    mask[0, 1] = False  # one frame fully masked
+    lengths = torch.tensor([4, 2, 3])
+    ref_b = torch.zeros(B, T, K, N, dtype=torch.float64)
+    for b in range(B):
+        for t in range(T):
+            o = mask[b, t].numpy()
+            if not o.any():
+                continue
+            for k in range(K):
+                for n in range(N):
+                    ref_b[b, t, k, n] = float(np.logaddexp.reduce([
+                        np.log(float(w[k, n, m])) + mvn(mu[k, n, m].numpy()[o], cov[k, n, m].numpy()[np.ix_(o, o)]
+                                                         ).logpdf(x[b, t].numpy()[o]) for m in range(M)]))
+    log_b = gmm_log_prob(x, w, mu, cov, mask)
+    torch.testing.assert_close(log_b, ref_b)
+    ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(ref_b, log_pi, log_A, lengths)
+    lg, xi, ll = posteriors(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(ll, ll_ref)
+    torch.testing.assert_close(lg.exp(), gamma_ref)
+    torch.testing.assert_close(xi, xi_ref)
+    path, best = viterbi(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(best, best_ref)
+    assert torch.equal(path, path_ref)
