@@ -26,9 +26,12 @@ Occlusion model (:func:`body_capsules`): each bone of ``humanoid.bones`` whose e
 not both static is a capsule along the segment between its two markers, with a radius from
 :data:`CAPSULE_RADII` by limb part; the trunk is three capsules (left hip to left shoulder,
 right hip to right shoulder, waist to above the chest) of radius :data:`TRUNK_RADIUS` and the
-head a sphere of radius :data:`HEAD_RADIUS`. A marker is hidden when the segment from the camera
+head a sphere of radius :data:`HEAD_RADIUS`; the trunk capsules' axes lie :data:`TRUNK_BACK`
+behind the static markers, which thus sit near the trunk's front surface. A marker is hidden when the segment from the camera
 origin to the marker, shortened by :data:`SIGHT_MARGIN` metres at the marker end, passes closer
-than ``radius - OCCLUSION_TOL`` to the axis of a capsule that is not attached to it (a limb
+than ``radius - OCCLUSION_TOL`` to the axis of a capsule that is not attached to it and that
+does not contain the marker itself (body parts that touch, such as a hand on the hip, do not
+hide each other) (a limb
 capsule is attached to its two end markers; a static marker to the trunk capsules it lies
 inside, and to a limb capsule that starts on the trunk when it lies inside it, so the trunk
 hides the far shoulder and hip in a side view). Markers sit on the
@@ -75,6 +78,9 @@ CAPSULE_RADII = {
 DEFAULT_CAPSULE_RADIUS = 0.05
 #: Radius (m) of each of the three trunk capsules (a slab about 0.2 m deep).
 TRUNK_RADIUS = 0.10
+#: The trunk capsules' axes lie this far (m) behind the static markers ({D} -x): the markers
+#: sit near the front surface of a trunk about 0.2 m deep.
+TRUNK_BACK = 0.07
 #: Radius (m) of the head sphere.
 HEAD_RADIUS = 0.10
 #: Height (m) of the head centre above the shoulder markers when the humanoid has no head point.
@@ -146,12 +152,12 @@ def body_capsules(humanoid):
     Returns:
         dict with
           ``a``, ``b``: LongTensor ``[C]`` indices into the extended point list
-            (the K markers, then the head centre (index K) and the neck (index K + 1));
+            (the K markers, then the head centre (index K) and the trunk capsules' ends);
           ``radius``: ``[C]`` radii in metres (humanoid dtype/device);
           ``attached``: bool ``[K, C]``, True where capsule c cannot hide marker k (a limb
             capsule's two end markers; a static marker and the trunk capsules it lies inside);
           ``names``: list of C capsule names;
-          ``extra_D``: ``[2, 3]`` head centre and neck in {D}.
+          ``extra_D``: ``[E, 3]`` those extra points in {D}.
     """
     names = list(humanoid.marker_names)
     K = len(names)
@@ -190,20 +196,29 @@ def body_capsules(humanoid):
         top = static_pts[:, 2].max()
         head_D = torch.tensor([0.0, 0.0, 0.0], dtype=dt, device=dev)
         head_D[2] = top + HEAD_ABOVE_SHOULDERS
-    trunk_pairs = [("l_hip", "l_shoulder"), ("r_hip", "r_shoulder")]
-    for na, nb in trunk_pairs:
-        ia, ib = idx(na), idx(nb)
-        if ia is not None and ib is not None:
-            caps_a.append(ia)
-            caps_b.append(ib)
+    # the trunk: three capsules whose axes lie TRUNK_BACK behind the static markers, so the
+    # markers sit on the front of the trunk (not buried in its middle): left side, right side,
+    # centre (waist to neck); endpoints are extra points K + 1, ... (K is the head centre)
+    back = torch.tensor([-TRUNK_BACK, 0.0, 0.0], dtype=dt, device=dev)
+    neck_D = head_D.clone()
+    neck_D[2] = head_D[2] - HEAD_RADIUS
+    extra = [head_D]
+
+    def add_extra(p):
+        extra.append(p)
+        return K + len(extra) - 1
+
+    sp = {names[i]: static_pts[j] for j, i in enumerate(sidx)}
+    for na, nb in [("l_hip", "l_shoulder"), ("r_hip", "r_shoulder")]:
+        if na in sp and nb in sp:
+            caps_a.append(add_extra(sp[na] + back))
+            caps_b.append(add_extra(sp[nb] + back))
             radii.append(TRUNK_RADIUS)
             cap_names.append(f"trunk:{na}-{nb}")
             attach.append(set())
-    # centre capsule from the waist (or the static markers' lowest point) to the neck
-    waist = idx("waist")
-    neck_point = K + 1  # extra point: the neck (head centre minus a head radius)
-    caps_a.append(waist if waist is not None else sidx[0])
-    caps_b.append(neck_point)
+    bottom = sp["waist"] if "waist" in sp else static_pts[static_pts[:, 2].argmin()]
+    caps_a.append(add_extra(bottom + back))
+    caps_b.append(add_extra(neck_D + back))
     radii.append(TRUNK_RADIUS)
     cap_names.append("trunk:centre")
     attach.append(set())
@@ -217,13 +232,12 @@ def body_capsules(humanoid):
     for c, s_ in enumerate(attach):
         for k in s_:
             attached[k, c] = True
-    neck_D = head_D.clone()
-    neck_D[2] = head_D[2] - HEAD_RADIUS
     # a static marker is attached to a trunk/head capsule only when it lies inside it (the
     # body part it sits on); the others of the trunk can hide it (e.g. the far shoulder in a
     # side view)
     rest = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=dt, device=dev))  # [K, 3]
-    pts = torch.cat([rest, torch.stack([head_D, neck_D])])
+    extra_D = torch.stack(extra)
+    pts = torch.cat([rest, extra_D])
     a_t = torch.tensor(caps_a, dtype=torch.long, device=dev)
     b_t = torch.tensor(caps_b, dtype=torch.long, device=dev)
     r_t = torch.tensor(radii, dtype=dt, device=dev)
@@ -245,7 +259,7 @@ def body_capsules(humanoid):
         "radius": torch.tensor(radii, dtype=dt, device=dev),
         "attached": attached,
         "names": cap_names,
-        "extra_D": torch.stack([head_D, neck_D]),  # [2, 3]: head centre (K), neck (K+1)
+        "extra_D": extra_D,  # [E, 3]: head centre (K), then the trunk capsules' ends
     }
 
 
@@ -260,7 +274,7 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
 
     Args:
         p_C: ``[T, K, 3]`` markers in the camera frame.
-        extra_C: ``[T, 2, 3]`` the extra capsule points (head centre, neck) in the camera frame.
+        extra_C: ``[T, E, 3]`` the extra capsule points (``capsules["extra_D"]``) in the camera frame.
         capsules: the output of :func:`body_capsules`.
 
     Returns:
@@ -274,8 +288,12 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
     end = p_C * (1.0 - margin / dist_m).clamp_min(0.0)  # shortened sight segment end
     zero = torch.zeros_like(end)
     d = segment_segment_distance(zero.unsqueeze(2), end.unsqueeze(2), qa.unsqueeze(1), qb.unsqueeze(1))  # [T,K,C]
+    pm = p_C.unsqueeze(2)
+    d_marker = segment_segment_distance(pm, pm, qa.unsqueeze(1), qb.unsqueeze(1))  # marker to capsule axis
     blocked = d < (capsules["radius"] - tol)
-    blocked = blocked & ~capsules["attached"]
+    # a marker inside (touching) a capsule is not hidden by it: the crude capsules overlap where
+    # body parts touch (a hand on the hip, an elbow at the trunk)
+    blocked = blocked & ~capsules["attached"] & (d_marker >= capsules["radius"])
     return blocked.any(-1)
 
 
@@ -321,11 +339,15 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
     p_D = humanoid.marker_positions(theta)  # [T, K, 3]
     p_C = _transform(T, p_D)
     visible = camera.in_view(p_C)
-    uv = camera.project(p_C)
+    try:
+        uv = camera.project(p_C, check=False)  # NaN where not projectable (masked below)
+    except TypeError:
+        uv = camera.project(torch.where(visible.unsqueeze(-1), p_C, torch.tensor([0.0, 0.0, 1.0], dtype=p_C.dtype,
+                                                                                  device=p_C.device)))
     visible = visible & torch.isfinite(uv).all(-1)
     if occlusion:
         caps = body_capsules(humanoid)
-        extra_C = _transform(T, caps["extra_D"]).unsqueeze(0).expand(p_C.shape[0], 2, 3)
+        extra_C = _transform(T, caps["extra_D"]).unsqueeze(0).expand(p_C.shape[0], -1, 3)
         visible = visible & ~occluded(p_C, extra_C, caps)
     if noise_px > 0:
         noise = torch.randn(uv.shape, generator=generator, dtype=uv.dtype,
@@ -448,6 +470,92 @@ def condition_on_observed(mu_theta: Tensor, mu_x: Tensor, S_xx: Tensor, C_tx: Te
     return mean, logp
 
 
+def wrap_angle(a: Tensor) -> Tensor:
+    """Angles wrapped into ``[-pi, pi)``."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+class ViewScorer:
+    """Masked Gaussian log-densities against one view's converted symbols, fast for short sequences.
+
+    The full covariances ``S = covars + noise_covar`` of all G = K N M components are factorized
+    once per view (precision ``P = S^-1`` and ``log det S``, cached with the view). A frame whose
+    missing dimensions are ``m`` then needs only the small block ``P_mm``: with the missing
+    residual set to zero (``r_m = 0``),
+
+        r_o^T S_oo^-1 r_o = r^T P r - (P_m. r)^T P_mm^-1 (P_m. r),
+        log det S_oo     = log det S + log det P_mm,
+
+    (Schur complements), so each distinct mask costs one batched Cholesky of ``[G, |m|, |m|]``
+    with ``|m|`` the few hidden dimensions, instead of one of the observed block. The result
+    equals :func:`torchmimesis.emissions.gmm_component_log_prob` (``missing="marginal"``; with
+    ``missing="paper"`` the correction is dropped and the full ``log det S`` and D are used)
+    and is tested against it. ``circular`` marks angle dimensions (the longitudes of eq 8) whose
+    residuals are wrapped into ``[-pi, pi)``, so a longitude observed at -pi + e is near a mean of
+    pi - e (the cut of atan2).
+    """
+
+    def __init__(self, means: Tensor, covars: Tensor, circular: Tensor | None = None):
+        from .emissions import cholesky_safe
+
+        self.circular = circular  # bool [D]: angle dims whose residual is wrapped into [-pi, pi)
+
+        self.lead = tuple(means.shape[:-1])
+        D = means.shape[-1]
+        self.D = D
+        self.mu = means.reshape(-1, D)
+        L = cholesky_safe(covars.reshape(-1, D, D))
+        self.P = torch.cholesky_inverse(L)
+        self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
+        self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
+
+    def component_log_prob(self, x: Tensor, mask: Tensor, missing: str = "marginal",
+                           chunk_frames: int = 256) -> Tensor:
+        """``x [B, T, D]``, ``mask [B, T, D]`` -> ``[B, T, K, N, M]`` (0 where every dim is masked)."""
+        from .emissions import group_masks
+
+        B, T, D = x.shape
+        F = B * T
+        xr = x.reshape(F, D)
+        mr = mask.reshape(F, D)
+        G = self.mu.shape[0]
+        out = torch.empty(F, G, dtype=self.mu.dtype, device=self.mu.device)
+        log2pi = math.log(2 * math.pi)
+        unique, order, counts = group_masks(mr)
+        start = 0
+        for g, n in enumerate(counts.tolist()):
+            idx = order[start:start + n]
+            start += n
+            m_g = unique[g]
+            n_obs = int(m_g.sum())
+            if n_obs == 0:
+                out[idx] = 0.0
+                continue
+            miss = (~m_g).nonzero().squeeze(-1)
+            Pmm_L = None
+            if miss.numel() and missing == "marginal":
+                Pmm = self.P[:, miss][:, :, miss]
+                Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
+                logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
+                const = logdet_oo + n_obs * log2pi
+            else:
+                const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
+            for s in range(0, n, chunk_frames):
+                sel = idx[s:s + chunk_frames]
+                r = xr[sel].unsqueeze(1) - self.mu.unsqueeze(0)
+                if self.circular is not None:
+                    r = torch.where(self.circular, wrap_angle(r), r)
+                r = torch.where(m_g, r, torch.zeros((), dtype=xr.dtype, device=xr.device))  # [f, G, D]
+                Pr = torch.einsum("gde,fge->fgd", self.P, r)
+                q = (Pr * r).sum(-1)  # [f, G]
+                if Pmm_L is not None:
+                    v = Pr[:, :, miss]  # [f, G, dm] = P_mo r_o
+                    z = torch.linalg.solve_triangular(Pmm_L.unsqueeze(0), v.unsqueeze(-1), upper=False).squeeze(-1)
+                    q = q - z.square().sum(-1)
+                out[sel] = -0.5 * (q + const)
+        return out.reshape(B, T, *self.lead)
+
+
 def _call(fn, *args, **kwargs):
     """Call ``fn`` with only the keyword arguments its signature accepts (None values dropped)."""
     import inspect
@@ -461,12 +569,22 @@ def _call(fn, *args, **kwargs):
     return fn(*args, **{k: v for k, v in kwargs.items() if k in params and v is not None})
 
 
+def _spans_plane(model: Tensor, vis: Tensor) -> Tensor:
+    """bool ``[T]``: the visible static markers (``vis [T, S]``) of ``model [S, 3]`` are not collinear."""
+    w = vis.to(model.dtype).unsqueeze(-1)  # [T, S, 1]
+    n = w.sum(-2).clamp_min(1.0)
+    c = (model * w).sum(-2) / n  # [T, 3]
+    X = (model.unsqueeze(0) - c.unsqueeze(-2)) * w  # [T, S, 3]
+    sv = torch.linalg.svdvals(X)  # [T, 3]
+    return sv[:, 1] > 1e-6 * sv[:, 0].clamp_min(1e-12)
+
+
 def _static_frames_error(n_static: Tensor, lengths: Tensor | None = None) -> str:
     frames = list(range(n_static.shape[0])) if lengths is None else list(range(int(lengths)))
     counts = n_static[: len(frames)].tolist()
     shown = ", ".join(f"{f}:{c}" for f, c in list(zip(frames, counts))[:20])
     more = "" if len(frames) <= 20 else f", ... ({len(frames)} frames)"
-    return (f"visible: no frame has the 3 visible static markers the pose needs; "
+    return (f"visible: no frame has the 3 visible, non-collinear static markers the pose needs; "
             f"frames (frame:visible static markers) {shown}{more}")
 
 
@@ -499,6 +617,9 @@ class Mimesis:
         missing: "marginal" (exact) or "paper" (residual set to zero), the scoring rule.
         cache_size: number of converted views kept.
         cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this.
+        scorer: "schur" (default: :class:`ViewScorer`, the per-view precision and a small
+            Cholesky per distinct mask, fastest for short sequences) or "emissions"
+            (``emissions.gmm_component_log_prob``, one Cholesky of the observed block per mask).
         seed: seed of the Monte Carlo conversions.
     """
 
@@ -506,7 +627,7 @@ class Mimesis:
                  conversion: str = "jacobian", view_conversion: str | None = None, n_particles: int = 2000,
                  smoothing: float = 0.0, pose_method: str = "refined", missing: str = "marginal",
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
-                 min_noise_px: float = 0.5, seed: int = 0, progress: bool = False):
+                 min_noise_px: float = 0.5, scorer: str = "schur", seed: int = 0, progress: bool = False):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if conversion not in ("jacobian", "monte_carlo", "unscented"):
@@ -528,6 +649,9 @@ class Mimesis:
         self.cache_resolution = cache_resolution
         self.seed = int(seed)
         self.progress = progress
+        if scorer not in ("schur", "emissions"):
+            raise ValueError(f"scorer must be 'schur' or 'emissions', got {scorer!r}")
+        self.scorer = scorer
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
@@ -738,8 +862,9 @@ class Mimesis:
 
         h = self.humanoid
         sidx = h.static_marker_indices.to(visible.device)
-        n_static = visible[:, sidx].sum(-1)
-        good = n_static >= 3
+        vs = visible[:, sidx]
+        n_static = vs.sum(-1)
+        good = (n_static >= 3) & _spans_plane(h.static_marker_positions().to(self.dtype), vs)
         if not bool(good.any()):
             raise ValueError(_static_frames_error(n_static.cpu()))
         frames = torch.nonzero(good).squeeze(-1)
@@ -779,7 +904,14 @@ class Mimesis:
         if nc is not None:
             S = S + nc.to(dt)
         B, T, D = x.shape
-        comp = gmm_component_log_prob(x, means, S, mask, missing=self.missing)  # [B, T, K, N, M]
+        if self.scorer == "emissions":
+            comp = gmm_component_log_prob(x, means, S, mask, missing=self.missing)  # [B, T, K, N, M]
+        else:
+            scorer = getattr(syms, "_h6_scorer", None)
+            if scorer is None:
+                scorer = ViewScorer(means, S, circular=self._circular(syms))
+                object.__setattr__(syms, "_h6_scorer", scorer)
+            comp = scorer.component_log_prob(x, mask, missing=self.missing)
         t_idx = torch.arange(T, device=x.device)
         pad = t_idx.unsqueeze(0) >= lengths.unsqueeze(1)  # [B, T]
         comp = comp.masked_fill(pad[..., None, None, None], 0.0)
@@ -797,6 +929,9 @@ class Mimesis:
         Sx = S[kk, s]  # [B, T, M, D, D]
         M_ = mx.shape[2]
         xb = x.unsqueeze(2).expand(B, T, M_, D)
+        circ = self._circular(syms)
+        if circ is not None:  # longitudes: the observation taken on the branch nearest each mean
+            xb = torch.where(circ, mx + wrap_angle(xb - mx), xb)
         mb = mask.unsqueeze(2).expand(B, T, M_, D)
         cond, _ = condition_gaussian(jm, mx, cc, Sx, xb, mb)
         comp_path = comp[torch.arange(B)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
@@ -805,6 +940,15 @@ class Mimesis:
         theta_paper = self.joint_state_means.to(dt)[kk, s]
         theta_cond = _gaussian_smooth(theta_cond, lengths, self.smoothing)
         return index, loglik, states, theta_cond, theta_paper
+
+    def _circular(self, syms):
+        """bool ``[D]`` marking the longitude dims of spherical-space symbols (None otherwise)."""
+        if syms.space != "spherical":
+            return None
+        D = syms.means.shape[-1]
+        c = torch.zeros(D, dtype=torch.bool, device=syms.means.device)
+        c[1::3] = True
+        return c
 
     # ---------------------------------------------------------------------------- imitate
     def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None) -> Imitation:

@@ -1,0 +1,455 @@
+"""mimesis: observation simulator (occlusion), the Mimesis pipeline end to end, bad inputs.
+
+References are independent of the code under test: brute-force sampling of segment distances and
+of sight lines against capsules, explicit sub-block Gaussian algebra in NumPy for the masked
+densities and the conditioned generation, hand-built scenes with known visibility.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchmimesis.mimesis import (HEAD_RADIUS, OCCLUSION_TOL, SIGHT_MARGIN, Imitation, Mimesis, ViewScorer,
+                                  body_capsules, observe, occluded, position_error_mm,
+                                  segment_segment_distance, yaw_error_deg)
+
+F64 = torch.float64
+NAMES = ["waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip", "l_elbow", "r_elbow",
+         "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_toe", "r_toe"]
+BONES = [("waist", "chest"), ("waist", "l_hip"), ("waist", "r_hip"), ("chest", "l_shoulder"),
+         ("chest", "r_shoulder"), ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
+         ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"), ("l_hip", "l_knee"), ("l_knee", "l_ankle"),
+         ("l_ankle", "l_toe"), ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("r_ankle", "r_toe")]
+# arms hanging at the sides; the contract's trunk layout
+REST = {
+    "waist": (0, 0, 0), "chest": (0, 0, 0.35), "l_shoulder": (0, 0.19, 0.48), "r_shoulder": (0, -0.19, 0.48),
+    "l_hip": (0, 0.09, 0), "r_hip": (0, -0.09, 0), "l_elbow": (0, 0.21, 0.18), "r_elbow": (0, -0.21, 0.18),
+    "l_wrist": (0, 0.22, -0.07), "r_wrist": (0, -0.22, -0.07), "l_knee": (0, 0.09, -0.41),
+    "r_knee": (0, -0.09, -0.41), "l_ankle": (0, 0.09, -0.82), "r_ankle": (0, -0.09, -0.82),
+    "l_toe": (0.15, 0.09, -0.87), "r_toe": (0.15, -0.09, -0.87),
+}
+
+
+class TableHumanoid:
+    """A stand-in humanoid whose 'joint angles' select one of a few hand-built marker layouts:
+    theta[..., 0] = index of the layout (the other 19 entries are ignored)."""
+
+    n_joints = 20
+    n_markers = 16
+    dtype = F64
+    device = torch.device("cpu")
+    marker_names = NAMES
+    static_marker_names = NAMES[:6]
+    static_marker_indices = torch.arange(6)
+    bones = BONES
+
+    def __init__(self, layouts):
+        self.layouts = torch.stack([torch.tensor([lay[n] for n in NAMES], dtype=F64) for lay in layouts])
+
+    def marker_positions(self, theta):
+        return self.layouts[theta[..., 0].round().long()]
+
+    def static_marker_positions(self):
+        return self.layouts[0, :6]
+
+    def head_position(self):
+        return torch.tensor([0.0, 0.0, 0.70], dtype=F64)
+
+
+R0 = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], dtype=F64)  # facing the camera
+
+
+def view(yaw_deg=0.0, t=(0.0, 0.2, 3.0)):
+    """T_CD of an upright demonstrator turned by yaw (deg) about his vertical axis, waist at t in {C}."""
+    a = math.radians(yaw_deg)
+    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=F64)
+    T = torch.eye(4, dtype=F64)
+    T[:3, :3] = R0 @ Rz
+    T[:3, 3] = torch.tensor(t, dtype=F64)
+    return T
+
+
+@pytest.fixture(scope="module")
+def camera():
+    from torchmimesis.camera import Camera
+
+    return Camera.default()
+
+
+def theta_of(layout_index, T=1):
+    th = torch.zeros(T, 20, dtype=F64)
+    th[:, 0] = layout_index
+    return th
+
+
+def idx(name):
+    return NAMES.index(name)
+
+
+# ------------------------------------------------------------------------------ geometry
+
+def _brute_segment_distance(p0, p1, q0, q1, n=801):
+    s = torch.linspace(0, 1, n, dtype=F64)[:, None]
+    a = p0 + s * (p1 - p0)
+    b = q0 + s * (q1 - q0)
+    return float(torch.cdist(a, b).min())
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=12, max_size=12), st.sampled_from(["general", "point_p", "point_q",
+                                                                              "parallel", "both_points"]))
+def test_segment_distance_matches_brute_force(c, kind):
+    P = torch.tensor(c, dtype=F64).reshape(4, 3)
+    if kind == "point_p":
+        P[1] = P[0]
+    elif kind == "point_q":
+        P[3] = P[2]
+    elif kind == "parallel":
+        P[3] = P[2] + 0.7 * (P[1] - P[0])
+    elif kind == "both_points":
+        P[1], P[3] = P[0], P[2]
+    d = float(segment_segment_distance(P[0], P[1], P[2], P[3]))
+    ref = _brute_segment_distance(P[0], P[1], P[2], P[3])
+    # the brute force samples the segments: it is an upper bound within the grid spacing
+    step = (float((P[1] - P[0]).norm()) + float((P[3] - P[2]).norm())) / 800
+    assert d <= ref + 1e-9
+    assert d >= ref - step - 1e-9
+
+
+def test_occlusion_matches_brute_force_sight_lines(camera):
+    """Random joint angles on the real humanoid: the vectorized test equals sampling each sight line."""
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    lo, hi = h.joint_limits
+    g = torch.Generator().manual_seed(3)
+    th = lo + (hi - lo) * torch.rand(40, 20, generator=g, dtype=F64)
+    caps = body_capsules(h)
+    T = view(yaw_deg=37.0, t=(0.1, 0.2, 2.5))
+    pC = h.marker_positions(th) @ T[:3, :3].T + T[:3, 3]
+    extra = (caps["extra_D"] @ T[:3, :3].T + T[:3, 3]).expand(40, -1, 3)
+    got = occluded(pC, extra, caps)
+    # brute force: points along each shortened sight segment, distance to each capsule axis
+    pts = torch.cat([pC, extra], 1)
+    qa, qb = pts[:, caps["a"]], pts[:, caps["b"]]  # [T, C, 3]
+    s = torch.linspace(0, 1, 3001, dtype=F64)
+    dist = pC.norm(dim=-1, keepdim=True)
+    end = pC * (1 - SIGHT_MARGIN / dist)
+    line = s[None, None, :, None] * end[:, :, None, :]  # [T, K, S, 3]
+    ab = qb - qa
+    # point-segment distances [T, K, S, C]
+    w = line[:, :, :, None, :] - qa[:, None, None]
+    tt = ((w * ab[:, None, None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[:, None, None]).clamp(0, 1)
+    d = (w - tt[..., None] * ab[:, None, None]).norm(dim=-1).min(2).values  # [T, K, C]
+    r = caps["radius"]
+    w0 = pC[:, :, None, :] - qa[:, None]
+    t0 = ((w0 * ab[:, None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[:, None]).clamp(0, 1)
+    d_marker = (w0 - t0[..., None] * ab[:, None]).norm(dim=-1)  # [T, K, C]
+    blocked = (d < r - OCCLUSION_TOL) & ~caps["attached"] & (d_marker >= r)
+    ref = blocked.any(-1)
+    # sampling resolution: ignore sight lines that graze a capsule within 2 mm of its surface
+    near = (((d - (r - OCCLUSION_TOL)).abs() < 2e-3) | ((d_marker - r).abs() < 1e-9)) & ~caps["attached"]
+    clear = ~near.any(-1)
+    assert bool(ref.any()) and bool((~ref).any())
+    assert torch.equal(got[clear], ref[clear])
+
+
+# ------------------------------------------------------------------------ hand-built scenes
+
+def test_wrist_behind_the_trunk_is_hidden(camera):
+    behind = dict(REST, l_elbow=(-0.2, 0.15, 0.3), l_wrist=(-0.25, 0.0, 0.3))  # left hand behind the back
+    h = TableHumanoid([REST, behind])
+    uv, vis = observe(h, theta_of(1), view(0.0), camera)
+    assert not vis[0, idx("l_wrist")]
+    assert torch.isnan(uv[0, idx("l_wrist")]).all()
+    assert vis[0, idx("r_wrist")] and vis[0, idx("chest")] and vis[0, idx("waist")]
+    # seen from behind the same wrist is in plain view
+    uv, vis = observe(h, theta_of(1), view(180.0), camera)
+    assert vis[0, idx("l_wrist")]
+    # without the occlusion model it is visible from the front too
+    uv, vis = observe(h, theta_of(1), view(0.0), camera, occlusion=False)
+    assert vis[0].all()
+
+
+def test_frontal_rest_pose_all_visible_and_side_view_hides_far_side(camera):
+    h = TableHumanoid([REST])
+    uv, vis = observe(h, theta_of(0), view(0.0), camera)
+    assert vis.all()
+    # his right side towards the camera (yaw 90: the demonstrator turned to his left)
+    uv, vis = observe(h, theta_of(0), view(90.0), camera)
+    for far in ("l_shoulder", "l_hip", "l_wrist", "l_knee", "l_ankle"):
+        assert not vis[0, idx(far)], far
+    for near in ("r_shoulder", "r_elbow", "r_wrist", "r_knee", "r_ankle", "r_toe"):  # (the hanging arm hides r_hip)
+        assert vis[0, idx(near)], near
+
+
+def test_marker_behind_the_camera_and_outside_the_image(camera):
+    h = TableHumanoid([REST])
+    # the camera 5 cm in front of the waist: the toes (15 cm forward) are behind it
+    uv, vis = observe(h, theta_of(0), view(0.0, t=(0.0, 0.0, 0.05)), camera, occlusion=False)
+    assert not vis[0, idx("l_toe")] and not vis[0, idx("r_toe")]
+    assert torch.isnan(uv[0, idx("l_toe")]).all()
+    # far to the side: nothing in the image
+    uv, vis = observe(h, theta_of(0), view(0.0, t=(20.0, 0.0, 3.0)), camera)
+    assert not vis.any() and torch.isnan(uv).all()
+    # partly out of the image: low in the frame, the feet fall below the bottom edge
+    uv, vis = observe(h, theta_of(0), view(0.0, t=(0.0, 0.9, 1.0)), camera, occlusion=False)
+    inside = camera.in_view(h.marker_positions(theta_of(0))[0] @ view(0.0, t=(0.0, 0.9, 1.0))[:3, :3].T
+                            + torch.tensor([0.0, 0.9, 1.0], dtype=F64))
+    assert torch.equal(vis[0], inside) and bool((~inside).any()) and bool(inside.any())
+
+
+def test_observe_noise_is_seeded_and_has_the_requested_spread(camera):
+    h = TableHumanoid([REST])
+    th = theta_of(0, T=400)
+    clean, vis = observe(h, th, view(0.0), camera)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, _ = observe(h, th, view(0.0), camera, noise_px=1.5, generator=g1)
+    b, _ = observe(h, th, view(0.0), camera, noise_px=1.5, generator=g2)
+    assert torch.equal(a, b)
+    err = (a - clean)[vis]
+    assert abs(float(err.std()) - 1.5) < 0.05 and abs(float(err.mean())) < 0.05
+
+
+def test_observe_bad_inputs(camera):
+    h = TableHumanoid([REST])
+    with pytest.raises(ValueError, match="joint_angles"):
+        observe(h, torch.zeros(5, 19, dtype=F64), view(), camera)
+    with pytest.raises(TypeError, match="joint_angles"):
+        observe(h, np.zeros((5, 20)), view(), camera)
+    bad = view().clone()
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rigid"):
+        observe(h, theta_of(0), bad, camera)
+    with pytest.raises(ValueError, match="T_CD"):
+        observe(h, theta_of(0), torch.eye(3, dtype=F64), camera)
+    with pytest.raises(ValueError, match="noise_px"):
+        observe(h, theta_of(0), view(), camera, noise_px=-1.0)
+
+
+# ------------------------------------------------------------------------- scoring pieces
+
+def _np_marginal_logpdf(x, mu, S, m):
+    o = np.flatnonzero(m)
+    if o.size == 0:
+        return 0.0
+    r = x[o] - mu[o]
+    Soo = S[np.ix_(o, o)]
+    _, logdet = np.linalg.slogdet(Soo)
+    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * math.log(2 * math.pi))
+
+
+def test_view_scorer_equals_explicit_marginals():
+    g = torch.Generator().manual_seed(0)
+    K, N, M, D = 2, 3, 2, 8
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
+    S = A @ A.transpose(-1, -2) + 0.2 * torch.eye(D, dtype=F64)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
+    x = torch.randn(2, 5, D, generator=g, dtype=F64)
+    mask = torch.rand(2, 5, D, generator=g) > 0.4
+    mask[0, 0] = False
+    mask[0, 1] = True
+    got = ViewScorer(mu, S).component_log_prob(x, mask)
+    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
+    for b in range(2):
+        for t in range(5):
+            for k in range(K):
+                for n in range(N):
+                    for c in range(M):
+                        ref = _np_marginal_logpdf(xn[b, t], mun[k, n, c], Sn[k, n, c], mn[b, t])
+                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-8
+
+
+# ------------------------------------------------------------------------- end to end
+
+MOTIONS = ["raise_arms", "squat", "punch"]
+
+
+@pytest.fixture(scope="module")
+def small_setup():
+    from torchmimesis.camera import Camera
+    from torchmimesis.data import synthetic_motions
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.simulate import split_dataset, train_symbols
+
+    ds = synthetic_motions(seed=1, n_patterns=6, motions=MOTIONS)
+    train, test = split_dataset(ds, 2.0 / 3.0, seed=0)
+    syms = train_symbols(train, n_states=6, n_mix=2, n_iter=10, seed=0, progress=False)
+    h = Humanoid.default()
+    cam = Camera.default()
+    mim = Mimesis(syms, h, cam, noise_px=1.0)
+    return {"symbols": syms, "humanoid": h, "camera": cam, "mim": mim, "test": test, "train": train}
+
+
+def _observed(setup, T_CD, noise_px=0.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for label, seqs in setup["test"].items():
+        for th in seqs:
+            uv, vis = observe(setup["humanoid"], th, T_CD, setup["camera"], noise_px=noise_px, generator=g)
+            out.append((label, th, uv, vis))
+    return out
+
+
+def _paper_view(i):
+    from torchmimesis.simulate import paper_views
+
+    return paper_views()[i]
+
+
+def test_end_to_end_recognizes_and_imitates(small_setup):
+    T = _paper_view(0)
+    obs = _observed(small_setup, T)
+    mim = small_setup["mim"]
+    for strategy in ("I", "II", "ray"):
+        res = mim.imitate_batch([o[2] for o in obs], [o[3] for o in obs], strategy=strategy)
+        assert [r.label for r in res] == [o[0] for o in obs], strategy
+        for (label, th, uv, vis), r in zip(obs, res):
+            assert isinstance(r, Imitation)
+            assert r.joint_angles.shape == th.shape and r.joint_angles_paper.shape == th.shape
+            assert r.states.shape == (th.shape[0],) and r.scores.shape == (len(MOTIONS),)
+            assert float(position_error_mm(r.T_CD, T)) < 1.0
+            assert float(yaw_error_deg(r.T_CD, T)) < 0.1
+            err_c = float(torch.rad2deg((r.joint_angles - th).abs()).mean())
+            err_p = float(torch.rad2deg((r.joint_angles_paper - th).abs()).mean())
+            assert err_c < 10.0, (strategy, label, err_c)
+            assert err_c < err_p + 0.5, (strategy, label, err_c, err_p)
+
+
+def test_noisy_random_view_still_recognized(small_setup):
+    from torchmimesis.simulate import random_views
+
+    T = random_views(1, small_setup["humanoid"], small_setup["camera"], seed=4)[0]
+    obs = _observed(small_setup, T, noise_px=1.0, seed=2)
+    res = small_setup["mim"].imitate_batch([o[2] for o in obs], [o[3] for o in obs], strategy="I")
+    correct = sum(r.label == o[0] for r, o in zip(res, obs))
+    assert correct >= len(obs) - 1
+    # the six static markers are coplanar: seen nearly face-on, 1 px noise leaves a few degrees of yaw
+    assert float(np.median([float(yaw_error_deg(r.T_CD, T)) for r in res])) < 5.0
+
+
+def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
+    """Recompute one sequence's conditioned joint angles with NumPy sub-blocks on its Viterbi path."""
+    mim = small_setup["mim"]
+    T = _paper_view(0)
+    label, th, uv, vis = _observed(small_setup, T)[0]
+    r = mim.imitate(uv, vis, strategy="I")
+    syms, _, _ = mim.symbols_for_view(r.T_CD, "I")
+    S = (syms.covars + syms.noise_covar).numpy()
+    mu, cc, jm = syms.means.numpy(), syms.cross_covars.numpy(), syms.joint_means.numpy()
+    logw = np.log(syms.weights.numpy())
+    x = uv.reshape(uv.shape[0], -1).numpy()
+    m = vis.repeat_interleave(2, -1).numpy()
+    k = r.index
+    for t in range(0, uv.shape[0], 7):
+        s = int(r.states[t])
+        o = np.flatnonzero(m[t])
+        lp, means = [], []
+        for c in range(mu.shape[2]):
+            Soo = S[k, s, c][np.ix_(o, o)]
+            res = x[t, o] - mu[k, s, c, o]
+            lp.append(logw[k, s, c] + _np_marginal_logpdf(x[t], mu[k, s, c], S[k, s, c], m[t]))
+            means.append(jm[k, s, c] + cc[k, s, c][:, o] @ np.linalg.solve(Soo, res))
+        lp = np.array(lp)
+        w = np.exp(lp - lp.max())
+        w /= w.sum()
+        ref = (w[:, None] * np.array(means)).sum(0)
+        np.testing.assert_allclose(r.joint_angles[t].numpy(), ref, atol=1e-7)
+        paper = (syms.weights[k, s].numpy()[:, None] * jm[k, s]).sum(0)
+        np.testing.assert_allclose(r.joint_angles_paper[t].numpy(), paper, atol=1e-12)
+
+
+def test_scores_equal_protosymbols_recognize(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = _observed(small_setup, _paper_view(0))[1]
+    r = mim.imitate(uv, vis, strategy="I")
+    syms, _, _ = mim.symbols_for_view(r.T_CD, "I")
+    x = torch.where(vis[..., None], uv, torch.zeros_like(uv)).reshape(1, uv.shape[0], -1)
+    idx_, scores = syms.recognize(x, vis.repeat_interleave(2, -1)[None])
+    torch.testing.assert_close(r.scores, scores[0], rtol=1e-9, atol=1e-6)
+    assert int(idx_[0]) == r.index
+
+
+def test_view_cache_and_padded_batch(small_setup):
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
+    obs = _observed(small_setup, _paper_view(0))[:3]
+    r1 = mim.imitate_batch([o[2] for o in obs], [o[3] for o in obs])
+    assert mim.cache_misses == 1
+    mim.imitate(obs[0][2], obs[0][3])
+    assert mim.cache_hits >= 1 and mim.cache_misses == 1
+    Tm = max(o[2].shape[0] for o in obs)
+    uv = torch.full((3, Tm, 16, 2), float("nan"), dtype=F64)
+    vis = torch.zeros(3, Tm, 16, dtype=torch.bool)
+    lengths = torch.tensor([o[2].shape[0] for o in obs])
+    for i, o in enumerate(obs):
+        uv[i, : o[2].shape[0]] = o[2]
+        vis[i, : o[2].shape[0]] = o[3]
+    r2 = mim.imitate_batch(uv, vis, lengths=lengths)
+    for a, b in zip(r1, r2):
+        assert a.label == b.label
+        torch.testing.assert_close(a.joint_angles, b.joint_angles)
+        torch.testing.assert_close(a.states, b.states)
+
+
+def test_some_frames_without_static_markers_still_work(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = _observed(small_setup, _paper_view(0))[0]
+    vis = vis.clone()
+    vis[:10, :6] = False  # the first 10 frames lose every static marker
+    uv = torch.where(vis[..., None], uv, torch.full_like(uv, float("nan")))
+    r = mim.imitate(uv, vis)
+    assert r.label == label
+    assert r.diagnostics["pose_frames_skipped"] == 10
+    assert float(position_error_mm(r.T_CD, _paper_view(0))) < 1.0
+
+
+# ----------------------------------------------------------------------------- bad input
+
+def test_bad_inputs(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = _observed(small_setup, _paper_view(0))[0]
+    with pytest.raises(ValueError, match=r"uv must have shape \[T, 16, 2\]"):
+        mim.imitate(uv[:, :15], vis[:, :15])
+    with pytest.raises(ValueError, match="visible must have shape"):
+        mim.imitate(uv, vis[:, :15])
+    with pytest.raises(TypeError, match="visible must be a bool"):
+        mim.imitate(uv, vis.float())
+    with pytest.raises(ValueError, match="every marker is hidden"):
+        mim.imitate(uv, torch.zeros_like(vis))
+    # too few static markers in every frame: the message names the frames
+    v2 = vis.clone()
+    v2[:, 1:6] = False
+    with pytest.raises(ValueError, match=r"no frame has the 3 visible, non-collinear static markers.*0:1, 1:1"):
+        mim.imitate(uv, v2)
+    # a camera that does not match the observation's range (pixels of a 4x larger image)
+    with pytest.raises(ValueError, match="camera does not match"):
+        mim.imitate(uv * 4.0, vis)
+    bad = uv.clone()
+    bad[0, 0, 0] = float("nan")
+    v3 = vis.clone()
+    v3[0, 0] = True
+    with pytest.raises(ValueError, match="NaN"):
+        mim.imitate(bad, v3)
+    with pytest.raises(ValueError, match="strategy"):
+        mim.imitate(uv, vis, strategy="III")
+
+
+def test_symbols_from_a_different_humanoid(small_setup):
+    syms = small_setup["symbols"]
+    cart = small_setup["mim"].cartesian
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    # cartesian symbols converted for other marker names
+    other = cart.with_emissions(cart.means, cart.covars, space="cartesian", noise_covar=cart.noise_covar,
+                                joint_means=cart.joint_means, joint_covars=cart.joint_covars,
+                                cross_covars=cart.cross_covars,
+                                meta=dict(cart.meta or {}, marker_names=[f"m{i}" for i in range(16)]))
+    with pytest.raises(ValueError, match="different humanoid"):
+        Mimesis(other, h, cam)
+    # joint-space symbols of another dimension
+    J = 12
+    small = syms.with_emissions(syms.means[..., :J], syms.covars[..., :J, :J], space="joint")
+    with pytest.raises(ValueError, match="different humanoid"):
+        Mimesis(small, h, cam)
