@@ -9,7 +9,7 @@ same views: random views (any yaw, camera pitch in [-20, 20] deg and roll in [-1
 configurations (only the six static markers enter the pose). Metrics: median position error of
 the waist (mm) and median yaw error (deg, rigid.yaw_error_deg); noise-free also the maximum.
 
-    python bench/pose.py [--n-random 1000] [--n-paper 100] [--seed 0]
+    python bench/pose.py [--n-random 1000] [--n-paper 1000] [--seed 0]
 """
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def solvepnp(uv, vis, model, cam, flag):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-random", type=int, default=1000)
-    ap.add_argument("--n-paper", type=int, default=100, help="noise draws per paper view")
+    ap.add_argument("--n-paper", type=int, default=1000, help="noise draws per paper view")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
