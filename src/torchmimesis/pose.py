@@ -290,9 +290,10 @@ def _lm(R, t, model, uv, w, camera, iterations):
         H = torch.einsum("gfsai,gfsaj->gij", Jr, Jr)
         g = torch.einsum("gfsai,gfsa->gi", Jr, r)
         dH = torch.diagonal(H, dim1=-2, dim2=-1)
-        Hd = H + (lam[:, None] * dH + 1e-12 * dH.amax(-1, keepdim=True).clamp(min=1e-30))[..., None] * eye6
-        step = -torch.linalg.solve(Hd, g[..., None])[..., 0]
-        step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
+        Hd = H + (lam[:, None] * dH + 1e-12 * dH.amax(-1, keepdim=True).clamp(min=1.0))[..., None] * eye6
+        sol, info = torch.linalg.solve_ex(Hd, g[..., None])
+        step = -sol[..., 0]
+        step = torch.where(torch.isfinite(step) & (info == 0)[:, None], step, torch.zeros_like(step))
         Rn = R @ _so3_exp(step[:, :3])
         tn = t + (R @ step[:, 3:, None])[..., 0]
         pn, rn, cn = _residuals(Rn, tn, model, uv, w, camera)
