@@ -891,6 +891,59 @@ class Mimesis:
             diag["pose_fallback"] = str(exc)[:200]
         return T_CD.to(self.dtype), diag
 
+    def estimate_poses(self, uv: list, visible: list) -> tuple[list, list]:
+        """Per-sequence poses of many sequences in one batched ``estimate_pose`` call.
+
+        Sequences are padded with frames whose markers are all hidden (``reduce="sequence"``
+        skips frames without three usable static markers); a sequence whose batched estimate
+        fails is redone alone by :meth:`estimate_sequence_pose`, whose ValueError names the
+        sequence and its frames.
+
+        Returns:
+            ``(list of T_CD [4, 4], list of diagnostics dicts)``.
+        """
+        from .pose import estimate_pose
+
+        h = self.humanoid
+        sidx = h.static_marker_indices.to(self.device)
+        model = h.static_marker_positions().to(self.dtype)
+        B = len(uv)
+        Tm = max(int(u.shape[0]) for u in uv)
+        K = h.n_markers
+        U = torch.zeros(B, Tm, K, 2, dtype=self.camera_dtype, device=self.device)
+        V = torch.zeros(B, Tm, K, dtype=torch.bool, device=self.device)
+        n_good = []
+        for b, (u, v) in enumerate(zip(uv, visible)):
+            v = v.to(self.device)
+            vs = v[:, sidx]
+            good = (vs.sum(-1) >= 3) & _spans_plane(model, vs)
+            n_good.append(int(good.sum()))
+            vv = v & good.unsqueeze(-1)
+            U[b, : u.shape[0]] = torch.where(vv.unsqueeze(-1), u.to(U), torch.zeros((), dtype=U.dtype, device=U.device))
+            V[b, : u.shape[0]] = vv
+        poses, diags = [None] * B, [None] * B
+        ok_idx = [b for b in range(B) if n_good[b] > 0]
+        if ok_idx and B > 1:
+            try:
+                T_all, info = estimate_pose(U[ok_idx], V[ok_idx], h, self.camera, method=self.pose_method,
+                                            reduce="sequence", return_info=True, on_invalid="nan")
+                rms = getattr(info, "reprojection_rms_px", None)
+                for j, b in enumerate(ok_idx):
+                    if bool(torch.isfinite(T_all[j]).all()):
+                        poses[b] = T_all[j].to(self.dtype)
+                        diags[b] = {"pose_frames": n_good[b], "pose_frames_skipped": int(uv[b].shape[0]) - n_good[b]}
+                        if isinstance(rms, Tensor):
+                            diags[b]["pose_reprojection_rms_px"] = float(rms[j])
+            except (TypeError, RuntimeError, ValueError):
+                pass
+        for b in range(B):
+            if poses[b] is None:
+                try:
+                    poses[b], diags[b] = self.estimate_sequence_pose(uv[b], visible[b])
+                except ValueError as exc:
+                    raise ValueError(f"{'uv' if B == 1 else f'uv[{b}]'}: {exc}") from None
+        return poses, diags
+
     # ------------------------------------------------------------------ scoring + generation
     def _run(self, syms, x: Tensor, mask: Tensor, lengths: Tensor):
         """Score ``x [B, T, D]`` against all symbols, Viterbi-decode and generate, for one view."""
@@ -898,11 +951,25 @@ class Mimesis:
         from .inference import forward, viterbi
 
         dt = self.dtype
-        means = syms.means.to(dt)
-        S = syms.covars.to(dt)
-        nc = getattr(syms, "noise_covar", None)
-        if nc is not None:
-            S = S + nc.to(dt)
+        prep = getattr(syms, "_h6_prepared", None)
+        if prep is None:
+            means = syms.means.to(dt)
+            S = syms.covars.to(dt)
+            nc = getattr(syms, "noise_covar", None)
+            if nc is not None:
+                S = S + nc.to(dt)
+            cross = syms.cross_covars.to(dt)
+            keep = None
+            if syms.space == "spherical":
+                # rho is never observed: marginalize it out once (the theta/phi sub-block, exact)
+                D0 = means.shape[-1]
+                keep = torch.tensor([d for d in range(D0) if d % 3 != 0], device=means.device)
+                means, S, cross = means[..., keep], S[..., keep[:, None], keep], cross[..., keep]
+            prep = (means, S, cross, keep)
+            object.__setattr__(syms, "_h6_prepared", prep)
+        means, S, cross, keep = prep
+        if keep is not None:
+            x, mask = x[..., keep], mask[..., keep]
         B, T, D = x.shape
         if self.scorer == "emissions":
             comp = gmm_component_log_prob(x, means, S, mask, missing=self.missing)  # [B, T, K, N, M]
@@ -923,7 +990,7 @@ class Mimesis:
         s = states.clamp_min(0)
         kk = index.view(B, 1).expand(B, T)
         # gathered per-frame parameters of the path states: [B, T, M, ...]
-        cc = syms.cross_covars.to(dt)[kk, s]  # [B, T, M, J, D]
+        cc = cross[kk, s]  # [B, T, M, J, D]
         jm = syms.joint_means.to(dt)[kk, s]  # [B, T, M, J]
         mx = means[kk, s]  # [B, T, M, D]
         Sx = S[kk, s]  # [B, T, M, D, D]
@@ -942,12 +1009,13 @@ class Mimesis:
         return index, loglik, states, theta_cond, theta_paper
 
     def _circular(self, syms):
-        """bool ``[D]`` marking the longitude dims of spherical-space symbols (None otherwise)."""
+        """bool ``[2K]`` marking the longitude dims of spherical-space symbols once rho is dropped
+        ((theta, phi) per marker; None for other spaces)."""
         if syms.space != "spherical":
             return None
-        D = syms.means.shape[-1]
+        D = 2 * (syms.means.shape[-1] // 3)
         c = torch.zeros(D, dtype=torch.bool, device=syms.means.device)
-        c[1::3] = True
+        c[0::2] = True
         return c
 
     # ---------------------------------------------------------------------------- imitate
@@ -1002,18 +1070,11 @@ class Mimesis:
         for i, (u, v) in enumerate(seqs):
             self._check_obs(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
         t0 = time.perf_counter()
-        poses, diags = [], []
-        for i, (u, v) in enumerate(seqs):
-            if T_CD is not None:
-                poses.append(T_CD[i].to(self.dtype))
-                diags.append({"pose": "given"})
-                continue
-            try:
-                Tp, d = self.estimate_sequence_pose(u, v)
-            except ValueError as exc:
-                raise ValueError(f"{'uv' if len(seqs) == 1 else f'uv[{i}]'}: {exc}") from None
-            poses.append(Tp)
-            diags.append(d)
+        if T_CD is not None:
+            poses = [T_CD[i].to(device=self.device, dtype=self.dtype) for i in range(len(seqs))]
+            diags = [{"pose": "given"} for _ in seqs]
+        else:
+            poses, diags = self.estimate_poses([u for u, _ in seqs], [v for _, v in seqs])
         t_pose = time.perf_counter() - t0
         groups: dict = {}
         for i, Tp in enumerate(poses):

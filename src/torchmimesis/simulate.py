@@ -277,6 +277,23 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
 
     names = list(mim.names)
     out = {}
+    if not true_pose:  # one batched pose estimate per sequence, shared by the strategies
+        t0 = time.perf_counter()
+        for s in range(0, len(items), batch):
+            chunk = [it for it in items[s: s + batch] if "T_est" not in it]
+            try:
+                poses, _ = mim.estimate_poses([it["uv"] for it in chunk], [it["visible"] for it in chunk])
+                for it, Tp in zip(chunk, poses):
+                    it["T_est"] = Tp
+            except ValueError:
+                for it in chunk:
+                    try:
+                        it["T_est"] = mim.estimate_poses([it["uv"]], [it["visible"]])[0][0]
+                    except ValueError:
+                        it["T_est"] = None
+        seconds_pose = (time.perf_counter() - t0) / max(1, len(items))
+    else:
+        seconds_pose = 0.0
     for strat in strategies:
         pos, yaw, ja, jap, correct = [], [], [], [], []
         conf = torch.zeros(len(names), len(names), dtype=torch.long)
@@ -287,25 +304,13 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
             chunk = items[s: s + batch]
             ok = []
             for it in chunk:
-                sidx = mim.humanoid.static_marker_indices.to(it["visible"].device)
-                if int((it["visible"][:, sidx].sum(-1) >= 3).sum()) == 0 or not bool(it["visible"].any()):
+                if (not true_pose and it.get("T_est") is None) or not bool(it["visible"].any()):
                     failed += 1
                 else:
                     ok.append(it)
             if ok:
-                try:
-                    res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat,
-                                            T_CD=[it["T_CD"] for it in ok] if true_pose else None)
-                except ValueError:  # one sequence without a usable pose: go one by one
-                    res, kept = [], []
-                    for it in ok:
-                        try:
-                            res += mim.imitate_batch([it["uv"]], [it["visible"]], strategy=strat,
-                                                     T_CD=[it["T_CD"]] if true_pose else None)
-                            kept.append(it)
-                        except ValueError:
-                            failed += 1
-                    ok = kept
+                res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat,
+                                        T_CD=[it["T_CD"] if true_pose else it["T_est"] for it in ok])
                 for it, r in zip(ok, res):
                     T_true = it["T_CD"].to(r.T_CD)
                     pos.append(float(position_error_mm(r.T_CD, T_true)))
@@ -334,7 +339,8 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
             "n_sequences": n + failed,
             "n_failed": failed,
             "confusion": conf.tolist(),
-            "seconds_per_sequence": (time.perf_counter() - t0) / max(1, n + failed),
+            "seconds_per_sequence": (time.perf_counter() - t0) / max(1, n + failed) + seconds_pose,
+            "seconds_pose_per_sequence": seconds_pose,
         }
     return out
 
