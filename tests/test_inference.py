@@ -93,6 +93,9 @@ def _check_brute_force(B, T, K, N, seed, ltr, pad):
     ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
     la, ll = forward(log_b, log_pi, log_A, lengths)
     torch.testing.assert_close(ll, ll_ref, rtol=1e-10, atol=1e-10)
+    none, ll_only = forward(log_b, log_pi, log_A, lengths, return_alpha=False)
+    assert none is None
+    torch.testing.assert_close(ll_only, ll_ref, rtol=1e-10, atol=1e-10)
     lg, xi, ll2 = posteriors(log_b, log_pi, log_A, lengths)
     torch.testing.assert_close(ll2, ll_ref, rtol=1e-10, atol=1e-10)
     finite = torch.isfinite(ll_ref)
@@ -202,6 +205,8 @@ def test_float32_stable_long_sequence(ltr):
     ll32 = forward(log_b.float(), log_pi.float(), log_A.float(), lengths)[1]
     assert torch.isfinite(ll32).all()
     torch.testing.assert_close(ll32.double(), ll64, rtol=1e-3, atol=0)
+    ll32s = forward(log_b.float(), log_pi.float(), log_A.float(), lengths, return_alpha=False)[1]
+    torch.testing.assert_close(ll32s.double(), ll64, rtol=1e-3, atol=0)
     lg, xi, ll = posteriors(log_b.float(), log_pi.float(), log_A.float(), lengths)
     assert torch.isfinite(xi).all()
     torch.testing.assert_close(xi.sum((-1, -2)).double(), (lengths - 1).double()[:, None].expand(2, K),
@@ -227,6 +232,9 @@ def test_gradients_finite_and_equal_gamma(mode):
     assert torch.isfinite(log_b.grad).all()
     lg, xi, _ = posteriors(lb, log_pi, log_A, lengths)
     torch.testing.assert_close(log_b.grad, lg.exp())
+    lb2 = lb.clone().requires_grad_(True)
+    forward(lb2, log_pi, log_A, lengths, return_alpha=False)[1].sum().backward()
+    torch.testing.assert_close(lb2.grad, lg.exp())
     finite_A = torch.isfinite(log_A)
     torch.testing.assert_close(torch.where(finite_A, lA.grad, 0.0), xi.sum(0))
     assert torch.all(xi[:, ~finite_A] == 0)  # impossible transitions: exactly no counts

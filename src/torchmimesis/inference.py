@@ -113,9 +113,10 @@ def _prepare(log_b: Tensor, lengths: LengthsLike):
     B, T, K, N = log_b.shape
     lengths = check_lengths(lengths, B, T, log_b.device)
     valid = torch.arange(T, device=log_b.device)[None, :] < lengths[:, None]  # [B, T]
-    bad = torch.isnan(log_b) | (log_b == math.inf)
-    if bad.any():
-        if (bad & valid[:, :, None, None]).any():
+    total = log_b.detach().sum()  # one pass: NaN or +inf anywhere shows up here
+    if bool(torch.isnan(total) | (total == math.inf)):
+        bad = torch.isnan(log_b) | (log_b == math.inf)
+        if bool((bad & valid[:, :, None, None]).any()):
             raise ValueError("log_b contains NaN or +inf on a frame inside lengths")
         log_b = torch.where(bad, torch.zeros((), dtype=log_b.dtype, device=log_b.device), log_b)
     if not bool(valid.all()):
@@ -370,8 +371,33 @@ def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- public API
+def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor) -> Tensor:
+    """Scoring-only forward pass: keeps one ``[K, B, N]`` row, reads each sequence's loglik at
+    its last frame. Returns ``[B, K]``."""
+    T = lb.shape[0]
+    op = _Trans(log_A)
+    last = (lengths - 1)[None, :]  # [1, B]
+    ends = set((lengths - 1).tolist())  # frames where some sequence ends
+    a = log_pi.unsqueeze(1) + lb[0]
+    m = _shift(a)
+    a = a - m
+    C = m.squeeze(-1).to(_acc_dtype(a.dtype))  # [K, B] running sum of shifts
+    ll = torch.zeros(C.shape, dtype=a.dtype, device=a.device)
+    if 0 in ends:
+        ll = torch.where(last == 0, _lse(a) + C.to(a.dtype), ll)
+    for t in range(1, T):
+        a = op.fw(a) + lb[t]
+        m = _shift(a)
+        a = a - m
+        C = C + m.squeeze(-1)
+        if t in ends:
+            ll = torch.where(last == t, _lse(a) + C.to(a.dtype), ll)
+    return ll.transpose(0, 1)
+
+
 def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
-            lengths: LengthsLike = None) -> Tuple[Tensor, Tensor]:
+            lengths: LengthsLike = None, *, return_alpha: bool = True
+            ) -> Tuple[Optional[Tensor], Tensor]:
     """Forward recursion in log space.
 
     ``log_alpha[b, t, k, n] = log p(x_0..x_t, s_t = n | model k)``.
@@ -381,6 +407,8 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         log_pi: ``[K, N]`` log initial-state probabilities.
         log_A: ``[K, N, N]`` log transition matrix (row = from, column = to).
         lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+        return_alpha: ``False`` skips building ``log_alpha`` (returned as ``None``): the scoring
+            path, about 2x faster and O(B K N) memory.
 
     Returns:
         (log_alpha ``[B, T, K, N]`` (-inf on padding), loglik ``[B, K]``), where
@@ -392,14 +420,17 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     """
     B, T, K, N = _check_model(log_b, log_pi, log_A)
     lb, lengths, valid = _prepare(log_b, lengths)
+    if not return_alpha:
+        return None, _forward_loglik(lb, log_pi, log_A, lengths).to(log_b.dtype)
     hat, m = _forward_hat(lb, log_pi, log_A)
     C = _cumsum(m, 0)  # [T, K, B]
     ar = torch.arange(B, device=log_b.device)
     last = lengths - 1
-    loglik = (torch.logsumexp(hat[last, :, ar], -1) + C[last, :, ar]).to(log_b.dtype)  # [B, K]
+    loglik = (_lse(hat[last, :, ar]) + C[last, :, ar]).to(log_b.dtype)  # [B, K]
     log_alpha = (hat + C.unsqueeze(-1)).permute(2, 0, 1, 3)  # [B, T, K, N]
-    ninf = torch.full((), -math.inf, dtype=log_b.dtype, device=log_b.device)
-    log_alpha = torch.where(valid[:, :, None, None], log_alpha, ninf)
+    if not bool(valid.all()):
+        ninf = torch.full((), -math.inf, dtype=log_b.dtype, device=log_b.device)
+        log_alpha = torch.where(valid[:, :, None, None], log_alpha, ninf)
     return log_alpha, loglik
 
 
@@ -458,12 +489,12 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     ar = torch.arange(B, device=device)
     last = lengths - 1
     C = _cumsum(m, 0)
-    loglik = (torch.logsumexp(ahat[last, :, ar], -1) + C[last, :, ar]).to(dtype)  # [B, K]
+    loglik = (_lse(ahat[last, :, ar]) + C[last, :, ar]).to(dtype)  # [B, K]
     finite = torch.isfinite(loglik)
     ninf = torch.full((), -math.inf, dtype=dtype, device=device)
     # gamma_t is proportional to alpha_hat_t * beta_hat_t; normalize per frame
     g = ahat + bhat  # [T, K, B, N]
-    G = torch.logsumexp(g, -1, keepdim=True)  # [T, K, B, 1]
+    G = _lse(g).unsqueeze(-1)  # [T, K, B, 1]
     G = torch.where(torch.isfinite(G), G, torch.zeros_like(G))
     log_gamma = (g - G).permute(2, 0, 1, 3)
     ok = valid[:, :, None, None] & finite[:, None, :, None]
