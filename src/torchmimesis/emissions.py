@@ -15,8 +15,10 @@ Missing data (``missing=``):
     component and for the mixture) in both modes; masked values may hold anything, NaN included.
 
 Speed: frames are grouped by their distinct mask (one ``torch.unique`` over bit-packed rows);
-each group costs one batched Cholesky of its observed sub-block for all ``K*N*M`` components
-(parameter work, done in float64) and ONE matrix product: the log-density is a quadratic form,
+each group costs one batched factorization for all ``K*N*M`` components (parameter work, done in
+float64: the Schur complement ``(Sigma_OO)^-1 = P_OO - P_OH P_HH^-1 P_HO`` of the full precision
+when fewer dimensions are hidden than observed, so only the small hidden block is factorized,
+else a Cholesky of the observed block) and ONE matrix product: the log-density is a quadratic form,
 so with the features ``phi(x) = [x_i x_j (i <= j), x_i, 1]`` of the centred frame,
 ``log N(x; mu_c, Sigma_c) = phi(x) @ W[:, c]`` for a precomputed ``W [D(D+1)/2 + D + 1, K*N*M]``.
 That is one large, well-shaped matmul ( ``[B*T, 561] x [561, 540]`` at D = 32 ), which runs near
