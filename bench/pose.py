@@ -98,6 +98,19 @@ def main(argv=None):
                 rows.append((name, sigma, m, pe.median().item(), ye.median().item(),
                              pe.max().item(), ye.max().item(), frac))
             print(f"{name:7s} {sigma:8.1f} | " + " | ".join(cells) + f"   ({time.time() - t0:.1f} s)")
+    print("\nper-sequence estimate (reduce='sequence'): 50 sequences of 60 frames at each paper view")
+    Tv = pose_to_matrix(torch.tensor(PAPER_VIEWS, dtype=torch.float64))
+    TT = Tv[:, None, None].expand(3, 50, 60, 4, 4)
+    uvs0 = cam.project(transform_points(TT, model.expand(3, 50, 60, 6, 3)))
+    viss = torch.ones(3, 50, 60, 6, dtype=torch.bool)
+    for sigma in (1.0, 2.0):
+        uvs = uvs0 + sigma * torch.randn(uvs0.shape, generator=gen, dtype=torch.float64)
+        for m in ("paper", "refined"):
+            Ts = estimate_pose(uvs, viss, hum, cam, method=m, reduce="sequence")
+            pe = position_error(Ts, Tv[:, None]) * 1000
+            ye = yaw_error_deg(Ts, Tv[:, None])
+            print(f"  {sigma:.1f} px {m:8s} median position {pe.median().item():7.3f} mm, "
+                  f"median yaw {ye.median().item():6.3f} deg")
     print("\nnoise-free: worst view (position mm, yaw deg) and fraction of views recovered to "
           "< 1e-6 m and < 1e-4 deg")
     for name, sigma, m, _, _, pmax, ymax, frac in rows:
