@@ -125,8 +125,26 @@ def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int =
                             max_jump=max_jump, progress=progress, device=device, meta=meta)
 
 
+def dataset_fingerprint(dataset: dict) -> str:
+    """SHA-256 (first 16 hex digits) of the names and float64 bytes of a motion dataset: a bundled
+    file trained on other data (a changed synthetic generator) no longer matches."""
+    import hashlib
+
+    hsh = hashlib.sha256()
+    for name in sorted(dataset):
+        hsh.update(name.encode())
+        for s in dataset[name]:
+            hsh.update(s.detach().to("cpu", torch.float64).contiguous().numpy().tobytes())
+    return hsh.hexdigest()[:16]
+
+
 def bundled_symbols_path() -> Path:
     return Path(str(resources.files("torchmimesis").joinpath("data", BUNDLED_SYMBOLS)))
+
+
+def bundled_config(train: dict) -> dict:
+    """The configuration of the bundled file, with the fingerprint of ``train``."""
+    return dict(BUNDLED_CONFIG, train_fingerprint=dataset_fingerprint(train))
 
 
 def _config_matches(meta: dict, config: dict) -> bool:
@@ -484,7 +502,8 @@ def cli_simulate(args) -> int:
     config = {"data": "synthetic" if args.data in (None, "synthetic") else str(Path(args.data).resolve()),
               "data_seed": 0 if args.data in (None, "synthetic") else None, "split_seed": args.seed,
               "train_fraction": args.train_fraction, "n_states": args.n_states, "n_mix": args.n_mix,
-              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP}
+              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP,
+              "train_fingerprint": dataset_fingerprint(train)}
     if args.motions:
         config["motions"] = args.motions
     if args.symbols:
@@ -562,7 +581,8 @@ def cli_train(args) -> int:
     config = {"data": "synthetic" if args.data in (None, "synthetic") else str(Path(args.data).resolve()),
               "data_seed": 0 if args.data in (None, "synthetic") else None, "split_seed": args.seed,
               "train_fraction": args.train_fraction, "n_states": args.n_states, "n_mix": args.n_mix,
-              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP}
+              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP,
+              "train_fingerprint": dataset_fingerprint(train)}
     symbols = train_symbols(train, n_states=args.n_states, n_mix=args.n_mix, n_iter=args.n_iter, seed=args.seed,
                             device=device, progress=progress, meta={"train_config": config})
     out = args.out
@@ -572,6 +592,7 @@ def cli_train(args) -> int:
         out = "models/symbols.safetensors"
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     symbols.save(out)
+    os.chmod(out, 0o644)  # package data must be readable by every user
     res = {"path": str(out), "names": list(symbols.names), "n_states": symbols.n_states, "n_mix": symbols.n_mix,
            "n_train_patterns": {k: len(v) for k, v in train.items()},
            "final_log_likelihood": float(symbols.fit_history[-1]) if getattr(symbols, "fit_history", None) else None,

@@ -1,0 +1,79 @@
+"""Benchmark: imitating one 2-second sequence per view, after the one-time conversion (CPU).
+
+Prints one table: for each of the paper's three views (and one random view) and each strategy,
+the median time of ``Mimesis.imitate`` on a 60-frame observation (pose estimation, then
+recognition over all nine symbols and generation) once the view's conversion is cached, split
+into its pose and recognition + generation parts, plus the one-time costs (joint -> Cartesian
+conversion of the symbols; per-view conversion on a cache miss).
+
+Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1]
+The symbols are the bundled synthetic ones when present (else trained: about 20 s).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--noise-px", type=float, default=1.0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60 = 2 s at 30 Hz)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from torchmimesis.camera import Camera
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import Mimesis, observe
+    from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train, paper_views,
+                                       random_views, split_dataset)
+
+    h = Humanoid.default()
+    cam = Camera.default()
+    ds = load_dataset(None)
+    train, test = split_dataset(ds, BUNDLED_CONFIG["train_fraction"], seed=BUNDLED_CONFIG["split_seed"])
+    symbols, source = load_or_train(bundled_config(train), train, progress=False)
+    t0 = time.perf_counter()
+    mim = Mimesis(symbols, h, cam, noise_px=args.noise_px)
+    t_cart = time.perf_counter() - t0
+    th = next(s for s in test["kick"] if s.shape[0] >= args.frames)[: args.frames]
+    views = list(paper_views()) + list(random_views(1, h, cam, seed=1))
+    names = ["paper 1", "paper 2", "paper 3", "random"]
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    for vname, T in zip(names, views):
+        uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
+        for strat in ("I", "II", "ray"):
+            mim._cache.clear()
+            t1 = time.perf_counter()
+            r = mim.imitate(uv, vis, strategy=strat)  # cache miss: converts the view
+            t_first = time.perf_counter() - t1
+            conv = r.diagnostics["seconds_conversion"]
+            tot, pose, rec = [], [], []
+            for _ in range(args.repeats):
+                t1 = time.perf_counter()
+                r = mim.imitate(uv, vis, strategy=strat)
+                tot.append(time.perf_counter() - t1)
+                pose.append(r.diagnostics["seconds_pose"])
+                rec.append(r.diagnostics["seconds_recognition_generation"])
+            hit = r.diagnostics["cache_hit"]
+            rows.append((vname, strat, 1e3 * statistics.median(tot), 1e3 * statistics.median(pose),
+                         1e3 * statistics.median(rec), 1e3 * conv, 1e3 * t_first, hit, r.label))
+    print(f"symbols: {len(symbols.names)} x {symbols.n_states} states x {symbols.n_mix} mixtures ({source}); "
+          f"one-time joint->Cartesian conversion {1e3 * t_cart:.0f} ms; {args.frames} frames, "
+          f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}")
+    head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}"
+            f"{'view conv ms':>13}{'1st call ms':>12}{'cached':>8}  label")
+    print(head)
+    print("-" * len(head))
+    for v, s, a, b, c, d, e, hit, lab in rows:
+        print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{d:>13.1f}{e:>12.1f}{str(hit):>8}  {lab}")
+
+
+if __name__ == "__main__":
+    main()
