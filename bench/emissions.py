@@ -31,6 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from torchmimesis.emissions import gmm_log_prob, group_masks  # noqa: E402
+from torchmimesis.inference import forward, posteriors, viterbi  # noqa: E402
 
 
 def _sync(device):
@@ -132,15 +133,49 @@ def emission_gflops(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20, M
     }
 
 
+def inference_timings(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20, repeats=3, seed=0):
+    """Seconds for forward (scoring only / with alpha), viterbi and posteriors on ``[B, T, K, N]``
+    log-emissions with a left-to-right (max jump 2, banded kernel) and an ergodic (dense) model."""
+    g = torch.Generator().manual_seed(seed)
+    log_b = (torch.randn(B, T, K, N, generator=g) * 30 - 100).to(device=device, dtype=dtype)
+    out = {}
+    for topo in ("left-to-right", "ergodic"):
+        if topo == "ergodic":
+            A = torch.rand(K, N, N, generator=g) + 0.1
+            pi = torch.full((K, N), 1.0 / N)
+        else:
+            A = torch.zeros(K, N, N)
+            for i in range(N):
+                for j, p in ((i, 0.6), (i + 1, 0.3), (i + 2, 0.1)):
+                    if j < N:
+                        A[:, i, j] = p
+            pi = torch.zeros(K, N)
+            pi[:, 0] = 1.0
+        A = A / A.sum(-1, keepdim=True)
+        lA, lp = A.log().to(device=device, dtype=dtype), pi.log().to(device=device, dtype=dtype)
+        with torch.no_grad():
+            out[topo] = {
+                "forward_loglik_only_s": _median_time(
+                    lambda: forward(log_b, lp, lA, return_alpha=False), device, repeats),
+                "forward_s": _median_time(lambda: forward(log_b, lp, lA), device, repeats),
+                "viterbi_s": _median_time(lambda: viterbi(log_b, lp, lA), device, repeats),
+                "posteriors_s": _median_time(lambda: posteriors(log_b, lp, lA), device, repeats),
+            }
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--inference", action="store_true",
+                   help="also time forward / viterbi / posteriors on [900, 60, 9, 20] log-emissions")
     a = p.parse_args(argv)
     r = emission_gflops(a.device, repeats=a.repeats)
+    inf = inference_timings(a.device, repeats=a.repeats) if a.inference else None
     if a.json:
-        print(json.dumps(r, indent=1))
+        print(json.dumps({"emissions": r, "inference": inf}, indent=1))
         return
     print(f"emission stage: {r['frames']} frames x {r['components']} components, D = {r['dim']}, "
           f"{r['dtype']} on {r['device']} ({torch.get_num_threads()} threads), median of {a.repeats}")
@@ -152,6 +187,12 @@ def main(argv=None):
               f"{r[key + '_equiv_gflops']:14.1f} {r[key + '_equiv_gflops'] / pk:8.0%}")
     print(f"masked / unmasked time: {r['masked_over_unmasked']:.2f}x  ({r['n_distinct_masks']} distinct masks, "
           f"{r['hidden_fraction']:.0%} of dimensions hidden; all scores finite: {r['all_finite']})")
+    if inf:
+        print("inference on [900, 60, 9, 20] float32 log-emissions (seconds):")
+        print(f"{'model':16s} {'loglik only':>12s} {'forward':>9s} {'viterbi':>9s} {'posteriors':>11s}")
+        for topo, t in inf.items():
+            print(f"{topo:16s} {t['forward_loglik_only_s']:12.3f} {t['forward_s']:9.3f} "
+                  f"{t['viterbi_s']:9.3f} {t['posteriors_s']:11.3f}")
 
 
 if __name__ == "__main__":

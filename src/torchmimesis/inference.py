@@ -509,14 +509,52 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         shift = (G[:-1].squeeze(-1) + S[:-1])  # [T-1, K, B]
         a = torch.where(ok_next[..., None], ahat[:-1] - shift[..., None], ninf)  # [T-1, K, B, N]
         v = lb[1:] + bhat[1:]  # [T-1, K, B, N]
-        per_t = B * K * N * op.xi_chunk_cost()
-        step = max(1, int(chunk_elems // max(per_t, 1)))
-        acc = torch.zeros((K, B, N, N), dtype=dtype, device=device)
-        for s in range(0, T - 1, step):
-            e = min(T - 1, s + step)
-            acc = acc + op.xi_terms(a[s:e], v[s:e])
+        if op.mode == "dense":
+            acc = _xi_dense(a, v, log_A, op.A, chunk_elems)
+        else:
+            per_t = B * K * N * op.xi_chunk_cost()
+            step = max(1, int(chunk_elems // max(per_t, 1)))
+            acc = torch.zeros((K, B, N, N), dtype=dtype, device=device)
+            for s in range(0, T - 1, step):
+                e = min(T - 1, s + step)
+                acc = acc + op.xi_terms(a[s:e], v[s:e])
         xi_sum = acc.permute(1, 0, 2, 3)
     return log_gamma, xi_sum, loglik
+
+
+def _xi_dense(a: Tensor, v: Tensor, log_A: Tensor, A: Tensor, chunk_elems: int) -> Tensor:
+    """``sum_t exp(a_t(i) + log_A(i, j) + v_t(j))`` for ``a, v [T', K, B, N]`` -> ``[K, B, N, N]``.
+
+    Fast path, one bmm over time: ``xi_t = c_t * P_t(i) A(i, j) Q_t(j)`` with ``P = exp(a - max a)``,
+    ``Q = exp(v - max v)`` (both <= 1) and ``c_t = exp(max a + max v)``. Because the terms of one
+    step sum to 1, ``c_t >= 1 / N^2``; where ``c_t <= e^30`` every term lost to the exponent floor is
+    below ``e^(30 - cut)``, negligible. Rows ``(k, b)`` with a larger ``c_t`` (the likely states
+    cannot reach the likely next states) are recomputed term by term.
+    """
+    Tm, K, B, N = a.shape
+    dtype = a.dtype
+    mu = a.detach().amax(-1, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
+    nu = v.detach().amax(-1, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
+    logc = (mu + nu).squeeze(-1)  # [T', K, B]
+    live = torch.isfinite(a).any(-1)  # steps that count
+    logc = torch.where(live, logc, torch.full_like(logc, -math.inf))
+    P = _exp0(a - mu) * torch.exp(logc.clamp(max=30.0)).unsqueeze(-1)  # [T', K, B, N]
+    Q = _exp0(v - nu)
+    Pm = P.permute(1, 2, 3, 0).reshape(K * B, N, Tm)
+    Qm = Q.permute(1, 2, 0, 3).reshape(K * B, Tm, N)
+    acc = torch.bmm(Pm, Qm).view(K, B, N, N) * A[:, None]
+    flag = (logc > 30.0).any(0)  # [K, B]
+    if bool(flag.any()):
+        kk, bb = flag.nonzero(as_tuple=True)
+        a_s, v_s = a[:, kk, bb], v[:, kk, bb]  # [T', R, N]
+        lA = log_A[kk]  # [R, N, N]
+        step = max(1, int(chunk_elems // max(kk.numel() * N * N, 1)))
+        exact = torch.zeros((kk.numel(), N, N), dtype=dtype, device=a.device)
+        for s in range(0, Tm, step):
+            lx = a_s[s:s + step, :, :, None] + lA[None] + v_s[s:s + step, :, None, :]
+            exact = exact + _exp0(lx).sum(0)
+        acc = acc.index_put((kk, bb), exact)
+    return acc
 
 
 def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
