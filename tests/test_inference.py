@@ -360,3 +360,24 @@ def test_masked_gmm_sequences_brute_force(mode):
     path, best = viterbi(log_b, log_pi, log_A, lengths)
     torch.testing.assert_close(best, best_ref)
     assert torch.equal(path, path_ref)
+
+
+def test_xi_dense_fast_and_fallback_rows():
+    """The one-bmm expected-transition sum equals the term-by-term sum, including rows whose
+    scale factor exceeds the fast path's bound (recomputed exactly) and steps that do not count."""
+    g = torch.Generator().manual_seed(3)
+    Tm, K, B, N = 7, 2, 3, 4
+    A = torch.rand(K, N, N, generator=g, dtype=torch.float64)
+    A[0, 0, 1:] = 0.0
+    A = A / A.sum(-1, keepdim=True)
+    log_A = A.log()
+    a = torch.randn(Tm, K, B, N, generator=g, dtype=torch.float64) - 3
+    v = torch.randn(Tm, K, B, N, generator=g, dtype=torch.float64) - 3
+    a[:, 1, 2] += 25.0  # mu + nu > 30 on this row: the fallback
+    v[:, 1, 2] += 25.0
+    a[5:, 0, 1] = -math.inf  # steps that do not count
+    ref = torch.exp(a[..., :, None] + log_A[None, :, None] + v[..., None, :]).sum(0)
+    out = inference._xi_dense(a, v, log_A, A, 1 << 20)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    out32 = inference._xi_dense(a.float(), v.float(), log_A.float(), A.float(), 1 << 20)
+    torch.testing.assert_close(out32.double(), ref, rtol=1e-5, atol=1e-6)
