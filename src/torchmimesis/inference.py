@@ -14,15 +14,23 @@ Padding: frames ``t >= lengths[b]`` are ignored (their ``log_b`` may hold anythi
 ``log_alpha``, ``log_beta`` and ``log_gamma`` are ``-inf`` there and Viterbi paths are ``-1``.
 The log-likelihood of sequence ``b`` is read at its own last frame ``lengths[b] - 1``.
 
-Speed: the time loop is sequential, but each step is one batched op over ``B, K, N``. Forward
-and backward use the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) + max a``
-(a ``bmm`` instead of an ``[.., N, N]`` logsumexp). Where that product underflows for a state
-that is reachable (its dominant terms lie below the float range, which happens when the
-currently likely states cannot reach a state that the data will need), the step falls back to
-the exact logsumexp for those entries, so the result equals the logsumexp recursion. Viterbi is
-a max-plus recursion and has no such shortcut. Expected transition counts are computed without a
-time loop: ``exp(log_alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + log_beta_{t+1}(j) - loglik)`` is a
-probability (at most 1), so it never overflows, summed over time in chunks.
+Precision: alpha and beta are carried max-normalized (an O(1) log-vector per step plus a
+running shift, summed in float64), so float32 posteriors stay exact at T = 10,000, where the
+absolute log-alpha values reach 1e5 and float32 resolves only ~0.01.
+
+Speed: the time loop is sequential, but each step is one batched op over ``B, K, N``, with one
+of two exact kernels picked from the finite pattern of ``log_A``:
+  * banded (left-to-right models: ``log_A`` is -inf outside ``dmin <= j - i <= dmax`` with band
+    width ``W <= N / 2``): a logsumexp over ``W`` shifted copies, O(K B N W) per step;
+  * dense (ergodic models): the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) +
+    max a``, one ``bmm`` per step. Where that product underflows for a reachable state (the likely
+    states cannot reach a state the data will need) the entry is recomputed with the exact
+    logsumexp, so the result always equals the logsumexp recursion.
+Viterbi is the max-plus recursion on the same kernels. Expected transition counts need no time
+loop: each ``exp(alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + beta_{t+1}(j) - loglik)`` is a
+probability, summed over time in chunks (banded) or as one ``bmm`` over time (dense, with an exact
+per-row fallback). Exponents that cannot matter are floored before ``exp``: float32 ``exp`` of
+arguments below about -87 (denormal results) is ~40x slower on CPU.
 """
 from __future__ import annotations
 
