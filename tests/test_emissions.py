@@ -279,3 +279,27 @@ def test_zero_weight_component():
         assert torch.isfinite(out).all()
         torch.testing.assert_close(out.double(), ref, rtol=1e-5 if dt == torch.float32 else 1e-10,
                                    atol=1e-4 if dt == torch.float32 else 1e-10)
+
+
+@settings(max_examples=15, deadline=None)
+@given(D=st.integers(1, 6), M=st.integers(1, 2), seed=st.integers(0, 10_000), p_obs=st.floats(0.0, 1.0),
+       method=st.sampled_from(["quadratic", "whitened"]))
+def test_paper_rule_matches_numpy(D, M, seed, p_obs, method):
+    """missing="paper" against numpy: r = mask * (x - mu), full covariance, full normalizer."""
+    w, mu, cov = _params(2, 2, M, D, seed, offset=1.0)
+    g = torch.Generator().manual_seed(seed + 3)
+    x = torch.randn(2, 3, D, generator=g, dtype=torch.float64) + 1.0
+    mask = torch.rand(2, 3, D, generator=g) < p_obs
+    out = gmm_component_log_prob(x, mu, cov, mask, "paper", method=method)
+    ref = np.zeros(tuple(out.shape))
+    for b in range(2):
+        for t in range(3):
+            m = mask[b, t].numpy()
+            if not m.any():
+                continue
+            for idx in np.ndindex(2, 2, M):
+                S = cov[idx].numpy()
+                r = m * (x[b, t].numpy() - mu[idx].numpy())
+                ref[(b, t) + idx] = -0.5 * (r @ np.linalg.solve(S, r) + np.linalg.slogdet(S)[1]
+                                            + D * np.log(2 * np.pi))
+    torch.testing.assert_close(out, torch.from_numpy(ref), rtol=1e-9, atol=1e-9)
