@@ -279,8 +279,13 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     t_idx = torch.arange(T, device=X.device)
     valid = t_idx[None, :, None] < lengths[:, None, :]                     # [S, T, K]
     log_comp, Xc, XXc, centre = _own_log_prob_kfc(X, means, covars)       # [K, F, C]
-    log_wc = (log_comp + torch.log(weights).reshape(K, 1, C)).view(K, S * T, N, M)
-    log_bk = torch.logsumexp(log_wc, dim=-1)                               # [K, F, N]
+    log_wc = log_comp.add_(torch.log(weights).reshape(K, 1, C)).view(K, S * T, N, M)
+    # log-sum-exp over the M components by hand: the shifted exponentials are reused for r
+    mx = log_wc.amax(-1, keepdim=True)
+    mx = torch.where(torch.isfinite(mx), mx, torch.zeros_like(mx))
+    e = log_wc.sub_(mx).exp_()                                             # [K, F, N, M]
+    esum = e.sum(-1)                                                       # [K, F, N]
+    log_bk = torch.log(esum) + mx[..., 0]                                  # [K, F, N]
     log_b = log_bk.view(K, S, T, N).permute(1, 2, 0, 3)                    # [S, T, K, N]
     log_b = torch.where(valid[..., None], log_b, torch.zeros((), dtype=X.dtype, device=X.device))
     # log b = 0 on padding keeps alpha's total mass (rows of A sum to 1) and beta = 1 there, so
@@ -299,8 +304,8 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     else:
         trans = torch.zeros_like(transmat)
     # component responsibilities r = gamma * softmax over components, layout [K, F, C]
-    gk = gamma.permute(2, 0, 1, 3).reshape(K, S * T, N, 1)
-    Rk = (gk * torch.exp(log_wc - log_bk[..., None])).reshape(K, S * T, C)
+    gk = gamma.permute(2, 0, 1, 3).reshape(K, S * T, N)
+    Rk = e.mul_((gk / esum.clamp_min(torch.finfo(X.dtype).tiny))[..., None]).reshape(K, S * T, C)
     post = Rk.sum(1)                                                       # [K, C]
     RkT = Rk.transpose(1, 2)
     sxc = torch.bmm(RkT, Xc)                                               # [K, C, D]
@@ -337,7 +342,7 @@ def sum_stats(*stats: dict[str, Tensor]) -> dict[str, Tensor]:
 
 
 def m_step(stats: dict[str, Tensor], startprob: Tensor, transmat: Tensor, weights: Tensor,
-           means: Tensor, covars: Tensor, reg_covar: float = 1e-6,
+           means: Tensor, covars: Tensor, reg_covar: float = 1e-3,
            update: str = "stmcw") -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Maximum-likelihood parameters from additive statistics (pure; inputs are not modified).
 
@@ -424,7 +429,7 @@ def _kmeans_batched(P: Tensor, valid: Tensor, n_clusters: int, generator: torch.
 
 def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: int, n_states: int,
                 n_mix: int, topology: str = "left-to-right", max_jump: int = 1, seed: int = 0,
-                reg_covar: float = 1e-6, dtype=torch.float64, device="cpu"):
+                reg_covar: float = 1e-3, dtype=torch.float64, device="cpu"):
     """Initial parameters: uniform segmentation of each sequence into the N states, then seeded
     k-means (k-means++ seeding) per state for the M components.
 
@@ -497,7 +502,7 @@ def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: 
 # ----------------------------------------------------------------------------- EM loop
 
 def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
-           tol: float = 1e-4, reg_covar: float = 1e-6, progress: bool = True,
+           tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
            update: str = "stmcw", desc: str = "EM"):
     """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
 
@@ -732,7 +737,7 @@ class GaussianMixtureHMM(nn.Module):
 
     # -- training
     def fit(self, sequences, n_iter: int = 20, tol: float = 1e-4, seed: int = 0,
-            progress: bool = True, reg_covar: float = 1e-6, init: bool = True,
+            progress: bool = True, reg_covar: float = 1e-3, init: bool = True,
             update: str = "stmcw") -> "GaussianMixtureHMM":
         """Baum-Welch on a list of ``[T_i, D]`` sequences (one padded batch).
 

@@ -201,7 +201,7 @@ class ProtoSymbols(nn.Module):
     @classmethod
     def fit(cls, dataset: dict, n_states: int = 20, n_mix: int = 3,
             topology: str = "left-to-right", max_jump: int = 1, n_iter: int = 20,
-            tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-6, progress: bool = True,
+            tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-3, progress: bool = True,
             space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None
             ) -> "ProtoSymbols":
         """Train one HMM per class, all K together in one batched EM pass per iteration.
