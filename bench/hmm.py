@@ -142,15 +142,35 @@ def pomegranate_model(ps, k):
                     ends=torch.ones(N))
 
 
-def pomegranate_train(seqs, min_cov, n_iter, seed):
+def _floored_normal_class():
+    """pomegranate's Normal ignores min_cov for full covariances (Cholesky error on the first
+    degenerate component): add the floor to the diagonal by hand in from_summaries."""
+    from pomegranate._utils import _update_parameter
     from pomegranate.distributions import Normal
+
+    class FlooredNormal(Normal):
+        def from_summaries(self):
+            if self.frozen:
+                return
+            means = self._xw_sum / self._w_sum
+            v = self._xw_sum.unsqueeze(0) * self._xw_sum.unsqueeze(1)
+            covs = self._xxw_sum / self._w_sum - v / self._w_sum ** 2.0
+            covs = covs + self.min_cov * torch.eye(covs.shape[-1], dtype=covs.dtype)
+            _update_parameter(self.means, means, self.inertia)
+            _update_parameter(self.covs, covs, self.inertia)
+            self._reset_cache()
+    return FlooredNormal
+
+
+def pomegranate_train(seqs, min_cov, n_iter, seed):
     from pomegranate.gmm import GeneralMixtureModel
     from pomegranate.hmm import DenseHMM
+    Normal = _floored_normal_class()
     torch.manual_seed(seed)
     dists = [GeneralMixtureModel([Normal(covariance_type="full", min_cov=min_cov)
                                   for _ in range(M)], max_iter=5, random_state=seed)
              for _ in range(N)]
-    model = DenseHMM(dists, max_iter=n_iter, tol=-1e30, random_state=seed)
+    model = DenseHMM(dists, max_iter=n_iter, tol=1e-12, random_state=seed)  # tol must be > 0
     model.fit([s.float() for s in seqs])
     return model
 
@@ -326,7 +346,7 @@ def main(argv=None):
         if k_h < K:
             note = f"extrapolated x{K / k_h:g} from {k_h} symbol(s); " + note
         rows.append(("training", "hmmlearn GMMHMM (one model per symbol)", th * K / k_h, note))
-        k_p = 3 if args.quick else K
+        k_p = 1 if args.quick else K
 
         def pg_train():
             out = []
@@ -335,7 +355,7 @@ def main(argv=None):
             return out
         try:
             tp, _ = timed(pg_train, 1 if args.quick else min(R, 2))
-            note = "covariance floor by hand: Normal(min_cov=1e-3)"
+            note = "covariance floor 1e-3 added by hand in Normal.from_summaries"
             if k_p < K:
                 note = f"extrapolated x{K / k_p:g} from {k_p} symbols; " + note
             rows.append(("training", "pomegranate DenseHMM (one model per symbol)", tp * K / k_p,
