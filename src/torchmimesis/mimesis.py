@@ -620,6 +620,12 @@ class Mimesis:
         scorer: "schur" (default: :class:`ViewScorer`, the per-view precision and a small
             Cholesky per distinct mask, fastest for short sequences) or "emissions"
             (``emissions.gmm_component_log_prob``, one Cholesky of the observed block per mask).
+        pose_hypotheses: also try the mirrored solution of the planar pose ambiguity
+            (:func:`mirror_pose`) where it reprojects the static markers about as well, and keep
+            the pose under which the best symbol explains the observation better.
+        pose_refinement: rounds of :func:`refine_pose_with_motion` (0 = off): the pose is refined
+            with all visible markers of the generated motion, then the sequence is imitated again
+            under the refined pose.
         seed: seed of the Monte Carlo conversions.
     """
 
@@ -627,7 +633,8 @@ class Mimesis:
                  conversion: str = "jacobian", view_conversion: str | None = None, n_particles: int = 2000,
                  smoothing: float = 0.0, pose_method: str = "refined", missing: str = "marginal",
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
-                 min_noise_px: float = 0.5, scorer: str = "schur", seed: int = 0, progress: bool = False):
+                 min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
+                 pose_hypotheses: bool = True, seed: int = 0, progress: bool = False):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if conversion not in ("jacobian", "monte_carlo", "unscented"):
@@ -652,6 +659,8 @@ class Mimesis:
         if scorer not in ("schur", "emissions"):
             raise ValueError(f"scorer must be 'schur' or 'emissions', got {scorer!r}")
         self.scorer = scorer
+        self.pose_refinement = int(pose_refinement)
+        self.pose_hypotheses = bool(pose_hypotheses)
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
@@ -1107,6 +1116,42 @@ class Mimesis:
                 results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
                                        states=states[j, :L], joint_angles=th_c[j, :L],
                                        joint_angles_paper=th_p[j, :L], T_CD=poses[i], diagnostics=d)
+        if self.pose_hypotheses and T_CD is None:
+            # the planar ambiguity: also try the mirrored pose (refined on the static markers) where
+            # it reprojects them about as well, and keep the pose whose best symbol explains the
+            # whole observation better (the limbs decide)
+            alt_idx, alt_T = [], []
+            for i, ((u, v), r) in enumerate(zip(seqs, results)):
+                T0, rms0 = refine_pose_with_motion(r.T_CD, u, v, None, self.humanoid, self.camera,
+                                                   noise_px=self.noise_px, iterations=3, return_rms=True)
+                T1, rms1 = refine_pose_with_motion(mirror_pose(r.T_CD), u, v, None, self.humanoid, self.camera,
+                                                   noise_px=self.noise_px, iterations=10, return_rms=True)
+                r.diagnostics["pose_rms_px"] = rms0
+                if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, r.T_CD)) > 2.0:
+                    alt_idx.append(i)
+                    alt_T.append(T1)
+            if alt_idx:
+                alt = self.imitate_batch([seqs[i][0] for i in alt_idx], [seqs[i][1] for i in alt_idx],
+                                         strategy=strategy, T_CD=alt_T)
+                for i, r1 in zip(alt_idx, alt):
+                    r0 = results[i]
+                    r0.diagnostics["pose_mirror_tried"] = True
+                    if r1.diagnostics["log_likelihood"] > r0.diagnostics["log_likelihood"]:
+                        r1.diagnostics.update({k: v for k, v in r0.diagnostics.items() if k.startswith("pose")})
+                        r1.diagnostics["pose_mirror_chosen"] = True
+                        results[i] = r1
+        if self.pose_refinement > 0 and T_CD is None:
+            for _ in range(self.pose_refinement):
+                refined = [refine_pose_with_motion(r.T_CD, u, v, r.joint_angles, self.humanoid, self.camera,
+                                                   noise_px=self.noise_px)
+                           for r, (u, v) in zip(results, seqs)]
+                again = self.imitate_batch([u for u, _ in seqs], [v for _, v in seqs], strategy=strategy,
+                                           T_CD=refined)
+                for r0, r1 in zip(results, again):
+                    r1.diagnostics.update({k: v for k, v in r0.diagnostics.items() if k.startswith("pose")})
+                    r1.diagnostics["T_CD_static"] = r0.diagnostics.get("T_CD_static", r0.T_CD)
+                    r1.diagnostics["pose_refined_with_motion"] = True
+                results = again
         return results
 
 
@@ -1131,4 +1176,127 @@ def robust_mean_pose(Ts: Tensor) -> Tensor:
     out = torch.eye(4, dtype=Ts.dtype, device=Ts.device)
     out[:3, :3] = U @ torch.diag(dfix) @ Vh
     out[:3, 3] = t[keep].mean(0)
+    return out
+
+
+def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tensor | None, humanoid, camera,
+                            noise_px: float = 1.0, limb_sigma_m: float = 0.03, iterations: int = 8,
+                            return_rms: bool = False):
+    """Refine a demonstrator pose with every visible marker of a generated motion (Gauss-Newton).
+
+    The six static markers are coplanar (the trunk's frontal plane), so the pose from them alone
+    leaves the yaw ill-conditioned when the trunk is seen nearly face-on. The generated joint
+    angles ``theta`` predict where the limb markers (knees, feet, elbows, wrists, which leave that
+    plane) are in {D}; minimizing the reprojection error of all visible markers over the shared
+    6-DOF pose, with the limb markers down-weighted by their expected model error
+    ``limb_sigma_m`` (metres, turned into pixels at each marker's depth), constrains it.
+
+    Args:
+        T0: ``[4, 4]`` initial pose; uv ``[T, K, 2]``; visible ``[T, K]``; theta ``[T, J]`` or None
+            (then only the static markers are used: a plain 6-DOF reprojection refinement).
+        noise_px: pixel noise std of the observation (at least 0.5 px is used).
+
+    Returns:
+        ``[4, 4]`` refined T_CD (and the static markers' reprojection RMS in pixels when
+        ``return_rms``).
+    """
+    dt = T0.dtype
+    if theta is None:
+        p = humanoid.static_marker_positions().to(dt).unsqueeze(0).expand(uv.shape[0], -1, -1)
+        full = torch.zeros(uv.shape[0], humanoid.n_markers, 3, dtype=dt, device=p.device)
+        full[:, humanoid.static_marker_indices] = p
+        p = full
+        visible = visible.clone()
+        keep = torch.zeros(humanoid.n_markers, dtype=torch.bool, device=visible.device)
+        keep[humanoid.static_marker_indices.to(visible.device)] = True
+        visible = visible & keep
+    else:
+        p = humanoid.marker_positions(theta.to(dtype=humanoid.dtype)).to(dt)  # [T, K, 3]
+    static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
+    static[humanoid.static_marker_indices.to(p.device)] = True
+    vis = visible.to(p.device)
+    P = p[vis]  # [n, 3]
+    U = uv.to(dt)[vis]
+    is_static = static.unsqueeze(0).expand_as(vis)[vis]
+    f_px = float(camera.focal) / float(camera.pixel_size.reshape(-1)[0]) if isinstance(camera.pixel_size, Tensor) \
+        else float(camera.focal) / float(camera.pixel_size[0])
+    sig = max(float(noise_px), 0.5)
+    R, t = T0[:3, :3].clone(), T0[:3, 3].clone()
+
+    def skew(w):
+        z = torch.zeros((), dtype=dt, device=w.device)
+        return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]),
+                            torch.stack([-w[1], w[0], z])])
+
+    def residual(xi, R, t, w):
+        Rn = torch.matrix_exp(skew(xi[:3])) @ R
+        pc = P @ Rn.T + (t + xi[3:])
+        try:
+            proj = camera.project(pc, check=False)
+        except TypeError:
+            proj = camera.project(pc)
+        return ((proj - U) * w.unsqueeze(-1)).reshape(-1)
+
+    lam = 1e-3
+    for _ in range(iterations):
+        z = (P @ R.T + t)[:, 2].clamp_min(1e-3)
+        s_limb = f_px * limb_sigma_m / z
+        w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2))
+        xi0 = torch.zeros(6, dtype=dt, device=P.device)
+        r0 = residual(xi0, R, t, w)
+        eps = 1e-6
+        E = torch.eye(6, dtype=dt, device=P.device) * eps
+        Jm = torch.stack([(residual(E[i], R, t, w) - residual(-E[i], R, t, w)) / (2 * eps) for i in range(6)], -1)
+        H = Jm.T @ Jm
+        g = Jm.T @ r0
+        step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * torch.eye(6, dtype=dt), g)
+        if not bool(torch.isfinite(step).all()):
+            break
+        r1 = residual(step, R, t, w)
+        if float(r1.square().sum()) < float(r0.square().sum()):
+            R = torch.matrix_exp(skew(step[:3])) @ R
+            t = t + step[3:]
+            lam = max(lam / 3, 1e-6)
+            if float(step.abs().max()) < 1e-9:
+                break
+        else:
+            lam *= 10
+    out = torch.eye(4, dtype=dt, device=T0.device)
+    U_, _, Vh = torch.linalg.svd(R)
+    out[:3, :3] = U_ @ Vh
+    out[:3, 3] = t
+    if return_rms:
+        pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
+        try:
+            proj = camera.project(pc, check=False)
+        except TypeError:
+            proj = camera.project(pc)
+        rms = float(((proj - U[is_static]).square().sum(-1)).mean().sqrt())
+        return out, rms
+    return out
+
+
+def mirror_pose(T: Tensor) -> Tensor:
+    """The other solution of the planar pose ambiguity: the trunk plane's normal (the {D} x axis
+    in {C}) reflected about the line of sight to the waist, the waist kept in place.
+
+    Seen nearly face-on, the coplanar static markers cannot tell a trunk turned by +yaw from one
+    turned by -yaw about the line of sight; the two poses reproject the static markers almost
+    equally well.
+    """
+    R, t = T[:3, :3], T[:3, 3]
+    v = t / t.norm()
+    n = R[:, 0]
+    n2 = 2 * (n @ v) * v - n
+    axis = torch.linalg.cross(n, n2)
+    s = axis.norm()
+    c = (n * n2).sum().clamp(-1, 1)
+    if float(s) < 1e-12:
+        return T.clone()
+    k = axis / s
+    Kx = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=T.dtype, device=T.device)
+    ang = torch.atan2(s, c)
+    Rot = torch.eye(3, dtype=T.dtype, device=T.device) + torch.sin(ang) * Kx + (1 - torch.cos(ang)) * Kx @ Kx
+    out = T.clone()
+    out[:3, :3] = Rot @ R
     return out
