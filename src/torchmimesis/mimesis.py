@@ -620,6 +620,12 @@ class Mimesis:
         scorer: "schur" (default: :class:`ViewScorer`, the per-view precision and a small
             Cholesky per distinct mask, fastest for short sequences) or "emissions"
             (``emissions.gmm_component_log_prob``, one Cholesky of the observed block per mask).
+        recognition_noise_px: if larger than ``noise_px``, the recognition scores use emissions
+            with this pixel noise (broader, more tolerant of a pattern unlike the training ones),
+            while the Viterbi path and the conditioned generation keep ``noise_px``.
+        generation: "viterbi" (default, the paper's: the conditioned Gaussians of the Viterbi
+            path's states) or "posterior" (the conditional mean under every state, weighted by
+            the forward-backward state posteriors).
         pose_hypotheses: also try the mirrored solution of the planar pose ambiguity
             (:func:`mirror_pose`) where it reprojects the static markers about as well, and keep
             the pose under which the best symbol explains the observation better.
@@ -634,7 +640,8 @@ class Mimesis:
                  smoothing: float = 0.0, pose_method: str = "refined", missing: str = "marginal",
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
                  min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
-                 pose_hypotheses: bool = True, seed: int = 0, progress: bool = False):
+                 pose_hypotheses: bool = True, generation: str = "viterbi",
+                 recognition_noise_px: float | None = None, seed: int = 0, progress: bool = False):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if conversion not in ("jacobian", "monte_carlo", "unscented"):
@@ -661,6 +668,10 @@ class Mimesis:
         self.scorer = scorer
         self.pose_refinement = int(pose_refinement)
         self.pose_hypotheses = bool(pose_hypotheses)
+        if generation not in ("viterbi", "posterior"):
+            raise ValueError(f"generation must be 'viterbi' or 'posterior', got {generation!r}")
+        self.generation = generation
+        self.recognition_noise_px = recognition_noise_px
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
@@ -993,6 +1004,18 @@ class Mimesis:
         comp = comp.masked_fill(pad[..., None, None, None], 0.0)
         log_b = torch.logsumexp(comp + self.log_w, dim=-1)  # [B, T, K, N]
         _, loglik = forward(log_b, self.log_pi, self.log_A, lengths)
+        extra = self._recognition_extra_variance(syms)
+        if extra > 0:
+            # recognition with broader emissions (model mismatch between patterns), generation
+            # with the measurement noise
+            scorer_r = getattr(syms, "_h6_scorer_rec", None)
+            if scorer_r is None:
+                scorer_r = ViewScorer(means, S + extra * torch.eye(D, dtype=S.dtype, device=S.device),
+                                      circular=self._circular(syms))
+                object.__setattr__(syms, "_h6_scorer_rec", scorer_r)
+            comp_r = scorer_r.component_log_prob(x, mask, missing=self.missing).masked_fill(
+                pad[..., None, None, None], 0.0)
+            _, loglik = forward(torch.logsumexp(comp_r + self.log_w, dim=-1), self.log_pi, self.log_A, lengths)
         index = loglik.argmax(-1)  # [B]
         path, _ = viterbi(log_b, self.log_pi, self.log_A, lengths)  # [B, K, T]
         states = path[torch.arange(B, device=x.device), index]  # [B, T], -1 on padding
@@ -1013,9 +1036,50 @@ class Mimesis:
         comp_path = comp[torch.arange(B)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
         resp = torch.softmax(comp_path + self.log_w[kk, s], dim=-1)  # [B, T, M]
         theta_cond = (resp.unsqueeze(-1) * cond).sum(-2)
+        if self.generation == "posterior":
+            theta_cond = self._posterior_generation(log_b, comp, index, x, mask, lengths, means, S, cross, syms)
         theta_paper = self.joint_state_means.to(dt)[kk, s]
         theta_cond = _gaussian_smooth(theta_cond, lengths, self.smoothing)
         return index, loglik, states, theta_cond, theta_paper
+
+    def _posterior_generation(self, log_b, comp, index, x, mask, lengths, means, S, cross, syms):
+        """E[theta_t | x_1..T] under the recognized symbol: the conditioned component means weighted
+        by the state posteriors (forward-backward) and the components' responsibilities."""
+        from .emissions import condition_gaussian
+        from .inference import posteriors
+
+        B, T, D = x.shape
+        log_gamma, _, _ = posteriors(log_b, self.log_pi, self.log_A, lengths)  # [B, T, K, N]
+        out = torch.zeros(B, T, syms.joint_means.shape[-1], dtype=x.dtype, device=x.device)
+        circ = self._circular(syms)
+        for b in range(B):
+            k = int(index[b])
+            L = int(lengths[b])
+            lg = log_gamma[b, :L, k]  # [L, N]
+            lw = comp[b, :L, k] + self.log_w[k]  # [L, N, M]
+            w = torch.softmax((lg.unsqueeze(-1) + torch.log_softmax(lw, -1)).reshape(L, -1), -1).reshape(lw.shape)
+            mx = means[k].unsqueeze(0)  # [1, N, M, D]
+            xb = x[b, :L, None, None, :].expand(L, *mx.shape[1:])
+            if circ is not None:
+                xb = torch.where(circ, mx + wrap_angle(xb - mx), xb)
+            mb = mask[b, :L, None, None, :].expand_as(xb)
+            cond, _ = condition_gaussian(syms.joint_means[k].to(x.dtype).unsqueeze(0).expand(L, -1, -1, -1),
+                                         mx.expand(L, -1, -1, -1), cross[k].unsqueeze(0).expand(L, -1, -1, -1, -1),
+                                         S[k].unsqueeze(0).expand(L, -1, -1, -1, -1), xb, mb)
+            out[b, :L] = (w.unsqueeze(-1) * cond).sum((1, 2))
+        return out
+
+    def _recognition_extra_variance(self, syms) -> float:
+        """Variance added to the emissions for recognition only (``recognition_noise_px``)."""
+        if self.recognition_noise_px is None:
+            return 0.0
+        base = max(self.noise_px, self.min_noise_px)
+        e = self.recognition_noise_px ** 2 - base ** 2
+        if e <= 0:
+            return 0.0
+        if syms.space in ("spherical", "ray"):
+            e = e * (self._noise_for("II") / base) ** 2
+        return float(e)
 
     def _circular(self, syms):
         """bool ``[2K]`` marking the longitude dims of spherical-space symbols once rho is dropped
@@ -1042,7 +1106,8 @@ class Mimesis:
         return self.imitate_batch([uv], [visible], strategy=strategy)[0]
 
     def imitate_batch(self, uv, visible, lengths: Tensor | None = None, strategy: str | None = None,
-                      T_CD: Sequence[Tensor] | Tensor | None = None) -> list[Imitation]:
+                      T_CD: Sequence[Tensor] | Tensor | None = None, T_CD_estimated: bool = False
+                      ) -> list[Imitation]:
         """Recognize and imitate many sequences; sequences that share a view are scored together.
 
         Args:
@@ -1050,7 +1115,9 @@ class Mimesis:
             visible: list of ``[T_i, K]`` or ``[B, T, K]``.
             lengths: ``[B]`` valid frames of a padded batch (default: all).
             strategy: "I", "II" or "ray" (default: the constructor's).
-            T_CD: optional known poses ``[B, 4, 4]`` (skips the pose estimation; for studies).
+            T_CD: optional poses ``[B, 4, 4]`` (skips the pose estimation): known ones (for
+                studies), or estimates from :meth:`estimate_poses` with ``T_CD_estimated=True``
+                (then the mirrored-pose hypotheses and the motion refinement still apply).
 
         Returns:
             list of B :class:`Imitation`.
@@ -1116,7 +1183,8 @@ class Mimesis:
                 results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
                                        states=states[j, :L], joint_angles=th_c[j, :L],
                                        joint_angles_paper=th_p[j, :L], T_CD=poses[i], diagnostics=d)
-        if self.pose_hypotheses and T_CD is None:
+        estimated = T_CD is None or T_CD_estimated
+        if self.pose_hypotheses and estimated:
             # the planar ambiguity: also try the mirrored pose (refined on the static markers) where
             # it reprojects them about as well, and keep the pose whose best symbol explains the
             # whole observation better (the limbs decide)
@@ -1140,7 +1208,7 @@ class Mimesis:
                         r1.diagnostics.update({k: v for k, v in r0.diagnostics.items() if k.startswith("pose")})
                         r1.diagnostics["pose_mirror_chosen"] = True
                         results[i] = r1
-        if self.pose_refinement > 0 and T_CD is None:
+        if self.pose_refinement > 0 and estimated:
             for _ in range(self.pose_refinement):
                 refined = [refine_pose_with_motion(r.T_CD, u, v, r.joint_angles, self.humanoid, self.camera,
                                                    noise_px=self.noise_px)

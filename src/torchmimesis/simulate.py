@@ -328,7 +328,8 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
                     ok.append(it)
             if ok:
                 res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat,
-                                        T_CD=[it["T_CD"] if true_pose else it["T_est"] for it in ok])
+                                        T_CD=[it["T_CD"] if true_pose else it["T_est"] for it in ok],
+                                        T_CD_estimated=not true_pose)
                 for it, r in zip(ok, res):
                     T_true = it["T_CD"].to(r.T_CD)
                     pos.append(float(position_error_mm(r.T_CD, T_true)))
