@@ -46,8 +46,9 @@ def _add_simulate(sub) -> None:
     p.add_argument("--strategy", choices=["I", "II", "ray", "both"], default="both",
                    help="I (image space), II (camera spherical, eq 8), ray (DESIGN 5), or both I and II (default)")
     p.add_argument("--out", default=None, help="folder for one PNG per motion (2D observation beside the 3D imitation)")
-    p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian",
-                   help="joint-to-Cartesian conversion of the symbols (default jacobian)")
+    p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="unscented",
+                   help="joint-to-Cartesian conversion of the symbols; the sigma points (unscented) or "
+                        "particles (monte_carlo) are then projected per view (default unscented)")
     p.add_argument("--smoothing", type=float, default=0.0,
                    help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
     p.add_argument("--symbols", default=None, help="a saved symbol file to use instead of training")
