@@ -43,8 +43,9 @@ def _add_simulate(sub) -> None:
     p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise std (default 0)")
     p.add_argument("--data", default=None, help="motion folder of .beh files, e.g. ../shared/data/mdb "
                                                 "(default: the bundled synthetic nine motions)")
-    p.add_argument("--strategy", choices=["I", "II", "ray", "both"], default="both",
-                   help="I (image space), II (camera spherical, eq 8), ray (DESIGN 5), or both I and II (default)")
+    p.add_argument("--strategy", choices=["I", "II", "ray", "both", "all"], default="both",
+                   help="I (image space), II (camera spherical, eq 8), ray (the well-conditioned (x/z, y/z) "
+                        "form), both (I and II, default) or all three")
     p.add_argument("--out", default=None, help="folder for one PNG per motion (2D observation beside the 3D imitation)")
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="unscented",
                    help="joint-to-Cartesian conversion of the symbols; the sigma points (unscented) or "

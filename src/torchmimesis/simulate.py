@@ -496,7 +496,7 @@ def cli_simulate(args) -> int:
     t0 = time.perf_counter()
     progress = _progress_enabled(args)
     humanoid, camera, device = _setup(args)
-    strategies = ("I", "II") if args.strategy == "both" else (args.strategy,)
+    strategies = {"both": ("I", "II"), "all": ("I", "II", "ray")}.get(args.strategy, (args.strategy,))
     dataset = load_dataset(args.data, seed=args.seed if args.data else 0, max_patterns=args.max_patterns,
                            motions=args.motions.split(",") if args.motions else None)
     train, test = split_dataset(dataset, args.train_fraction, seed=args.seed)
