@@ -313,7 +313,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
     else:
         seconds_pose = 0.0
     for strat in strategies:
-        pos, yaw, ja, jap, correct = [], [], [], [], []
+        pos, yaw, ja, jap, correct, vidx = [], [], [], [], [], []
         conf = torch.zeros(len(names), len(names), dtype=torch.long)
         failed = 0
         t0 = time.perf_counter()
@@ -339,6 +339,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
                     jap.append(float(torch.rad2deg((r.joint_angles_paper - th).abs()).mean()))
                     ti = names.index(it["label"]) if it["label"] in names else -1
                     correct.append(r.label == it["label"])
+                    vidx.append(it["view"])
                     if ti >= 0:
                         conf[ti, r.index] += 1
                     it.setdefault("results", {})[strat] = r
@@ -358,6 +359,12 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
             "n_sequences": n + failed,
             "n_failed": failed,
             "confusion": conf.tolist(),
+            "per_view": {str(v): {"recognition_rate": sum(c for c, w in zip(correct, vidx) if w == v) /
+                                  max(1, sum(1 for w in vidx if w == v)),
+                                  "joint_angle_error_deg": mean([e for e, w in zip(ja, vidx) if w == v]),
+                                  "yaw_error_deg": mean([e for e, w in zip(yaw, vidx) if w == v]),
+                                  "n": sum(1 for w in vidx if w == v)}
+                         for v in sorted(set(vidx))},
             "seconds_per_sequence": (time.perf_counter() - t0) / max(1, n + failed) + seconds_pose,
             "seconds_pose_per_sequence": seconds_pose,
         }
