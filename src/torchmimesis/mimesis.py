@@ -620,6 +620,9 @@ class Mimesis:
         scorer: "schur" (default: :class:`ViewScorer`, the per-view precision and a small
             Cholesky per distinct mask, fastest for short sequences) or "emissions"
             (``emissions.gmm_component_log_prob``, one Cholesky of the observed block per mask).
+        refine_joints: refine the conditioned joint angles per frame by Gauss-Newton on the exact
+            reprojection of the visible markers under the path state's joint Gaussian
+            (:func:`refine_joints_map`).
         recognition_noise_px: if larger than ``noise_px``, the recognition scores use emissions
             with this pixel noise (broader, more tolerant of a pattern unlike the training ones),
             while the Viterbi path and the conditioned generation keep ``noise_px``.
@@ -641,7 +644,8 @@ class Mimesis:
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
                  min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
                  pose_hypotheses: bool = True, generation: str = "viterbi",
-                 recognition_noise_px: float | None = None, seed: int = 0, progress: bool = False):
+                 recognition_noise_px: float | None = None, refine_joints: bool = False, seed: int = 0,
+                 progress: bool = False):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if conversion not in ("jacobian", "monte_carlo", "unscented"):
@@ -672,6 +676,7 @@ class Mimesis:
             raise ValueError(f"generation must be 'viterbi' or 'posterior', got {generation!r}")
         self.generation = generation
         self.recognition_noise_px = recognition_noise_px
+        self.refine_joints = bool(refine_joints)
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
@@ -1040,7 +1045,15 @@ class Mimesis:
             theta_cond = self._posterior_generation(log_b, comp, index, x, mask, lengths, means, S, cross, syms)
         theta_paper = self.joint_state_means.to(dt)[kk, s]
         theta_cond = _gaussian_smooth(theta_cond, lengths, self.smoothing)
-        return index, loglik, states, theta_cond, theta_paper
+        prior = None
+        if self.refine_joints:
+            mi = resp.argmax(-1)  # [B, T] dominant component of each path state
+            pm = jm.gather(2, mi[..., None, None].expand(B, T, 1, jm.shape[-1])).squeeze(2)
+            jc = syms.joint_covars.to(dt)[kk, s]  # [B, T, M, J, J]
+            J_ = jc.shape[-1]
+            pc = jc.gather(2, mi[..., None, None, None].expand(B, T, 1, J_, J_)).squeeze(2)
+            prior = (pm, pc)
+        return index, loglik, states, theta_cond, theta_paper, prior
 
     def _posterior_generation(self, log_b, comp, index, x, mask, lengths, means, S, cross, syms):
         """E[theta_t | x_1..T] under the recognized symbol: the conditioned component means weighted
@@ -1171,7 +1184,14 @@ class Mimesis:
             for j, (xf, mf) in enumerate(feats):
                 x[j, : xf.shape[0]] = xf
                 m[j, : mf.shape[0]] = mf
-            index, loglik, states, th_c, th_p = self._run(syms, x, m, Lm)
+            index, loglik, states, th_c, th_p, prior = self._run(syms, x, m, Lm)
+            if prior is not None:
+                for j, i in enumerate(members):
+                    L = int(Lm[j])
+                    u, v = seqs[i]
+                    th_c[j, :L] = refine_joints_map(th_c[j, :L], u.to(self.device), v.to(self.device), poses[i],
+                                                    self.humanoid, self.camera, prior[0][j, :L], prior[1][j, :L],
+                                                    noise_px=self.noise_px)
             t_run = time.perf_counter() - t2
             for j, i in enumerate(members):
                 L = int(Lm[j])
@@ -1368,3 +1388,67 @@ def mirror_pose(T: Tensor) -> Tensor:
     out = T.clone()
     out[:3, :3] = Rot @ R
     return out
+
+
+def refine_joints_map(theta0: Tensor, uv: Tensor, visible: Tensor, T_CD: Tensor, humanoid, camera,
+                      prior_mean: Tensor, prior_covar: Tensor, noise_px: float = 1.0, iterations: int = 4) -> Tensor:
+    """Per-frame MAP joint angles: Gauss-Newton on the exact (nonlinear) reprojection of all visible
+    markers under the state's joint-space Gaussian prior.
+
+    ``min_theta |proj(T_CD fk(theta)) - uv|^2 / sigma^2 + (theta - mu)^T Sigma^-1 (theta - mu)``
+    per frame, started at ``theta0`` (the linear-Gaussian conditional mean), clamped to the joint
+    limits. It removes what the conversion's linearization (or sigma-point fit) leaves.
+
+    Args:
+        theta0: ``[T, J]``; uv ``[T, K, 2]``; visible ``[T, K]``; T_CD ``[4, 4]``;
+        prior_mean ``[T, J]``, prior_covar ``[T, J, J]``: the path state's dominant component.
+
+    Returns:
+        ``[T, J]``.
+    """
+    dt = theta0.dtype
+    sig = max(float(noise_px), 0.5)
+    R, t = T_CD[:3, :3].to(dt), T_CD[:3, 3].to(dt)
+    lo, hi = (v.to(dt) for v in humanoid.joint_limits)
+    P = torch.linalg.inv(prior_covar.to(dt))  # [T, J, J]
+    w = visible.to(dt).repeat_interleave(2, -1)  # [T, 2K]
+    y = torch.where(visible.unsqueeze(-1), uv.to(dt), torch.zeros((), dtype=dt, device=uv.device)).reshape(uv.shape[0], -1)
+    th = theta0.clone()
+    J = th.shape[-1]
+    K = humanoid.n_markers
+
+    def proj(pc):
+        try:
+            return camera.project(pc, check=False)
+        except TypeError:
+            return camera.project(pc)
+
+    for _ in range(iterations):
+        pD = humanoid.marker_positions(th)  # [T, K, 3]
+        pC = pD @ R.T + t
+        u0 = proj(pC)  # [T, K, 2]
+        if not bool(torch.isfinite(u0[visible]).all()):
+            break
+        # d proj / d pC by central differences, [T, K, 2, 3]
+        eps = 1e-6
+        cols = []
+        for a in range(3):
+            e = torch.zeros(3, dtype=dt, device=th.device)
+            e[a] = eps
+            cols.append((proj(pC + e) - proj(pC - e)) / (2 * eps))
+        dP = torch.stack(cols, -1)
+        try:
+            JD = humanoid.marker_jacobian(th, method="analytic")
+        except TypeError:
+            JD = humanoid.marker_jacobian(th)
+        JD = JD.reshape(th.shape[0], K, 3, J)
+        Jr = torch.einsum("tkab,bc,tkcj->tkaj", dP, R, JD).reshape(th.shape[0], 2 * K, J)  # [T, 2K, J]
+        r = (u0.reshape(th.shape[0], -1) - y) * w
+        Jw = Jr * w.unsqueeze(-1)
+        H = Jw.transpose(1, 2) @ Jw / sig ** 2 + P
+        g = (Jw.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1) / sig ** 2 + (P @ (th - prior_mean).unsqueeze(-1)).squeeze(-1)
+        step = torch.linalg.solve(H, -g.unsqueeze(-1)).squeeze(-1)
+        if not bool(torch.isfinite(step).all()):
+            break
+        th = torch.minimum(torch.maximum(th + step, lo), hi)
+    return th
