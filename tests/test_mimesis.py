@@ -453,3 +453,18 @@ def test_symbols_from_a_different_humanoid(small_setup):
     small = syms.with_emissions(syms.means[..., :J], syms.covars[..., :J, :J], space="joint")
     with pytest.raises(ValueError, match="different humanoid"):
         Mimesis(small, h, cam)
+
+
+def test_mirror_pose_is_an_involution_with_near_equal_reprojection(camera):
+    from torchmimesis.mimesis import mirror_pose
+
+    T = view(yaw_deg=12.0, t=(0.2, 0.1, 4.0))
+    M = mirror_pose(T)
+    torch.testing.assert_close(mirror_pose(M), T, atol=1e-10, rtol=0)
+    assert torch.allclose(M[:3, 3], T[:3, 3])
+    assert abs(float(torch.det(M[:3, :3])) - 1.0) < 1e-12
+    assert float(yaw_error_deg(M, T)) > 5.0  # a different yaw ...
+    model = torch.tensor([REST[n] for n in NAMES[:6]], dtype=F64)
+    a = camera.project(model @ T[:3, :3].T + T[:3, 3])
+    b = camera.project(model @ M[:3, :3].T + M[:3, 3])
+    assert float((a - b).norm(dim=-1).max()) < 3.0  # ... that the coplanar static markers barely tell apart
