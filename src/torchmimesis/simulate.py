@@ -525,8 +525,9 @@ def cli_simulate(args) -> int:
     views, views_name = parse_views(args.views, humanoid, camera, seed=args.seed)
     items = observe_dataset(test, views, humanoid, camera, noise_px=args.noise_px, seed=args.seed)
     t1 = time.perf_counter()
+    rec_noise = getattr(args, "recognition_noise_px", 0.0) or None
     mim = Mimesis(symbols, humanoid, camera, noise_px=args.noise_px, conversion=args.conversion,
-                  smoothing=args.smoothing, seed=args.seed)
+                  smoothing=args.smoothing, recognition_noise_px=rec_noise, seed=args.seed)
     t_conv = time.perf_counter() - t1
     metrics = evaluate(mim, items, strategies, progress=progress)
     figures = []
@@ -548,6 +549,7 @@ def cli_simulate(args) -> int:
         "n_states": symbols.n_states,
         "n_mix": symbols.n_mix,
         "conversion": args.conversion,
+        "recognition_noise_px": rec_noise,
         "data": config["data"],
         "seed": args.seed,
         "paper": PAPER_TABLE,
