@@ -468,3 +468,23 @@ def test_mirror_pose_is_an_involution_with_near_equal_reprojection(camera):
     a = camera.project(model @ T[:3, :3].T + T[:3, 3])
     b = camera.project(model @ M[:3, :3].T + M[:3, 3])
     assert float((a - b).norm(dim=-1).max()) < 3.0  # ... that the coplanar static markers barely tell apart
+
+
+def test_generation_options_and_pose_refinement(small_setup):
+    T = _paper_view(0)
+    obs = _observed(small_setup, T, noise_px=1.0, seed=9)[:3]
+    base = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
+    ref = base.imitate_batch([o[2] for o in obs], [o[3] for o in obs])
+    for kw in ({"generation": "posterior"}, {"smoothing": 1.5}, {"refine_joints": True}, {"pose_refinement": 1},
+               {"recognition_noise_px": 4.0}, {"scorer": "emissions"}):
+        mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0, **kw)
+        res = mim.imitate_batch([o[2] for o in obs], [o[3] for o in obs])
+        for (label, th, uv, vis), r, r0 in zip(obs, res, ref):
+            assert r.label == label, kw
+            err = float(torch.rad2deg((r.joint_angles - th).abs()).mean())
+            err0 = float(torch.rad2deg((r0.joint_angles - th).abs()).mean())
+            assert err < err0 + 1.0, (kw, err, err0)
+            if kw == {"scorer": "emissions"}:  # the two scorers agree
+                torch.testing.assert_close(r.scores, r0.scores, rtol=1e-8, atol=1e-6)
+    with pytest.raises(ValueError, match="generation"):
+        Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], generation="mode")

@@ -53,6 +53,10 @@ __all__ = [
     "segment_segment_distance",
     "Mimesis",
     "Imitation",
+    "ViewScorer",
+    "refine_pose_with_motion",
+    "refine_joints_map",
+    "mirror_pose",
     "yaw_error_deg",
     "position_error_mm",
     "CAPSULE_RADII",
@@ -438,36 +442,6 @@ def _gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
     den = torch.nn.functional.conv1d(torch.nn.functional.pad(valid.unsqueeze(1), (half, half)), w.view(1, 1, -1))
     out = num.reshape(B, J, T).permute(0, 2, 1) / den.clamp_min(1e-12).permute(0, 2, 1)
     return torch.where(valid.unsqueeze(-1) > 0, out, x)
-
-
-def condition_on_observed(mu_theta: Tensor, mu_x: Tensor, S_xx: Tensor, C_tx: Tensor, x: Tensor,
-                          mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Conditional mean of theta given the observed entries of x, for jointly Gaussian (theta, x).
-
-    ``E[theta | x_o] = mu_theta + C_tx[:, o] S_xx[o, o]^{-1} (x_o - mu_x[o])``, computed for all
-    leading dims at once: unobserved rows/columns of ``S_xx`` are replaced by the identity (and
-    their residual and cross-covariance columns by zero), which leaves the observed block's
-    inverse exact.
-
-    Args:
-        mu_theta: ``[..., J]``; mu_x: ``[..., D]``; S_xx: ``[..., D, D]`` (noise included);
-        C_tx: ``[..., J, D]`` = Cov(theta, x); x: ``[..., D]``; mask: bool ``[..., D]``.
-
-    Returns:
-        ``(mean [..., J], log_density [...])``: the conditional mean and the log-density of the
-        observed entries under the Gaussian's marginal (the component's responsibility term).
-    """
-    m = mask.to(S_xx.dtype)
-    r = torch.where(mask, x - mu_x, torch.zeros_like(mu_x))
-    S = S_xx * m.unsqueeze(-1) * m.unsqueeze(-2) + torch.diag_embed(1.0 - m)
-    L = torch.linalg.cholesky(S)
-    z = torch.cholesky_solve(r.unsqueeze(-1), L)  # [..., D, 1]
-    mean = mu_theta + (C_tx * m.unsqueeze(-2) @ z).squeeze(-1)
-    maha = (r.unsqueeze(-1) * z).sum((-1, -2))
-    logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-    n_obs = m.sum(-1)
-    logp = -0.5 * (maha + logdet + n_obs * math.log(2 * math.pi))
-    return mean, logp
 
 
 def wrap_angle(a: Tensor) -> Tensor:
