@@ -50,10 +50,9 @@ def _add_simulate(sub) -> None:
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="unscented",
                    help="joint-to-Cartesian conversion of the symbols; the sigma points (unscented) or "
                         "particles (monte_carlo) are then projected per view (default unscented)")
-    p.add_argument("--recognition-noise-px", type=float, default=4.0,
-                   help="pixel noise std assumed by the recognition scores only (broader emissions tolerate "
-                        "patterns unlike the training ones; generation keeps --noise-px, at least 0.5); "
-                        "default 4, 0 = same as generation")
+    p.add_argument("--recognition-noise-px", type=float, default=0.0,
+                   help="pixel noise std assumed by the recognition scores only (broader emissions; generation "
+                        "keeps --noise-px, at least 0.5); default 0 = the same as generation")
     p.add_argument("--smoothing", type=float, default=0.0,
                    help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
     p.add_argument("--symbols", default=None, help="a saved symbol file to use instead of training")
