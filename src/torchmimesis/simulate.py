@@ -458,7 +458,8 @@ def save_figures(items: list, mim, out_dir: str, strategy: str, names: list[str]
                 q = torch.stack([ptrue[f, a], ptrue[f, b]]) + off
                 ax3.plot(q[:, 0], q[:, 1], q[:, 2], color="0.7", lw=0.8, ls="--")
         ax3.set_title(f"generated 3D motion: {r.label} (grey: observed)")
-        ax3.set_box_aspect((1, max(1, len(frames)), 2))
+        ax3.set_box_aspect((1, 0.8 * max(1, len(frames)), 1.6))
+        ax3.view_init(elev=12, azim=-70)
         ax3.set_xticks([])
         ax3.set_yticks([])
         fig.tight_layout()
