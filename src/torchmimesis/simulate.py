@@ -227,7 +227,7 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
         T[:3, :3] = R
         T[:3, 3] = t
         pC = p0 @ R.T + t
-        cam_pts = pC.to(dtype=camera_dtype(camera))
+        cam_pts = pC.to(dtype=camera_dtype(camera), device=getattr(camera, "device", "cpu"))
         if int(camera.in_view(cam_pts).sum()) >= min_visible:
             out.append(T)
     return torch.stack(out).to(device)
