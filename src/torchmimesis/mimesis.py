@@ -57,6 +57,7 @@ __all__ = [
     "refine_pose_with_motion",
     "refine_joints_map",
     "mirror_pose",
+    "planar_pose",
     "yaw_error_deg",
     "position_error_mm",
     "CAPSULE_RADII",
@@ -587,7 +588,10 @@ class Mimesis:
         n_particles: particles per Gaussian for Monte Carlo conversions.
         smoothing: std (frames) of the Gaussian temporal smoothing of the conditioned
             generation (0: off).
-        pose_method: "refined" (default) or "paper", passed to ``estimate_pose``.
+        pose_method: "planar" (default: :func:`planar_pose`, the static markers' pixels averaged
+            over the sequence, a homography and Gauss-Newton; falls back to ``estimate_pose``
+            when fewer than four static markers were seen), or "refined" / "paper"
+            (``estimate_pose``'s methods, per-sequence).
         missing: "marginal" (exact) or "paper" (residual set to zero), the scoring rule.
         cache_size: number of converted views kept.
         cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this.
@@ -614,7 +618,7 @@ class Mimesis:
 
     def __init__(self, symbols, humanoid, camera, strategy: str = "I", noise_px: float = 1.0,
                  conversion: str = "jacobian", view_conversion: str | None = None, n_particles: int = 2000,
-                 smoothing: float = 0.0, pose_method: str = "refined", missing: str = "marginal",
+                 smoothing: float = 0.0, pose_method: str = "planar", missing: str = "marginal",
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
                  min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
                  pose_hypotheses: bool = True, generation: str = "viterbi",
@@ -635,7 +639,10 @@ class Mimesis:
         self.view_conversion = view_conversion
         self.n_particles = int(n_particles)
         self.smoothing = float(smoothing)
+        if pose_method not in ("planar", "refined", "paper"):
+            raise ValueError(f"pose_method must be 'planar', 'refined' or 'paper', got {pose_method!r}")
         self.pose_method = pose_method
+        self._ep_method = "refined" if pose_method == "planar" else pose_method
         self.missing = missing
         self.cache_size = int(cache_size)
         self.cache_resolution = cache_resolution
@@ -871,7 +878,7 @@ class Mimesis:
         uv_g = uv_g.to(dtype=self.camera_dtype, device=self.device)
         diag: dict = {"pose_frames": int(frames.numel()), "pose_frames_skipped": int(good.numel() - frames.numel())}
         try:
-            T_CD, info = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self.pose_method,
+            T_CD, info = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self._ep_method,
                                        reduce="sequence", return_info=True)
             rms = getattr(info, "reprojection_rms_px", None)
             if isinstance(rms, Tensor):
@@ -879,7 +886,7 @@ class Mimesis:
         except (TypeError, RuntimeError, ValueError) as exc:
             # per-frame poses (degenerate frames give NaN), combined by a robust mean
             try:
-                Ts = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self.pose_method,
+                Ts = estimate_pose(uv_g, visible[frames].to(self.device), h, self.camera, method=self._ep_method,
                                    reduce="frame", on_invalid="nan")
             except (TypeError, RuntimeError, ValueError):
                 raise ValueError(f"visible: the pose could not be estimated from the static markers ({exc})") from None
@@ -921,10 +928,19 @@ class Mimesis:
             U[b, : u.shape[0]] = torch.where(vv.unsqueeze(-1), u.to(U), torch.zeros((), dtype=U.dtype, device=U.device))
             V[b, : u.shape[0]] = vv
         poses, diags = [None] * B, [None] * B
-        ok_idx = [b for b in range(B) if n_good[b] > 0]
-        if ok_idx and B > 1:
+        if self.pose_method == "planar":
+            for b in range(B):
+                if n_good[b] == 0:
+                    continue
+                Tp = planar_pose(U[b], V[b], h, self.camera)
+                if Tp is not None:
+                    poses[b] = Tp.to(self.dtype)
+                    diags[b] = {"pose_frames": n_good[b], "pose_frames_skipped": int(uv[b].shape[0]) - n_good[b],
+                                "pose_method": "planar"}
+        ok_idx = [b for b in range(B) if n_good[b] > 0 and poses[b] is None]
+        if ok_idx and (B > 1 or self.pose_method == "planar"):
             try:
-                T_all, info = estimate_pose(U[ok_idx], V[ok_idx], h, self.camera, method=self.pose_method,
+                T_all, info = estimate_pose(U[ok_idx], V[ok_idx], h, self.camera, method=self._ep_method,
                                             reduce="sequence", return_info=True, on_invalid="nan")
                 rms = getattr(info, "reprojection_rms_px", None)
                 for j, b in enumerate(ok_idx):
@@ -1426,3 +1442,81 @@ def refine_joints_map(theta0: Tensor, uv: Tensor, visible: Tensor, T_CD: Tensor,
             break
         th = torch.minimum(torch.maximum(th + step, lo), hi)
     return th
+
+
+def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int = 30):
+    """Fast per-sequence pose from the coplanar static markers: average, homography, Gauss-Newton.
+
+    The trunk is rigid and the demonstrator's base does not move, so each static marker's pixel
+    is the same in every frame up to noise: its visible pixels are averaged first (noise / sqrt(T)).
+    The static markers of the bundled humanoid lie in one plane (the trunk's frontal plane), so
+    the pose follows in closed form from the plane-to-image homography of the averaged points
+    (normalized DLT on the undistorted rays, then ``[r1 r2 t]`` decomposition), refined by
+    Gauss-Newton on the distorted reprojection (:func:`refine_pose_with_motion` without a motion).
+    The mirrored solution of the planar ambiguity is left to :class:`Mimesis` (likelihood).
+
+    Args:
+        uv: ``[T, K, 2]``; visible: ``[T, K]``.
+
+    Returns:
+        ``T_CD [4, 4]``, or None when fewer than four static markers were ever seen or they are
+        not coplanar (use ``estimate_pose`` then).
+    """
+    sidx = humanoid.static_marker_indices.to(uv.device)
+    model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
+    vs = visible[:, sidx]
+    cnt = vs.sum(0)  # [S]
+    seen = cnt > 0
+    if int(seen.sum()) < 4:
+        return None
+    us = torch.where(vs.unsqueeze(-1), uv[:, sidx], torch.zeros((), dtype=uv.dtype, device=uv.device))
+    mean_uv = us.sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(uv.dtype)  # [S, 2]
+    P = model[seen]
+    c0 = P.mean(0)
+    U_, Sv, Vh = torch.linalg.svd(P - c0)
+    if float(Sv[-1]) > 1e-6 * float(Sv[0]) or float(Sv[1]) < 1e-6 * float(Sv[0]):
+        return None  # not coplanar, or collinear
+    e1, e2 = Vh[0], Vh[1]
+    n = torch.linalg.cross(e1, e2)
+    ab = torch.stack([(P - c0) @ e1, (P - c0) @ e2], -1)  # [n, 2] in-plane coordinates
+    rays = camera.backproject(mean_uv[seen].to(camera.focal.dtype)).to(uv.dtype)
+    xy = rays[:, :2] / rays[:, 2:3]  # undistorted normalized image coordinates
+
+    def normalizer(q):
+        m = q.mean(0)
+        s = math.sqrt(2) / (q - m).norm(dim=-1).mean().clamp_min(1e-12)
+        N = torch.eye(3, dtype=q.dtype, device=q.device)
+        N[0, 0] = N[1, 1] = s
+        N[:2, 2] = -s * m
+        return N
+
+    Na, Nx = normalizer(ab), normalizer(xy)
+    A_h = torch.cat([ab, torch.ones_like(ab[:, :1])], -1) @ Na.T
+    X_h = torch.cat([xy, torch.ones_like(xy[:, :1])], -1) @ Nx.T
+    zeros = torch.zeros_like(A_h)
+    rows1 = torch.cat([A_h, zeros, -X_h[:, :1] * A_h], -1)
+    rows2 = torch.cat([zeros, A_h, -X_h[:, 1:2] * A_h], -1)
+    M = torch.cat([rows1, rows2], 0)
+    Hn = torch.linalg.svd(M)[2][-1].reshape(3, 3)
+    H = torch.linalg.inv(Nx) @ Hn @ Na
+    lam = 0.5 * (H[:, 0].norm() + H[:, 1].norm())
+    H = H / lam
+    if float(H[2, 2]) < 0:  # the plane's origin must lie in front of the camera (t_z > 0)
+        H = -H
+    r1, r2, t = H[:, 0], H[:, 1], H[:, 2]
+    R_ = torch.stack([r1, r2, torch.linalg.cross(r1, r2)], -1)
+    Uo, _, Vo = torch.linalg.svd(R_)
+    R_plane = Uo @ Vo
+    if float(torch.det(R_plane)) < 0:
+        return None
+    B = torch.stack([e1, e2, n], -1)  # in-plane basis in {D}
+    R = R_plane @ B.T
+    T0 = torch.eye(4, dtype=uv.dtype, device=uv.device)
+    T0[:3, :3] = R
+    T0[:3, 3] = t - R @ c0
+    vis1 = torch.zeros(1, humanoid.n_markers, dtype=torch.bool, device=uv.device)
+    uv1 = torch.zeros(1, humanoid.n_markers, 2, dtype=uv.dtype, device=uv.device)
+    vis1[0, sidx[seen]] = True
+    uv1[0, sidx] = mean_uv
+    T1 = refine_pose_with_motion(T0, uv1, vis1, None, humanoid, camera, noise_px=1.0, iterations=iterations)
+    return T1 if bool(torch.isfinite(T1).all()) else None
