@@ -24,6 +24,8 @@ def main(argv=None):
     ap.add_argument("--noise-px", type=float, default=1.0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60 = 2 s at 30 Hz)")
+    ap.add_argument("--no-mirror", action="store_true",
+                    help="skip the mirrored-pose hypotheses (pose_hypotheses=False)")
     ap.add_argument("--conversion", default="unscented", choices=["jacobian", "unscented", "monte_carlo"],
                     help="joint -> Cartesian conversion (default unscented, as simulate)")
     args = ap.parse_args(argv)
@@ -41,7 +43,8 @@ def main(argv=None):
     train, test = split_dataset(ds, BUNDLED_CONFIG["train_fraction"], seed=BUNDLED_CONFIG["split_seed"])
     symbols, source = load_or_train(bundled_config(train), train, progress=False)
     t0 = time.perf_counter()
-    mim = Mimesis(symbols, h, cam, noise_px=args.noise_px, conversion=args.conversion)
+    mim = Mimesis(symbols, h, cam, noise_px=args.noise_px, conversion=args.conversion,
+                  pose_hypotheses=not args.no_mirror)
     t_cart = time.perf_counter() - t0
     th = next(s for s in test["kick"] if s.shape[0] >= args.frames)[: args.frames]
     views = list(paper_views()) + list(random_views(1, h, cam, seed=1))
@@ -68,7 +71,8 @@ def main(argv=None):
                          1e3 * statistics.median(rec), 1e3 * conv, 1e3 * t_first, hit, r.label))
     print(f"symbols: {len(symbols.names)} x {symbols.n_states} states x {symbols.n_mix} mixtures ({source}); "
           f"one-time joint->Cartesian conversion ({args.conversion}) {1e3 * t_cart:.0f} ms; {args.frames} frames, "
-          f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}")
+          f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}, "
+          f"mirrored-pose hypotheses {'off' if args.no_mirror else 'on'}")
     head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}"
             f"{'view conv ms':>13}{'1st call ms':>12}{'cached':>8}  label")
     print(head)
