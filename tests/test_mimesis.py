@@ -488,3 +488,32 @@ def test_generation_options_and_pose_refinement(small_setup):
                 torch.testing.assert_close(r.scores, r0.scores, rtol=1e-8, atol=1e-6)
     with pytest.raises(ValueError, match="generation"):
         Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], generation="mode")
+
+
+def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera):
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import mirror_pose, planar_pose
+    from torchmimesis.pose import estimate_pose
+    from torchmimesis.simulate import random_views
+
+    h = Humanoid.default()
+    th = torch.zeros(8, 20, dtype=F64)
+    for T in random_views(4, h, camera, seed=11):
+        uv, vis = observe(h, th, T, camera, occlusion=False)
+        uv0 = torch.where(vis[..., None], uv, torch.zeros_like(uv))
+        Tp = planar_pose(uv0, vis, h, camera)
+        if float(yaw_error_deg(Tp, T)) > 1.0:  # the other solution of the planar ambiguity
+            Tp = mirror_pose(Tp)
+        assert float(position_error_mm(Tp, T)) < 1e-3 and float(yaw_error_deg(Tp, T)) < 1e-4
+        g = torch.Generator().manual_seed(1)
+        uvn, visn = observe(h, th.repeat(8, 1), T, camera, noise_px=0.5, occlusion=False, generator=g)
+        uvn0 = torch.where(visn[..., None], uvn, torch.zeros_like(uvn))
+        Tn = planar_pose(uvn0, visn, h, camera)
+        Te = estimate_pose(uvn0, visn, h, camera, reduce="sequence")
+        if float(yaw_error_deg(Tn, Te)) > 5.0:
+            Tn = mirror_pose(Tn)
+        assert float(position_error_mm(Tn, Te)) < 30.0 and float(yaw_error_deg(Tn, Te)) < 2.0
+    # fewer than four static markers ever seen: no planar estimate
+    uv, vis = observe(h, th, random_views(1, h, camera, seed=11)[0], camera, occlusion=False)
+    vis[:, :3] = False
+    assert planar_pose(torch.where(vis[..., None], uv, torch.zeros_like(uv)), vis, h, camera) is None
