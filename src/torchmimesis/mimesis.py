@@ -47,6 +47,8 @@ from typing import Any, Sequence
 import torch
 from torch import Tensor
 
+from .rigid import position_error, yaw_error_deg
+
 __all__ = [
     "observe",
     "body_capsules",
@@ -367,32 +369,15 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
 # --------------------------------------------------------------------------------------
 
 def position_error_mm(T_est: Tensor, T_true: Tensor) -> Tensor:
-    """Error of the demonstrator's estimated 3D position (the {D} origin in {C}), millimetres.
+    """Distance between the estimated and the true waist positions, in mm.
 
     Args:
         T_est, T_true: ``[..., 4, 4]``.
 
     Returns:
-        ``[...]`` Euclidean distance between the translations, in mm.
+        ``[...]`` millimetres (``rigid.position_error`` in metres, times 1000).
     """
-    return (T_est[..., :3, 3] - T_true[..., :3, 3]).norm(dim=-1) * 1000.0
-
-
-def yaw_error_deg(T_est: Tensor, T_true: Tensor) -> Tensor:
-    """The demonstrator's yaw error: the rotation about {D}'s vertical axis z, degrees.
-
-    The relative rotation ``R_rel = R_true^T R_est`` is expressed in {D}; its yaw is the angle
-    of the rotated x axis (forward) about z, ``atan2(R_rel[1, 0], R_rel[0, 0])``, folded to
-    ``[0, 180]``.
-
-    Args:
-        T_est, T_true: ``[..., 4, 4]``.
-
-    Returns:
-        ``[...]`` absolute yaw errors in degrees.
-    """
-    R_rel = T_true[..., :3, :3].transpose(-1, -2) @ T_est[..., :3, :3]
-    return torch.rad2deg(torch.atan2(R_rel[..., 1, 0], R_rel[..., 0, 0]).abs())
+    return position_error(T_est, T_true) * 1000.0
 
 
 # --------------------------------------------------------------------------------------

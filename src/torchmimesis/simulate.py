@@ -12,7 +12,6 @@ The functions here are what the CLI calls; each is usable on its own:
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import tempfile
@@ -22,6 +21,8 @@ from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from .rigid import PAPER_VIEWS, pose_to_matrix
 
 __all__ = [
     "PAPER_VIEWS",
@@ -41,9 +42,6 @@ __all__ = [
     "cli_export",
 ]
 
-#: The demonstrator poses (x, y, z [m], alpha, beta, gamma [deg]) of the paper's Figs 5-7.
-PAPER_VIEWS = [(0.0, 0.3, 1.0, -45.0, 0.0, 0.0), (0.0, 0.3, 1.0, 90.0, -45.0, 0.0),
-               (-0.2, 0.1, 1.1, 90.0, 53.0, 0.0)]
 #: Table I of the paper.
 PAPER_TABLE = {"position_error_mm": 0.71, "yaw_error_deg": 8.87, "joint_angle_error_deg": 5.42,
                "recognition_rate": 0.96}
@@ -188,7 +186,6 @@ def load_or_train(config: dict, train: dict, device="cpu", progress: bool = True
 
 def paper_views(dtype=torch.float64, device="cpu") -> Tensor:
     """``[3, 4, 4]``: the paper's three demonstrator poses as T_CD."""
-    from .rigid import pose_to_matrix
 
     return pose_to_matrix(torch.tensor(PAPER_VIEWS, dtype=dtype, device=device))
 
@@ -203,8 +200,6 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
     project inside the image.
     """
     g = torch.Generator().manual_seed(seed)
-    # base rotation: D x (forward) -> towards the camera (-z_C), D y (left) -> +x_C, D z (up) -> -y_C
-    R0 = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], dtype=dtype)
     p0 = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=humanoid.dtype,
                                                device=humanoid.device)).to(dtype=dtype, device="cpu")
     out = []
@@ -214,19 +209,12 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
         if tries > 1000 * max(n, 1):
             raise RuntimeError("random_views: could not place the demonstrator in the image")
         u = torch.rand(5, generator=g, dtype=dtype)
-        yaw = 2 * math.pi * u[0]
-        tilt = math.radians(20.0) * (u[1] - 0.5)
-        d = distance[0] + (distance[1] - distance[0]) * u[2]
-        cz, sz = math.cos(yaw), math.sin(yaw)
-        Rz = torch.tensor([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]], dtype=dtype)
-        ct, st = math.cos(tilt), math.sin(tilt)
-        Rx = torch.tensor([[1.0, 0.0, 0.0], [0.0, ct, -st], [0.0, st, ct]], dtype=dtype)
-        R = Rx @ R0 @ Rz
-        t = torch.tensor([float((u[3] - 0.5) * 0.3 * d), float(0.1 + 0.2 * u[4]), float(d)], dtype=dtype)
-        T = torch.eye(4, dtype=dtype)
-        T[:3, :3] = R
-        T[:3, 3] = t
-        pC = p0 @ R.T + t
+        d = distance[0] + (distance[1] - distance[0]) * float(u[2])
+        # rigid.py's convention: alpha = the demonstrator's yaw, beta = the camera's pitch (+-10 deg)
+        pose = torch.stack([(u[3] - 0.5) * 0.3 * d, 0.1 + 0.2 * u[4], torch.tensor(d, dtype=dtype),
+                            360.0 * u[0] - 180.0, 20.0 * (u[1] - 0.5), torch.zeros((), dtype=dtype)])
+        T = pose_to_matrix(pose)
+        pC = p0 @ T[:3, :3].T + T[:3, 3]
         cam_pts = pC.to(dtype=camera_dtype(camera), device=getattr(camera, "device", "cpu"))
         if int(camera.in_view(cam_pts).sum()) >= min_visible:
             out.append(T)
