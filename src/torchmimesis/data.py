@@ -227,6 +227,17 @@ class _Rng:
     def __init__(self, seed: int):
         self.g = torch.Generator(device="cpu")
         self.g.manual_seed(int(seed))
+        self.i = 0  # index of the pattern being drawn (balanced discrete styles, see cycle)
+
+    def cycle(self, options, every: int = 1):
+        """A discrete style that cycles with the pattern index: ``options[(i // every) % n]``.
+
+        Every option gets the same share of a motion's patterns, so any seeded two-thirds
+        training split sees each of them (a random choice with weights 0.15 leaves a style with
+        one or two patterns that may all fall in the test split). ``every`` decorrelates two
+        cycled choices of one motion (1 for the first, the first one's length for the second).
+        """
+        return options[(self.i // every) % len(options)]
 
     def u(self, lo: float, hi: float) -> float:
         return lo + (hi - lo) * float(torch.rand((), generator=self.g, dtype=torch.float64))
@@ -266,18 +277,20 @@ def _bump(tau: torch.Tensor, t0: float, t1: float) -> torch.Tensor:
 def _base_pose(r: _Rng, T: int) -> torch.Tensor:
     """Relaxed standing pose with a per-pattern posture style, ``[T, 2, 10]`` semantic."""
     sem = torch.zeros(T, 2, 10, dtype=torch.float64)
-    yaw, abd, flex, knee = r.u(0.0, 0.35), r.u(0.0, 0.15), r.u(-0.05, 0.2), r.u(0.0, 0.25)
-    shp, sha, tw, elb = r.u(1.25, 1.6), r.u(0.05, 0.4), r.u(-0.4, 0.4), r.u(0.1, 0.7)
+    # one performer: the resting posture varies a little between patterns (narrow ranges, so a
+    # limb that a motion does not use stays inside what its training patterns cover)
+    yaw, abd, flex, knee = r.u(0.05, 0.25), r.u(0.02, 0.12), r.u(0.0, 0.12), r.u(0.03, 0.15)
+    shp, sha, tw, elb = r.u(1.38, 1.55), r.u(0.1, 0.28), r.u(-0.15, 0.15), r.u(0.2, 0.45)
     for side in (0, 1):
         j = lambda lo, hi: r.u(lo, hi)  # small left/right asymmetry  # noqa: E731
-        sem[:, side, YAW] = yaw + j(-0.08, 0.08)
-        sem[:, side, ABD] = abd + j(-0.04, 0.04)
-        sem[:, side, FLEX] = flex + j(-0.05, 0.05)
-        sem[:, side, KNEE] = knee + j(-0.05, 0.05)
-        sem[:, side, SHP] = shp + j(-0.1, 0.1)
-        sem[:, side, SHA] = sha + j(-0.08, 0.08)
-        sem[:, side, TW] = tw + j(-0.15, 0.15)
-        sem[:, side, ELB] = elb + j(-0.1, 0.1)
+        sem[:, side, YAW] = yaw + j(-0.04, 0.04)
+        sem[:, side, ABD] = abd + j(-0.02, 0.02)
+        sem[:, side, FLEX] = flex + j(-0.03, 0.03)
+        sem[:, side, KNEE] = knee + j(-0.03, 0.03)
+        sem[:, side, SHP] = shp + j(-0.05, 0.05)
+        sem[:, side, SHA] = sha + j(-0.04, 0.04)
+        sem[:, side, TW] = tw + j(-0.08, 0.08)
+        sem[:, side, ELB] = elb + j(-0.05, 0.05)
     _flat_feet(sem, 0.0)
     return sem
 
@@ -334,7 +347,7 @@ def _gen_walk(r, T, tau, sec):
 
 def _gen_raise_arms(r, T, tau, sec):
     sem = _base_pose(r, T)
-    two = r.coin(0.35)
+    two = r.cycle([False, True])
     peak = r.u(-1.6, -0.95)
     sha = r.u(0.0, 0.9)
     elb_peak = r.u(0.0, 0.4)
@@ -371,7 +384,7 @@ def _arms_on_hips(r, sem, amount=1.0):
 
 def _gen_dance(r, T, tau, sec):
     sem = _base_pose(r, T)
-    style = r.choice(["hips", "out", "swing"], [0.5, 0.25, 0.25])
+    style = r.cycle(["hips", "out"])
     if style == "hips":
         _arms_on_hips(r, sem)
     elif style == "out":
@@ -393,9 +406,6 @@ def _gen_dance(r, T, tau, sec):
         sem[:, s, FLEX] += a_flex * r.u(0.85, 1.1) * w
         sem[:, s, KNEE] += (a_knee0 + r.u(-0.1, 0.1)) * w
         sem[:, s, PLANT] += r.u(0.2, 0.6) * w
-        if style == "swing":  # arms swing across with the kick
-            sem[:, 1 - s, SHP] = sem[:, 1 - s, SHP] - r.u(0.6, 1.2) * w
-            sem[:, s, SHP] = sem[:, s, SHP] + r.u(0.2, 0.6) * w
     sup = bounce * (0.5 - 0.5 * torch.cos(2 * math.pi * f_b * sec))
     sem[:, :, KNEE] += sup[:, None]
     sem[:, :, FLEX] += 0.6 * sup[:, None]
@@ -404,20 +414,20 @@ def _gen_dance(r, T, tau, sec):
 
 def _gen_kick(r, T, tau, sec):
     sem = _base_pose(r, T)
-    k = 0 if r.coin(0.75) else 1  # kicking leg (the real data kick with the right)
+    k = r.cycle([0, 0, 1])  # kicking leg: two right for one left (the real data kick with the right)
     o = 1 - k
     tc = r.u(0.2, 0.38)
     te = tc + r.u(0.08, 0.16)
     tr = te + r.u(0.12, 0.25)
     tend = min(tr + r.u(0.08, 0.2), 0.99)
-    flex_c, knee_c = r.u(0.5, 0.95), r.u(1.0, 1.7)
+    flex_c, knee_c = r.u(0.5, 0.95), r.u(1.1, 1.6)
     flex_e, knee_e = r.u(1.2, 1.8), r.u(0.0, 0.35)
     ts = [tc - 0.15, tc, te, tr, tend]
     f0, k0 = float(sem[0, k, FLEX]), float(sem[0, k, KNEE])
     sem[:, k, FLEX] = _keys(tau, ts, [f0, flex_c, flex_e, flex_c * 0.6, f0])
     sem[:, k, KNEE] = _keys(tau, ts, [k0, knee_c, knee_e, knee_c * 0.8, k0])
     sem[:, k, PLANT] = _keys(tau, ts, [0.0, 0.2, r.u(0.3, 0.7), 0.2, 0.0])
-    sem[:, k, YAW] = sem[:, k, YAW] - r.u(0.2, 0.9) * _keys(tau, ts, [0, 0.5, 1, 0.5, 0])
+    sem[:, k, YAW] = sem[:, k, YAW] - r.u(0.35, 0.8) * _keys(tau, ts, [0, 0.5, 1, 0.5, 0])
     env = _keys(tau, ts, [0, 0.6, 1, 0.6, 0])
     lean = r.u(0.2, 0.5)
     sem[:, o, FLEX] = sem[:, o, FLEX] - lean * env
@@ -433,7 +443,7 @@ def _gen_kick(r, T, tau, sec):
 
 def _gen_punch(r, T, tau, sec):
     sem = _base_pose(r, T)
-    p = 0 if r.coin(0.7) else 1  # punching arm
+    p = r.cycle([0, 0, 1])  # punching arm: two right for one left
     front = 1 - p  # the opposite leg steps forward (orthodox stance)
     step = r.coin(0.5)
     st = _keys(tau, [0.0, r.u(0.1, 0.25)], [0.0, 1.0]) if step else torch.ones_like(tau)
@@ -444,7 +454,7 @@ def _gen_punch(r, T, tau, sec):
         g = guard[s]
         for j, v in zip((SHP, SHA, TW, ELB), g):
             sem[:, s, j] = sem[:, s, j] + (v - sem[:, s, j]) * _keys(tau, [0.0, 0.12], [0.6, 1.0])
-    n = r.choice([1, 2, 3], [0.5, 0.35, 0.15])
+    n = r.cycle([1, 2], every=3)
     alternate = r.coin(0.5)
     t0 = r.u(0.15, 0.35)
     span = (0.92 - t0) / n
@@ -461,7 +471,7 @@ def _gen_punch(r, T, tau, sec):
 
 def _gen_sumo_stomp(r, T, tau, sec):
     sem = _base_pose(r, T)
-    lift = 0 if r.coin() else 1
+    lift = r.cycle([0, 1])
     sup = 1 - lift
     yaw, abd = r.u(0.5, 0.9), r.u(0.25, 0.5)
     flex, knee = r.u(0.7, 1.2), r.u(0.9, 1.5)
@@ -483,7 +493,7 @@ def _gen_sumo_stomp(r, T, tau, sec):
     sem[:, sup, KNEE] += (r.u(0.1, 0.4) - knee) * up
     _flat_feet(sem, 0.0, sides=(sup,))
     sem[:, lift, PLANT] = (sem[:, lift, FLEX] - sem[:, lift, KNEE]) * (1 - up) + r.u(0.0, 0.4) * up
-    style = r.choice(["knees", "out", "up"], [0.45, 0.35, 0.2])
+    style = r.cycle(["knees", "out"], every=2)
     for s in (0, 1):
         if style == "knees":  # hands on the knees
             v = (r.u(1.0, 1.4), r.u(0.3, 0.6), r.u(0.1, 0.5))
@@ -491,8 +501,8 @@ def _gen_sumo_stomp(r, T, tau, sec):
             v = (r.u(1.2, 1.6), r.u(0.9, 1.25), r.u(0.1, 0.5))
         for j, val in zip((SHP, SHA, ELB), v):
             sem[:, s, j] = sem[:, s, j] + (val - sem[:, s, j]) * squat
-    if style == "up":  # the arm on the lifting side rises with the leg
-        sem[:, lift, SHP] = sem[:, lift, SHP] - r.u(0.4, 1.0) * up
+    # the arm on the lifting side rises with the leg, by a continuous amount
+    sem[:, lift, SHP] = sem[:, lift, SHP] - r.u(0.0, 0.8) * up
     return sem
 
 
@@ -502,7 +512,7 @@ def _gen_squat(r, T, tau, sec):
     F = depth * r.u(1.7, 2.45)
     K = F * r.u(0.9, 1.08)
     lean = depth * r.u(0.15, 0.65)
-    two = r.coin(0.2)
+    two = r.cycle([False, False, True])
     if two:
         a = r.u(0.03, 0.1)
         env = _keys(tau, [a, a + 0.2, a + 0.25, 0.5, 0.5 + 0.2, 0.75, 0.95], [0, 1, 1, 0.1, 1, 1, 0])
@@ -519,7 +529,7 @@ def _gen_squat(r, T, tau, sec):
         sem[:, s, YAW] = sem[:, s, YAW] + yaw * env
         sem[:, s, ABD] = sem[:, s, ABD] + abd * env
     _flat_feet(sem, lean * env)
-    style = r.choice(["forward", "head", "hips", "hang"], [0.4, 0.25, 0.2, 0.15])
+    style = r.cycle(["forward", "head", "hips"], every=3)
     for s in (0, 1):
         if style == "forward":
             tgt = (r.u(-0.15, 0.45), r.u(0.0, 0.3), None, r.u(0.0, 0.4))
@@ -541,7 +551,7 @@ def _gen_squat(r, T, tau, sec):
 
 def _gen_throw(r, T, tau, sec):
     sem = _base_pose(r, T)
-    a = 0 if r.coin(0.8) else 1  # throwing arm
+    a = r.cycle([0, 0, 1])  # throwing arm: two right for one left
     o = 1 - a
     t1 = r.u(0.1, 0.2)
     t2 = t1 + r.u(0.2, 0.3)     # wound up
@@ -579,17 +589,12 @@ def _gen_bend_forward(r, T, tau, sec):
         sem[:, s, FLEX] = sem[:, s, FLEX] + (L + r.u(-0.05, 0.05)) * env
         sem[:, s, KNEE] = sem[:, s, KNEE] + kb * env
         sem[:, s, PLANT] = -0.5 * kb * env
-    style = r.choice(["hang", "thighs", "back"], [0.55, 0.3, 0.15])
+    # the arms follow the trunk down, from sliding down the thighs (0.35) to hanging to the
+    # floor (1.0): a continuous amount, not separate styles
+    hang = r.u(0.35, 1.0)
     for s in (0, 1):
-        if style == "hang":  # arms hang to the floor
-            sem[:, s, SHP] = sem[:, s, SHP] - L * r.u(0.8, 1.1) * env
-            sem[:, s, ELB] = sem[:, s, ELB] * (1 - env) + r.u(0.0, 0.3) * env
-        elif style == "thighs":  # hands slide down the thighs
-            sem[:, s, SHP] = sem[:, s, SHP] - L * r.u(0.3, 0.55) * env
-            sem[:, s, ELB] = sem[:, s, ELB] * (1 - env) + r.u(0.0, 0.3) * env
-        else:  # hands behind the back
-            sem[:, s, SHP] = sem[:, s, SHP] + (r.u(1.9, 2.3) - sem[:, s, SHP]) * _keys(tau, [0, 0.1], [0.5, 1])
-            sem[:, s, ELB] = r.u(0.6, 1.2)
+        sem[:, s, SHP] = sem[:, s, SHP] - L * (hang + r.u(-0.05, 0.05)) * env
+        sem[:, s, ELB] = sem[:, s, ELB] * (1 - env) + r.u(0.0, 0.25) * env
     return sem
 
 
@@ -667,7 +672,8 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
     for ci, m in enumerate(motions):
         r = _Rng(int(seed) * 1009 + MOTIONS.index(m) * 7919 + 1)
         pats = []
-        for _ in range(counts[m]):
+        for i in range(counts[m]):
+            r.i = i
             T = int(torch.randint(fmin, fmax + 1, (), generator=r.g))
             t = torch.linspace(0.0, 1.0, T, dtype=torch.float64)
             w = r.u(-0.2, 0.2)  # monotone tempo warp (|w| < 1/pi)
