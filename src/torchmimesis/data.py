@@ -229,15 +229,17 @@ class _Rng:
         self.g.manual_seed(int(seed))
         self.i = 0  # index of the pattern being drawn (balanced discrete styles, see cycle)
 
-    def cycle(self, options, every: int = 1):
-        """A discrete style that cycles with the pattern index: ``options[(i // every) % n]``.
+    def cycle(self, options, shift: int = 0):
+        """A discrete style that cycles with the pattern index ``i``: ``options[(i + shift * (i // n)) % n]``.
 
-        Every option gets the same share of a motion's patterns, so any seeded two-thirds
-        training split sees each of them (a random choice with weights 0.15 leaves a style with
-        one or two patterns that may all fall in the test split). ``every`` decorrelates two
-        cycled choices of one motion (1 for the first, the first one's length for the second).
+        Every option gets the same share of a motion's patterns and the first ``n`` patterns
+        show every option, so a seeded two-thirds training split sees each of them (a random
+        choice with weight 0.15 leaves a style with one or two patterns that may all fall in
+        the test split). ``shift=1`` for a second choice of the same motion moves it by one
+        option every ``n`` patterns, so the two choices run through all their combinations.
         """
-        return options[(self.i // every) % len(options)]
+        n = len(options)
+        return options[(self.i + shift * (self.i // n)) % n]
 
     def u(self, lo: float, hi: float) -> float:
         return lo + (hi - lo) * float(torch.rand((), generator=self.g, dtype=torch.float64))
@@ -454,7 +456,7 @@ def _gen_punch(r, T, tau, sec):
         g = guard[s]
         for j, v in zip((SHP, SHA, TW, ELB), g):
             sem[:, s, j] = sem[:, s, j] + (v - sem[:, s, j]) * _keys(tau, [0.0, 0.12], [0.6, 1.0])
-    n = r.cycle([1, 2], every=3)
+    n = r.cycle([1, 2], shift=1)
     alternate = r.coin(0.5)
     t0 = r.u(0.15, 0.35)
     span = (0.92 - t0) / n
@@ -493,7 +495,7 @@ def _gen_sumo_stomp(r, T, tau, sec):
     sem[:, sup, KNEE] += (r.u(0.1, 0.4) - knee) * up
     _flat_feet(sem, 0.0, sides=(sup,))
     sem[:, lift, PLANT] = (sem[:, lift, FLEX] - sem[:, lift, KNEE]) * (1 - up) + r.u(0.0, 0.4) * up
-    style = r.cycle(["knees", "out"], every=2)
+    style = r.cycle(["knees", "out"], shift=1)
     for s in (0, 1):
         if style == "knees":  # hands on the knees
             v = (r.u(1.0, 1.4), r.u(0.3, 0.6), r.u(0.1, 0.5))
@@ -512,7 +514,7 @@ def _gen_squat(r, T, tau, sec):
     F = depth * r.u(1.7, 2.45)
     K = F * r.u(0.9, 1.08)
     lean = depth * r.u(0.15, 0.65)
-    two = r.cycle([False, False, True])
+    two = r.cycle([False, False, True], shift=1)
     if two:
         a = r.u(0.03, 0.1)
         env = _keys(tau, [a, a + 0.2, a + 0.25, 0.5, 0.5 + 0.2, 0.75, 0.95], [0, 1, 1, 0.1, 1, 1, 0])
@@ -529,7 +531,7 @@ def _gen_squat(r, T, tau, sec):
         sem[:, s, YAW] = sem[:, s, YAW] + yaw * env
         sem[:, s, ABD] = sem[:, s, ABD] + abd * env
     _flat_feet(sem, lean * env)
-    style = r.cycle(["forward", "head", "hips"], every=3)
+    style = r.cycle(["forward", "head", "hips"])
     for s in (0, 1):
         if style == "forward":
             tgt = (r.u(-0.15, 0.45), r.u(0.0, 0.3), None, r.u(0.0, 0.4))
