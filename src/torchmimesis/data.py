@@ -416,7 +416,7 @@ def _gen_dance(r, T, tau, sec):
 
 def _gen_kick(r, T, tau, sec):
     sem = _base_pose(r, T)
-    k = r.cycle([0, 0, 1])  # kicking leg: two right for one left (the real data kick with the right)
+    k = r.cycle([0, 1])  # kicking leg: right and left in turn (each side needs training patterns)
     o = 1 - k
     tc = r.u(0.2, 0.38)
     te = tc + r.u(0.08, 0.16)
@@ -445,7 +445,7 @@ def _gen_kick(r, T, tau, sec):
 
 def _gen_punch(r, T, tau, sec):
     sem = _base_pose(r, T)
-    p = r.cycle([0, 0, 1])  # punching arm: two right for one left
+    p = r.cycle([0, 1])  # punching arm: right and left in turn
     front = 1 - p  # the opposite leg steps forward (orthodox stance)
     step = r.coin(0.5)
     st = _keys(tau, [0.0, r.u(0.1, 0.25)], [0.0, 1.0]) if step else torch.ones_like(tau)
@@ -553,7 +553,7 @@ def _gen_squat(r, T, tau, sec):
 
 def _gen_throw(r, T, tau, sec):
     sem = _base_pose(r, T)
-    a = r.cycle([0, 0, 1])  # throwing arm: two right for one left
+    a = r.cycle([0, 1])  # throwing arm: right and left in turn
     o = 1 - a
     t1 = r.u(0.1, 0.2)
     t2 = t1 + r.u(0.2, 0.3)     # wound up
