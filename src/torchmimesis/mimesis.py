@@ -482,37 +482,56 @@ class ViewScorer:
         out = torch.empty(F, G, dtype=self.mu.dtype, device=self.mu.device)
         log2pi = math.log(2 * math.pi)
         unique, order, counts = group_masks(mr)
+        cnt = counts.tolist()
+        # per distinct mask: the constant and (marginal) the inverse Cholesky factor of P_mm
+        groups = []
         start = 0
-        for g, n in enumerate(counts.tolist()):
-            idx = order[start:start + n]
-            start += n
+        for g, n in enumerate(cnt):
             m_g = unique[g]
             n_obs = int(m_g.sum())
-            if n_obs == 0:
-                out[idx] = 0.0
-                continue
             miss = (~m_g).nonzero().squeeze(-1)
-            Pmm_L = None
-            if miss.numel() and missing == "marginal":
+            Pmm_Linv = None
+            if n_obs == 0:
+                const = None
+            elif miss.numel() and missing == "marginal":
                 Pmm = self.P[:, miss][:, :, miss]
                 Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
+                # its inverse once per mask (a batched matmul per frame chunk below instead of a
+                # triangular solve broadcast over every frame)
+                eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
+                Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
                 logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
                 const = logdet_oo + n_obs * log2pi
             else:
                 const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
-            for s in range(0, n, chunk_frames):
-                sel = idx[s:s + chunk_frames]
-                r = xr[sel].unsqueeze(1) - self.mu.unsqueeze(0)
-                if self.circular is not None:
-                    r = torch.where(self.circular, wrap_angle(r), r)
-                r = torch.where(m_g, r, torch.zeros((), dtype=xr.dtype, device=xr.device))  # [f, G, D]
-                Pr = torch.einsum("gde,fge->fgd", self.P, r)
-                q = (Pr * r).sum(-1)  # [f, G]
-                if Pmm_L is not None:
-                    v = Pr[:, :, miss]  # [f, G, dm] = P_mo r_o
-                    z = torch.linalg.solve_triangular(Pmm_L.unsqueeze(0), v.unsqueeze(-1), upper=False).squeeze(-1)
-                    q = q - z.square().sum(-1)
-                out[sel] = -0.5 * (q + const)
+            groups.append((start, start + n, miss, Pmm_Linv, const))
+            start += n
+        zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
+        # the quadratic forms of all frames together (frames sorted by mask, in chunks); then the
+        # Schur correction of each mask's frames
+        for s in range(0, F, chunk_frames):
+            e = min(s + chunk_frames, F)
+            sel = order[s:e]
+            r = xr[sel].unsqueeze(1) - self.mu.unsqueeze(0)
+            if self.circular is not None:
+                r = torch.where(self.circular, wrap_angle(r), r)
+            r = torch.where(mr[sel].unsqueeze(1), r, zero)  # [f, G, D]
+            Pr = torch.einsum("gde,fge->fgd", self.P, r)
+            q = (Pr * r).sum(-1)  # [f, G]
+            for g0, g1, miss, Pmm_Linv, const in groups:
+                a, b = max(g0, s), min(g1, e)
+                if a >= b:
+                    continue
+                rows = sel[a - s:b - s]
+                if const is None:
+                    out[rows] = 0.0
+                    continue
+                qg = q[a - s:b - s]
+                if Pmm_Linv is not None:
+                    v = Pr[a - s:b - s][:, :, miss]  # [f, G, dm] = P_mo r_o
+                    z = torch.einsum("gab,fgb->fga", Pmm_Linv, v)
+                    qg = qg - z.square().sum(-1)
+                out[rows] = -0.5 * (qg + const)
         return out.reshape(B, T, *self.lead)
 
 
@@ -947,8 +966,16 @@ class Mimesis:
     # ------------------------------------------------------------------ scoring + generation
     def _run(self, syms, x: Tensor, mask: Tensor, lengths: Tensor):
         """Score ``x [B, T, D]`` against all symbols, Viterbi-decode and generate, for one view."""
-        from .emissions import condition_gaussian, gmm_component_log_prob
-        from .inference import forward, viterbi
+        return self._generate(syms, self._score(syms, x, mask, lengths))
+
+    def _score(self, syms, x: Tensor, mask: Tensor, lengths: Tensor, run_forward: bool = True) -> dict:
+        """Recognition scores of ``x [B, T, D]`` against all symbols of one view (forward algorithm).
+
+        Returns a dict with ``loglik [B, K]`` and what :meth:`_generate` reuses (the component
+        log-densities, emissions, prepared moments), so a hypothesis that loses is never decoded.
+        """
+        from .emissions import gmm_component_log_prob
+        from .inference import forward
 
         dt = self.dtype
         prep = getattr(syms, "_h6_prepared", None)
@@ -983,8 +1010,9 @@ class Mimesis:
         pad = t_idx.unsqueeze(0) >= lengths.unsqueeze(1)  # [B, T]
         comp = comp.masked_fill(pad[..., None, None, None], 0.0)
         log_b = torch.logsumexp(comp + self.log_w, dim=-1)  # [B, T, K, N]
-        _, loglik = forward(log_b, self.log_pi, self.log_A, lengths)
         extra = self._recognition_extra_variance(syms)
+        # run_forward=False: the caller runs one forward pass over several views' emissions
+        loglik = forward(log_b, self.log_pi, self.log_A, lengths)[1] if run_forward or extra > 0 else None
         if extra > 0:
             # recognition with broader emissions (model mismatch between patterns), generation
             # with the measurement noise
@@ -996,6 +1024,21 @@ class Mimesis:
             comp_r = scorer_r.component_log_prob(x, mask, missing=self.missing).masked_fill(
                 pad[..., None, None, None], 0.0)
             _, loglik = forward(torch.logsumexp(comp_r + self.log_w, dim=-1), self.log_pi, self.log_A, lengths)
+        return {"x": x, "mask": mask, "lengths": lengths, "comp": comp, "log_b": log_b, "loglik": loglik,
+                "means": means, "S": S, "cross": cross}
+
+    def _generate(self, syms, sc: dict, rows: Tensor | None = None):
+        """Viterbi-decode and generate the imitation of the scored sequences ``rows`` (default all)."""
+        from .emissions import condition_gaussian
+        from .inference import viterbi
+
+        dt = self.dtype
+        x, mask, lengths, comp, log_b, loglik = (sc[k] for k in ("x", "mask", "lengths", "comp", "log_b", "loglik"))
+        means, S, cross = sc["means"], sc["S"], sc["cross"]
+        if rows is not None:
+            x, mask, lengths, comp, log_b, loglik = (v[rows] for v in (x, mask, lengths, comp, log_b, loglik))
+        B, T, D = x.shape
+        t_idx = torch.arange(T, device=x.device)
         index = loglik.argmax(-1)  # [B]
         path, _ = viterbi(log_b, self.log_pi, self.log_A, lengths)  # [B, K, T]
         states = path[torch.arange(B, device=x.device), index]  # [B, T], -1 on padding
@@ -1140,69 +1183,114 @@ class Mimesis:
         else:
             poses, diags = self.estimate_poses([u for u, _ in seqs], [v for _, v in seqs])
         t_pose = time.perf_counter() - t0
+        estimated = T_CD is None or T_CD_estimated
+        # candidate poses: each sequence's estimate, plus (pose_hypotheses) the other solution of
+        # the planar ambiguity (the mirrored pose, refined on the static markers) where it
+        # reprojects the static markers about as well; the pose whose best symbol explains the
+        # whole observation better wins (the limbs decide). Every candidate is only scored (the
+        # forward algorithm); the Viterbi path and the generation run for the winners alone.
+        cands = [(i, poses[i]) for i in range(len(seqs))]
+        tried: dict = {}
+        if self.pose_hypotheses and estimated:
+            for i, (u, v) in enumerate(seqs):
+                T0, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
+                                                   noise_px=self.noise_px, iterations=3, return_rms=True)
+                T1, rms1 = refine_pose_with_motion(mirror_pose(poses[i]), u, v, None, self.humanoid, self.camera,
+                                                   noise_px=self.noise_px, iterations=10, return_rms=True)
+                tried[i] = rms0
+                if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, poses[i])) > 2.0:
+                    cands.append((i, T1))
+        feats = [self.observation_features(u.to(self.device), v.to(self.device), strategy) for u, v in seqs]
         groups: dict = {}
-        for i, Tp in enumerate(poses):
-            groups.setdefault(self.view_key(Tp), []).append(i)
-        results: list = [None] * len(seqs)
+        for c, (i, Tp) in enumerate(cands):
+            groups.setdefault(self.view_key(Tp), []).append(c)
+        scored: dict = {}
+        cand_ll: list = [None] * len(cands)
         for key, members in groups.items():
             t1 = time.perf_counter()
-            syms, _, hit = self.symbols_for_view(poses[members[0]], strategy)
+            syms, _, hit = self.symbols_for_view(cands[members[0]][1], strategy)
             t_conv = time.perf_counter() - t1
             t2 = time.perf_counter()
-            feats = [self.observation_features(seqs[i][0].to(self.device), seqs[i][1].to(self.device), strategy)
-                     for i in members]
-            Lm = torch.tensor([f[0].shape[0] for f in feats], dtype=torch.long, device=self.device)
+            fm = [feats[cands[c][0]] for c in members]
+            Lm = torch.tensor([f[0].shape[0] for f in fm], dtype=torch.long, device=self.device)
             Tm = int(Lm.max())
-            D = feats[0][0].shape[-1]
+            D = fm[0][0].shape[-1]
             x = torch.zeros(len(members), Tm, D, dtype=self.dtype, device=self.device)
             m = torch.zeros(len(members), Tm, D, dtype=torch.bool, device=self.device)
-            for j, (xf, mf) in enumerate(feats):
+            for j, (xf, mf) in enumerate(fm):
                 x[j, : xf.shape[0]] = xf
                 m[j, : mf.shape[0]] = mf
-            index, loglik, states, th_c, th_p, prior = self._run(syms, x, m, Lm)
+            sc = self._score(syms, x, m, Lm, run_forward=False)
+            scored[key] = [syms, hit, t_conv, sc, time.perf_counter() - t2]
+        # one forward pass over every candidate of every view (the pass is a loop over frames)
+        t2 = time.perf_counter()
+        pending = [key for key in groups if scored[key][3]["loglik"] is None]
+        if pending:
+            from .inference import forward
+
+            if len(pending) == 1:
+                sc = scored[pending[0]][3]
+                sc["loglik"] = forward(sc["log_b"], self.log_pi, self.log_A, sc["lengths"])[1]
+            else:
+                lbs = [scored[key][3]["log_b"] for key in pending]
+                Tm = max(lb.shape[1] for lb in lbs)
+                lb_all = torch.cat([torch.nn.functional.pad(lb, (0, 0, 0, 0, 0, Tm - lb.shape[1])) for lb in lbs])
+                len_all = torch.cat([scored[key][3]["lengths"] for key in pending])
+                ll_all = forward(lb_all, self.log_pi, self.log_A, len_all)[1]
+                start = 0
+                for key, lb in zip(pending, lbs):
+                    scored[key][3]["loglik"] = ll_all[start:start + lb.shape[0]]
+                    start += lb.shape[0]
+        t_fw = (time.perf_counter() - t2) / max(len(cands), 1)
+        for key, members in groups.items():
+            scored[key][4] += t_fw * len(members)
+            best = scored[key][3]["loglik"].max(-1).values.tolist()
+            for j, c in enumerate(members):
+                cand_ll[c] = best[j]
+        chosen = list(range(len(seqs)))  # the candidate kept for each sequence
+        for c in range(len(seqs), len(cands)):
+            i = cands[c][0]
+            if cand_ll[c] > cand_ll[chosen[i]]:
+                chosen[i] = c
+        chosen_set = set(chosen)
+        mirrored = {cands[c][0] for c in range(len(seqs), len(cands))}
+        results: list = [None] * len(seqs)
+        for key, members in groups.items():
+            rows = [j for j, c in enumerate(members) if c in chosen_set]
+            if not rows:
+                continue
+            syms, hit, t_conv, sc, t_score = scored[key]
+            t2 = time.perf_counter()
+            sel = None if len(rows) == len(members) else torch.tensor(rows, dtype=torch.long, device=self.device)
+            index, loglik, states, th_c, th_p, prior = self._generate(syms, sc, sel)
+            Lm = sc["lengths"] if sel is None else sc["lengths"][sel]
             if prior is not None:
-                for j, i in enumerate(members):
+                for j, r_ in enumerate(rows):
+                    i, Tp = cands[members[r_]]
                     L = int(Lm[j])
                     u, v = seqs[i]
-                    th_c[j, :L] = refine_joints_map(th_c[j, :L], u.to(self.device), v.to(self.device), poses[i],
+                    th_c[j, :L] = refine_joints_map(th_c[j, :L], u.to(self.device), v.to(self.device), Tp,
                                                     self.humanoid, self.camera, prior[0][j, :L], prior[1][j, :L],
                                                     noise_px=self.noise_px)
-            t_run = time.perf_counter() - t2
-            for j, i in enumerate(members):
+            t_run = t_score + time.perf_counter() - t2
+            for j, r_ in enumerate(rows):
+                c = members[r_]
+                i, Tp = cands[c]
                 L = int(Lm[j])
                 d = dict(diags[i])
                 d.update({"strategy": strategy, "view_key": key, "cache_hit": hit, "space": syms.space,
                           "seconds_pose": t_pose / len(seqs), "seconds_conversion": t_conv,
                           "seconds_recognition_generation": t_run / len(members),
                           "log_likelihood": float(loglik[j, index[j]])})
+                if i in tried:
+                    d["pose_rms_px"] = tried[i]
+                if i in mirrored:
+                    d["pose_mirror_tried"] = True
+                if c >= len(seqs):
+                    d["pose_mirror_chosen"] = True
                 results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
                                        states=states[j, :L], joint_angles=th_c[j, :L],
-                                       joint_angles_paper=th_p[j, :L], T_CD=poses[i], diagnostics=d)
-        estimated = T_CD is None or T_CD_estimated
-        if self.pose_hypotheses and estimated:
-            # the planar ambiguity: also try the mirrored pose (refined on the static markers) where
-            # it reprojects them about as well, and keep the pose whose best symbol explains the
-            # whole observation better (the limbs decide)
-            alt_idx, alt_T = [], []
-            for i, ((u, v), r) in enumerate(zip(seqs, results)):
-                T0, rms0 = refine_pose_with_motion(r.T_CD, u, v, None, self.humanoid, self.camera,
-                                                   noise_px=self.noise_px, iterations=3, return_rms=True)
-                T1, rms1 = refine_pose_with_motion(mirror_pose(r.T_CD), u, v, None, self.humanoid, self.camera,
-                                                   noise_px=self.noise_px, iterations=10, return_rms=True)
-                r.diagnostics["pose_rms_px"] = rms0
-                if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, r.T_CD)) > 2.0:
-                    alt_idx.append(i)
-                    alt_T.append(T1)
-            if alt_idx:
-                alt = self.imitate_batch([seqs[i][0] for i in alt_idx], [seqs[i][1] for i in alt_idx],
-                                         strategy=strategy, T_CD=alt_T)
-                for i, r1 in zip(alt_idx, alt):
-                    r0 = results[i]
-                    r0.diagnostics["pose_mirror_tried"] = True
-                    if r1.diagnostics["log_likelihood"] > r0.diagnostics["log_likelihood"]:
-                        r1.diagnostics.update({k: v for k, v in r0.diagnostics.items() if k.startswith("pose")})
-                        r1.diagnostics["pose_mirror_chosen"] = True
-                        results[i] = r1
+                                       joint_angles_paper=th_p[j, :L], T_CD=Tp, diagnostics=d)
         if self.pose_refinement > 0 and estimated:
             for _ in range(self.pose_refinement):
                 refined = [refine_pose_with_motion(r.T_CD, u, v, r.joint_angles, self.humanoid, self.camera,
@@ -1286,38 +1374,44 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     sig = max(float(noise_px), 0.5)
     R, t = T0[:3, :3].clone(), T0[:3, 3].clone()
 
-    def skew(w):
-        z = torch.zeros((), dtype=dt, device=w.device)
-        return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]),
-                            torch.stack([-w[1], w[0], z])])
+    def skew(w):  # [B, 3] -> [B, 3, 3]
+        z = torch.zeros_like(w[:, 0])
+        return torch.stack([torch.stack([z, -w[:, 2], w[:, 1]], -1), torch.stack([w[:, 2], z, -w[:, 0]], -1),
+                            torch.stack([-w[:, 1], w[:, 0], z], -1)], -2)
 
-    def residual(xi, R, t, w):
-        Rn = torch.matrix_exp(skew(xi[:3])) @ R
-        pc = P @ Rn.T + (t + xi[3:])
+    def proj(pc):
         try:
-            proj = camera.project(pc, check=False)
+            return camera.project(pc, check=False)
         except TypeError:
-            proj = camera.project(pc)
-        return ((proj - U) * w.unsqueeze(-1)).reshape(-1)
+            return camera.project(pc)
+
+    def residuals(xi, R, t, w):
+        """``xi [B, 6]`` pose increments -> ``[B, 2n]`` weighted residuals, all in one batch."""
+        Rn = torch.matrix_exp(skew(xi[:, :3])) @ R  # [B, 3, 3]
+        pc = P.unsqueeze(0) @ Rn.transpose(-1, -2) + (t + xi[:, 3:]).unsqueeze(-2)  # [B, n, 3]
+        return ((proj(pc) - U) * w.unsqueeze(-1)).reshape(xi.shape[0], -1)
 
     lam = 1e-3
+    eps = 1e-6
+    E = torch.eye(6, dtype=dt, device=P.device) * eps
+    # the unperturbed pose and the 12 central-difference probes, evaluated together
+    probes = torch.cat([torch.zeros(1, 6, dtype=dt, device=P.device), E, -E])  # [13, 6]
+    eye6 = torch.eye(6, dtype=dt, device=P.device)
     for _ in range(iterations):
         z = (P @ R.T + t)[:, 2].clamp_min(1e-3)
         s_limb = f_px * limb_sigma_m / z
         w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2))
-        xi0 = torch.zeros(6, dtype=dt, device=P.device)
-        r0 = residual(xi0, R, t, w)
-        eps = 1e-6
-        E = torch.eye(6, dtype=dt, device=P.device) * eps
-        Jm = torch.stack([(residual(E[i], R, t, w) - residual(-E[i], R, t, w)) / (2 * eps) for i in range(6)], -1)
+        rr = residuals(probes, R, t, w)
+        r0 = rr[0]
+        Jm = ((rr[1:7] - rr[7:13]) / (2 * eps)).T  # [2n, 6]
         H = Jm.T @ Jm
         g = Jm.T @ r0
-        step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * torch.eye(6, dtype=dt), g)
+        step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * eye6, g)
         if not bool(torch.isfinite(step).all()):
             break
-        r1 = residual(step, R, t, w)
+        r1 = residuals(step.unsqueeze(0), R, t, w)[0]
         if float(r1.square().sum()) < float(r0.square().sum()):
-            R = torch.matrix_exp(skew(step[:3])) @ R
+            R = torch.matrix_exp(skew(step[:3].unsqueeze(0)))[0] @ R
             t = t + step[3:]
             lam = max(lam / 3, 1e-6)
             if float(step.abs().max()) < 1e-9:
@@ -1330,11 +1424,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     out[:3, 3] = t
     if return_rms:
         pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
-        try:
-            proj = camera.project(pc, check=False)
-        except TypeError:
-            proj = camera.project(pc)
-        rms = float(((proj - U[is_static]).square().sum(-1)).mean().sqrt())
+        rms = float(((proj(pc) - U[is_static]).square().sum(-1)).mean().sqrt())
         return out, rms
     return out
 
