@@ -235,8 +235,32 @@ def test_no_single_joint_mean_separates_the_classes(syn):
         for j in range(20):
             single[j] += _nearest_mean_accuracy(feats, labels, test, [j]) / n_splits
     chance = 1 / len(MOTIONS)
-    assert float(single.max()) < 0.5, single  # measured 0.31 (column 3, right hip pitch)
-    assert full > 3 * chance  # the mean posture does carry class information (measured 0.75)
+    assert float(single.max()) < 0.5, single  # measured 0.35 (column 14, left knee)
+    assert full > 3 * chance  # the mean posture does carry class information (measured 0.81)
+
+
+def test_style_cycle_is_balanced_and_covers_combinations():
+    """Discrete styles cycle with the pattern index: equal shares, every option within the first
+    n patterns, and a second choice with shift=1 runs through every combination."""
+    from torchmimesis.data import _Rng
+
+    r = _Rng(0)
+    first, second = [], []
+    for i in range(18):
+        r.i = i
+        first.append(r.cycle("abc"))
+        second.append(r.cycle("xyz", shift=1))
+    assert set(first[:3]) == set("abc") and set(second[:3]) == set("xyz")
+    assert all(first.count(o) == 6 for o in "abc") and all(second.count(o) == 6 for o in "xyz")
+    assert len(set(zip(first[:9], second[:9]))) == 9
+
+
+def test_one_sided_motions_use_both_sides_in_turn(syn):
+    """Kicks alternate the kicking leg (the hip that flexes most: columns 3 and 13, negative =
+    thigh forward), so a two-thirds training split has patterns of both sides."""
+    right = [float(x[:, 2].min()) < float(x[:, 12].min()) for x in syn["kick"]]
+    assert right[:2] == [True, False]
+    assert abs(sum(right) - (len(right) - sum(right))) <= 1
 
 
 def test_synthetic_bad_arguments():
