@@ -517,3 +517,41 @@ def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera)
     uv, vis = observe(h, th, random_views(1, h, camera, seed=11)[0], camera, occlusion=False)
     vis[:, :3] = False
     assert planar_pose(torch.where(vis[..., None], uv, torch.zeros_like(uv)), vis, h, camera) is None
+
+
+def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_setup):
+    """pose_hypotheses scores the mirrored pose without decoding it: the result must equal imitating
+    under each candidate pose explicitly (known poses, no hypotheses) and keeping the likelier."""
+    from torchmimesis.mimesis import mirror_pose, refine_pose_with_motion
+    from torchmimesis.simulate import random_views
+
+    mim = small_setup["mim"]
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    T = random_views(1, h, cam, seed=4)[0]
+    obs = _observed(small_setup, T, noise_px=1.0, seed=3)
+    uvs, viss = [o[2] for o in obs], [o[3] for o in obs]
+    poses, _ = mim.estimate_poses(uvs, viss)
+    res = mim.imitate_batch(uvs, viss, strategy="I")
+    assert mim.pose_hypotheses
+    n_tried = 0
+    for (uv, vis), T0, r in zip(zip(uvs, viss), poses, res):
+        _, rms0 = refine_pose_with_motion(T0, uv, vis, None, h, cam, noise_px=mim.noise_px, iterations=3,
+                                          return_rms=True)
+        T1, rms1 = refine_pose_with_motion(mirror_pose(T0), uv, vis, None, h, cam, noise_px=mim.noise_px,
+                                           iterations=10, return_rms=True)
+        cands = [T0]
+        if rms1 < 1.5 * rms0 + 2.0 * max(mim.noise_px, 0.1) and float(yaw_error_deg(T1, T0)) > 2.0:
+            cands.append(T1)
+            n_tried += 1
+        assert bool(r.diagnostics.get("pose_mirror_tried", False)) == (len(cands) == 2)
+        ref = [mim.imitate_batch([uv], [vis], strategy="I", T_CD=[Tc])[0] for Tc in cands]
+        best = max(range(len(ref)), key=lambda j: ref[j].diagnostics["log_likelihood"])
+        e = ref[best]
+        assert bool(r.diagnostics.get("pose_mirror_chosen", False)) == (best == 1)
+        assert r.label == e.label
+        torch.testing.assert_close(r.T_CD, e.T_CD, rtol=0, atol=1e-12)
+        torch.testing.assert_close(r.scores, e.scores, rtol=1e-9, atol=1e-6)
+        assert torch.equal(r.states, e.states)
+        torch.testing.assert_close(r.joint_angles, e.joint_angles, rtol=0, atol=1e-9)
+        torch.testing.assert_close(r.joint_angles_paper, e.joint_angles_paper, rtol=0, atol=1e-12)
+    assert n_tried > 0  # the check exercised the mirrored path
