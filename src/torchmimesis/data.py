@@ -627,6 +627,15 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
     repetitions) and a resting posture, plus a smooth per-joint wobble; the result is clamped
     into the joint limits. Sampling is at 30 Hz.
 
+    The variation is bounded like one performer's: the resting posture of a limb that a motion
+    does not use varies in narrow ranges, continuous choices are continuous amounts (how far
+    the arms follow a forward bend), and each discrete style (arm carriage, side, number of
+    repetitions) cycles with the pattern index (``_Rng.cycle``), so every style has an equal
+    share of a motion's patterns and any seeded two-thirds training split covers it: proto-
+    symbols trained on such a split recognize the held-out patterns in joint space (100% for
+    the split seeds 0-5 of seed 0, 20 states, 3 mixtures), while no single joint's mean
+    separates the motions (``bench/synthetic_baseline.py``).
+
     Args:
         seed: the seed of a ``torch.Generator``; the same seed gives identical tensors.
         n_patterns: patterns per motion: None (the fixed counts of ``DEFAULT_PATTERN_COUNTS``,
