@@ -3,8 +3,10 @@
 Prints one table: for each of the paper's three views (and one random view) and each strategy,
 the median time of ``Mimesis.imitate`` on a 60-frame observation (pose estimation, then
 recognition over all nine symbols and generation) once the view's conversion is cached, split
-into its pose and recognition + generation parts, plus the one-time costs (joint -> Cartesian
-conversion of the symbols; per-view conversion on a cache miss).
+into its pose part, the recognition + generation of the kept pose, and the rest (mostly the
+mirrored-pose hypothesis: its static-marker refinement and its scoring, which is never decoded
+unless it wins), plus the one-time costs (joint -> Cartesian conversion of the symbols; per-view
+conversion on a cache miss).
 
 Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
@@ -67,18 +69,21 @@ def main(argv=None):
                 pose.append(r.diagnostics["seconds_pose"])
                 rec.append(r.diagnostics["seconds_recognition_generation"])
             hit = r.diagnostics["cache_hit"]
+            other = [a - b - c for a, b, c in zip(tot, pose, rec)]
             rows.append((vname, strat, 1e3 * statistics.median(tot), 1e3 * statistics.median(pose),
-                         1e3 * statistics.median(rec), 1e3 * conv, 1e3 * t_first, hit, r.label))
+                         1e3 * statistics.median(rec), 1e3 * statistics.median(other), 1e3 * conv, 1e3 * t_first,
+                         hit, r.label, bool(r.diagnostics.get("pose_mirror_tried", False))))
     print(f"symbols: {len(symbols.names)} x {symbols.n_states} states x {symbols.n_mix} mixtures ({source}); "
           f"one-time joint->Cartesian conversion ({args.conversion}) {1e3 * t_cart:.0f} ms; {args.frames} frames, "
           f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}, "
           f"mirrored-pose hypotheses {'off' if args.no_mirror else 'on'}")
-    head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}"
-            f"{'view conv ms':>13}{'1st call ms':>12}{'cached':>8}  label")
+    head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}{'mirror+rest':>12}"
+            f"{'view conv ms':>13}{'1st call ms':>12}{'cached':>8}{'mirror':>8}  label")
     print(head)
     print("-" * len(head))
-    for v, s, a, b, c, d, e, hit, lab in rows:
-        print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{d:>13.1f}{e:>12.1f}{str(hit):>8}  {lab}")
+    for v, s, a, b, c, o, d, e, hit, lab, mir in rows:
+        print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{o:>12.1f}{d:>13.1f}{e:>12.1f}{str(hit):>8}"
+              f"{('tried' if mir else '-'):>8}  {lab}")
 
 
 if __name__ == "__main__":
