@@ -468,6 +468,11 @@ class ViewScorer:
         self.P = torch.cholesky_inverse(L)
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
         self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
+        self.Pf = self.P.reshape(-1, D)  # [G D, D]: P_g x for every g in one GEMM
+        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, constant), LRU-bounded;
+        # occlusion patterns repeat within a view, so most masks are factorized once per view
+        self._mask_cache: dict = {}
+        self.mask_cache_size = 256
 
     def component_log_prob(self, x: Tensor, mask: Tensor, missing: str = "marginal",
                            chunk_frames: int = 256) -> Tensor:
@@ -488,6 +493,13 @@ class ViewScorer:
         start = 0
         for g, n in enumerate(cnt):
             m_g = unique[g]
+            mkey = (missing, tuple(m_g.tolist()))
+            hit = self._mask_cache.get(mkey)
+            if hit is not None:  # this view has scored this mask before: reuse its factors
+                self._mask_cache[mkey] = self._mask_cache.pop(mkey)  # LRU
+                groups.append((start, start + n) + hit)
+                start += n
+                continue
             n_obs = int(m_g.sum())
             miss = (~m_g).nonzero().squeeze(-1)
             Pmm_Linv = None
@@ -505,6 +517,9 @@ class ViewScorer:
             else:
                 const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
             groups.append((start, start + n, miss, Pmm_Linv, const))
+            self._mask_cache[mkey] = (miss, Pmm_Linv, const)
+            while len(self._mask_cache) > self.mask_cache_size:
+                self._mask_cache.pop(next(iter(self._mask_cache)))
             start += n
         zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
         # the quadratic forms of all frames together (frames sorted by mask, in chunks); then the
@@ -512,12 +527,18 @@ class ViewScorer:
         for s in range(0, F, chunk_frames):
             e = min(s + chunk_frames, F)
             sel = order[s:e]
-            r = xr[sel].unsqueeze(1) - self.mu.unsqueeze(0)
+            ms = mr[sel]
+            xm = torch.where(ms, xr[sel], zero)  # [f, D]
+            r0 = xm.unsqueeze(1) - torch.where(ms.unsqueeze(1), self.mu.unsqueeze(0), zero)  # [f, G, D]
+            r = r0
             if self.circular is not None:
-                r = torch.where(self.circular, wrap_angle(r), r)
-            r = torch.where(mr[sel].unsqueeze(1), r, zero)  # [f, G, D]
-            Pr = torch.einsum("gde,fge->fgd", self.P, r)
-            q = (Pr * r).sum(-1)  # [f, G]
+                r = torch.where(self.circular & ms.unsqueeze(1), wrap_angle(r0), r0)
+            if self.circular is None:
+                # P_g r_fg = P_g (m_f x_f) - P_g (m_f mu_g): the first term for every frame and
+                # component in one GEMM, the second once per mask (below)
+                Pr = (xm @ self.Pf.T).reshape(e - s, G, D)
+            else:  # wrapped longitudes: the residuals themselves
+                Pr = torch.einsum("gde,fge->fgd", self.P, r)
             for g0, g1, miss, Pmm_Linv, const in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
@@ -526,9 +547,12 @@ class ViewScorer:
                 if const is None:
                     out[rows] = 0.0
                     continue
-                qg = q[a - s:b - s]
+                Pr_g = Pr[a - s:b - s]
+                if self.circular is None:
+                    Pr_g = Pr_g - torch.einsum("gde,ge->gd", self.P, torch.where(ms[a - s], self.mu, zero))
+                qg = (Pr_g * r[a - s:b - s]).sum(-1)  # [f, G]
                 if Pmm_Linv is not None:
-                    v = Pr[a - s:b - s][:, :, miss]  # [f, G, dm] = P_mo r_o
+                    v = Pr_g[:, :, miss]  # [f, G, dm] = P_mo r_o
                     z = torch.einsum("gab,fgb->fga", Pmm_Linv, v)
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
