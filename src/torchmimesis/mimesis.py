@@ -469,10 +469,12 @@ class ViewScorer:
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
         self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
         self.Pf = self.P.reshape(-1, D)  # [G D, D]: P_g x for every g in one GEMM
-        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, constant), LRU-bounded;
-        # occlusion patterns repeat within a view, so most masks are factorized once per view
+        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, constant), LRU, at most
+        # mask_cache_numel factor entries (8 MB in float64); occlusion patterns repeat within a
+        # view, so most masks are factorized once per view
         self._mask_cache: dict = {}
-        self.mask_cache_size = 256
+        self._mask_cache_numel = 0
+        self.mask_cache_numel = 1 << 20
 
     def component_log_prob(self, x: Tensor, mask: Tensor, missing: str = "marginal",
                            chunk_frames: int = 256) -> Tensor:
@@ -518,8 +520,10 @@ class ViewScorer:
                 const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
             groups.append((start, start + n, miss, Pmm_Linv, const))
             self._mask_cache[mkey] = (miss, Pmm_Linv, const)
-            while len(self._mask_cache) > self.mask_cache_size:
-                self._mask_cache.pop(next(iter(self._mask_cache)))
+            self._mask_cache_numel += 0 if Pmm_Linv is None else Pmm_Linv.numel()
+            while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
+                old = self._mask_cache.pop(next(iter(self._mask_cache)))
+                self._mask_cache_numel -= 0 if old[1] is None else old[1].numel()
             start += n
         zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
         # the quadratic forms of all frames together (frames sorted by mask, in chunks); then the
