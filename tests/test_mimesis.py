@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from torchmimesis.mimesis import (HEAD_RADIUS, OCCLUSION_TOL, SIGHT_MARGIN, Imitation, Mimesis, ViewScorer,
@@ -101,6 +101,9 @@ def _brute_segment_distance(p0, p1, q0, q1, n=801):
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-1, 1), min_size=12, max_size=12), st.sampled_from(["general", "point_p", "point_q",
                                                                               "parallel", "both_points"]))
+# a sub-micron segment touching a point segment (found by hypothesis in CI): it must not be
+# treated as a point at its first end by an absolute length threshold
+@example(c=[0.0, 0.0, 1.192092896e-07] + [0.0] * 9, kind="general")
 def test_segment_distance_matches_brute_force(c, kind):
     P = torch.tensor(c, dtype=F64).reshape(4, 3)
     if kind == "point_p":

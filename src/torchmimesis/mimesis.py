@@ -104,7 +104,8 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
 
     Ericson's closed form (Real-Time Collision Detection, 5.1.9) written branch-free with
     ``torch.where`` so every pair of segments is handled in one vectorized pass. Degenerate
-    segments (points) are handled.
+    segments (points: squared length below ``eps`` times the configuration's squared scale) and
+    parallel segments are handled.
 
     Args:
         p0, p1: ``[..., 3]`` ends of the first segments.
@@ -121,10 +122,16 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
     f = (d2 * r).sum(-1)
     c = (d1 * r).sum(-1)
     b = (d1 * d2).sum(-1)
-    a_safe = torch.where(a > eps, a, torch.ones_like(a))
-    e_safe = torch.where(e > eps, e, torch.ones_like(e))
+    # a segment is a point when its squared length is below eps times the squared scale of the
+    # configuration (relative, so sub-micron segments far from anything else are still segments)
+    scale = torch.maximum(torch.maximum(a, e), (r * r).sum(-1))
+    thr = torch.clamp(eps * scale, min=torch.finfo(a.dtype).tiny)
+    seg_p = a > thr
+    seg_q = e > thr
+    a_safe = torch.where(seg_p, a, torch.ones_like(a))
+    e_safe = torch.where(seg_q, e, torch.ones_like(e))
     denom = a * e - b * b
-    denom_ok = denom > eps * torch.clamp(a * e, min=eps)
+    denom_ok = denom > eps * a * e
     s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, torch.ones_like(denom))).clamp(0, 1),
                     torch.zeros_like(denom))
     t = (b * s + f) / e_safe
@@ -134,11 +141,11 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
     s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
     t = t.clamp(0, 1)
     # degenerate second segment (a point): t = 0, s from the projection of q0
-    s = torch.where(e > eps, s, s_t0)
-    t = torch.where(e > eps, t, torch.zeros_like(t))
+    s = torch.where(seg_q, s, s_t0)
+    t = torch.where(seg_q, t, torch.zeros_like(t))
     # degenerate first segment: s = 0, t from the projection of p0
-    t = torch.where(a > eps, t, (f / e_safe).clamp(0, 1) * (e > eps))
-    s = torch.where(a > eps, s, torch.zeros_like(s))
+    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
+    s = torch.where(seg_p, s, torch.zeros_like(s))
     cp = p0 + d1 * s.unsqueeze(-1)
     cq = q0 + d2 * t.unsqueeze(-1)
     return (cp - cq).norm(dim=-1)
