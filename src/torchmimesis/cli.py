@@ -9,6 +9,15 @@ import argparse
 import sys
 
 
+def _lazy(module: str, name: str):
+    """A subcommand handler that imports ``torchmimesis.<module>.<name>`` only when it runs, so
+    ``--help`` and the other subcommands never pay for matplotlib or the models."""
+    def run(args):
+        from importlib import import_module
+        return getattr(import_module(f".{module}", __package__), name)(args)
+    return run
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
@@ -25,11 +34,7 @@ def _add_render(sub) -> None:
                    help="which pattern of each motion to draw (index, default 0)")
     p.add_argument("--frames", type=int, default=8, help="poses per strip (default 8)")
 
-    def run(args):
-        from .plots import cli_render
-        return cli_render(args)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_lazy("plots", "cli_render"))
 
 
 def _add_simulate(sub) -> None:
@@ -65,11 +70,7 @@ def _add_simulate(sub) -> None:
     p.add_argument("--motions", default=None, help=argparse.SUPPRESS)
     p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
 
-    def run(args):
-        from .simulate import cli_simulate
-        return cli_simulate(args)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_lazy("simulate", "cli_simulate"))
 
 
 def _add_train(sub) -> None:
@@ -87,11 +88,7 @@ def _add_train(sub) -> None:
                    help="regenerate the bundled file src/torchmimesis/data/synthetic_symbols.safetensors "
                         "(the configuration simulate looks for)")
 
-    def run(args):
-        from .simulate import cli_train
-        return cli_train(args)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_lazy("simulate", "cli_train"))
 
 
 def _add_recognize(sub) -> None:
@@ -104,11 +101,7 @@ def _add_recognize(sub) -> None:
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian")
     p.add_argument("--out", default=None, help="write the generated joint angles to this .npz")
 
-    def run(args):
-        from .simulate import cli_recognize
-        return cli_recognize(args)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_lazy("simulate", "cli_recognize"))
 
 
 def _add_export(sub) -> None:
@@ -117,11 +110,7 @@ def _add_export(sub) -> None:
     p.add_argument("symbols", help="saved proto-symbols (.safetensors)")
     p.add_argument("out", help="output file ending in .json or .npz")
 
-    def run(args):
-        from .simulate import cli_export
-        return cli_export(args)
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_lazy("simulate", "cli_export"))
 
 
 def build_parser() -> argparse.ArgumentParser:
