@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from torchmimesis.mimesis import (HEAD_RADIUS, OCCLUSION_TOL, SIGHT_MARGIN, Imitation, Mimesis, ViewScorer,
                                   body_capsules, observe, occluded, position_error_mm,
-                                  segment_segment_distance, yaw_error_deg)
+                                  segment_segment_distance, visibility, visibility_log_probs, yaw_error_deg)
 
 F64 = torch.float64
 NAMES = ["waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip", "l_elbow", "r_elbow",
@@ -366,7 +366,9 @@ def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
 
 
 def test_scores_equal_protosymbols_recognize(small_setup):
-    mim = small_setup["mim"]
+    # without the visibility evidence the scores are the masked forward algorithm of ProtoSymbols
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                  visibility_evidence=False)
     label, th, uv, vis = _observed(small_setup, _paper_view(0))[1]
     r = mim.imitate(uv, vis, strategy="I")
     syms, _, _ = mim.symbols_for_view(r.T_CD, "I")
@@ -558,3 +560,116 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
         torch.testing.assert_close(r.joint_angles, e.joint_angles, rtol=0, atol=1e-9)
         torch.testing.assert_close(r.joint_angles_paper, e.joint_angles_paper, rtol=0, atol=1e-12)
     assert n_tried > 0  # the check exercised the mirrored path
+
+
+# ------------------------------------------------------------------ visibility evidence
+
+def _np_forward_loglik(log_b, log_pi, log_A):
+    """log p(x_1..T) by the log-space forward recursion, in NumPy: log_b [T, N]."""
+    from scipy.special import logsumexp
+
+    la = log_pi + log_b[0]
+    for t in range(1, log_b.shape[0]):
+        la = logsumexp(la[:, None] + log_A, axis=0) + log_b[t]
+    return float(logsumexp(la))
+
+
+def test_visibility_equals_observe_on_sampled_configurations(camera):
+    from torchmimesis.data import synthetic_motions
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    th = torch.cat([s[::5] for v in synthetic_motions(seed=3, n_patterns=2).values() for s in v])
+    for i in range(3):
+        T = _paper_view(i)
+        _, vis_obs = observe(h, th, T, camera)
+        vis = visibility(h.marker_positions(th), T, camera, humanoid=h, chunk=17)
+        assert torch.equal(vis, vis_obs)
+        assert (~vis).any() and vis.any()
+        no_occ = visibility(h.marker_positions(th), T, camera, occlusion=False)
+        assert torch.equal(no_occ, observe(h, th, T, camera, occlusion=False)[1])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 6), st.floats(0.01, 3.0), st.integers(0, 10_000))
+def test_visibility_log_probs_closed_form(S, K, prior, seed):
+    rng = np.random.default_rng(seed)
+    v = rng.random((2, 3, S, K)) < rng.random((2, 3, 1, K))
+    lp, lq = visibility_log_probs(torch.from_numpy(v), prior=prior)
+    p = (v.sum(-2) + prior) / (S + 2 * prior)
+    np.testing.assert_allclose(lp.numpy(), np.log(p), rtol=1e-12)
+    np.testing.assert_allclose(lq.numpy(), np.log(1 - p), rtol=1e-12, atol=1e-15)
+
+
+def test_visibility_bad_inputs(camera):
+    T = _paper_view(0)
+    with pytest.raises(ValueError, match="p_D"):
+        visibility(torch.zeros(4, 16, 2, dtype=F64), T, camera, occlusion=False)
+    with pytest.raises(ValueError, match="T_CD"):
+        visibility(torch.zeros(4, 16, 3, dtype=F64), torch.eye(3, dtype=F64), camera, occlusion=False)
+    with pytest.raises(ValueError, match="capsules"):
+        visibility(torch.zeros(4, 16, 3, dtype=F64), T, camera)
+    with pytest.raises(ValueError, match="visible"):
+        visibility_log_probs(torch.zeros(3, 4))
+    with pytest.raises(ValueError, match="prior"):
+        visibility_log_probs(torch.zeros(3, 4, dtype=torch.bool), prior=0.0)
+
+
+def test_visibility_model_matches_an_independent_monte_carlo(small_setup):
+    """Each Gaussian's seen-probabilities for a view against a fresh draw put through observe()."""
+    from torchmimesis.emissions import cholesky_safe
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, visibility_samples=400, seed=5)
+    T = _paper_view(1)
+    lp, _ = mim._visibility_model(T)
+    cart = mim.cartesian
+    g = torch.Generator().manual_seed(123)
+    K, N, M = cart.joint_means.shape[:3]
+    diffs = []
+    for k, n, m in [(0, 0, 0), (1, 3, 1), (K - 1, N - 1, M - 1), (K - 1, 2, 0)]:
+        L = cholesky_safe(cart.joint_covars[k, n, m].to(F64))
+        th = cart.joint_means[k, n, m].to(F64) + torch.randn(400, L.shape[0], generator=g, dtype=F64) @ L.T
+        _, vis = observe(h, th, T, cam)
+        diffs.append((lp[k, n, m].exp() - vis.double().mean(0)).abs())
+    d = torch.cat(diffs)
+    assert float(d.max()) < 0.15 and float(d.mean()) < 0.03
+
+
+def test_visibility_evidence_scores_equal_explicit_forward(small_setup):
+    """Scores with the visibility evidence = NumPy forward over (masked GMM + Bernoulli) emissions."""
+    from scipy.special import logsumexp
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                  visibility_weight=0.7)
+    T = _paper_view(1)
+    label, th, uv, vis = _observed(small_setup, T)[2]
+    assert (~vis).any()
+    r = mim.imitate_batch([uv], [vis], T_CD=[T])[0]
+    syms, _, _ = mim.symbols_for_view(T, "I")
+    lp, lq = (t.numpy() for t in syms._h6_logvis)
+    S = (syms.covars + syms.noise_covar).numpy()
+    mu = syms.means.numpy()
+    logw = np.log(syms.weights.numpy())
+    x = torch.where(vis[..., None], uv, torch.zeros_like(uv)).reshape(uv.shape[0], -1).numpy()
+    m = vis.repeat_interleave(2, -1).numpy()
+    v = vis.numpy()
+    K, N, M = mu.shape[:3]
+    for k in range(K):
+        lb = np.zeros((uv.shape[0], N))
+        for t in range(uv.shape[0]):
+            for n in range(N):
+                c = [logw[k, n, j] + _np_marginal_logpdf(x[t], mu[k, n, j], S[k, n, j], m[t])
+                     + 0.7 * np.where(v[t], lp[k, n, j], lq[k, n, j]).sum() for j in range(M)]
+                lb[t, n] = logsumexp(c)
+        with np.errstate(divide="ignore"):  # left-to-right: log 0 = -inf off the band
+            ref = _np_forward_loglik(lb, np.log(syms.startprob[k].numpy()), np.log(syms.transmat[k].numpy()))
+        assert abs(float(r.scores[k]) - ref) < 1e-6 * max(1.0, abs(ref)), (k, float(r.scores[k]), ref)
+
+
+def test_mimesis_visibility_bad_arguments(small_setup):
+    args = (small_setup["symbols"], small_setup["humanoid"], small_setup["camera"])
+    with pytest.raises(ValueError, match="visibility_samples"):
+        Mimesis(*args, visibility_samples=0)
+    with pytest.raises(ValueError, match="visibility_weight"):
+        Mimesis(*args, visibility_weight=float("nan"))

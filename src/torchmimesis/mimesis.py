@@ -51,6 +51,8 @@ from .rigid import position_error, yaw_error_deg
 
 __all__ = [
     "observe",
+    "visibility",
+    "visibility_log_probs",
     "body_capsules",
     "segment_segment_distance",
     "Mimesis",
@@ -309,6 +311,62 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
     # body parts touch (a hand on the hip, an elbow at the trunk)
     blocked = blocked & ~capsules["attached"] & (d_marker >= capsules["radius"])
     return blocked.any(-1)
+
+
+def visibility(p_D: Tensor, T_CD: Tensor, camera, capsules: dict | None = None, humanoid=None,
+               occlusion: bool = True, chunk: int = 4096) -> Tensor:
+    """Which markers the camera sees: the test of :func:`observe` on marker positions in {D}.
+
+    Args:
+        p_D: ``[P, K, 3]`` marker positions in the demonstrator frame {D}.
+        T_CD: ``[4, 4]`` rigid transform {D} -> {C}.
+        camera: the :class:`~torchmimesis.camera.Camera`.
+        capsules: :func:`body_capsules` of the humanoid (or give ``humanoid``).
+        occlusion: apply the self-occlusion model (else only the camera's field of view).
+        chunk: configurations tested at once (bounds the ``[chunk, K, C]`` distance tensors).
+
+    Returns:
+        bool ``[P, K]``: True where marker k of configuration p is in view and not occluded.
+    """
+    if not isinstance(p_D, Tensor) or p_D.dim() != 3 or p_D.shape[-1] != 3:
+        raise ValueError(f"p_D must be a [P, K, 3] tensor, got "
+                         f"{list(p_D.shape) if isinstance(p_D, Tensor) else type(p_D).__name__}")
+    _check_T(T_CD)
+    if occlusion and capsules is None:
+        if humanoid is None:
+            raise ValueError("visibility: give capsules (body_capsules(humanoid)) or humanoid when occlusion=True")
+        capsules = body_capsules(humanoid)
+    T = T_CD.to(p_D)
+    out = []
+    for s in range(0, p_D.shape[0], chunk):
+        p_C = _transform(T, p_D[s: s + chunk])
+        vis = camera.in_view(p_C)
+        if occlusion:
+            extra_C = _transform(T, capsules["extra_D"].to(p_D)).unsqueeze(0).expand(p_C.shape[0], -1, 3)
+            vis = vis & ~occluded(p_C, extra_C, capsules)
+        out.append(vis)
+    return torch.cat(out)
+
+
+def visibility_log_probs(visible: Tensor, prior: float = 0.5) -> tuple[Tensor, Tensor]:
+    """Bernoulli log-probabilities of each marker being seen, from sampled visibility patterns.
+
+    Args:
+        visible: bool ``[..., S, K]``: S sampled configurations per Gaussian (from
+            :func:`visibility`).
+        prior: Beta(prior, prior) pseudo-counts, so no probability is 0 or 1
+            (``p = (n_seen + prior) / (S + 2 prior)``).
+
+    Returns:
+        ``(log p_seen, log p_hidden)``, each ``[..., K]``.
+    """
+    if visible.dtype != torch.bool or visible.dim() < 2:
+        raise ValueError(f"visible must be a bool [..., S, K] tensor, got {visible.dtype} {list(visible.shape)}")
+    if not (prior > 0 and math.isfinite(prior)):
+        raise ValueError(f"prior must be a finite number > 0, got {prior}")
+    S = visible.shape[-2]
+    p = (visible.sum(-2).to(torch.float64) + prior) / (S + 2.0 * prior)
+    return torch.log(p), torch.log1p(-p)
 
 
 def _check_T(T_CD: Tensor, name: str = "T_CD") -> None:
@@ -652,7 +710,19 @@ class Mimesis:
         pose_refinement: rounds of :func:`refine_pose_with_motion` (0 = off): the pose is refined
             with all visible markers of the generated motion, then the sequence is imitated again
             under the refined pose.
-        seed: seed of the Monte Carlo conversions.
+        visibility_evidence: also score which markers are hidden (default True): per view, each
+            Gaussian's ``visibility_samples`` joint-space samples are put through the occlusion
+            model of :func:`observe` (:func:`visibility`), giving each state a Bernoulli
+            probability of seeing each marker (:func:`visibility_log_probs`); the log-probability
+            of the observed visible/hidden pattern is added to the emissions (recognition, the
+            Viterbi path and the components' responsibilities). Turn it off for data whose gaps
+            come from tracking failures rather than self-occlusion.
+        visibility_samples: samples per Gaussian for ``visibility_evidence``.
+        visibility_resolution: ``(metres, degrees)``: a view within this distance of a view
+            already modelled reuses its visibility model (:meth:`visibility_model`).
+        visibility_weight: multiplier of the visibility log-probability (1: the Bernoulli model
+            as it is; markers' visibilities are treated as independent given the component).
+        seed: seed of the Monte Carlo conversions (and of the visibility samples, ``seed + 2``).
     """
 
     def __init__(self, symbols, humanoid, camera, strategy: str = "I", noise_px: float = 1.0,
@@ -661,8 +731,9 @@ class Mimesis:
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
                  min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
                  pose_hypotheses: bool = True, generation: str = "viterbi",
-                 recognition_noise_px: float | None = None, refine_joints: bool = False, seed: int = 0,
-                 progress: bool = False):
+                 recognition_noise_px: float | None = None, refine_joints: bool = False,
+                 visibility_evidence: bool = True, visibility_samples: int = 16, visibility_weight: float = 1.0,
+                 visibility_resolution: tuple[float, float] = (0.03, 3.0), seed: int = 0, progress: bool = False):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         if conversion not in ("jacobian", "monte_carlo", "unscented"):
@@ -697,6 +768,20 @@ class Mimesis:
         self.generation = generation
         self.recognition_noise_px = recognition_noise_px
         self.refine_joints = bool(refine_joints)
+        if int(visibility_samples) < 1:
+            raise ValueError(f"visibility_samples must be >= 1, got {visibility_samples}")
+        if not (visibility_weight >= 0 and math.isfinite(visibility_weight)):
+            raise ValueError(f"visibility_weight must be a finite number >= 0, got {visibility_weight}")
+        self.visibility_evidence = bool(visibility_evidence)
+        self.visibility_samples = int(visibility_samples)
+        self.visibility_weight = float(visibility_weight)
+        self.visibility_resolution = (float(visibility_resolution[0]), float(visibility_resolution[1]))
+        if not all(r > 0 and math.isfinite(r) for r in self.visibility_resolution):
+            raise ValueError(f"visibility_resolution must be two finite numbers > 0 (metres, degrees), "
+                             f"got {visibility_resolution}")
+        self._vis_points = None
+        self._capsules = None
+        self._vis_cache: list = []
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
@@ -847,10 +932,74 @@ class Mimesis:
         else:
             out = _call(convert.symbols_to_spherical, cam_syms, param="ray", method=method,
                         noise_rad=noise, n_samples=self.n_particles, generator=gen, progress=False)
+        if self.visibility_evidence and self.visibility_weight > 0:
+            object.__setattr__(out, "_h6_logvis", self.visibility_model(T_view))
         self._cache[ck] = out
         while len(self._cache) > self.cache_size:
             self._cache.pop(next(iter(self._cache)))
         return out, key, False
+
+    def visibility_model(self, T_CD: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-marker visibility log-probabilities of every Gaussian for the view ``T_CD``:
+        ``(log p_seen, log p_hidden)``, each ``[K, N, M, n_markers]``.
+
+        Computed (:func:`visibility` on the Gaussians' joint-space samples, in float32) at most
+        once per neighbourhood of views and shared by the strategies: a cached model is reused for
+        a view whose position and angles all lie within ``visibility_resolution`` (metres,
+        degrees) of the view it was computed for (seen-probabilities change slowly with the view,
+        and one view costs about 0.1-0.4 s of occlusion tests on a CPU core).
+        """
+        from .rigid import matrix_to_pose
+
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        tm, td = self.visibility_resolution
+        for j, (p0, model) in enumerate(self._vis_cache):
+            d_ang = torch.remainder(pose[3:] - p0[3:] + 180.0, 360.0) - 180.0
+            if bool((pose[:3] - p0[:3]).abs().max() <= tm) and bool(d_ang.abs().max() <= td):
+                self._vis_cache.append(self._vis_cache.pop(j))  # LRU: move to the end
+                return model
+        model = self._visibility_model(T_CD)
+        self._vis_cache.append((pose, model))
+        while len(self._vis_cache) > self.cache_size:
+            self._vis_cache.pop(0)
+        return model
+
+    def _visibility_model(self, T_view: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.humanoid
+        vdt = torch.float32
+        if self._vis_points is None:  # the joint-space samples' markers in {D}, drawn once
+            from .emissions import cholesky_safe
+
+            jm = self.cartesian.joint_means.to(device=h.device, dtype=h.dtype)  # [K, N, M, J]
+            L = cholesky_safe(self.cartesian.joint_covars.to(device=h.device, dtype=h.dtype))
+            S = self.visibility_samples
+            gen = torch.Generator(device=h.device).manual_seed(self.seed + 2)
+            z = torch.randn(*jm.shape[:-1], S, jm.shape[-1], generator=gen, dtype=h.dtype, device=h.device)
+            theta = jm.unsqueeze(-2) + torch.einsum("knmij,knmsj->knmsi", L, z)  # [K, N, M, S, J]
+            self._vis_points = h.marker_positions(theta.reshape(-1, theta.shape[-1])).to(vdt)  # [K*N*M*S, n, 3]
+            self._capsules = {k: (v.to(vdt) if isinstance(v, Tensor) and v.is_floating_point() else v)
+                              for k, v in body_capsules(h).items()}
+        K, N, M = self.cartesian.joint_means.shape[:3]
+        cam = self.camera
+        if getattr(cam, "dtype", vdt) != vdt:
+            cam = cam.to(dtype=vdt)
+        vis = visibility(self._vis_points, T_view.to(device=h.device, dtype=vdt), cam,
+                         capsules=self._capsules, chunk=512)
+        lp, lq = visibility_log_probs(vis.reshape(K, N, M, self.visibility_samples, -1))
+        return lp.to(device=self.device, dtype=self.dtype), lq.to(device=self.device, dtype=self.dtype)
+
+    def _visibility_term(self, syms, mask: Tensor) -> Tensor | None:
+        """``visibility_weight`` x log P(visible pattern | component): ``[B, T, K, N, M]`` (None if off)."""
+        lv = getattr(syms, "_h6_logvis", None)
+        if lv is None or not self.visibility_evidence or self.visibility_weight == 0:
+            return None
+        lp, lq = lv
+        K, N, M, n = lp.shape
+        vis = mask[..., 0::2].to(lp.dtype)  # [B, T, n]: each marker's first coordinate
+        if vis.shape[-1] != n:
+            return None
+        term = vis @ (lp - lq).reshape(-1, n).transpose(0, 1) + lq.sum(-1).reshape(-1)  # [B, T, K*N*M]
+        return self.visibility_weight * term.reshape(*vis.shape[:-1], K, N, M)
 
     # ------------------------------------------------------------------------ observations
     def observation_features(self, uv: Tensor, visible: Tensor, strategy: str) -> tuple[Tensor, Tensor]:
@@ -1041,6 +1190,9 @@ class Mimesis:
                 scorer = ViewScorer(means, S, circular=self._circular(syms))
                 object.__setattr__(syms, "_h6_scorer", scorer)
             comp = scorer.component_log_prob(x, mask, missing=self.missing)
+        vterm = self._visibility_term(syms, mask)
+        if vterm is not None:
+            comp = comp + vterm
         t_idx = torch.arange(T, device=x.device)
         pad = t_idx.unsqueeze(0) >= lengths.unsqueeze(1)  # [B, T]
         comp = comp.masked_fill(pad[..., None, None, None], 0.0)
@@ -1056,8 +1208,10 @@ class Mimesis:
                 scorer_r = ViewScorer(means, S + extra * torch.eye(D, dtype=S.dtype, device=S.device),
                                       circular=self._circular(syms))
                 object.__setattr__(syms, "_h6_scorer_rec", scorer_r)
-            comp_r = scorer_r.component_log_prob(x, mask, missing=self.missing).masked_fill(
-                pad[..., None, None, None], 0.0)
+            comp_r = scorer_r.component_log_prob(x, mask, missing=self.missing)
+            if vterm is not None:
+                comp_r = comp_r + vterm
+            comp_r = comp_r.masked_fill(pad[..., None, None, None], 0.0)
             _, loglik = forward(torch.logsumexp(comp_r + self.log_w, dim=-1), self.log_pi, self.log_A, lengths)
         return {"x": x, "mask": mask, "lengths": lengths, "comp": comp, "log_b": log_b, "loglik": loglik,
                 "means": means, "S": S, "cross": cross}
