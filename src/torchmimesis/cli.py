@@ -58,6 +58,8 @@ def _add_simulate(sub) -> None:
     p.add_argument("--recognition-noise-px", type=float, default=0.0,
                    help="pixel noise std assumed by the recognition scores only (broader emissions; generation "
                         "keeps --noise-px, at least 0.5); default 0 = the same as generation")
+    p.add_argument("--no-visibility-evidence", action="store_true",
+                   help="score only the visible markers' positions, not which markers are hidden")
     p.add_argument("--smoothing", type=float, default=0.0,
                    help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
     p.add_argument("--symbols", default=None, help="a saved symbol file to use instead of training")

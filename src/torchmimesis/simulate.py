@@ -49,7 +49,7 @@ PAPER_TABLE = {"position_error_mm": 0.71, "yaw_error_deg": 8.87, "joint_angle_er
 BUNDLED_SYMBOLS = "synthetic_symbols.safetensors"
 #: Configuration the bundled file was trained with (``torchmimesis train --bundled``).
 BUNDLED_CONFIG = {"data": "synthetic", "data_seed": 0, "split_seed": 0, "train_fraction": 2.0 / 3.0,
-                  "n_states": 20, "n_mix": 3, "n_iter": 20, "max_patterns": None, "reg_covar": 1e-3, "max_jump": 2}
+                  "n_states": 20, "n_mix": 3, "n_iter": 20, "max_patterns": None, "reg_covar": 1e-2, "max_jump": 2}
 
 
 def _progress_enabled(args) -> bool:
@@ -98,11 +98,15 @@ def split_dataset(dataset: dict, train_fraction: float = 2.0 / 3.0, seed: int = 
     return train, test
 
 
-#: Covariance regularization (rad^2 added to every joint-space covariance diagonal, about 1.8
+#: Covariance regularization (rad^2 added to every joint-space covariance diagonal, about 5.7
 #: deg std): with 20 states x 3 full-covariance components from 10-20 patterns per motion, the
 #: EM default of 1e-6 over-fits (held-out joint-space recognition of the synthetic set 70%;
-#: 93% with 1e-3).
-REG_COVAR = 1e-3
+#: 93% with 1e-3). 1e-2 was chosen on a validation split inside the training split
+#: (``bench/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3 from the
+#: paper's views; the test patterns are never used): conditioned joint-angle error 4.06 / 3.71 / 3.43 / 3.38 deg for
+#: 1e-3 / 3e-3 / 1e-2 / 3e-2 (synthetic, paper views), 3.52 / 3.42 / 3.43 / 3.82 deg on the
+#: real mdb data (5 random views, 1 px), recognition unchanged.
+REG_COVAR = 1e-2
 #: Left-to-right transitions may skip one state (tempo variation between patterns).
 MAX_JUMP = 2
 
@@ -516,7 +520,8 @@ def cli_simulate(args) -> int:
     t1 = time.perf_counter()
     rec_noise = getattr(args, "recognition_noise_px", 0.0) or None
     mim = Mimesis(symbols, humanoid, camera, noise_px=args.noise_px, conversion=args.conversion,
-                  smoothing=args.smoothing, recognition_noise_px=rec_noise, seed=args.seed)
+                  smoothing=args.smoothing, recognition_noise_px=rec_noise, seed=args.seed,
+                  visibility_evidence=not getattr(args, "no_visibility_evidence", False))
     t_conv = time.perf_counter() - t1
     metrics = evaluate(mim, items, strategies, progress=progress)
     figures = []
@@ -539,6 +544,7 @@ def cli_simulate(args) -> int:
         "n_mix": symbols.n_mix,
         "conversion": args.conversion,
         "recognition_noise_px": rec_noise,
+        "visibility_evidence": mim.visibility_evidence,
         "data": config["data"],
         "seed": args.seed,
         "paper": PAPER_TABLE,
