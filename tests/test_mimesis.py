@@ -266,6 +266,48 @@ def test_view_scorer_equals_explicit_marginals():
                         assert abs(float(got[b, t, k, n, c]) - ref) < 1e-8
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.05, 2.0), st.sampled_from(["marginal", "paper"]))
+def test_view_scorer_wrapped_longitudes_equal_explicit_marginals(seed, spread, missing):
+    """Longitude dims (every other one) near the atan2 cut: observations on both sides of it, means
+    outside [-pi, pi); the reference wraps each residual explicitly (NumPy)."""
+    g = torch.Generator().manual_seed(seed)
+    K, N, M, D = 2, 2, 2, 6
+    circ = torch.zeros(D, dtype=torch.bool)
+    circ[0::2] = True
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64) * 0.3
+    S = A @ A.transpose(-1, -2) + 0.05 * torch.eye(D, dtype=F64)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
+    mu[..., 0::2] = math.pi + spread * torch.randn(K, N, M, 3, generator=g, dtype=F64)  # around the cut
+    mu[0, 0, 0, 0] += 2 * math.pi  # a mean two pi away from its branch
+    x = torch.randn(2, 7, D, generator=g, dtype=F64)
+    x[..., 0::2] = torch.remainder(math.pi + spread * torch.randn(2, 7, 3, generator=g, dtype=F64) + math.pi,
+                                   2 * math.pi) - math.pi  # observed in [-pi, pi)
+    x[1, :, 0::2] = 0.1 * torch.randn(7, 3, generator=g, dtype=F64)  # a sequence far from the cut
+    mask = torch.rand(2, 7, D, generator=g) > 0.3
+    mask[0, 0] = False
+    got = ViewScorer(mu, S, circular=circ).component_log_prob(x, mask, missing=missing)
+    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
+    cn = circ.numpy()
+    for b in range(2):
+        for t in range(7):
+            for k in range(K):
+                for n in range(N):
+                    for c in range(M):
+                        r = xn[b, t] - mun[k, n, c]
+                        r = np.where(cn, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
+                        o = np.flatnonzero(mn[b, t])
+                        if o.size == 0:
+                            ref = 0.0
+                        elif missing == "marginal":
+                            ref = _np_marginal_logpdf(r, np.zeros(D), Sn[k, n, c], mn[b, t])
+                        else:  # the paper's rule: hidden residuals set to 0 in the full density
+                            rz = np.where(mn[b, t], r, 0.0)
+                            _, logdet = np.linalg.slogdet(Sn[k, n, c])
+                            ref = -0.5 * (rz @ np.linalg.solve(Sn[k, n, c], rz) + logdet + D * math.log(2 * math.pi))
+                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref))
+
+
 # ------------------------------------------------------------------------- end to end
 
 MOTIONS = ["raise_arms", "squat", "punch"]

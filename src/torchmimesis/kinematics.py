@@ -696,9 +696,13 @@ class Humanoid:
         return J.reshape(*lead, K3, self.n_joints)
 
     def static_marker_positions(self) -> torch.Tensor:
-        """[S, 3] static markers in {D} (independent of theta)."""
-        zero = torch.zeros(self.n_joints, dtype=self.dtype, device=self.device)
-        return self._positions_fast(zero)[self.static_marker_indices]
+        """[S, 3] static markers in {D} (independent of theta; computed once, a copy is returned)."""
+        cached = getattr(self, "_static_positions", None)
+        if cached is None:
+            zero = torch.zeros(self.n_joints, dtype=self.dtype, device=self.device)
+            cached = self._positions_fast(zero)[self.static_marker_indices]
+            self._static_positions = cached
+        return cached.clone()
 
     def head_position(self):
         """[3] the head point in {D} (a point above the chest for drawing and occlusion), or None

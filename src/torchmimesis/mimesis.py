@@ -529,6 +529,8 @@ class ViewScorer:
         D = means.shape[-1]
         self.D = D
         self.mu = means.reshape(-1, D)
+        if circular is not None:  # wrapped residuals do not see 2 pi shifts of a mean: keep means in [-pi, pi)
+            self.mu = torch.where(circular.to(self.mu.device), wrap_angle(self.mu), self.mu)
         L = cholesky_safe(covars.reshape(-1, D, D))
         self.P = torch.cholesky_inverse(L)
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
@@ -543,7 +545,15 @@ class ViewScorer:
 
     def component_log_prob(self, x: Tensor, mask: Tensor, missing: str = "marginal",
                            chunk_frames: int = 256) -> Tensor:
-        """``x [B, T, D]``, ``mask [B, T, D]`` -> ``[B, T, K, N, M]`` (0 where every dim is masked)."""
+        """``x [B, T, D]``, ``mask [B, T, D]`` -> ``[B, T, K, N, M]`` (0 where every dim is masked).
+
+        With ``x_o = m * x`` and ``mu_o = m * mu`` (the frame's mask m), the quadratic form is
+        ``x_o^T P x_o - 2 x_o^T (P mu_o) + mu_o^T P mu_o``: the first term of every frame and
+        component is one GEMM (``[F, D^2] @ [D^2, G]``), the other two one GEMM per distinct mask
+        with factors cached per mask, so no ``[F, G, D]`` residual is ever formed. Longitude
+        residuals need wrapping only when some observed longitude and some mean lie at least pi
+        apart; frames in such a chunk take the per-component path.
+        """
         from .emissions import group_masks
 
         B, T, D = x.shape
@@ -555,7 +565,9 @@ class ViewScorer:
         log2pi = math.log(2 * math.pi)
         unique, order, counts = group_masks(mr)
         cnt = counts.tolist()
-        # per distinct mask: the constant and (marginal) the inverse Cholesky factor of P_mm
+        zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
+        # per distinct mask: the constant, P mu_o and mu_o^T P mu_o, and (marginal) the missing
+        # rows of P with the inverse Cholesky factor of P_mm
         groups = []
         start = 0
         for g, n in enumerate(cnt):
@@ -564,51 +576,57 @@ class ViewScorer:
             hit = self._mask_cache.get(mkey)
             if hit is not None:  # this view has scored this mask before: reuse its factors
                 self._mask_cache[mkey] = self._mask_cache.pop(mkey)  # LRU
-                groups.append((start, start + n) + hit)
+                groups.append((start, start + n, m_g) + hit)
                 start += n
                 continue
             n_obs = int(m_g.sum())
             miss = (~m_g).nonzero().squeeze(-1)
-            Pmm_Linv = None
+            Pmm_Linv = P_miss = None
+            Pmu = c_mu = None
             if n_obs == 0:
                 const = None
-            elif miss.numel() and missing == "marginal":
-                Pmm = self.P[:, miss][:, :, miss]
-                Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
-                # its inverse once per mask (a batched matmul per frame chunk below instead of a
-                # triangular solve broadcast over every frame)
-                eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
-                Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
-                logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
-                const = logdet_oo + n_obs * log2pi
             else:
-                const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
-            groups.append((start, start + n, miss, Pmm_Linv, const))
-            self._mask_cache[mkey] = (miss, Pmm_Linv, const)
-            self._mask_cache_numel += 0 if Pmm_Linv is None else Pmm_Linv.numel()
+                mu_o = torch.where(m_g, self.mu, zero)  # [G, D]
+                Pmu = torch.einsum("gde,ge->gd", self.P, mu_o)  # [G, D]
+                c_mu = (Pmu * mu_o).sum(-1)  # [G]
+                if miss.numel() and missing == "marginal":
+                    Pmm = self.P[:, miss][:, :, miss]
+                    Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
+                    eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
+                    Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
+                    P_miss = self.P[:, miss, :].reshape(-1, D)  # [G dm, D]
+                    logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
+                    const = logdet_oo + n_obs * log2pi
+                else:
+                    const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
+            entry = (miss, Pmm_Linv, P_miss, Pmu, c_mu, const)
+            groups.append((start, start + n, m_g) + entry)
+            self._mask_cache[mkey] = entry
+            self._mask_cache_numel += sum(0 if t is None else t.numel() for t in (Pmm_Linv, P_miss, Pmu))
             while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
                 old = self._mask_cache.pop(next(iter(self._mask_cache)))
-                self._mask_cache_numel -= 0 if old[1] is None else old[1].numel()
+                self._mask_cache_numel -= sum(0 if t is None else t.numel() for t in old[1:4])
             start += n
-        zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
-        # the quadratic forms of all frames together (frames sorted by mask, in chunks); then the
-        # Schur correction of each mask's frames
+        Pflat = getattr(self, "_Pflat", None)
+        if Pflat is None:
+            Pflat = self._Pflat = self.P.reshape(G, D * D)
+        if self.circular is not None:
+            mu_c = self.mu[:, self.circular]  # [G, Dc]
         for s in range(0, F, chunk_frames):
             e = min(s + chunk_frames, F)
             sel = order[s:e]
             ms = mr[sel]
             xm = torch.where(ms, xr[sel], zero)  # [f, D]
-            r0 = xm.unsqueeze(1) - torch.where(ms.unsqueeze(1), self.mu.unsqueeze(0), zero)  # [f, G, D]
-            r = r0
-            if self.circular is not None:
-                r = torch.where(self.circular & ms.unsqueeze(1), wrap_angle(r0), r0)
-            if self.circular is None:
-                # P_g r_fg = P_g (m_f x_f) - P_g (m_f mu_g): the first term for every frame and
-                # component in one GEMM, the second once per mask (below)
-                Pr = (xm @ self.Pf.T).reshape(e - s, G, D)
-            else:  # wrapped longitudes: the residuals themselves
-                Pr = torch.einsum("gde,fge->fgd", self.P, r)
-            for g0, g1, miss, Pmm_Linv, const in groups:
+            wrap = None
+            if self.circular is not None:  # components with |x - mu| >= pi on an observed longitude
+                xc, mc = xm[:, self.circular], ms[:, self.circular]
+                big = torch.finfo(xm.dtype).max
+                x_hi = torch.where(mc, xc, torch.full_like(xc, -big)).max(0).values  # [Dc]
+                x_lo = torch.where(mc, xc, torch.full_like(xc, big)).min(0).values
+                far = torch.maximum(x_hi - mu_c, mu_c - x_lo) >= math.pi  # [G, Dc] (unseen: False)
+                wrap = far.any(-1).nonzero().squeeze(-1)
+            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ Pflat.T  # [f, G]
+            for g0, g1, m_g, miss, Pmm_Linv, P_miss, Pmu, c_mu, const in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
                     continue
@@ -616,16 +634,38 @@ class ViewScorer:
                 if const is None:
                     out[rows] = 0.0
                     continue
-                Pr_g = Pr[a - s:b - s]
-                if self.circular is None:
-                    Pr_g = Pr_g - torch.einsum("gde,ge->gd", self.P, torch.where(ms[a - s], self.mu, zero))
-                qg = (Pr_g * r[a - s:b - s]).sum(-1)  # [f, G]
+                xg = xm[a - s:b - s]  # [f, D]
+                qg = q_all[a - s:b - s] - 2.0 * (xg @ Pmu.T) + c_mu  # [f, G]
                 if Pmm_Linv is not None:
-                    v = Pr_g[:, :, miss]  # [f, G, dm] = P_mo r_o
+                    dm = miss.numel()
+                    v = (xg @ P_miss.T).reshape(b - a, G, dm) - Pmu[:, miss]  # [f, G, dm] = P_mo r_o
                     z = torch.einsum("gab,fgb->fga", Pmm_Linv, v)
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
+            if wrap is not None and wrap.numel():
+                self._chunk_wrapped(xm, ms, sel, s, e, groups, out, wrap)
         return out.reshape(B, T, *self.lead)
+
+    def _chunk_wrapped(self, xm, ms, sel, s, e, groups, out, comps):
+        """The per-component path (wrapped longitude residuals) for the components ``comps`` of a
+        chunk of frames: those with an observed longitude at least pi from their mean.
+        Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
+        zero = torch.zeros((), dtype=xm.dtype, device=xm.device)
+        mu, P = self.mu[comps], self.P[comps]
+        r = torch.where(ms.unsqueeze(0), xm.unsqueeze(0) - mu.unsqueeze(1), zero)  # [Gw, f, D]
+        r = torch.where(self.circular, wrap_angle(r), r)
+        Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
+        q = (Pr * r).sum(-1)  # [Gw, f]
+        for g0, g1, m_g, miss, Pmm_Linv, P_miss, Pmu, c_mu, const in groups:
+            a, b = max(g0, s), min(g1, e)
+            if a >= b or const is None:
+                continue
+            rows = sel[a - s:b - s]
+            qg = q[:, a - s:b - s]  # [Gw, fg]
+            if Pmm_Linv is not None:
+                z = torch.bmm(Pr[:, a - s:b - s][:, :, miss], Pmm_Linv[comps].transpose(-1, -2))  # [Gw, fg, dm]
+                qg = qg - z.square().sum(-1)
+            out[rows[:, None], comps[None, :]] = -0.5 * (qg.transpose(0, 1) + const[comps])
 
 
 def _call(fn, *args, **kwargs):
@@ -1383,7 +1423,7 @@ class Mimesis:
         if self.pose_hypotheses and estimated:
             for i, (u, v) in enumerate(seqs):
                 T0, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
-                                                   noise_px=self.noise_px, iterations=3, return_rms=True)
+                                                   noise_px=self.noise_px, iterations=0, return_rms=True)
                 T1, rms1 = refine_pose_with_motion(mirror_pose(poses[i]), u, v, None, self.humanoid, self.camera,
                                                    noise_px=self.noise_px, iterations=10, return_rms=True)
                 tried[i] = rms0
@@ -1541,23 +1581,34 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         ``return_rms``).
     """
     dt = T0.dtype
+    ss_within, n_obs = 0.0, None
     if theta is None:
-        p = humanoid.static_marker_positions().to(dt).unsqueeze(0).expand(uv.shape[0], -1, -1)
-        full = torch.zeros(uv.shape[0], humanoid.n_markers, 3, dtype=dt, device=p.device)
-        full[:, humanoid.static_marker_indices] = p
-        p = full
-        visible = visible.clone()
-        keep = torch.zeros(humanoid.n_markers, dtype=torch.bool, device=visible.device)
-        keep[humanoid.static_marker_indices.to(visible.device)] = True
-        visible = visible & keep
+        # only the static markers, which are fixed in {D} and seen by a camera that does not move:
+        # sum_t |u_t - f|^2 = sum_t |u_t - u_mean|^2 + n |u_mean - f|^2 per marker, so the least
+        # squares over all frames is the one over the per-marker mean pixels weighted by sqrt(n)
+        # (same minimizer, same RMS), at the cost of one frame
+        sidx = humanoid.static_marker_indices.to(visible.device)
+        vs = visible[:, sidx]
+        cnt = vs.sum(0)  # [S]
+        seen = cnt > 0
+        us = torch.where(vs.unsqueeze(-1), uv[:, sidx].to(dt), torch.zeros((), dtype=dt, device=uv.device))
+        mean_uv = us.sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(dt)  # [S, 2]
+        dev = torch.where(vs.unsqueeze(-1), uv[:, sidx].to(dt) - mean_uv, torch.zeros((), dtype=dt, device=uv.device))
+        ss_within = float(dev.square().sum())
+        n_obs = int(cnt.sum())
+        P = humanoid.static_marker_positions().to(dt)[seen]  # [n, 3]
+        U = mean_uv[seen]
+        count_w = cnt[seen].to(dt).sqrt()
+        is_static = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
     else:
         p = humanoid.marker_positions(theta.to(dtype=humanoid.dtype)).to(dt)  # [T, K, 3]
-    static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
-    static[humanoid.static_marker_indices.to(p.device)] = True
-    vis = visible.to(p.device)
-    P = p[vis]  # [n, 3]
-    U = uv.to(dt)[vis]
-    is_static = static.unsqueeze(0).expand_as(vis)[vis]
+        static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
+        static[humanoid.static_marker_indices.to(p.device)] = True
+        vis = visible.to(p.device)
+        P = p[vis]  # [n, 3]
+        U = uv.to(dt)[vis]
+        is_static = static.unsqueeze(0).expand_as(vis)[vis]
+        count_w = torch.ones(P.shape[0], dtype=dt, device=P.device)
     f_px = float(camera.focal) / float(camera.pixel_size.reshape(-1)[0]) if isinstance(camera.pixel_size, Tensor) \
         else float(camera.focal) / float(camera.pixel_size[0])
     sig = max(float(noise_px), 0.5)
@@ -1589,7 +1640,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     for _ in range(iterations):
         z = (P @ R.T + t)[:, 2].clamp_min(1e-3)
         s_limb = f_px * limb_sigma_m / z
-        w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2))
+        w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2)) * count_w
         rr = residuals(probes, R, t, w)
         r0 = rr[0]
         Jm = ((rr[1:7] - rr[7:13]) / (2 * eps)).T  # [2n, 6]
@@ -1598,6 +1649,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * eye6, g)
         if not bool(torch.isfinite(step).all()):
             break
+        small = float(step.abs().max()) < 1e-10  # converged (radians, metres)
         r1 = residuals(step.unsqueeze(0), R, t, w)[0]
         if float(r1.square().sum()) < float(r0.square().sum()):
             R = torch.matrix_exp(skew(step[:3].unsqueeze(0)))[0] @ R
@@ -1605,6 +1657,8 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
             lam = max(lam / 3, 1e-6)
             if float(step.abs().max()) < 1e-9:
                 break
+        elif small or lam > 1e8:  # at the rounding floor: no step lowers the cost any more
+            break
         else:
             lam *= 10
     out = torch.eye(4, dtype=dt, device=T0.device)
@@ -1613,7 +1667,9 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     out[:3, 3] = t
     if return_rms:
         pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
-        rms = float(((proj(pc) - U[is_static]).square().sum(-1)).mean().sqrt())
+        sq = (proj(pc) - U[is_static]).square().sum(-1) * count_w[is_static].square()
+        n = n_obs if n_obs is not None else int(is_static.sum())
+        rms = math.sqrt((float(sq.sum()) + ss_within) / max(n, 1))
         return out, rms
     return out
 
@@ -1778,9 +1834,6 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     T0 = torch.eye(4, dtype=uv.dtype, device=uv.device)
     T0[:3, :3] = R
     T0[:3, 3] = t - R @ c0
-    vis1 = torch.zeros(1, humanoid.n_markers, dtype=torch.bool, device=uv.device)
-    uv1 = torch.zeros(1, humanoid.n_markers, 2, dtype=uv.dtype, device=uv.device)
-    vis1[0, sidx[seen]] = True
-    uv1[0, sidx] = mean_uv
-    T1 = refine_pose_with_motion(T0, uv1, vis1, None, humanoid, camera, noise_px=1.0, iterations=iterations)
+    # Gauss-Newton on every frame's static pixels (reduced to the count-weighted means)
+    T1 = refine_pose_with_motion(T0, uv, visible, None, humanoid, camera, noise_px=1.0, iterations=iterations)
     return T1 if bool(torch.isfinite(T1).all()) else None
