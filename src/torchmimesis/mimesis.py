@@ -529,19 +529,27 @@ class ViewScorer:
         D = means.shape[-1]
         self.D = D
         self.mu = means.reshape(-1, D)
-        if circular is not None:  # wrapped residuals do not see 2 pi shifts of a mean: keep means in [-pi, pi)
-            self.mu = torch.where(circular.to(self.mu.device), wrap_angle(self.mu), self.mu)
+        self.ref = None
+        if circular is not None:
+            # wrapped residuals do not see a common rotation of a longitude: measure each longitude
+            # from the circular mean of its means (so the cut of [-pi, pi) lies opposite them and few
+            # residuals need wrapping), and keep the means in [-pi, pi)
+            circular = circular.to(self.mu.device)
+            c = torch.atan2(torch.sin(self.mu).mean(0), torch.cos(self.mu).mean(0))
+            self.ref = torch.where(circular, c, torch.zeros_like(c))  # [D]
+            self.mu = torch.where(circular, wrap_angle(self.mu - self.ref), self.mu)
+            self.circular = circular
         L = cholesky_safe(covars.reshape(-1, D, D))
         self.P = torch.cholesky_inverse(L)
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
         self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
         self.Pf = self.P.reshape(-1, D)  # [G D, D]: P_g x for every g in one GEMM
         # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, constant), LRU, at most
-        # mask_cache_numel factor entries (8 MB in float64); occlusion patterns repeat within a
+        # mask_cache_numel factor entries (16 MB in float64); occlusion patterns repeat within a
         # view, so most masks are factorized once per view
         self._mask_cache: dict = {}
         self._mask_cache_numel = 0
-        self.mask_cache_numel = 1 << 20
+        self.mask_cache_numel = 1 << 21
 
     def component_log_prob(self, x: Tensor, mask: Tensor, missing: str = "marginal",
                            chunk_frames: int = 256) -> Tensor:
@@ -559,6 +567,8 @@ class ViewScorer:
         B, T, D = x.shape
         F = B * T
         xr = x.reshape(F, D)
+        if self.ref is not None:  # longitudes measured from the same reference as the means
+            xr = torch.where(self.circular, wrap_angle(xr - self.ref), xr)
         mr = mask.reshape(F, D)
         G = self.mu.shape[0]
         out = torch.empty(F, G, dtype=self.mu.dtype, device=self.mu.device)
@@ -594,7 +604,7 @@ class ViewScorer:
                     Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
                     eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
                     Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
-                    P_miss = self.P[:, miss, :].reshape(-1, D)  # [G dm, D]
+                    P_miss = miss  # the missing rows of P are gathered per chunk (not cached)
                     logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
                     const = logdet_oo + n_obs * log2pi
                 else:
@@ -602,10 +612,10 @@ class ViewScorer:
             entry = (miss, Pmm_Linv, P_miss, Pmu, c_mu, const)
             groups.append((start, start + n, m_g) + entry)
             self._mask_cache[mkey] = entry
-            self._mask_cache_numel += sum(0 if t is None else t.numel() for t in (Pmm_Linv, P_miss, Pmu))
+            self._mask_cache_numel += sum(0 if t is None else t.numel() for t in (Pmm_Linv, Pmu))
             while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
                 old = self._mask_cache.pop(next(iter(self._mask_cache)))
-                self._mask_cache_numel -= sum(0 if t is None else t.numel() for t in old[1:4])
+                self._mask_cache_numel -= sum(0 if t is None else t.numel() for t in (old[1], old[3]))
             start += n
         Pflat = getattr(self, "_Pflat", None)
         if Pflat is None:
@@ -638,7 +648,8 @@ class ViewScorer:
                 qg = q_all[a - s:b - s] - 2.0 * (xg @ Pmu.T) + c_mu  # [f, G]
                 if Pmm_Linv is not None:
                     dm = miss.numel()
-                    v = (xg @ P_miss.T).reshape(b - a, G, dm) - Pmu[:, miss]  # [f, G, dm] = P_mo r_o
+                    P_m = self.P[:, miss, :].reshape(G * dm, D)  # [G dm, D]
+                    v = (xg @ P_m.T).reshape(b - a, G, dm) - Pmu[:, miss]  # [f, G, dm] = P_mo r_o
                     z = torch.einsum("gab,fgb->fga", Pmm_Linv, v)
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
@@ -1269,8 +1280,12 @@ class Mimesis:
         B, T, D = x.shape
         t_idx = torch.arange(T, device=x.device)
         index = loglik.argmax(-1)  # [B]
-        path, _ = viterbi(log_b, self.log_pi, self.log_A, lengths)  # [B, K, T]
-        states = path[torch.arange(B, device=x.device), index]  # [B, T], -1 on padding
+        # the Viterbi path under each sequence's recognized symbol only (one pass per symbol)
+        states = torch.full((B, T), -1, dtype=torch.long, device=x.device)  # -1 on padding
+        for k in index.unique().tolist():
+            rk = (index == k).nonzero().squeeze(-1)
+            path_k, _ = viterbi(log_b[rk][:, :, k:k + 1], self.log_pi[k:k + 1], self.log_A[k:k + 1], lengths[rk])
+            states[rk] = path_k[:, 0]
         s = states.clamp_min(0)
         kk = index.view(B, 1).expand(B, T)
         # gathered per-frame parameters of the path states: [B, T, M, ...]
