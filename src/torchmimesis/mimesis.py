@@ -1440,7 +1440,7 @@ class Mimesis:
                 T0, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
                                                    noise_px=self.noise_px, iterations=0, return_rms=True)
                 T1, rms1 = refine_pose_with_motion(mirror_pose(poses[i]), u, v, None, self.humanoid, self.camera,
-                                                   noise_px=self.noise_px, iterations=10, return_rms=True)
+                                                   noise_px=self.noise_px, iterations=6, return_rms=True)
                 tried[i] = rms0
                 if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, poses[i])) > 2.0:
                     cands.append((i, T1))
