@@ -1596,6 +1596,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         ``return_rms``).
     """
     dt = T0.dtype
+    uv, visible = uv.to(T0.device), visible.to(T0.device)
     ss_within, n_obs = 0.0, None
     if theta is None:
         # only the static markers, which are fixed in {D} and seen by a camera that does not move:
