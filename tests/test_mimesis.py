@@ -517,6 +517,51 @@ def test_mirror_pose_is_an_involution_with_near_equal_reprojection(camera):
     assert float((a - b).norm(dim=-1).max()) < 3.0  # ... that the coplanar static markers barely tell apart
 
 
+def test_static_refinement_equals_full_least_squares_over_every_frame(camera):
+    """refine_pose_with_motion without a motion reduces the frames to count-weighted mean pixels;
+    its pose and RMS must equal scipy's least squares over every frame's static pixels."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import refine_pose_with_motion
+    from torchmimesis.rigid import pose_to_matrix
+
+    h = Humanoid.default()
+    T_true = pose_to_matrix(torch.tensor([0.1, 0.2, 2.5, -60.0, 8.0, 3.0], dtype=F64))
+    g = torch.Generator().manual_seed(3)
+    Tn, K = 30, h.n_markers
+    p_D = h.marker_positions(torch.zeros(Tn, h.n_joints, dtype=F64))
+    uv = camera.project(p_D @ T_true[:3, :3].T + T_true[:3, 3]) + 1.5 * torch.randn(Tn, K, 2, generator=g, dtype=F64)
+    vis = torch.rand(Tn, K, generator=g) > 0.3
+    sidx = h.static_marker_indices
+    model = h.static_marker_positions().numpy()
+    obs = [(int(np.flatnonzero(sidx.numpy() == k)[0]), uv[t, k].numpy()) for t in range(Tn) for k in sidx.tolist()
+           if vis[t, k]]
+    mi = np.array([o[0] for o in obs])
+    U = np.array([o[1] for o in obs])
+
+    def resid(q):
+        R = Rotation.from_rotvec(q[:3]).as_matrix()
+        pc = torch.from_numpy(model[mi] @ R.T + q[3:])
+        return (camera.project(pc).numpy() - U).ravel()
+
+    T0 = pose_to_matrix(torch.tensor([0.12, 0.18, 2.6, -57.0, 6.0, 1.0], dtype=F64))
+    q0 = np.concatenate([Rotation.from_matrix(T0[:3, :3].numpy()).as_rotvec(), T0[:3, 3].numpy()])
+    ref = least_squares(resid, q0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    T_ref = np.eye(4)
+    T_ref[:3, :3] = Rotation.from_rotvec(ref.x[:3]).as_matrix()
+    T_ref[:3, 3] = ref.x[3:]
+    T_got, rms = refine_pose_with_motion(T0, uv, vis, None, h, camera, noise_px=1.5, iterations=30, return_rms=True)
+    np.testing.assert_allclose(T_got.numpy(), T_ref, atol=1e-8)
+    rms_ref = math.sqrt(np.mean(resid(ref.x).reshape(-1, 2).__pow__(2).sum(-1)))
+    assert abs(rms - rms_ref) < 1e-8
+    # no iterations: the RMS of the given pose (within-marker scatter included)
+    _, rms_t = refine_pose_with_motion(T_true, uv, vis, None, h, camera, iterations=0, return_rms=True)
+    q_t = np.concatenate([Rotation.from_matrix(T_true[:3, :3].numpy()).as_rotvec(), T_true[:3, 3].numpy()])
+    assert abs(rms_t - math.sqrt(np.mean(resid(q_t).reshape(-1, 2).__pow__(2).sum(-1)))) < 1e-10
+
+
 def test_generation_options_and_pose_refinement(small_setup):
     T = _paper_view(0)
     obs = _observed(small_setup, T, noise_px=1.0, seed=9)[:3]
