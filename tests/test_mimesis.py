@@ -627,10 +627,10 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
     assert mim.pose_hypotheses
     n_tried = 0
     for (uv, vis), T0, r in zip(zip(uvs, viss), poses, res):
-        _, rms0 = refine_pose_with_motion(T0, uv, vis, None, h, cam, noise_px=mim.noise_px, iterations=3,
+        _, rms0 = refine_pose_with_motion(T0, uv, vis, None, h, cam, noise_px=mim.noise_px, iterations=0,
                                           return_rms=True)
         T1, rms1 = refine_pose_with_motion(mirror_pose(T0), uv, vis, None, h, cam, noise_px=mim.noise_px,
-                                           iterations=10, return_rms=True)
+                                           iterations=6, return_rms=True)
         cands = [T0]
         if rms1 < 1.5 * rms0 + 2.0 * max(mim.noise_px, 0.1) and float(yaw_error_deg(T1, T0)) > 2.0:
             cands.append(T1)
