@@ -503,7 +503,7 @@ def test_symbols_from_a_different_humanoid(small_setup):
 
 
 def test_mirror_pose_is_an_involution_with_near_equal_reprojection(camera):
-    from torchmimesis.mimesis import mirror_pose
+    from torchmimesis.pose import mirror_pose
 
     T = view(yaw_deg=12.0, t=(0.2, 0.1, 4.0))
     M = mirror_pose(T)
@@ -524,7 +524,7 @@ def test_static_refinement_equals_full_least_squares_over_every_frame(camera):
     from scipy.spatial.transform import Rotation
 
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.mimesis import refine_pose_with_motion
+    from torchmimesis.pose import refine_pose_with_motion
     from torchmimesis.rigid import pose_to_matrix
 
     h = Humanoid.default()
@@ -584,7 +584,7 @@ def test_generation_options_and_pose_refinement(small_setup):
 
 def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera):
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.mimesis import mirror_pose, planar_pose
+    from torchmimesis.pose import mirror_pose, planar_pose
     from torchmimesis.pose import estimate_pose
     from torchmimesis.simulate import random_views
 
@@ -614,7 +614,7 @@ def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera)
 def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_setup):
     """pose_hypotheses scores the mirrored pose without decoding it: the result must equal imitating
     under each candidate pose explicitly (known poses, no hypotheses) and keeping the likelier."""
-    from torchmimesis.mimesis import mirror_pose, refine_pose_with_motion
+    from torchmimesis.pose import mirror_pose, refine_pose_with_motion
     from torchmimesis.simulate import random_views
 
     mim = small_setup["mim"]
