@@ -308,6 +308,22 @@ def test_view_scorer_wrapped_longitudes_equal_explicit_marginals(seed, spread, m
                         assert abs(float(got[b, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref))
 
 
+def test_view_scorer_float32_on_pixel_scale_data_stays_close_to_float64():
+    """Pixel coordinates ~300 with 0.5-2 px spreads: float32 must not cancel (residual path)."""
+    g = torch.Generator().manual_seed(1)
+    K, N, M, D = 2, 3, 2, 32
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
+    S = 0.05 * A @ A.transpose(-1, -2) + 0.25 * torch.eye(D, dtype=F64)
+    mu = 320.0 + 100.0 * torch.randn(K, N, M, D, generator=g, dtype=F64)
+    x = mu[0, 1, 0] + torch.randn(2, 9, D, generator=g, dtype=F64)
+    mask = torch.rand(2, 9, D, generator=g) > 0.3
+    ref = ViewScorer(mu, S).component_log_prob(x, mask)
+    got = ViewScorer(mu.float(), S.float()).component_log_prob(x.float(), mask)
+    near = ref > -1e4  # the components the frames are drawn from (far ones only need to stay far)
+    assert near.any()
+    assert float((got.double() - ref)[near].abs().max()) < 0.05
+
+
 # ------------------------------------------------------------------------- end to end
 
 MOTIONS = ["raise_arms", "squat", "punch"]

@@ -628,6 +628,11 @@ class ViewScorer:
             sel = order[s:e]
             ms = mr[sel]
             xm = torch.where(ms, xr[sel], zero)  # [f, D]
+            if xm.dtype != torch.float64:
+                # below float64 the expanded form x^T P x - 2 x^T P mu + mu^T P mu cancels
+                # catastrophically on pixel-scale data: residuals first, per component
+                self._chunk_wrapped(xm, ms, sel, s, e, groups, out, torch.arange(G, device=xm.device))
+                continue
             wrap = None
             if self.circular is not None:  # components with |x - mu| >= pi on an observed longitude
                 xc, mc = xm[:, self.circular], ms[:, self.circular]
@@ -659,13 +664,14 @@ class ViewScorer:
         return out.reshape(B, T, *self.lead)
 
     def _chunk_wrapped(self, xm, ms, sel, s, e, groups, out, comps):
-        """The per-component path (wrapped longitude residuals) for the components ``comps`` of a
-        chunk of frames: those with an observed longitude at least pi from their mean.
-        Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
+        """The per-component residual path for the components ``comps`` of a chunk of frames (those
+        with an observed longitude at least pi from their mean; all of them below float64), with
+        wrapped longitude residuals. Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
         zero = torch.zeros((), dtype=xm.dtype, device=xm.device)
         mu, P = self.mu[comps], self.P[comps]
         r = torch.where(ms.unsqueeze(0), xm.unsqueeze(0) - mu.unsqueeze(1), zero)  # [Gw, f, D]
-        r = torch.where(self.circular, wrap_angle(r), r)
+        if self.circular is not None:
+            r = torch.where(self.circular, wrap_angle(r), r)
         Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
         q = (Pr * r).sum(-1)  # [Gw, f]
         for g0, g1, m_g, miss, Pmm_Linv, P_miss, Pmu, c_mu, const in groups:
