@@ -776,3 +776,21 @@ def test_mimesis_visibility_bad_arguments(small_setup):
         Mimesis(*args, visibility_samples=0)
     with pytest.raises(ValueError, match="visibility_weight"):
         Mimesis(*args, visibility_weight=float("nan"))
+    with pytest.raises(ValueError, match="visibility_resolution"):
+        Mimesis(*args, visibility_resolution=(0.0, 3.0))
+
+
+def test_visibility_model_is_shared_by_nearby_views(small_setup):
+    """Views within visibility_resolution reuse one model; a farther view gets its own."""
+    from torchmimesis.rigid import pose_to_matrix
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                  visibility_resolution=(0.03, 3.0))
+    p = torch.tensor([0.0, 0.3, 1.0, 90.0, -45.0, 0.0], dtype=F64)
+    a = mim.visibility_model(pose_to_matrix(p))
+    b = mim.visibility_model(pose_to_matrix(p + torch.tensor([0.02, 0.0, -0.02, 2.5, -2.0, 1.0], dtype=F64)))
+    assert a is b and len(mim._vis_cache) == 1
+    c = mim.visibility_model(pose_to_matrix(p + torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0, 0.0], dtype=F64)))
+    assert c is not a and len(mim._vis_cache) == 2
+    ref = mim._visibility_model(pose_to_matrix(p + torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0, 0.0], dtype=F64)))
+    torch.testing.assert_close(c[0], ref[0])
