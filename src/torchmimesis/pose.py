@@ -711,6 +711,29 @@ def robust_mean_pose(Ts: Tensor) -> Tensor:
     return out
 
 
+def _static_mean_pixels(uv: Tensor, visible: Tensor, humanoid, dtype=None):
+    """Each static marker's visible pixels averaged over a sequence.
+
+    Args:
+        uv: ``[T, K, 2]``; visible: ``[T, K]``; dtype: of the result (default uv's).
+
+    Returns:
+        ``(count [S] long, mean_uv [S, 2], ss_within)``: frames each static marker was seen in,
+        its mean pixel (0 where never seen), and the float sum of squared deviations of the
+        visible pixels from their marker's mean (the part of a least-squares cost that no pose
+        changes).
+    """
+    dt = dtype or uv.dtype
+    sidx = humanoid.static_marker_indices.to(visible.device)
+    vs = visible[:, sidx]
+    cnt = vs.sum(0)  # [S]
+    zero = torch.zeros((), dtype=dt, device=uv.device)
+    u = uv[:, sidx].to(dt)
+    mean_uv = torch.where(vs.unsqueeze(-1), u, zero).sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(dt)  # [S, 2]
+    ss_within = float(torch.where(vs.unsqueeze(-1), u - mean_uv, zero).square().sum())
+    return cnt, mean_uv, ss_within
+
+
 def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tensor | None, humanoid, camera,
                             noise_px: float = 1.0, limb_sigma_m: float = 0.03, iterations: int = 8,
                             return_rms: bool = False):
@@ -740,14 +763,8 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         # sum_t |u_t - f|^2 = sum_t |u_t - u_mean|^2 + n |u_mean - f|^2 per marker, so the least
         # squares over all frames is the one over the per-marker mean pixels weighted by sqrt(n)
         # (same minimizer, same RMS), at the cost of one frame
-        sidx = humanoid.static_marker_indices.to(visible.device)
-        vs = visible[:, sidx]
-        cnt = vs.sum(0)  # [S]
+        cnt, mean_uv, ss_within = _static_mean_pixels(uv, visible, humanoid, dt)
         seen = cnt > 0
-        us = torch.where(vs.unsqueeze(-1), uv[:, sidx].to(dt), torch.zeros((), dtype=dt, device=uv.device))
-        mean_uv = us.sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(dt)  # [S, 2]
-        dev = torch.where(vs.unsqueeze(-1), uv[:, sidx].to(dt) - mean_uv, torch.zeros((), dtype=dt, device=uv.device))
-        ss_within = float(dev.square().sum())
         n_obs = int(cnt.sum())
         P = humanoid.static_marker_positions().to(dt)[seen]  # [n, 3]
         U = mean_uv[seen]
@@ -871,15 +888,11 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
         ``T_CD [4, 4]``, or None when fewer than four static markers were ever seen or they are
         not coplanar (use ``estimate_pose`` then).
     """
-    sidx = humanoid.static_marker_indices.to(uv.device)
     model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
-    vs = visible[:, sidx]
-    cnt = vs.sum(0)  # [S]
+    cnt, mean_uv, _ = _static_mean_pixels(uv, visible, humanoid)
     seen = cnt > 0
     if int(seen.sum()) < 4:
         return None
-    us = torch.where(vs.unsqueeze(-1), uv[:, sidx], torch.zeros((), dtype=uv.dtype, device=uv.device))
-    mean_uv = us.sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(uv.dtype)  # [S, 2]
     P = model[seen]
     c0 = P.mean(0)
     U_, Sv, Vh = torch.linalg.svd(P - c0)
