@@ -544,8 +544,9 @@ class ViewScorer:
         self.P = torch.cholesky_inverse(L)
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
         self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
-        self.Pf = self.P.reshape(-1, D)  # [G D, D]: P_g x for every g in one GEMM
-        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, constant), LRU, at most
+        self.Pflat = self.P.reshape(-1, D * D)  # [G, D^2]: x^T P_g x of every g in one GEMM
+        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, P mu_o, mu_o^T P mu_o,
+        # constant), LRU, at most
         # mask_cache_numel factor entries (16 MB in float64); occlusion patterns repeat within a
         # view, so most masks are factorized once per view
         self._mask_cache: dict = {}
@@ -559,9 +560,10 @@ class ViewScorer:
         With ``x_o = m * x`` and ``mu_o = m * mu`` (the frame's mask m), the quadratic form is
         ``x_o^T P x_o - 2 x_o^T (P mu_o) + mu_o^T P mu_o``: the first term of every frame and
         component is one GEMM (``[F, D^2] @ [D^2, G]``), the other two one GEMM per distinct mask
-        with factors cached per mask, so no ``[F, G, D]`` residual is ever formed. Longitude
-        residuals need wrapping only when some observed longitude and some mean lie at least pi
-        apart; frames in such a chunk take the per-component path.
+        with factors cached per mask, so no ``[F, G, D]`` residual is ever formed (float64 only:
+        below it the expanded form cancels, and every component takes the residual path).
+        Longitude residuals need wrapping only for the components with an observed longitude at
+        least pi from their mean; those take the residual path (:meth:`_chunk_residual`).
         """
         from .emissions import group_masks
 
@@ -587,13 +589,12 @@ class ViewScorer:
             hit = self._mask_cache.get(mkey)
             if hit is not None:  # this view has scored this mask before: reuse its factors
                 self._mask_cache[mkey] = self._mask_cache.pop(mkey)  # LRU
-                groups.append((start, start + n, m_g) + hit)
+                groups.append((start, start + n) + hit)
                 start += n
                 continue
             n_obs = int(m_g.sum())
             miss = (~m_g).nonzero().squeeze(-1)
-            Pmm_Linv = P_miss = None
-            Pmu = c_mu = None
+            Pmm_Linv = Pmu = c_mu = None
             if n_obs == 0:
                 const = None
             else:
@@ -605,22 +606,17 @@ class ViewScorer:
                     Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
                     eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
                     Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
-                    P_miss = miss  # the missing rows of P are gathered per chunk (not cached)
                     logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
                     const = logdet_oo + n_obs * log2pi
                 else:
                     const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
-            entry = (miss, Pmm_Linv, P_miss, Pmu, c_mu, const)
-            groups.append((start, start + n, m_g) + entry)
+            entry = (miss, Pmm_Linv, Pmu, c_mu, const)
+            groups.append((start, start + n) + entry)
             self._mask_cache[mkey] = entry
-            self._mask_cache_numel += sum(0 if t is None else t.numel() for t in (Pmm_Linv, Pmu))
+            self._mask_cache_numel += _entry_numel(entry)
             while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
-                old = self._mask_cache.pop(next(iter(self._mask_cache)))
-                self._mask_cache_numel -= sum(0 if t is None else t.numel() for t in (old[1], old[3]))
+                self._mask_cache_numel -= _entry_numel(self._mask_cache.pop(next(iter(self._mask_cache))))
             start += n
-        Pflat = getattr(self, "_Pflat", None)
-        if Pflat is None:
-            Pflat = self._Pflat = self.P.reshape(G, D * D)
         if self.circular is not None:
             mu_c = self.mu[:, self.circular]  # [G, Dc]
         for s in range(0, F, chunk_frames):
@@ -631,7 +627,7 @@ class ViewScorer:
             if xm.dtype != torch.float64:
                 # below float64 the expanded form x^T P x - 2 x^T P mu + mu^T P mu cancels
                 # catastrophically on pixel-scale data: residuals first, per component
-                self._chunk_wrapped(xm, ms, sel, s, e, groups, out, torch.arange(G, device=xm.device))
+                self._chunk_residual(xm, ms, sel, s, e, groups, out, torch.arange(G, device=xm.device))
                 continue
             wrap = None
             if self.circular is not None:  # components with |x - mu| >= pi on an observed longitude
@@ -641,8 +637,8 @@ class ViewScorer:
                 x_lo = torch.where(mc, xc, torch.full_like(xc, big)).min(0).values
                 far = torch.maximum(x_hi - mu_c, mu_c - x_lo) >= math.pi  # [G, Dc] (unseen: False)
                 wrap = far.any(-1).nonzero().squeeze(-1)
-            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ Pflat.T  # [f, G]
-            for g0, g1, m_g, miss, Pmm_Linv, P_miss, Pmu, c_mu, const in groups:
+            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ self.Pflat.T  # [f, G]
+            for g0, g1, miss, Pmm_Linv, Pmu, c_mu, const in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
                     continue
@@ -660,10 +656,10 @@ class ViewScorer:
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
             if wrap is not None and wrap.numel():
-                self._chunk_wrapped(xm, ms, sel, s, e, groups, out, wrap)
+                self._chunk_residual(xm, ms, sel, s, e, groups, out, wrap)
         return out.reshape(B, T, *self.lead)
 
-    def _chunk_wrapped(self, xm, ms, sel, s, e, groups, out, comps):
+    def _chunk_residual(self, xm, ms, sel, s, e, groups, out, comps):
         """The per-component residual path for the components ``comps`` of a chunk of frames (those
         with an observed longitude at least pi from their mean; all of them below float64), with
         wrapped longitude residuals. Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
@@ -674,7 +670,7 @@ class ViewScorer:
             r = torch.where(self.circular, wrap_angle(r), r)
         Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
         q = (Pr * r).sum(-1)  # [Gw, f]
-        for g0, g1, m_g, miss, Pmm_Linv, P_miss, Pmu, c_mu, const in groups:
+        for g0, g1, miss, Pmm_Linv, Pmu, c_mu, const in groups:
             a, b = max(g0, s), min(g1, e)
             if a >= b or const is None:
                 continue
@@ -684,6 +680,11 @@ class ViewScorer:
                 z = torch.bmm(Pr[:, a - s:b - s][:, :, miss], Pmm_Linv[comps].transpose(-1, -2))  # [Gw, fg, dm]
                 qg = qg - z.square().sum(-1)
             out[rows[:, None], comps[None, :]] = -0.5 * (qg.transpose(0, 1) + const[comps])
+
+
+def _entry_numel(entry) -> int:
+    """Cached factor entries of one mask of :class:`ViewScorer` (its Pmm_Linv and P mu_o)."""
+    return sum(0 if t is None else t.numel() for t in (entry[1], entry[2]))
 
 
 def _call(fn, *args, **kwargs):
@@ -1054,8 +1055,6 @@ class Mimesis:
         lp, lq = lv
         K, N, M, n = lp.shape
         vis = mask[..., 0::2].to(lp.dtype)  # [B, T, n]: each marker's first coordinate
-        if vis.shape[-1] != n:
-            return None
         term = vis @ (lp - lq).reshape(-1, n).transpose(0, 1) + lq.sum(-1).reshape(-1)  # [B, T, K*N*M]
         return self.visibility_weight * term.reshape(*vis.shape[:-1], K, N, M)
 
@@ -1444,8 +1443,8 @@ class Mimesis:
         tried: dict = {}
         if self.pose_hypotheses and estimated:
             for i, (u, v) in enumerate(seqs):
-                T0, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
-                                                   noise_px=self.noise_px, iterations=0, return_rms=True)
+                _, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
+                                                  noise_px=self.noise_px, iterations=0, return_rms=True)
                 T1, rms1 = refine_pose_with_motion(mirror_pose(poses[i]), u, v, None, self.humanoid, self.camera,
                                                    noise_px=self.noise_px, iterations=6, return_rms=True)
                 tried[i] = rms0
