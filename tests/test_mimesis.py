@@ -677,20 +677,32 @@ def _np_forward_loglik(log_b, log_pi, log_A):
     return float(logsumexp(la))
 
 
-def test_visibility_equals_observe_on_sampled_configurations(camera):
+def test_visibility_equals_pixel_bounds_and_occlusion_on_sampled_configurations(camera):
+    """visibility() (chunked) against its definition written out here: the pixel inside the
+    image (bounds by hand on the projection) and in front of the camera, and not occluded
+    (`occluded` has its own brute-force sight-line test)."""
     from torchmimesis.data import synthetic_motions
     from torchmimesis.kinematics import Humanoid
 
     h = Humanoid.default()
+    caps = body_capsules(h)
     th = torch.cat([s[::5] for v in synthetic_motions(seed=3, n_patterns=2).values() for s in v])
+    p_D = h.marker_positions(th)
+    W, H = camera.image_size
     for i in range(3):
         T = _paper_view(i)
-        _, vis_obs = observe(h, th, T, camera)
-        vis = visibility(h.marker_positions(th), T, camera, humanoid=h, chunk=17)
-        assert torch.equal(vis, vis_obs)
+        p_C = p_D @ T[:3, :3].T + T[:3, 3]
+        uv = camera.project(p_C, check=False)
+        inside = (p_C[..., 2] > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] >= -0.5) \
+            & (uv[..., 1] < H - 0.5)
+        extra = (caps["extra_D"] @ T[:3, :3].T + T[:3, 3]).expand(p_C.shape[0], -1, 3)
+        ref = inside & ~occluded(p_C, extra, caps)
+        vis = visibility(p_D, T, camera, humanoid=h, chunk=17)
+        assert torch.equal(vis, ref)
         assert (~vis).any() and vis.any()
-        no_occ = visibility(h.marker_positions(th), T, camera, occlusion=False)
-        assert torch.equal(no_occ, observe(h, th, T, camera, occlusion=False)[1])
+        assert torch.equal(visibility(p_D, T, camera, occlusion=False), inside)
+        # observe reports the same mask
+        assert torch.equal(observe(h, th, T, camera)[1], ref)
 
 
 @settings(max_examples=40, deadline=None)

@@ -411,17 +411,13 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
     T = T_CD.to(dtype=humanoid.dtype, device=humanoid.device)
     p_D = humanoid.marker_positions(theta)  # [T, K, 3]
     p_C = _transform(T, p_D)
-    visible = camera.in_view(p_C)
+    visible = visibility(p_D, T, camera, humanoid=humanoid, occlusion=occlusion)
     try:
         uv = camera.project(p_C, check=False)  # NaN where not projectable (masked below)
     except TypeError:
         uv = camera.project(torch.where(visible.unsqueeze(-1), p_C, torch.tensor([0.0, 0.0, 1.0], dtype=p_C.dtype,
                                                                                   device=p_C.device)))
     visible = visible & torch.isfinite(uv).all(-1)
-    if occlusion:
-        caps = body_capsules(humanoid)
-        extra_C = _transform(T, caps["extra_D"]).unsqueeze(0).expand(p_C.shape[0], -1, 3)
-        visible = visible & ~occluded(p_C, extra_C, caps)
     if noise_px > 0:
         noise = torch.randn(uv.shape, generator=generator, dtype=uv.dtype,
                             device=generator.device if generator is not None else uv.device)
