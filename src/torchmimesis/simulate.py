@@ -47,9 +47,21 @@ PAPER_TABLE = {"position_error_mm": 0.71, "yaw_error_deg": 8.87, "joint_angle_er
                "recognition_rate": 0.96}
 #: File name of the bundled trained proto-symbols (package data).
 BUNDLED_SYMBOLS = "synthetic_symbols.safetensors"
+#: Covariance regularization (rad^2 added to every joint-space covariance diagonal, about 5.7
+#: deg std): with 20 states x 3 full-covariance components from 10-20 patterns per motion, the
+#: EM default of 1e-6 over-fits (held-out joint-space recognition of the synthetic set 70%;
+#: 93% with 1e-3). 1e-2 was chosen on a validation split inside the training split
+#: (``bench/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3; the test
+#: patterns are never used): conditioned joint-angle error 4.07 / 3.72 / 3.42 / 3.36 deg for
+#: 1e-3 / 3e-3 / 1e-2 / 3e-2 (synthetic, paper views), 3.53 / 3.41 / 3.43 / 3.86 deg on the
+#: real mdb data (5 random views, 1 px), recognition 96.6-97.4 % and 100 %.
+REG_COVAR = 1e-2
+#: Left-to-right transitions may skip one state (tempo variation between patterns).
+MAX_JUMP = 2
 #: Configuration the bundled file was trained with (``torchmimesis train --bundled``).
 BUNDLED_CONFIG = {"data": "synthetic", "data_seed": 0, "split_seed": 0, "train_fraction": 2.0 / 3.0,
-                  "n_states": 20, "n_mix": 3, "n_iter": 20, "max_patterns": None, "reg_covar": 1e-2, "max_jump": 2}
+                  "n_states": 20, "n_mix": 3, "n_iter": 20, "max_patterns": None, "reg_covar": REG_COVAR,
+                  "max_jump": MAX_JUMP}
 
 
 def _progress_enabled(args) -> bool:
@@ -98,17 +110,6 @@ def split_dataset(dataset: dict, train_fraction: float = 2.0 / 3.0, seed: int = 
     return train, test
 
 
-#: Covariance regularization (rad^2 added to every joint-space covariance diagonal, about 5.7
-#: deg std): with 20 states x 3 full-covariance components from 10-20 patterns per motion, the
-#: EM default of 1e-6 over-fits (held-out joint-space recognition of the synthetic set 70%;
-#: 93% with 1e-3). 1e-2 was chosen on a validation split inside the training split
-#: (``bench/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3; the test
-#: patterns are never used): conditioned joint-angle error 4.07 / 3.72 / 3.42 / 3.36 deg for
-#: 1e-3 / 3e-3 / 1e-2 / 3e-2 (synthetic, paper views), 3.53 / 3.41 / 3.43 / 3.86 deg on the
-#: real mdb data (5 random views, 1 px), recognition 96.6-97.4 % and 100 %.
-REG_COVAR = 1e-2
-#: Left-to-right transitions may skip one state (tempo variation between patterns).
-MAX_JUMP = 2
 
 
 def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int = 20, seed: int = 0,
