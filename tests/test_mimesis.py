@@ -627,31 +627,40 @@ def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera)
     assert planar_pose(torch.where(vis[..., None], uv, torch.zeros_like(uv)), vis, h, camera) is None
 
 
-def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_setup):
+@pytest.mark.parametrize("stride", [0, 4])
+def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_setup, stride):
     """pose_hypotheses scores the mirrored pose without decoding it: the result must equal imitating
-    under each candidate pose explicitly (known poses, no hypotheses) and keeping the likelier."""
+    under each candidate pose explicitly (known poses, no hypotheses) and keeping the likelier;
+    with the screen (stride > 0) a mirror whose bag-of-frames score is below the kept pose's is
+    not a candidate."""
     from torchmimesis.pose import mirror_pose, refine_pose_with_motion
     from torchmimesis.simulate import random_views
 
-    mim = small_setup["mim"]
+    s0 = small_setup["mim"]
     h, cam = small_setup["humanoid"], small_setup["camera"]
+    mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, mirror_screen_stride=stride)
     T = random_views(1, h, cam, seed=4)[0]
     obs = _observed(small_setup, T, noise_px=1.0, seed=3)
     uvs, viss = [o[2] for o in obs], [o[3] for o in obs]
     poses, _ = mim.estimate_poses(uvs, viss)
     res = mim.imitate_batch(uvs, viss, strategy="I")
-    assert mim.pose_hypotheses
-    n_tried = 0
+    assert mim.pose_hypotheses and s0.mirror_screen_stride == 4  # the default screens
+    n_tried = n_out = 0
     for (uv, vis), T0, r in zip(zip(uvs, viss), poses, res):
         _, rms0 = refine_pose_with_motion(T0, uv, vis, None, h, cam, noise_px=mim.noise_px, iterations=0,
                                           return_rms=True)
         T1, rms1 = refine_pose_with_motion(mirror_pose(T0), uv, vis, None, h, cam, noise_px=mim.noise_px,
                                            iterations=6, return_rms=True)
         cands = [T0]
-        if rms1 < 1.5 * rms0 + 2.0 * max(mim.noise_px, 0.1) and float(yaw_error_deg(T1, T0)) > 2.0:
-            cands.append(T1)
+        plausible = rms1 < 1.5 * rms0 + 2.0 * max(mim.noise_px, 0.1) and float(yaw_error_deg(T1, T0)) > 2.0
+        if plausible:
             n_tried += 1
-        assert bool(r.diagnostics.get("pose_mirror_tried", False)) == (len(cands) == 2)
+            out = stride > 0 and _np_bag_score(mim, uv, vis, T1, "I", stride) < _np_bag_score(mim, uv, vis, T0, "I", stride)
+            n_out += out
+            assert bool(r.diagnostics.get("pose_mirror_screened_out", False)) == out
+            if not out:
+                cands.append(T1)
+        assert bool(r.diagnostics.get("pose_mirror_tried", False)) == plausible
         ref = [mim.imitate_batch([uv], [vis], strategy="I", T_CD=[Tc])[0] for Tc in cands]
         best = max(range(len(ref)), key=lambda j: ref[j].diagnostics["log_likelihood"])
         e = ref[best]
@@ -663,6 +672,70 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
         torch.testing.assert_close(r.joint_angles, e.joint_angles, rtol=0, atol=1e-9)
         torch.testing.assert_close(r.joint_angles_paper, e.joint_angles_paper, rtol=0, atol=1e-12)
     assert n_tried > 0  # the check exercised the mirrored path
+    if stride:
+        assert n_out > 0  # ... and the screen
+
+
+def _np_bag_score(mim, uv, vis, T_CD, strategy, stride):
+    """Reference bag-of-frames score: every stride-th frame's best log emission over all symbols and
+    states, by the independent ``emissions.gmm_component_log_prob`` plus the Bernoulli visibility
+    term written out from ``visibility_model`` (NumPy sums)."""
+    from torchmimesis.emissions import gmm_component_log_prob
+
+    space = "ray" if strategy == "II" else strategy
+    syms, _, _ = mim.symbols_for_view(T_CD, space)
+    x, m = mim.observation_features(uv[::stride], vis[::stride], space)
+    S = syms.covars + syms.noise_covar if getattr(syms, "noise_covar", None) is not None else syms.covars
+    comp = gmm_component_log_prob(x[None], syms.means, S, m[None])[0]  # [T, K, N, M]
+    lp, lq = mim.visibility_model(T_CD)  # [K, N, M, n]
+    v = vis[::stride].numpy().astype(bool)  # [T, n]
+    lpn, lqn = lp.numpy(), lq.numpy()
+    vterm = np.stack([np.where(vt, lpn, lqn).sum(-1) for vt in v])  # [T, K, N, M]
+    log_b = torch.logsumexp(comp + torch.from_numpy(vterm) + torch.log(syms.weights), dim=-1)  # [T, K, N]
+    return float(log_b.flatten(1).max(-1).values.sum())
+
+
+def test_mirror_screen_scores_match_reference_and_bound_the_forward_loglik(small_setup):
+    """mirror_screen_scores against an independent reference (another scorer, the visibility term
+    written out), for I and ray (and II, screened in ray space); the score is an upper bound on
+    every symbol's forward log-likelihood of the subsampled sequence."""
+    from torchmimesis.inference import forward
+    from torchmimesis.pose import mirror_pose
+    from torchmimesis.simulate import random_views
+
+    mim = small_setup["mim"]
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    T = random_views(1, h, cam, seed=5)[0]
+    label, th, uv, vis = _observed(small_setup, T, noise_px=1.0, seed=2)[0]
+    T0 = mim.estimate_poses([uv], [vis])[0][0]
+    T1 = mirror_pose(T0)
+    for strategy, stride in (("I", 4), ("ray", 3), ("II", 1)):
+        a0, a1 = mim.mirror_screen_scores(uv, vis, T0, T1, strategy=strategy, stride=stride)
+        assert a0 == pytest.approx(_np_bag_score(mim, uv, vis, T0, strategy, stride), rel=1e-9, abs=1e-6)
+        assert a1 == pytest.approx(_np_bag_score(mim, uv, vis, T1, strategy, stride), rel=1e-9, abs=1e-6)
+        space = "ray" if strategy == "II" else strategy
+        syms, _, _ = mim.symbols_for_view(T0, space)
+        x, m = mim.observation_features(uv[::stride], vis[::stride], space)
+        L = torch.tensor([x.shape[0]])
+        ll = mim._score(syms, x[None], m[None], L)["loglik"]
+        assert float(ll.max()) <= a0 + 1e-9
+
+
+def test_mirror_screen_bad_input(small_setup):
+    mim = small_setup["mim"]
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    for bad in (-1, 1.5, True, "4"):
+        with pytest.raises(ValueError, match="mirror_screen_stride"):
+            Mimesis(small_setup["symbols"], h, cam, mirror_screen_stride=bad)
+    label, th, uv, vis = _observed(small_setup, _paper_view(0))[0]
+    T0 = _paper_view(0)
+    for bad in (0, -2, 2.0):
+        with pytest.raises(ValueError, match="stride"):
+            mim.mirror_screen_scores(uv, vis, T0, T0, stride=bad)
+    with pytest.raises(ValueError, match="strategy"):
+        mim.mirror_screen_scores(uv, vis, T0, T0, strategy="III")
+    with pytest.raises(ValueError, match="uv"):
+        mim.mirror_screen_scores(uv[..., :1], vis, T0, T0)
 
 
 # ------------------------------------------------------------------ visibility evidence

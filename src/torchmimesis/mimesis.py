@@ -509,7 +509,8 @@ class ViewScorer:
         log det S_oo     = log det S + log det P_mm,
 
     (Schur complements), so each distinct mask costs one batched Cholesky of ``[G, |m|, |m|]``
-    with ``|m|`` the few hidden dimensions, instead of one of the observed block. The result
+    with ``|m|`` the few hidden dimensions, instead of one of the observed block (its factor is
+    folded into the hidden rows of P, ``W = L_mm^-1 P_m.``, so the correction is ``|W r|^2``). The result
     equals :func:`torchmimesis.emissions.gmm_component_log_prob` (``missing="marginal"``; with
     ``missing="paper"`` the correction is dropped and the full ``log det S`` and D are used)
     and is tested against it. ``circular`` marks angle dimensions (the longitudes of eq 8) whose
@@ -541,10 +542,9 @@ class ViewScorer:
         self.P = 0.5 * (self.P + self.P.transpose(-1, -2))
         self.logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # [G]
         self.Pflat = self.P.reshape(-1, D * D)  # [G, D^2]: x^T P_g x of every g in one GEMM
-        # per distinct mask: (missing dims, inverse Cholesky factor of P_mm, P mu_o, mu_o^T P mu_o,
-        # constant), LRU, at most
-        # mask_cache_numel factor entries (16 MB in float64); occlusion patterns repeat within a
-        # view, so most masks are factorized once per view
+        # per distinct mask: (missing dims m, W = L_mm^-1 P_m. with P_mm = L_mm L_mm^T, P mu_o,
+        # mu_o^T P mu_o, constant, W mu_o), LRU, at most mask_cache_numel factor entries (16 MB in
+        # float64); occlusion patterns repeat within a view, so most masks are factorized once per view
         self._mask_cache: dict = {}
         self._mask_cache_numel = 0
         self.mask_cache_numel = 1 << 21
@@ -576,7 +576,8 @@ class ViewScorer:
         cnt = counts.tolist()
         zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
         # per distinct mask: the constant, P mu_o and mu_o^T P mu_o, and (marginal) the missing
-        # rows of P with the inverse Cholesky factor of P_mm
+        # rows of P premultiplied by the inverse Cholesky factor of P_mm (W), so the Schur
+        # correction (P_m. r)^T P_mm^-1 (P_m. r) is |W r|^2: one GEMM over all components
         groups = []
         start = 0
         for g, n in enumerate(cnt):
@@ -590,7 +591,7 @@ class ViewScorer:
                 continue
             n_obs = int(m_g.sum())
             miss = (~m_g).nonzero().squeeze(-1)
-            Pmm_Linv = Pmu = c_mu = None
+            W = Pmu = c_mu = Wmu = None
             if n_obs == 0:
                 const = None
             else:
@@ -598,15 +599,17 @@ class ViewScorer:
                 Pmu = torch.einsum("gde,ge->gd", self.P, mu_o)  # [G, D]
                 c_mu = (Pmu * mu_o).sum(-1)  # [G]
                 if miss.numel() and missing == "marginal":
-                    Pmm = self.P[:, miss][:, :, miss]
-                    Pmm_L = torch.linalg.cholesky(Pmm)  # [G, dm, dm]
-                    eye_m = torch.eye(miss.numel(), dtype=Pmm_L.dtype, device=Pmm_L.device).expand_as(Pmm_L)
-                    Pmm_Linv = torch.linalg.solve_triangular(Pmm_L, eye_m, upper=False)
+                    P_m = self.P[:, miss, :]  # [G, dm, D]
+                    Pmm_L = torch.linalg.cholesky(P_m[:, :, miss])  # [G, dm, dm]
+                    # W = L_mm^-1 P_m. (with zeroed observed-missing coupling handled by r_m = 0):
+                    # the Schur correction is |W r|^2
+                    W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dm, D]
+                    Wmu = torch.einsum("gad,gd->ga", W, mu_o)  # [G, dm]
                     logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
                     const = logdet_oo + n_obs * log2pi
                 else:
                     const = self.logdet + (D if missing == "paper" else n_obs) * log2pi
-            entry = (miss, Pmm_Linv, Pmu, c_mu, const)
+            entry = (miss, W, Pmu, c_mu, const, Wmu)
             groups.append((start, start + n) + entry)
             self._mask_cache[mkey] = entry
             self._mask_cache_numel += _entry_numel(entry)
@@ -634,7 +637,7 @@ class ViewScorer:
                 far = torch.maximum(x_hi - mu_c, mu_c - x_lo) >= math.pi  # [G, Dc] (unseen: False)
                 wrap = far.any(-1).nonzero().squeeze(-1)
             q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ self.Pflat.T  # [f, G]
-            for g0, g1, miss, Pmm_Linv, Pmu, c_mu, const in groups:
+            for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
                     continue
@@ -644,11 +647,9 @@ class ViewScorer:
                     continue
                 xg = xm[a - s:b - s]  # [f, D]
                 qg = q_all[a - s:b - s] - 2.0 * (xg @ Pmu.T) + c_mu  # [f, G]
-                if Pmm_Linv is not None:
+                if W is not None:
                     dm = miss.numel()
-                    P_m = self.P[:, miss, :].reshape(G * dm, D)  # [G dm, D]
-                    v = (xg @ P_m.T).reshape(b - a, G, dm) - Pmu[:, miss]  # [f, G, dm] = P_mo r_o
-                    z = torch.einsum("gab,fgb->fga", Pmm_Linv, v)
+                    z = (xg @ W.reshape(G * dm, D).T).reshape(b - a, G, dm) - Wmu  # [f, G, dm] = L_mm^-1 P_mo r_o
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
             if wrap is not None and wrap.numel():
@@ -666,21 +667,21 @@ class ViewScorer:
             r = torch.where(self.circular, wrap_angle(r), r)
         Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
         q = (Pr * r).sum(-1)  # [Gw, f]
-        for g0, g1, miss, Pmm_Linv, Pmu, c_mu, const in groups:
+        for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
             a, b = max(g0, s), min(g1, e)
             if a >= b or const is None:
                 continue
             rows = sel[a - s:b - s]
             qg = q[:, a - s:b - s]  # [Gw, fg]
-            if Pmm_Linv is not None:
-                z = torch.bmm(Pr[:, a - s:b - s][:, :, miss], Pmm_Linv[comps].transpose(-1, -2))  # [Gw, fg, dm]
+            if W is not None:
+                z = torch.bmm(r[:, a - s:b - s], W[comps].transpose(-1, -2))  # [Gw, fg, dm] = L_mm^-1 P_mo r_o
                 qg = qg - z.square().sum(-1)
             out[rows[:, None], comps[None, :]] = -0.5 * (qg.transpose(0, 1) + const[comps])
 
 
 def _entry_numel(entry) -> int:
-    """Cached factor entries of one mask of :class:`ViewScorer` (its Pmm_Linv and P mu_o)."""
-    return sum(0 if t is None else t.numel() for t in (entry[1], entry[2]))
+    """Cached factor entries of one mask of :class:`ViewScorer` (its W, P mu_o and W mu_o)."""
+    return sum(0 if t is None else t.numel() for t in (entry[1], entry[2], entry[5]))
 
 
 def _call(fn, *args, **kwargs):
@@ -762,6 +763,13 @@ class Mimesis:
         pose_hypotheses: also try the mirrored solution of the planar pose ambiguity
             (:func:`mirror_pose`) where it reprojects the static markers about as well, and keep
             the pose under which the best symbol explains the observation better.
+        mirror_screen_stride: a mirrored pose is scored in full only when it passes a cheap screen
+            (default 4; 0: no screen, every plausible mirror is scored): on every
+            ``mirror_screen_stride``-th frame, the best state's log emission over all symbols is
+            summed for each pose (a bag-of-frames score, an upper bound on what the left-to-right
+            path can reach there), in the strategy's space, but in ray space for Strategy II (the
+            longitude cut of eq 8 makes a wrong pose's per-frame scores unreliable and slow); a
+            mirror that scores below the kept pose is dropped (:meth:`mirror_screen_scores`).
         pose_refinement: rounds of :func:`refine_pose_with_motion` (0 = off): the pose is refined
             with all visible markers of the generated motion, then the sequence is imitated again
             under the refined pose.
@@ -785,7 +793,7 @@ class Mimesis:
                  smoothing: float = 0.0, pose_method: str = "planar", missing: str = "marginal",
                  cache_size: int = 64, cache_resolution: tuple[float, float] = (5e-4, 0.02),
                  min_noise_px: float = 0.5, scorer: str = "schur", pose_refinement: int = 0,
-                 pose_hypotheses: bool = True, generation: str = "viterbi",
+                 pose_hypotheses: bool = True, mirror_screen_stride: int = 4, generation: str = "viterbi",
                  recognition_noise_px: float | None = None, refine_joints: bool = False,
                  visibility_evidence: bool = True, visibility_samples: int = 16, visibility_weight: float = 1.0,
                  visibility_resolution: tuple[float, float] = (0.03, 3.0), seed: int = 0, progress: bool = False):
@@ -818,6 +826,9 @@ class Mimesis:
         self.scorer = scorer
         self.pose_refinement = int(pose_refinement)
         self.pose_hypotheses = bool(pose_hypotheses)
+        if isinstance(mirror_screen_stride, bool) or not isinstance(mirror_screen_stride, int) or mirror_screen_stride < 0:
+            raise ValueError(f"mirror_screen_stride must be an int >= 0 (0: no screen), got {mirror_screen_stride!r}")
+        self.mirror_screen_stride = int(mirror_screen_stride)
         if generation not in ("viterbi", "posterior"):
             raise ValueError(f"generation must be 'viterbi' or 'posterior', got {generation!r}")
         self.generation = generation
@@ -1368,6 +1379,35 @@ class Mimesis:
         c[0::2] = True
         return c
 
+    def mirror_screen_scores(self, uv: Tensor, visible: Tensor, T_CD: Tensor, T_mirror: Tensor,
+                             strategy: str | None = None, stride: int | None = None) -> tuple[float, float]:
+        """Bag-of-frames scores of two candidate poses of one sequence (the mirrored-pose screen).
+
+        On the frames ``0, stride, 2 stride, ...`` of ``uv [T, K, 2]`` / ``visible [T, K]``, the sum
+        of each frame's best log emission ``max_{k, n} log b_{k,n}(x_t)`` (all symbols and states,
+        visibility evidence included) under the symbols converted for ``T_CD`` and for
+        ``T_mirror`` (``[4, 4]`` each), in the strategy's space (ray space for "II").
+
+        Returns:
+            ``(score of T_CD, score of T_mirror)`` (floats, nats).
+        """
+        strategy = strategy or self.strategy
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        stride = self.mirror_screen_stride if stride is None else stride
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be an int >= 1, got {stride!r}")
+        self._check_obs(uv, visible)
+        space = "ray" if strategy == "II" else strategy
+        x, m = self.observation_features(uv[::stride].to(self.device), visible[::stride].to(self.device), space)
+        L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
+        out = []
+        for Tp in (T_CD, T_mirror):
+            syms, _, _ = self.symbols_for_view(Tp, space)
+            sc = self._score(syms, x.unsqueeze(0), m.unsqueeze(0), L, run_forward=False)
+            out.append(float(sc["log_b"][0].flatten(1).max(-1).values.sum()))
+        return out[0], out[1]
+
     # ---------------------------------------------------------------------------- imitate
     def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None) -> Imitation:
         """Recognize one observed sequence and generate its imitation.
@@ -1446,6 +1486,17 @@ class Mimesis:
                 tried[i] = rms0
                 if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, poses[i])) > 2.0:
                     cands.append((i, T1))
+        screened_out: set = set()
+        if self.mirror_screen_stride > 0 and len(cands) > len(seqs):
+            keep = cands[: len(seqs)]
+            for i, T1 in cands[len(seqs):]:
+                u, v = seqs[i]
+                s0, s1 = self.mirror_screen_scores(u, v, poses[i], T1, strategy)
+                if s1 >= s0:
+                    keep.append((i, T1))
+                else:
+                    screened_out.add(i)
+            cands = keep
         feats = [self.observation_features(u.to(self.device), v.to(self.device), strategy) for u, v in seqs]
         groups: dict = {}
         for c, (i, Tp) in enumerate(cands):
@@ -1499,7 +1550,7 @@ class Mimesis:
             if cand_ll[c] > cand_ll[chosen[i]]:
                 chosen[i] = c
         chosen_set = set(chosen)
-        mirrored = {cands[c][0] for c in range(len(seqs), len(cands))}
+        mirrored = {cands[c][0] for c in range(len(seqs), len(cands))} | screened_out
         results: list = [None] * len(seqs)
         for key, members in groups.items():
             rows = [j for j, c in enumerate(members) if c in chosen_set]
@@ -1532,6 +1583,8 @@ class Mimesis:
                     d["pose_rms_px"] = tried[i]
                 if i in mirrored:
                     d["pose_mirror_tried"] = True
+                if i in screened_out:
+                    d["pose_mirror_screened_out"] = True
                 if c >= len(seqs):
                     d["pose_mirror_chosen"] = True
                 results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
