@@ -6,11 +6,44 @@ recognizer and of training, and prints one table: overall and per-view recogniti
 conditioned joint-angle error. Then, for 3 random views with 1 px noise, how often the mirrored
 pose hypothesis is tried and chosen.
 
-Run:  python bench/view2_study.py            (about 4 minutes on 2 CPU cores)
+Last, an exemplar baseline that knows the exact projection and occlusion: every training pattern
+rendered in each paper view by `observe` (no noise), and each test observation labelled by its
+nearest one under dynamic time warping (frame cost: the mean over markers of the pixel distance,
+capped at 40 px, where both see the marker, 40 px where only one does, 0 where neither does). It
+shows how much of the second view's information an HMM could use at all.
+
+Run:  python bench/view2_study.py            (about 6 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+PENALTY_PX = 40.0
+
+
+def dtw_distances(A, B, penalty=PENALTY_PX):
+    """Length-normalized DTW distances ``[len(A), len(B)]`` between observations ``(uv [T, K, 2],
+    visible [T, K])`` (NumPy arrays), all of B at once for each item of A."""
+    TB = max(b[0].shape[0] for b in B)
+    UB = np.zeros((len(B), TB, B[0][0].shape[1], 2), np.float32)
+    VB = np.zeros((len(B), TB, B[0][0].shape[1]), bool)
+    nB = np.array([b[0].shape[0] for b in B])
+    for j, (u, v) in enumerate(B):
+        UB[j, : u.shape[0]], VB[j, : u.shape[0]] = u, v
+    out = np.empty((len(A), len(B)))
+    for i, (u, v) in enumerate(A):
+        Ta = u.shape[0]
+        both = v[None, :, None, :] & VB[:, None, :, :]  # [nB, Ta, TB, K]
+        d = np.linalg.norm(u[None, :, None] - UB[:, None], axis=-1)
+        C = (np.where(both, np.minimum(d, penalty), 0.0) + penalty * (v[None, :, None, :] ^ VB[:, None])).mean(-1)
+        D = np.full((len(B), Ta + 1, TB + 1), np.inf)
+        D[:, 0, 0] = 0.0
+        for a in range(1, Ta + 1):
+            for b in range(1, TB + 1):
+                D[:, a, b] = C[:, a - 1, b - 1] + np.minimum(np.minimum(D[:, a - 1, b], D[:, a, b - 1]), D[:, a - 1, b - 1])
+        out[i] = D[np.arange(len(B)), Ta, nB] / (Ta + nB)
+    return out
 
 
 def main():
@@ -60,7 +93,22 @@ def main():
     res = mim.imitate_batch([it["uv"] for it in ritems], [it["visible"] for it in ritems], strategy="I")
     tried = sum(bool(r.diagnostics.get("pose_mirror_tried")) for r in res)
     chosen = sum(bool(r.diagnostics.get("pose_mirror_chosen")) for r in res)
-    print(f"\nrandom:3 views, 1 px: mirrored pose tried for {tried} of {len(res)} sequences, chosen for {chosen}")
+    out = sum(bool(r.diagnostics.get("pose_mirror_screened_out")) for r in res)
+    print(f"\nrandom:3 views, 1 px: mirrored pose plausible for {tried} of {len(res)} sequences, screened out "
+          f"for {out}, chosen for {chosen}")
+
+    # the exemplar baseline: 1-NN under DTW against the training patterns rendered in the same view
+    from torchmimesis.mimesis import observe
+
+    print("\n1-NN DTW against the rendered training patterns (exemplar baseline):")
+    for v, T in enumerate(views):
+        tr = [(k, *[t.numpy() for t in observe(h, th, T, cam)]) for k, seqs in train.items() for th in seqs]
+        te = [it for it in items if int(it["view"]) == v]
+        dist = dtw_distances([(it["uv"].numpy(), it["visible"].numpy()) for it in te], [(u, w) for _, u, w in tr])
+        pred = [tr[int(j)][0] for j in dist.argmin(1)]
+        ok = sum(p == it["label"] for p, it in zip(pred, te))
+        miss = ", ".join(f"{it['label']} -> {p}" for p, it in zip(pred, te) if p != it["label"]) or "none"
+        print(f"  view {v + 1}: {ok} / {len(te)} ({100 * ok / len(te):.1f} %); misses: {miss}", flush=True)
 
 
 if __name__ == "__main__":
