@@ -4,9 +4,13 @@ Prints one table: for each of the paper's three views (and one random view) and 
 the median time of ``Mimesis.imitate`` on a 60-frame observation (pose estimation, then
 recognition over all nine symbols and generation) once the view's conversion is cached, split
 into its pose part, the recognition + generation of the kept pose, and the rest (mostly the
-mirrored-pose hypothesis: its static-marker refinement and its scoring, which is never decoded
-unless it wins), plus the one-time costs (joint -> Cartesian conversion of the symbols; per-view
-conversion on a cache miss).
+mirrored-pose hypothesis: its static-marker refinement, its bag-of-frames screen on every 4th
+frame and, if it passes, its full scoring, which is never decoded unless it wins), plus the
+one-time costs (joint -> Cartesian conversion of the symbols; on the first call of a view, every
+conversion it needs: the view, its mirror where plausible, the screen's ray space for Strategy II,
+and the visibility models, which the strategies share, so I pays them first). The mirror column
+says what became of the mirrored pose: '-' (it does not reproject the static markers about as
+well), 'screened' (dropped by the screen), 'scored' (scored in full, lost) or 'chosen'.
 
 Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
@@ -18,6 +22,16 @@ import statistics
 import time
 
 import torch
+
+
+def _mirror_state(d: dict) -> str:
+    """What happened to the mirrored pose: '-' (implausible), 'screened' (dropped by the screen),
+    'scored' (scored in full, lost) or 'chosen'."""
+    if d.get("pose_mirror_chosen"):
+        return "chosen"
+    if d.get("pose_mirror_screened_out"):
+        return "screened"
+    return "scored" if d.get("pose_mirror_tried") else "-"
 
 
 def main(argv=None):
@@ -57,10 +71,11 @@ def main(argv=None):
         uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
         for strat in ("I", "II", "ray"):
             mim._cache.clear()
+            c0 = mim.seconds_converting
             t1 = time.perf_counter()
-            r = mim.imitate(uv, vis, strategy=strat)  # cache miss: converts the view
+            r = mim.imitate(uv, vis, strategy=strat)  # cache miss: converts the view (and its mirror)
             t_first = time.perf_counter() - t1
-            conv = r.diagnostics["seconds_conversion"]
+            conv = mim.seconds_converting - c0
             tot, pose, rec = [], [], []
             for _ in range(args.repeats):
                 t1 = time.perf_counter()
@@ -72,18 +87,18 @@ def main(argv=None):
             other = [a - b - c for a, b, c in zip(tot, pose, rec)]
             rows.append((vname, strat, 1e3 * statistics.median(tot), 1e3 * statistics.median(pose),
                          1e3 * statistics.median(rec), 1e3 * statistics.median(other), 1e3 * conv, 1e3 * t_first,
-                         hit, r.label, bool(r.diagnostics.get("pose_mirror_tried", False))))
+                         hit, r.label, _mirror_state(r.diagnostics)))
     print(f"symbols: {len(symbols.names)} x {symbols.n_states} states x {symbols.n_mix} mixtures ({source}); "
           f"one-time joint->Cartesian conversion ({args.conversion}) {1e3 * t_cart:.0f} ms; {args.frames} frames, "
           f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}, "
           f"mirrored-pose hypotheses {'off' if args.no_mirror else 'on'}")
     head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}{'mirror+rest':>12}"
-            f"{'view conv ms':>13}{'1st call ms':>12}{'cached':>8}{'mirror':>8}  label")
+            f"{'conv ms':>9}{'1st call ms':>12}{'cached':>8}{'mirror':>10}  label")
     print(head)
     print("-" * len(head))
     for v, s, a, b, c, o, d, e, hit, lab, mir in rows:
-        print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{o:>12.1f}{d:>13.1f}{e:>12.1f}{str(hit):>8}"
-              f"{('tried' if mir else '-'):>8}  {lab}")
+        print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{o:>12.1f}{d:>9.1f}{e:>12.1f}{str(hit):>8}"
+              f"{mir:>10}  {lab}")
 
 
 if __name__ == "__main__":

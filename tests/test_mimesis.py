@@ -674,6 +674,7 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
     assert n_tried > 0  # the check exercised the mirrored path
     if stride:
         assert n_out > 0  # ... and the screen
+    assert mim.seconds_converting > 0 and mim.cache_misses > 0
 
 
 def _np_bag_score(mim, uv, vis, T_CD, strategy, stride):

@@ -851,6 +851,7 @@ class Mimesis:
         self._cache: dict = {}
         self.cache_hits = 0
         self.cache_misses = 0
+        self.seconds_converting = 0.0  # wall time of every view conversion so far (cache misses)
         self.names = list(symbols.names)
         self._check_symbols(symbols)
         if symbols.space == "joint":
@@ -980,7 +981,11 @@ class Mimesis:
             self._cache[ck] = self._cache.pop(ck)  # LRU: move to the end
             return self._cache[ck], key, True
         self.cache_misses += 1
+        import time
+
         from . import convert
+
+        t_start = time.perf_counter()
 
         T_view = self._key_matrix(key)
         cam_syms = _call(convert.symbols_transform, self.cartesian, T_view)
@@ -1003,6 +1008,7 @@ class Mimesis:
         self._cache[ck] = out
         while len(self._cache) > self.cache_size:
             self._cache.pop(next(iter(self._cache)))
+        self.seconds_converting += time.perf_counter() - t_start
         return out, key, False
 
     def visibility_model(self, T_CD: Tensor) -> tuple[Tensor, Tensor]:
