@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from torchmimesis.mimesis import (HEAD_RADIUS, OCCLUSION_TOL, SIGHT_MARGIN, Imitation, Mimesis, ViewScorer,
                                   body_capsules, observe, occluded, position_error_mm,
-                                  segment_segment_distance, visibility, visibility_log_probs, yaw_error_deg)
+                                  point_segment_distance, segment_segment_distance, visibility, visibility_log_probs, yaw_error_deg)
 
 F64 = torch.float64
 NAMES = ["waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip", "l_elbow", "r_elbow",
@@ -120,6 +120,59 @@ def test_segment_distance_matches_brute_force(c, kind):
     step = (float((P[1] - P[0]).norm()) + float((P[3] - P[2]).norm())) / 800
     assert d <= ref + 1e-9
     assert d >= ref - step - 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=9, max_size=9), st.sampled_from(["general", "point_q", "on_line"]))
+def test_point_segment_distance_matches_brute_force_and_the_segment_form(c, kind):
+    P = torch.tensor(c, dtype=F64).reshape(3, 3)
+    if kind == "point_q":
+        P[2] = P[1]
+    elif kind == "on_line":
+        P[0] = P[1] + 1.7 * (P[2] - P[1])
+    d = float(point_segment_distance(P[0], P[1], P[2]))
+    ref = _brute_segment_distance(P[0], P[0], P[1], P[2])
+    step = float((P[2] - P[1]).norm()) / 800
+    assert d <= ref + 1e-9 and d >= ref - step - 1e-9
+    assert d == pytest.approx(float(segment_segment_distance(P[0], P[0], P[1], P[2])), rel=1e-9, abs=1e-12)
+
+
+def test_point_segment_distance_broadcasts():
+    g = torch.Generator().manual_seed(0)
+    p, q0, q1 = (torch.randn(s, generator=g, dtype=F64) for s in ((5, 1, 3), (1, 4, 3), (1, 4, 3)))
+    d = point_segment_distance(p, q0, q1)
+    assert d.shape == (5, 4)
+    torch.testing.assert_close(d, segment_segment_distance(p, p, q0, q1), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batched_sight_and_marker_distances_equal_the_segment_forms(dtype):
+    """occluded's batched distances (dot products as matmuls) against segment_segment_distance and
+    point_segment_distance elementwise, markers 1-5 m from the camera, capsules among them, with a
+    point capsule (the head) and a marker at the camera."""
+    from torchmimesis.mimesis import _sight_and_marker_distances
+
+    g = torch.Generator().manual_seed(0)
+    T, K, C = 7, 16, 14
+    p = torch.randn(T, K, 3, generator=g, dtype=F64) * 0.5 + torch.tensor([0.0, 0.0, 3.0], dtype=F64)
+    qa = torch.randn(T, C, 3, generator=g, dtype=F64) * 0.5 + torch.tensor([0.0, 0.0, 3.0], dtype=F64)
+    qb = qa + torch.randn(T, C, 3, generator=g, dtype=F64) * 0.3
+    qb[:, 3] = qa[:, 3]  # a sphere
+    p[:, 5] = 0.0  # at the camera
+    end = p * 0.99
+    d, dm = _sight_and_marker_distances(end.to(dtype), p.to(dtype), qa.to(dtype), qb.to(dtype))
+    ref = segment_segment_distance(torch.zeros_like(end).unsqueeze(2), end.unsqueeze(2), qa.unsqueeze(1), qb.unsqueeze(1))
+    ref_m = point_segment_distance(p.unsqueeze(2), qa.unsqueeze(1), qb.unsqueeze(1))
+    atol = 1e-9 if dtype == torch.float64 else 2e-4  # metres (float32: the expanded squares at 3 m)
+    torch.testing.assert_close(d.double(), ref, rtol=0, atol=atol)
+    torch.testing.assert_close(dm.double(), ref_m, rtol=0, atol=atol)
+
+
+def test_point_segment_distance_bad_input():
+    x = torch.zeros(4, 3, dtype=F64)
+    for args, name in (((torch.zeros(4, 2), x, x), "p"), ((x, [0.0, 0, 0], x), "q0"), ((x, x, torch.zeros(())), "q1")):
+        with pytest.raises(ValueError, match=f"{name} must be a"):
+            point_segment_distance(*args)
 
 
 def test_occlusion_matches_brute_force_sight_lines(camera):

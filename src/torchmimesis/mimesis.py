@@ -56,6 +56,7 @@ __all__ = [
     "visibility_log_probs",
     "body_capsules",
     "segment_segment_distance",
+    "point_segment_distance",
     "Mimesis",
     "Imitation",
     "ViewScorer",
@@ -152,6 +153,78 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
     cp = p0 + d1 * s.unsqueeze(-1)
     cq = q0 + d2 * t.unsqueeze(-1)
     return (cp - cq).norm(dim=-1)
+
+
+def point_segment_distance(p: Tensor, q0: Tensor, q1: Tensor, eps: float = 1e-12) -> Tensor:
+    """Distance from points ``p`` to segments ``[q0, q1]`` (batched, broadcasting).
+
+    The special case of :func:`segment_segment_distance` with a point as first segment (the same
+    result, about a third of its work): the projection parameter ``t = (p - q0).d / |d|^2`` clamped
+    to ``[0, 1]``; a segment shorter than ``eps`` times the squared scale is its first end.
+
+    Args:
+        p: ``[..., 3]`` points; q0, q1: ``[..., 3]`` segment ends (broadcast against ``p``).
+
+    Returns:
+        ``[...]`` distances.
+    """
+    for name, t in (("p", p), ("q0", q0), ("q1", q1)):
+        if not isinstance(t, Tensor) or t.dim() < 1 or t.shape[-1] != 3:
+            raise ValueError(f"point_segment_distance: {name} must be a [..., 3] tensor, got "
+                             f"{list(t.shape) if isinstance(t, Tensor) else type(t).__name__}")
+    d = q1 - q0
+    r = p - q0
+    e = (d * d).sum(-1)
+    scale = torch.maximum(e, (r * r).sum(-1))
+    seg = e > torch.clamp(eps * scale, min=torch.finfo(e.dtype).tiny)
+    t = ((r * d).sum(-1) / torch.where(seg, e, torch.ones_like(e))).clamp(0, 1) * seg
+    return (r - d * t.unsqueeze(-1)).norm(dim=-1)
+
+
+def _sight_and_marker_distances(end: Tensor, p: Tensor, qa: Tensor, qb: Tensor, eps: float = 1e-12):
+    """Distances of every capsule axis ``[qa, qb]`` (``[T, C, 3]``) to every sight segment from the
+    origin to ``end`` and to every marker ``p`` (``[T, K, 3]`` each): ``([T, K, C], [T, K, C])``.
+
+    :func:`segment_segment_distance` (first segment from the origin) and
+    :func:`point_segment_distance`, with every dot product between a marker and a capsule as one
+    batched matmul and the rest on scalars (the squared distance expanded), instead of
+    ``[T, K, C, 3]`` elementwise tensors. Tested against both.
+    """
+    d2 = qb - qa  # [T, C, 3]
+    e = (d2 * d2).sum(-1).unsqueeze(1)  # [1 T, 1, C]
+    qq = (qa * qa).sum(-1).unsqueeze(1)
+    f = -(d2 * qa).sum(-1).unsqueeze(1)  # d2 . (p0 - q0) with p0 = 0
+    a = (end * end).sum(-1).unsqueeze(-1)  # [T, K, 1]
+    b = torch.bmm(end, d2.transpose(1, 2))  # [T, K, C]
+    c = -torch.bmm(end, qa.transpose(1, 2))  # d1 . (p0 - q0)
+    tiny = torch.finfo(a.dtype).tiny
+    thr = torch.clamp(eps * torch.maximum(torch.maximum(a, e), qq), min=tiny)
+    seg_p, seg_q = a > thr, e > thr
+    one = torch.ones((), dtype=a.dtype, device=a.device)
+    a_safe, e_safe = torch.where(seg_p, a, one), torch.where(seg_q, e, one)
+    denom = a * e - b * b
+    denom_ok = denom > eps * a * e
+    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, one)).clamp(0, 1), 0.0 * denom)
+    t = (b * s + f) / e_safe
+    s_t0 = (-c / a_safe).clamp(0, 1)
+    s_t1 = ((b - c) / a_safe).clamp(0, 1)
+    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
+    t = t.clamp(0, 1)
+    s = torch.where(seg_q, s, s_t0)
+    t = torch.where(seg_q, t, 0.0 * t)
+    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
+    s = torch.where(seg_p, s, 0.0 * s)
+    # |s d1 - qa - t d2|^2
+    dd = s * s * a + qq + t * t * e + 2.0 * s * c - 2.0 * s * t * b - 2.0 * t * f
+    d_sight = dd.clamp_min(0.0).sqrt()
+    # marker to axis: r = p - qa
+    pq = torch.bmm(p, qa.transpose(1, 2))  # [T, K, C]
+    rr = ((p * p).sum(-1).unsqueeze(-1) - 2.0 * pq + qq).clamp_min(0.0)
+    rd = torch.bmm(p, d2.transpose(1, 2)) + f  # r . d2
+    seg = e > torch.clamp(eps * torch.maximum(e, rr), min=tiny)
+    tm = (rd / torch.where(seg, e, one)).clamp(0, 1) * seg
+    d_marker = (rr - 2.0 * tm * rd + tm * tm * e).clamp_min(0.0).sqrt()
+    return d_sight, d_marker
 
 
 def _marker_index(humanoid, m) -> int:
@@ -260,7 +333,7 @@ def body_capsules(humanoid):
     r_t = torch.tensor(radii, dtype=dt, device=dev)
     trunk = torch.tensor([n.startswith("trunk") or n == "head" for n in cap_names], dtype=torch.bool, device=dev)
     sp_ = static_pts.unsqueeze(1)  # [S, 1, 3]
-    d_rest = segment_segment_distance(sp_, sp_, pts[a_t].unsqueeze(0), pts[b_t].unsqueeze(0))  # [S, C]
+    d_rest = point_segment_distance(sp_, pts[a_t].unsqueeze(0), pts[b_t].unsqueeze(0))  # [S, C]
     inside = d_rest < r_t + SIGHT_MARGIN
     for j, k in enumerate(sidx):
         attached[k, trunk] = inside[j, trunk]
@@ -303,10 +376,7 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
     qb = pts[:, capsules["b"]]
     dist_m = p_C.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [T, K, 1]
     end = p_C * (1.0 - margin / dist_m).clamp_min(0.0)  # shortened sight segment end
-    zero = torch.zeros_like(end)
-    d = segment_segment_distance(zero.unsqueeze(2), end.unsqueeze(2), qa.unsqueeze(1), qb.unsqueeze(1))  # [T,K,C]
-    pm = p_C.unsqueeze(2)
-    d_marker = segment_segment_distance(pm, pm, qa.unsqueeze(1), qb.unsqueeze(1))  # marker to capsule axis
+    d, d_marker = _sight_and_marker_distances(end, p_C, qa, qb)  # [T, K, C] each
     blocked = d < (capsules["radius"] - tol)
     # a marker inside (touching) a capsule is not hidden by it: the crude capsules overlap where
     # body parts touch (a hand on the hip, an elbow at the trunk)
