@@ -1089,7 +1089,7 @@ class Mimesis:
         once per neighbourhood of views and shared by the strategies: a cached model is reused for
         a view whose position and angles all lie within ``visibility_resolution`` (metres,
         degrees) of the view it was computed for (seen-probabilities change slowly with the view,
-        and one view costs about 0.1-0.4 s of occlusion tests on a CPU core).
+        and one view costs about 0.05-0.15 s of occlusion tests on a CPU core).
         """
         from .rigid import matrix_to_pose
 
