@@ -103,6 +103,38 @@ SIGHT_MARGIN = 0.02
 OCCLUSION_TOL = 1e-3
 
 
+def _closest_parameters(a: Tensor, b: Tensor, c: Tensor, e: Tensor, f: Tensor, rr: Tensor, eps: float):
+    """Ericson's closest-point parameters ``(s, t)`` of segments ``p0 + s d1`` and ``q0 + t d2`` from
+    their dot products: ``a = d1.d1``, ``b = d1.d2``, ``c = d1.r``, ``e = d2.d2``, ``f = d2.r``,
+    ``rr = r.r`` with ``r = p0 - q0`` (broadcasting), branch-free; degenerate (point) and parallel
+    segments handled."""
+    # a segment is a point when its squared length is below eps times the squared scale of the
+    # configuration (relative, so sub-micron segments far from anything else are still segments)
+    scale = torch.maximum(torch.maximum(a, e), rr)
+    thr = torch.clamp(eps * scale, min=torch.finfo(scale.dtype).tiny)
+    seg_p = a > thr
+    seg_q = e > thr
+    one = torch.ones((), dtype=scale.dtype, device=scale.device)
+    a_safe = torch.where(seg_p, a, one)
+    e_safe = torch.where(seg_q, e, one)
+    denom = a * e - b * b
+    denom_ok = denom > eps * a * e
+    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, one)).clamp(0, 1), 0.0 * denom)
+    t = (b * s + f) / e_safe
+    # clamp t and recompute s where t left [0, 1]
+    s_t0 = (-c / a_safe).clamp(0, 1)
+    s_t1 = ((b - c) / a_safe).clamp(0, 1)
+    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
+    t = t.clamp(0, 1)
+    # degenerate second segment (a point): t = 0, s from the projection of q0
+    s = torch.where(seg_q, s, s_t0)
+    t = torch.where(seg_q, t, 0.0 * t)
+    # degenerate first segment: s = 0, t from the projection of p0
+    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
+    s = torch.where(seg_p, s, 0.0 * s)
+    return s, t
+
+
 def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps: float = 1e-12) -> Tensor:
     """Shortest distance between segments ``[p0, p1]`` and ``[q0, q1]`` (batched, broadcasting).
 
@@ -126,30 +158,7 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
     f = (d2 * r).sum(-1)
     c = (d1 * r).sum(-1)
     b = (d1 * d2).sum(-1)
-    # a segment is a point when its squared length is below eps times the squared scale of the
-    # configuration (relative, so sub-micron segments far from anything else are still segments)
-    scale = torch.maximum(torch.maximum(a, e), (r * r).sum(-1))
-    thr = torch.clamp(eps * scale, min=torch.finfo(a.dtype).tiny)
-    seg_p = a > thr
-    seg_q = e > thr
-    a_safe = torch.where(seg_p, a, torch.ones_like(a))
-    e_safe = torch.where(seg_q, e, torch.ones_like(e))
-    denom = a * e - b * b
-    denom_ok = denom > eps * a * e
-    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, torch.ones_like(denom))).clamp(0, 1),
-                    torch.zeros_like(denom))
-    t = (b * s + f) / e_safe
-    # clamp t and recompute s where t left [0, 1]
-    s_t0 = (-c / a_safe).clamp(0, 1)
-    s_t1 = ((b - c) / a_safe).clamp(0, 1)
-    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
-    t = t.clamp(0, 1)
-    # degenerate second segment (a point): t = 0, s from the projection of q0
-    s = torch.where(seg_q, s, s_t0)
-    t = torch.where(seg_q, t, torch.zeros_like(t))
-    # degenerate first segment: s = 0, t from the projection of p0
-    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
-    s = torch.where(seg_p, s, torch.zeros_like(s))
+    s, t = _closest_parameters(a, b, c, e, f, (r * r).sum(-1), eps)
     cp = p0 + d1 * s.unsqueeze(-1)
     cq = q0 + d2 * t.unsqueeze(-1)
     return (cp - cq).norm(dim=-1)
@@ -191,29 +200,15 @@ def _sight_and_marker_distances(end: Tensor, p: Tensor, qa: Tensor, qb: Tensor, 
     ``[T, K, C, 3]`` elementwise tensors. Tested against both.
     """
     d2 = qb - qa  # [T, C, 3]
-    e = (d2 * d2).sum(-1).unsqueeze(1)  # [1 T, 1, C]
+    e = (d2 * d2).sum(-1).unsqueeze(1)  # [T, 1, C]
     qq = (qa * qa).sum(-1).unsqueeze(1)
     f = -(d2 * qa).sum(-1).unsqueeze(1)  # d2 . (p0 - q0) with p0 = 0
     a = (end * end).sum(-1).unsqueeze(-1)  # [T, K, 1]
     b = torch.bmm(end, d2.transpose(1, 2))  # [T, K, C]
     c = -torch.bmm(end, qa.transpose(1, 2))  # d1 . (p0 - q0)
+    s, t = _closest_parameters(a, b, c, e, f, qq, eps)
     tiny = torch.finfo(a.dtype).tiny
-    thr = torch.clamp(eps * torch.maximum(torch.maximum(a, e), qq), min=tiny)
-    seg_p, seg_q = a > thr, e > thr
     one = torch.ones((), dtype=a.dtype, device=a.device)
-    a_safe, e_safe = torch.where(seg_p, a, one), torch.where(seg_q, e, one)
-    denom = a * e - b * b
-    denom_ok = denom > eps * a * e
-    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, one)).clamp(0, 1), 0.0 * denom)
-    t = (b * s + f) / e_safe
-    s_t0 = (-c / a_safe).clamp(0, 1)
-    s_t1 = ((b - c) / a_safe).clamp(0, 1)
-    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
-    t = t.clamp(0, 1)
-    s = torch.where(seg_q, s, s_t0)
-    t = torch.where(seg_q, t, 0.0 * t)
-    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
-    s = torch.where(seg_p, s, 0.0 * s)
     # |s d1 - qa - t d2|^2
     dd = s * s * a + qq + t * t * e + 2.0 * s * c - 2.0 * s * t * b - 2.0 * t * f
     d_sight = dd.clamp_min(0.0).sqrt()
