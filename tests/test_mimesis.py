@@ -651,6 +651,44 @@ def test_generation_options_and_pose_refinement(small_setup):
         Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], generation="mode")
 
 
+def test_refine_joints_map_equals_scipy_least_squares_on_its_objective(camera):
+    """refine_joints_map minimizes |proj(T fk(theta)) - uv|^2 / sigma^2 over the visible markers
+    plus the prior's Mahalanobis term, per frame: against scipy's least_squares on that objective
+    (hidden markers, one with a NaN pixel, carry no residual)."""
+    from scipy.optimize import least_squares
+
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import refine_joints_map
+    from torchmimesis.rigid import pose_to_matrix
+
+    h = Humanoid.default()
+    T = pose_to_matrix(torch.tensor([0.1, 0.2, 2.5, -60.0, 8.0, 3.0], dtype=F64))
+    g = torch.Generator().manual_seed(4)
+    Tn, J = 3, h.n_joints
+    mu = 0.15 * torch.randn(Tn, J, generator=g, dtype=F64)
+    A = torch.randn(Tn, J, J, generator=g, dtype=F64) * 0.05
+    C = A @ A.transpose(-1, -2) + 0.01 * torch.eye(J, dtype=F64)
+    th_true = mu + 0.05 * torch.randn(Tn, J, generator=g, dtype=F64)
+    uv = camera.project(h.marker_positions(th_true) @ T[:3, :3].T + T[:3, 3]) \
+        + torch.randn(Tn, h.n_markers, 2, generator=g, dtype=F64)
+    vis = torch.rand(Tn, h.n_markers, generator=g) > 0.25
+    uv[0, 3] = float("nan")  # a hidden marker whose pixel is unknown
+    vis[0, 3] = False
+    got = refine_joints_map(mu.clone(), uv, vis, T, h, camera, mu, C, noise_px=1.0, iterations=30)
+    lo, hi = (v.numpy() for v in h.joint_limits)
+    for t in range(Tn):
+        Lp = np.linalg.cholesky(np.linalg.inv(C[t].numpy()))  # P = Lp Lp^T
+        o = vis[t].numpy()
+
+        def resid(q):
+            pc = h.marker_positions(torch.from_numpy(q)[None])[0] @ T[:3, :3].T + T[:3, 3]
+            r_img = (camera.project(pc).numpy() - uv[t].numpy())[o].ravel()
+            return np.concatenate([r_img, Lp.T @ (q - mu[t].numpy())])
+
+        ref = least_squares(resid, mu[t].numpy(), bounds=(lo, hi), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        np.testing.assert_allclose(got[t].numpy(), ref.x, atol=1e-6)
+
+
 def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera):
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.pose import mirror_pose, planar_pose
@@ -753,7 +791,6 @@ def test_mirror_screen_scores_match_reference_and_bound_the_forward_loglik(small
     """mirror_screen_scores against an independent reference (another scorer, the visibility term
     written out), for I and ray (and II, screened in ray space); the score is an upper bound on
     every symbol's forward log-likelihood of the subsampled sequence."""
-    from torchmimesis.inference import forward
     from torchmimesis.pose import mirror_pose
     from torchmimesis.simulate import random_views
 

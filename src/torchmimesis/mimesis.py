@@ -1702,6 +1702,7 @@ def refine_joints_map(theta0: Tensor, uv: Tensor, visible: Tensor, T_CD: Tensor,
     th = theta0.clone()
     J = th.shape[-1]
     K = humanoid.n_markers
+    zero = torch.zeros((), dtype=dt, device=th.device)
 
     def proj(pc):
         try:
@@ -1715,14 +1716,9 @@ def refine_joints_map(theta0: Tensor, uv: Tensor, visible: Tensor, T_CD: Tensor,
         u0 = proj(pC)  # [T, K, 2]
         if not bool(torch.isfinite(u0[visible]).all()):
             break
-        # d proj / d pC by central differences, [T, K, 2, 3]
-        eps = 1e-6
-        cols = []
-        for a in range(3):
-            e = torch.zeros(3, dtype=dt, device=th.device)
-            e[a] = eps
-            cols.append((proj(pC + e) - proj(pC - e)) / (2 * eps))
-        dP = torch.stack(cols, -1)
+        # hidden markers carry no residual: zero them (one behind the camera projects to NaN)
+        u0 = torch.where(visible.unsqueeze(-1), u0, zero)
+        dP = torch.where(visible[..., None, None], camera.project_jacobian(pC), zero)  # [T, K, 2, 3]
         try:
             JD = humanoid.marker_jacobian(th, method="analytic")
         except TypeError:

@@ -701,14 +701,7 @@ def robust_mean_pose(Ts: Tensor) -> Tensor:
     keep = dev <= torch.clamp(3 * mad, min=0.01)
     if not bool(keep.any()):
         keep = torch.ones_like(keep)
-    R = Ts[keep, :3, :3].mean(0)
-    U, _, Vh = torch.linalg.svd(R)
-    dfix = torch.ones(3, dtype=R.dtype, device=R.device)
-    dfix[2] = torch.sign(torch.det(U @ Vh))
-    out = torch.eye(4, dtype=Ts.dtype, device=Ts.device)
-    out[:3, :3] = U @ torch.diag(dfix) @ Vh
-    out[:3, 3] = t[keep].mean(0)
-    return out
+    return make_transform(nearest_rotation(Ts[keep, :3, :3].mean(0)), t[keep].mean(0))
 
 
 def _static_mean_pixels(uv: Tensor, visible: Tensor, humanoid, dtype=None):
@@ -831,10 +824,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
             break
         else:
             lam *= 10
-    out = torch.eye(4, dtype=dt, device=T0.device)
-    U_, _, Vh = torch.linalg.svd(R)
-    out[:3, :3] = U_ @ Vh
-    out[:3, 3] = t
+    out = make_transform(nearest_rotation(R), t)
     if return_rms:
         pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
         sq = (proj(pc) - U[is_static]).square().sum(-1) * count_w[is_static].square()

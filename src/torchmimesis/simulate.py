@@ -110,8 +110,6 @@ def split_dataset(dataset: dict, train_fraction: float = 2.0 / 3.0, seed: int = 
     return train, test
 
 
-
-
 def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int = 20, seed: int = 0,
                   device="cpu", progress: bool = True, meta: dict | None = None,
                   reg_covar: float = REG_COVAR, max_jump: int = MAX_JUMP):
@@ -191,7 +189,6 @@ def load_or_train(config: dict, train: dict, device="cpu", progress: bool = True
 
 def paper_views(dtype=torch.float64, device="cpu") -> Tensor:
     """``[3, 4, 4]``: the paper's three demonstrator poses as T_CD."""
-
     return pose_to_matrix(torch.tensor(PAPER_VIEWS, dtype=dtype, device=device))
 
 
