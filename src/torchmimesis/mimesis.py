@@ -1471,13 +1471,15 @@ class Mimesis:
         self._check_obs(uv, visible)
         space = "ray" if strategy == "II" else strategy
         x, m = self.observation_features(uv[::stride].to(self.device), visible[::stride].to(self.device), space)
+        return self._bag_score(x, m, T_CD, space), self._bag_score(x, m, T_mirror, space)
+
+    def _bag_score(self, x: Tensor, m: Tensor, T_CD: Tensor, space: str) -> float:
+        """``sum_t max_{k, n} log b_{k,n}(x_t)`` of features ``x``/``m [T, D]`` in ``space`` under
+        the symbols converted for ``T_CD`` (the mirror screen's score)."""
+        syms, _, _ = self.symbols_for_view(T_CD, space)
         L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
-        out = []
-        for Tp in (T_CD, T_mirror):
-            syms, _, _ = self.symbols_for_view(Tp, space)
-            sc = self._score(syms, x.unsqueeze(0), m.unsqueeze(0), L, run_forward=False)
-            out.append(float(sc["log_b"][0].flatten(1).max(-1).values.sum()))
-        return out[0], out[1]
+        sc = self._score(syms, x.unsqueeze(0), m.unsqueeze(0), L, run_forward=False)
+        return float(sc["log_b"][0].flatten(1).max(-1).values.sum())
 
     # ---------------------------------------------------------------------------- imitate
     def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None) -> Imitation:
@@ -1547,87 +1549,101 @@ class Mimesis:
         # whole observation better wins (the limbs decide). Every candidate is only scored (the
         # forward algorithm); the Viterbi path and the generation run for the winners alone.
         cands = [(i, poses[i]) for i in range(len(seqs))]
-        tried: dict = {}
+        static_rms: dict = {}  # each sequence's static-marker reprojection RMS under its estimate
         if self.pose_hypotheses and estimated:
             for i, (u, v) in enumerate(seqs):
                 _, rms0 = refine_pose_with_motion(poses[i], u, v, None, self.humanoid, self.camera,
                                                   noise_px=self.noise_px, iterations=0, return_rms=True)
                 T1, rms1 = refine_pose_with_motion(mirror_pose(poses[i]), u, v, None, self.humanoid, self.camera,
                                                    noise_px=self.noise_px, iterations=6, return_rms=True)
-                tried[i] = rms0
+                static_rms[i] = rms0
                 if rms1 < 1.5 * rms0 + 2.0 * max(self.noise_px, 0.1) and float(yaw_error_deg(T1, poses[i])) > 2.0:
                     cands.append((i, T1))
+        feats = [self.observation_features(u.to(self.device), v.to(self.device), strategy) for u, v in seqs]
+        entries: list = []  # one per view: its candidates, converted symbols and scores
+        where: dict = {}  # candidate -> (entry, row)
+
+        def score(cidx):
+            """Score the candidates ``cidx``, those that share a view in one batch (no forward pass)."""
+            by_view: dict = {}
+            for c in cidx:
+                by_view.setdefault(self.view_key(cands[c][1]), []).append(c)
+            for key, members in by_view.items():
+                t1 = time.perf_counter()
+                syms, _, hit = self.symbols_for_view(cands[members[0]][1], strategy)
+                t_conv = time.perf_counter() - t1
+                t2 = time.perf_counter()
+                fm = [feats[cands[c][0]] for c in members]
+                Lm = torch.tensor([f[0].shape[0] for f in fm], dtype=torch.long, device=self.device)
+                x = torch.zeros(len(members), int(Lm.max()), fm[0][0].shape[-1], dtype=self.dtype, device=self.device)
+                m = torch.zeros(x.shape, dtype=torch.bool, device=self.device)
+                for j, (xf, mf) in enumerate(fm):
+                    x[j, : xf.shape[0]] = xf
+                    m[j, : mf.shape[0]] = mf
+                sc = self._score(syms, x, m, Lm, run_forward=False)
+                for j, c in enumerate(members):
+                    where[c] = (len(entries), j)
+                entries.append({"key": key, "members": members, "syms": syms, "hit": hit, "t_conv": t_conv,
+                                "sc": sc, "t_score": time.perf_counter() - t2})
+
+        score(range(len(seqs)))  # the kept poses first: the mirror screen reads their emissions
+        mirrors = list(range(len(seqs), len(cands)))
         screened_out: set = set()
-        if self.mirror_screen_stride > 0 and len(cands) > len(seqs):
-            keep = cands[: len(seqs)]
-            for i, T1 in cands[len(seqs):]:
-                u, v = seqs[i]
-                s0, s1 = self.mirror_screen_scores(u, v, poses[i], T1, strategy)
-                if s1 >= s0:
-                    keep.append((i, T1))
+        if self.mirror_screen_stride > 0 and mirrors:
+            st = self.mirror_screen_stride
+            space = "ray" if strategy == "II" else strategy
+            keep = []
+            for c in mirrors:
+                i, T1 = cands[c]
+                if space == strategy:  # the kept pose's every st-th frame, from its full scoring
+                    e, j = where[i]
+                    sc0 = entries[e]["sc"]
+                    s0 = float(sc0["log_b"][j, : int(sc0["lengths"][j]) : st].flatten(1).max(-1).values.sum())
+                    xs, ms = feats[i][0][::st], feats[i][1][::st]
+                else:
+                    u, v = seqs[i]
+                    xs, ms = self.observation_features(u[::st].to(self.device), v[::st].to(self.device), space)
+                    s0 = self._bag_score(xs, ms, poses[i], space)
+                if self._bag_score(xs, ms, T1, space) >= s0:
+                    keep.append(c)
                 else:
                     screened_out.add(i)
-            cands = keep
-        feats = [self.observation_features(u.to(self.device), v.to(self.device), strategy) for u, v in seqs]
-        groups: dict = {}
-        for c, (i, Tp) in enumerate(cands):
-            groups.setdefault(self.view_key(Tp), []).append(c)
-        scored: dict = {}
-        cand_ll: list = [None] * len(cands)
-        for key, members in groups.items():
-            t1 = time.perf_counter()
-            syms, _, hit = self.symbols_for_view(cands[members[0]][1], strategy)
-            t_conv = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            fm = [feats[cands[c][0]] for c in members]
-            Lm = torch.tensor([f[0].shape[0] for f in fm], dtype=torch.long, device=self.device)
-            Tm = int(Lm.max())
-            D = fm[0][0].shape[-1]
-            x = torch.zeros(len(members), Tm, D, dtype=self.dtype, device=self.device)
-            m = torch.zeros(len(members), Tm, D, dtype=torch.bool, device=self.device)
-            for j, (xf, mf) in enumerate(fm):
-                x[j, : xf.shape[0]] = xf
-                m[j, : mf.shape[0]] = mf
-            sc = self._score(syms, x, m, Lm, run_forward=False)
-            scored[key] = [syms, hit, t_conv, sc, time.perf_counter() - t2]
+            mirrors = keep
+        score(mirrors)
         # one forward pass over every candidate of every view (the pass is a loop over frames)
         t2 = time.perf_counter()
-        pending = [key for key in groups if scored[key][3]["loglik"] is None]
+        pending = [e for e in entries if e["sc"]["loglik"] is None]
         if pending:
             from .inference import forward
 
-            if len(pending) == 1:
-                sc = scored[pending[0]][3]
-                sc["loglik"] = forward(sc["log_b"], self.log_pi, self.log_A, sc["lengths"])[1]
-            else:
-                lbs = [scored[key][3]["log_b"] for key in pending]
-                Tm = max(lb.shape[1] for lb in lbs)
-                lb_all = torch.cat([torch.nn.functional.pad(lb, (0, 0, 0, 0, 0, Tm - lb.shape[1])) for lb in lbs])
-                len_all = torch.cat([scored[key][3]["lengths"] for key in pending])
-                ll_all = forward(lb_all, self.log_pi, self.log_A, len_all)[1]
-                start = 0
-                for key, lb in zip(pending, lbs):
-                    scored[key][3]["loglik"] = ll_all[start:start + lb.shape[0]]
-                    start += lb.shape[0]
-        t_fw = (time.perf_counter() - t2) / max(len(cands), 1)
-        for key, members in groups.items():
-            scored[key][4] += t_fw * len(members)
-            best = scored[key][3]["loglik"].max(-1).values.tolist()
-            for j, c in enumerate(members):
-                cand_ll[c] = best[j]
+            lbs = [e["sc"]["log_b"] for e in pending]
+            Tm = max(lb.shape[1] for lb in lbs)
+            lb_all = torch.cat([torch.nn.functional.pad(lb, (0, 0, 0, 0, 0, Tm - lb.shape[1])) for lb in lbs])
+            ll_all = forward(lb_all, self.log_pi, self.log_A, torch.cat([e["sc"]["lengths"] for e in pending]))[1]
+            start = 0
+            for e, lb in zip(pending, lbs):
+                e["sc"]["loglik"] = ll_all[start:start + lb.shape[0]]
+                start += lb.shape[0]
+        t_fw = (time.perf_counter() - t2) / max(len(where), 1)
+        cand_ll: dict = {}
+        for e in entries:
+            e["t_score"] += t_fw * len(e["members"])
+            for c, best in zip(e["members"], e["sc"]["loglik"].max(-1).values.tolist()):
+                cand_ll[c] = best
         chosen = list(range(len(seqs)))  # the candidate kept for each sequence
-        for c in range(len(seqs), len(cands)):
+        for c in mirrors:
             i = cands[c][0]
             if cand_ll[c] > cand_ll[chosen[i]]:
                 chosen[i] = c
         chosen_set = set(chosen)
-        mirrored = {cands[c][0] for c in range(len(seqs), len(cands))} | screened_out
+        plausible = {cands[c][0] for c in range(len(seqs), len(cands))}  # screened out or not
         results: list = [None] * len(seqs)
-        for key, members in groups.items():
+        for e in entries:
+            key, members = e["key"], e["members"]
             rows = [j for j, c in enumerate(members) if c in chosen_set]
             if not rows:
                 continue
-            syms, hit, t_conv, sc, t_score = scored[key]
+            syms, hit, t_conv, sc, t_score = e["syms"], e["hit"], e["t_conv"], e["sc"], e["t_score"]
             t2 = time.perf_counter()
             sel = None if len(rows) == len(members) else torch.tensor(rows, dtype=torch.long, device=self.device)
             index, loglik, states, th_c, th_p, prior = self._generate(syms, sc, sel)
@@ -1650,9 +1666,9 @@ class Mimesis:
                           "seconds_pose": t_pose / len(seqs), "seconds_conversion": t_conv,
                           "seconds_recognition_generation": t_run / len(members),
                           "log_likelihood": float(loglik[j, index[j]])})
-                if i in tried:
-                    d["pose_rms_px"] = tried[i]
-                if i in mirrored:
+                if i in static_rms:
+                    d["pose_rms_px"] = static_rms[i]
+                if i in plausible:
                     d["pose_mirror_tried"] = True
                 if i in screened_out:
                     d["pose_mirror_screened_out"] = True
