@@ -92,6 +92,13 @@ def main(argv=None):
           f"one-time joint->Cartesian conversion ({args.conversion}) {1e3 * t_cart:.0f} ms; {args.frames} frames, "
           f"noise {args.noise_px:g} px, {args.threads} thread(s), median of {args.repeats}, "
           f"mirrored-pose hypotheses {'off' if args.no_mirror else 'on'}")
+    vt = []
+    for _ in range(5):
+        t1 = time.perf_counter()
+        mim._visibility_model(views[2])  # the occlusion tests of every Gaussian's samples, one view
+        vt.append(time.perf_counter() - t1)
+    print(f"visibility model of one view ({mim.visibility_samples} samples x {symbols.n_states * symbols.n_mix * len(symbols.names)} "
+          f"Gaussians, paper view 3): {1e3 * statistics.median(vt):.0f} ms (median of 5)")
     head = (f"{'view':<9}{'strategy':<9}{'imitate ms':>11}{'pose ms':>9}{'recog+gen ms':>13}{'mirror+rest':>12}"
             f"{'conv ms':>9}{'1st call ms':>12}{'cached':>8}{'mirror':>10}  label")
     print(head)

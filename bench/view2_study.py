@@ -12,7 +12,7 @@ nearest one under dynamic time warping (frame cost: the mean over markers of the
 capped at 40 px, where both see the marker, 40 px where only one does, 0 where neither does). It
 shows how much of the second view's information an HMM could use at all.
 
-Run:  python bench/view2_study.py            (about 6 minutes on 2 CPU cores)
+Run:  python bench/view2_study.py            (about 9 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 
@@ -20,6 +20,15 @@ import numpy as np
 import torch
 
 PENALTY_PX = 40.0
+
+
+def _mirrored(theta):
+    """A joint trajectory ``[T, 20]`` mirrored left-right: the sides swapped in the anatomical
+    joint table of ``data.semantic_to_columns`` (same meaning on both sides)."""
+    from torchmimesis.data import _SEMANTIC_SIGN, semantic_to_columns
+
+    sign = torch.tensor(_SEMANTIC_SIGN, dtype=theta.dtype)
+    return semantic_to_columns((theta.reshape(theta.shape[0], 2, 10) * sign).flip(1))
 
 
 def dtw_distances(A, B, penalty=PENALTY_PX):
@@ -50,7 +59,7 @@ def main():
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
-    from torchmimesis.simulate import (BUNDLED_CONFIG, REG_COVAR, bundled_config, evaluate, load_dataset,
+    from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, evaluate, load_dataset,
                                        load_or_train, observe_dataset, parse_views, split_dataset, train_symbols)
 
     torch.manual_seed(0)
@@ -72,13 +81,16 @@ def main():
         ("no visibility evidence", bundled, {"visibility_evidence": False}),
         ("visibility weight 3", bundled, {"visibility_weight": 3.0}),
         ("256 visibility samples", bundled, {"visibility_samples": 256}),
-        ("recognition_noise_px 8", bundled, {"recognition_noise_px": 8.0}),
         ("Monte Carlo conversion", bundled, {"conversion": "monte_carlo"}),
     ]
+    for rn in (8.0, 16.0, 32.0, 64.0):
+        variants.append((f"recognition_noise_px {rn:g}", bundled, {"recognition_noise_px": rn}))
     for seed in (1, 2, 3):
         variants.append((f"EM seed {seed}", train_symbols(train, seed=seed, progress=False), {}))
     variants.append(("reg_covar 3e-2", train_symbols(train, reg_covar=3e-2, progress=False), {}))
-    variants.append(("5 mixtures", train_symbols(train, n_mix=5, reg_covar=REG_COVAR, progress=False), {}))
+    variants.append(("5 mixtures", train_symbols(train, n_mix=5, progress=False), {}))
+    mirrored = {k: v + [_mirrored(th) for th in v] for k, v in train.items()}
+    variants.append(("+ left-right mirror images", train_symbols(mirrored, progress=False), {}))
     print(f"{'variant':<28}{'recognition %':>14}{'view 1 %':>10}{'view 2 %':>10}{'view 3 %':>10}{'joint deg':>11}")
     for name, syms, kw in variants:
         m = run(syms, **kw)
@@ -100,15 +112,27 @@ def main():
     # the exemplar baseline: 1-NN under DTW against the training patterns rendered in the same view
     from torchmimesis.mimesis import observe
 
-    print("\n1-NN DTW against the rendered training patterns (exemplar baseline):")
+    print("\n1-NN DTW against the rendered training patterns (exemplar baseline); 'no arms': the elbow and "
+          "wrist markers left out of both sides:")
+    arms = [h.marker_names.index(n) for n in ("l_elbow", "r_elbow", "l_wrist", "r_wrist")]
+
+    def no_arms(u, w):
+        w = w.copy()
+        w[:, arms] = False
+        return u, w
+
     for v, T in enumerate(views):
         tr = [(k, *[t.numpy() for t in observe(h, th, T, cam)]) for k, seqs in train.items() for th in seqs]
         te = [it for it in items if int(it["view"]) == v]
-        dist = dtw_distances([(it["uv"].numpy(), it["visible"].numpy()) for it in te], [(u, w) for _, u, w in tr])
-        pred = [tr[int(j)][0] for j in dist.argmin(1)]
-        ok = sum(p == it["label"] for p, it in zip(pred, te))
-        miss = ", ".join(f"{it['label']} -> {p}" for p, it in zip(pred, te) if p != it["label"]) or "none"
-        print(f"  view {v + 1}: {ok} / {len(te)} ({100 * ok / len(te):.1f} %); misses: {miss}", flush=True)
+        obs = [(it["uv"].numpy(), it["visible"].numpy()) for it in te]
+        for tag, f in (("all markers", lambda u, w: (u, w)), ("no arms", no_arms)):
+            dist = dtw_distances([f(*o) for o in obs], [f(u, w) for _, u, w in tr])
+            pred = [tr[int(j)][0] for j in dist.argmin(1)]
+            ok = sum(p == it["label"] for p, it in zip(pred, te))
+            sq = [p == "squat" for p, it in zip(pred, te) if it["label"] == "squat"]
+            miss = ", ".join(f"{it['label']} -> {p}" for p, it in zip(pred, te) if p != it["label"]) or "none"
+            print(f"  view {v + 1}, {tag:<11}: {ok} / {len(te)} ({100 * ok / len(te):.1f} %), squats {sum(sq)} / "
+                  f"{len(sq)}; misses: {miss}", flush=True)
 
 
 if __name__ == "__main__":
