@@ -1,7 +1,8 @@
-"""Moment propagation and proto-symbol conversions (convert.py).
+"""Proto-symbol conversions between spaces (convert.py).
 
-References are independent of the code under test: closed forms for affine maps, big plain
-Monte Carlo runs, finite differences, sample moments of transformed samples.
+References are independent of the code under test: closed forms for affine and rigid maps, big
+plain Monte Carlo runs (propagate.py, tested on its own in test_propagate.py), finite
+differences, sample moments of transformed samples.
 """
 import math
 
@@ -11,27 +12,15 @@ from hypothesis import given, settings, strategies as st
 
 from torchmimesis import convert as cv
 from torchmimesis.convert import (
-    batched_jacobian, check_rigid, propagate_linearized, propagate_monte_carlo,
-    propagate_unscented, symbols_to_cartesian, symbols_to_image, symbols_to_spherical,
-    symbols_transform, convert_for_view,
+    symbols_to_cartesian, symbols_to_image, symbols_to_spherical, symbols_transform, convert_for_view,
 )
+from torchmimesis.propagate import propagate_monte_carlo
 
 F64 = torch.float64
 
 
 def gen(seed):
     return torch.Generator().manual_seed(seed)
-
-
-def spd(G, J, scale, seed, dtype=F64):
-    g = gen(seed)
-    A = torch.randn(G, J, J, generator=g, dtype=dtype)
-    return scale * (A @ A.mT / J + 0.2 * torch.eye(J, dtype=dtype))
-
-
-def polar(x):
-    """(r, a) -> (r cos a, r sin a): the classic map where linearization fails at large variance."""
-    return torch.stack([x[..., 0] * torch.cos(x[..., 1]), x[..., 0] * torch.sin(x[..., 1])], -1)
 
 
 def rel(a, b):
@@ -102,173 +91,6 @@ def joint_symbols(humanoid, K=2, N=2, M=1, var=0.015, seed=0):
     covars = var * (0.7 * corr + 0.3 * torch.eye(J, dtype=F64))
     return make_symbols(means, covars)
 
-
-# --------------------------------------------------------------------------------------------
-# pure propagation
-# --------------------------------------------------------------------------------------------
-
-@settings(max_examples=15, deadline=None)
-@given(G=st.integers(1, 4), J=st.integers(1, 6), D=st.integers(1, 7), seed=st.integers(0, 10_000),
-       method=st.sampled_from(["jacobian", "monte_carlo", "unscented"]))
-def test_affine_maps_are_exact_for_every_method(G, J, D, seed, method):
-    g = gen(seed)
-    A = torch.randn(D, J, generator=g, dtype=F64)
-    b = torch.randn(D, generator=g, dtype=F64)
-    m = torch.randn(G, J, generator=g, dtype=F64)
-    C = spd(G, J, 0.5, seed + 1)
-    f = lambda x: x @ A.T + b  # noqa: E731
-    mu, Sigma, cross = cv.propagate(f, m, C, method, n_samples=J + 5, generator=gen(seed + 2))
-    torch.testing.assert_close(mu, m @ A.T + b, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(Sigma, A @ C @ A.T, rtol=1e-9, atol=1e-10)
-    torch.testing.assert_close(cross, C @ A.T, rtol=1e-9, atol=1e-10)   # Cov(theta, x) = Sigma A^T
-
-
-def test_plain_monte_carlo_matches_the_sample_moments_closed_form():
-    # without moment matching the estimator is eq 13-14 on the particles: for an affine map its
-    # moments are A m_s + b, A S_s A^T with the particles' own sample moments (recomputed here).
-    G, J, D, S = 3, 4, 5, 50
-    A = torch.randn(D, J, generator=gen(0), dtype=F64)
-    m = torch.randn(G, J, generator=gen(1), dtype=F64)
-    C = spd(G, J, 1.0, 2)
-    mu, Sigma, cross, (theta, y) = propagate_monte_carlo(lambda x: x @ A.T, m, C, S, gen(3), moment_match=False,
-                                                         return_particles=True)
-    ms = theta.mean(1)
-    tc = theta - ms[:, None]
-    Ss = tc.mT @ tc / S                                       # 1/nS as in eq 14
-    torch.testing.assert_close(mu, ms @ A.T)
-    torch.testing.assert_close(Sigma, A @ Ss @ A.T)
-    torch.testing.assert_close(cross, Ss @ A.T)
-    assert (ms - m).abs().max() > 1e-6                          # it really is plain sampling
-
-
-def test_linearized_equals_monte_carlo_at_small_covariance():
-    m = torch.tensor([[1.0, 0.3], [2.0, -1.0]], dtype=F64)
-    C = spd(2, 2, 1e-4, 0)
-    ref = propagate_monte_carlo(polar, m, C, 20_000, gen(0))
-    lin = propagate_linearized(polar, m, C)
-    for a, b in zip(lin, ref):
-        assert rel(a, b) < 0.02
-
-
-def test_unscented_beats_linearization_at_large_covariance_on_a_known_map():
-    m = torch.tensor([[1.0, 0.3]], dtype=F64)
-    C = torch.diag(torch.tensor([0.02, 0.5], dtype=F64))[None]
-    # closed form for r ~ N(m_r, s_r), a ~ N(m_a, s_a) independent: E[cos a] = e^{-s_a/2} cos m_a
-    e = math.exp(-0.25)
-    true_mu = torch.tensor([[e * math.cos(0.3), e * math.sin(0.3)]], dtype=F64)
-    ref_mu, ref_S, ref_c = propagate_monte_carlo(polar, m, C, 200_000, gen(1), moment_match=False)
-    torch.testing.assert_close(ref_mu, true_mu, atol=5e-3, rtol=0)
-    lin = propagate_linearized(polar, m, C)
-    ut = propagate_unscented(polar, m, C)
-    for k, ref in enumerate((ref_mu, ref_S, ref_c)):
-        if k == 0:
-            assert (ut[0] - true_mu).norm() < 0.5 * (lin[0] - true_mu).norm()
-        assert (ut[k] - ref).norm() < (0.5 if k == 0 else 0.8) * (lin[k] - ref).norm()
-
-
-def test_batched_jacobian_matches_finite_differences_and_falls_back_without_vmap():
-    x = torch.randn(6, 3, generator=gen(0), dtype=F64)
-    W = torch.randn(4, 3, generator=gen(1), dtype=F64)
-    f = lambda z: torch.sin(z @ W.T) * z[:, :1]  # noqa: E731
-    Jac = batched_jacobian(f, x)
-    eps = 1e-6
-    fd = torch.stack([(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=F64)], -1)
-    torch.testing.assert_close(Jac, fd, rtol=1e-6, atol=1e-8)
-
-    class NoVmap(torch.autograd.Function):   # old-style Function: vmap (is_grads_batched) refuses it
-        @staticmethod
-        def forward(ctx, z):
-            ctx.save_for_backward(z)
-            return z ** 3
-
-        @staticmethod
-        def backward(ctx, g):
-            (z,) = ctx.saved_tensors
-            return 3 * z ** 2 * g
-
-    Jac2 = batched_jacobian(NoVmap.apply, x)
-    torch.testing.assert_close(Jac2, torch.diag_embed(3 * x ** 2))
-
-
-def test_monte_carlo_is_seeded_chunk_independent_and_bounded():
-    m = torch.randn(5, 2, generator=gen(0), dtype=F64)
-    C = spd(5, 2, 0.1, 1)
-    seen = []
-
-    def f(x):
-        seen.append(x.shape[0])
-        return polar(x)
-    a = propagate_monte_carlo(f, m, C, 300, gen(7), chunk_size=100)
-    assert max(seen) <= 100
-    seen.clear()
-    b = propagate_monte_carlo(f, m, C, 300, gen(7), chunk_size=10_000)
-    assert len(seen) == 1
-    for x, y in zip(a, b):
-        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-14)
-    c = propagate_monte_carlo(f, m, C, 300, gen(8))
-    assert (c[0] - a[0]).abs().max() > 0
-
-
-def test_unscented_sigma_points_and_weights():
-    m = torch.randn(2, 3, generator=gen(0), dtype=F64)
-    C = spd(2, 3, 1.0, 1)
-    pts, wm, wc = cv.sigma_points(m, C, alpha=0.5, beta=2.0, kappa=1.0)
-    assert pts.shape == (2, 7, 3)
-    torch.testing.assert_close(wm.sum(), torch.tensor(1.0, dtype=F64))
-    torch.testing.assert_close(torch.einsum("s,gsj->gj", wm, pts), m)
-    d = pts - m[:, None]
-    torch.testing.assert_close(torch.einsum("s,gsj,gsk->gjk", wc[1:], d[:, 1:], d[:, 1:]), C)
-
-
-def test_psd_sqrt_handles_singular_covariances():
-    v = torch.randn(2, 5, 1, generator=gen(0), dtype=F64)
-    C = v @ v.mT                                  # rank 1
-    L = cv.psd_sqrt(C)
-    torch.testing.assert_close(L @ L.mT, C, atol=1e-12, rtol=1e-10)
-
-
-# --------------------------------------------------------------------------------------------
-# bad inputs of the pure functions
-# --------------------------------------------------------------------------------------------
-
-def test_bad_gaussian_shapes():
-    m = torch.zeros(3, 2, dtype=F64)
-    with pytest.raises(ValueError, match=r"covars must be \[G, J, J\]"):
-        propagate_linearized(polar, m, torch.zeros(3, 3, 3, dtype=F64))
-    with pytest.raises(ValueError, match=r"means must be \[G, J\]"):
-        propagate_unscented(polar, m[0], torch.zeros(2, 2, dtype=F64))
-    with pytest.raises(ValueError, match="dtype and device"):
-        propagate_monte_carlo(polar, m, torch.eye(2, dtype=torch.float32).expand(3, 2, 2), 10)
-    with pytest.raises(ValueError, match="finite"):
-        propagate_linearized(polar, m * float("nan"), torch.eye(2, dtype=F64).expand(3, 2, 2))
-
-
-def test_bad_method_and_samples():
-    m, C = torch.zeros(1, 2, dtype=F64), torch.eye(2, dtype=F64)[None]
-    with pytest.raises(ValueError, match="method must be one of"):
-        cv.propagate(polar, m, C, "taylor")
-    with pytest.raises(ValueError, match="n_samples must be an int >= 2"):
-        propagate_monte_carlo(polar, m, C, 1)
-    with pytest.raises(ValueError, match="moment_match needs n_samples > J"):
-        propagate_monte_carlo(polar, m, C, 2)
-    with pytest.raises(ValueError, match="chunk_size"):
-        propagate_monte_carlo(polar, m, C, 10, chunk_size=0)
-    with pytest.raises(ValueError, match="alpha"):
-        propagate_unscented(polar, m, C, alpha=0.0)
-    with pytest.raises(ValueError, match="must map"):
-        propagate_linearized(lambda x: x.sum(), m, C)
-
-
-@pytest.mark.parametrize("T,msg", [
-    (torch.eye(3, dtype=F64), r"\[4, 4\]"),
-    (torch.diag(torch.tensor([2.0, 2.0, 2.0, 1.0], dtype=F64)), "R\\^T R"),
-    (torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=F64)), "det R = -1"),
-    (torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]], dtype=F64), "last row"),
-    (torch.full((4, 4), float("nan"), dtype=F64), "finite"),
-])
-def test_non_rigid_transforms_are_refused(T, msg):
-    with pytest.raises(ValueError, match=msg):
-        check_rigid(T)
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,6 +293,30 @@ def test_views_without_a_cache_agree_with_the_cached_particles(humanoid, camera)
         assert rel(other.cross_covars, cached.cross_covars) < 0.05
 
 
+def test_the_particle_cache_is_never_used_stale(humanoid, camera):
+    """The cache belongs to the exact means tensor it was made with: moving the set to another
+    dtype (and back), or editing its means in place, drops it; the view then propagates the
+    moments and says so (``cached`` False). The same dtype and device keep it."""
+    sym = joint_symbols(humanoid, K=1, N=1, var=1e-3, seed=9)
+    cart = symbols_to_cartesian(sym, humanoid, "monte_carlo", n_samples=200, generator=gen(0))
+    assert cv.get_cache(cart) is not None
+    assert cv.get_cache(cart.to(dtype=F64)) is not None                 # no-op move keeps it
+    cart.to(dtype=torch.float32)
+    assert cv.get_cache(cart) is None
+    cart.to(dtype=F64)                                                   # back: still stale
+    assert cv.get_cache(cart) is None
+    cam = symbols_transform(cart, view())
+    assert cv.get_cache(cam) is None
+    assert symbols_to_image(cam, camera, n_samples=300, generator=gen(1)).meta["conversions"][-1]["cached"] is False
+    cart2 = symbols_to_cartesian(sym, humanoid, "unscented")
+    cam2 = symbols_transform(cart2, view())
+    assert cv.get_cache(cam2) is not None
+    with torch.no_grad():
+        cam2.means.add_(0.01)                                            # in place: stale too
+    assert cv.get_cache(cam2) is None
+    assert symbols_to_image(cam2, camera).meta["conversions"][-1]["cached"] is False
+
+
 def test_ray_and_spherical_forms(humanoid):
     sym = joint_symbols(humanoid, K=1, N=2, var=1e-4, seed=7)
     T = view(yaw=0.5)
@@ -554,9 +400,9 @@ def test_transform_that_is_not_rigid_is_refused(humanoid):
     cart = symbols_to_cartesian(joint_symbols(humanoid, K=1, N=1), humanoid)
     T = view()
     T[:3, :3] *= 1.1
-    with pytest.raises(ValueError, match="T_CD must be rigid"):
+    with pytest.raises(ValueError, match="T_CD: not a rigid transform"):
         symbols_transform(cart, T)
-    with pytest.raises(ValueError, match=r"T_CD must be a \[4, 4\]"):
+    with pytest.raises(ValueError, match=r"T_CD: expected a \[4, 4\]"):
         symbols_transform(cart, view()[None])
 
 
@@ -565,7 +411,7 @@ def test_dtype_mismatches_are_refused(humanoid):
     with pytest.raises(ValueError, match="humanoid is torch.float32.*symbols are torch.float64"):
         symbols_to_cartesian(sym, humanoid.to(dtype=torch.float32))
     cart = symbols_to_cartesian(sym, humanoid)
-    with pytest.raises(ValueError, match="T_CD has dtype torch.float32"):
+    with pytest.raises(ValueError, match="T_CD: dtype torch.float32 does not match"):
         symbols_transform(cart, view().float())
 
 

@@ -7,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from torchmimesis.rigid import (check_rigid, invert_transform, matrix_to_pose, nearest_rotation,
-                                pose_to_matrix, transform_points, yaw_error_deg)
+                                pose_to_matrix, position_error, position_error_mm, skew,
+                                transform_points, yaw_error_deg)
 
 F64 = torch.float64
 
@@ -136,3 +137,76 @@ def test_bad_shapes():
         transform_points(torch.zeros(3, 3, dtype=F64), torch.zeros(3, dtype=F64))
     with pytest.raises(TypeError):
         pose_to_matrix(torch.zeros(6, dtype=torch.long))
+
+
+@pytest.mark.parametrize("T,msg", [
+    (torch.eye(3, dtype=F64), r"T_CD: expected a \[4, 4\]"),
+    (torch.eye(4, dtype=F64)[None], r"T_CD: expected a \[4, 4\]"),
+    (torch.diag(torch.tensor([2.0, 2.0, 2.0, 1.0], dtype=F64)), "R\\^T R"),
+    (torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=F64)), "det R = -1"),
+    (torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]], dtype=F64), "last row"),
+    (torch.full((4, 4), float("nan"), dtype=F64), "finite"),
+])
+def test_non_rigid_transforms_are_refused(T, msg):
+    with pytest.raises(ValueError, match=msg):
+        check_rigid(T, "T_CD", batched=False)
+
+
+def test_check_rigid_batched_dtype_device_and_type():
+    T = pose_to_matrix(torch.tensor([[0, 0, 1, 10, 0, 0], [0.1, 0, 2, -30, 20, 5]], dtype=F64))
+    assert check_rigid(T) is T                                   # [B, 4, 4] accepted by default
+    bad = T.clone()
+    bad[1, :3, :3] *= 1.1
+    with pytest.raises(ValueError, match="T: not a rigid transform"):
+        check_rigid(bad)
+    with pytest.raises(ValueError, match=r"T: expected shape \[\.\.\., 4, 4\]"):
+        check_rigid(torch.eye(3, dtype=F64))
+    with pytest.raises(ValueError, match="T_CD: dtype torch.float32 does not match"):
+        check_rigid(T[0].float(), "T_CD", dtype=F64)
+    with pytest.raises(ValueError, match="T_CD: on meta"):
+        check_rigid(torch.eye(4, dtype=F64, device="meta"), "T_CD", device="cpu")
+    with pytest.raises(TypeError, match="T_CD: expected a torch.Tensor"):
+        check_rigid([[1.0, 0, 0, 0]] * 4, "T_CD")
+    with pytest.raises(TypeError, match="T: expected a floating-point tensor"):
+        check_rigid(torch.eye(4, dtype=torch.long))
+    # the tolerance: a 1e-5 deviation passes at atol=1e-4, not at the float64 default 1e-6
+    near = T[0].clone()
+    near[0, 0] += 1e-5
+    check_rigid(near, atol=1e-4)
+    with pytest.raises(ValueError, match="tolerance 1e-06"):
+        check_rigid(near)
+
+
+def test_skew_is_the_cross_product_matrix():
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(4, 5, 3, generator=g, dtype=F64)
+    v = torch.randn(4, 5, 3, generator=g, dtype=F64)
+    K = skew(w)
+    assert K.shape == (4, 5, 3, 3)
+    torch.testing.assert_close((K @ v[..., None])[..., 0], torch.linalg.cross(w, v), rtol=0, atol=1e-15)
+    torch.testing.assert_close(K.transpose(-1, -2), -K, rtol=0, atol=0)
+    x, y, z = 1.0, 2.0, 3.0
+    assert skew(torch.tensor([x, y, z], dtype=F64)).tolist() == [[0, -z, y], [z, 0, -x], [-y, x, 0]]
+    # exp(skew(a k)) is the rotation by angle a about the unit axis k (scipy's rotation vector)
+    k = torch.tensor([1.0, -2.0, 0.5], dtype=F64)
+    rv = 0.7 * k / k.norm()
+    torch.testing.assert_close(torch.matrix_exp(skew(rv)),
+                               torch.tensor(Rotation.from_rotvec(rv.numpy()).as_matrix()), rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match=r"w: expected shape \[\.\.\., 3\]"):
+        skew(torch.zeros(4, dtype=F64))
+    with pytest.raises(TypeError, match="w"):
+        skew([1.0, 2.0, 3.0])
+
+
+def test_position_error_mm_closed_form():
+    a = pose_to_matrix(_pose(0.1, 0.2, 1.0, 30, 10, 0))
+    b = pose_to_matrix(_pose(0.1 + 0.003, 0.2 - 0.004, 1.0, -60, 0, 5))   # a 3-4-5 triangle: 5 mm
+    assert abs(float(position_error_mm(a, b)) - 5.0) < 1e-10
+    assert abs(float(position_error(a, b)) - 0.005) < 1e-13
+    batch = torch.stack([a, b])
+    torch.testing.assert_close(position_error_mm(batch, a.expand(2, 4, 4)),
+                               torch.tensor([0.0, 5.0], dtype=F64), rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match=r"T_true: expected shape"):
+        position_error_mm(a, torch.eye(3, dtype=F64))
+    with pytest.raises(TypeError, match="T_est"):
+        position_error_mm([0.0], a)

@@ -49,7 +49,8 @@ from __future__ import annotations
 import torch
 
 __all__ = ["pose_to_matrix", "matrix_to_pose", "transform_points", "invert_transform",
-           "check_rigid", "yaw_error_deg", "position_error", "nearest_rotation", "make_transform",
+           "check_rigid", "skew", "yaw_error_deg", "position_error", "position_error_mm",
+           "nearest_rotation", "make_transform",
            "R0_PROFILE", "PAPER_VIEWS"]
 
 #: Rotation of the demonstrator standing upright in profile (alpha = beta = gamma = 0):
@@ -160,13 +161,32 @@ def invert_transform(T: torch.Tensor) -> torch.Tensor:
     return make_transform(Rt, -(Rt @ T[..., :3, 3:])[..., 0])
 
 
-def check_rigid(T: torch.Tensor, name: str = "T", atol: float | None = None) -> torch.Tensor:
-    """Raise ValueError unless T [..., 4, 4] is a finite proper rigid transform.
+def check_rigid(T: torch.Tensor, name: str = "T", *, dtype: torch.dtype | None = None, device=None,
+                batched: bool = True, atol: float | None = None) -> torch.Tensor:
+    """Raise unless T is a finite proper rigid transform; return T unchanged.
 
-    Checks: last row (0, 0, 0, 1), R^T R = I and det R = +1, within `atol` (default 1e-6 for
-    float64, 1e-4 for lower precision). Returns T unchanged.
+    Args:
+        T: ``[..., 4, 4]`` (``[4, 4]`` only when ``batched=False``), floating point.
+        name: the argument's name in the error messages.
+        dtype, device: when given, T must have them (a view and the symbols it converts, say).
+        batched: accept leading batch dimensions.
+        atol: tolerance of the checks below (default 1e-6 for float64, 1e-4 for lower precision).
+
+    Checks: last row (0, 0, 0, 1), R^T R = I and det R = +1, within `atol`.
+
+    Raises:
+        TypeError: T is not a floating-point tensor.
+        ValueError: wrong shape, dtype or device, NaN or inf, or not rigid (the message says
+            what was found).
     """
+    if not batched and isinstance(T, torch.Tensor) and T.shape != (4, 4):
+        raise ValueError(f"{name}: expected a [4, 4] homogeneous transform, got shape {list(T.shape)}")
     _check_tensor(T, name, (4, 4))
+    if dtype is not None and T.dtype != dtype:
+        raise ValueError(f"{name}: dtype {T.dtype} does not match the expected {dtype}; pass "
+                         f"{name}.to({dtype})")
+    if device is not None and T.device != torch.device(device):
+        raise ValueError(f"{name}: on {T.device} but {torch.device(device)} is expected")
     if not bool(torch.isfinite(T).all()):
         raise ValueError(f"{name}: expected a finite rigid transform, found NaN or inf")
     if atol is None:
@@ -181,7 +201,7 @@ def check_rigid(T: torch.Tensor, name: str = "T", atol: float | None = None) -> 
     if orth.numel() and float(orth.max()) > atol:
         problems.append(f"R^T R deviates from the identity by up to {float(orth.max()):.3g}")
     if det.numel() and float((det - 1).abs().max()) > atol:
-        problems.append(f"det R is {float(det.flatten()[(det - 1).abs().flatten().argmax()]):.6g}")
+        problems.append(f"det R = {float(det.flatten()[(det - 1).abs().flatten().argmax()]):.6g}")
     if row.numel() and float(row.max()) > atol:
         problems.append(f"the last row deviates from (0, 0, 0, 1) by up to {float(row.max()):.3g}")
     if problems:
@@ -189,6 +209,22 @@ def check_rigid(T: torch.Tensor, name: str = "T", atol: float | None = None) -> 
                          + f" (tolerance {atol:g}); need a proper rotation (R^T R = I, det R = +1) "
                          "and last row (0, 0, 0, 1)")
     return T
+
+
+def skew(w: torch.Tensor) -> torch.Tensor:
+    """The cross-product matrix: ``skew(w) @ v = w x v``.
+
+    Args:
+        w: ``[..., 3]``.
+
+    Returns:
+        ``[..., 3, 3]`` ``[[0, -w_z, w_y], [w_z, 0, -w_x], [-w_y, w_x, 0]]``; differentiable.
+    """
+    _check_tensor(w, "w", (3,))
+    x, y, z = w.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([torch.stack([o, -z, y], -1), torch.stack([z, o, -x], -1),
+                        torch.stack([-y, x, o], -1)], -2)
 
 
 def nearest_rotation(M: torch.Tensor) -> torch.Tensor:
@@ -220,3 +256,9 @@ def position_error(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(T_est[..., :3, 3] - T_true[..., :3, 3], dim=-1)
 
 
+
+
+def position_error_mm(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
+    """Distance between the estimated and the true waist positions in {C}, in millimetres
+    (Table I): [..., 4, 4] -> [...], `position_error` times 1000."""
+    return position_error(T_est, T_true) * 1000.0
