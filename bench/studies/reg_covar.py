@@ -1,4 +1,4 @@
-"""Benchmark: choosing the EM covariance regularization on a validation split (no test data).
+"""Study: choosing the EM covariance regularization on a validation split (no test data).
 
 The training split of ``torchmimesis simulate`` (a seeded two-thirds of each motion's patterns)
 is split again (seed 1) into a fitting part (two-thirds) and a validation part; proto-symbols are
@@ -8,8 +8,8 @@ recognition rate and conditioned joint-angle error per ``reg_covar``. The test s
 ``simulate`` is never touched, so the value chosen here (``simulate.REG_COVAR``) is not fitted to
 the figures ``simulate`` reports.
 
-Run:  python bench/reg_covar.py                                   # synthetic, paper views, no noise
-      python bench/reg_covar.py --data ../shared/data/mdb --views random:5 --noise-px 1
+Run:  python bench/studies/reg_covar.py                              # synthetic, paper views, no noise
+      python bench/studies/reg_covar.py --data path/to/mdb --views random:5 --noise-px 1
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ import torch
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=None, help="motion folder (default: the synthetic nine motions)")
+    ap.add_argument("--data", default=None, help="a .beh motion folder (default: the synthetic nine motions)")
     ap.add_argument("--views", default="paper", help="'paper' or 'random:N' (default paper)")
     ap.add_argument("--noise-px", type=float, default=0.0)
     ap.add_argument("--values", default="1e-3,3e-3,1e-2,3e-2", help="comma-separated reg_covar values")

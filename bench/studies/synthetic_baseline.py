@@ -8,22 +8,19 @@ the motion whose training mean is nearest:
 * ``best single joint``: the same with one joint's mean only, for the joint that does best.
 
 A static posture summary that separated the classes would make recognition trivial; the
-synthetic set is built so that no single joint's mean does. The real mdb set (when present)
-is printed for comparison. Usage::
+synthetic set is built so that no single joint's mean does. A real motion folder given with
+``--data`` (the paper's mdb set: seven motions of ``.beh`` files) is printed beside it. Usage::
 
-    python bench/synthetic_baseline.py [--seed 0] [--splits 20] [--data ../shared/data/mdb]
+    python bench/studies/synthetic_baseline.py [--seed 0] [--splits 20] [--data path/to/mdb]
 """
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-
-from torchmimesis.data import load_motion_dir, synthetic_motions  # noqa: E402
+from torchmimesis.data import load_motion_dir, synthetic_motions
 
 
 def pattern_means(dataset):
@@ -72,12 +69,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--splits", type=int, default=20)
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "mdb"))
+    ap.add_argument("--data", default=None, help="a real .beh motion folder to print beside the synthetic set")
     a = ap.parse_args(argv)
     rows = []
     syn = synthetic_motions(seed=a.seed)
     rows.append((f"synthetic (seed {a.seed})", syn))
-    if Path(a.data).is_dir():
+    if a.data is not None:
+        if not Path(a.data).is_dir():
+            ap.error(f"--data: {a.data!r} is not a folder")
         rows.append(("real mdb", load_motion_dir(a.data)))
     print(f"{'dataset':22s} {'classes':>7s} {'patterns':>8s} {'chance':>7s} {'all joints':>10s} "
           f"{'best joint':>10s} {'(column)':>8s} {'median joint':>12s}")
