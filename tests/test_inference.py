@@ -7,14 +7,13 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 import torchmimesis.inference as inference
-from torchmimesis.inference import backward, forward, posteriors, viterbi
+from torchmimesis.inference import backward, forward, log_likelihood, posteriors, viterbi
 
-MODES = [None, "band", "dense"]  # automatic, and each transition kernel forced
+MODES = [None, "band", "dense"]  # automatic, and each transition kernel chosen explicitly
 
 
 @pytest.fixture(params=MODES, ids=["auto", "band", "dense"])
-def mode(request, monkeypatch):
-    monkeypatch.setattr(inference, "_FORCE", request.param)
+def mode(request):
     return request.param
 
 NINF = -math.inf
@@ -72,14 +71,10 @@ def _brute(log_b, log_pi, log_A, lengths):
        seed=st.integers(0, 10_000), ltr=st.booleans(), pad=st.booleans())
 def test_against_brute_force(B, T, K, N, seed, ltr, pad):
     for m in MODES:
-        inference._FORCE = m
-        try:
-            _check_brute_force(B, T, K, N, seed, ltr, pad)
-        finally:
-            inference._FORCE = None
+        _check_brute_force(B, T, K, N, seed, ltr, pad, m)
 
 
-def _check_brute_force(B, T, K, N, seed, ltr, pad):
+def _check_brute_force(B, T, K, N, seed, ltr, pad, mode):
     g = torch.Generator().manual_seed(seed + 1)
     log_pi, log_A = _random_model(K, N, seed, left_to_right=ltr)
     log_b = torch.randn(B, T, K, N, generator=g, dtype=torch.float64) * 2
@@ -91,12 +86,14 @@ def _check_brute_force(B, T, K, N, seed, ltr, pad):
     else:
         lengths = torch.full((B,), T)
     ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
-    la, ll = forward(log_b, log_pi, log_A, lengths)
+    la, ll = forward(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(ll, ll_ref, rtol=1e-10, atol=1e-10)
-    none, ll_only = forward(log_b, log_pi, log_A, lengths, return_alpha=False)
+    none, ll_only = forward(log_b, log_pi, log_A, lengths, return_alpha=False, kernel=mode)
     assert none is None
     torch.testing.assert_close(ll_only, ll_ref, rtol=1e-10, atol=1e-10)
-    lg, xi, ll2 = posteriors(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(log_likelihood(log_b, log_pi, log_A, lengths, kernel=mode), ll_ref,
+                               rtol=1e-10, atol=1e-10)
+    lg, xi, ll2 = posteriors(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(ll2, ll_ref, rtol=1e-10, atol=1e-10)
     finite = torch.isfinite(ll_ref)
     gam = torch.exp(lg)
@@ -105,7 +102,7 @@ def _check_brute_force(B, T, K, N, seed, ltr, pad):
     torch.testing.assert_close(xi * finite[..., None, None], xi_ref * finite[..., None, None],
                                rtol=1e-9, atol=1e-10)
     assert torch.all(xi[:, ~torch.isfinite(log_A)] == 0)
-    path, best = viterbi(log_b, log_pi, log_A, lengths)
+    path, best = viterbi(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(best, best_ref, rtol=1e-10, atol=1e-10)
     assert torch.equal(path[finite], path_ref[finite])
     # padding conventions
@@ -121,8 +118,8 @@ def test_backward_last_frame_zero_and_identity(mode):
     log_pi, log_A = _random_model(2, 3, 0)
     log_b = torch.randn(3, 6, 2, 3, dtype=torch.float64)
     lengths = torch.tensor([6, 4, 1])
-    la, ll = forward(log_b, log_pi, log_A, lengths)
-    lbeta = backward(log_b, log_A, lengths)
+    la, ll = forward(log_b, log_pi, log_A, lengths, kernel=mode)
+    lbeta = backward(log_b, log_A, lengths, kernel=mode)
     for b, L in enumerate(lengths.tolist()):
         assert torch.all(lbeta[b, L - 1] == 0)
         for t in range(L):
@@ -136,8 +133,8 @@ def test_masked_emissions_brute_force(mode):
     log_b[0, 2] = 0.0  # frame fully masked: contributes 0 for every state
     lengths = torch.tensor([5, 3])
     ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
-    torch.testing.assert_close(forward(log_b, log_pi, log_A, lengths)[1], ll_ref)
-    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths)
+    torch.testing.assert_close(forward(log_b, log_pi, log_A, lengths, kernel=mode)[1], ll_ref)
+    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(lg.exp(), gamma_ref)
     torch.testing.assert_close(xi, xi_ref)
 
@@ -152,11 +149,11 @@ def test_impossible_sequence_left_to_right(mode):
     log_b[0, 2, 0, :2] = NINF  # seq 0: only state 2 may emit frame 2 (reachable: 0, 1, 2)
     log_b[1, 1, 0, :2] = NINF  # seq 1: only state 2 may emit frame 1 (unreachable in one step)
     lengths = torch.tensor([4, 2])
-    _, ll = forward(log_b, log_pi, log_A, lengths)
+    _, ll = forward(log_b, log_pi, log_A, lengths, kernel=mode)
     ll_ref = _brute(log_b, log_pi, log_A, lengths)[0]
     torch.testing.assert_close(ll, ll_ref)
     assert ll[1, 0] == NINF and torch.isfinite(ll[0, 0])
-    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths)
+    lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths, kernel=mode)
     assert torch.isfinite(xi).all() and torch.all(xi[1] == 0)
     assert not torch.isnan(lg).any()
 
@@ -178,7 +175,7 @@ def test_underflow_fallback_matches_logsumexp(mode):
     log_b[0, 3:, 0, :2] = -1000.0  # later only states 2/3 explain the data
     for dt in (torch.float32, torch.float64):
         lb, lp, lA = log_b.to(dt), log_pi.to(dt), log_A.to(dt)
-        ll = forward(lb, lp, lA)[1]
+        ll = forward(lb, lp, lA, kernel=mode)[1]
         # reference: plain logsumexp recursion in float64
         a = lp.double()[0] + lb.double()[0, 0, 0]
         for t in range(1, T):
@@ -186,7 +183,7 @@ def test_underflow_fallback_matches_logsumexp(mode):
         ref = torch.logsumexp(a, 0)
         assert torch.isfinite(ll).all()
         torch.testing.assert_close(ll[0, 0].double(), ref, rtol=1e-5, atol=1e-3)
-        lbeta = backward(lb, lA)
+        lbeta = backward(lb, lA, kernel=mode)
         torch.testing.assert_close(torch.logsumexp(lbeta[0, 0, 0].double() + lp.double()[0]
                                                    + lb.double()[0, 0, 0], 0), ref, rtol=1e-5, atol=1e-3)
 
@@ -227,13 +224,13 @@ def test_gradients_finite_and_equal_gamma(mode):
     lengths = torch.tensor([5, 3])
     log_b = lb.clone().requires_grad_(True)
     lA = log_A.clone().requires_grad_(True)
-    _, ll = forward(log_b, log_pi, lA, lengths)
+    _, ll = forward(log_b, log_pi, lA, lengths, kernel=mode)
     ll.sum().backward()
     assert torch.isfinite(log_b.grad).all()
-    lg, xi, _ = posteriors(lb, log_pi, log_A, lengths)
+    lg, xi, _ = posteriors(lb, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(log_b.grad, lg.exp())
     lb2 = lb.clone().requires_grad_(True)
-    forward(lb2, log_pi, log_A, lengths, return_alpha=False)[1].sum().backward()
+    forward(lb2, log_pi, log_A, lengths, return_alpha=False, kernel=mode)[1].sum().backward()
     torch.testing.assert_close(lb2.grad, lg.exp())
     finite_A = torch.isfinite(log_A)
     torch.testing.assert_close(torch.where(finite_A, lA.grad, 0.0), xi.sum(0))
@@ -241,8 +238,8 @@ def test_gradients_finite_and_equal_gamma(mode):
     # initial-state identity on an ergodic model (finite log_pi)
     log_pi2, log_A2 = _random_model(2, 3, 6)
     lp = log_pi2.clone().requires_grad_(True)
-    forward(lb, lp, log_A2, lengths)[1].sum().backward()
-    lg2 = posteriors(lb, log_pi2, log_A2, lengths)[0]
+    forward(lb, lp, log_A2, lengths, kernel=mode)[1].sum().backward()
+    lg2 = posteriors(lb, log_pi2, log_A2, lengths, kernel=mode)[0]
     torch.testing.assert_close(lp.grad, lg2[:, 0].exp().sum(0))
 
 
@@ -325,7 +322,7 @@ def test_masked_gmm_sequences_brute_force(mode):
     import numpy as np
     from scipy.stats import multivariate_normal as mvn
 
-    from torchmimesis.emissions import gmm_log_prob
+    from torchmimesis.gaussian import gmm_log_prob
 
     g = torch.Generator().manual_seed(11)
     B, T, K, N, M, D = 3, 4, 2, 3, 2, 3
@@ -353,11 +350,11 @@ def test_masked_gmm_sequences_brute_force(mode):
     log_b = gmm_log_prob(x, w, mu, cov, mask)
     torch.testing.assert_close(log_b, ref_b)
     ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(ref_b, log_pi, log_A, lengths)
-    lg, xi, ll = posteriors(log_b, log_pi, log_A, lengths)
+    lg, xi, ll = posteriors(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(ll, ll_ref)
     torch.testing.assert_close(lg.exp(), gamma_ref)
     torch.testing.assert_close(xi, xi_ref)
-    path, best = viterbi(log_b, log_pi, log_A, lengths)
+    path, best = viterbi(log_b, log_pi, log_A, lengths, kernel=mode)
     torch.testing.assert_close(best, best_ref)
     assert torch.equal(path, path_ref)
 
@@ -381,3 +378,13 @@ def test_xi_dense_fast_and_fallback_rows():
     torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
     out32 = inference._xi_dense(a.float(), v.float(), log_A.float(), A.float(), 1 << 20)
     torch.testing.assert_close(out32.double(), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_bad_kernel():
+    log_pi, log_A = _random_model(1, 3, 0)
+    log_b = torch.randn(1, 4, 1, 3, dtype=torch.float64)
+    for fn, args in ((forward, (log_b, log_pi, log_A)), (log_likelihood, (log_b, log_pi, log_A)),
+                     (backward, (log_b, log_A)), (posteriors, (log_b, log_pi, log_A)),
+                     (viterbi, (log_b, log_pi, log_A))):
+        with pytest.raises(ValueError, match="kernel"):
+            fn(*args, kernel="banded")

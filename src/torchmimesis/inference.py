@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["forward", "backward", "posteriors", "viterbi", "check_lengths"]
+__all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS"]
 
 LengthsLike = Union[Tensor, Sequence[int], None]
 
@@ -178,8 +178,12 @@ def _lse(x: Tensor, dim: int = -1) -> Tensor:
     return out.masked_fill(m_raw == -math.inf, -math.inf)
 
 
-# Transition strategy: None = automatic; tests force "band" or "dense" to cover both kernels.
-_FORCE: Optional[str] = None
+KERNELS = ("band", "dense")
+
+
+def _check_kernel(kernel: Optional[str]) -> None:
+    if kernel is not None and kernel not in KERNELS:
+        raise ValueError(f"kernel must be None (automatic), 'band' or 'dense', got {kernel!r}")
 
 
 class _Trans:
@@ -194,7 +198,7 @@ class _Trans:
         underflowed for a reachable state.
     """
 
-    def __init__(self, log_A: Tensor):
+    def __init__(self, log_A: Tensor, kernel: Optional[str] = None):
         K, N, _ = log_A.shape
         self.log_A = log_A
         self.N = N
@@ -202,9 +206,7 @@ class _Trans:
         ii, jj = fin.nonzero(as_tuple=True)
         offs = sorted(set((jj - ii).tolist())) or [0]
         width = max(max(offs), 0) - min(min(offs), 0) + 1
-        mode = "band" if width * 2 <= N else "dense"
-        if _FORCE is not None:
-            mode = _FORCE
+        mode = kernel or ("band" if width * 2 <= N else "dense")
         self.mode = mode
         dev = log_A.device
         ninf = torch.full((), -math.inf, dtype=log_A.dtype, device=dev)
@@ -379,11 +381,11 @@ def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- public API
-def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor) -> Tensor:
+def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor,
+                    op: _Trans) -> Tensor:
     """Scoring-only forward pass: keeps one ``[K, B, N]`` row, reads each sequence's loglik at
     its last frame. Returns ``[B, K]``."""
     T = lb.shape[0]
-    op = _Trans(log_A)
     last = (lengths - 1)[None, :]  # [1, B]
     ends = set((lengths - 1).tolist())  # frames where some sequence ends
     a = log_pi.unsqueeze(1) + lb[0]
@@ -404,8 +406,8 @@ def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor) 
 
 
 def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
-            lengths: LengthsLike = None, *, return_alpha: bool = True
-            ) -> Tuple[Optional[Tensor], Tensor]:
+            lengths: LengthsLike = None, *, return_alpha: bool = True,
+            kernel: Optional[str] = None) -> Tuple[Optional[Tensor], Tensor]:
     """Forward recursion in log space.
 
     ``log_alpha[b, t, k, n] = log p(x_0..x_t, s_t = n | model k)``.
@@ -416,7 +418,9 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         log_A: ``[K, N, N]`` log transition matrix (row = from, column = to).
         lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
         return_alpha: ``False`` skips building ``log_alpha`` (returned as ``None``): the scoring
-            path, about 2x faster and O(B K N) memory.
+            path (:func:`log_likelihood`), about 2x faster and O(B K N) memory.
+        kernel: the transition kernel, ``"band"``, ``"dense"`` or ``None`` (picked from the
+            finite pattern of ``log_A``); both are exact, so this only changes the speed.
 
     Returns:
         (log_alpha ``[B, T, K, N]`` (-inf on padding), loglik ``[B, K]``), where
@@ -427,10 +431,12 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         ValueError / TypeError: shape, dtype or device mismatch, bad lengths, NaN on a valid frame.
     """
     B, T, K, N = _check_model(log_b, log_pi, log_A)
+    _check_kernel(kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
+    op = _Trans(log_A, kernel)
     if not return_alpha:
-        return None, _forward_loglik(lb, log_pi, log_A, lengths).to(log_b.dtype)
-    hat, m = _forward_hat(lb, log_pi, log_A)
+        return None, _forward_loglik(lb, log_pi, log_A, lengths, op).to(log_b.dtype)
+    hat, m = _forward_hat(lb, log_pi, log_A, op)
     C = _cumsum(m, 0)  # [T, K, B]
     ar = torch.arange(B, device=log_b.device)
     last = lengths - 1
@@ -442,7 +448,26 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     return log_alpha, loglik
 
 
-def backward(log_b: Tensor, log_A: Tensor, lengths: LengthsLike = None) -> Tensor:
+def log_likelihood(log_b: Tensor, log_pi: Tensor, log_A: Tensor, lengths: LengthsLike = None,
+                   *, kernel: Optional[str] = None) -> Tensor:
+    """``log p(x_b | model k)`` of every sequence against every model: the scoring-only forward
+    pass (one ``[K, B, N]`` row is kept, no ``log_alpha`` is built).
+
+    Args:
+        log_b: ``[B, T, K, N]`` log emission densities.
+        log_pi: ``[K, N]`` log initial-state probabilities.
+        log_A: ``[K, N, N]`` log transition matrix.
+        lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+        kernel: ``"band"``, ``"dense"`` or ``None`` (automatic), as in :func:`forward`.
+
+    Returns:
+        loglik ``[B, K]``, equal to ``forward(...)[1]``.
+    """
+    return forward(log_b, log_pi, log_A, lengths, return_alpha=False, kernel=kernel)[1]
+
+
+def backward(log_b: Tensor, log_A: Tensor, lengths: LengthsLike = None, *,
+             kernel: Optional[str] = None) -> Tensor:
     """Backward recursion in log space.
 
     ``log_beta[b, t, k, n] = log p(x_{t+1}..x_{L-1} | s_t = n, model k)`` with ``L = lengths[b]``
@@ -452,13 +477,15 @@ def backward(log_b: Tensor, log_A: Tensor, lengths: LengthsLike = None) -> Tenso
         log_b: ``[B, T, K, N]`` log emission densities.
         log_A: ``[K, N, N]`` log transition matrix.
         lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+        kernel: ``"band"``, ``"dense"`` or ``None`` (automatic), as in :func:`forward`.
 
     Returns:
         log_beta ``[B, T, K, N]``, -inf on padding.
     """
     B, T, K, N = _check_model(log_b, None, log_A)
+    _check_kernel(kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
-    hat, S = _backward_hat(lb, log_A, lengths)
+    hat, S = _backward_hat(lb, log_A, lengths, _Trans(log_A, kernel))
     # log_beta_t = beta_hat_t + sum_{s >= t} S_s
     C = _cumsum(S, 0, reverse=True)
     log_beta = (hat + C.unsqueeze(-1)).permute(2, 0, 1, 3)
@@ -467,8 +494,8 @@ def backward(log_b: Tensor, log_A: Tensor, lengths: LengthsLike = None) -> Tenso
 
 
 def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
-               lengths: LengthsLike = None, *, chunk_elems: int = 1 << 24
-               ) -> Tuple[Tensor, Tensor, Tensor]:
+               lengths: LengthsLike = None, *, chunk_elems: int = 1 << 24,
+               kernel: Optional[str] = None) -> Tuple[Tensor, Tensor, Tensor]:
     """State posteriors and expected transition counts (the E-step of Baum-Welch).
 
     Computed from the max-normalized recursions, so every quantity is O(1) in log space and
@@ -480,6 +507,7 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         log_A: ``[K, N, N]`` log transition matrix.
         lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
         chunk_elems: memory bound (elements) of the ``[B, chunk, K, N, N]`` block used for xi.
+        kernel: ``"band"``, ``"dense"`` or ``None`` (automatic), as in :func:`forward`.
 
     Returns:
         log_gamma ``[B, T, K, N]``: ``log P(s_t = n | x, model k)``, -inf on padding;
@@ -489,9 +517,10 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         xi_sum = 0 for that ``k`` (it contributes no statistics).
     """
     B, T, K, N = _check_model(log_b, log_pi, log_A)
+    _check_kernel(kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
     dtype, device = log_b.dtype, log_b.device
-    op = _Trans(log_A)
+    op = _Trans(log_A, kernel)
     ahat, m = _forward_hat(lb, log_pi, log_A, op)
     bhat, S = _backward_hat(lb, log_A, lengths, op)
     ar = torch.arange(B, device=device)
@@ -566,7 +595,7 @@ def _xi_dense(a: Tensor, v: Tensor, log_A: Tensor, A: Tensor, chunk_elems: int) 
 
 
 def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
-            lengths: LengthsLike = None) -> Tuple[Tensor, Tensor]:
+            lengths: LengthsLike = None, *, kernel: Optional[str] = None) -> Tuple[Tensor, Tensor]:
     """Most likely state path (max-plus recursion) for every sequence against every model.
 
     Args:
@@ -574,6 +603,7 @@ def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         log_pi: ``[K, N]`` log initial-state probabilities.
         log_A: ``[K, N, N]`` log transition matrix.
         lengths: ``[B]`` integer lengths in ``[1, T]`` or ``None``.
+        kernel: ``"band"``, ``"dense"`` or ``None`` (automatic), as in :func:`forward`.
 
     Returns:
         path ``[B, K, T]`` (long; ``-1`` on padding) and best_log_prob ``[B, K]``
@@ -582,11 +612,12 @@ def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         Ties are broken towards the lowest state index.
     """
     B, T, K, N = _check_model(log_b, log_pi, log_A)
+    _check_kernel(kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
     device = log_b.device
     idx_dtype = torch.int16 if N < 2 ** 15 else torch.int64
     delta = log_pi.unsqueeze(1) + lb[0]  # [K, B, N]
-    op = _Trans(log_A)
+    op = _Trans(log_A, kernel)
     last = (lengths - 1)  # [B]
     final = torch.where((last == 0)[None, :, None], delta, torch.zeros_like(delta))
     psis = []
