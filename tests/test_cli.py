@@ -1,24 +1,81 @@
-"""The simulate / train / recognize / export subcommands on tiny configurations (seconds each)."""
+"""The torchmimesis command line: every subcommand's help, simulate / train / recognize / export on
+tiny motion folders (seconds each), the camera file of recognize, and the files the commands write
+(readable by others, nothing left behind by a failed write)."""
+import argparse
 import json
+import os
+import stat
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
-from torchmimesis.cli import main
+from torchmimesis.cli import build_parser, main
 
-TINY = ["--motions", "raise_arms,squat", "--max-patterns", "4", "--n-states", "4", "--n-mix", "1",
-        "--n-iter", "3"]
+COMMANDS = ("simulate", "train", "recognize", "render", "export")
+MOTIONS = ("raise_arms", "squat")
+
+
+def _write_beh_folder(root, n_patterns=4, labels=None):
+    """A .beh motion folder of the synthetic raise_arms and squat (``labels`` renames them)."""
+    from torchmimesis.data import synthetic_motions
+
+    ds = synthetic_motions(seed=0, n_patterns=n_patterns, motions=list(MOTIONS))
+    for motion, pats in ds.items():
+        label = (labels or {}).get(motion, motion)
+        folder = root / motion
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, th in enumerate(pats):
+            rows = "".join("33," + ",".join(f"{v:.12f}" for v in r.tolist()) + "\n" for r in th)
+            (folder / f"{motion}{i}.beh").write_text(
+                f"#dof\t20\n#num_of_poses\t{th.shape[0]}\n#angle_type\t1\n#label\t{label}\n" + rows)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """``(folder, symbols)``: two motions of four patterns, and 4-state symbols trained on them."""
+    old = os.umask(0o022)
+    root = tmp_path_factory.mktemp("tiny")
+    data = _write_beh_folder(root / "mdb")
+    sym = root / "sym.safetensors"
+    assert main(["train", "--json", "--data", str(data), "--out", str(sym), "--n-states", "4", "--n-mix", "1",
+                 "--n-iter", "3"]) == 0
+    os.umask(old)
+    return data, sym
 
 
 def _json_out(capsys, argv):
+    capsys.readouterr()
     rc = main(argv)
     out = capsys.readouterr().out
     assert rc == 0, out
     return json.loads(out)
 
 
-@pytest.mark.parametrize("command", ["simulate", "train", "recognize", "export"])
+def _readable_by_others(path):
+    mode = stat.S_IMODE(os.stat(path).st_mode)
+    return mode & stat.S_IROTH and mode & stat.S_IRGRP
+
+
+@pytest.fixture
+def umask022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+# ------------------------------------------------------------------------------------ help
+
+def _subparsers():
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return parser, action.choices
+
+
+@pytest.mark.parametrize("command", COMMANDS)
 def test_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -28,8 +85,50 @@ def test_help(command, capsys):
         assert opt in text
 
 
-def test_simulate_json_schema(capsys):
-    d = _json_out(capsys, ["simulate", "--json"] + TINY)
+def test_every_subcommand_has_a_description_and_every_option_a_help():
+    parser, subs = _subparsers()
+    assert set(subs) == set(COMMANDS)
+    for name, p in subs.items():
+        assert p.description and len(p.description) > 80, name
+        for a in p._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            assert a.help and a.help != argparse.SUPPRESS, (name, a.dest)
+
+
+def test_top_level_help_is_plain_text(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "``" not in text and ":func:" not in text
+    for command in COMMANDS:
+        assert command in text
+
+
+def test_help_imports_neither_torch_nor_matplotlib():
+    code = ("import sys; from torchmimesis.cli import build_parser; p = build_parser()\n"
+            "for c in ('simulate', 'train', 'recognize', 'render', 'export'):\n"
+            "    try: p.parse_args([c, '--help'])\n"
+            "    except SystemExit: pass\n"
+            "print(sorted(m for m in ('torch', 'matplotlib', 'numpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize("option", ["--recognition-noise-px", "--train-fraction", "--n-states", "--n-mix",
+                                    "--n-iter", "--max-patterns", "--motions", "--quiet"])
+def test_simulate_has_no_study_options(option, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", option, "1"])
+    assert exc.value.code == 2
+
+
+# ------------------------------------------------------------------------------- simulate
+
+def test_simulate_trains_on_a_folder_json_schema(tiny, capsys):
+    data, _ = tiny
+    d = _json_out(capsys, ["simulate", "--json", "--data", str(data)])
     assert set(d) >= {"strategies", "n_test_sequences", "views", "noise_px", "seconds"}
     assert set(d["strategies"]) == {"I", "II"}
     for s, m in d["strategies"].items():
@@ -41,61 +140,234 @@ def test_simulate_json_schema(capsys):
         assert conf.shape == (2, 2) and conf.sum() + m["n_failed"] == d["n_test_sequences"]
     # 2 motions x (4 - round(2/3 * 4) = 1) held-out patterns x 3 paper views
     assert d["n_test_sequences"] == 6 and d["views"] == "paper" and d["noise_px"] == 0.0
-    assert d["symbols_source"] == "trained"
+    assert d["symbols_source"] == "trained" and d["n_states"] == 20 and d["n_mix"] == 3
+    assert d["data"] == str(data.resolve())
 
 
-def test_simulate_random_views_one_strategy_and_figures(capsys, tmp_path):
-    d = _json_out(capsys, ["simulate", "--json", "--views", "random:1", "--noise-px", "1", "--strategy", "I",
-                           "--out", str(tmp_path)] + TINY)
+def test_simulate_random_views_one_strategy_and_figures(tiny, capsys, tmp_path, umask022):
+    data, sym = tiny
+    d = _json_out(capsys, ["simulate", "--json", "--data", str(data), "--symbols", str(sym), "--views", "random:1",
+                           "--noise-px", "1", "--strategy", "I", "--out", str(tmp_path)])
     assert set(d["strategies"]) == {"I"} and d["views"] == "random:1" and d["noise_px"] == 1.0
-    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert len(pngs) >= 1 and all(p.startswith("mimesis_I_") for p in pngs)
+    assert d["symbols_source"] == "file" and d["n_states"] == 4
+    pngs = sorted(p.name for p in tmp_path.iterdir())
+    assert pngs == ["mimesis_I_raise_arms.png", "mimesis_I_squat.png"]  # nothing else (no temporary file)
+    assert sorted(d["figures"]) == sorted(str(tmp_path / p) for p in pngs)
+    for p in pngs:
+        assert (tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert _readable_by_others(tmp_path / p)
 
 
-def test_simulate_text_table(capsys):
-    rc = main(["simulate", "--quiet"] + TINY)
+def test_simulate_and_render_name_files_alike(tmp_path, capsys):
+    """A label that is not a file name is sanitised the same way by simulate --out and render."""
+    from torchmimesis.plots import safe_file_name
+
+    data = _write_beh_folder(tmp_path / "odd", n_patterns=3, labels={"squat": "deep.squat/2"})
+    sym = tmp_path / "sym.safetensors"
+    assert main(["train", "--json", "--data", str(data), "--out", str(sym), "--n-states", "3", "--n-mix", "1",
+                 "--n-iter", "1"]) == 0
+    d = _json_out(capsys, ["simulate", "--json", "--data", str(data), "--symbols", str(sym), "--strategy", "I",
+                           "--out", str(tmp_path / "sim")])
+    files = _json_out(capsys, ["render", "--json", "--data", str(data), "--out", str(tmp_path / "render"),
+                               "--frames", "2"])
+    assert safe_file_name("deep.squat/2") == "deep_squat_2"
+    assert sorted(os.path.basename(f) for f in files) == ["deep_squat_2.png", "raise_arms.png"]
+    assert sorted(os.path.basename(f) for f in d["figures"]) == ["mimesis_I_deep_squat_2.png",
+                                                                 "mimesis_I_raise_arms.png"]
+
+
+def test_simulate_text_table(tiny, capsys):
+    data, sym = tiny
+    capsys.readouterr()
+    rc = main(["simulate", "--data", str(data), "--symbols", str(sym)])
     out = capsys.readouterr().out
     assert rc == 0
     assert "Table I" in out and "0.71" in out and "8.87" in out and "5.42" in out and "96.0" in out
     assert "confusion, strategy I" in out and "confusion, strategy II" in out
+    header = out.split("confusion, strategy I ")[1].splitlines()[1].split()
+    assert header == list(MOTIONS)  # full motion names, not cut
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("total time ") and " s " in last
 
 
-def test_train_recognize_export_roundtrip(capsys, tmp_path):
+def test_bundled_symbols_match_simulate():
+    """simulate's default run loads the bundled file from models/ (it matches the split it draws)."""
+    from torchmimesis.simulate import (BUNDLED_CONFIG, _config_matches, bundled_config, bundled_symbols_path,
+                                       load_dataset, split_dataset, train_config)
+    from torchmimesis.symbols import ProtoSymbols
+
+    path = bundled_symbols_path()
+    assert path.is_file() and path.parent.name == "models"
+    train, _ = split_dataset(load_dataset(None), BUNDLED_CONFIG["train_fraction"], seed=0)
+    meta = ProtoSymbols.load(path).meta
+    assert _config_matches(meta, bundled_config(train))
+    assert _config_matches(meta, train_config(None, train))
+    assert not _config_matches(meta, train_config(None, train, split_seed=1))
+
+
+def test_load_dataset_bad_input(tmp_path):
+    from torchmimesis.simulate import load_dataset, parse_views
+
+    with pytest.raises(FileNotFoundError, match="data"):
+        load_dataset(str(tmp_path / "nowhere"))
+    with pytest.raises(ValueError, match="motions"):
+        load_dataset(None, motions=["fly"])
+    with pytest.raises(ValueError, match="views"):
+        parse_views("random:0", None, None, seed=0)
+    with pytest.raises(ValueError, match="views"):
+        parse_views("sideways", None, None, seed=0)
+
+
+# ---------------------------------------------------------------- train / recognize / export
+
+def _observation(tmp_path):
     from torchmimesis.camera import Camera
     from torchmimesis.data import synthetic_motions
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.mimesis import observe
+    from torchmimesis.occlusion import observe
     from torchmimesis.simulate import paper_views
 
+    th = synthetic_motions(seed=0, n_patterns=4, motions=["squat"])["squat"][0]  # a training pattern
+    uv, vis = observe(Humanoid.default(), th, paper_views()[0], Camera.default())
+    obs = tmp_path / "obs.npz"
+    np.savez(obs, uv=uv.numpy(), visible=vis.numpy())
+    return th, obs
+
+
+def test_train_recognize_export_roundtrip(tiny, capsys, tmp_path, umask022):
+    data, _ = tiny
     sym = tmp_path / "sym.safetensors"
     d = _json_out(capsys, ["train", "--json", "--out", str(sym), "--n-states", "4", "--n-mix", "1", "--n-iter", "3",
                            "--max-patterns", "3"])
     assert sym.is_file() and len(d["names"]) == 9 and d["n_states"] == 4
-    th = synthetic_motions(seed=0, motions=["squat"])["squat"][0]  # a training pattern of the tiny model
-    uv, vis = observe(Humanoid.default(), th, paper_views()[0], Camera.default())
-    obs = tmp_path / "obs.npz"
-    np.savez(obs, uv=uv.numpy(), visible=vis.numpy())
+    assert d["train_config"]["max_patterns"] == 3 and d["path"] == str(sym)
+    th, obs = _observation(tmp_path)
     out = tmp_path / "imitation.npz"
     r = _json_out(capsys, ["recognize", str(sym), str(obs), "--json", "--out", str(out)])
-    assert r["label"] == "squat" and set(r["scores"]) == set(d["names"])
+    assert r["label"] == "squat" and set(r["scores"]) == set(d["names"]) and r["out"] == str(out)
     z = np.load(out)
-    assert z["joint_angles"].shape == (th.shape[0], 20)
+    assert z["joint_angles"].shape == (th.shape[0], 20) and z["T_CD"].shape == (4, 4)
     for ext in ("json", "npz"):
         e = _json_out(capsys, ["export", str(sym), str(tmp_path / f"sym.{ext}"), "--json"])
         assert e["names"] == d["names"] and e["space"] == "joint"
     doc = json.loads((tmp_path / "sym.json").read_text())
     assert np.asarray(doc["means"]).shape == (9, 4, 1, 20)
     assert np.load(tmp_path / "sym.npz")["covars"].shape == (9, 4, 1, 20, 20)
+    for f in (out, tmp_path / "sym.json", tmp_path / "sym.npz"):
+        assert _readable_by_others(f), f
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
-def test_bad_arguments(capsys, tmp_path):
-    assert main(["simulate", "--views", "sideways"] + TINY) == 2
-    assert "--views" in capsys.readouterr().err
-    assert main(["simulate", "--data", str(tmp_path / "nowhere")] + TINY[2:]) == 2
-    assert main(["recognize", str(tmp_path / "no.safetensors"), str(tmp_path / "no.npz")]) == 2
-    sym = tmp_path / "s.safetensors"
-    main(["train", "--json", "--out", str(sym), "--n-states", "3", "--n-mix", "1", "--n-iter", "1",
-          "--max-patterns", "2"])
+def test_trained_symbols_are_readable_by_others(tiny, umask022):
+    """The symbol file that train writes (the bundled one included) is readable by every user."""
+    _, sym = tiny
+    assert _readable_by_others(sym)
+
+
+def test_recognize_text_says_where_it_wrote(tiny, capsys, tmp_path):
+    _, sym = tiny
+    _, obs = _observation(tmp_path)
+    out = tmp_path / "sub" / "imitation.npz"
     capsys.readouterr()
+    assert main(["recognize", str(sym), str(obs), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("recognized: squat") and f"imitation written to {out}" in text
+    assert out.is_file()
+
+
+def _camera_doc(**change):
+    doc = {"focal": 0.9e-3, "pixel_size": [5e-6, 5e-6], "center": [319.5, 239.5], "kappa": -1.8e5,
+           "image_size": [640, 480]}
+    doc.update(change)
+    return doc
+
+
+def test_recognize_camera_file(tiny, capsys, tmp_path):
+    """The default camera written as a file gives the result of no --camera; another camera another."""
+    _, sym = tiny
+    _, obs = _observation(tmp_path)
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(_camera_doc()))
+    a = _json_out(capsys, ["recognize", str(sym), str(obs), "--json"])
+    b = _json_out(capsys, ["recognize", str(sym), str(obs), "--json", "--camera", str(cam)])
+    assert a == b
+    cam.write_text(json.dumps(_camera_doc(focal=1.2e-3)))
+    c = _json_out(capsys, ["recognize", str(sym), str(obs), "--json", "--camera", str(cam)])
+    assert not np.allclose(c["pose"], a["pose"])
+
+
+@pytest.mark.parametrize("doc, words", [
+    ("{not json", ["not a JSON file"]),
+    ("[1, 2]", ["JSON object", "list"]),
+    (json.dumps({k: v for k, v in _camera_doc().items() if k != "kappa"}), ["missing ['kappa']"]),
+    (json.dumps(_camera_doc(skew=0.0)), ["unknown ['skew']"]),
+    (json.dumps(_camera_doc(focal=-1.0)), ["focal", "positive"]),
+    (json.dumps(_camera_doc(focal="wide")), ["focal", "number"]),
+    (json.dumps(_camera_doc(center=[1.0, 2.0, 3.0])), ["center", "2 values"]),
+    (json.dumps(_camera_doc(image_size=[640.5, 480])), ["image_size"]),
+])
+def test_recognize_bad_camera_file(tiny, capsys, tmp_path, doc, words):
+    _, sym = tiny
+    _, obs = _observation(tmp_path)
+    cam = tmp_path / "camera.json"
+    cam.write_text(doc)
+    capsys.readouterr()
+    assert main(["recognize", str(sym), str(obs), "--camera", str(cam)]) == 2
+    err = capsys.readouterr().err
+    assert "--camera" in err and str(cam) in err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_recognize_missing_camera_file(tiny, capsys, tmp_path):
+    _, sym = tiny
+    _, obs = _observation(tmp_path)
+    capsys.readouterr()
+    assert main(["recognize", str(sym), str(obs), "--camera", str(tmp_path / "none.json")]) == 2
+    assert "--camera" in capsys.readouterr().err
+
+
+def test_failed_writes_leave_nothing_behind(tiny, capsys, tmp_path, monkeypatch):
+    """A write that fails at the last step (the rename) leaves neither the file nor a temporary one."""
+    import torchmimesis.files as files
+
+    _, sym = tiny
+    _, obs = _observation(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def fail(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(files.os, "replace", fail)
+    for argv in (["export", str(sym), str(out / "s.json")], ["export", str(sym), str(out / "s.npz")],
+                 ["recognize", str(sym), str(obs), "--out", str(out / "imitation.npz")],
+                 ["render", "--out", str(out), "--frames", "1"]):
+        with pytest.raises(OSError, match="disk full"):
+            main(argv)
+        assert list(out.iterdir()) == [], argv
+
+
+def test_bad_arguments(tiny, capsys, tmp_path):
+    data, sym = tiny
+    assert main(["simulate", "--views", "sideways", "--data", str(data), "--symbols", str(sym)]) == 2
+    assert "views" in capsys.readouterr().err
+    assert main(["simulate", "--data", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert main(["recognize", str(tmp_path / "no.safetensors"), str(tmp_path / "no.npz")]) == 2
     assert main(["export", str(sym), str(tmp_path / "s.txt")]) == 2
     assert "json or .npz" in capsys.readouterr().err
+    assert not (tmp_path / "s.txt").exists()
+    assert main(["train", "--data", str(data), "--bundled"]) == 2
+    assert "--bundled" in capsys.readouterr().err
+    assert main(["train", "--data", str(data), "--train-fraction", "0"]) == 2
+    assert "--train-fraction" in capsys.readouterr().err
+
+
+def test_train_script_is_the_subcommand():
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "train" / "train.py"
+    out = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("usage: torchmimesis train")
+    assert "--bundled" in out.stdout

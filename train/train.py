@@ -1,13 +1,13 @@
 """Train proto-symbols from a motion folder (or the synthetic nine motions) and save them.
 
     python train/train.py --bundled                      # regenerate the bundled file
-        (src/torchmimesis/data/synthetic_symbols.safetensors: the synthetic nine motions, seeded
-        two-thirds split, 20 states, 3 mixtures; what `torchmimesis simulate` loads when it matches)
-    python train/train.py --data ../shared/data/mdb --out models/mdb.safetensors
+        (models/synthetic_symbols.safetensors: the synthetic nine motions, seeded two-thirds
+        split, 20 states, 3 mixtures; what `torchmimesis simulate` loads when it matches)
+    python train/train.py --data path/to/mdb --out models/mdb.safetensors
     python train/train.py --help                         # every option (same as `torchmimesis train`)
 
-A thin wrapper around `torchmimesis train` (src/torchmimesis/simulate.py: cli_train), so the
-script and the subcommand cannot drift apart. Training is deterministic for a given --seed.
+A thin wrapper around `torchmimesis train` (src/torchmimesis/cli/train.py), so the script and the
+subcommand cannot drift apart. Training is deterministic for a given --seed.
 """
 import sys
 from pathlib import Path

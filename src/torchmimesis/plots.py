@@ -1,17 +1,20 @@
-"""Figures: skeleton strips of motion patterns (the ``torchmimesis render`` command).
+"""Figures: skeleton strips of motion patterns and the observation beside the imitation.
 
-Every figure is drawn with matplotlib's Agg backend (no display needed) and written atomically.
+One skeleton drawer (:func:`draw_skeleton`) serves every figure: the strips of
+``torchmimesis render`` (:func:`render_pattern`, :func:`render_motions`) and the figures of
+``torchmimesis simulate --out`` (:func:`render_imitation`). Figures are ``matplotlib.figure.Figure``
+objects (no display, no pyplot state) written through :func:`torchmimesis.files.atomic_write`.
 """
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["render_motions", "render_pattern", "cli_render", "FRONT", "SIDE"]
+from .files import atomic_write
+
+__all__ = ["render_motions", "render_pattern", "render_imitation", "draw_skeleton", "skeleton_frames",
+           "bone_indices", "safe_file_name", "FRONT", "SIDE"]
 
 #: Viewpoints: name -> (screen-right axis, screen-up axis) in {D} (x forward, y left, z up).
 #: "front" looks at the demonstrator from in front (their left on the viewer's right);
@@ -28,7 +31,8 @@ _STATIC_COLOR = "crimson"
 _FOOT_MARKERS = ("l_ankle", "r_ankle", "l_toe", "r_toe")
 
 
-def _bone_indices(humanoid) -> list[tuple[int, int]]:
+def bone_indices(humanoid) -> list[tuple[int, int]]:
+    """The humanoid's bones as pairs of marker indices (``humanoid.bones`` may name the markers)."""
     names = list(humanoid.marker_names)
     out = []
     for a, b in humanoid.bones:
@@ -136,17 +140,39 @@ def skeleton_frames(theta: torch.Tensor, humanoid, ground="flat"):
     return pts, head
 
 
-def _atomic_savefig(fig, path: Path, dpi: int) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _save_png(fig, path, dpi: int) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically (mode 0644 under the usual umask)."""
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+
+
+def draw_skeleton(ax, points: torch.Tensor, bones, names=None, color=None, visible=None,
+                  **line) -> None:
+    """Draw the bones of one pose on a matplotlib axes, 2D or 3D.
+
+    Args:
+        ax: a matplotlib ``Axes`` (2D points) or ``Axes3D`` (3D points).
+        points: marker positions ``[K, 2]`` or ``[K, 3]``.
+        bones: pairs of marker indices ``[(a, b), ...]`` (:func:`bone_indices`).
+        names: marker names ``[K]``; with ``color=None`` they pick the colour of each bone:
+            right limbs blue, left limbs orange, the trunk grey.
+        color: one colour for every bone (overrides ``names``).
+        visible: bool ``[K]``; a bone with a hidden end is not drawn (None: all drawn).
+        **line: passed to ``ax.plot`` (``lw``, ``ls``, ``solid_capstyle``, ...).
+    """
+    if points.ndim != 2 or points.shape[-1] not in (2, 3):
+        raise ValueError(f"points: expected [K, 2] or [K, 3], got {tuple(points.shape)}")
+    if color is None and names is None:
+        raise ValueError("names: needed to colour the bones by side when color is None")
+    for a, b in bones:
+        if visible is not None and not (bool(visible[a]) and bool(visible[b])):
+            continue
+        if color is None:
+            s = {_side_of(names[a]), _side_of(names[b])} - {"c"}
+            col = _TRUNK_COLOR if not s else (_RIGHT_COLOR if s == {"r"} else _LEFT_COLOR)
+        else:
+            col = color
+        xyz = [[points[a, d], points[b, d]] for d in range(points.shape[-1])]
+        ax.plot(*xyz, color=col, **line)
 
 
 def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frames: int = 8,
@@ -170,9 +196,6 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
     Returns:
         The path written.
     """
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
     from matplotlib.figure import Figure
 
     if not isinstance(n_frames, int) or n_frames < 1:
@@ -187,7 +210,7 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
     n = min(n_frames, T)
     frames = torch.linspace(0, T - 1, n).round().long().tolist()
     names = list(humanoid.marker_names)
-    bones = _bone_indices(humanoid)
+    bones = bone_indices(humanoid)
     static = set(int(i) for i in torch.as_tensor(humanoid.static_marker_indices).tolist())
     trail_idx = [names.index(m) for m in ("l_wrist", "r_wrist", "l_toe", "r_toe") if m in names]
 
@@ -224,11 +247,7 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
                     col = _RIGHT_COLOR if _side_of(names[k]) == "r" else _LEFT_COLOR
                     ax.plot(uv[:, k, 0], uv[:, k, 1], color=col, lw=0.6, alpha=0.3)
             # far side first so the near limbs are drawn on top
-            for a, b in bones:
-                s = {_side_of(names[a]), _side_of(names[b])} - {"c"}
-                col = _TRUNK_COLOR if not s else (_RIGHT_COLOR if s == {"r"} else _LEFT_COLOR)
-                ax.plot([uv[t, a, 0], uv[t, b, 0]], [uv[t, a, 1], uv[t, b, 1]], color=col, lw=2.0,
-                        solid_capstyle="round")
+            draw_skeleton(ax, uv[t], bones, names=names, lw=2.0, solid_capstyle="round")
             dyn = [k for k in range(len(names)) if k not in static]
             ax.scatter(uv[t, dyn, 0], uv[t, dyn, 1], s=9, c="k", zorder=3)
             st = sorted(static)
@@ -246,13 +265,12 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
     note = {"flat": "trunk pitched so the support foot is flat", "floor": "trunk upright",
             "none": "frame {D}"}[ground]
     fig.suptitle(f"{title}   [blue = right, orange = left, crimson = static markers; {note}]", fontsize=9)
-    _atomic_savefig(fig, path, dpi)
-    plt.close("all")
-    return path
+    return _save_png(fig, path, dpi)
 
 
-def _safe_name(label: str) -> str:
-    return "".join(ch if (ch.isalnum() or ch in "-_") else "_" for ch in label) or "motion"
+def safe_file_name(label: str) -> str:
+    """``label`` as a file-name stem: letters, digits, ``-`` and ``_`` kept, anything else ``_``."""
+    return "".join(ch if (ch.isalnum() or ch in "-_") else "_" for ch in str(label)) or "motion"
 
 
 def render_motions(dataset: dict, humanoid, path, n_frames: int = 8, pattern: int = 0,
@@ -287,34 +305,81 @@ def render_motions(dataset: dict, humanoid, path, n_frames: int = 8, pattern: in
         i = min(max(int(pattern), 0), len(pats) - 1)
         theta = torch.as_tensor(pats[i])
         title = f"{label}  (pattern {i} of {len(pats)}, {theta.shape[0]} frames)"
-        written.append(render_pattern(theta, humanoid, out / f"{_safe_name(label)}.png", title=title,
+        written.append(render_pattern(theta, humanoid, out / f"{safe_file_name(label)}.png", title=title,
                                       n_frames=n_frames, ground=ground, dpi=dpi))
     return written
 
 
-def cli_render(args) -> int:
-    """The ``torchmimesis render`` subcommand: one PNG per motion (label) into ``args.out``.
+def render_imitation(uv: torch.Tensor, visible: torch.Tensor, theta: torch.Tensor, humanoid, path,
+                     theta_observed: torch.Tensor | None = None, image_size=(640, 480),
+                     title_2d: str = "2D observation", title_3d: str = "generated 3D motion",
+                     n_frames: int = 6, dpi: int = 90) -> Path:
+    """The observed 2D markers beside the imitated 3D motion, a few frames of each.
 
-    ``args.data``: a folder of ``.beh`` files (grouped by their label) or None for the bundled
-    synthetic motions (``synthetic_motions(seed=args.seed)``); ``args.device``: where forward
-    kinematics runs; ``args.pattern``: which pattern of each motion (default 0);
-    ``args.frames``: poses per strip (default 8); ``args.json``: print a JSON list of the files
-    written (otherwise one path per line, with a tqdm bar on stderr).
+    Left: the visible markers and bones of ``n_frames`` evenly spaced frames in the image (one
+    colour per frame, dark to light). Right: the generated motion's skeleton at the same frames,
+    side by side in 3D, and (dashed grey) the observed demonstrator's when ``theta_observed`` is
+    given.
+
+    Args:
+        uv: observed markers ``[T, K, 2]`` (pixels).
+        visible: bool ``[T, K]``.
+        theta: generated joint angles ``[T, J]``.
+        humanoid: the :class:`~torchmimesis.kinematics.Humanoid` (markers, bones).
+        path: output PNG file (written atomically).
+        theta_observed: the demonstrator's joint angles ``[T, J]`` (None: not drawn).
+        image_size: ``(width, height)`` of the image in pixels.
+        title_2d, title_3d: panel titles.
+        n_frames: frames drawn (first and last included).
+        dpi: resolution.
+
+    Returns:
+        The path written.
     """
-    from .data import load_motion_dir, synthetic_motions
-    from .kinematics import Humanoid
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
 
-    device = torch.device(args.device)
-    if args.data:
-        dataset = load_motion_dir(args.data)
-    else:
-        dataset = synthetic_motions(seed=args.seed)
-    humanoid = Humanoid.default(device=device)
-    files = render_motions(dataset, humanoid, args.out, n_frames=getattr(args, "frames", 8),
-                           pattern=getattr(args, "pattern", 0), progress=not args.json)
-    if args.json:
-        print(json.dumps([str(f) for f in files]))
-    else:
-        for f in files:
-            print(f)
-    return 0
+    if uv.ndim != 3 or uv.shape[-1] != 2:
+        raise ValueError(f"uv: expected [T, K, 2], got {tuple(uv.shape)}")
+    if tuple(visible.shape) != tuple(uv.shape[:2]):
+        raise ValueError(f"visible: expected {tuple(uv.shape[:2])}, got {tuple(visible.shape)}")
+    if theta.ndim != 2 or theta.shape[0] != uv.shape[0]:
+        raise ValueError(f"theta: expected [{uv.shape[0]}, J], got {tuple(theta.shape)}")
+    if not isinstance(n_frames, int) or n_frames < 1:
+        raise ValueError(f"n_frames: expected a positive int, got {n_frames!r}")
+    uv, vis = uv.detach().cpu(), visible.detach().cpu()
+    W, H = (float(v) for v in (image_size.tolist() if isinstance(image_size, torch.Tensor) else image_size))
+    bones = bone_indices(humanoid)
+    T = uv.shape[0]
+    frames = sorted(set(int(round(x)) for x in torch.linspace(0, T - 1, n_frames).tolist()))
+    cmap = colormaps["viridis"]
+    colors = [cmap(j / max(1, len(frames) - 1)) for j in range(len(frames))]
+
+    def markers(th):
+        with torch.no_grad():
+            return humanoid.marker_positions(th.to(dtype=humanoid.dtype, device=humanoid.device)).detach().cpu()
+
+    fig = Figure(figsize=(11, 4.6))
+    ax = fig.add_subplot(1, 2, 1)
+    for col, f in zip(colors, frames):
+        draw_skeleton(ax, uv[f], bones, color=col, visible=vis[f], lw=1.2)
+        ax.scatter(uv[f, vis[f], 0], uv[f, vis[f], 1], s=8, color=col)
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_aspect("equal")
+    ax.set_title(title_2d)
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    p = markers(theta)
+    p_obs = None if theta_observed is None else markers(theta_observed)
+    for j, (col, f) in enumerate(zip(colors, frames)):
+        off = torch.tensor([0.0, 1.0 * j, 0.0], dtype=p.dtype)
+        draw_skeleton(ax3, p[f] + off, bones, color=col, lw=1.5)
+        if p_obs is not None:
+            draw_skeleton(ax3, p_obs[f] + off, bones, color="0.7", lw=0.8, ls="--")
+    ax3.set_title(title_3d)
+    ax3.set_box_aspect((1, 0.8 * max(1, len(frames)), 1.6))
+    ax3.view_init(elev=12, azim=-70)
+    ax3.set_xticks([])
+    ax3.set_yticks([])
+    fig.tight_layout()
+    return _save_png(fig, path, dpi)

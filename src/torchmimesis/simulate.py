@@ -1,22 +1,19 @@
-"""The paper's simulation (section VII, Table I) and the train / recognize / export commands.
+"""The paper's simulation (section VII, Table I).
 
-``torchmimesis simulate`` (the main job): proto-symbols of the nine synthetic motions (20 states,
-3 mixtures; the bundled trained file when it matches, else trained on a seeded split), every
-held-out pattern observed from the paper's three views (or random ones), recognized and imitated
-by Strategy I and II, Table I printed beside the paper's numbers, plus a confusion matrix.
+Proto-symbols of the nine synthetic motions (20 states, 3 mixtures; the bundled trained file
+when it matches, else trained on a seeded split), every held-out pattern observed from the
+paper's three views (or random ones), recognized and imitated by Strategy I and II, Table I
+beside the paper's numbers, plus a confusion matrix. ``torchmimesis simulate`` prints it;
+:func:`run_simulation` returns it.
 
-The functions here are what the CLI calls; each is usable on its own:
-:func:`split_dataset`, :func:`train_symbols`, :func:`load_or_train`, :func:`paper_views`,
-:func:`random_views`, :func:`observe_dataset`, :func:`evaluate`, :func:`format_table`.
+Each step is usable on its own: :func:`load_dataset`, :func:`split_dataset`,
+:func:`train_symbols`, :func:`load_or_train`, :func:`paper_views`, :func:`random_views`,
+:func:`parse_views`, :func:`observe_dataset`, :func:`evaluate`, :func:`format_table`,
+:func:`save_figures`.
 """
 from __future__ import annotations
 
-import json
-import os
-import sys
-import tempfile
 import time
-from importlib import resources
 from pathlib import Path
 
 import torch
@@ -28,29 +25,37 @@ __all__ = [
     "PAPER_VIEWS",
     "PAPER_TABLE",
     "BUNDLED_SYMBOLS",
+    "BUNDLED_CONFIG",
+    "REG_COVAR",
+    "MAX_JUMP",
+    "load_dataset",
     "split_dataset",
     "train_symbols",
+    "train_config",
+    "dataset_fingerprint",
+    "bundled_symbols_path",
+    "bundled_config",
     "load_or_train",
     "paper_views",
     "random_views",
+    "parse_views",
     "observe_dataset",
     "evaluate",
     "format_table",
-    "cli_simulate",
-    "cli_train",
-    "cli_recognize",
-    "cli_export",
+    "save_figures",
+    "run_simulation",
 ]
 
 #: Table I of the paper.
 PAPER_TABLE = {"position_error_mm": 0.71, "yaw_error_deg": 8.87, "joint_angle_error_deg": 5.42,
                "recognition_rate": 0.96}
-#: File name of the bundled trained proto-symbols (package data).
+#: File name of the bundled trained proto-symbols (``models/`` of the repository; shipped in the
+#: wheel as ``torchmimesis/models/``).
 BUNDLED_SYMBOLS = "synthetic_symbols.safetensors"
 #: Covariance regularization (rad^2 added to every joint-space covariance diagonal, about 5.7
 #: deg std): with 20 states x 3 full-covariance components from 10-20 patterns per motion, the
 #: EM default of 1e-6 over-fits (held-out joint-space recognition of the synthetic set 70%;
-#: 93% with 1e-3). 1e-2 was chosen on a validation split inside the training split
+#: 93% with 1e-3). 1e-2 is chosen on a validation split inside the training split
 #: (``bench/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3; the test
 #: patterns are never used): conditioned joint-angle error 4.07 / 3.72 / 3.42 / 3.36 deg for
 #: 1e-3 / 3e-3 / 1e-2 / 3e-2 (synthetic, paper views), 3.53 / 3.41 / 3.43 / 3.86 deg on the
@@ -58,34 +63,44 @@ BUNDLED_SYMBOLS = "synthetic_symbols.safetensors"
 REG_COVAR = 1e-2
 #: Left-to-right transitions may skip one state (tempo variation between patterns).
 MAX_JUMP = 2
-#: Configuration the bundled file was trained with (``torchmimesis train --bundled``).
+#: Configuration of the bundled file (``torchmimesis train --bundled`` regenerates it) and of
+#: ``torchmimesis simulate``.
 BUNDLED_CONFIG = {"data": "synthetic", "data_seed": 0, "split_seed": 0, "train_fraction": 2.0 / 3.0,
                   "n_states": 20, "n_mix": 3, "n_iter": 20, "max_patterns": None, "reg_covar": REG_COVAR,
                   "max_jump": MAX_JUMP}
 
 
-def _progress_enabled(args) -> bool:
-    return not getattr(args, "json", False) and not getattr(args, "quiet", False)
-
-
 # --------------------------------------------------------------------------- data & training
+
+def _is_synthetic(data) -> bool:
+    return data in (None, "synthetic")
+
 
 def load_dataset(data: str | None, seed: int = 0, max_patterns: int | None = None,
                  motions: list[str] | None = None) -> dict:
-    """The synthetic nine motions (``data=None`` or ``"synthetic"``) or a ``.beh`` motion folder."""
+    """The synthetic nine motions (``data=None`` or ``"synthetic"``) or a ``.beh`` motion folder.
+
+    Args:
+        data: None / ``"synthetic"`` or a folder of ``.beh`` files.
+        seed: seed of the synthetic motions.
+        max_patterns: keep at most this many patterns per motion (None: all).
+        motions: keep only these motions (None: all).
+
+    Returns:
+        ``{label: [Tensor[T_i, 20], ...]}``.
+    """
     from . import data as _data
 
-    if data in (None, "synthetic"):
+    if _is_synthetic(data):
         ds = _data.synthetic_motions(seed=seed)
     else:
-        load_motion_dir = _data.load_motion_dir
         if not Path(data).is_dir():
-            raise FileNotFoundError(f"--data: motion folder {data!r} not found")
-        ds = load_motion_dir(data)
+            raise FileNotFoundError(f"data: motion folder {str(data)!r} not found")
+        ds = _data.load_motion_dir(data)
     if motions:
         unknown = [m for m in motions if m not in ds]
         if unknown:
-            raise ValueError(f"--motions: unknown motions {unknown}; the data has {sorted(ds)}")
+            raise ValueError(f"motions: unknown motions {unknown}; the data has {sorted(ds)}")
         ds = {m: ds[m] for m in motions}
     if max_patterns is not None:
         ds = {k: v[:max_patterns] for k, v in ds.items()}
@@ -115,7 +130,8 @@ def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int =
                   reg_covar: float = REG_COVAR, max_jump: int = MAX_JUMP):
     """Proto-symbols in joint space trained by EM (``ProtoSymbols.fit``, left-to-right).
 
-    ``n_states`` is capped by the shortest training pattern.
+    ``train`` is ``{label: [Tensor[T_i, J], ...]}``; ``n_states`` is capped by the shortest
+    training pattern.
     """
     from .symbols import ProtoSymbols
 
@@ -128,7 +144,7 @@ def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int =
 
 def dataset_fingerprint(dataset: dict) -> str:
     """SHA-256 (first 16 hex digits) of the names and float64 bytes of a motion dataset: a bundled
-    file trained on other data (a changed synthetic generator) no longer matches."""
+    file trained on other data (a changed synthetic generator) does not match."""
     import hashlib
 
     hsh = hashlib.sha256()
@@ -139,8 +155,31 @@ def dataset_fingerprint(dataset: dict) -> str:
     return hsh.hexdigest()[:16]
 
 
+def train_config(data, train: dict, split_seed: int = 0, train_fraction: float = 2.0 / 3.0,
+                 n_states: int = 20, n_mix: int = 3, n_iter: int = 20, max_patterns: int | None = None) -> dict:
+    """The ``meta["train_config"]`` of symbols trained on ``train`` (drawn from ``data``).
+
+    A saved file matches a run when its train_config equals the run's (:func:`load_or_train`).
+    """
+    synthetic = _is_synthetic(data)
+    return {"data": "synthetic" if synthetic else str(Path(data).resolve()),
+            "data_seed": 0 if synthetic else None, "split_seed": split_seed,
+            "train_fraction": train_fraction, "n_states": n_states, "n_mix": n_mix,
+            "n_iter": n_iter, "max_patterns": max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP,
+            "train_fingerprint": dataset_fingerprint(train)}
+
+
 def bundled_symbols_path() -> Path:
-    return Path(str(resources.files("torchmimesis").joinpath("data", BUNDLED_SYMBOLS)))
+    """Where the bundled symbols are: ``torchmimesis/models/`` in an installed wheel, ``models/``
+    at the top of a source checkout (editable install). When neither holds the file, the
+    checkout's (or else the package's) location, where ``torchmimesis train --bundled`` writes."""
+    package = Path(__file__).resolve().parent
+    installed = package / "models" / BUNDLED_SYMBOLS
+    checkout = package.parents[1] / "models" / BUNDLED_SYMBOLS
+    for path in (installed, checkout):
+        if path.is_file():
+            return path
+    return checkout if checkout.parent.is_dir() else installed
 
 
 def bundled_config(train: dict) -> dict:
@@ -217,32 +256,25 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
                             360.0 * u[0] - 180.0, 20.0 * (u[1] - 0.5), torch.zeros((), dtype=dtype)])
         T = pose_to_matrix(pose)
         pC = p0 @ T[:3, :3].T + T[:3, 3]
-        cam_pts = pC.to(dtype=camera_dtype(camera), device=getattr(camera, "device", "cpu"))
+        cam_pts = pC.to(dtype=camera.dtype, device=camera.device)
         if int(camera.in_view(cam_pts).sum()) >= min_visible:
             out.append(T)
     return torch.stack(out).to(device)
 
 
-def camera_dtype(camera):
-    for name in ("focal",):
-        v = getattr(camera, name, None)
-        if isinstance(v, Tensor):
-            return v.dtype
-    return torch.float64
-
-
 def parse_views(spec: str, humanoid, camera, seed: int) -> tuple[Tensor, str]:
+    """``(T_CD [V, 4, 4], name)`` of ``"paper"`` (the paper's three views) or ``"random:N"``."""
     if spec == "paper":
         return paper_views(), "paper"
-    if spec.startswith("random:"):
+    if isinstance(spec, str) and spec.startswith("random:"):
         try:
             n = int(spec.split(":", 1)[1])
         except ValueError:
             n = -1
         if n < 1:
-            raise ValueError(f"--views: expected 'paper' or 'random:N' with N >= 1, got {spec!r}")
+            raise ValueError(f"views: expected 'paper' or 'random:N' with N >= 1, got {spec!r}")
         return random_views(n, humanoid, camera, seed=seed), spec
-    raise ValueError(f"--views: expected 'paper' or 'random:N', got {spec!r}")
+    raise ValueError(f"views: expected 'paper' or 'random:N', got {spec!r}")
 
 
 # ------------------------------------------------------------------------------ simulation
@@ -251,9 +283,10 @@ def observe_dataset(test: dict, views: Tensor, humanoid, camera, noise_px: float
     """Observe every test pattern from every view.
 
     Returns:
-        list of dicts ``{label, pattern, view, theta [T, J], T_CD [4, 4], uv, visible}``.
+        list of dicts ``{label, pattern, view, theta [T, J], T_CD [4, 4], uv [T, K, 2],
+        visible [T, K]}``.
     """
-    from .mimesis import observe
+    from .occlusion import observe
 
     g = torch.Generator().manual_seed(seed + 7919)
     items = []
@@ -281,7 +314,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
     """
     from tqdm.auto import tqdm
 
-    from .mimesis import position_error_mm, yaw_error_deg
+    from .rigid import position_error_mm, yaw_error_deg
 
     names = list(mim.names)
     out = {}
@@ -387,323 +420,123 @@ def format_table(metrics: dict, names: list[str]) -> str:
     rows.append(f"{'sequences (no pose: failed)':<38}{'':>10}" + "".join(
         f"{str(metrics[s]['n_sequences']) + ' (' + str(metrics[s]['n_failed']) + ')':>14}" for s in strats))
     text = "\n".join(rows)
-    short = [n[:8] for n in names]
+    first = max([len(n) for n in names] + [4]) + 2  # the row labels: full motion names
+    width = max([len(n) for n in names] + [5]) + 2  # one column per motion, its full name
     for s in strats:
         conf = metrics[s]["confusion"]
         lines = [f"\nconfusion, strategy {s} (rows: true motion, columns: recognized)",
-                 f"{'':<14}" + "".join(f"{n:>9}" for n in short)]
+                 f"{'':<{first}}" + "".join(f"{n:>{width}}" for n in names)]
         for i, n in enumerate(names):
-            lines.append(f"{n:<14}" + "".join(f"{c:>9}" for c in conf[i]))
+            lines.append(f"{n:<{first}}" + "".join(f"{c:>{width}}" for c in conf[i]))
         text += "\n".join(lines)
     return text
 
 
 # --------------------------------------------------------------------------------- figures
 
-def save_figures(items: list, mim, out_dir: str, strategy: str, names: list[str]) -> list[str]:
-    """One PNG per motion (its first observed item): the 2D observation beside the 3D imitation."""
-    import matplotlib
+def save_figures(items: list, out_dir, strategy: str, humanoid, camera) -> list[str]:
+    """One PNG per motion (its first imitated item): the 2D observation beside the 3D imitation.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    ``items`` are :func:`observe_dataset`'s after :func:`evaluate` (which stores each
+    ``Imitation`` in ``item["results"][strategy]``); files are
+    ``<out_dir>/mimesis_<strategy>_<label>.png``, the label made safe for a file name.
+    """
+    from .plots import render_imitation, safe_file_name
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    h = mim.humanoid
-    bones = [(h.marker_names.index(a) if isinstance(a, str) else a, h.marker_names.index(b) if isinstance(b, str) else b)
-             for a, b in h.bones]
-    W, H = _image_size(mim.camera)
-    written = []
-    done = set()
+    written, done = [], set()
     for it in items:
         r = it.get("results", {}).get(strategy)
         if r is None or it["label"] in done:
             continue
         done.add(it["label"])
-        uv, vis = it["uv"].cpu(), it["visible"].cpu()
-        Tn = uv.shape[0]
-        frames = sorted(set(int(round(x)) for x in torch.linspace(0, Tn - 1, 6).tolist()))
-        fig = plt.figure(figsize=(11, 4.6))
-        ax = fig.add_subplot(1, 2, 1)
-        cmap = plt.get_cmap("viridis")
-        for j, f in enumerate(frames):
-            col = cmap(j / max(1, len(frames) - 1))
-            for a, b in bones:
-                if vis[f, a] and vis[f, b]:
-                    ax.plot([uv[f, a, 0], uv[f, b, 0]], [uv[f, a, 1], uv[f, b, 1]], color=col, lw=1.2)
-            ax.scatter(uv[f, vis[f], 0], uv[f, vis[f], 1], s=8, color=col)
-        ax.set_xlim(0, W)
-        ax.set_ylim(H, 0)
-        ax.set_aspect("equal")
-        ax.set_title(f"{it['label']}: 2D observation (view {it['view']})")
-        ax3 = fig.add_subplot(1, 2, 2, projection="3d")
-        p = h.marker_positions(r.joint_angles.to(dtype=h.dtype, device=h.device)).detach().cpu()
-        ptrue = h.marker_positions(it["theta"].to(dtype=h.dtype, device=h.device)).detach().cpu()
-        for j, f in enumerate(frames):
-            col = cmap(j / max(1, len(frames) - 1))
-            off = torch.tensor([0.0, 1.0 * j, 0.0], dtype=p.dtype)
-            for a, b in bones:
-                q = torch.stack([p[f, a], p[f, b]]) + off
-                ax3.plot(q[:, 0], q[:, 1], q[:, 2], color=col, lw=1.5)
-                q = torch.stack([ptrue[f, a], ptrue[f, b]]) + off
-                ax3.plot(q[:, 0], q[:, 1], q[:, 2], color="0.7", lw=0.8, ls="--")
-        ax3.set_title(f"generated 3D motion: {r.label} (grey: observed)")
-        ax3.set_box_aspect((1, 0.8 * max(1, len(frames)), 1.6))
-        ax3.view_init(elev=12, azim=-70)
-        ax3.set_xticks([])
-        ax3.set_yticks([])
-        fig.tight_layout()
-        path = out / f"mimesis_{strategy}_{it['label']}.png"
-        tmp = out / f".{path.name}.tmp.png"
-        fig.savefig(tmp, dpi=90)
-        plt.close(fig)
-        os.replace(tmp, path)
+        path = out / f"mimesis_{safe_file_name(strategy)}_{safe_file_name(it['label'])}.png"
+        render_imitation(it["uv"], it["visible"], r.joint_angles, humanoid, path, theta_observed=it["theta"],
+                         image_size=camera.image_size,
+                         title_2d=f"{it['label']}: 2D observation (view {it['view']})",
+                         title_3d=f"generated 3D motion: {r.label} (grey: observed)")
         written.append(str(path))
     return written
 
 
-def _image_size(camera):
-    size = getattr(camera, "image_size", (640, 480))
-    if isinstance(size, Tensor):
-        size = size.tolist()
-    return float(size[0]), float(size[1])
+# ----------------------------------------------------------------------------- the whole run
 
+def run_simulation(data: str | None = None, views: str = "paper", noise_px: float = 0.0,
+                   strategies=("I", "II"), conversion: str = "unscented", visibility_evidence: bool = True,
+                   smoothing: float = 0.0, symbols=None, retrain: bool = False, out=None, seed: int = 0,
+                   device="cpu", progress: bool = True) -> dict:
+    """Table I: train (or load) the proto-symbols, observe the test split, recognize and imitate.
 
-# -------------------------------------------------------------------------------------- CLI
+    Args:
+        data: None (the synthetic nine motions) or a folder of ``.beh`` files.
+        views: ``"paper"`` or ``"random:N"`` (:func:`parse_views`).
+        noise_px: Gaussian pixel noise std of the observations (and of the recognition model).
+        strategies: strategies to run, of ``"I"``, ``"II"``, ``"ray"``.
+        conversion: joint-to-Cartesian conversion of the symbols (``Mimesis(conversion=...)``).
+        visibility_evidence: also score which markers are hidden.
+        smoothing: std (frames) of the temporal smoothing of the conditioned generation.
+        symbols: a saved symbol file to use instead of training (None: bundled or trained).
+        retrain: train even when the bundled symbols match.
+        out: folder for one PNG per motion and strategy (None: no figures).
+        seed: the split, the random views, the pixel noise and Mimesis' own draws.
+        device: torch device.
+        progress: tqdm progress bars.
 
-def _setup(args):
+    Returns:
+        ``{"strategies": {s: evaluate()'s metrics}, "n_test_sequences", "views", "view_poses",
+        "noise_px", "seconds", "seconds_training", "seconds_cartesian_conversion",
+        "symbols_source", "names", "n_states", "n_mix", "conversion", "visibility_evidence",
+        "data", "seed", "paper", "figures"}``.
+    """
     from .camera import Camera
     from .kinematics import Humanoid
-
-    torch.manual_seed(args.seed)
-    device = torch.device(args.device)
-    humanoid = Humanoid.default(device=device)
-    camera = Camera.default()
-    if hasattr(camera, "to"):
-        try:
-            camera = camera.to(device=device)
-        except TypeError:
-            camera = camera.to(device)
-    return humanoid, camera, device
-
-
-def cli_simulate(args) -> int:
-    """``torchmimesis simulate``: Table I (see the module docstring)."""
     from .mimesis import Mimesis
+    from .symbols import ProtoSymbols
 
     t0 = time.perf_counter()
-    progress = _progress_enabled(args)
-    humanoid, camera, device = _setup(args)
-    strategies = {"both": ("I", "II"), "all": ("I", "II", "ray")}.get(args.strategy, (args.strategy,))
-    dataset = load_dataset(args.data, seed=args.seed if args.data else 0, max_patterns=args.max_patterns,
-                           motions=args.motions.split(",") if args.motions else None)
-    train, test = split_dataset(dataset, args.train_fraction, seed=args.seed)
-    config = {"data": "synthetic" if args.data in (None, "synthetic") else str(Path(args.data).resolve()),
-              "data_seed": 0 if args.data in (None, "synthetic") else None, "split_seed": args.seed,
-              "train_fraction": args.train_fraction, "n_states": args.n_states, "n_mix": args.n_mix,
-              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP,
-              "train_fingerprint": dataset_fingerprint(train)}
-    if args.motions:
-        config["motions"] = args.motions
-    if args.symbols:
-        from .symbols import ProtoSymbols
-
-        symbols, source = ProtoSymbols.load(args.symbols, device=device), "file"
+    torch.manual_seed(seed)
+    device = torch.device(device)
+    humanoid = Humanoid.default(device=device)
+    camera = Camera.default(device=device)
+    strategies = tuple(strategies)
+    dataset = load_dataset(data, seed=0)
+    train, test = split_dataset(dataset, BUNDLED_CONFIG["train_fraction"], seed=seed)
+    config = train_config(data, train, split_seed=seed, train_fraction=BUNDLED_CONFIG["train_fraction"],
+                          n_states=BUNDLED_CONFIG["n_states"], n_mix=BUNDLED_CONFIG["n_mix"],
+                          n_iter=BUNDLED_CONFIG["n_iter"])
+    if symbols is not None:
+        syms, source = ProtoSymbols.load(symbols, device=device), "file"
     else:
-        symbols, source = load_or_train(config, train, device=device, progress=progress,
-                                        retrain=args.retrain)
+        syms, source = load_or_train(config, train, device=device, progress=progress, retrain=retrain)
     t_train = time.perf_counter() - t0
-    views, views_name = parse_views(args.views, humanoid, camera, seed=args.seed)
-    items = observe_dataset(test, views, humanoid, camera, noise_px=args.noise_px, seed=args.seed)
+    view_poses, views_name = parse_views(views, humanoid, camera, seed=seed)
+    items = observe_dataset(test, view_poses, humanoid, camera, noise_px=noise_px, seed=seed)
     t1 = time.perf_counter()
-    rec_noise = getattr(args, "recognition_noise_px", 0.0) or None
-    mim = Mimesis(symbols, humanoid, camera, noise_px=args.noise_px, conversion=args.conversion,
-                  smoothing=args.smoothing, recognition_noise_px=rec_noise, seed=args.seed,
-                  visibility_evidence=not getattr(args, "no_visibility_evidence", False))
+    mim = Mimesis(syms, humanoid, camera, noise_px=noise_px, conversion=conversion, smoothing=smoothing,
+                  seed=seed, visibility_evidence=visibility_evidence)
     t_conv = time.perf_counter() - t1
     metrics = evaluate(mim, items, strategies, progress=progress)
     figures = []
-    if args.out:
+    if out is not None:
         for s in strategies:
-            figures += save_figures(items, mim, args.out, s, list(mim.names))
-    seconds = time.perf_counter() - t0
-    result = {
+            figures += save_figures(items, out, s, humanoid, camera)
+    return {
         "strategies": metrics,
         "n_test_sequences": len(items),
         "views": views_name,
-        "view_poses": views.tolist(),
-        "noise_px": args.noise_px,
-        "seconds": seconds,
+        "view_poses": view_poses.tolist(),
+        "noise_px": noise_px,
+        "seconds": time.perf_counter() - t0,
         "seconds_training": t_train,
         "seconds_cartesian_conversion": t_conv,
         "symbols_source": source,
         "names": list(mim.names),
-        "n_states": symbols.n_states,
-        "n_mix": symbols.n_mix,
-        "conversion": args.conversion,
-        "recognition_noise_px": rec_noise,
-        "visibility_evidence": mim.visibility_evidence,
+        "n_states": syms.n_states,
+        "n_mix": syms.n_mix,
+        "conversion": conversion,
+        "visibility_evidence": bool(visibility_evidence),
         "data": config["data"],
-        "seed": args.seed,
+        "seed": seed,
         "paper": PAPER_TABLE,
         "figures": figures,
     }
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(f"proto-symbols: {len(mim.names)} motions, {symbols.n_states} states, {symbols.n_mix} mixtures "
-              f"({source}); {len(items)} test sequences ({views_name} views, noise {args.noise_px:g} px)")
-        print(format_table(metrics, list(mim.names)))
-        if figures:
-            print(f"\nfigures: {len(figures)} PNGs in {args.out}")
-        print(f"\n{seconds:.1f} s")
-    return 0
-
-
-def _atomic_save_symbols(symbols, path: str) -> Path:
-    return symbols.save(path)
-
-
-def cli_train(args) -> int:
-    """``torchmimesis train``: train proto-symbols from a motion folder or the synthetic set, save them."""
-    t0 = time.perf_counter()
-    progress = _progress_enabled(args)
-    device = torch.device(args.device)
-    dataset = load_dataset(args.data, seed=0, max_patterns=args.max_patterns)
-    if args.bundled:
-        for k, v in BUNDLED_CONFIG.items():
-            if k in ("n_states", "n_mix", "n_iter", "train_fraction", "max_patterns"):
-                setattr(args, k, v)
-        args.seed = BUNDLED_CONFIG["split_seed"]
-        if args.data not in (None, "synthetic"):
-            raise ValueError("--bundled trains the synthetic set; drop --data")
-    if args.train_fraction < 1.0:
-        train, _ = split_dataset(dataset, args.train_fraction, seed=args.seed)
-    else:
-        train = dataset
-    config = {"data": "synthetic" if args.data in (None, "synthetic") else str(Path(args.data).resolve()),
-              "data_seed": 0 if args.data in (None, "synthetic") else None, "split_seed": args.seed,
-              "train_fraction": args.train_fraction, "n_states": args.n_states, "n_mix": args.n_mix,
-              "n_iter": args.n_iter, "max_patterns": args.max_patterns, "reg_covar": REG_COVAR, "max_jump": MAX_JUMP,
-              "train_fingerprint": dataset_fingerprint(train)}
-    symbols = train_symbols(train, n_states=args.n_states, n_mix=args.n_mix, n_iter=args.n_iter, seed=args.seed,
-                            device=device, progress=progress, meta={"train_config": config})
-    out = args.out
-    if args.bundled and out is None:
-        out = str(bundled_symbols_path())
-    if out is None:
-        out = "models/symbols.safetensors"
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    symbols.save(out)
-    os.chmod(out, 0o644)  # package data must be readable by every user
-    res = {"path": str(out), "names": list(symbols.names), "n_states": symbols.n_states, "n_mix": symbols.n_mix,
-           "n_train_patterns": {k: len(v) for k, v in train.items()},
-           "final_log_likelihood": float(symbols.fit_history[-1]) if getattr(symbols, "fit_history", None) else None,
-           "seconds": time.perf_counter() - t0, "train_config": config}
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"trained {len(symbols.names)} proto-symbols ({symbols.n_states} states, {symbols.n_mix} mixtures) "
-              f"on {sum(res['n_train_patterns'].values())} patterns in {res['seconds']:.1f} s -> {out}")
-    return 0
-
-
-def load_observation(path: str):
-    """``(uv [T, K, 2], visible [T, K])`` from a .npz / .pt / .safetensors file with keys ``uv``, ``visible``."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"observation file {path!r} not found")
-    if p.suffix == ".npz":
-        import numpy as np
-
-        with np.load(p, allow_pickle=False) as z:
-            if "uv" not in z:
-                raise ValueError(f"{path}: expected arrays 'uv' [T, K, 2] and optionally 'visible' [T, K]")
-            uv = torch.from_numpy(z["uv"].astype("float64"))
-            vis = torch.from_numpy(z["visible"].astype(bool)) if "visible" in z else None
-    elif p.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        d = load_file(str(p))
-        uv, vis = d["uv"].double(), d.get("visible")
-        vis = vis.bool() if vis is not None else None
-    else:
-        d = torch.load(p, weights_only=True, map_location="cpu")
-        if not isinstance(d, dict) or "uv" not in d:
-            raise ValueError(f"{path}: expected a dict with 'uv' [T, K, 2] and optionally 'visible' [T, K]")
-        uv = torch.as_tensor(d["uv"]).double()
-        vis = torch.as_tensor(d["visible"]).bool() if "visible" in d else None
-    if vis is None:
-        vis = torch.isfinite(uv).all(-1)
-    return uv, vis
-
-
-def cli_recognize(args) -> int:
-    """``torchmimesis recognize SYMBOLS OBSERVATION``: recognize and imitate one observed sequence."""
-    from .mimesis import Mimesis
-    from .symbols import ProtoSymbols
-
-    humanoid, camera, device = _setup(args)
-    symbols = ProtoSymbols.load(args.symbols, device=device)
-    uv, vis = load_observation(args.observation)
-    mim = Mimesis(symbols, humanoid, camera, noise_px=args.noise_px, conversion=args.conversion)
-    r = mim.imitate(uv.to(device), vis.to(device), strategy=args.strategy)
-    from .rigid import matrix_to_pose
-
-    res = {"label": r.label, "index": r.index, "scores": dict(zip(mim.names, r.scores.tolist())),
-           "T_CD": r.T_CD.tolist(), "pose": matrix_to_pose(r.T_CD.cpu()).tolist(),
-           "strategy": args.strategy, "n_frames": int(uv.shape[0])}
-    if args.out:
-        path = Path(args.out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        import numpy as np
-
-        tmp = path.with_name(f".{path.name}.tmp.npz")
-        np.savez(tmp, joint_angles=r.joint_angles.detach().cpu().numpy(),
-                 joint_angles_paper=r.joint_angles_paper.detach().cpu().numpy(),
-                 states=r.states.cpu().numpy(), T_CD=r.T_CD.cpu().numpy())
-        os.replace(tmp, path)
-        res["out"] = str(path)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"recognized: {r.label}")
-        for n, s in sorted(res["scores"].items(), key=lambda kv: -kv[1]):
-            print(f"  {n:<14}{s:14.1f}")
-        print("pose (x, y, z, alpha, beta, gamma): " + ", ".join(f"{v:.3f}" for v in res["pose"]))
-    return 0
-
-
-def cli_export(args) -> int:
-    """``torchmimesis export SYMBOLS OUT``: proto-symbols to JSON (.json) or NumPy (.npz)."""
-    from .symbols import ProtoSymbols
-
-    symbols = ProtoSymbols.load(args.symbols, device="cpu")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {k: getattr(symbols, k) for k in ("startprob", "transmat", "weights", "means", "covars",
-                                                "noise_covar", "joint_means", "joint_covars", "cross_covars")
-              if getattr(symbols, k, None) is not None}
-    info = {"names": list(symbols.names), "space": symbols.space, "meta": symbols.meta or {},
-            "shapes": {k: list(v.shape) for k, v in arrays.items()}}
-    if out.suffix == ".json":
-        doc = dict(info, **{k: v.tolist() for k, v in arrays.items()})
-        fd, tmp = tempfile.mkstemp(dir=str(out.parent), prefix=f".{out.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f)
-        os.replace(tmp, out)
-    elif out.suffix == ".npz":
-        import numpy as np
-
-        tmp = out.with_name(f".{out.name}.tmp.npz")
-        np.savez(tmp, names=np.array(symbols.names), space=np.array(symbols.space),
-                 meta=np.array(json.dumps(symbols.meta or {})), **{k: v.cpu().numpy() for k, v in arrays.items()})
-        os.replace(tmp, out)
-    else:
-        raise ValueError(f"OUT must end in .json or .npz, got {str(out)!r}")
-    res = dict(info, path=str(out))
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"exported {len(symbols.names)} proto-symbols ({symbols.space} space) -> {out}")
-    return 0

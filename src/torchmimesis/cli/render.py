@@ -1,0 +1,43 @@
+"""``torchmimesis render``: skeleton strips of every motion in a folder (one PNG per motion)."""
+from __future__ import annotations
+
+
+def add_parser(sub) -> None:
+    from .common import add_subcommand
+
+    p = add_subcommand(
+        sub, "render", help="draw skeleton strips of every motion in a folder (PNG)",
+        description="Draw one pattern of every motion as a strip of poses seen from the front and the side "
+                    "(right limbs blue, left limbs orange, static markers crimson; each frame standing on "
+                    "a flat floor) and write one PNG per motion, <out>/<label>.png. Prints the files "
+                    "written.")
+    p.add_argument("--data", default=None,
+                   help="motion folder of .beh files, one sub-folder per motion (default: the synthetic nine "
+                        "motions drawn with --seed)")
+    p.add_argument("--out", default="out/render", help="output folder for the PNGs (default out/render)")
+    p.add_argument("--pattern", type=int, default=0,
+                   help="which pattern of each motion to draw (index, clamped to the last; default 0)")
+    p.add_argument("--frames", type=int, default=8, help="poses per strip (default 8)")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import json
+
+    import torch
+
+    from ..data import load_motion_dir, synthetic_motions
+    from ..kinematics import Humanoid
+    from ..plots import render_motions
+
+    device = torch.device(args.device)
+    dataset = load_motion_dir(args.data) if args.data else synthetic_motions(seed=args.seed)
+    humanoid = Humanoid.default(device=device)
+    files = render_motions(dataset, humanoid, args.out, n_frames=args.frames, pattern=args.pattern,
+                           progress=not args.json)
+    if args.json:
+        print(json.dumps([str(f) for f in files]))
+    else:
+        for f in files:
+            print(f)
+    return 0

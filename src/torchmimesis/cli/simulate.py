@@ -1,0 +1,66 @@
+"""``torchmimesis simulate``: the paper's simulation, Table I."""
+from __future__ import annotations
+
+STRATEGIES = {"I": ("I",), "II": ("II",), "ray": ("ray",), "both": ("I", "II"), "all": ("I", "II", "ray")}
+
+
+def add_parser(sub) -> None:
+    from .common import add_subcommand
+
+    p = add_subcommand(
+        sub, "simulate", help="the paper's simulation: Table I (recognition and imitation from one camera)",
+        description="Load the bundled proto-symbols of the nine synthetic motions (or train them when the "
+                    "data or split differ), observe every held-out test pattern from the paper's three "
+                    "views (or random ones) with self-occlusion and optional pixel noise, recognize and "
+                    "imitate each by Strategy I and II, and print Table I beside the paper's numbers "
+                    "with a confusion matrix per strategy.")
+    p.add_argument("--views", default="paper",
+                   help="'paper' (the paper's three views) or 'random:N' (N random upright views, any yaw, "
+                        "2-6 m away; default paper)")
+    p.add_argument("--noise-px", type=float, default=0.0,
+                   help="std (pixels) of the Gaussian noise added to the observed markers (default 0)")
+    p.add_argument("--data", default=None,
+                   help="motion folder of .beh files, one sub-folder per motion (default: the synthetic "
+                        "nine motions)")
+    p.add_argument("--strategy", choices=sorted(STRATEGIES), default="both",
+                   help="I (image space), II (camera spherical, eq 8), ray (the well-conditioned "
+                        "(x/z, y/z) form), both (I and II, default) or all three")
+    p.add_argument("--out", default=None,
+                   help="folder for one PNG per motion and strategy: the 2D observation beside the 3D "
+                        "imitation (default: no figures)")
+    p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="unscented",
+                   help="joint-to-Cartesian conversion of the symbols; the sigma points (unscented) or "
+                        "particles (monte_carlo) are then projected per view (default unscented)")
+    p.add_argument("--no-visibility-evidence", action="store_true",
+                   help="score only the visible markers' positions, not which markers are hidden")
+    p.add_argument("--smoothing", type=float, default=0.0,
+                   help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
+    p.add_argument("--symbols", default=None,
+                   help="a saved proto-symbol file (.safetensors, joint space) to use instead of the bundled "
+                        "or trained ones")
+    p.add_argument("--retrain", action="store_true", help="train even when the bundled symbols match")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import json
+
+    from ..simulate import format_table, run_simulation
+
+    res = run_simulation(data=args.data, views=args.views, noise_px=args.noise_px,
+                         strategies=STRATEGIES[args.strategy], conversion=args.conversion,
+                         visibility_evidence=not args.no_visibility_evidence, smoothing=args.smoothing,
+                         symbols=args.symbols, retrain=args.retrain, out=args.out, seed=args.seed,
+                         device=args.device, progress=not args.json)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"proto-symbols: {len(res['names'])} motions, {res['n_states']} states, {res['n_mix']} mixtures "
+          f"({res['symbols_source']}); {res['n_test_sequences']} test sequences ({res['views']} views, "
+          f"noise {res['noise_px']:g} px)")
+    print(format_table(res["strategies"], res["names"]))
+    if res["figures"]:
+        print(f"\nfigures: {len(res['figures'])} PNGs in {args.out}")
+    print(f"\ntotal time {res['seconds']:.1f} s (symbols {res['symbols_source']} in "
+          f"{res['seconds_training']:.1f} s, Cartesian conversion {res['seconds_cartesian_conversion']:.1f} s)")
+    return 0
