@@ -1,8 +1,8 @@
 """Accuracy and cost of the proto-symbol conversions (convert.py): a table.
 
-For the Gaussians of a few small trained symbols (H2's ``synthetic_motions()`` when present, else
-the real ``../shared/data/mdb``, else random SPD covariances of the paper's size), rescaled to 1x
-and 3x the paper's joint covariance (0.015 rad^2 per joint on average, correlations kept), the
+For the Gaussians of a few small trained symbols (``torchmimesis.data.synthetic_motions()`` when
+present, else the real 20-DOF motions of the mdb folder, else random SPD covariances of the
+paper's size), rescaled to 1x and 3x the paper's joint covariance (0.015 rad^2 per joint on average, correlations kept), the
 three propagation methods are compared with a plain Monte Carlo reference of 100,000 particles
 per Gaussian in the {D} marker space and, for one of the paper's views, in the image (pixels),
 in the spherical angles of eq 8 and in the ray form (x/z, y/z):
@@ -22,7 +22,6 @@ cache, and for Monte Carlo also without it).
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 import torch
 
 from torchmimesis import convert as cv
+from torchmimesis import propagate as pg
 from torchmimesis.camera import Camera
 from torchmimesis.kinematics import Humanoid
 
@@ -109,15 +109,15 @@ def reference(sym, humanoid, views, camera, n, seed, chunk=1 << 15):
     fk = lambda t: humanoid.marker_positions(t).flatten(-2)  # noqa: E731
     acc = {"full": {}, "h1": {}, "h2": {}}
     for g in range(m.shape[0]):
-        theta = cv.sample_gaussians(m[g:g + 1], C[g:g + 1], n, gen, moment_match=False)
-        x = cv._map_chunked(fk, theta[0], chunk)[None]
+        theta = pg.sample_gaussians(m[g:g + 1], C[g:g + 1], n, gen, moment_match=False)
+        x = pg._map_chunked(fk, theta[0], chunk)[None]
         x0 = fk(m[g:g + 1])
         lon_refs = [cv.markers_to_spherical(cv._rigid_points(T, x0)).unflatten(-1, (16, 3))[..., 1]
                     for _, T in views]
         ys = spaces_of(x, views, camera, lon_refs)
         for part, sl in (("full", slice(None)), ("h1", slice(0, n // 2)), ("h2", slice(n // 2, None))):
             for sp, y in ys.items():
-                acc[part].setdefault(sp, []).append(cv.weighted_moments(theta[:, sl], y[:, sl]))
+                acc[part].setdefault(sp, []).append(pg.weighted_moments(theta[:, sl], y[:, sl]))
     return {part: {sp: tuple(torch.cat([t[i] for t in lst]) for i in range(3)) for sp, lst in d.items()}
             for part, d in acc.items()}
 

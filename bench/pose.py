@@ -23,7 +23,7 @@ import torch
 from torchmimesis.camera import Camera
 from torchmimesis.kinematics import Humanoid
 from torchmimesis.pose import estimate_pose
-from torchmimesis.rigid import (PAPER_VIEWS, make_transform, pose_to_matrix, position_error,
+from torchmimesis.rigid import (PAPER_VIEWS, pose_to_matrix, position_error_mm,
                                 transform_points, yaw_error_deg)
 
 
@@ -89,7 +89,7 @@ def main(argv=None):
             res["pnp_iterative"] = solvepnp(uv[:, sidx], vis[:, sidx], model, cam, cv2.SOLVEPNP_ITERATIVE)
             res["pnp_sqpnp"] = solvepnp(uv[:, sidx], vis[:, sidx], model, cam, cv2.SOLVEPNP_SQPNP)
             for m in methods:
-                pe = position_error(res[m], T) * 1000
+                pe = position_error_mm(res[m], T)
                 ye = yaw_error_deg(res[m], T)
                 pe = torch.nan_to_num(pe, nan=float("inf"))
                 ye = torch.nan_to_num(ye, nan=180.0)
@@ -107,7 +107,7 @@ def main(argv=None):
         uvs = uvs0 + sigma * torch.randn(uvs0.shape, generator=gen, dtype=torch.float64)
         for m in ("paper", "refined"):
             Ts = estimate_pose(uvs, viss, hum, cam, method=m, reduce="sequence")
-            pe = position_error(Ts, Tv[:, None]) * 1000
+            pe = position_error_mm(Ts, Tv[:, None])
             ye = yaw_error_deg(Ts, Tv[:, None])
             print(f"  {sigma:.1f} px {m:8s} median position {pe.median().item():7.3f} mm, "
                   f"median yaw {ye.median().item():6.3f} deg")

@@ -503,9 +503,9 @@ def test_urdf_other_malformations(tmp_path):
     with pytest.raises(ValueError, match="path: joint 'j1' origin xyz"):
         Humanoid.from_urdf(_write(tmp_path, bad_xyz, "nx.urdf"), ["b"], [])
     bad_limit = _TWO.format(joints="""
-      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><limit lower="x" upper="1"/></joint>
-      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/><limit lower="1" upper="-1"/></joint>""")
-    with pytest.raises(ValueError, match="path: joint 'j1' has a non-numeric <limit>"):
+      <joint name="j1" type="revolute"><parent link="a"/><child link="b"/><limit lower="x" upper="1" effort="1" velocity="1"/></joint>
+      <joint name="j2" type="revolute"><parent link="b"/><child link="c"/><limit lower="1" upper="-1" effort="1" velocity="1"/></joint>""")
+    with pytest.raises(ValueError, match="path: joint 'j1' limit lower: could not convert string to float"):
         Humanoid.from_urdf(_write(tmp_path, bad_limit, "bl.urdf"), ["b"], [])
     with pytest.raises(ValueError, match="path: joint 'j2' has lower limit"):
         Humanoid.from_urdf(_write(tmp_path, bad_limit.replace('lower="x"', 'lower="0"'), "bl2.urdf"), ["b"], [])
@@ -534,7 +534,9 @@ def test_urdf_with_external_entity_is_refused_unread(tmp_path, monkeypatch):
     import builtins
     import pytorch_kinematics as pk
     monkeypatch.setattr(builtins, "open", spy)
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
     monkeypatch.setattr(pk, "build_chain_from_urdf", lambda *a, **k: pytest.fail("URDF reached lxml"))
+    monkeypatch.setattr(URDF, "from_xml_string", classmethod(lambda *a, **k: pytest.fail("URDF reached lxml")))
     with pytest.raises(ValueError, match="path: .*DOCTYPE") as err:
         Humanoid.from_urdf(path, ["a"], [])
     assert "TOPSECRET" not in str(err.value)
@@ -547,6 +549,100 @@ def test_urdf_with_external_entity_is_refused_unread(tmp_path, monkeypatch):
         p = tmp_path / "u16.urdf"
         p.write_bytes(xxe.encode("utf-16"))
         Humanoid.from_urdf(p, ["a"], [])
+
+
+_XXE_TEMPLATE = """<?xml version="1.0"?>
+<!DOCTYPE robot [<!ENTITY leak SYSTEM "file://{secret}">]>
+<robot name="r"><link name="a"/><link name="&leak;"/>
+  <joint name="j" type="revolute"><parent link="a"/><child link="&leak;"/><axis xyz="0 0 1"/></joint>
+</robot>"""
+
+
+@pytest.fixture
+def no_xml_parser(monkeypatch):
+    """Fail the test if any URDF reaches an XML parser (ours or pytorch-kinematics')."""
+    import pytorch_kinematics as pk
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+    monkeypatch.setattr(pk, "build_chain_from_urdf", lambda *a, **k: pytest.fail("URDF reached lxml"))
+    monkeypatch.setattr(URDF, "from_xml_string", classmethod(lambda *a, **k: pytest.fail("URDF reached lxml")))
+
+
+@pytest.mark.parametrize("as_bytes", [False, True])
+def test_constructor_refuses_entities_before_parsing(tmp_path, no_xml_parser, as_bytes):
+    """The Humanoid(urdf_text, ...) constructor is a way in too: str or bytes, same refusal."""
+    secret = tmp_path / "secret.txt"
+    secret.write_text("TOPSECRET")
+    xxe = _XXE_TEMPLATE.format(secret=secret)
+    with pytest.raises(ValueError, match="urdf: .*DOCTYPE") as err:
+        Humanoid(xxe.encode() if as_bytes else xxe, ["a"], [])
+    assert "TOPSECRET" not in str(err.value)
+    internal = '<robot name="r"><!ENTITY x "a"><link name="a"/></robot>'   # an ENTITY without DOCTYPE
+    with pytest.raises(ValueError, match="urdf: .*ENTITY"):
+        Humanoid(internal.encode() if as_bytes else internal, ["a"], [])
+
+
+def test_constructor_refuses_other_types_and_encodings():
+    with pytest.raises(TypeError, match="urdf: expected URDF text"):
+        Humanoid(123, ["a"], [])
+    with pytest.raises(ValueError, match="urdf: .*UTF-8"):
+        Humanoid('<robot name="r"><link name="a"/></robot>'.encode("utf-16"), ["a"], [])
+
+
+def test_default_refuses_entities_in_the_bundled_file(tmp_path, monkeypatch, no_xml_parser):
+    """Humanoid.default() checks the package's URDF like any other (a tampered installation)."""
+    pkg = tmp_path / "pkg"
+    (pkg / "data").mkdir(parents=True)
+    (pkg / "data" / "humanoid.urdf").write_text(_XXE_TEMPLATE.format(secret=tmp_path / "s.txt"))
+    monkeypatch.setattr(kin.resources, "files", lambda name: pkg)
+    with pytest.raises(ValueError, match="humanoid.urdf: .*DOCTYPE"):
+        Humanoid.default()
+
+
+def test_constructor_from_text_equals_from_urdf(arm):
+    h = Humanoid(ARM.read_text(), ARM_MARKERS, ["base_mark"])
+    assert h.joint_names == arm.joint_names and h.bones == arm.bones
+    th = _rand_theta(arm, 5, seed=12)
+    assert torch.equal(h.marker_positions(th), arm.marker_positions(th))
+
+
+@pytest.mark.parametrize("which", ["humanoid", "arm"])
+def test_model_agrees_with_the_pytorch_kinematics_chain(hum, arm, which):
+    """What the fast FK is compiled from (the parsed tree) and pytorch-kinematics' Chain of the
+    same bytes describe the same tree: the same links under the same parent joints, of the
+    same types, axes, offsets (the Chain keeps them at float32) and limits."""
+    h, path = (hum, URDF) if which == "humanoid" else (arm, ARM)
+    joints, movable = _read_tree(path)
+    chain = h.chain
+    frames = {}
+
+    def walk(frame, parent):
+        frames[frame.name] = (parent, frame)
+        for c in frame.children:
+            walk(c, frame.name)
+    walk(chain._root, None)
+    assert set(frames) == set(joints) | {chain._root.name}
+    model = h._urdf
+    assert model.root == chain._root.name and set(model.links) == set(frames)
+    for link, (parent, frame) in frames.items():
+        if parent is None:
+            assert link not in model.parent_joint
+            continue
+        j = model.parent_joint[link]
+        assert (j.name, j.parent) == (frame.joint.name, parent)
+        assert {"continuous": "revolute"}.get(j.type, j.type) == frame.joint.joint_type
+        if j.type != "fixed":
+            torch.testing.assert_close(torch.tensor(j.axis, dtype=h.dtype), frame.joint.axis, rtol=0, atol=1e-7)
+        off = frame.joint.offset.get_matrix()[0]
+        torch.testing.assert_close(off[:3, 3], torch.tensor(j.xyz, dtype=h.dtype), rtol=0, atol=1e-7)
+        R = torch.tensor(Rotation.from_euler("xyz", j.rpy).as_matrix(), dtype=h.dtype)
+        torch.testing.assert_close(off[:3, :3], R, rtol=0, atol=1e-6)
+    lo, hi = h.joint_limits
+    names = chain.get_joint_parameter_names()
+    clo, chi = chain.get_joint_limits()
+    for n, a, b in zip(names, clo, chi):
+        i = h.joint_names.index(n)
+        if math.isfinite(float(lo[i])):
+            assert (float(lo[i]), float(hi[i])) == pytest.approx((float(a), float(b)), abs=1e-6)
 
 
 # ----------------------------------------------------------------------------- installed wheel
@@ -575,6 +671,8 @@ def test_installed_wheel_finds_the_urdf(tmp_path):
     for name in ("pyproject.toml", "README.md", "LICENSE"):
         if (REPO / name).exists():
             shutil.copy(REPO / name, src / name)
+    if (REPO / "models").is_dir():                   # the trained artefacts the wheel ships
+        shutil.copytree(REPO / "models", src / "models", ignore=shutil.ignore_patterns("__pycache__"))
     wheels = tmp_path / "wheels"
     # without build isolation when this environment can build (setuptools >= 70.1 has bdist_wheel,
     # older ones need `wheel`): no index needed; otherwise pip's isolated build (fetches the backend)

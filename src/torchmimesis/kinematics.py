@@ -1,29 +1,36 @@
 """Forward kinematics of the demonstrator: joint angles -> marker positions in {D}.
 
-`Humanoid` wraps a tree URDF (the bundled 20-DOF, 16-marker humanoid by default) twice:
+`Humanoid` reads a tree URDF (the bundled 20-DOF, 16-marker humanoid by default) once, with
+pytorch-kinematics' URDF parser (the one its `Chain` is built by), validates it as a tree, and
+compiles from it:
 
-* through pytorch-kinematics (`forward_kinematics_tensor`, frame-major ``[F, B, 4, 4]``), the
-  reference implementation, and
-* through a positions-only, frame-major FK written here in plain torch (`_FastTree`): joint
-  frames are composed level by level over the tree (all joints at the same depth in one batched
-  GEMM), each kept in a basis whose z is the joint axis so that the joint's own rotation only mixes
-  two columns with cos/sin. It is the default path of `Humanoid.marker_positions` and of
-  `Humanoid.marker_jacobian` (forward-mode autograd through it with ``torch.func``; it also works
-  under vmap/jacrev, which pytorch-kinematics 0.10 does not), and the tests keep it equal to
-  pytorch-kinematics. `marker_jacobian(method="analytic")` gives the joint-axis Jacobian from the
-  same pass without autograd.
+* a positions-only, frame-major FK in plain torch (`_FastTree`): joint frames are composed level
+  by level over the tree (all joints at the same depth in one batched GEMM), each kept in a basis
+  whose z is the joint axis so that the joint's own rotation only mixes two columns with cos/sin.
+  It is the default path of `Humanoid.marker_positions` and of `Humanoid.marker_jacobian`
+  (forward-mode autograd through it with ``torch.func``; it also works under vmap/jacrev, which
+  pytorch-kinematics 0.10 does not); `marker_jacobian(method="analytic")` gives the joint-axis
+  Jacobian from the same pass without autograd. Its constants are the parsed float64 numbers;
+* the joint limits, the static-marker check, the default drawing bones and the head point.
+
+The pytorch-kinematics `Chain` of the same checked bytes (`Humanoid.chain`, built on first use;
+`forward_kinematics_tensor`, frame-major ``[F, B, 4, 4]``) is the reference implementation
+(``method="pytorch_kinematics"``), and the tests keep the fast path equal to it. The Chain itself
+is not compiled from: it stores the URDF constants in float32 and orders the joints depth-first,
+while theta's columns follow the URDF's document order (the .beh column order here).
 
 Frame {D}: the URDF root link; for the bundled humanoid its origin is the waist marker, x forward,
 y to the demonstrator's left, z up; metres and radians.
 
-URDF text is checked before anything parses it: it must be UTF-8 and may not contain a DOCTYPE
-or an ENTITY declaration, so no XML entity (external or internal) is ever expanded.
+URDF text is checked before anything parses it, on every way in (`Humanoid.default`,
+`Humanoid.from_urdf`, the `Humanoid` constructor): it must be UTF-8 and may not contain a
+DOCTYPE or an ENTITY declaration, so no XML entity (external or internal) is ever expanded.
 """
 from __future__ import annotations
 
 import math
 import os
-import xml.etree.ElementTree as ET
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Sequence
@@ -44,115 +51,132 @@ _CUDA_CHUNK = 1 << 20      # on CUDA: bounds memory only
 _JAC_CHUNK = 2048          # configurations per autograd-Jacobian pass
 
 
-# ----------------------------------------------------------------------------- URDF parsing
-@dataclass
+# ----------------------------------------------------------------------------- URDF reading
+@dataclass(frozen=True)
 class _Joint:
+    """One URDF joint as pytorch-kinematics' parser read it (numbers as parsed, float64)."""
     name: str
-    type: str
+    type: str                 # revolute, continuous, prismatic or fixed
     parent: str
     child: str
     xyz: tuple
     rpy: tuple
-    axis: tuple
-    lower: float
+    axis: tuple               # unit vector
+    lower: float              # -inf / +inf where unlimited (continuous, no <limit>)
     upper: float
 
 
 @dataclass
-class _Urdf:
-    text: str
-    links: list
-    joints: list                              # in document order
+class _Model:
+    """A validated kinematic tree: what every part of `Humanoid` is compiled from."""
+    data: bytes                                         # the URDF, UTF-8, checked (no DTD)
+    links: list                                         # link names, document order
+    joints: list                                        # [_Joint], document order
     root: str
-    parent_joint: dict = field(default_factory=dict)   # link -> _Joint (absent for the root)
+    parent_joint: dict = field(default_factory=dict)    # link -> _Joint (absent for the root)
 
 
-def _urdf_text(data: bytes, argname: str) -> str:
-    """Decode URDF bytes and refuse anything that could expand an XML entity."""
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{argname}: URDF must be UTF-8 text ({exc})") from None
+def _urdf_bytes(data, argname: str) -> bytes:
+    """URDF text or bytes -> UTF-8 bytes, refusing anything that could expand an XML entity.
+
+    Every way a URDF enters (`Humanoid.default`, `Humanoid.from_urdf`, the `Humanoid`
+    constructor) goes through here before any XML parser sees it."""
+    if isinstance(data, str):
+        text = data
+    elif isinstance(data, (bytes, bytearray)):
+        try:
+            text = bytes(data).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{argname}: URDF must be UTF-8 text ({exc})") from None
+    else:
+        raise TypeError(f"{argname}: expected URDF text (str or bytes), got {type(data).__name__}")
     upper = text.upper()
     for token in ("<!DOCTYPE", "<!ENTITY"):
         if token in upper:
             raise ValueError(
                 f"{argname}: URDF contains a {token[2:]} declaration; DTDs and XML entities are "
                 "refused so that loading never reads other files")
-    return text
+    return text.encode("utf-8")
 
 
-def _floats(s, n, default, what):
-    if s is None:
+def _where(path) -> str:
+    """A parser error path such as /robot[@name='r']/joint[@name='j']/origin[@xyz] -> "joint 'j'
+    origin xyz" (the part below <robot>)."""
+    parts = str(path).strip("/").split("/")[1:]
+    parts = [re.sub(r"\[@name='([^']*)'\]", r" '\1'", q) for q in parts]
+    parts = [re.sub(r"\[@([^\]]*)\]", r" \1", q) for q in parts]
+    parts = [re.sub(r"\[(\d+)\]", r" #\1", q) for q in parts]
+    return " ".join(parts) or "<robot>"
+
+
+def _vector(v, default, what):
+    if v is None:
         return default
-    try:
-        v = tuple(float(x) for x in s.split())
-    except ValueError:
-        raise ValueError(f"{what} must be {n} numbers, got {s!r}") from None
-    if len(v) != n or not all(math.isfinite(x) for x in v):
-        raise ValueError(f"{what} must be {n} finite numbers, got {s!r}")
+    v = tuple(float(x) for x in v)
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{what} must be 3 finite numbers, got {list(v)}")
     return v
 
 
-def _parse_urdf(text: str, argname: str) -> _Urdf:
-    """Parse and validate URDF text as a kinematic tree (entities were refused before)."""
+def _read_urdf(data, argname: str) -> _Model:
+    """Check, parse (pytorch-kinematics' URDF parser, the one its `Chain` is built by) and
+    validate a URDF as a kinematic tree.
+
+    Raises:
+        TypeError / ValueError naming `argname`: DOCTYPE/ENTITY, not UTF-8, not well-formed, an
+        element or attribute the parser refuses, unsupported joint types, non-finite numbers,
+        undeclared or duplicate links, two parents, cycles, several roots.
+    """
+    data = _urdf_bytes(data, argname)
+    from lxml import etree
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+    from pytorch_kinematics.urdf_parser_py.xml_reflection.core import ParseError
     try:
-        root_el = ET.fromstring(text)
-    except ET.ParseError as exc:
+        robot = URDF.from_xml_string(data)
+    except etree.XMLSyntaxError as exc:
         raise ValueError(f"{argname}: not well-formed XML ({exc})") from None
-    if root_el.tag != "robot":
-        raise ValueError(f"{argname}: root element must be <robot>, got <{root_el.tag}>")
+    except ParseError as exc:
+        raise ValueError(f"{argname}: {_where(exc.path)}: {exc.e}") from None
     links = []
-    for el in root_el.findall("link"):
-        name = el.get("name")
-        if not name:
+    for link in robot.links:
+        if not link.name:
             raise ValueError(f"{argname}: a <link> has no name")
-        if name in links:
-            raise ValueError(f"{argname}: link {name!r} is declared twice")
-        links.append(name)
+        if link.name in links:
+            raise ValueError(f"{argname}: link {link.name!r} is declared twice")
+        links.append(link.name)
     if not links:
-        raise ValueError(f"{argname}: URDF declares no <link>")
+        raise ValueError(f"{argname}: URDF declares no <link> (is the root element <robot>?)")
     joints, names, parent_joint = [], set(), {}
-    for el in root_el.findall("joint"):
-        name, jtype = el.get("name"), el.get("type")
-        if not name:
-            raise ValueError(f"{argname}: a <joint> has no name")
+    for j in robot.joints:
+        name, jtype = j.name, j.type
         if name in names:
             raise ValueError(f"{argname}: joint {name!r} is declared twice")
         names.add(name)
         if jtype not in _MOVABLE + ("fixed",):
             raise ValueError(f"{argname}: joint {name!r} has type {jtype!r}; supported: "
                              "revolute, continuous, prismatic, fixed")
-        p_el, c_el = el.find("parent"), el.find("child")
-        if p_el is None or c_el is None:
-            raise ValueError(f"{argname}: joint {name!r} needs <parent link=...> and <child link=...>")
-        parent, child = p_el.get("link"), c_el.get("link")
-        for role, ln in (("parent", parent), ("child", child)):
+        for role, ln in (("parent", j.parent), ("child", j.child)):
             if ln not in links:
                 raise ValueError(f"{argname}: joint {name!r} names {role} link {ln!r}, which is not declared")
-        if child in parent_joint:
-            raise ValueError(f"{argname}: link {child!r} has two parent joints "
-                             f"({parent_joint[child].name!r}, {name!r}); URDF must be a tree")
-        o_el, a_el, l_el = el.find("origin"), el.find("axis"), el.find("limit")
-        xyz = _floats(None if o_el is None else o_el.get("xyz"), 3, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin xyz")
-        rpy = _floats(None if o_el is None else o_el.get("rpy"), 3, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin rpy")
-        axis = _floats(None if a_el is None else a_el.get("xyz"), 3, (1.0, 0.0, 0.0), f"{argname}: joint {name!r} axis")
+        if j.child in parent_joint:
+            raise ValueError(f"{argname}: link {j.child!r} has two parent joints "
+                             f"({parent_joint[j.child].name!r}, {name!r}); URDF must be a tree")
+        o = j.origin
+        xyz = _vector(None if o is None else o.xyz, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin xyz")
+        rpy = _vector(None if o is None else o.rpy, (0.0, 0.0, 0.0), f"{argname}: joint {name!r} origin rpy")
+        axis = _vector(j.axis, (1.0, 0.0, 0.0), f"{argname}: joint {name!r} axis")   # URDF default: x
         norm = math.sqrt(sum(a * a for a in axis))
         if jtype != "fixed" and norm < 1e-12:
             raise ValueError(f"{argname}: joint {name!r} has a zero axis")
         axis = tuple(a / norm for a in axis) if norm > 0 else axis
         lower, upper = -math.inf, math.inf
-        if jtype in ("revolute", "prismatic") and l_el is not None:
-            try:
-                lower = float(l_el.get("lower", "-inf"))
-                upper = float(l_el.get("upper", "inf"))
-            except ValueError:
-                raise ValueError(f"{argname}: joint {name!r} has a non-numeric <limit>") from None
+        if jtype in ("revolute", "prismatic") and j.limit is not None:
+            lower, upper = float(j.limit.lower), float(j.limit.upper)
             if not lower <= upper:
                 raise ValueError(f"{argname}: joint {name!r} has lower limit {lower} > upper {upper}")
-        j = _Joint(name, jtype, parent, child, xyz, rpy, axis, lower, upper)
-        joints.append(j)
-        parent_joint[child] = j
+        joint = _Joint(name, jtype, j.parent, j.child, xyz, rpy, axis, lower, upper)
+        joints.append(joint)
+        parent_joint[j.child] = joint
     roots = [ln for ln in links if ln not in parent_joint]
     if len(roots) != 1:
         raise ValueError(f"{argname}: URDF must be one tree with exactly one root link, found roots {roots}")
@@ -164,7 +188,7 @@ def _parse_urdf(text: str, argname: str) -> _Urdf:
                 raise ValueError(f"{argname}: joints form a cycle through link {cur!r}; URDF must be a tree")
             seen.add(cur)
             cur = parent_joint[cur].parent
-    return _Urdf(text, links, joints, root, parent_joint)
+    return _Model(data, links, joints, root, parent_joint)
 
 
 def _rpy_matrix(rpy):
@@ -194,7 +218,7 @@ class _FastTree:
     before (a view, no gather) for chains. Prismatic joints: G_j = G_p D_j, o_j += q_j G_j e_z.
     """
 
-    def __init__(self, urdf: _Urdf, joint_names, marker_links, dtype, device):
+    def __init__(self, urdf: _Model, joint_names, marker_links, dtype, device):
         f64 = dict(dtype=torch.float64)
         jidx = {n: i for i, n in enumerate(joint_names)}
         jobj = {j.name: j for j in urdf.joints}
@@ -360,7 +384,7 @@ def _z_to(k):
 
 
 # ----------------------------------------------------------------------------- Humanoid
-def _bones(urdf: _Urdf, markers, positions0):
+def _bones(urdf: _Model, markers, positions0):
     """Default drawing segments: the root-body markers joined by a minimum spanning tree (at the
     zero pose); every other marker joined to a marker on its own body nearer that body's origin,
     else on the nearest ancestor body (the root last), the closest one at the zero pose."""
@@ -425,6 +449,10 @@ class Humanoid:
     document order (for the bundled humanoid: the column order of the .beh files); markers are
     link origins. Positions are in the root link's frame ({D} for the humanoid).
 
+    Args:
+        urdf_text: the URDF (str, or UTF-8 bytes); refused when it holds a DOCTYPE or ENTITY.
+        markers, static_markers, bones, head, dtype, device: as in `from_urdf`.
+
     Attributes:
         joint_names (list[str]): [J] movable joints in theta's column order.
         marker_names (list[str]): [K] marker links in output order.
@@ -433,7 +461,7 @@ class Humanoid:
         n_joints, n_markers (int); dtype (torch.dtype); device (torch.device).
     """
 
-    def __init__(self, urdf_text: str, markers: Sequence[str], static_markers: Sequence[str], *,
+    def __init__(self, urdf_text: str | bytes, markers: Sequence[str], static_markers: Sequence[str], *,
                  bones=None, head: str | None = None, dtype=torch.float64, device="cpu",
                  _argname: str = "urdf"):
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -442,7 +470,7 @@ class Humanoid:
             device = torch.empty(0, device=device).device
         except (RuntimeError, TypeError) as exc:
             raise ValueError(f"device: cannot use {device!r} ({exc})") from None
-        urdf = _parse_urdf(urdf_text, _argname)
+        urdf = _read_urdf(urdf_text, _argname)
         self._urdf = urdf
         if isinstance(markers, str) or not all(isinstance(m, str) for m in markers):
             raise TypeError("markers: expected a sequence of link names (str)")
@@ -502,14 +530,13 @@ class Humanoid:
     def default(cls, dtype=torch.float64, device="cpu") -> "Humanoid":
         """The bundled humanoid: 20 revolute joints (.beh column order), 16 markers, about 1.70 m."""
         data = resources.files("torchmimesis").joinpath("data", "humanoid.urdf").read_bytes()
-        text = _urdf_text(data, "humanoid.urdf")
         bones = [("waist", "chest"), ("waist", "l_hip"), ("waist", "r_hip"),
                  ("chest", "l_shoulder"), ("chest", "r_shoulder"),
                  ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
                  ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"),
                  ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("l_ankle", "l_toe"),
                  ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("r_ankle", "r_toe")]
-        return cls(text, MARKER_NAMES, STATIC_MARKER_NAMES, bones=bones, head="head",
+        return cls(data, MARKER_NAMES, STATIC_MARKER_NAMES, bones=bones, head="head",
                    dtype=dtype, device=device, _argname="humanoid.urdf")
 
     @classmethod
@@ -536,13 +563,12 @@ class Humanoid:
                 data = fh.read()
         except OSError as exc:
             raise ValueError(f"path: cannot read URDF {os.fspath(path)!r} ({exc})") from None
-        text = _urdf_text(data, "path")
-        return cls(text, markers, static_markers, bones=bones, head=head, dtype=dtype, device=device,
+        return cls(data, markers, static_markers, bones=bones, head=head, dtype=dtype, device=device,
                    _argname="path")
 
     def to(self, device=None, dtype=None) -> "Humanoid":
         """A copy on another device and/or dtype (self is unchanged)."""
-        return Humanoid(self._urdf.text, self.marker_names, self.static_marker_names, bones=self.bones,
+        return Humanoid(self._urdf.data, self.marker_names, self.static_marker_names, bones=self.bones,
                         head=self._head, dtype=self.dtype if dtype is None else dtype,
                         device=self.device if device is None else device)
 
@@ -561,7 +587,7 @@ class Humanoid:
         """The pytorch-kinematics `Chain` of the same URDF (built on first use)."""
         if self._pk is None:
             import pytorch_kinematics as pk
-            chain = pk.build_chain_from_urdf(self._urdf.text.encode("utf-8"))
+            chain = pk.build_chain_from_urdf(self._urdf.data)
             chain = chain.to(dtype=self.dtype, device=self.device)
             names = chain.get_joint_parameter_names()
             perm = torch.tensor([self.joint_names.index(n) for n in names], device=self.device)
