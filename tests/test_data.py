@@ -11,7 +11,7 @@ import torch
 from torchmimesis.data import (DEFAULT_PATTERN_COUNTS, MOTIONS, load_beh, load_motion_dir,
                                synthetic_motions)
 
-# The table of ../shared/data/mdb/README.md: folder -> (patterns, min frames, max frames).
+# The real motion database's own table of contents: folder -> (patterns, min frames, max frames).
 MDB_TABLE = {"ashibum": (19, 65, 74), "banzai": (10, 77, 100), "dance": (5, 121, 131),
              "kick": (13, 55, 65), "punch": (10, 93, 105), "squat": (9, 92, 106),
              "throw": (9, 116, 139)}

@@ -1,6 +1,9 @@
-"""Skeleton strips (render_motions) and the `torchmimesis render` command."""
+"""Skeleton strips (render_motions), the observation-beside-imitation figure (render_imitation),
+the one skeleton drawer they share, and the `torchmimesis render` command."""
 import json
 import math
+import os
+import stat
 import subprocess
 import sys
 
@@ -8,7 +11,8 @@ import pytest
 import torch
 
 from torchmimesis.cli import main
-from torchmimesis.plots import render_motions, skeleton_frames
+from torchmimesis.plots import (bone_indices, draw_skeleton, render_imitation, render_motions, safe_file_name,
+                                skeleton_frames)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -34,7 +38,84 @@ def test_render_writes_one_png_per_motion(tmp_path, humanoid):
     for f in files:
         data = f.read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 2000
-    assert not list((tmp_path / "out").glob(".tmp-*"))  # atomic write left nothing behind
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["squat.png", "zero.png"]  # no temporary file
+
+
+def test_pngs_are_readable_by_others(tmp_path, humanoid):
+    old = os.umask(0o022)
+    try:
+        files = render_motions(_tiny(), humanoid, tmp_path, n_frames=2, dpi=30, progress=False)
+    finally:
+        os.umask(old)
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o644
+
+
+def test_render_imitation(tmp_path, humanoid):
+    from torchmimesis.camera import Camera
+    from torchmimesis.occlusion import observe
+    from torchmimesis.simulate import paper_views
+
+    theta = _tiny()["squat"][0]
+    uv, vis = observe(humanoid, theta, paper_views()[0], Camera.default())
+    old = os.umask(0o022)
+    try:
+        path = render_imitation(uv, vis, theta + 0.05, humanoid, tmp_path / "fig" / "imitation.png",
+                                theta_observed=theta, n_frames=3, dpi=30)
+    finally:
+        os.umask(old)
+    assert path.read_bytes()[:8] == PNG_MAGIC and stat.S_IMODE(path.stat().st_mode) == 0o644
+    assert [p.name for p in path.parent.iterdir()] == ["imitation.png"]
+    with pytest.raises(ValueError, match="uv"):
+        render_imitation(uv[..., 0], vis, theta, humanoid, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="visible"):
+        render_imitation(uv, vis[:, :3], theta, humanoid, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="theta"):
+        render_imitation(uv, vis, theta[:2], humanoid, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="n_frames"):
+        render_imitation(uv, vis, theta, humanoid, tmp_path / "x.png", n_frames=0)
+    assert not (tmp_path / "x.png").exists()
+
+
+class _Axes:
+    """Records ax.plot calls."""
+
+    def __init__(self):
+        self.lines = []
+
+    def plot(self, *xyz, color=None, **kw):
+        self.lines.append(([[float(v) for v in c] for c in xyz], color, kw))
+
+
+def test_draw_skeleton_colours_sides_and_skips_hidden_bones(humanoid):
+    names = list(humanoid.marker_names)
+    bones = bone_indices(humanoid)
+    assert len(bones) == len(humanoid.bones) and all(0 <= a < len(names) and 0 <= b < len(names) for a, b in bones)
+    p = humanoid.marker_positions(torch.zeros(20, dtype=torch.float64))
+    ax = _Axes()
+    draw_skeleton(ax, p, bones, names=names, lw=2.0)
+    assert len(ax.lines) == len(bones)
+    for (a, b), (xyz, col, kw) in zip(bones, ax.lines):
+        assert len(xyz) == 3 and xyz[0] == [float(p[a, 0]), float(p[b, 0])] and kw == {"lw": 2.0}
+        sides = {names[a][:2], names[b][:2]} & {"r_", "l_"}
+        assert col == {frozenset(): "0.35", frozenset({"r_"}): "tab:blue",
+                       frozenset({"l_"}): "tab:orange"}.get(frozenset(sides), col)
+    vis = torch.ones(len(names), dtype=torch.bool)
+    vis[names.index("r_wrist")] = False
+    ax = _Axes()
+    draw_skeleton(ax, p[:, :2], bones, color="k", visible=vis)
+    hidden = sum(1 for a, b in bones if names.index("r_wrist") in (a, b))
+    assert hidden >= 1 and len(ax.lines) == len(bones) - hidden and {c for _, c, _ in ax.lines} == {"k"}
+    with pytest.raises(ValueError, match="points"):
+        draw_skeleton(ax, p[:, :1], bones, color="k")
+    with pytest.raises(ValueError, match="names"):
+        draw_skeleton(ax, p, bones)
+
+
+def test_safe_file_name():
+    assert safe_file_name("raise_arms") == "raise_arms"
+    assert safe_file_name("deep squat/2") == "deep_squat_2"
+    assert safe_file_name("") == "motion"
 
 
 def test_skeleton_frames_ground_modes(humanoid):
