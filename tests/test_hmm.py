@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchmimesis.hmm import (GaussianMixtureHMM, allowed_transitions, e_step, expected_state_path,
-                              fit_em, init_params, m_step, own_component_log_prob, pad_by_symbol,
-                              sum_stats)
+from torchmimesis.em import (allowed_transitions, e_step, fit_em, init_params, m_step,
+                             own_component_log_prob, pad_by_symbol, sum_stats)
+from torchmimesis.hmm import GaussianMixtureHMM, expected_state_path
 
 hmmlearn_hmm = pytest.importorskip("hmmlearn.hmm")
 F64 = dict(dtype=torch.float64)

@@ -1,553 +1,204 @@
-"""Gaussian-mixture HMMs with full covariances: batched EM (Baum-Welch), scoring, Viterbi, generation.
+"""Gaussian-mixture HMMs with full covariances: scoring, decoding and generation, and one HMM.
 
-The math lives in pure functions that work on *stacked* parameters of K symbols at once
+The pure functions here work on *stacked* parameters of K HMMs of one shape
 (``startprob [K, N]``, ``transmat [K, N, N]``, ``weights [K, N, M]``, ``means [K, N, M, D]``,
-``covars [K, N, M, D, D]``):
+``covars [K, N, M, D, D]``, the scoring covariances) and a batch ``x [B, T, D]`` with
+``mask [B, T, D]`` (True = observed) and ``lengths [B]``:
 
-- :func:`pad_by_symbol` lays variable-length sequences that each belong to one symbol out as one
-  padded tensor ``X [S, T, K, D]`` (slot ``s`` of symbol ``k``) with ``lengths [S, K]``
-  (0 = empty slot), so the E-step of all K symbols is ONE batched pass in which every sequence is
-  scored only under its own symbol.
-- :func:`e_step` returns ADDITIVE sufficient statistics (a dict of tensors, see
-  :func:`sum_stats`): statistics of two halves of a data set summed equal those of the whole,
-  so minibatches and ``torch.distributed.all_reduce`` work unchanged.
-- :func:`m_step` maps statistics to parameters (exact maximum likelihood, plus ``reg_covar`` on
-  the covariance diagonal, like scikit-learn's ``reg_covar`` / hmmlearn's ``min_covar``).
-- :func:`init_params` is the initialization: a uniform segmentation of each sequence into the N
-  states, then a seeded k-means per state for the M components.
-- :func:`fit_em` runs the loop (relative-tolerance convergence, tqdm progress bar).
+- :func:`check_observations` validates ``(x, mask, lengths)``;
+- :func:`score` is the masked forward algorithm (scoring only) -> ``[B, K]``;
+- :func:`decode` the Viterbi path of each sequence under its own symbol -> ``[B, T]``;
+- :func:`generate_along_path` the observation-conditioned output along a state path;
+- :func:`sample_hmm` / :func:`expected_state_path` the classical generation of one HMM.
 
-:class:`GaussianMixtureHMM` is a single HMM (``nn.Module``, parameters as buffers with
-hmmlearn's names without the trailing underscore); it is a K = 1 view over the same machinery
-as :class:`torchmimesis.ProtoSymbols`. Scoring and decoding go through the pure functions of
-``torchmimesis.inference`` and ``torchmimesis.emissions``.
+Emissions come from :mod:`torchmimesis.gaussian`, recursions from :mod:`torchmimesis.inference`,
+training from :mod:`torchmimesis.em`. :class:`GaussianMixtureHMM` is one HMM (``nn.Module``,
+parameters as buffers with hmmlearn's names without the trailing underscore) over the same
+functions as the stacked :class:`torchmimesis.symbols.ProtoSymbols`.
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
-TOPOLOGIES = ("left-to-right", "ergodic")
-_TINY = 1e-300
+from .em import (allowed_transitions, check_covars, check_sequences, check_stochastic,
+                 check_topology, fit_em, init_params, min_frames)
+from .gaussian import cholesky_safe, gmm_component_log_prob, gmm_log_prob
+from .inference import log_likelihood, viterbi
+
+GENERATION_METHODS = ("mean", "responsibility", "conditional")
 
 
-# ----------------------------------------------------------------------------- checks
+# ----------------------------------------------------------------------------- scoring (pure)
 
-def _check_topology(topology: str, max_jump: int, n_states: int) -> None:
-    if topology not in TOPOLOGIES:
-        raise ValueError(f"topology must be one of {TOPOLOGIES}, got {topology!r}")
-    if not isinstance(max_jump, int) or max_jump < 1:
-        raise ValueError(f"max_jump must be an int >= 1, got {max_jump!r}")
-    if not isinstance(n_states, int) or n_states < 1:
-        raise ValueError(f"n_states must be an int >= 1, got {n_states!r}")
-
-
-def min_frames(n_states: int, topology: str, max_jump: int) -> int:
-    """Fewest frames in which a sequence can pass through all ``n_states`` states.
-
-    1 for an ergodic topology; ``1 + ceil((N - 1) / max_jump)`` for left-to-right.
-    """
-    if topology == "ergodic":
-        return 1
-    return 1 + math.ceil((n_states - 1) / max_jump)
-
-
-def allowed_transitions(n_states: int, topology: str = "left-to-right", max_jump: int = 1,
-                        device=None) -> Tensor:
-    """Bool ``[N, N]``: transitions the topology allows (left-to-right: ``i -> i..i+max_jump``)."""
-    _check_topology(topology, max_jump, n_states)
-    if topology == "ergodic":
-        return torch.ones(n_states, n_states, dtype=torch.bool, device=device)
-    i = torch.arange(n_states, device=device)
-    d = i[None, :] - i[:, None]
-    return (d >= 0) & (d <= max_jump)
-
-
-def check_sequences(sequences, name: str, dim: int | None = None) -> list[Tensor]:
-    """Validate a list of ``[T_i, D]`` float tensors (finite, ``T_i >= 1``, one D)."""
-    if isinstance(sequences, Tensor):
-        if sequences.dim() == 2:
-            sequences = [sequences]
-        elif sequences.dim() == 3:
-            sequences = list(sequences)
-        else:
-            raise ValueError(f"{name} must be a list of [T, D] tensors, got a tensor of shape "
-                             f"{tuple(sequences.shape)}")
-    sequences = list(sequences)
-    if len(sequences) == 0:
-        raise ValueError(f"{name} is empty: expected at least one [T, D] sequence")
-    out = []
-    for i, s in enumerate(sequences):
-        if not isinstance(s, Tensor):
-            raise TypeError(f"{name}[{i}] must be a torch.Tensor [T, D], got {type(s).__name__}")
-        if s.dim() != 2:
-            raise ValueError(f"{name}[{i}] must have shape [T, D], got {tuple(s.shape)}")
-        if s.shape[0] < 1:
-            raise ValueError(f"{name}[{i}] has 0 frames: every sequence needs at least one")
-        if not s.is_floating_point():
-            raise TypeError(f"{name}[{i}] must be a floating tensor, got {s.dtype}")
-        if dim is not None and s.shape[1] != dim:
-            raise ValueError(f"{name}[{i}] has D = {s.shape[1]}, expected D = {dim}")
-        dim = s.shape[1]
-        if not torch.isfinite(s).all():
-            raise ValueError(f"{name}[{i}] contains NaN or inf (training data must be complete)")
-        out.append(s)
-    return out
-
-
-# ----------------------------------------------------------------------------- layout
-
-def pad_by_symbol(sequences: Sequence[Tensor], symbols: Sequence[int] | Tensor, n_symbols: int,
-                  dtype=None, device=None) -> tuple[Tensor, Tensor]:
-    """Lay sequences out per symbol in one padded tensor.
+def check_observations(x: Tensor, mask: Tensor | None, lengths, dim: int, params: Tensor,
+                       owner: str = "the symbols") -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Validate a batch against models of dimension ``dim`` whose parameters are like ``params``.
 
     Args:
-        sequences: S_total tensors ``[T_i, D]``.
-        symbols: the symbol index (``0..K-1``) of each sequence.
-        n_symbols: K.
+        x: ``[B, T, D]`` floating point on ``params``' device (NaN/inf allowed only where
+            ``mask`` is False or beyond ``lengths``).
+        mask: ``[B, T, D]`` bool (True = observed) or None.
+        lengths: ``[B]`` integers in ``[1, T]`` or None.
+        owner: how error messages name the models (e.g. ``"the symbols (space 'image')"``).
 
     Returns:
-        ``X [S, T, K, D]`` (``X[s, :, k]`` is the s-th sequence of symbol k, zero padded) and
-        ``lengths [S, K]`` long (0 where symbol k has fewer than s + 1 sequences).
+        ``(x, mask, lengths)``: ``x`` in ``params``' dtype with non-finite unobserved entries set
+        to 0, ``mask`` None when everything is observed, ``lengths`` long or None.
     """
-    symbols = [int(k) for k in (symbols.tolist() if isinstance(symbols, Tensor) else symbols)]
-    if len(symbols) != len(sequences):
-        raise ValueError(f"symbols has {len(symbols)} entries for {len(sequences)} sequences")
-    dtype = dtype or sequences[0].dtype
-    device = device or sequences[0].device
-    counts = [0] * n_symbols
-    slot = []
-    for k in symbols:
-        if not 0 <= k < n_symbols:
-            raise ValueError(f"symbol index {k} outside 0..{n_symbols - 1}")
-        slot.append(counts[k])
-        counts[k] += 1
-    S = max(counts)
-    T = max(s.shape[0] for s in sequences)
-    D = sequences[0].shape[1]
-    X = torch.zeros(S, T, n_symbols, D, dtype=dtype, device=device)
-    lengths = torch.zeros(S, n_symbols, dtype=torch.long, device=device)
-    for seq, k, s in zip(sequences, symbols, slot):
-        X[s, : seq.shape[0], k] = seq.to(dtype=dtype, device=device)
-        lengths[s, k] = seq.shape[0]
-    return X, lengths
+    if not isinstance(x, Tensor):
+        raise TypeError(f"x must be a torch.Tensor [B, T, D], got {type(x).__name__}")
+    if x.dim() != 3:
+        raise ValueError(f"x must have shape [B, T, D], got {list(x.shape)}")
+    B, T, D = x.shape
+    if D != dim:
+        raise ValueError(f"x has D = {D} but {owner} have D = {dim}")
+    if not x.is_floating_point():
+        raise TypeError(f"x must be floating point, got {x.dtype}")
+    if x.device != params.device:
+        raise ValueError(f"x is on {x.device} but {owner} are on {params.device}")
+    if T < 1 or B < 1:
+        raise ValueError(f"x must have B >= 1 and T >= 1, got {list(x.shape)}")
+    if lengths is not None:
+        lengths = torch.as_tensor(lengths, device=x.device)
+        if lengths.dtype.is_floating_point or lengths.dtype == torch.bool:
+            raise TypeError(f"lengths must be integers, got {lengths.dtype}")
+        if tuple(lengths.shape) != (B,):
+            raise ValueError(f"lengths must have shape [B] = [{B}], got {list(lengths.shape)}")
+        if bool((lengths < 1).any()) or bool((lengths > T).any()):
+            raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got min "
+                             f"{int(lengths.min())}, max {int(lengths.max())}")
+        lengths = lengths.long()
+        valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
+    else:
+        valid = None
+    if mask is not None:
+        if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+            raise TypeError(f"mask must be a bool tensor [B, T, D] (True = observed), got "
+                            f"{getattr(mask, 'dtype', type(mask).__name__)}")
+        if tuple(mask.shape) != (B, T, D):
+            raise ValueError(f"mask must have shape [B, T, D] = [{B}, {T}, {D}], got "
+                             f"{list(mask.shape)}")
+        if mask.device != x.device:
+            raise ValueError(f"mask is on {mask.device} but x is on {x.device}")
+        bad = ~torch.isfinite(x) & mask
+    else:
+        bad = ~torch.isfinite(x)
+    if valid is not None:
+        bad = bad & valid[..., None]
+    if bool(bad.any()):
+        b, t, d = (int(i) for i in bad.nonzero()[0])
+        where = "where mask says observed" if mask is not None else "(pass a mask to mark " \
+                                                                     "missing dimensions)"
+        raise ValueError(f"x contains NaN or inf {where}, first at [{b}, {t}, {d}]")
+    if mask is not None or valid is not None:
+        keep = torch.isfinite(x)
+        if not bool(keep.all()):
+            x = torch.where(keep, x, torch.zeros_like(x))
+    if mask is not None and bool(mask.all()):
+        mask = None
+    return x.to(params.dtype), mask, lengths
 
 
-# ----------------------------------------------------------------------------- emissions (own symbol)
-
-def safe_cholesky(covars: Tensor) -> Tensor:
-    """Cholesky factor of ``[..., D, D]``; matrices that are not numerically positive definite get
-    growing diagonal jitter (relative to their mean diagonal) until they factor."""
-    L, info = torch.linalg.cholesky_ex(covars)
-    if bool((info == 0).all()):
-        return L
-    eye = torch.eye(covars.shape[-1], dtype=covars.dtype, device=covars.device)
-    scale = torch.diagonal(covars, dim1=-2, dim2=-1).abs().mean(-1).clamp_min(1e-12)[..., None, None]
-    jitter = 1e-10
-    while True:
-        bad = (info != 0)[..., None, None]
-        fixed = torch.where(bad, covars + jitter * scale * eye, covars)
-        L, info2 = torch.linalg.cholesky_ex(fixed)
-        if bool((info2 == 0).all()) or jitter > 1e3:
-            return L
-        jitter *= 100.0
-
-
-def _tri(D: int, device) -> tuple[Tensor, Tensor]:
-    return tuple(torch.triu_indices(D, D, device=device))
-
-
-def _own_log_prob_kfc(X: Tensor, means: Tensor, covars: Tensor):
-    """Core of :func:`own_component_log_prob` in the ``[K, F = S*T, C = N*M]`` layout.
-
-    Returns ``(log_comp [K, F, C], Xc [K, F, D], XXc [K, F, D(D+1)/2], centre [K, D])`` where
-    ``Xc = x - centre_k`` and ``XXc`` the upper triangle of its outer products (reused for the
-    statistics).
-    """
-    S, T, K, D = X.shape
-    _, N, M, _ = means.shape
-    C = N * M
-    iu, ju = _tri(D, X.device)
-    L = safe_cholesky(covars)                                              # [K, N, M, D, D]
-    P = torch.cholesky_inverse(L.reshape(-1, D, D)).reshape(K, C, D, D)
-    P = 0.5 * (P + P.transpose(-1, -2))
-    Ptri = P[..., iu, ju] * torch.where(iu == ju, 1.0, 2.0).to(P.dtype)    # [K, C, D(D+1)/2]
-    centre = means.reshape(K, C, D).mean(1)                                # [K, D]
-    muc = means.reshape(K, C, D) - centre[:, None]
-    Pmu = (P @ muc[..., None])[..., 0]                                     # [K, C, D]
-    const = (Pmu * muc).sum(-1)                                            # [K, C]
-    Xc = X.permute(2, 0, 1, 3).reshape(K, S * T, D) - centre[:, None]     # [K, F, D]
-    # upper triangle, row by row (slices + cat: much faster than a gather on CPU)
-    XXc = torch.cat([Xc[..., i:i + 1] * Xc[..., i:] for i in range(D)], -1)  # [K, F, D(D+1)/2]
-    maha = torch.baddbmm(const[:, None], XXc, Ptri.transpose(1, 2))
-    maha = torch.baddbmm(maha, Xc, Pmu.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1).reshape(K, C)
-    log_comp = (maha.add_(logdet[:, None]).add_(D * math.log(2.0 * math.pi))).mul_(-0.5)
-    return log_comp, Xc, XXc, centre
-
-
-def own_component_log_prob(X: Tensor, means: Tensor, covars: Tensor) -> Tensor:
-    """Component log-densities of every sequence slot under ITS OWN symbol only.
+def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Tensor,
+          transmat: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
+          missing: str = "marginal") -> Tensor:
+    """Masked forward algorithm of every sequence against every HMM (scoring only).
 
     Args:
-        X: ``[S, T, K, D]`` (see :func:`pad_by_symbol`).
-        means: ``[K, N, M, D]``.  covars: ``[K, N, M, D, D]``.
-
-    Returns:
-        ``[S, T, K, N, M]``: ``log N(X[s, t, k] | means[k, n, m], covars[k, n, m])``.
-
-    The Mahalanobis term is the quadratic form ``xc^T P xc - 2 (P muc)^T xc + muc^T P muc``
-    with ``P = Sigma^-1`` and every vector centred on its symbol's mean of means: two batched
-    matmuls per symbol stack (``[K, S*T, D*D] x [K, D*D, N*M]`` and ``[K, S*T, D] x
-    [K, D, N*M]``); nothing of size ``S*T*N*M*D`` is materialized.
-    """
-    S, T, K, D = X.shape
-    N, M = means.shape[1:3]
-    lc = _own_log_prob_kfc(X, means, covars)[0]
-    return lc.view(K, S, T, N, M).permute(1, 2, 0, 3, 4)
-
-
-# ----------------------------------------------------------------------------- E-step / M-step
-
-STAT_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames")
-
-
-def _band_offsets(transmat: Tensor) -> list[int] | None:
-    """Forward offsets ``j - i`` that carry probability when all are >= 0 and few (a
-    left-to-right band), else None (dense)."""
-    N = transmat.shape[-1]
-    i = torch.arange(N, device=transmat.device)
-    d = (i[None, :] - i[:, None]).expand_as(transmat)
-    nz = transmat > 0
-    if bool((d[nz] < 0).any()):
-        return None
-    offs = sorted(set(torch.unique(d[nz]).tolist()))
-    return offs if len(offs) <= max(1, N // 4) else None
-
-
-def _expected_transitions(log_alpha: Tensor, lbb: Tensor, log_A: Tensor, loglik: Tensor,
-                          valid_next: Tensor) -> Tensor:
-    """``sum_{s,t} xi_t(i, j)`` ``[K, N, N]`` in log space (exact at any dynamic range).
-
-    ``log xi_t(i,j) = log alpha_t(i) + log A_ij + log b_{t+1}(j) + log beta_{t+1}(j) - log P``;
-    ``lbb = log b + log beta`` ``[S, T, K, N]``; ``valid_next [S, T-1, K]`` marks t+1 inside
-    the sequence. Left-to-right bands only touch their few diagonals.
-    """
-    S, T, K, N = log_alpha.shape
-    ninf = torch.tensor(-math.inf, dtype=log_alpha.dtype, device=log_alpha.device)
-    la = torch.where(valid_next[..., None], log_alpha[:, :-1] - loglik[:, None, :, None], ninf)
-    lb1 = lbb[:, 1:]
-    offs = _band_offsets(torch.exp(log_A))
-    if offs is None:                       # dense: chunks of frames bound the [.., N, N] memory
-        la_f, lb_f = la.flatten(0, 1), lb1.flatten(0, 1)                   # [F, K, N]
-        step = max(1, (1 << 23) // (K * N * N))
-        parts = [torch.logsumexp(la_f[i:i + step, :, :, None] + lb_f[i:i + step, :, None, :], 0)
-                 for i in range(0, la_f.shape[0], step)]
-        return torch.exp(torch.logsumexp(torch.stack(parts), 0) + log_A)
-    out = torch.zeros(K, N, N, dtype=log_alpha.dtype, device=log_alpha.device)
-    i = torch.arange(N, device=log_alpha.device)
-    for o in offs:
-        n = N - o
-        lx = torch.logsumexp((la[..., :n] + lb1[..., o:]).flatten(0, 1), dim=0)   # [K, n]
-        out[:, i[:n], i[:n] + o] = torch.exp(lx + log_A[:, i[:n], i[:n] + o])
-    return out
-
-
-def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weights: Tensor,
-           means: Tensor, covars: Tensor) -> dict[str, Tensor]:
-    """One batched E-step for K symbols.
-
-    Args:
-        X: ``[S, T, K, D]`` padded per symbol, ``lengths [S, K]`` (0 = empty slot).
+        x, mask, lengths: as returned by :func:`check_observations` (``[B, T, D]``, ``[B, T, D]``
+            or None, ``[B]`` or None).
         startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
-        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``.
+        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]`` (the scoring covariances).
+        missing: ``"marginal"`` or ``"paper"`` (see :mod:`torchmimesis.gaussian`).
 
     Returns:
-        Additive statistics: ``start [K, N]`` (sum of gamma at t = 0), ``trans [K, N, N]``
-        (expected transition counts), ``post [K, N, M]`` (sum of component responsibilities r),
-        ``sum_x [K, N, M, D]`` (sum r x), ``sum_xx [K, N, M, D, D]`` (sum r x x^T),
-        ``loglik [K]`` (total log-likelihood per symbol), ``n_seq [K]``, ``n_frames [K]``.
+        ``[B, K]`` log p(x | lambda_k).
     """
-    from .inference import backward, forward
-
-    S, T, K, D = X.shape
-    N, M = weights.shape[1], weights.shape[2]
-    C = N * M
-    t_idx = torch.arange(T, device=X.device)
-    valid = t_idx[None, :, None] < lengths[:, None, :]                     # [S, T, K]
-    log_comp, Xc, XXc, centre = _own_log_prob_kfc(X, means, covars)       # [K, F, C]
-    log_wc = log_comp.add_(torch.log(weights).reshape(K, 1, C)).view(K, S * T, N, M)
-    # log-sum-exp over the M components by hand: the shifted exponentials are reused for r
-    mx = log_wc.amax(-1, keepdim=True)
-    mx = torch.where(torch.isfinite(mx), mx, torch.zeros_like(mx))
-    e = log_wc.sub_(mx).exp_()                                             # [K, F, N, M]
-    esum = e.sum(-1)                                                       # [K, F, N]
-    log_bk = torch.log(esum) + mx[..., 0]                                  # [K, F, N]
-    log_b = log_bk.view(K, S, T, N).permute(1, 2, 0, 3)                    # [S, T, K, N]
-    log_b = torch.where(valid[..., None], log_b, torch.zeros((), dtype=X.dtype, device=X.device))
-    # log b = 0 on padding keeps alpha's total mass (rows of A sum to 1) and beta = 1 there, so
-    # no per-slot lengths are needed by forward/backward; padded transitions are dropped below.
-    log_pi = torch.log(startprob)
-    log_A = torch.log(transmat)
-    log_alpha, loglik = forward(log_b, log_pi, log_A, None)               # [S, T, K, N], [S, K]
-    log_beta = backward(log_b, log_A, None)
-    has = lengths > 0                                                      # [S, K]
-    loglik = torch.where(has, loglik, torch.zeros_like(loglik))
-    log_gamma = log_alpha + log_beta - loglik[:, None, :, None]
-    zero = torch.zeros((), dtype=X.dtype, device=X.device)
-    gamma = torch.where(valid[..., None], torch.exp(log_gamma), zero)     # [S, T, K, N]
-    if T > 1:
-        trans = _expected_transitions(log_alpha, log_b + log_beta, log_A, loglik, valid[:, 1:])
-    else:
-        trans = torch.zeros_like(transmat)
-    # component responsibilities r = gamma * softmax over components, layout [K, F, C]
-    gk = gamma.permute(2, 0, 1, 3).reshape(K, S * T, N)
-    Rk = e.mul_((gk / esum.clamp_min(torch.finfo(X.dtype).tiny))[..., None]).reshape(K, S * T, C)
-    post = Rk.sum(1)                                                       # [K, C]
-    RkT = Rk.transpose(1, 2)
-    sxc = torch.bmm(RkT, Xc)                                               # [K, C, D]
-    iu, ju = _tri(D, X.device)
-    sxxc = torch.zeros(K, C, D, D, dtype=X.dtype, device=X.device)
-    tri = torch.bmm(RkT, XXc)                                              # [K, C, D(D+1)/2]
-    sxxc[..., iu, ju] = tri
-    sxxc[..., ju, iu] = tri
-    # back to uncentred (additive, centre-free) statistics
-    c = centre[:, None]                                                    # [K, 1, D]
-    outer = sxc[..., :, None] * c[..., None, :]
-    sum_xx = (sxxc + outer + outer.transpose(-1, -2)
-              + post[..., None, None] * (c[..., :, None] * c[..., None, :]))
-    sum_x = sxc + post[..., None] * c
-    return {
-        "start": gamma[:, 0].sum(0),
-        "trans": trans,
-        "post": post.view(K, N, M),
-        "sum_x": sum_x.view(K, N, M, D),
-        "sum_xx": sum_xx.view(K, N, M, D, D),
-        "loglik": loglik.sum(0),
-        "n_seq": has.sum(0).to(X.dtype),
-        "n_frames": lengths.sum(0).to(X.dtype),
-    }
+    log_b = gmm_log_prob(x, weights, means, covars, mask=mask, missing=missing)
+    return log_likelihood(log_b, torch.log(startprob), torch.log(transmat), lengths)
 
 
-def sum_stats(*stats: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Add statistics dicts (minibatches; ``torch.distributed.all_reduce`` does the same per key)."""
-    out = {k: v.clone() for k, v in stats[0].items()}
-    for s in stats[1:]:
-        for k in out:
-            out[k] = out[k] + s[k]
-    return out
+def decode(x: Tensor, mask: Tensor | None, lengths: Tensor | None, symbol: Tensor,
+           startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
+           missing: str = "marginal") -> Tensor:
+    """Viterbi path of each sequence under its own HMM ``symbol [B]`` (long indices into K).
 
-
-def m_step(stats: dict[str, Tensor], startprob: Tensor, transmat: Tensor, weights: Tensor,
-           means: Tensor, covars: Tensor, reg_covar: float = 1e-3,
-           update: str = "stmcw") -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Maximum-likelihood parameters from additive statistics (pure; inputs are not modified).
-
-    The current parameters are only used where the statistics carry no information (a state
-    never visited, a component with zero responsibility): those keep their previous values, so
-    degenerate data never produces NaN. ``reg_covar`` is added to every covariance diagonal.
-    ``update`` picks what is re-estimated, like hmmlearn's ``params`` (s, t, w, m, c).
+    Args: as :func:`score`, plus ``symbol [B]``.
 
     Returns:
-        ``(startprob, transmat, weights, means, covars)``.
+        ``[B, T]`` long state indices, -1 on padding.
     """
-    dt = means.dtype
-    eye = torch.eye(means.shape[-1], dtype=dt, device=means.device)
-    if "s" in update:
-        tot = stats["start"].sum(-1, keepdim=True)
-        startprob = torch.where(tot > _TINY, stats["start"] / tot.clamp_min(_TINY), startprob)
-    if "t" in update:
-        row = stats["trans"].sum(-1, keepdim=True)
-        transmat = torch.where(row > _TINY, stats["trans"] / row.clamp_min(_TINY), transmat)
-    post = stats["post"]                                                  # [K, N, M]
-    if "w" in update:
-        tot = post.sum(-1, keepdim=True)
-        weights = torch.where(tot > _TINY, post / tot.clamp_min(_TINY), weights)
-    ok = (post > 1e-10 * post.sum((-1, -2), keepdim=True).clamp_min(_TINY)) & (post > _TINY)
-    n = post.clamp_min(_TINY)[..., None]
-    new_means = stats["sum_x"] / n
-    if "c" in update:
-        cov = stats["sum_xx"] / n[..., None] - new_means[..., :, None] * new_means[..., None, :]
-        cov = 0.5 * (cov + cov.transpose(-1, -2)) + reg_covar * eye
-        covars = torch.where(ok[..., None, None], cov, covars)
-    if "m" in update:
-        means = torch.where(ok[..., None], new_means, means)
-    return startprob, transmat, weights, means, covars
+    B = x.shape[0]
+    uniq, pos = torch.unique(symbol, return_inverse=True)
+    log_b = gmm_log_prob(x, weights[uniq], means[uniq], covars[uniq], mask=mask, missing=missing)
+    path, _ = viterbi(log_b, torch.log(startprob[uniq]), torch.log(transmat[uniq]), lengths)
+    return path[torch.arange(B, device=x.device), pos]                     # [B, T]
 
 
-# ----------------------------------------------------------------------------- initialization
-
-def _kmeans_batched(P: Tensor, valid: Tensor, n_clusters: int, generator: torch.Generator,
-                    n_iter: int = 25) -> tuple[Tensor, Tensor]:
-    """Seeded k-means++ then Lloyd iterations, batched over G groups.
+def generate_along_path(x: Tensor, mask: Tensor | None, lengths: Tensor | None, path: Tensor,
+                        symbol: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
+                        out_means: Tensor, cross_covars: Tensor | None,
+                        method: str = "responsibility", missing: str = "marginal") -> Tensor:
+    """Observation-conditioned output along a state path (paper eq 31).
 
     Args:
-        P: ``[G, F, D]`` points (padded), ``valid [G, F]`` bool; every group has >= 1 valid point.
+        x ``[B, T, D]``, mask ``[B, T, D]`` or None, lengths ``[B]`` or None.
+        path: ``[B, T]`` states (-1 on padding), symbol ``[B]`` long.
+        weights ``[K, N, M]``, means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``: the scored
+            space (scoring covariances).
+        out_means: ``[K, N, M, D']`` the emitted space's means; cross_covars ``[K, N, M, D', D]``
+            (= Cov(y, x)), needed by ``method="conditional"``.
+        method: ``"mean"``: the state's mixture mean ``sum_m c_m mu'_m`` (the paper);
+            ``"responsibility"``: ``sum_m r_m mu'_m`` with r the component posteriors given the
+            observed dims of the frame (r = c when nothing is observed); ``"conditional"``:
+            ``sum_m r_m E[y | x_obs, m]`` by Gaussian conditioning,
+            ``mu'_m + C_m S_m^-1 (x_obs - mu_m)`` with ``C = cross_covars`` and ``S`` the
+            observed block of the scoring covariance.
 
     Returns:
-        centers ``[G, C, D]`` and labels ``[G, F]`` (-1 on padding).
+        ``y [B, T, D']``; NaN on padded frames.
     """
-    G, F, D = P.shape
-    vf = valid.to(P.dtype)
-    u = torch.rand(G, n_clusters, generator=generator, dtype=torch.float64).to(P.device)
-    # k-means++ seeding (first centre: uniform among valid points)
-    centers = []
-    prob = vf / vf.sum(-1, keepdim=True)
-    d2 = None
-    for c in range(n_clusters):
-        if d2 is not None:
-            w = d2 * vf
-            tot = w.sum(-1, keepdim=True)
-            prob = torch.where(tot > 0, w / tot.clamp_min(_TINY), vf / vf.sum(-1, keepdim=True))
-        cdf = prob.to(torch.float64).cumsum(-1)
-        idx = torch.searchsorted(cdf, (u[:, c:c + 1] * cdf[:, -1:]).contiguous()).clamp_max(F - 1)
-        # never pick a padded point
-        last_valid = (valid.long().sum(-1, keepdim=True) - 1)
-        idx = torch.minimum(idx, last_valid)
-        ctr = P.gather(1, idx[..., None].expand(G, 1, D))[:, 0]
-        centers.append(ctr)
-        dc = ((P - ctr[:, None]) ** 2).sum(-1)
-        d2 = dc if d2 is None else torch.minimum(d2, dc)
-    C = torch.stack(centers, 1)                                            # [G, C, D]
-    labels = torch.zeros(G, F, dtype=torch.long, device=P.device)
-    for _ in range(n_iter):
-        dist = ((P[:, :, None] - C[:, None]) ** 2).sum(-1)                # [G, F, C]
-        new = dist.argmin(-1)
-        oh = torch.nn.functional.one_hot(new, n_clusters).to(P.dtype) * vf[..., None]
-        cnt = oh.sum(1)                                                    # [G, C]
-        sums = torch.einsum("gfc,gfd->gcd", oh, P)
-        C = torch.where(cnt[..., None] > 0, sums / cnt.clamp_min(1)[..., None], C)
-        if torch.equal(new, labels):
-            break
-        labels = new
-    labels = torch.where(valid, labels, torch.full_like(labels, -1))
-    return C, labels
-
-
-def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: int, n_states: int,
-                n_mix: int, topology: str = "left-to-right", max_jump: int = 1, seed: int = 0,
-                reg_covar: float = 1e-3, dtype=torch.float64, device="cpu"):
-    """Initial parameters: uniform segmentation of each sequence into the N states, then seeded
-    k-means (k-means++ seeding) per state for the M components.
-
-    Means are the k-means centres; each component's covariance is its state's frame covariance
-    (the symbol's covariance when a state has fewer than 2 frames) plus ``reg_covar``;
-    weights are uniform; transitions are the segmentation's counts plus one pseudo-count per
-    allowed transition; left-to-right starts in state 0, ergodic starts uniformly.
-
-    Returns:
-        ``(startprob [K, N], transmat [K, N, N], weights [K, N, M], means [K, N, M, D],
-        covars [K, N, M, D, D])``.
-    """
-    K, N, M = n_symbols, n_states, n_mix
-    D = sequences[0].shape[1]
-    gen = torch.Generator(device="cpu").manual_seed(int(seed))
-    allowed = allowed_transitions(N, topology, max_jump, device=device)
-    eye = torch.eye(D, dtype=dtype, device=device)
-    groups: list[list[Tensor]] = [[] for _ in range(K * N)]
-    per_symbol: list[list[Tensor]] = [[] for _ in range(K)]
-    counts = torch.zeros(K, N, N, dtype=dtype, device=device)
-    for seq, k in zip(sequences, symbols):
-        seq = seq.to(dtype=dtype, device=device)
-        L = seq.shape[0]
-        st = (torch.arange(L, device=device) * N) // L                      # uniform segmentation
-        for n in torch.unique(st).tolist():
-            groups[k * N + n].append(seq[st == n])
-        per_symbol[k].append(seq)
-        if L > 1:
-            counts[k].index_put_((st[:-1], st[1:]), torch.ones(L - 1, dtype=dtype, device=device),
-                                 accumulate=True)
-    sym_mean, sym_cov = [], []
-    for k in range(K):
-        allk = torch.cat(per_symbol[k])
-        mu = allk.mean(0)
-        c = (allk - mu).T @ (allk - mu) / max(allk.shape[0] - 1, 1)
-        sym_mean.append(mu)
-        sym_cov.append(c)
-    F = max([sum(g.shape[0] for g in grp) for grp in groups] + [1])
-    P = torch.zeros(K * N, F, D, dtype=dtype, device=device)
-    valid = torch.zeros(K * N, F, dtype=torch.bool, device=device)
-    covs = torch.empty(K * N, D, D, dtype=dtype, device=device)
-    for g, grp in enumerate(groups):
-        k = g // N
-        if grp:
-            pts = torch.cat(grp)
-        else:                                   # a state no frame was assigned to (T < N)
-            pts = sym_mean[k][None]
-        P[g, : pts.shape[0]] = pts
-        valid[g, : pts.shape[0]] = True
-        if pts.shape[0] >= 2:
-            c = pts - pts.mean(0)
-            covs[g] = c.T @ c / (pts.shape[0] - 1)
-        else:
-            covs[g] = sym_cov[k]
-    C, _ = _kmeans_batched(P, valid, M, gen)
-    means = C.view(K, N, M, D)
-    covars = (0.5 * (covs + covs.transpose(-1, -2)) + reg_covar * eye).view(K, N, 1, D, D)
-    covars = covars.expand(K, N, M, D, D).clone()
-    weights = torch.full((K, N, M), 1.0 / M, dtype=dtype, device=device)
-    counts = (counts + 1.0) * allowed.to(dtype)
-    transmat = counts / counts.sum(-1, keepdim=True)
-    if topology == "ergodic":
-        startprob = torch.full((K, N), 1.0 / N, dtype=dtype, device=device)
+    if method not in GENERATION_METHODS:
+        raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
+                         f"{method!r}")
+    mu_y = out_means.to(device=x.device, dtype=x.dtype)
+    B, T, D = x.shape
+    M = weights.shape[-1]
+    s = path.clamp_min(0)                                                  # [B, T]
+    kk = symbol[:, None].expand(B, T)
+    c = weights[kk, s]                                                     # [B, T, M]
+    if method == "mean":
+        r = c
     else:
-        startprob = torch.zeros(K, N, dtype=dtype, device=device)
-        startprob[:, 0] = 1.0
-    return startprob, transmat, weights, means, covars
-
-
-# ----------------------------------------------------------------------------- EM loop
-
-def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
-           tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
-           update: str = "stmcw", desc: str = "EM"):
-    """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
-
-    Args:
-        params: initial ``(startprob, transmat, weights, means, covars)`` stacked over K.
-        tol: stop when the total log-likelihood gain is below ``tol * |loglik|`` (relative).
-
-    Returns:
-        ``(params, history, per_symbol_history, converged)``: history is the total
-        log-likelihood at the start of every iteration (as hmmlearn's ``monitor_.history``),
-        per_symbol_history ``[iterations, K]``.
-    """
-    startprob, transmat, weights, means, covars = params
-    K = startprob.shape[0]
-    X, lengths = pad_by_symbol(sequences, symbols, K, dtype=means.dtype, device=means.device)
-    history: list[float] = []
-    per_symbol: list[Tensor] = []
-    converged = False
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=n_iter, desc=desc, leave=False)
-    try:
-        for it in range(n_iter):
-            stats = e_step(X, lengths, startprob, transmat, weights, means, covars)
-            ll = float(stats["loglik"].sum())
-            if not math.isfinite(ll):
-                raise FloatingPointError(f"EM log-likelihood became {ll} at iteration {it}")
-            per_symbol.append(stats["loglik"].detach().cpu())
-            prev = history[-1] if history else None
-            history.append(ll)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loglik=f"{ll:.6g}")
-            if prev is not None and ll - prev < tol * abs(prev):
-                converged = True
-                break
-            startprob, transmat, weights, means, covars = m_step(
-                stats, startprob, transmat, weights, means, covars, reg_covar=reg_covar,
-                update=update)
-    finally:
-        if bar is not None:
-            bar.close()
-    hist_k = torch.stack(per_symbol) if per_symbol else torch.zeros(0, K)
-    return (startprob, transmat, weights, means, covars), history, hist_k, converged
+        uniq, pos = torch.unique(symbol, return_inverse=True)
+        lc = gmm_component_log_prob(x, means[uniq], covars[uniq], mask=mask,
+                                    missing=missing)                       # [B, T, K', N, M]
+        lc = lc[torch.arange(B, device=x.device), :, pos]                  # [B, T, N, M]
+        lc = lc.gather(2, s[:, :, None, None].expand(B, T, 1, M))[:, :, 0]
+        r = torch.softmax(lc + torch.log(c), dim=-1)
+    comp = mu_y[kk, s]                                                     # [B, T, M, D']
+    if method == "conditional":
+        if cross_covars is None:
+            raise ValueError("method='conditional' needs cross_covars (Cov(y, x)) for the "
+                             "emitted space")
+        C = cross_covars.to(x.dtype)[kk, s]                                # [B, T, M, D', D]
+        Sg = covars[kk, s]                                                 # [B, T, M, D, D]
+        mx = means[kk, s]                                                  # [B, T, M, D]
+        m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
+        mm = m[:, :, None, :, None] * m[:, :, None, None, :]
+        eye = torch.eye(D, dtype=x.dtype, device=x.device)
+        # observed block of S, identity on missing dims: the solve gives 0 there
+        S_obs = Sg * mm + eye * (1 - mm)
+        resid = (x[:, :, None] - mx) * m[:, :, None]
+        z = torch.linalg.solve(S_obs, resid[..., None])[..., 0]            # [B, T, M, D]
+        comp = comp + (C @ z[..., None])[..., 0]
+    y = (r[..., None] * comp).sum(-2)
+    if lengths is not None:
+        y = torch.where((path < 0)[..., None], torch.full_like(y, float("nan")), y)
+    return y
 
 
 # ----------------------------------------------------------------------------- generation (pure)
@@ -577,7 +228,7 @@ def sample_hmm(startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tens
         comps[t] = int(torch.multinomial(W[s], 1, generator=generator))
     z = torch.randn(n_frames, D, generator=generator, dtype=torch.float64).to(device=dev, dtype=dt)
     states, comps = states.to(dev), comps.to(dev)
-    L = safe_cholesky(covars[states, comps])
+    L = cholesky_safe(covars[states, comps])
     x = means[states, comps] + (L @ z[..., None])[..., 0]
     return x, states
 
@@ -635,7 +286,7 @@ def expected_state_path(startprob: Tensor, transmat: Tensor, n_frames: int | Non
 # ----------------------------------------------------------------------------- module
 
 class GaussianMixtureHMM(nn.Module):
-    """One HMM with full-covariance Gaussian-mixture outputs (a K = 1 view of ProtoSymbols).
+    """One HMM with full-covariance Gaussian-mixture outputs (the K = 1 case of the stacked functions).
 
     Parameters are buffers, read and set with hmmlearn's names without the trailing underscore:
     ``.startprob [N]``, ``.transmat [N, N]``, ``.weights [N, M]``, ``.means [N, M, D]``,
@@ -657,7 +308,7 @@ class GaussianMixtureHMM(nn.Module):
     def __init__(self, n_states: int, n_mix: int, dim: int, topology: str = "left-to-right",
                  max_jump: int = 1, dtype=torch.float64, device="cpu"):
         super().__init__()
-        _check_topology(topology, max_jump, n_states)
+        check_topology(topology, max_jump, n_states)
         for name, v in (("n_mix", n_mix), ("dim", dim)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -728,13 +379,6 @@ class GaussianMixtureHMM(nn.Module):
         return (self.startprob[None], self.transmat[None], self.weights[None], self.means[None],
                 self.covars[None])
 
-    def as_symbols(self, name: str = "hmm"):
-        """This HMM as a one-symbol :class:`torchmimesis.ProtoSymbols` (shares no storage)."""
-        from .symbols import ProtoSymbols
-        p = [t.clone() for t in self._stacked()]
-        return ProtoSymbols(*p, names=[name], space="joint",
-                            meta={"topology": self.topology, "max_jump": self.max_jump})
-
     # -- training
     def fit(self, sequences, n_iter: int = 20, tol: float = 1e-4, seed: int = 0,
             progress: bool = True, reg_covar: float = 1e-3, init: bool = True,
@@ -778,21 +422,26 @@ class GaussianMixtureHMM(nn.Module):
         return self
 
     # -- inference
+    def _check(self, x, mask, lengths):
+        return check_observations(x, mask, lengths, self.dim, self.means, owner="the model")
+
     def log_likelihood(self, x: Tensor, mask: Tensor | None = None,
-                       lengths: Tensor | None = None) -> Tensor:
+                       lengths: Tensor | None = None, missing: str = "marginal") -> Tensor:
         """``log p(x)`` per sequence, ``x [B, T, D]`` (mask ``[B, T, D]`` True = observed;
         missing dims marginalized; padded frames beyond ``lengths [B]`` ignored) -> ``[B]``."""
-        return self.as_symbols().log_likelihood(x, mask, lengths)[:, 0]
+        x, mask, lengths = self._check(x, mask, lengths)
+        return score(x, mask, lengths, *self._stacked(), missing=missing)[:, 0]
 
     def score(self, x, mask=None, lengths=None) -> Tensor:
         """Alias of :meth:`log_likelihood`."""
         return self.log_likelihood(x, mask, lengths)
 
-    def viterbi(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None
-                ) -> Tensor:
+    def viterbi(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
+                missing: str = "marginal") -> Tensor:
         """Most likely state path ``[B, T]`` (long, -1 on padding)."""
-        sym = torch.zeros(x.shape[0], dtype=torch.long, device=x.device) if x.dim() == 3 else 0
-        return self.as_symbols().viterbi(x, mask, lengths, symbol=sym)
+        x, mask, lengths = self._check(x, mask, lengths)
+        sym = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+        return decode(x, mask, lengths, sym, *self._stacked(), missing=missing)
 
     def sample(self, n_frames: int, generator: torch.Generator | None = None
                ) -> tuple[Tensor, Tensor]:
@@ -809,39 +458,34 @@ class GaussianMixtureHMM(nn.Module):
 
     def generate(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                  method: str = "responsibility", means: Tensor | None = None,
-                 cross_covars: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Observation-conditioned generation g(lambda, x); see
-        :meth:`torchmimesis.ProtoSymbols.generate` (``means [N, M, D']`` to emit elsewhere)."""
-        ps = self.as_symbols()
+                 cross_covars: Tensor | None = None, missing: str = "marginal"
+                 ) -> tuple[Tensor, Tensor]:
+        """Observation-conditioned generation g(lambda, x): the Viterbi path of the (masked)
+        observation, then each frame's output (see :func:`generate_along_path`), in this
+        space or in another one given by ``means [N, M, D']`` (and ``cross_covars
+        [N, M, D', D]`` = Cov(y, x) for ``method="conditional"``).
+
+        Returns:
+            ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
+        """
+        if method not in GENERATION_METHODS:
+            raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
+                             f"{method!r}")
+        if means is not None and (means.dim() != 3 or tuple(means.shape[:2]) != tuple(self.means.shape[:2])):
+            raise ValueError(f"means must have shape [N, M, D'] with [N, M] = "
+                             f"{list(self.means.shape[:2])}, got {list(means.shape)}")
+        x, mask, lengths = self._check(x, mask, lengths)
         sym = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
-        return ps.generate(x, mask, lengths, symbol=sym, method=method,
-                           means=None if means is None else means[None],
-                           cross_covars=None if cross_covars is None else cross_covars[None])
+        params = self._stacked()
+        path = decode(x, mask, lengths, sym, *params, missing=missing)
+        if means is None:
+            out, cross = params[3], params[4]
+        else:
+            out, cross = means[None], None if cross_covars is None else cross_covars[None]
+        y = generate_along_path(x, mask, lengths, path, sym, params[2], params[3], params[4],
+                                out, cross, method=method, missing=missing)
+        return y, path
 
     def extra_repr(self) -> str:
         return (f"n_states={self.n_states}, n_mix={self.n_mix}, dim={self.dim}, "
                 f"topology={self.topology!r}, max_jump={self.max_jump}")
-
-
-def check_stochastic(p: Tensor, name: str, atol: float | None = None) -> None:
-    """Non-negative and summing to 1 along the last dim (else ValueError naming ``name``)."""
-    if atol is None:
-        atol = 1e-6 if p.dtype == torch.float64 else 1e-4
-    if bool((p < 0).any()):
-        raise ValueError(f"{name} has negative probabilities")
-    s = p.sum(-1)
-    if not bool(torch.allclose(s, torch.ones_like(s), atol=atol, rtol=0)):
-        raise ValueError(f"{name} must sum to 1 along its last dimension (max error "
-                         f"{float((s - 1).abs().max()):.3g})")
-
-
-def check_covars(c: Tensor, name: str) -> None:
-    """Symmetric positive definite ``[..., D, D]`` (else ValueError naming ``name``)."""
-    tol = 1e-8 if c.dtype == torch.float64 else 1e-4
-    scale = c.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(1e-30)
-    if bool(((c - c.transpose(-1, -2)).abs() > tol * scale).any()):
-        raise ValueError(f"{name} must be symmetric")
-    _, info = torch.linalg.cholesky_ex(c)
-    if bool((info != 0).any()):
-        raise ValueError(f"{name} must be positive definite ({int((info != 0).sum())} matrices "
-                         f"are not)")

@@ -8,29 +8,28 @@ so a state path found in image space indexes the joint-space Gaussians directly.
 File format (:meth:`ProtoSymbols.save`): one safetensors file (tensors only, so loading never
 executes code) whose ``__metadata__`` holds ``format = "torchmimesis.ProtoSymbols"``,
 ``format_version``, JSON ``names``, ``space``, ``shapes``, ``meta`` and the SHA-256 of the
-tensor bytes, written atomically (temp file in the same folder, then ``os.replace``).
+tensor bytes, written atomically (:func:`torchmimesis.files.atomic_write`).
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from .hmm import (GaussianMixtureHMM, allowed_transitions, check_covars, check_sequences,
-                  check_stochastic, expected_state_path, fit_em, init_params, min_frames,
-                  sample_hmm, _check_topology)
+from .convert import SPACES
+from .em import check_sequences, check_stochastic, check_topology, fit_em, init_params, min_frames
+from .files import atomic_write
+from .gaussian import gmm_log_prob
+from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
+                  expected_state_path, generate_along_path, sample_hmm, score)
 
 FORMAT = "torchmimesis.ProtoSymbols"
 FORMAT_VERSION = 1
-SPACES = ("joint", "cartesian", "camera", "image", "spherical", "ray")
 _OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")
 
 
@@ -49,8 +48,8 @@ class ProtoSymbols(nn.Module):
             ``[K, N, M, J, D]`` (= Cov(theta, x)): joint-space moments carried by converted sets.
         meta: JSON-serialisable dict (conversion history, marker names, ...).
 
-    All parameters are buffers (``.to(device)`` moves them). Scoring goes through
-    ``torchmimesis.emissions`` and ``torchmimesis.inference``.
+    All parameters are buffers (``.to(device)`` moves them). Scoring, decoding and generation
+    are the pure functions of :mod:`torchmimesis.hmm`; training is :mod:`torchmimesis.em`.
     """
 
     def __init__(self, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
@@ -223,7 +222,7 @@ class ProtoSymbols(nn.Module):
                             f"{type(dataset).__name__}")
         if len(dataset) == 0:
             raise ValueError("dataset is empty: expected at least one class")
-        _check_topology(topology, max_jump, n_states)
+        check_topology(topology, max_jump, n_states)
         if not isinstance(n_mix, int) or n_mix < 1:
             raise ValueError(f"n_mix must be an int >= 1, got {n_mix!r}")
         names = list(dataset)
@@ -264,66 +263,13 @@ class ProtoSymbols(nn.Module):
         return out
 
     # ------------------------------------------------------------------ scoring
-    def _check_obs(self, x: Tensor, mask: Tensor | None, lengths) -> tuple[Tensor, Tensor | None,
-                                                                          Tensor | None]:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"x must be a torch.Tensor [B, T, D], got {type(x).__name__}")
-        if x.dim() != 3:
-            raise ValueError(f"x must have shape [B, T, D], got {list(x.shape)}")
-        B, T, D = x.shape
-        if D != self.dim:
-            raise ValueError(f"x has D = {D} but the symbols have D = {self.dim} "
-                             f"(space {self.space!r})")
-        if not x.is_floating_point():
-            raise TypeError(f"x must be floating point, got {x.dtype}")
-        if x.device != self.means.device:
-            raise ValueError(f"x is on {x.device} but the symbols are on {self.means.device}")
-        if T < 1 or B < 1:
-            raise ValueError(f"x must have B >= 1 and T >= 1, got {list(x.shape)}")
-        if lengths is not None:
-            lengths = torch.as_tensor(lengths, device=x.device)
-            if lengths.dtype.is_floating_point or lengths.dtype == torch.bool:
-                raise TypeError(f"lengths must be integers, got {lengths.dtype}")
-            if tuple(lengths.shape) != (B,):
-                raise ValueError(f"lengths must have shape [B] = [{B}], got {list(lengths.shape)}")
-            if bool((lengths < 1).any()) or bool((lengths > T).any()):
-                raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got min "
-                                 f"{int(lengths.min())}, max {int(lengths.max())}")
-            lengths = lengths.long()
-            valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
-        else:
-            valid = None
-        if mask is not None:
-            if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
-                raise TypeError(f"mask must be a bool tensor [B, T, D] (True = observed), got "
-                                f"{getattr(mask, 'dtype', type(mask).__name__)}")
-            if tuple(mask.shape) != (B, T, D):
-                raise ValueError(f"mask must have shape [B, T, D] = [{B}, {T}, {D}], got "
-                                 f"{list(mask.shape)}")
-            if mask.device != x.device:
-                raise ValueError(f"mask is on {mask.device} but x is on {x.device}")
-            bad = ~torch.isfinite(x) & mask
-        else:
-            bad = ~torch.isfinite(x)
-        if valid is not None:
-            bad = bad & valid[..., None]
-        if bool(bad.any()):
-            b, t, d = (int(i) for i in bad.nonzero()[0])
-            where = "where mask says observed" if mask is not None else "(pass a mask to mark " \
-                                                                         "missing dimensions)"
-            raise ValueError(f"x contains NaN or inf {where}, first at [{b}, {t}, {d}]")
-        if mask is not None or valid is not None:
-            keep = torch.isfinite(x)
-            if not bool(keep.all()):
-                x = torch.where(keep, x, torch.zeros_like(x))
-        if mask is not None and bool(mask.all()):
-            mask = None
-        return x.to(self.means.dtype), mask, lengths
+    def _check_obs(self, x: Tensor, mask: Tensor | None, lengths):
+        return check_observations(x, mask, lengths, self.dim, self.means,
+                                  owner=f"the symbols (space {self.space!r})")
 
     def log_emissions(self, x: Tensor, mask: Tensor | None = None, symbols: Tensor | None = None,
                       missing: str = "marginal") -> Tensor:
         """Log output densities ``[B, T, K, N]`` (or ``[B, T, K', N]`` for a subset ``symbols``)."""
-        from .emissions import gmm_log_prob
         cov = self.scoring_covars()
         w, mu = self.weights, self.means
         if symbols is not None:
@@ -344,11 +290,9 @@ class ProtoSymbols(nn.Module):
         Returns:
             ``[B, K]`` log p(x | lambda_k).
         """
-        from .inference import forward
         x, mask, lengths = self._check_obs(x, mask, lengths)
-        log_b = self.log_emissions(x, mask, missing=missing)
-        _, ll = forward(log_b, torch.log(self.startprob), torch.log(self.transmat), lengths)
-        return ll
+        return score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
+                     self.scoring_covars(), missing=missing)
 
     def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                   missing: str = "marginal") -> tuple[Tensor, Tensor]:
@@ -387,17 +331,12 @@ class ProtoSymbols(nn.Module):
         return self._viterbi(x, mask, lengths, symbol, missing)[0]
 
     def _viterbi(self, x, mask, lengths, symbol, missing):
-        from .inference import viterbi
         x, mask, lengths = self._check_obs(x, mask, lengths)
-        B = x.shape[0]
         if symbol is None:
             symbol = self.recognize(x, mask, lengths, missing=missing)[0]
-        symbol = self._symbol_index(symbol, B, x.device)
-        uniq, pos = torch.unique(symbol, return_inverse=True)
-        log_b = self.log_emissions(x, mask, symbols=uniq, missing=missing)
-        path, _ = viterbi(log_b, torch.log(self.startprob[uniq]), torch.log(self.transmat[uniq]),
-                          lengths)                                          # [B, K', T]
-        path = path[torch.arange(B, device=x.device), pos]
+        symbol = self._symbol_index(symbol, x.shape[0], x.device)
+        path = decode(x, mask, lengths, symbol, self.startprob, self.transmat, self.weights,
+                      self.means, self.scoring_covars(), missing=missing)
         return path, symbol, x, mask, lengths
 
     # ------------------------------------------------------------------ generation
@@ -473,49 +412,17 @@ class ProtoSymbols(nn.Module):
         Returns:
             ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
         """
-        if method not in ("mean", "responsibility", "conditional"):
+        if method not in GENERATION_METHODS:
             raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
                              f"{method!r}")
         path, sym, x, mask, lengths = self._viterbi(x, mask, lengths, symbol, missing)
         mu_y, _, cross = self._emit_params(emit, means, None, cross_covars)
-        mu_y = mu_y.to(device=x.device, dtype=x.dtype)
-        B, T, D = x.shape
-        s = path.clamp_min(0)                                              # [B, T]
-        kk = sym[:, None].expand(B, T)
-        c = self.weights[kk, s]                                            # [B, T, M]
-        if method == "mean":
-            r = c
-        else:
-            from .emissions import gmm_component_log_prob
-            uniq, pos = torch.unique(sym, return_inverse=True)
-            lc = gmm_component_log_prob(x, self.means[uniq], self.scoring_covars()[uniq],
-                                        mask=mask, missing=missing)        # [B, T, K', N, M]
-            lc = lc[torch.arange(B, device=x.device), :, pos]              # [B, T, N, M]
-            lc = lc.gather(2, s[:, :, None, None].expand(B, T, 1, self.n_mix))[:, :, 0]
-            r = torch.softmax(lc + torch.log(c), dim=-1)
-        comp = mu_y[kk, s]                                                 # [B, T, M, D']
-        if method == "conditional":
-            if cross is None:
-                raise ValueError("method='conditional' needs cross_covars (Cov(y, x)) for the "
-                                 "emitted space")
-            C = cross.to(x.dtype)[kk, s]                                   # [B, T, M, D', D]
-            Sg = self.scoring_covars()[kk, s]                              # [B, T, M, D, D]
-            mx = self.means[kk, s]                                         # [B, T, M, D]
-            m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
-            mm = m[:, :, None, :, None] * m[:, :, None, None, :]
-            eye = torch.eye(D, dtype=x.dtype, device=x.device)
-            # observed block of S, identity on missing dims: the solve gives 0 there
-            S_obs = Sg * mm + eye * (1 - mm)
-            resid = (x[:, :, None] - mx) * m[:, :, None]
-            z = torch.linalg.solve(S_obs, resid[..., None])[..., 0]        # [B, T, M, D]
-            comp = comp + (C @ z[..., None])[..., 0]
-        y = (r[..., None] * comp).sum(-2)
-        if lengths is not None:
-            pad = path < 0
-            y = torch.where(pad[..., None], torch.full_like(y, float("nan")), y)
+        y = generate_along_path(x, mask, lengths, path, sym, self.weights, self.means,
+                                self.scoring_covars(), mu_y, cross, method=method,
+                                missing=missing)
         return y, path
 
-    # ------------------------------------------------------------------ conversions (H5)
+    # ------------------------------------------------------------------ conversions
     def to_cartesian(self, humanoid, method: str = "jacobian", **kw) -> "ProtoSymbols":
         """Joint space -> {D} Cartesian marker space; see ``convert.symbols_to_cartesian``."""
         from .convert import symbols_to_cartesian
@@ -545,7 +452,11 @@ class ProtoSymbols(nn.Module):
         return {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
 
     def save(self, path) -> Path:
-        """Write one safetensors file atomically (temp file in the same folder + os.replace)."""
+        """Write one safetensors file atomically (nothing is left behind on failure).
+
+        Returns:
+            The destination as a :class:`~pathlib.Path`.
+        """
         from safetensors.torch import save as st_save
         tensors = self._tensors()
         md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
@@ -557,20 +468,7 @@ class ProtoSymbols(nn.Module):
         md["data_sha256"] = hashlib.sha256(_data_section(blob)).hexdigest()
         blob2 = st_save(tensors, metadata=md)
         assert _data_section(blob2) == _data_section(blob)
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(blob2)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        return atomic_write(path, blob2)
 
     @classmethod
     def load(cls, path, device=None, dtype=None) -> "ProtoSymbols":
