@@ -803,9 +803,12 @@ class GaussianScorer(nn.Module):
         q = (Pr * r).sum(-1)  # [Gw, f]
         for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
             a, b = max(g0, s), min(g1, e)
-            if a >= b or const is None:
+            if a >= b:
                 continue
             rows = sel[a - s:b - s]
+            if const is None:  # every dimension masked: log-probability 0
+                out[rows[:, None], comps[None, :]] = 0.0
+                continue
             qg = q[:, a - s:b - s]  # [Gw, fg]
             if W is not None:
                 z = torch.bmm(r[:, a - s:b - s], W[comps].transpose(-1, -2))  # [Gw, fg, dm]
