@@ -1,6 +1,6 @@
 """Emission-stage benchmark: achieved GFLOP/s of the masked full-covariance GMM scoring.
 
-Shape of the scoring benchmark (issue 3, item 7): 900 sequences x 60 frames, D = 32 (16 image
+Shape of the scoring benchmark of bench/hmm.py: 900 sequences x 60 frames, D = 32 (16 image
 markers, u/v), against 9 symbols x 20 states x 3 mixtures, full covariance. Prints one table:
 a float32 matmul peak measured in the same run, the emission stage unmasked and with realistic
 occlusion masks (~20% of markers hidden in (u, v) pairs, a few dozen distinct masks that persist
@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from torchmimesis.emissions import gmm_log_prob, group_masks  # noqa: E402
+from torchmimesis.gaussian import gmm_log_prob, group_masks  # noqa: E402
 from torchmimesis.inference import forward, posteriors, viterbi  # noqa: E402
 
 

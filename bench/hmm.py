@@ -216,9 +216,9 @@ def main(argv=None):
 
     score(ps_d, x_d[:10])
     t64, ll64 = timed(lambda: score(ps_d, x_d), R)
-    ps32 = ps.to(dtype=torch.float32).to(dev) if False else ProtoSymbols(
-        *(getattr(ps, n).float().to(dev) for n in ("startprob", "transmat", "weights", "means",
-                                                   "covars")), names=ps.names)
+    ps32 = ProtoSymbols(*(getattr(ps, n).float().to(dev) for n in ("startprob", "transmat",
+                                                                   "weights", "means", "covars")),
+                        names=ps.names)
     x32 = x_d.float()
     score(ps32, x32[:10])
     t32, ll32 = timed(lambda: score(ps32, x32), R)
@@ -241,7 +241,7 @@ def main(argv=None):
     print(f"scoring: torchmimesis done ({t64:.2f} s f64, {t32:.2f} s f32)", flush=True)
 
     # emission stage GFLOP/s
-    from torchmimesis.emissions import gmm_log_prob
+    from torchmimesis.gaussian import gmm_log_prob
     cov32 = ps32.covars
     flops = 2.0 * B * T * K * N * M * D * D
 
@@ -258,7 +258,7 @@ def main(argv=None):
                  f"float32 matmul peak {peak:.1f} GFLOP/s"))
     try:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from emissions import emission_gflops  # H4a's bench/emissions.py
+        from emissions import emission_gflops  # bench/emissions.py, beside this file
         r = emission_gflops()
         rows.append(("emission", "bench/emissions.py emission_gflops()", float("nan"), str(r)))
     except Exception as e:  # noqa: BLE001
