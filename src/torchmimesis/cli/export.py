@@ -42,7 +42,8 @@ def run(args) -> int:
 
         buf = io.BytesIO()
         np.savez(buf, names=np.array(symbols.names), space=np.array(symbols.space),
-                 meta=np.array(json.dumps(symbols.meta or {})), **{k: v.detach().cpu().numpy() for k, v in arrays.items()})
+                 meta=np.array(json.dumps(symbols.meta or {})),
+                 **{k: v.detach().cpu().numpy() for k, v in arrays.items()})
         atomic_write(out, buf.getvalue())
     res = dict(info, path=str(out))
     if args.json:

@@ -19,18 +19,18 @@ def add_parser(sub) -> None:
     p.add_argument("observation",
                    help=".npz / .pt / .safetensors with uv [T, 16, 2] (pixels) and optionally visible [T, 16] "
                         "(bool; default: the finite uv)")
-    p.add_argument("--camera", default=None,
+    p.add_argument("--camera", default=None, metavar="FILE",
                    help="JSON file with the camera's fields: focal (m), pixel_size ([su, sv] m per pixel, or "
                         "one number), center ([cu, cv] pixels), kappa (1/m^2, < 0: barrel distortion), "
                         "image_size ([width, height] pixels) (default: the bundled 640x480 camera)")
     p.add_argument("--strategy", choices=["I", "II", "ray"], default="I",
                    help="I (image space, default), II (camera spherical, eq 8) or ray ((x/z, y/z))")
-    p.add_argument("--noise-px", type=float, default=1.0,
+    p.add_argument("--noise-px", type=float, default=1.0, metavar="PX",
                    help="pixel noise std assumed by the recognition model (default 1)")
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian",
                    help="joint-to-Cartesian conversion of the symbols: the linearization (jacobian, default), "
                         "particles (monte_carlo) or sigma points (unscented)")
-    p.add_argument("--out", default=None,
+    p.add_argument("--out", default=None, metavar="FILE",
                    help="write the imitation to this .npz: joint_angles [T, 20] (conditioned generation), "
                         "joint_angles_paper [T, 20] (state means), states [T], T_CD [4, 4]")
     p.set_defaults(run=run)

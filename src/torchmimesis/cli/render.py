@@ -11,10 +11,10 @@ def add_parser(sub) -> None:
                     "(right limbs blue, left limbs orange, static markers crimson; each frame standing on "
                     "a flat floor) and write one PNG per motion, <out>/<label>.png. Prints the files "
                     "written.")
-    p.add_argument("--data", default=None,
+    p.add_argument("--data", default=None, metavar="DIR",
                    help="motion folder of .beh files, one sub-folder per motion (default: the synthetic nine "
                         "motions drawn with --seed)")
-    p.add_argument("--out", default="out/render", help="output folder for the PNGs (default out/render)")
+    p.add_argument("--out", default="out/render", metavar="DIR", help="output folder for the PNGs (default out/render)")
     p.add_argument("--pattern", type=int, default=0,
                    help="which pattern of each motion to draw (index, clamped to the last; default 0)")
     p.add_argument("--frames", type=int, default=8, help="poses per strip (default 8)")

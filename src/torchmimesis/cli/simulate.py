@@ -14,18 +14,18 @@ def add_parser(sub) -> None:
                     "views (or random ones) with self-occlusion and optional pixel noise, recognize and "
                     "imitate each by Strategy I and II, and print Table I beside the paper's numbers "
                     "with a confusion matrix per strategy.")
-    p.add_argument("--views", default="paper",
+    p.add_argument("--views", default="paper", metavar="{paper,random:N}",
                    help="'paper' (the paper's three views) or 'random:N' (N random upright views, any yaw, "
                         "2-6 m away; default paper)")
-    p.add_argument("--noise-px", type=float, default=0.0,
+    p.add_argument("--noise-px", type=float, default=0.0, metavar="PX",
                    help="std (pixels) of the Gaussian noise added to the observed markers (default 0)")
-    p.add_argument("--data", default=None,
+    p.add_argument("--data", default=None, metavar="DIR",
                    help="motion folder of .beh files, one sub-folder per motion (default: the synthetic "
                         "nine motions)")
-    p.add_argument("--strategy", choices=sorted(STRATEGIES), default="both",
+    p.add_argument("--strategy", choices=list(STRATEGIES), default="both",
                    help="I (image space), II (camera spherical, eq 8), ray (the well-conditioned "
                         "(x/z, y/z) form), both (I and II, default) or all three")
-    p.add_argument("--out", default=None,
+    p.add_argument("--out", default=None, metavar="DIR",
                    help="folder for one PNG per motion and strategy: the 2D observation beside the 3D "
                         "imitation (default: no figures)")
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="unscented",
@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
                    help="score only the visible markers' positions, not which markers are hidden")
     p.add_argument("--smoothing", type=float, default=0.0,
                    help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
-    p.add_argument("--symbols", default=None,
+    p.add_argument("--symbols", default=None, metavar="FILE",
                    help="a saved proto-symbol file (.safetensors, joint space) to use instead of the bundled "
                         "or trained ones")
     p.add_argument("--retrain", action="store_true", help="train even when the bundled symbols match")

@@ -14,10 +14,10 @@ def add_parser(sub) -> None:
                     "stacked symbols as one .safetensors file (loading never executes code). Training is "
                     "deterministic for a given --seed, which also draws the split of --train-fraction. "
                     "--bundled regenerates the file that 'torchmimesis simulate' loads.")
-    p.add_argument("--data", default=None,
+    p.add_argument("--data", default=None, metavar="DIR",
                    help="motion folder of .beh files, one sub-folder per motion (default: the synthetic nine "
                         "motions)")
-    p.add_argument("--out", default=None,
+    p.add_argument("--out", default=None, metavar="FILE",
                    help=f"output .safetensors file (default {DEFAULT_OUT}; with --bundled the bundled file)")
     p.add_argument("--n-states", type=int, default=20, help="HMM states per symbol (default 20)")
     p.add_argument("--n-mix", type=int, default=3, help="Gaussian mixture components per state (default 3)")
