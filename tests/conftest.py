@@ -31,3 +31,31 @@ def mdb_dir():
     if not MDB_DIR.is_dir():
         pytest.skip(f"real motion data not found at {MDB_DIR}")
     return MDB_DIR
+
+
+@pytest.fixture(scope="session")
+def camera():
+    """The bundled camera, float64."""
+    from torchmimesis.camera import Camera
+
+    return Camera.default()
+
+
+@pytest.fixture(scope="session")
+def small_setup():
+    """Small proto-symbols (three synthetic motions, 6 states, 2 mixtures) trained once, with the
+    held-out patterns, the bundled humanoid and camera, and a default recognizer."""
+    from torchmimesis.camera import Camera
+    from torchmimesis.data import synthetic_motions
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import Mimesis
+    from torchmimesis.simulate import split_dataset, train_symbols
+
+    ds = synthetic_motions(seed=1, n_patterns=6, motions=["raise_arms", "squat", "punch"])
+    train, test = split_dataset(ds, 2.0 / 3.0, seed=0)
+    syms = train_symbols(train, n_states=6, n_mix=2, n_iter=10, seed=0, progress=False)
+    h = Humanoid.default()
+    cam = Camera.default()
+    mim = Mimesis(syms, h, cam, noise_px=1.0)
+    return {"symbols": syms, "humanoid": h, "camera": cam, "mim": mim, "test": test, "train": train}
+

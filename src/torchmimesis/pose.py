@@ -33,13 +33,7 @@ refined pose that best explains the whole sequence; "paper" returns a robust mea
 paper estimates (component-wise median of the translations, nearest rotation to the
 element-wise median of the rotation matrices).
 
-Per-sequence helpers that :class:`~torchmimesis.mimesis.Mimesis` uses (one sequence at a time):
-:func:`planar_pose` (each static marker's pixels averaged over the sequence, the homography of
-the coplanar static markers, Gauss-Newton on the distorted reprojection; None when fewer than four
-static markers were seen), :func:`mirror_pose` (the other solution of the planar ambiguity),
-:func:`refine_pose_with_motion` (Gauss-Newton on the static markers alone, reduced to
-count-weighted mean pixels, or on every visible marker of a generated motion) and
-:func:`robust_mean_pose` (a robust mean of per-frame transforms).
+The per-sequence poses and their mirrored hypotheses are in :mod:`torchmimesis.sequence_pose`.
 """
 from __future__ import annotations
 
@@ -50,11 +44,10 @@ import torch
 from torch import Tensor
 
 from .camera import Camera, project_points
-from .rigid import check_rigid, make_transform, nearest_rotation
+from .rigid import check_rigid, make_transform, nearest_rotation, skew
 
 __all__ = ["estimate_pose", "PoseInfo", "reprojection_error", "kabsch", "rough_scale",
-           "sor_scales", "frame_from_three", "planar_pose", "mirror_pose", "refine_pose_with_motion",
-           "robust_mean_pose"]
+           "sor_scales", "frame_from_three"]
 
 _PAPER_MARKERS = ("waist", "l_hip", "chest")
 
@@ -261,16 +254,9 @@ def _so3_exp(w):
     ths = torch.where(small, torch.ones_like(th), th)
     A = torch.where(small, 1 - th ** 2 / 6, torch.sin(ths) / ths)
     Bc = torch.where(small, 0.5 - th ** 2 / 24, (1 - torch.cos(ths)) / ths ** 2)
-    K = _skew(w)
+    K = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye + A[..., None, None] * K + Bc[..., None, None] * (K @ K)
-
-
-def _skew(w):
-    x, y, z = w.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([torch.stack([o, -z, y], -1), torch.stack([z, o, -x], -1),
-                        torch.stack([-y, x, o], -1)], -2)
 
 
 def _residuals(R, t, model, uv, w, camera):
@@ -293,7 +279,7 @@ def _lm(R, t, model, uv, w, camera, iterations):
     for it in range(1, iterations + 1):
         Jp = camera.project_jacobian(p)                                   # [G, F, S, 2, 3]
         # dp/dxi for p = R (exp(om) m + v) + t: [-R [m]x, R]
-        Rm = -R[:, None] @ _skew(model)[None]                             # [G, S, 3, 3]
+        Rm = -R[:, None] @ skew(model)[None]                             # [G, S, 3, 3]
         dP = torch.cat([Rm, R[:, None].expand_as(Rm)], -1)                # [G, S, 3, 6]
         Jr = Jp @ dP[:, None]                                             # [G, F, S, 2, 6]
         Jr = torch.where(w[..., None, None] > 0, Jr, torch.zeros_like(Jr))
@@ -681,251 +667,3 @@ def reprojection_error(T_CD: torch.Tensor, uv: torch.Tensor, visible: torch.Tens
     pr = camera.project(p, check=False)
     d = torch.linalg.vector_norm(pr - uv, dim=-1)
     return torch.where(visible, d, torch.full_like(d, float("nan")))
-
-
-# ----------------------------------------------------------------------------------------
-# Per-sequence pose from the coplanar static markers (used by mimesis.Mimesis)
-# ----------------------------------------------------------------------------------------
-
-def robust_mean_pose(Ts: Tensor) -> Tensor:
-    """A robust mean of per-frame rigid transforms ``[F, 4, 4] -> [4, 4]``.
-
-    Translations farther than ``max(3 MAD, 1 cm)`` from the median are dropped; the remaining
-    translations are averaged and the rotations averaged by the chordal L2 mean (the mean matrix
-    projected onto SO(3) by SVD).
-    """
-    t = Ts[:, :3, 3]
-    med = t.median(0).values
-    dev = (t - med).norm(dim=-1)
-    mad = dev.median()
-    keep = dev <= torch.clamp(3 * mad, min=0.01)
-    if not bool(keep.any()):
-        keep = torch.ones_like(keep)
-    return make_transform(nearest_rotation(Ts[keep, :3, :3].mean(0)), t[keep].mean(0))
-
-
-def _static_mean_pixels(uv: Tensor, visible: Tensor, humanoid, dtype=None):
-    """Each static marker's visible pixels averaged over a sequence.
-
-    Args:
-        uv: ``[T, K, 2]``; visible: ``[T, K]``; dtype: of the result (default uv's).
-
-    Returns:
-        ``(count [S] long, mean_uv [S, 2], ss_within)``: frames each static marker was seen in,
-        its mean pixel (0 where never seen), and the float sum of squared deviations of the
-        visible pixels from their marker's mean (the part of a least-squares cost that no pose
-        changes).
-    """
-    dt = dtype or uv.dtype
-    sidx = humanoid.static_marker_indices.to(visible.device)
-    vs = visible[:, sidx]
-    cnt = vs.sum(0)  # [S]
-    zero = torch.zeros((), dtype=dt, device=uv.device)
-    u = uv[:, sidx].to(dt)
-    mean_uv = torch.where(vs.unsqueeze(-1), u, zero).sum(0) / cnt.clamp_min(1).unsqueeze(-1).to(dt)  # [S, 2]
-    ss_within = float(torch.where(vs.unsqueeze(-1), u - mean_uv, zero).square().sum())
-    return cnt, mean_uv, ss_within
-
-
-def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tensor | None, humanoid, camera,
-                            noise_px: float = 1.0, limb_sigma_m: float = 0.03, iterations: int = 8,
-                            return_rms: bool = False):
-    """Refine a demonstrator pose with every visible marker of a generated motion (Gauss-Newton).
-
-    The six static markers are coplanar (the trunk's frontal plane), so the pose from them alone
-    leaves the yaw ill-conditioned when the trunk is seen nearly face-on. The generated joint
-    angles ``theta`` predict where the limb markers (knees, feet, elbows, wrists, which leave that
-    plane) are in {D}; minimizing the reprojection error of all visible markers over the shared
-    6-DOF pose, with the limb markers down-weighted by their expected model error
-    ``limb_sigma_m`` (metres, turned into pixels at each marker's depth), constrains it.
-
-    Args:
-        T0: ``[4, 4]`` initial pose; uv ``[T, K, 2]``; visible ``[T, K]``; theta ``[T, J]`` or None
-            (then only the static markers are used: a plain 6-DOF reprojection refinement).
-        noise_px: pixel noise std of the observation (at least 0.5 px is used).
-
-    Returns:
-        ``[4, 4]`` refined T_CD (and the static markers' reprojection RMS in pixels when
-        ``return_rms``).
-    """
-    dt = T0.dtype
-    uv, visible = uv.to(T0.device), visible.to(T0.device)
-    ss_within, n_obs = 0.0, None
-    if theta is None:
-        # only the static markers, which are fixed in {D} and seen by a camera that does not move:
-        # sum_t |u_t - f|^2 = sum_t |u_t - u_mean|^2 + n |u_mean - f|^2 per marker, so the least
-        # squares over all frames is the one over the per-marker mean pixels weighted by sqrt(n)
-        # (same minimizer, same RMS), at the cost of one frame
-        cnt, mean_uv, ss_within = _static_mean_pixels(uv, visible, humanoid, dt)
-        seen = cnt > 0
-        n_obs = int(cnt.sum())
-        P = humanoid.static_marker_positions().to(dt)[seen]  # [n, 3]
-        U = mean_uv[seen]
-        count_w = cnt[seen].to(dt).sqrt()
-        is_static = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
-    else:
-        p = humanoid.marker_positions(theta.to(dtype=humanoid.dtype)).to(dt)  # [T, K, 3]
-        static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
-        static[humanoid.static_marker_indices.to(p.device)] = True
-        vis = visible.to(p.device)
-        P = p[vis]  # [n, 3]
-        U = uv.to(dt)[vis]
-        is_static = static.unsqueeze(0).expand_as(vis)[vis]
-        count_w = torch.ones(P.shape[0], dtype=dt, device=P.device)
-    f_px = float(camera.focal) / float(camera.pixel_size.reshape(-1)[0]) if isinstance(camera.pixel_size, Tensor) \
-        else float(camera.focal) / float(camera.pixel_size[0])
-    sig = max(float(noise_px), 0.5)
-    R, t = T0[:3, :3].clone(), T0[:3, 3].clone()
-
-    def skew(w):  # [B, 3] -> [B, 3, 3]
-        z = torch.zeros_like(w[:, 0])
-        return torch.stack([torch.stack([z, -w[:, 2], w[:, 1]], -1), torch.stack([w[:, 2], z, -w[:, 0]], -1),
-                            torch.stack([-w[:, 1], w[:, 0], z], -1)], -2)
-
-    def proj(pc):
-        try:
-            return camera.project(pc, check=False)
-        except TypeError:
-            return camera.project(pc)
-
-    def residuals(xi, R, t, w):
-        """``xi [B, 6]`` pose increments -> ``[B, 2n]`` weighted residuals, all in one batch."""
-        Rn = torch.matrix_exp(skew(xi[:, :3])) @ R  # [B, 3, 3]
-        pc = P.unsqueeze(0) @ Rn.transpose(-1, -2) + (t + xi[:, 3:]).unsqueeze(-2)  # [B, n, 3]
-        return ((proj(pc) - U) * w.unsqueeze(-1)).reshape(xi.shape[0], -1)
-
-    lam = 1e-3
-    eps = 1e-6
-    E = torch.eye(6, dtype=dt, device=P.device) * eps
-    # the unperturbed pose and the 12 central-difference probes, evaluated together
-    probes = torch.cat([torch.zeros(1, 6, dtype=dt, device=P.device), E, -E])  # [13, 6]
-    eye6 = torch.eye(6, dtype=dt, device=P.device)
-    for _ in range(iterations):
-        z = (P @ R.T + t)[:, 2].clamp_min(1e-3)
-        s_limb = f_px * limb_sigma_m / z
-        w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2)) * count_w
-        rr = residuals(probes, R, t, w)
-        r0 = rr[0]
-        Jm = ((rr[1:7] - rr[7:13]) / (2 * eps)).T  # [2n, 6]
-        H = Jm.T @ Jm
-        g = Jm.T @ r0
-        step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * eye6, g)
-        if not bool(torch.isfinite(step).all()):
-            break
-        small = float(step.abs().max()) < 1e-10  # converged (radians, metres)
-        r1 = residuals(step.unsqueeze(0), R, t, w)[0]
-        if float(r1.square().sum()) < float(r0.square().sum()):
-            R = torch.matrix_exp(skew(step[:3].unsqueeze(0)))[0] @ R
-            t = t + step[3:]
-            lam = max(lam / 3, 1e-6)
-            if float(step.abs().max()) < 1e-9:
-                break
-        elif small or lam > 1e8:  # at the rounding floor: no step lowers the cost any more
-            break
-        else:
-            lam *= 10
-    out = make_transform(nearest_rotation(R), t)
-    if return_rms:
-        pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
-        sq = (proj(pc) - U[is_static]).square().sum(-1) * count_w[is_static].square()
-        n = n_obs if n_obs is not None else int(is_static.sum())
-        rms = math.sqrt((float(sq.sum()) + ss_within) / max(n, 1))
-        return out, rms
-    return out
-
-
-def mirror_pose(T: Tensor) -> Tensor:
-    """The other solution of the planar pose ambiguity: the trunk plane's normal (the {D} x axis
-    in {C}) reflected about the line of sight to the waist, the waist kept in place.
-
-    Seen nearly face-on, the coplanar static markers cannot tell a trunk turned by +yaw from one
-    turned by -yaw about the line of sight; the two poses reproject the static markers almost
-    equally well.
-    """
-    R, t = T[:3, :3], T[:3, 3]
-    v = t / t.norm()
-    n = R[:, 0]
-    n2 = 2 * (n @ v) * v - n
-    axis = torch.linalg.cross(n, n2)
-    s = axis.norm()
-    c = (n * n2).sum().clamp(-1, 1)
-    if float(s) < 1e-12:
-        return T.clone()
-    k = axis / s
-    Kx = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=T.dtype, device=T.device)
-    ang = torch.atan2(s, c)
-    Rot = torch.eye(3, dtype=T.dtype, device=T.device) + torch.sin(ang) * Kx + (1 - torch.cos(ang)) * Kx @ Kx
-    out = T.clone()
-    out[:3, :3] = Rot @ R
-    return out
-
-
-def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int = 30):
-    """Fast per-sequence pose from the coplanar static markers: average, homography, Gauss-Newton.
-
-    The trunk is rigid and the demonstrator's base does not move, so each static marker's pixel
-    is the same in every frame up to noise: its visible pixels are averaged first (noise / sqrt(T)).
-    The static markers of the bundled humanoid lie in one plane (the trunk's frontal plane), so
-    the pose follows in closed form from the plane-to-image homography of the averaged points
-    (normalized DLT on the undistorted rays, then ``[r1 r2 t]`` decomposition), refined by
-    Gauss-Newton on the distorted reprojection (:func:`refine_pose_with_motion` without a motion).
-    The mirrored solution of the planar ambiguity is left to :class:`Mimesis` (likelihood).
-
-    Args:
-        uv: ``[T, K, 2]``; visible: ``[T, K]``.
-
-    Returns:
-        ``T_CD [4, 4]``, or None when fewer than four static markers were ever seen or they are
-        not coplanar (use ``estimate_pose`` then).
-    """
-    model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
-    cnt, mean_uv, _ = _static_mean_pixels(uv, visible, humanoid)
-    seen = cnt > 0
-    if int(seen.sum()) < 4:
-        return None
-    P = model[seen]
-    c0 = P.mean(0)
-    U_, Sv, Vh = torch.linalg.svd(P - c0)
-    if float(Sv[-1]) > 1e-6 * float(Sv[0]) or float(Sv[1]) < 1e-6 * float(Sv[0]):
-        return None  # not coplanar, or collinear
-    e1, e2 = Vh[0], Vh[1]
-    n = torch.linalg.cross(e1, e2)
-    ab = torch.stack([(P - c0) @ e1, (P - c0) @ e2], -1)  # [n, 2] in-plane coordinates
-    rays = camera.backproject(mean_uv[seen].to(camera.focal.dtype)).to(uv.dtype)
-    xy = rays[:, :2] / rays[:, 2:3]  # undistorted normalized image coordinates
-
-    def normalizer(q):
-        m = q.mean(0)
-        s = math.sqrt(2) / (q - m).norm(dim=-1).mean().clamp_min(1e-12)
-        N = torch.eye(3, dtype=q.dtype, device=q.device)
-        N[0, 0] = N[1, 1] = s
-        N[:2, 2] = -s * m
-        return N
-
-    Na, Nx = normalizer(ab), normalizer(xy)
-    A_h = torch.cat([ab, torch.ones_like(ab[:, :1])], -1) @ Na.T
-    X_h = torch.cat([xy, torch.ones_like(xy[:, :1])], -1) @ Nx.T
-    zeros = torch.zeros_like(A_h)
-    rows1 = torch.cat([A_h, zeros, -X_h[:, :1] * A_h], -1)
-    rows2 = torch.cat([zeros, A_h, -X_h[:, 1:2] * A_h], -1)
-    M = torch.cat([rows1, rows2], 0)
-    Hn = torch.linalg.svd(M)[2][-1].reshape(3, 3)
-    H = torch.linalg.inv(Nx) @ Hn @ Na
-    lam = 0.5 * (H[:, 0].norm() + H[:, 1].norm())
-    H = H / lam
-    if float(H[2, 2]) < 0:  # the plane's origin must lie in front of the camera (t_z > 0)
-        H = -H
-    r1, r2, t = H[:, 0], H[:, 1], H[:, 2]
-    R_ = torch.stack([r1, r2, torch.linalg.cross(r1, r2)], -1)
-    Uo, _, Vo = torch.linalg.svd(R_)
-    R_plane = Uo @ Vo
-    if float(torch.det(R_plane)) < 0:
-        return None
-    B = torch.stack([e1, e2, n], -1)  # in-plane basis in {D}
-    R = R_plane @ B.T
-    T0 = torch.eye(4, dtype=uv.dtype, device=uv.device)
-    T0[:3, :3] = R
-    T0[:3, 3] = t - R @ c0
-    # Gauss-Newton on every frame's static pixels (reduced to the count-weighted means)
-    T1 = refine_pose_with_motion(T0, uv, visible, None, humanoid, camera, noise_px=1.0, iterations=iterations)
-    return T1 if bool(torch.isfinite(T1).all()) else None

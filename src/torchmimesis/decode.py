@@ -1,0 +1,151 @@
+"""The decoder: the Viterbi path under the recognized proto-symbol, then the imitation in joint space.
+
+A proto-symbol's A, pi and mixture weights are the same in every space, so a state path found on
+the observation indexes the joint-space Gaussians directly (paper section VI). Two outputs per
+frame:
+
+* the paper's: each path state's joint-space mixture mean (:func:`state_means`);
+* the conditioned generation: per mixture component of the path state, the conditional mean of
+  the joint angles given the observed marker dims (Gaussian conditioning with the converted
+  cross-covariance ``Cov(theta, x)``), weighted by the components' responsibilities for the frame
+  (:func:`conditioned_joints`), optionally smoothed in time (:func:`gaussian_smooth`).
+
+Longitudes (Strategy II) are taken on the branch nearest each component's mean before conditioning.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from .gaussian import condition_gaussian, wrap_angle
+from .inference import viterbi
+
+__all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder"]
+
+
+def gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
+    """Gaussian temporal smoothing of ``x [B, T, J]`` within each sequence's ``lengths [B]``
+    (edge-normalized; std ``sigma`` frames, 0: unchanged)."""
+    if sigma <= 0:
+        return x
+    B, T, J = x.shape
+    half = max(1, int(math.ceil(3 * sigma)))
+    k = torch.arange(-half, half + 1, dtype=x.dtype, device=x.device)
+    w = torch.exp(-0.5 * (k / sigma) ** 2)
+    valid = (torch.arange(T, device=x.device).unsqueeze(0) < lengths.unsqueeze(1)).to(x.dtype)  # [B, T]
+    xv = (x * valid.unsqueeze(-1)).permute(0, 2, 1).reshape(B * J, 1, T)
+    num = torch.nn.functional.conv1d(torch.nn.functional.pad(xv, (half, half)), w.view(1, 1, -1))
+    den = torch.nn.functional.conv1d(torch.nn.functional.pad(valid.unsqueeze(1), (half, half)), w.view(1, 1, -1))
+    out = num.reshape(B, J, T).permute(0, 2, 1) / den.clamp_min(1e-12).permute(0, 2, 1)
+    return torch.where(valid.unsqueeze(-1) > 0, out, x)
+
+
+def recognized_path(log_b: Tensor, index: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor) -> Tensor:
+    """The Viterbi path of each sequence under its recognized symbol only.
+
+    Args:
+        log_b: ``[B, T, K, N]`` state log emissions; index: ``[B]`` recognized symbols;
+        log_pi: ``[K, N]``; log_A: ``[K, N, N]``; lengths: ``[B]``.
+
+    Returns:
+        ``[B, T]`` long states, -1 on padding (one Viterbi pass per distinct recognized symbol).
+    """
+    B, T = log_b.shape[:2]
+    states = torch.full((B, T), -1, dtype=torch.long, device=log_b.device)
+    for k in index.unique().tolist():
+        rk = (index == k).nonzero().squeeze(-1)
+        path_k, _ = viterbi(log_b[rk][:, :, k:k + 1], log_pi[k:k + 1], log_A[k:k + 1], lengths[rk])
+        states[rk] = path_k[:, 0]
+    return states
+
+
+def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, states: Tensor, *, means: Tensor,
+                       covars: Tensor, cross: Tensor, joint_means: Tensor, log_weights: Tensor,
+                       circular: Tensor | None = None) -> Tensor:
+    """E[theta_t | observed x_t] under each frame's path state: the components' conditional means
+    weighted by their responsibilities.
+
+    Args:
+        x: ``[B, T, D]`` features; mask: bool ``[B, T, D]``; comp: ``[B, T, K, N, M]`` component
+            log densities; index: ``[B]``; states: ``[B, T]`` (-1 on padding).
+        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]`` (noise included), cross
+            ``[K, N, M, J, D]``, joint_means ``[K, N, M, J]``, log_weights ``[K, N, M]``: the view's
+            moments; circular: bool ``[D]`` longitude dims or None.
+
+    Returns:
+        ``[B, T, J]`` joint angles.
+    """
+    B, T, D = x.shape
+    t_idx = torch.arange(T, device=x.device)
+    s = states.clamp_min(0)
+    kk = index.view(B, 1).expand(B, T)
+    cc = cross[kk, s]  # [B, T, M, J, D]: the path states' parameters, gathered per frame
+    jm = joint_means[kk, s]  # [B, T, M, J]
+    mx = means[kk, s]  # [B, T, M, D]
+    Sx = covars[kk, s]  # [B, T, M, D, D]
+    M_ = mx.shape[2]
+    xb = x.unsqueeze(2).expand(B, T, M_, D)
+    if circular is not None:  # longitudes: the observation taken on the branch nearest each mean
+        xb = torch.where(circular, mx + wrap_angle(xb - mx), xb)
+    mb = mask.unsqueeze(2).expand(B, T, M_, D)
+    cond, _ = condition_gaussian(jm, mx, cc, Sx, xb, mb)
+    comp_path = comp[torch.arange(B, device=x.device)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
+    resp = torch.softmax(comp_path + log_weights[kk, s], dim=-1)  # [B, T, M]
+    return (resp.unsqueeze(-1) * cond).sum(-2)
+
+
+def state_means(joint_means: Tensor, weights: Tensor) -> Tensor:
+    """Each state's joint-space mixture mean ``[K, N, J]`` (the paper's output) from
+    ``joint_means [K, N, M, J]`` and the mixture ``weights [K, N, M]``."""
+    return (weights.unsqueeze(-1) * joint_means).sum(-2)
+
+
+def decode(x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor, loglik: Tensor, *,
+           log_pi: Tensor, log_A: Tensor, means: Tensor, covars: Tensor, cross: Tensor, joint_means: Tensor,
+           log_weights: Tensor, joint_state_means: Tensor, circular: Tensor | None = None,
+           smoothing: float = 0.0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Recognize, find the path and generate: the whole decoder as one pure function.
+
+    Args:
+        x, mask: ``[B, T, D]``; lengths: ``[B]``; comp: ``[B, T, K, N, M]``; log_b: ``[B, T, K, N]``;
+        loglik: ``[B, K]`` the symbols' log-likelihoods; log_pi ``[K, N]``, log_A ``[K, N, N]``;
+        the view's moments as :func:`conditioned_joints`; joint_state_means: ``[K, N, J]``;
+        smoothing: std (frames) of the temporal smoothing of the conditioned generation.
+
+    Returns:
+        ``(index [B], states [B, T], joints [B, T, J], joints_paper [B, T, J])``.
+    """
+    index = loglik.argmax(-1)
+    states = recognized_path(log_b, index, log_pi, log_A, lengths)
+    theta = conditioned_joints(x, mask, comp, index, states, means=means, covars=covars, cross=cross,
+                               joint_means=joint_means, log_weights=log_weights, circular=circular)
+    B, T = states.shape
+    theta_paper = joint_state_means[index.view(B, 1).expand(B, T), states.clamp_min(0)]
+    return index, states, gaussian_smooth(theta, lengths, smoothing), theta_paper
+
+
+class Decoder(nn.Module):
+    """The decoder stage of one view: ``forward(x, mask, lengths, comp, log_b, loglik) -> (index,
+    states, joints, joints_paper)`` (:func:`decode`).
+
+    Args:
+        view: the :class:`~torchmimesis.view.ViewModel` whose moments are conditioned on.
+        log_pi: ``[K, N]``; log_A: ``[K, N, N]``; joint_state_means: ``[K, N, J]``.
+        smoothing: std (frames) of the temporal smoothing (0: off).
+    """
+
+    def __init__(self, view, log_pi: Tensor, log_A: Tensor, joint_state_means: Tensor, smoothing: float = 0.0):
+        super().__init__()
+        self.view = view
+        self.register_buffer("log_pi", log_pi)
+        self.register_buffer("log_A", log_A)
+        self.register_buffer("joint_state_means", joint_state_means)
+        self.smoothing = float(smoothing)
+
+    def forward(self, x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor, loglik: Tensor):
+        v = self.view
+        return decode(x, mask, lengths, comp, log_b, loglik, log_pi=self.log_pi, log_A=self.log_A, means=v.means,
+                      covars=v.covars, cross=v.cross, joint_means=v.joint_means, log_weights=v.log_weights,
+                      joint_state_means=self.joint_state_means, circular=v.circular, smoothing=self.smoothing)

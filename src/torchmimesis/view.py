@@ -1,0 +1,352 @@
+"""The view model: proto-symbols converted for one camera view, with their scorer and visibility model.
+
+For a view ``T_CD`` (the demonstrator pose estimated from the static markers) the symbols in the
+demonstrator's Cartesian space {D} are moved into the camera frame {C} (eq 23-25) and converted
+to the strategy's observation space (paper sections IV, V-B):
+
+* ``"I"`` (Strategy I): 32-D pixels through the distorted projection;
+* ``"II"`` (Strategy II): camera spherical coordinates ``(rho, theta, phi)`` of eq 8, rho never
+  observed (marginalized out once, so the scorer sees ``(theta, phi)`` per marker, with the
+  longitudes' residuals wrapped into ``[-pi, pi)``);
+* ``"ray"``: the undistorted normalized image coordinates ``(x/z, y/z)`` of each marker, the
+  well-conditioned alternative to eq 8 (its longitude is ill-conditioned near the optical axis).
+
+:class:`ViewModel` holds one view: the converted Gaussians (plus the measurement noise) in a
+:class:`~torchmimesis.gaussian.GaussianScorer` (precision factors computed once, a small
+Cholesky per distinct visibility mask, cached), the cross-covariances and joint-space moments the
+decoder conditions on, and the view's visibility model. Its :meth:`ViewModel.forward` maps an
+observation ``(x [B, T, D], mask [B, T, D], lengths [B])`` to the component and state log
+emissions, tensors only.
+
+Visibility evidence: self-occlusion is not missing at random. Each joint-space Gaussian's
+samples are put through the occlusion test of :func:`~torchmimesis.occlusion.observe`
+(:func:`~torchmimesis.occlusion.visibility`), giving each component a Bernoulli probability of
+seeing each marker; the log-probability of the observed visible/hidden pattern is added to the
+emissions (markers independent given the component). One model serves every view within
+``visibility_resolution`` of the view it was computed for.
+
+:class:`ViewCache` owns every cache of the views of one recognizer: view models keyed by the
+rounded pose (least recently used dropped beyond ``cache_size``), the visibility models and
+their joint-space samples. :meth:`ViewCache.to` moves it to another device (the caches are
+rebuilt there).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from torch import Tensor, nn
+
+from .gaussian import GaussianScorer, cholesky_safe
+from .occlusion import body_capsules, visibility, visibility_log_probs
+from .rigid import matrix_to_pose, pose_to_matrix
+
+__all__ = ["STRATEGIES", "ViewModel", "ViewCache", "noise_for_strategy", "observation_features"]
+
+#: The observation spaces: Strategy I (pixels), Strategy II (eq 8) and the ray form.
+STRATEGIES = ("I", "II", "ray")
+
+
+def check_strategy(strategy: str) -> str:
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    return strategy
+
+
+def noise_for_strategy(strategy: str, noise_px: float, camera) -> float:
+    """Measurement noise std in the strategy's units: pixels for "I", radians (ray slopes, angles)
+    for "II" and "ray" (``noise_px`` times the pixel size over the focal length: near the optical
+    axis one pixel subtends that angle)."""
+    if strategy == "I":
+        return noise_px
+    return noise_px * float(camera.pixel_size.reshape(-1)[0]) / float(camera.focal)
+
+
+def observation_features(uv: Tensor, visible: Tensor, strategy: str, camera, dtype=torch.float64
+                         ) -> tuple[Tensor, Tensor]:
+    """2D marker observations in a strategy's space: ``(x [..., D], mask [..., D])``.
+
+    Args:
+        uv: ``[..., K, 2]`` pixels (anything where hidden); visible: bool ``[..., K]``.
+        strategy: "I" (pixels, D = 2K), "II" (camera spherical ``(rho, theta, phi)`` of the
+            backprojected rays, rho always masked, D = 3K) or "ray" (``(x/z, y/z)``, D = 2K).
+        camera: the :class:`~torchmimesis.camera.Camera` that made the observation.
+
+    Returns:
+        Features and mask; hidden markers' entries are 0 and masked.
+    """
+    uv0 = torch.where(visible.unsqueeze(-1), uv, torch.zeros_like(uv)).to(dtype)
+    if strategy == "I":
+        x = uv0
+        m = visible.unsqueeze(-1).expand(*visible.shape, 2)
+    else:
+        # hidden markers are backprojected from the image centre, so no NaN appears
+        c = camera.center.to(dtype=dtype, device=uv0.device)
+        uv0 = torch.where(visible.unsqueeze(-1), uv0, c.expand_as(uv0))
+        rays = camera.backproject(uv0)
+        if strategy == "II":
+            from .camera import cartesian_to_spherical
+
+            x = cartesian_to_spherical(rays)
+            m = visible.unsqueeze(-1).expand(*visible.shape, 3).clone()
+            m[..., 0] = False
+        else:
+            x = rays[..., :2] / rays[..., 2:3]
+            m = visible.unsqueeze(-1).expand(*visible.shape, 2)
+    x = torch.where(m, x, torch.zeros_like(x))
+    return x.reshape(*x.shape[:-2], -1), m.reshape(*m.shape[:-2], -1)
+
+
+class ViewModel(nn.Module):
+    """Proto-symbols converted for one view, ready to score an observation and to be decoded.
+
+    Args:
+        symbols: ``ProtoSymbols`` in an observation space ("image", "spherical" or "ray"), with
+            ``noise_covar`` and the joint moments (``joint_means``, ``cross_covars``).
+        visibility: ``(log p_seen, log p_hidden)``, each ``[K, N, M, n_markers]`` (the view's
+            visibility model), or None (no visibility evidence).
+        missing: "marginal" (exact marginal of the observed dims) or "paper" (missing residuals
+            set to zero, the paper's rule).
+
+    Attributes (buffers, moved by ``.to()``): ``means [K, N, M, D]``, ``covars`` (noise
+    included) ``[K, N, M, D, D]``, ``cross [K, N, M, J, D]``, ``joint_means [K, N, M, J]``,
+    ``log_weights [K, N, M]``, ``circular`` (bool ``[D]``, the longitudes of Strategy II) and
+    ``keep`` (the dims kept from the symbols' space: rho dropped in spherical space).
+    """
+
+    def __init__(self, symbols, visibility: tuple[Tensor, Tensor] | None = None, missing: str = "marginal"):
+        super().__init__()
+        if missing not in ("marginal", "paper"):
+            raise ValueError(f"missing must be 'marginal' or 'paper', got {missing!r}")
+        self.symbols = symbols
+        self.space = symbols.space
+        self.missing = missing
+        dt = symbols.means.dtype
+        means = symbols.means
+        S = symbols.scoring_covars()
+        cross = symbols.cross_covars.to(dt)
+        D0 = means.shape[-1]
+        keep = torch.arange(D0, device=means.device)
+        circular = None
+        if self.space == "spherical":
+            # rho is never observed: marginalize it out once (the theta/phi sub-block, exact)
+            keep = torch.tensor([d for d in range(D0) if d % 3 != 0], device=means.device)
+            means, S, cross = means[..., keep], S[..., keep[:, None], keep], cross[..., keep]
+            circular = torch.zeros(keep.numel(), dtype=torch.bool, device=means.device)
+            circular[0::2] = True  # (theta, phi) per marker: the longitudes wrap
+        self.register_buffer("means", means)
+        self.register_buffer("covars", S)
+        self.register_buffer("cross", cross)
+        self.register_buffer("joint_means", symbols.joint_means.to(dt))
+        self.register_buffer("log_weights", torch.log(symbols.weights.to(dt)))
+        self.register_buffer("keep", keep)
+        self.register_buffer("circular", circular)
+        if visibility is not None:
+            self.register_buffer("log_seen", visibility[0].to(dt))
+            self.register_buffer("log_hidden", visibility[1].to(dt))
+        else:
+            self.log_seen = self.log_hidden = None
+        self.scorer = GaussianScorer(means, S, circular=circular)
+
+    @property
+    def has_visibility(self) -> bool:
+        return self.log_seen is not None
+
+    def select(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """The scored dims of features in the symbols' space ``[..., D0] -> [..., D]``."""
+        if self.space == "spherical":
+            return x[..., self.keep], mask[..., self.keep]
+        return x, mask
+
+    def visibility_log_prob(self, mask: Tensor) -> Tensor | None:
+        """``log P(visible pattern | component)``: ``mask [B, T, D] -> [B, T, K, N, M]`` (None
+        without a visibility model). A marker's visibility is its first coordinate's mask bit."""
+        if self.log_seen is None:
+            return None
+        lp, lq = self.log_seen, self.log_hidden
+        K, N, M, n = lp.shape
+        vis = mask[..., 0::2].to(lp.dtype)  # [B, T, n]: each marker's first coordinate
+        term = vis @ (lp - lq).reshape(-1, n).transpose(0, 1) + lq.sum(-1).reshape(-1)  # [B, T, K*N*M]
+        return term.reshape(*vis.shape[:-1], K, N, M)
+
+    def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
+        """Log emissions of observations already reduced to the scored dims (:meth:`select`).
+
+        Args:
+            x: ``[B, T, D]`` features; mask: bool ``[B, T, D]``; lengths: ``[B]`` valid frames.
+
+        Returns:
+            ``(comp [B, T, K, N, M], log_b [B, T, K, N])``: each component's log density (the
+            visibility evidence included) and each state's mixture log density; 0 on padding.
+        """
+        comp = self.scorer.component_log_prob(x, mask, missing=self.missing)
+        vterm = self.visibility_log_prob(mask)
+        if vterm is not None:
+            comp = comp + vterm
+        pad = torch.arange(x.shape[1], device=x.device).unsqueeze(0) >= lengths.unsqueeze(1)  # [B, T]
+        comp = comp.masked_fill(pad[..., None, None, None], 0.0)
+        log_b = torch.logsumexp(comp + self.log_weights, dim=-1)
+        return comp, log_b
+
+
+class ViewCache:
+    """Every view model of one recognizer, keyed by view, with the visibility models they share.
+
+    Args:
+        cartesian: ``ProtoSymbols`` in {D} marker space (with the joint moments and, after a
+            Monte Carlo or unscented conversion, the cached particles / sigma points, so a new
+            view never runs forward kinematics).
+        humanoid, camera: the demonstrator model and the camera.
+        noise_px: measurement noise std (pixels) assumed when scoring (> 0).
+        conversion: the method that made ``cartesian``: after "jacobian" a view linearizes the
+            projection at the means; after "monte_carlo" / "unscented" the cached particles or
+            sigma points are projected.
+        n_particles: particles per Gaussian where a Monte Carlo view has no particle cache.
+        missing, cache_size, cache_resolution, visibility_evidence, visibility_samples,
+        visibility_resolution, seed: as :class:`~torchmimesis.mimesis.MimesisConfig`.
+
+    ``model_class`` is the :class:`ViewModel` class built per view (a subclass can change how a
+    view scores, e.g. in a study).
+    """
+
+    model_class = ViewModel
+
+    def __init__(self, cartesian, humanoid, camera, *, noise_px: float, conversion: str = "jacobian",
+                 n_particles: int = 2000, missing: str = "marginal", cache_size: int = 64,
+                 cache_resolution: tuple[float, float] = (5e-4, 0.02),
+                 visibility_evidence: bool = True, visibility_samples: int = 16,
+                 visibility_resolution: tuple[float, float] = (0.03, 3.0), seed: int = 0):
+        self.cartesian = cartesian
+        self.humanoid = humanoid
+        self.camera = camera
+        self.noise_px = float(noise_px)
+        self.missing = missing
+        self.cache_size = int(cache_size)
+        self.cache_resolution = tuple(float(r) for r in cache_resolution)
+        self.visibility_evidence = bool(visibility_evidence)
+        self.visibility_samples = int(visibility_samples)
+        self.visibility_resolution = tuple(float(r) for r in visibility_resolution)
+        self.seed = int(seed)
+        self.dtype = cartesian.means.dtype
+        self.device = cartesian.means.device
+        self.method = "jacobian" if conversion == "jacobian" else None  # None: the particle cache
+        self.n_particles = int(n_particles)
+        self.clear()
+
+    def clear(self) -> None:
+        """Drop every cached view and visibility model (and the statistics)."""
+        self._views: dict = {}
+        self._vis: list = []
+        self._vis_points = None
+        self._capsules = None
+        self.hits = 0
+        self.misses = 0
+        self.seconds_converting = 0.0
+
+    def to(self, device=None) -> "ViewCache":
+        """This cache for symbols, humanoid and camera on ``device``; the caches are dropped
+        (they are rebuilt there on use)."""
+        self.cartesian = self.cartesian.to(device)
+        self.humanoid = self.humanoid.to(device=device)
+        self.camera = self.camera.to(device=device)
+        self.device = self.cartesian.means.device
+        self.clear()
+        return self
+
+    # ------------------------------------------------------------------------- keys
+    def key(self, T_CD: Tensor) -> tuple:
+        """The key of a view: the pose (x, y, z, alpha, beta, gamma) rounded to ``cache_resolution``."""
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        qm, qd = self.cache_resolution
+        q = torch.cat([torch.round(pose[:3] / qm), torch.round(pose[3:] / qd)])
+        return tuple(int(v) for v in q.tolist())
+
+    def key_matrix(self, key: tuple) -> Tensor:
+        """The view ``[4, 4]`` a key stands for (the rounded pose)."""
+        qm, qd = self.cache_resolution
+        k = torch.tensor(key, dtype=torch.float64)
+        pose = torch.cat([k[:3] * qm, k[3:] * qd])
+        return pose_to_matrix(pose).to(dtype=self.dtype, device=self.device)
+
+    # ------------------------------------------------------------------------ views
+    def get(self, T_CD: Tensor, strategy: str) -> tuple[ViewModel, tuple, bool]:
+        """The view model of ``T_CD`` for ``strategy``: ``(model, key, cache hit)``."""
+        check_strategy(strategy)
+        key = self.key(T_CD)
+        ck = (strategy,) + key
+        if ck in self._views:
+            self.hits += 1
+            self._views[ck] = self._views.pop(ck)  # least recently used last
+            return self._views[ck], key, True
+        self.misses += 1
+        t_start = time.perf_counter()
+        model = self._build(self.key_matrix(key), strategy)
+        self._views[ck] = model
+        while len(self._views) > self.cache_size:
+            self._views.pop(next(iter(self._views)))
+        self.seconds_converting += time.perf_counter() - t_start
+        return model, key, False
+
+    def _build(self, T_view: Tensor, strategy: str) -> ViewModel:
+        from . import convert
+
+        cam_syms = convert.symbols_transform(self.cartesian, T_view)
+        noise = noise_for_strategy(strategy, self.noise_px, self.camera)
+        gen = torch.Generator(device=self.device).manual_seed(self.seed + 1)
+        if strategy == "I":
+            out = convert.symbols_to_image(cam_syms, self.camera, method=self.method, noise_px=noise,
+                                           n_samples=self.n_particles, generator=gen)
+        else:
+            out = convert.symbols_to_spherical(cam_syms, param="spherical" if strategy == "II" else "ray",
+                                               method=self.method, noise_rad=noise, n_samples=self.n_particles,
+                                               generator=gen)
+        vis = self.visibility_model(T_view) if self.visibility_evidence else None
+        return self.model_class(out, vis, missing=self.missing)
+
+    # ------------------------------------------------------------------- visibility
+    def visibility_model(self, T_CD: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-marker visibility log-probabilities of every Gaussian for the view ``T_CD``:
+        ``(log p_seen, log p_hidden)``, each ``[K, N, M, n_markers]``.
+
+        Computed (:func:`~torchmimesis.occlusion.visibility` on the Gaussians' joint-space
+        samples, in float32) at most once per neighbourhood of views and shared by the
+        strategies: a model is reused for a view whose position and angles all lie within
+        ``visibility_resolution`` (metres, degrees) of the view it was computed for
+        (seen-probabilities change slowly with the view, and one view costs about 0.1 s of
+        occlusion tests on a CPU core).
+        """
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        tm, td = self.visibility_resolution
+        for j, (p0, model) in enumerate(self._vis):
+            d_ang = torch.remainder(pose[3:] - p0[3:] + 180.0, 360.0) - 180.0
+            if bool((pose[:3] - p0[:3]).abs().max() <= tm) and bool(d_ang.abs().max() <= td):
+                self._vis.append(self._vis.pop(j))  # least recently used first
+                return model
+        model = self.compute_visibility_model(T_CD)
+        self._vis.append((pose, model))
+        while len(self._vis) > self.cache_size:
+            self._vis.pop(0)
+        return model
+
+    def compute_visibility_model(self, T_view: Tensor) -> tuple[Tensor, Tensor]:
+        """The visibility model of exactly ``T_view`` (no reuse): see :meth:`visibility_model`."""
+        h = self.humanoid
+        vdt = torch.float32
+        cart = self.cartesian
+        if self._vis_points is None:  # the joint-space samples' markers in {D}, drawn once
+            jm = cart.joint_means.to(device=h.device, dtype=h.dtype)  # [K, N, M, J]
+            L = cholesky_safe(cart.joint_covars.to(device=h.device, dtype=h.dtype))
+            S = self.visibility_samples
+            gen = torch.Generator(device=h.device).manual_seed(self.seed + 2)
+            z = torch.randn(*jm.shape[:-1], S, jm.shape[-1], generator=gen, dtype=h.dtype, device=h.device)
+            theta = jm.unsqueeze(-2) + torch.einsum("knmij,knmsj->knmsi", L, z)  # [K, N, M, S, J]
+            self._vis_points = h.marker_positions(theta.reshape(-1, theta.shape[-1])).to(vdt)  # [K*N*M*S, n, 3]
+            self._capsules = {k: (v.to(vdt) if isinstance(v, Tensor) and v.is_floating_point() else v)
+                              for k, v in body_capsules(h).items()}
+        K, N, M = cart.joint_means.shape[:3]
+        cam = self.camera if self.camera.dtype == vdt else self.camera.to(dtype=vdt)
+        vis = visibility(self._vis_points, T_view.to(device=h.device, dtype=vdt), cam,
+                         capsules=self._capsules, chunk=512)
+        lp, lq = visibility_log_probs(vis.reshape(K, N, M, self.visibility_samples, -1))
+        return lp.to(device=self.device, dtype=self.dtype), lq.to(device=self.device, dtype=self.dtype)

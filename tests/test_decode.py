@@ -1,0 +1,114 @@
+"""decode: the Viterbi path under the recognized symbol, the conditioned generation, smoothing.
+
+References: explicit sub-block Gaussian algebra in NumPy on the path states, brute-force
+enumeration of every state path, and a direct NumPy convolution.
+"""
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from scenes import F64, observed, paper_view
+
+from torchmimesis.decode import decode, gaussian_smooth, recognized_path
+
+
+def _np_marginal_logpdf(x, mu, S, m):
+    o = np.flatnonzero(m)
+    if o.size == 0:
+        return 0.0
+    r = x[o] - mu[o]
+    Soo = S[np.ix_(o, o)]
+    _, logdet = np.linalg.slogdet(Soo)
+    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * np.log(2 * np.pi))
+
+
+def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
+    """Recompute one sequence's conditioned joint angles with NumPy sub-blocks on its Viterbi path."""
+    mim = small_setup["mim"]
+    T = paper_view(0)
+    label, th, uv, vis = observed(small_setup, T)[0]
+    r = mim.imitate(uv, vis, strategy="I")
+    syms = mim.view(r.T_CD, "I")[0].symbols
+    S = (syms.covars + syms.noise_covar).numpy()
+    mu, cc, jm = syms.means.numpy(), syms.cross_covars.numpy(), syms.joint_means.numpy()
+    logw = np.log(syms.weights.numpy())
+    x = uv.reshape(uv.shape[0], -1).numpy()
+    m = vis.repeat_interleave(2, -1).numpy()
+    k = r.index
+    for t in range(0, uv.shape[0], 7):
+        s = int(r.states[t])
+        o = np.flatnonzero(m[t])
+        lp, means = [], []
+        for c in range(mu.shape[2]):
+            Soo = S[k, s, c][np.ix_(o, o)]
+            res = x[t, o] - mu[k, s, c, o]
+            lp.append(logw[k, s, c] + _np_marginal_logpdf(x[t], mu[k, s, c], S[k, s, c], m[t]))
+            means.append(jm[k, s, c] + cc[k, s, c][:, o] @ np.linalg.solve(Soo, res))
+        lp = np.array(lp)
+        w = np.exp(lp - lp.max())
+        w /= w.sum()
+        ref = (w[:, None] * np.array(means)).sum(0)
+        np.testing.assert_allclose(r.joint_angles[t].numpy(), ref, atol=1e-7)
+        paper = (syms.weights[k, s].numpy()[:, None] * jm[k, s]).sum(0)
+        np.testing.assert_allclose(r.joint_angles_paper[t].numpy(), paper, atol=1e-12)
+
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recognized_path_equals_brute_force_enumeration(seed):
+    """Each sequence's path under its own recognized symbol is the argmax over every state path."""
+    g = torch.Generator().manual_seed(seed)
+    B, T, K, N = 3, 5, 2, 3
+    log_b = torch.randn(B, T, K, N, generator=g, dtype=F64)
+    log_pi = torch.log_softmax(torch.randn(K, N, generator=g, dtype=F64), -1)
+    log_A = torch.log_softmax(torch.randn(K, N, N, generator=g, dtype=F64), -1)
+    lengths = torch.tensor([5, 3, 4])
+    index = torch.tensor([1, 0, 1])
+    got = recognized_path(log_b, index, log_pi, log_A, lengths)
+    for b in range(B):
+        k, L = int(index[b]), int(lengths[b])
+        best = max(itertools.product(range(N), repeat=L),
+                   key=lambda p: float(log_pi[k, p[0]] + log_b[b, 0, k, p[0]]
+                                       + sum(log_A[k, p[t - 1], p[t]] + log_b[b, t, k, p[t]] for t in range(1, L))))
+        assert got[b, :L].tolist() == list(best)
+        assert (got[b, L:] == -1).all()
+
+
+def test_gaussian_smooth_equals_direct_normalized_convolution():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 11, 3, generator=g, dtype=F64)
+    lengths = torch.tensor([11, 6])
+    sigma = 1.3
+    got = gaussian_smooth(x, lengths, sigma)
+    half = int(np.ceil(3 * sigma))
+    for b in range(2):
+        L = int(lengths[b])
+        xn = x[b, :L].numpy()
+        for t in range(L):
+            js = [j for j in range(t - half, t + half + 1) if 0 <= j < L]
+            w = np.exp(-0.5 * ((np.array(js) - t) / sigma) ** 2)
+            np.testing.assert_allclose(got[b, t].numpy(), (w[:, None] * xn[js]).sum(0) / w.sum(), atol=1e-12)
+        np.testing.assert_array_equal(got[b, L:].numpy(), x[b, L:].numpy())  # padding untouched
+    assert torch.equal(gaussian_smooth(x, lengths, 0.0), x)
+
+
+def test_decoder_stage_equals_the_pure_function(small_setup):
+    """Decoder(view).forward is decode() on the view's moments, tensors in and out."""
+    from torchmimesis.decode import Decoder
+
+    mim = small_setup["mim"]
+    T = paper_view(0)
+    label, th, uv, vis = observed(small_setup, T)[0]
+    view, _, _ = mim.view(T, "I")
+    x, m = mim.observation_features(uv[None], vis[None], "I")
+    L = torch.tensor([uv.shape[0]])
+    comp, log_b = view(x, m, L)
+    loglik = torch.randn(1, len(mim.names), dtype=F64)
+    out = Decoder(view, mim.log_pi, mim.log_A, mim.joint_state_means, smoothing=1.0)(x, m, L, comp, log_b, loglik)
+    ref = decode(x, m, L, comp, log_b, loglik, log_pi=mim.log_pi, log_A=mim.log_A, means=view.means,
+                 covars=view.covars, cross=view.cross, joint_means=view.joint_means, log_weights=view.log_weights,
+                 joint_state_means=mim.joint_state_means, smoothing=1.0)
+    for a, b in zip(out, ref):
+        assert torch.equal(a, b)
+    assert int(out[0]) == int(loglik.argmax())

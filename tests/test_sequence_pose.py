@@ -1,0 +1,144 @@
+"""sequence_pose: one pose per sequence from the coplanar static markers, and the mirrored hypothesis.
+
+References: scipy's least squares over every frame's pixels, estimate_pose, closed-form facts of
+the mirror (an involution keeping the waist), noise-free views recovered exactly.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from scenes import F64, NAMES, REST, view
+
+from torchmimesis.occlusion import observe
+from torchmimesis.rigid import position_error_mm, yaw_error_deg
+
+def test_mirror_pose_is_an_involution_with_near_equal_reprojection(camera):
+    from torchmimesis.sequence_pose import mirror_pose
+
+    T = view(yaw_deg=12.0, t=(0.2, 0.1, 4.0))
+    M = mirror_pose(T)
+    torch.testing.assert_close(mirror_pose(M), T, atol=1e-10, rtol=0)
+    assert torch.allclose(M[:3, 3], T[:3, 3])
+    assert abs(float(torch.det(M[:3, :3])) - 1.0) < 1e-12
+    assert float(yaw_error_deg(M, T)) > 5.0  # a different yaw ...
+    model = torch.tensor([REST[n] for n in NAMES[:6]], dtype=F64)
+    a = camera.project(model @ T[:3, :3].T + T[:3, 3])
+    b = camera.project(model @ M[:3, :3].T + M[:3, 3])
+    assert float((a - b).norm(dim=-1).max()) < 3.0  # ... that the coplanar static markers barely tell apart
+
+
+def test_static_refinement_equals_full_least_squares_over_every_frame(camera):
+    """refine_pose_with_motion without a motion reduces the frames to count-weighted mean pixels;
+    its pose and RMS must equal scipy's least squares over every frame's static pixels."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import refine_pose_with_motion
+    from torchmimesis.rigid import pose_to_matrix
+
+    h = Humanoid.default()
+    T_true = pose_to_matrix(torch.tensor([0.1, 0.2, 2.5, -60.0, 8.0, 3.0], dtype=F64))
+    g = torch.Generator().manual_seed(3)
+    Tn, K = 30, h.n_markers
+    p_D = h.marker_positions(torch.zeros(Tn, h.n_joints, dtype=F64))
+    uv = camera.project(p_D @ T_true[:3, :3].T + T_true[:3, 3]) + 1.5 * torch.randn(Tn, K, 2, generator=g, dtype=F64)
+    vis = torch.rand(Tn, K, generator=g) > 0.3
+    sidx = h.static_marker_indices
+    model = h.static_marker_positions().numpy()
+    obs = [(int(np.flatnonzero(sidx.numpy() == k)[0]), uv[t, k].numpy()) for t in range(Tn) for k in sidx.tolist()
+           if vis[t, k]]
+    mi = np.array([o[0] for o in obs])
+    U = np.array([o[1] for o in obs])
+
+    def resid(q):
+        R = Rotation.from_rotvec(q[:3]).as_matrix()
+        pc = torch.from_numpy(model[mi] @ R.T + q[3:])
+        return (camera.project(pc).numpy() - U).ravel()
+
+    T0 = pose_to_matrix(torch.tensor([0.12, 0.18, 2.6, -57.0, 6.0, 1.0], dtype=F64))
+    q0 = np.concatenate([Rotation.from_matrix(T0[:3, :3].numpy()).as_rotvec(), T0[:3, 3].numpy()])
+    ref = least_squares(resid, q0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    T_ref = np.eye(4)
+    T_ref[:3, :3] = Rotation.from_rotvec(ref.x[:3]).as_matrix()
+    T_ref[:3, 3] = ref.x[3:]
+    T_got, rms = refine_pose_with_motion(T0, uv, vis, None, h, camera, noise_px=1.5, iterations=30, return_rms=True)
+    np.testing.assert_allclose(T_got.numpy(), T_ref, atol=1e-8)
+    rms_ref = math.sqrt(np.mean(resid(ref.x).reshape(-1, 2).__pow__(2).sum(-1)))
+    assert abs(rms - rms_ref) < 1e-8
+    # no iterations: the RMS of the given pose (within-marker scatter included)
+    _, rms_t = refine_pose_with_motion(T_true, uv, vis, None, h, camera, iterations=0, return_rms=True)
+    q_t = np.concatenate([Rotation.from_matrix(T_true[:3, :3].numpy()).as_rotvec(), T_true[:3, 3].numpy()])
+    assert abs(rms_t - math.sqrt(np.mean(resid(q_t).reshape(-1, 2).__pow__(2).sum(-1)))) < 1e-10
+
+def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera):
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import mirror_pose, planar_pose
+    from torchmimesis.pose import estimate_pose
+    from torchmimesis.simulate import random_views
+
+    h = Humanoid.default()
+    th = torch.zeros(8, 20, dtype=F64)
+    for T in random_views(4, h, camera, seed=11):
+        uv, vis = observe(h, th, T, camera, occlusion=False)
+        uv0 = torch.where(vis[..., None], uv, torch.zeros_like(uv))
+        Tp = planar_pose(uv0, vis, h, camera)
+        if float(yaw_error_deg(Tp, T)) > 1.0:  # the other solution of the planar ambiguity
+            Tp = mirror_pose(Tp)
+        assert float(position_error_mm(Tp, T)) < 1e-3 and float(yaw_error_deg(Tp, T)) < 1e-4
+        g = torch.Generator().manual_seed(1)
+        uvn, visn = observe(h, th.repeat(8, 1), T, camera, noise_px=0.5, occlusion=False, generator=g)
+        uvn0 = torch.where(visn[..., None], uvn, torch.zeros_like(uvn))
+        Tn = planar_pose(uvn0, visn, h, camera)
+        Te = estimate_pose(uvn0, visn, h, camera, reduce="sequence")
+        if float(yaw_error_deg(Tn, Te)) > 5.0:
+            Tn = mirror_pose(Tn)
+        assert float(position_error_mm(Tn, Te)) < 30.0 and float(yaw_error_deg(Tn, Te)) < 2.0
+    # fewer than four static markers ever seen: no planar estimate
+    uv, vis = observe(h, th, random_views(1, h, camera, seed=11)[0], camera, occlusion=False)
+    vis[:, :3] = False
+    assert planar_pose(torch.where(vis[..., None], uv, torch.zeros_like(uv)), vis, h, camera) is None
+
+
+
+def test_sequence_poses_and_the_pose_stage(camera):
+    """sequence_poses on a batch equals each sequence alone, the stage's forward equals it, and the
+    pose of a noise-free view is exact (up to the planar mirror)."""
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import PoseEstimator, mirror_pose, sequence_poses
+    from torchmimesis.simulate import random_views
+
+    h = Humanoid.default()
+    th = torch.zeros(6, 20, dtype=F64)
+    views = random_views(3, h, camera, seed=2)
+    obs = [observe(h, th, T, camera, occlusion=False) for T in views]
+    uv = [torch.where(v[..., None], u, torch.zeros_like(u)) for u, v in obs]
+    vis = [v for _, v in obs]
+    poses, diags = sequence_poses(uv, vis, h, camera)
+    for b, T in enumerate(views):
+        alone = sequence_poses([uv[b]], [vis[b]], h, camera)[0][0]
+        torch.testing.assert_close(poses[b], alone, rtol=0, atol=1e-12)
+        torch.testing.assert_close(PoseEstimator(h, camera)(uv[b], vis[b]), alone, rtol=0, atol=1e-12)
+        Tp = poses[b] if float(yaw_error_deg(poses[b], T)) < 1.0 else mirror_pose(poses[b])
+        assert float(position_error_mm(Tp, T)) < 1e-3
+        assert diags[b]["pose_frames"] == 6
+    for method in ("refined", "paper"):
+        Tm = sequence_poses(uv[:1], vis[:1], h, camera, method=method)[0][0]
+        assert torch.isfinite(Tm).all()
+
+
+def test_sequence_poses_bad_input(camera):
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import PoseEstimator, sequence_poses
+
+    h = Humanoid.default()
+    uv = torch.zeros(4, 16, 2, dtype=F64)
+    vis = torch.zeros(4, 16, dtype=torch.bool)
+    with pytest.raises(ValueError, match="method"):
+        sequence_poses([uv], [vis], h, camera, method="pnp")
+    with pytest.raises(ValueError, match="method"):
+        PoseEstimator(h, camera, method="pnp")
+    vis[:, :2] = True  # two static markers: never enough
+    with pytest.raises(ValueError, match=r"uv\[0\]: visible: no frame has the 3 visible.*0:2, 1:2"):
+        sequence_poses([uv, uv], [vis, vis], h, camera)

@@ -1,0 +1,277 @@
+"""view: the symbols converted for one view, their scorer, the visibility model and the view cache.
+
+References: explicit sub-block Gaussian algebra in NumPy (with wrapped longitudes), an independent
+Monte Carlo draw through observe() for the visibility model, and a NumPy forward recursion over
+Gaussian-mixture plus Bernoulli emissions.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scenes import F64, observed, paper_view
+
+from torchmimesis.gaussian import GaussianScorer
+from torchmimesis.mimesis import Mimesis
+from torchmimesis.occlusion import observe
+
+def _np_marginal_logpdf(x, mu, S, m):
+    o = np.flatnonzero(m)
+    if o.size == 0:
+        return 0.0
+    r = x[o] - mu[o]
+    Soo = S[np.ix_(o, o)]
+    _, logdet = np.linalg.slogdet(Soo)
+    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * math.log(2 * math.pi))
+
+
+def test_scorer_equals_explicit_marginals():
+    g = torch.Generator().manual_seed(0)
+    K, N, M, D = 2, 3, 2, 8
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
+    S = A @ A.transpose(-1, -2) + 0.2 * torch.eye(D, dtype=F64)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
+    x = torch.randn(2, 5, D, generator=g, dtype=F64)
+    mask = torch.rand(2, 5, D, generator=g) > 0.4
+    mask[0, 0] = False
+    mask[0, 1] = True
+    got = GaussianScorer(mu, S).component_log_prob(x, mask)
+    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
+    for b in range(2):
+        for t in range(5):
+            for k in range(K):
+                for n in range(N):
+                    for c in range(M):
+                        ref = _np_marginal_logpdf(xn[b, t], mun[k, n, c], Sn[k, n, c], mn[b, t])
+                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-8
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.05, 2.0), st.sampled_from(["marginal", "paper"]))
+def test_scorer_wrapped_longitudes_equal_explicit_marginals(seed, spread, missing):
+    """Longitude dims (every other one) near the atan2 cut: observations on both sides of it, means
+    outside [-pi, pi); the reference wraps each residual explicitly (NumPy)."""
+    g = torch.Generator().manual_seed(seed)
+    K, N, M, D = 2, 2, 2, 6
+    circ = torch.zeros(D, dtype=torch.bool)
+    circ[0::2] = True
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64) * 0.3
+    S = A @ A.transpose(-1, -2) + 0.05 * torch.eye(D, dtype=F64)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
+    mu[..., 0::2] = math.pi + spread * torch.randn(K, N, M, 3, generator=g, dtype=F64)  # around the cut
+    mu[0, 0, 0, 0] += 2 * math.pi  # a mean two pi away from its branch
+    x = torch.randn(2, 7, D, generator=g, dtype=F64)
+    x[..., 0::2] = torch.remainder(math.pi + spread * torch.randn(2, 7, 3, generator=g, dtype=F64) + math.pi,
+                                   2 * math.pi) - math.pi  # observed in [-pi, pi)
+    x[1, :, 0::2] = 0.1 * torch.randn(7, 3, generator=g, dtype=F64)  # a sequence far from the cut
+    mask = torch.rand(2, 7, D, generator=g) > 0.3
+    mask[0, 0] = False
+    got = GaussianScorer(mu, S, circular=circ).component_log_prob(x, mask, missing=missing)
+    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
+    cn = circ.numpy()
+    for b in range(2):
+        for t in range(7):
+            for k in range(K):
+                for n in range(N):
+                    for c in range(M):
+                        r = xn[b, t] - mun[k, n, c]
+                        r = np.where(cn, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
+                        o = np.flatnonzero(mn[b, t])
+                        if o.size == 0:
+                            ref = 0.0
+                        elif missing == "marginal":
+                            ref = _np_marginal_logpdf(r, np.zeros(D), Sn[k, n, c], mn[b, t])
+                        else:  # the paper's rule: hidden residuals set to 0 in the full density
+                            rz = np.where(mn[b, t], r, 0.0)
+                            _, logdet = np.linalg.slogdet(Sn[k, n, c])
+                            ref = -0.5 * (rz @ np.linalg.solve(Sn[k, n, c], rz) + logdet + D * math.log(2 * math.pi))
+                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref))
+
+
+def test_scorer_float32_on_pixel_scale_data_stays_close_to_float64():
+    """Pixel coordinates ~300 with 0.5-2 px spreads: float32 must not cancel (residual path)."""
+    g = torch.Generator().manual_seed(1)
+    K, N, M, D = 2, 3, 2, 32
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
+    S = 0.05 * A @ A.transpose(-1, -2) + 0.25 * torch.eye(D, dtype=F64)
+    mu = 320.0 + 100.0 * torch.randn(K, N, M, D, generator=g, dtype=F64)
+    x = mu[0, 1, 0] + torch.randn(2, 9, D, generator=g, dtype=F64)
+    mask = torch.rand(2, 9, D, generator=g) > 0.3
+    ref = GaussianScorer(mu, S).component_log_prob(x, mask)
+    got = GaussianScorer(mu.float(), S.float()).component_log_prob(x.float(), mask)
+    near = ref > -1e4  # the components the frames are drawn from (far ones only need to stay far)
+    assert near.any()
+    assert float((got.double() - ref)[near].abs().max()) < 0.05
+
+
+# ------------------------------------------------------------------------- end to end
+
+
+def _np_forward_loglik(log_b, log_pi, log_A):
+    """log p(x_1..T) by the log-space forward recursion, in NumPy: log_b [T, N]."""
+    from scipy.special import logsumexp
+
+    la = log_pi + log_b[0]
+    for t in range(1, log_b.shape[0]):
+        la = logsumexp(la[:, None] + log_A, axis=0) + log_b[t]
+    return float(logsumexp(la))
+
+
+def test_visibility_model_matches_an_independent_monte_carlo(small_setup):
+    """Each Gaussian's seen-probabilities for a view against a fresh draw put through observe()."""
+    from torchmimesis.gaussian import cholesky_safe
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, visibility_samples=400, seed=5)
+    T = paper_view(1)
+    lp, _ = mim.views.compute_visibility_model(T)
+    cart = mim.cartesian
+    g = torch.Generator().manual_seed(123)
+    K, N, M = cart.joint_means.shape[:3]
+    diffs = []
+    for k, n, m in [(0, 0, 0), (1, 3, 1), (K - 1, N - 1, M - 1), (K - 1, 2, 0)]:
+        L = cholesky_safe(cart.joint_covars[k, n, m].to(F64))
+        th = cart.joint_means[k, n, m].to(F64) + torch.randn(400, L.shape[0], generator=g, dtype=F64) @ L.T
+        _, vis = observe(h, th, T, cam)
+        diffs.append((lp[k, n, m].exp() - vis.double().mean(0)).abs())
+    d = torch.cat(diffs)
+    assert float(d.max()) < 0.15 and float(d.mean()) < 0.03
+
+
+def test_visibility_evidence_scores_equal_explicit_forward(small_setup):
+    """Scores with the visibility evidence = NumPy forward over (masked GMM + Bernoulli) emissions."""
+    from scipy.special import logsumexp
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
+    T = paper_view(1)
+    label, th, uv, vis = observed(small_setup, T)[2]
+    assert (~vis).any()
+    r = mim.imitate_batch([uv], [vis], T_CD=[T])[0]
+    view, _, _ = mim.view(T, "I")
+    syms = view.symbols
+    lp, lq = (t.numpy() for t in mim.visibility_model(T))
+    S = (syms.covars + syms.noise_covar).numpy()
+    mu = syms.means.numpy()
+    logw = np.log(syms.weights.numpy())
+    x = torch.where(vis[..., None], uv, torch.zeros_like(uv)).reshape(uv.shape[0], -1).numpy()
+    m = vis.repeat_interleave(2, -1).numpy()
+    v = vis.numpy()
+    K, N, M = mu.shape[:3]
+    for k in range(K):
+        lb = np.zeros((uv.shape[0], N))
+        for t in range(uv.shape[0]):
+            for n in range(N):
+                c = [logw[k, n, j] + _np_marginal_logpdf(x[t], mu[k, n, j], S[k, n, j], m[t])
+                     + np.where(v[t], lp[k, n, j], lq[k, n, j]).sum() for j in range(M)]
+                lb[t, n] = logsumexp(c)
+        with np.errstate(divide="ignore"):  # left-to-right: log 0 = -inf off the band
+            ref = _np_forward_loglik(lb, np.log(syms.startprob[k].numpy()), np.log(syms.transmat[k].numpy()))
+def test_visibility_model_is_shared_by_nearby_views(small_setup):
+    """Views within visibility_resolution reuse one model; a farther view gets its own."""
+    from torchmimesis.rigid import pose_to_matrix
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                  visibility_resolution=(0.03, 3.0))
+    p = torch.tensor([0.0, 0.3, 1.0, 90.0, -45.0, 0.0], dtype=F64)
+    a = mim.visibility_model(pose_to_matrix(p))
+    b = mim.visibility_model(pose_to_matrix(p + torch.tensor([0.02, 0.0, -0.02, 2.5, -2.0, 1.0], dtype=F64)))
+    assert a is b and len(mim.views._vis) == 1
+    c = mim.visibility_model(pose_to_matrix(p + torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0, 0.0], dtype=F64)))
+    assert c is not a and len(mim.views._vis) == 2
+    ref = mim.views.compute_visibility_model(pose_to_matrix(p + torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0, 0.0], dtype=F64)))
+    torch.testing.assert_close(c[0], ref[0])
+
+
+def test_view_model_emissions_equal_explicit_marginals_in_every_space(small_setup):
+    """ViewModel.forward for Strategy I, II (rho dropped, longitudes wrapped) and ray against the
+    NumPy marginal densities of the converted symbols plus the Bernoulli visibility term."""
+    from scipy.special import logsumexp
+
+    mim = small_setup["mim"]
+    T = paper_view(1)
+    label, th, uv, vis = observed(small_setup, T, noise_px=1.0, seed=1)[0]
+    uv, vis = uv[:12], vis[:12]
+    lp, lq = (t.numpy() for t in mim.visibility_model(T))
+    v = vis.numpy()
+    for strategy in ("I", "II", "ray"):
+        view, _, _ = mim.view(T, strategy)
+        syms = view.symbols
+        x, m = mim.observation_features(uv, vis, strategy)
+        xs, ms = view.select(x[None], m[None])
+        comp, log_b = view(xs, ms, torch.tensor([x.shape[0]]))
+        D0 = syms.means.shape[-1]
+        keep = np.array([d for d in range(D0) if not (strategy == "II" and d % 3 == 0)])
+        S = syms.scoring_covars().numpy()[..., keep[:, None], keep]
+        mu = syms.means.numpy()[..., keep]
+        xn, mn = x.numpy()[:, keep], m.numpy()[:, keep]
+        circ = np.zeros(keep.size, dtype=bool)
+        if strategy == "II":
+            circ[0::2] = True
+        logw = np.log(syms.weights.numpy())
+        for t in range(0, x.shape[0], 5):
+            for (k, n, c) in [(0, 0, 0), (1, 2, 1), (2, 5, 0)]:
+                r = xn[t] - mu[k, n, c]
+                r = np.where(circ, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
+                ref = _np_marginal_logpdf(r, np.zeros(keep.size), S[k, n, c], mn[t]) \
+                    + np.where(v[t], lp[k, n, c], lq[k, n, c]).sum()
+                assert abs(float(comp[0, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref)), (strategy, t, k, n, c)
+            lb_ref = logsumexp(comp[0, t].numpy() + logw, axis=-1)
+            np.testing.assert_allclose(log_b[0, t].numpy(), lb_ref, rtol=1e-12, atol=1e-9)
+
+
+def test_view_cache_keys_lru_and_move(small_setup):
+    """Views are keyed by the rounded pose, the least recently used is dropped beyond cache_size,
+    and moving the cache drops every view (nothing stale survives a .to())."""
+    from torchmimesis.rigid import matrix_to_pose, pose_to_matrix
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                  cache_size=2, visibility_evidence=False)
+    views = mim.views
+    T0 = paper_view(0)
+    a, key, hit = mim.view(T0, "I")
+    assert not hit and views.misses == 1
+    torch.testing.assert_close(matrix_to_pose(views.key_matrix(key)), matrix_to_pose(T0), rtol=0, atol=1e-3)
+    nudged = pose_to_matrix(matrix_to_pose(T0) + torch.tensor([1e-4, 0, 0, 0.005, 0, 0], dtype=F64))
+    b, key_b, hit = mim.view(nudged, "I")
+    assert hit and b is a and key_b == key  # within the key's resolution: the same view
+    mim.view(paper_view(1), "I")
+    mim.view(paper_view(2), "I")  # three views, cache_size 2: the first is dropped
+    assert not mim.view(T0, "I")[2]
+    assert views.misses == 4 and views.seconds_converting > 0
+    assert mim.view(T0, "ray")[0].space == "ray"
+    views.to("cpu")
+    assert views.misses == 0 and not mim.view(T0, "I")[2]
+
+
+def test_view_model_moves_with_to(small_setup):
+    """A view model is an nn.Module: .to(dtype) moves every buffer and its scorer's factors, and the
+    scores follow (float32 close to float64)."""
+    mim = small_setup["mim"]
+    T = paper_view(0)
+    view, _, _ = mim.view(T, "I")
+    label, th, uv, vis = observed(small_setup, T)[0]
+    x, m = mim.observation_features(uv, vis, "I")
+    L = torch.tensor([x.shape[0]])
+    comp64, _ = view(x[None], m[None], L)
+    import copy
+
+    v32 = copy.deepcopy(view).to(torch.float32)
+    assert v32.means.dtype == torch.float32 and v32.log_seen.dtype == torch.float32
+    comp32, _ = v32(x[None].float(), m[None], L)
+    near = comp64 > comp64.amax((-1, -2, -3), keepdim=True) - 50.0
+    assert float((comp32.double() - comp64)[near].abs().max()) < 0.05
+
+
+def test_view_model_bad_input(small_setup):
+    from torchmimesis.view import ViewModel, observation_features
+
+    mim = small_setup["mim"]
+    view, _, _ = mim.view(paper_view(0), "I")
+    with pytest.raises(ValueError, match="missing"):
+        ViewModel(view.symbols, missing="zero")
+    with pytest.raises(ValueError, match="strategy"):
+        mim.view(paper_view(0), "III")
+    with pytest.raises(ValueError, match="strategy"):
+        mim.observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 16, dtype=torch.bool), "pixels")
