@@ -483,6 +483,18 @@ def test_urdf_lacks_named_link(tmp_path):
       <joint name="j1" type="revolute"><parent link="a"/><child link="zz"/><axis xyz="0 0 1"/></joint>""")
     with pytest.raises(ValueError, match="path: joint 'j1' names child link 'zz'"):
         Humanoid.from_urdf(_write(tmp_path, missing), ["a"], [])
+    no_child = _TWO.format(joints="""
+      <joint name="j1" type="revolute"><parent link="a"/><axis xyz="0 0 1"/></joint>""")
+    with pytest.raises(ValueError, match="path: joint 'j1': .*child"):
+        Humanoid.from_urdf(_write(tmp_path, no_child, "nc.urdf"), ["a"], [])
+    unnamed = '<robot name="r"><link name="a"/><link/></robot>'
+    with pytest.raises(ValueError, match="path: link #2: .*name"):
+        Humanoid.from_urdf(_write(tmp_path, unnamed, "un.urdf"), ["a"], [])
+    two_links = '<robot name="r"><link name="a"/><link name="a"/></robot>'
+    with pytest.raises(ValueError, match="path: link 'a' is declared twice"):
+        Humanoid.from_urdf(_write(tmp_path, two_links, "tl.urdf"), ["a"], [])
+    with pytest.raises(ValueError, match="path: URDF declares no <link>"):
+        Humanoid.from_urdf(_write(tmp_path, "<foo/>", "nr.urdf"), ["a"], [])
 
 
 def test_urdf_other_malformations(tmp_path):
