@@ -51,13 +51,9 @@ def _side_of(name: str) -> str:
 
 
 def _head_point(humanoid):
-    fn = getattr(humanoid, "head_position", None)
-    if fn is None:
-        return None
-    try:
-        return torch.as_tensor(fn()).detach().to("cpu", torch.float64).reshape(3)
-    except Exception:  # optional API: drawing goes on without a head
-        return None
+    """``[3]`` the head point in {D} (CPU, float64), or None when the model has no head link."""
+    head = humanoid.head_position()
+    return None if head is None else torch.as_tensor(head).detach().to("cpu", torch.float64).reshape(3)
 
 
 def _pitch_y(points: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
