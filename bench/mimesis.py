@@ -49,7 +49,8 @@ def main(argv=None):
 
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.mimesis import Mimesis, observe
+    from torchmimesis.mimesis import Mimesis
+    from torchmimesis.occlusion import observe
     from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train, paper_views,
                                        random_views, split_dataset)
 
@@ -70,7 +71,7 @@ def main(argv=None):
     for vname, T in zip(names, views):
         uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
         for strat in ("I", "II", "ray"):
-            mim._cache.clear()
+            mim.views.drop_views()
             c0 = mim.seconds_converting
             t1 = time.perf_counter()
             r = mim.imitate(uv, vis, strategy=strat)  # cache miss: converts the view (and its mirror)
@@ -95,7 +96,7 @@ def main(argv=None):
     vt = []
     for _ in range(5):
         t1 = time.perf_counter()
-        mim._visibility_model(views[2])  # the occlusion tests of every Gaussian's samples, one view
+        mim.views.compute_visibility_model(views[2])  # the occlusion tests of every Gaussian's samples, one view
         vt.append(time.perf_counter() - t1)
     print(f"visibility model of one view ({mim.visibility_samples} samples x {symbols.n_states * symbols.n_mix * len(symbols.names)} "
           f"Gaussians, paper view 3): {1e3 * statistics.median(vt):.0f} ms (median of 5)")

@@ -241,6 +241,9 @@ def test_view_cache_keys_lru_and_move(small_setup):
     assert not mim.view(T0, "I")[2]
     assert views.misses == 4 and views.seconds_converting > 0
     assert mim.view(T0, "ray")[0].space == "ray"
+    n_vis = len(views._vis)
+    views.drop_views()
+    assert not mim.view(T0, "I")[2] and len(views._vis) == n_vis
     views.to("cpu")
     assert views.misses == 0 and not mim.view(T0, "I")[2]
 

@@ -9,6 +9,7 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it
 _EXPORTS = {
+    # the body and the camera
     "Humanoid": "kinematics",
     "Camera": "camera",
     "cartesian_to_spherical": "camera",
@@ -17,28 +18,42 @@ _EXPORTS = {
     "transform_points": "rigid",
     "invert_transform": "rigid",
     "check_rigid": "rigid",
-    "PoseInfo": "pose",
-    "gmm_component_log_prob": "emissions",
-    "gmm_log_prob": "emissions",
-    "cholesky_safe": "emissions",
-    "condition_gaussian": "emissions",
+    "position_error_mm": "rigid",
+    "yaw_error_deg": "rigid",
+    # the simulator
+    "observe": "occlusion",
+    "visibility": "occlusion",
+    # HMM math and modules
+    "gmm_component_log_prob": "gaussian",
+    "gmm_log_prob": "gaussian",
+    "cholesky_safe": "gaussian",
+    "condition_gaussian": "gaussian",
+    "GaussianScorer": "gaussian",
     "GaussianMixtureHMM": "hmm",
     "ProtoSymbols": "symbols",
-    "estimate_pose": "pose",
-    "Mimesis": "mimesis",
-    "Imitation": "mimesis",
-    "observe": "mimesis",
-    "load_beh": "data",
-    "load_motion_dir": "data",
-    "synthetic_motions": "data",
+    # moving symbols between spaces
     "symbols_to_cartesian": "convert",
     "symbols_transform": "convert",
     "symbols_to_image": "convert",
     "symbols_to_spherical": "convert",
     "convert_for_view": "convert",
-    "propagate_linearized": "convert",
-    "propagate_monte_carlo": "convert",
-    "propagate_unscented": "convert",
+    "propagate_linearized": "propagate",
+    "propagate_monte_carlo": "propagate",
+    "propagate_unscented": "propagate",
+    # the recognizer's stages
+    "estimate_pose": "pose",
+    "PoseInfo": "pose",
+    "sequence_poses": "sequence_pose",
+    "ViewModel": "view",
+    "ViewCache": "view",
+    "Decoder": "decode",
+    "Mimesis": "mimesis",
+    "MimesisConfig": "mimesis",
+    "Imitation": "mimesis",
+    # data
+    "load_beh": "data",
+    "load_motion_dir": "data",
+    "synthetic_motions": "data",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

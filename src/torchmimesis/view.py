@@ -244,6 +244,11 @@ class ViewCache:
         self.misses = 0
         self.seconds_converting = 0.0
 
+    def drop_views(self) -> None:
+        """Drop the cached view models only (the visibility models and statistics stay): the next
+        call of each view converts it again."""
+        self._views.clear()
+
     def to(self, device=None) -> "ViewCache":
         """This cache for symbols, humanoid and camera on ``device``; the caches are dropped
         (they are rebuilt there on use)."""
