@@ -82,7 +82,7 @@ def load_beh(path, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
         for lineno, raw in enumerate(fh, start=1):
             where = f"{path}:{lineno}"
             line = raw.strip()
-            if skip_next:  # the tag list after '#type_tag' (old files of the original library)
+            if skip_next:  # the tag list that follows a '#type_tag' header line
                 skip_next = False
                 continue
             if not line:
@@ -185,7 +185,6 @@ def load_motion_dir(directory, dof: int = N_JOINTS, dtype: torch.dtype = torch.f
         label, theta = load_beh(f, dof=dof, dtype=dtype, device=device, strict=strict)
         out.setdefault(label, []).append(theta)
     return {k: out[k] for k in sorted(out)}
-
 
 
 # ============================================================================ synthetic motions
