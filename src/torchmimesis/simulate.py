@@ -428,7 +428,7 @@ def format_table(metrics: dict, names: list[str]) -> str:
                  f"{'':<{first}}" + "".join(f"{n:>{width}}" for n in names)]
         for i, n in enumerate(names):
             lines.append(f"{n:<{first}}" + "".join(f"{c:>{width}}" for c in conf[i]))
-        text += "\n".join(lines)
+        text += "\n" + "\n".join(lines)
     return text
 
 
