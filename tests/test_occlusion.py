@@ -4,16 +4,15 @@ References are independent of the code under test: brute-force sampling of segme
 of sight lines against capsules, hand-built scenes with known visibility, the pixel bounds written
 out by hand, and closed forms for the Bernoulli visibility probabilities.
 """
-import math
 
 import numpy as np
 import pytest
 import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
-from scenes import F64, NAMES, REST, TableHumanoid, idx, paper_view, theta_of, view
+from scenes import F64, REST, TableHumanoid, idx, paper_view, theta_of, view
 
-from torchmimesis.occlusion import (HEAD_RADIUS, OCCLUSION_TOL, SIGHT_MARGIN, body_capsules, observe, occluded,
+from torchmimesis.occlusion import (OCCLUSION_TOL, SIGHT_MARGIN, body_capsules, observe, occluded,
                                     point_segment_distance, segment_segment_distance, visibility,
                                     visibility_log_probs)
 

@@ -168,6 +168,9 @@ def test_visibility_evidence_scores_equal_explicit_forward(small_setup):
                 lb[t, n] = logsumexp(c)
         with np.errstate(divide="ignore"):  # left-to-right: log 0 = -inf off the band
             ref = _np_forward_loglik(lb, np.log(syms.startprob[k].numpy()), np.log(syms.transmat[k].numpy()))
+        assert abs(float(r.scores[k]) - ref) < 1e-6 * max(1.0, abs(ref)), (k, float(r.scores[k]), ref)
+
+
 def test_visibility_model_is_shared_by_nearby_views(small_setup):
     """Views within visibility_resolution reuse one model; a farther view gets its own."""
     from torchmimesis.rigid import pose_to_matrix
@@ -268,7 +271,7 @@ def test_view_model_moves_with_to(small_setup):
 
 
 def test_view_model_bad_input(small_setup):
-    from torchmimesis.view import ViewModel, observation_features
+    from torchmimesis.view import ViewModel
 
     mim = small_setup["mim"]
     view, _, _ = mim.view(paper_view(0), "I")

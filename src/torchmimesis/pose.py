@@ -41,7 +41,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
 
 from .camera import Camera, project_points
 from .rigid import check_rigid, make_transform, nearest_rotation, skew

@@ -32,7 +32,6 @@ rebuilt there).
 """
 from __future__ import annotations
 
-import math
 import time
 
 import torch
