@@ -310,3 +310,18 @@ def test_given_poses_and_lengths_bad_input(small_setup):
         mim.imitate_batch(uv[None], vis[None], lengths=torch.tensor([uv.shape[0] + 1]))
     with pytest.raises(ValueError, match="non-empty lists"):
         mim.imitate_batch([], [])
+
+
+def test_to_moves_the_recognizer_and_rebuilds_its_views(small_setup, device):
+    """After .to(device) the caches are rebuilt there and every output equals the CPU result."""
+    T = paper_view(0)
+    label, th, uv, vis = observed(small_setup, T)[0]
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
+    r0 = mim.imitate(uv, vis)
+    assert mim.views.misses == 1
+    mim.to(device)
+    assert mim.views.misses == 0 and mim.cartesian.means.device.type == device.type
+    r1 = mim.imitate(uv.to(device), vis.to(device))
+    assert r1.label == r0.label and r1.joint_angles.device.type == device.type
+    torch.testing.assert_close(r1.joint_angles.cpu(), r0.joint_angles, rtol=0, atol=1e-9)
+    torch.testing.assert_close(r1.scores.cpu(), r0.scores, rtol=1e-10, atol=1e-8)
