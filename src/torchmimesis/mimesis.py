@@ -179,6 +179,78 @@ class _Scored:
     t_score: float = 0.0
 
 
+# ------------------------------------------------------------------------------ checks
+
+def _check_symbols(symbols, h) -> None:
+    meta = getattr(symbols, "meta", None) or {}
+    if symbols.space == "joint":
+        if symbols.dim != h.n_joints:
+            raise ValueError(f"symbols: joint-space symbols have {symbols.dim} dims but the humanoid has "
+                             f"{h.n_joints} joints (symbols from a different humanoid?)")
+    elif symbols.space == "cartesian":
+        if symbols.dim != 3 * h.n_markers:
+            raise ValueError(f"symbols: cartesian symbols have {symbols.dim} dims, expected 3 x {h.n_markers} "
+                             f"markers (symbols from a different humanoid?)")
+    else:
+        raise ValueError(f"symbols: expected space 'joint' or 'cartesian', got {symbols.space!r}")
+    names = meta.get("marker_names")
+    if names is not None and list(names) != list(h.marker_names):
+        raise ValueError(f"symbols: converted for markers {list(names)} but the humanoid's markers are "
+                         f"{list(h.marker_names)} (symbols from a different humanoid)")
+    jn = meta.get("joint_names")
+    if jn is not None and len(jn) != h.n_joints:
+        raise ValueError(f"symbols: {len(jn)} joints in symbols.meta but the humanoid has {h.n_joints}")
+
+def _check_observation(uv: Tensor, visible: Tensor, humanoid, camera, noise_px: float, name="uv") -> None:
+    K = humanoid.n_markers
+    if not isinstance(uv, Tensor) or not isinstance(visible, Tensor):
+        raise TypeError(f"{name} and visible must be torch.Tensors")
+    if uv.dim() != 3 or uv.shape[-2:] != (K, 2):
+        raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
+    if visible.shape != uv.shape[:-1]:
+        raise ValueError(f"visible must have shape {list(uv.shape[:-1])} (= uv's [T, K]), got {list(visible.shape)}")
+    if visible.dtype != torch.bool:
+        raise TypeError(f"visible must be a bool tensor, got {visible.dtype}")
+    if uv.shape[0] < 1:
+        raise ValueError(f"{name} must have at least one frame")
+    if not visible.any():
+        raise ValueError("visible: every marker is hidden in every frame; nothing to recognize")
+    obs = uv[visible]
+    if not torch.isfinite(obs).all():
+        raise ValueError(f"{name}: NaN or inf pixels where visible is True")
+    W, H = (float(s) for s in camera.image_size)
+    tol = 0.05 * max(W, H) + 5.0 * noise_px
+    lo, hi = obs.min(0).values, obs.max(0).values
+    if lo[0] < -tol or lo[1] < -tol or hi[0] > W + tol or hi[1] > H + tol:
+        raise ValueError(
+            f"{name}: visible pixels span u in [{lo[0]:.1f}, {hi[0]:.1f}], v in [{lo[1]:.1f}, {hi[1]:.1f}] "
+            f"but the camera's image is {W:g} x {H:g}: camera does not match the observation")
+
+def _sequences(uv, visible, lengths, check) -> list:
+    """The batch as a list of ``(uv [T_i, K, 2], visible [T_i, K])``, checked."""
+    if isinstance(uv, Tensor):
+        if uv.dim() != 4:
+            raise ValueError(f"uv must be a list of [T, K, 2] tensors or a padded [B, T, K, 2] tensor, "
+                             f"got {list(uv.shape)}")
+        if not isinstance(visible, Tensor) or visible.shape != uv.shape[:-1]:
+            raise ValueError(f"visible must have shape {list(uv.shape[:-1])}")
+        Bn = uv.shape[0]
+        if lengths is None:
+            lengths = torch.full((Bn,), uv.shape[1], dtype=torch.long)
+        if not isinstance(lengths, Tensor) or lengths.shape != (Bn,) or lengths.is_floating_point() \
+                or (lengths < 1).any() or (lengths > uv.shape[1]).any():
+            raise ValueError(f"lengths must be an integer [B] tensor with 1 <= lengths <= T = {uv.shape[1]}")
+        seqs = [(uv[b, : int(lengths[b])], visible[b, : int(lengths[b])]) for b in range(Bn)]
+    else:
+        uv, visible = list(uv), list(visible)
+        if len(uv) != len(visible) or len(uv) == 0:
+            raise ValueError("uv and visible must be non-empty lists of the same length")
+        seqs = list(zip(uv, visible))
+    for i, (u, v) in enumerate(seqs):
+        check(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
+    return seqs
+
+
 class Mimesis:
     """Recognize and imitate a demonstrator's motion from one camera's 2D marker observations.
 
@@ -211,7 +283,7 @@ class Mimesis:
         self.humanoid = humanoid
         self.camera = camera
         self.names = list(symbols.names)
-        self._check_symbols(symbols)
+        _check_symbols(symbols, humanoid)
         if symbols.space == "joint":
             self.joint_symbols = symbols
             self.cartesian = self._to_cartesian(symbols)
@@ -260,77 +332,6 @@ class Mimesis:
         """Wall time (s) of every view conversion so far (cache misses)."""
         return self.views.seconds_converting
 
-    # ----------------------------------------------------------------------------- checks
-    def _check_symbols(self, symbols) -> None:
-        h = self.humanoid
-        meta = getattr(symbols, "meta", None) or {}
-        if symbols.space == "joint":
-            if symbols.dim != h.n_joints:
-                raise ValueError(f"symbols: joint-space symbols have {symbols.dim} dims but the humanoid has "
-                                 f"{h.n_joints} joints (symbols from a different humanoid?)")
-        elif symbols.space == "cartesian":
-            if symbols.dim != 3 * h.n_markers:
-                raise ValueError(f"symbols: cartesian symbols have {symbols.dim} dims, expected 3 x {h.n_markers} "
-                                 f"markers (symbols from a different humanoid?)")
-        else:
-            raise ValueError(f"symbols: expected space 'joint' or 'cartesian', got {symbols.space!r}")
-        names = meta.get("marker_names")
-        if names is not None and list(names) != list(h.marker_names):
-            raise ValueError(f"symbols: converted for markers {list(names)} but the humanoid's markers are "
-                             f"{list(h.marker_names)} (symbols from a different humanoid)")
-        jn = meta.get("joint_names")
-        if jn is not None and len(jn) != h.n_joints:
-            raise ValueError(f"symbols: {len(jn)} joints in symbols.meta but the humanoid has {h.n_joints}")
-
-    def _check_obs(self, uv: Tensor, visible: Tensor, name="uv") -> None:
-        K = self.humanoid.n_markers
-        if not isinstance(uv, Tensor) or not isinstance(visible, Tensor):
-            raise TypeError(f"{name} and visible must be torch.Tensors")
-        if uv.dim() != 3 or uv.shape[-2:] != (K, 2):
-            raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
-        if visible.shape != uv.shape[:-1]:
-            raise ValueError(f"visible must have shape {list(uv.shape[:-1])} (= uv's [T, K]), got {list(visible.shape)}")
-        if visible.dtype != torch.bool:
-            raise TypeError(f"visible must be a bool tensor, got {visible.dtype}")
-        if uv.shape[0] < 1:
-            raise ValueError(f"{name} must have at least one frame")
-        if not visible.any():
-            raise ValueError("visible: every marker is hidden in every frame; nothing to recognize")
-        obs = uv[visible]
-        if not torch.isfinite(obs).all():
-            raise ValueError(f"{name}: NaN or inf pixels where visible is True")
-        W, H = (float(s) for s in self.camera.image_size)
-        tol = 0.05 * max(W, H) + 5.0 * self.config.noise_px
-        lo, hi = obs.min(0).values, obs.max(0).values
-        if lo[0] < -tol or lo[1] < -tol or hi[0] > W + tol or hi[1] > H + tol:
-            raise ValueError(
-                f"{name}: visible pixels span u in [{lo[0]:.1f}, {hi[0]:.1f}], v in [{lo[1]:.1f}, {hi[1]:.1f}] "
-                f"but the camera's image is {W:g} x {H:g}: camera does not match the observation")
-
-    def _sequences(self, uv, visible, lengths) -> list:
-        """The batch as a list of ``(uv [T_i, K, 2], visible [T_i, K])``, checked."""
-        if isinstance(uv, Tensor):
-            if uv.dim() != 4:
-                raise ValueError(f"uv must be a list of [T, K, 2] tensors or a padded [B, T, K, 2] tensor, "
-                                 f"got {list(uv.shape)}")
-            if not isinstance(visible, Tensor) or visible.shape != uv.shape[:-1]:
-                raise ValueError(f"visible must have shape {list(uv.shape[:-1])}")
-            Bn = uv.shape[0]
-            if lengths is None:
-                lengths = torch.full((Bn,), uv.shape[1], dtype=torch.long)
-            if not isinstance(lengths, Tensor) or lengths.shape != (Bn,) or lengths.is_floating_point() \
-                    or (lengths < 1).any() or (lengths > uv.shape[1]).any():
-                raise ValueError(f"lengths must be an integer [B] tensor with 1 <= lengths <= T = {uv.shape[1]}")
-            seqs = [(uv[b, : int(lengths[b])], visible[b, : int(lengths[b])]) for b in range(Bn)]
-        else:
-            uv, visible = list(uv), list(visible)
-            if len(uv) != len(visible) or len(uv) == 0:
-                raise ValueError("uv and visible must be non-empty lists of the same length")
-            seqs = list(zip(uv, visible))
-        for i, (u, v) in enumerate(seqs):
-            self._check_obs(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
-        return seqs
-
     # ------------------------------------------------------------------------ stages
     def _to_cartesian(self, symbols):
         from . import convert
@@ -342,6 +343,9 @@ class Mimesis:
         if "marker_names" not in cart.meta:
             cart.meta = {**cart.meta, "marker_names": list(self.humanoid.marker_names)}
         return cart
+
+    def _check_obs(self, uv: Tensor, visible: Tensor, name="uv") -> None:
+        _check_observation(uv, visible, self.humanoid, self.camera, self.config.noise_px, name)
 
     def view(self, T_CD: Tensor, strategy: str | None = None) -> tuple[ViewModel, tuple, bool]:
         """The view model of ``T_CD [4, 4]`` for ``strategy`` (cached): ``(model, key, cache hit)``.
@@ -496,7 +500,7 @@ class Mimesis:
             list of B :class:`Imitation`.
         """
         strategy = check_strategy(strategy or self.config.strategy)
-        seqs = self._sequences(uv, visible, lengths)
+        seqs = _sequences(uv, visible, lengths, self._check_obs)
         B = len(seqs)
         t0 = time.perf_counter()
         if T_CD is not None:
