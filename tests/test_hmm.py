@@ -453,3 +453,56 @@ def test_bad_constructor_and_params():
     with pytest.raises(ValueError, match=r"means must have shape \[2, 1, 1\]"):
         GaussianMixtureHMM(2, 1, 1).set_params([1.0, 0], [[0.5, 0.5], [0, 1]], [[1.0], [1.0]],
                                                torch.zeros(2, 1, 2), torch.ones(2, 1, 1, 1))
+
+
+def test_no_import_cycle_and_no_symbols_per_call():
+    """hmm.py never imports symbols.py (not even lazily): scoring, decoding, sampling and
+    generation of one HMM run on the shared pure functions."""
+    import subprocess
+    import sys
+    code = (
+        "import sys, torch\n"
+        "from torchmimesis.hmm import GaussianMixtureHMM\n"
+        "h = GaussianMixtureHMM(3, 2, 2)\n"
+        "x = torch.randn(2, 6, 2, dtype=torch.float64)\n"
+        "m = torch.rand(2, 6, 2) > 0.3\n"
+        "h.log_likelihood(x, m); h.viterbi(x, m); h.sample(5); h.generate(x, m)\n"
+        "h.generate(x, m, method='conditional'); h.expected_trajectory(4)\n"
+        "assert 'torchmimesis.symbols' not in sys.modules, sorted(sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_single_hmm_equals_its_one_symbol_stack():
+    """GaussianMixtureHMM scores and decodes like ProtoSymbols.from_hmms([hmm]) (masked, padded)."""
+    from torchmimesis.symbols import ProtoSymbols
+    g = torch.Generator().manual_seed(4)
+    seqs = [torch.randn(int(L), 3, generator=g, dtype=torch.float64) for L in (30, 25, 40)]
+    hmm = GaussianMixtureHMM(4, 2, 3).fit(seqs, n_iter=3, progress=False)
+    ps = ProtoSymbols.from_hmms([hmm], names=["a"])
+    x = torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 20, 3, generator=g) > 0.3
+    lengths = torch.tensor([20, 13])
+    torch.testing.assert_close(hmm.log_likelihood(x, mask, lengths),
+                               ps.log_likelihood(x, mask, lengths)[:, 0], rtol=0, atol=0)
+    assert torch.equal(hmm.viterbi(x, mask, lengths), ps.viterbi(x, mask, lengths, symbol=0))
+    for method in ("mean", "responsibility", "conditional"):
+        y, s = hmm.generate(x, mask, lengths, method=method)
+        y2, s2 = ps.generate(x, mask, lengths, symbol=0, method=method)
+        torch.testing.assert_close(y, y2, rtol=0, atol=0, equal_nan=True)
+        assert torch.equal(s, s2)
+
+
+def test_bad_hmm_inputs():
+    hmm = GaussianMixtureHMM(3, 1, 2)
+    x = torch.randn(1, 5, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="D = 3"):
+        hmm.log_likelihood(torch.randn(1, 5, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"\[B, T, D\]"):
+        hmm.viterbi(x[0])
+    with pytest.raises(TypeError, match="mask"):
+        hmm.log_likelihood(x, (x > 0.5).double())
+    with pytest.raises(ValueError, match="method"):
+        hmm.generate(x, method="posterior")
+    with pytest.raises(ValueError, match="means"):
+        hmm.generate(x, means=torch.zeros(2, 1, 4, dtype=torch.float64))

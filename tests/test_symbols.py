@@ -244,6 +244,26 @@ def test_save_load_round_trip(tmp_path):
     assert ProtoSymbols.load(tmp_path / "plain.safetensors").noise_covar is None
 
 
+def test_save_failure_leaves_previous_file_and_no_temp_file(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    import torchmimesis.files as files
+    p = random_symbols(seed=7).save(tmp_path / "m.safetensors")
+    before = p.read_bytes()
+    old_umask = os.umask(0o022)
+    os.umask(old_umask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~old_umask  # readable by others
+
+    def fail(*a, **k):
+        raise OSError("disk full")
+    monkeypatch.setattr(files.os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        _with_extras().save(p)
+    assert [f.name for f in tmp_path.iterdir()] == ["m.safetensors"]
+    assert p.read_bytes() == before
+
+
 def test_load_truncated_file(tmp_path):
     p = _with_extras().save(tmp_path / "m.safetensors")
     blob = p.read_bytes()
