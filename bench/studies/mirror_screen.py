@@ -2,14 +2,14 @@
 
 The planar static markers leave a mirrored pose that reprojects them about as well; `imitate`
 scores it in full only when its bag-of-frames score (the sum over every `stride`-th frame of the
-best state's log emission, `Mimesis.mirror_screen_scores`) is at least the kept pose's. This
+best state's log emission, `Mimesis.bag_score`) is at least the kept pose's. This
 script observes the *training* patterns of `torchmimesis simulate` (never the test split) from 3
 random views (seed 7) with 1 px noise and, for every sequence whose mirror is plausible, compares
 the full decision (the best symbol's forward log-likelihood under each pose) with the screen for
 each strategy, screening space and stride. A "lost" mirror is one that wins in full but that the
 screen would drop; the last column says whether those losses had the better yaw.
 
-Run:  python bench/mirror_screen.py          (about 4 minutes on 2 CPU cores)
+Run:  python bench/studies/mirror_screen.py          (about 4 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ import torch
 def main():
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.mimesis import Mimesis, yaw_error_deg
-    from torchmimesis.pose import mirror_pose, refine_pose_with_motion
+    from torchmimesis.mimesis import Mimesis
+    from torchmimesis.rigid import yaw_error_deg
+    from torchmimesis.sequence_pose import mirror_hypotheses
     from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train,
                                        observe_dataset, parse_views, split_dataset)
 
@@ -35,11 +36,10 @@ def main():
     for it in items:
         u, v = it["uv"], it["visible"]
         T0 = mim.estimate_poses([u], [v])[0][0]
-        _, rms0 = refine_pose_with_motion(T0, u, v, None, h, cam, noise_px=1.0, iterations=0, return_rms=True)
-        T1, rms1 = refine_pose_with_motion(mirror_pose(T0), u, v, None, h, cam, noise_px=1.0, iterations=6,
-                                           return_rms=True)
-        if not (rms1 < 1.5 * rms0 + 2.0 and float(yaw_error_deg(T1, T0)) > 2.0):
+        hyps, _ = mirror_hypotheses([T0], [u], [v], h, cam, noise_px=1.0)
+        if not hyps:
             continue  # the mirror is not plausible: imitate never tries it
+        T1 = hyps[0][1]
         rec = {"better_yaw": float(yaw_error_deg(T1, it["T_CD"])) < float(yaw_error_deg(T0, it["T_CD"]))}
         for s in ("I", "II", "ray"):
             full = [float(mim.imitate_batch([u], [v], strategy=s, T_CD=[Tp])[0].scores.max()) for Tp in (T0, T1)]
@@ -47,7 +47,7 @@ def main():
         for space in ("I", "II", "ray"):
             for k in strides:
                 x, m = mim.observation_features(u[::k], v[::k], space)
-                rec[space, k] = mim._bag_score(x, m, T1, space) - mim._bag_score(x, m, T0, space)
+                rec[space, k] = mim.bag_score(x, m, T1, space) - mim.bag_score(x, m, T0, space)
         rows.append(rec)
     print(f"{len(items)} training sequences (3 random views, 1 px), mirror plausible for {len(rows)}")
     print(f"{'strategy':<9}{'screen in':<10}{'stride':>7}{'mirror wins':>12}{'min margin of wins':>20}"

@@ -12,7 +12,14 @@ nearest one under dynamic time warping (frame cost: the mean over markers of the
 capped at 40 px, where both see the marker, 40 px where only one does, 0 where neither does). It
 shows how much of the second view's information an HMM could use at all.
 
-Run:  python bench/view2_study.py            (about 9 minutes on 2 CPU cores)
+Two variants are options that `Mimesis` does not offer, re-created here by subclassing its
+stages: the visibility term weighted 3x (a :class:`~torchmimesis.view.ViewModel` whose
+``visibility_log_prob`` is scaled) and broader recognition emissions (``recognition_noise_px``:
+the symbols' log-likelihoods, which pick the motion and decide between the pose hypotheses, are
+computed with the pixel noise raised to that value, while the Viterbi path and the conditioned
+generation keep the measurement noise).
+
+Run:  python bench/studies/view2_study.py            (about 9 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 
@@ -20,6 +27,61 @@ import numpy as np
 import torch
 
 PENALTY_PX = 40.0
+
+
+def weighted_visibility(weight: float):
+    """A ``Mimesis`` whose visibility log-probability counts ``weight`` times (1: the Bernoulli
+    model as it is)."""
+    from torchmimesis.mimesis import Mimesis
+    from torchmimesis.view import ViewModel
+
+    class WeightedVisibility(ViewModel):
+        def visibility_log_prob(self, mask):
+            term = super().visibility_log_prob(mask)
+            return None if term is None else weight * term
+
+    class WeightedMimesis(Mimesis):
+        view_model_class = WeightedVisibility
+
+    return WeightedMimesis
+
+
+def broad_recognition(recognition_noise_px: float):
+    """A ``Mimesis`` whose recognition scores (the symbols' forward log-likelihoods) use emissions
+    with pixel noise ``recognition_noise_px``, broader than the measurement noise, while the Viterbi
+    path and the conditioned generation keep the measurement noise."""
+    from torchmimesis.gaussian import GaussianScorer
+    from torchmimesis.inference import forward
+    from torchmimesis.mimesis import Mimesis
+    from torchmimesis.view import ViewModel, noise_for_strategy
+
+    class BroadRecognition(Mimesis):
+        def _broad_view(self, view):
+            """The view's model with the extra variance on every scored dim (cached per view)."""
+            cache = self.__dict__.setdefault("_broad_views", {})
+            hit = cache.get(id(view))
+            if hit is not None and hit[0] is view:
+                return hit[1]
+            base = self.config.scoring_noise_px
+            extra = recognition_noise_px ** 2 - base ** 2
+            if view.space in ("spherical", "ray"):
+                extra *= (noise_for_strategy("II", base, self.camera) / base) ** 2
+            vis = (view.log_seen, view.log_hidden) if view.has_visibility else None
+            broad = ViewModel(view.symbols, vis, missing=view.missing)
+            if extra > 0:
+                eye = torch.eye(broad.covars.shape[-1], dtype=broad.covars.dtype, device=broad.covars.device)
+                broad.scorer = GaussianScorer(broad.means, broad.covars + extra * eye, circular=broad.circular)
+            cache[id(view)] = (view, broad)
+            return broad
+
+        def _forward_all(self, scored):
+            for e in scored:
+                if e.loglik is None:
+                    _, log_b = self._broad_view(e.view)(e.x, e.mask, e.lengths)
+                    _, e.loglik = forward(log_b, self.log_pi, self.log_A, e.lengths, return_alpha=False)
+            return 0.0
+
+    return BroadRecognition
 
 
 def _mirrored(theta):
@@ -69,8 +131,8 @@ def main():
     views, _ = parse_views("paper", h, cam, seed=0)
     items = observe_dataset(test, views, h, cam, noise_px=0.0, seed=0)
 
-    def run(symbols, **kw):
-        mim = Mimesis(symbols, h, cam, noise_px=0.0, conversion=kw.pop("conversion", "unscented"), seed=0, **kw)
+    def run(symbols, cls=Mimesis, **kw):
+        mim = cls(symbols, h, cam, noise_px=0.0, conversion=kw.pop("conversion", "unscented"), seed=0, **kw)
         for it in items:
             it.pop("T_est", None)
             it.pop("results", None)
@@ -79,12 +141,12 @@ def main():
     variants = [
         ("default (bundled symbols)", bundled, {}),
         ("no visibility evidence", bundled, {"visibility_evidence": False}),
-        ("visibility weight 3", bundled, {"visibility_weight": 3.0}),
+        ("visibility weight 3", bundled, {"cls": weighted_visibility(3.0)}),
         ("256 visibility samples", bundled, {"visibility_samples": 256}),
         ("Monte Carlo conversion", bundled, {"conversion": "monte_carlo"}),
     ]
     for rn in (8.0, 16.0, 32.0, 64.0):
-        variants.append((f"recognition_noise_px {rn:g}", bundled, {"recognition_noise_px": rn}))
+        variants.append((f"recognition_noise_px {rn:g}", bundled, {"cls": broad_recognition(rn)}))
     for seed in (1, 2, 3):
         variants.append((f"EM seed {seed}", train_symbols(train, seed=seed, progress=False), {}))
     variants.append(("reg_covar 3e-2", train_symbols(train, reg_covar=3e-2, progress=False), {}))
@@ -110,7 +172,7 @@ def main():
           f"for {out}, chosen for {chosen}")
 
     # the exemplar baseline: 1-NN under DTW against the training patterns rendered in the same view
-    from torchmimesis.mimesis import observe
+    from torchmimesis.occlusion import observe
 
     print("\n1-NN DTW against the rendered training patterns (exemplar baseline); 'no arms': the elbow and "
           "wrist markers left out of both sides:")
