@@ -279,21 +279,23 @@ def stacked_component_log_prob(X: Tensor, means: Tensor, covars: Tensor
 
 
 def _lse_slabs(Z: Tensor) -> Tensor:
-    """logsumexp over the middle axis of ``Z [r, M, KN]`` as M contiguous slabs -> ``[r, KN]``."""
+    """logsumexp over the middle axis of ``Z [r, M, KN]`` (M contiguous slabs) -> ``[r, KN]``.
+
+    Overwrites ``Z`` when it needs no gradient (it is a scratch block of the feature matmul).
+    """
     M = Z.shape[1]
     if M == 1:
         return Z[:, 0]
-    m_raw = Z[:, 0].detach()
-    for j in range(1, M):
-        m_raw = torch.maximum(m_raw, Z[:, j].detach())
-    m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
     # the max term contributes 1; flooring the other exponents at -cut changes nothing in the
     # float result and keeps exp off the CPU's denormal/underflow path (~40x slower)
+    m_raw = Z.detach().amax(1)                                             # [r, KN]
+    m = m_raw.clamp(min=torch.finfo(Z.dtype).min)  # finite shift for all -inf rows
     cut = 700.0 if Z.dtype == torch.float64 else 80.0
-    s = torch.exp((Z[:, 0] - m).clamp(min=-cut))
-    for j in range(1, M):
-        s = s + torch.exp((Z[:, j] - m).clamp(min=-cut))
-    return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
+    if Z.requires_grad:
+        e = torch.exp((Z - m[:, None]).clamp(min=-cut))
+    else:
+        e = Z.sub_(m[:, None]).clamp_(min=-cut).exp_()
+    return (torch.log(e.sum(1)) + m).masked_fill_(m_raw == -math.inf, -math.inf)
 
 
 def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], missing: str,
