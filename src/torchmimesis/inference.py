@@ -26,10 +26,13 @@ of two exact kernels picked from the finite pattern of ``log_A``:
     max a``, one ``bmm`` per step. Where that product underflows for a reachable state (the likely
     states cannot reach a state the data will need) the entry is recomputed with the exact
     logsumexp, so the result always equals the logsumexp recursion.
-Viterbi is the max-plus recursion on the same kernels. Expected transition counts need no time
-loop: each ``exp(alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + beta_{t+1}(j) - loglik)`` is a
-probability, summed over time in chunks (banded) or as one ``bmm`` over time (dense, with an exact
-per-row fallback). Exponents that cannot matter are floored before ``exp``: float32 ``exp`` of
+The kernel can also be chosen explicitly (``kernel="band"`` / ``"dense"``; both are exact).
+:func:`log_likelihood` is the scoring-only forward pass: it keeps one ``[K, B, N]`` row instead
+of the whole alpha tensor. Viterbi is the max-plus recursion on the same kernels. Expected
+transition counts need no time loop: each
+``exp(alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + beta_{t+1}(j) - loglik)`` is a probability,
+summed over time in chunks (banded) or as one ``bmm`` over time (dense, with an exact per-row
+fallback). Exponents that cannot matter are floored before ``exp``: float32 ``exp`` of
 arguments below about -87 (denormal results) is ~40x slower on CPU.
 """
 from __future__ import annotations
@@ -151,7 +154,7 @@ def _shift(a: Tensor, dim: int = -1) -> Tensor:
 
 def _cut(dtype) -> float:
     """Most negative exponent worth evaluating: below it ``exp`` is negligible next to 1 and
-    hits the very slow denormal/underflow path of the CPU (40x slower measured here)."""
+    hits the very slow denormal/underflow path of the CPU (about 40x slower on a typical x86 CPU)."""
     return 700.0 if dtype == torch.float64 else 80.0
 
 
