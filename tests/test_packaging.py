@@ -40,7 +40,7 @@ def test_wheel_ships_the_bundled_symbols(wheel):
         assert f"torchmimesis/models/{BUNDLED}" in names
         assert _sha256(z.read(f"torchmimesis/models/{BUNDLED}")) == _sha256((REPO / "models" / BUNDLED).read_bytes())
         assert "torchmimesis/models/README.md" in names
-        assert "torchmimesis/data/humanoid.urdf" in names
+        assert "torchmimesis/assets/humanoid.urdf" in names
         for module in ("__init__", "__main__", "common", "simulate", "train", "recognize", "render", "export"):
             assert f"torchmimesis/cli/{module}.py" in names
         assert not [n for n in names if n.endswith(".safetensors") and not n.startswith("torchmimesis/models/")]

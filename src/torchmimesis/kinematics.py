@@ -194,7 +194,7 @@ class Humanoid:
     @classmethod
     def default(cls, dtype=torch.float64, device="cpu") -> "Humanoid":
         """The bundled humanoid: 20 revolute joints (.beh column order), 16 markers, about 1.70 m."""
-        data = resources.files("torchmimesis").joinpath("data", "humanoid.urdf").read_bytes()
+        data = resources.files("torchmimesis").joinpath("assets", "humanoid.urdf").read_bytes()
         bones = [("waist", "chest"), ("waist", "l_hip"), ("waist", "r_hip"),
                  ("chest", "l_shoulder"), ("chest", "r_shoulder"),
                  ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
