@@ -27,7 +27,7 @@ from torchmimesis import kinematics as kin
 from torchmimesis.kinematics import Humanoid
 
 REPO = Path(__file__).resolve().parents[1]
-URDF = REPO / "src" / "torchmimesis" / "data" / "humanoid.urdf"
+URDF = REPO / "src" / "torchmimesis" / "assets" / "humanoid.urdf"
 ARM = Path(__file__).resolve().parent / "data" / "arm.urdf"
 ARM_MARKERS = ["base_mark", "tip", "fore", "rim", "carriage"]
 PK_TOL = 1e-6          # pytorch-kinematics keeps URDF constants at float32 precision (~2e-8 m here)
@@ -603,8 +603,8 @@ def test_constructor_refuses_other_types_and_encodings():
 def test_default_refuses_entities_in_the_bundled_file(tmp_path, monkeypatch, no_xml_parser):
     """Humanoid.default() checks the package's URDF like any other (a tampered installation)."""
     pkg = tmp_path / "pkg"
-    (pkg / "data").mkdir(parents=True)
-    (pkg / "data" / "humanoid.urdf").write_text(_XXE_TEMPLATE.format(secret=tmp_path / "s.txt"))
+    (pkg / "assets").mkdir(parents=True)
+    (pkg / "assets" / "humanoid.urdf").write_text(_XXE_TEMPLATE.format(secret=tmp_path / "s.txt"))
     monkeypatch.setattr(kin.resources, "files", lambda name: pkg)
     with pytest.raises(ValueError, match="humanoid.urdf: .*DOCTYPE"):
         Humanoid.default()
