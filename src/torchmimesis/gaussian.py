@@ -202,14 +202,17 @@ def _features(xc: Tensor) -> Tensor:
     if xc.requires_grad:  # out= has no autograd: the same layout by concatenation
         ones = torch.ones(*lead, R, 1, dtype=xc.dtype, device=xc.device)
         return torch.cat([xc[..., i:i + 1] * xc[..., i:] for i in range(d)] + [xc, ones], dim=-1)
-    F_ = torch.empty(*lead, R, _n_features(d), dtype=xc.dtype, device=xc.device)
+    # built feature-major (each product block is one contiguous write) and returned as a
+    # transposed view: the matmul takes it as is, and runs faster on it than on the row-major copy
+    xt = xc.transpose(-1, -2).contiguous()                                 # [..., d, R]
+    F_ = torch.empty(*lead, _n_features(d), R, dtype=xc.dtype, device=xc.device)
     off = 0
     for i in range(d):
-        torch.mul(xc[..., i:i + 1], xc[..., i:], out=F_[..., off:off + d - i])
+        torch.mul(xt[..., i:i + 1, :], xt[..., i:, :], out=F_[..., off:off + d - i, :])
         off += d - i
-    F_[..., off:off + d] = xc
-    F_[..., -1] = 1.0
-    return F_
+    F_[..., off:off + d, :] = xt
+    F_[..., -1, :] = 1.0
+    return F_.transpose(-1, -2)
 
 
 def _quad_weights(mu: Tensor, P: Tensor, const: Tensor) -> Tensor:
