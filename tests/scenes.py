@@ -1,5 +1,6 @@
-"""Hand-built scenes shared by the occlusion, pose and recognizer tests: a table-driven stand-in
-humanoid with known marker layouts, upright views of it, and the setup of a small trained model."""
+"""Helpers shared by the occlusion, pose, view and recognizer tests: a table-driven stand-in
+humanoid with known marker layouts, upright views of it, observations of the small trained model's
+test patterns, and a NumPy reference for masked Gaussian densities."""
 import math
 
 import torch
@@ -88,3 +89,16 @@ def observed(setup, T_CD, noise_px=0.0, seed=0):
             uv, vis = observe(setup["humanoid"], th, T_CD, setup["camera"], noise_px=noise_px, generator=g)
             out.append((label, th, uv, vis))
     return out
+
+
+def np_marginal_logpdf(x, mu, S, m):
+    """Reference: log N(x_o; mu_o, S_oo) of the observed dims ``m`` (NumPy; 0 when none is observed)."""
+    import numpy as np
+
+    o = np.flatnonzero(m)
+    if o.size == 0:
+        return 0.0
+    r = x[o] - mu[o]
+    Soo = S[np.ix_(o, o)]
+    _, logdet = np.linalg.slogdet(Soo)
+    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * np.log(2 * np.pi))

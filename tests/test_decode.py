@@ -8,19 +8,9 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from scenes import F64, observed, paper_view
+from scenes import F64, np_marginal_logpdf, observed, paper_view
 
 from torchmimesis.decode import decode, gaussian_smooth, recognized_path
-
-
-def _np_marginal_logpdf(x, mu, S, m):
-    o = np.flatnonzero(m)
-    if o.size == 0:
-        return 0.0
-    r = x[o] - mu[o]
-    Soo = S[np.ix_(o, o)]
-    _, logdet = np.linalg.slogdet(Soo)
-    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * np.log(2 * np.pi))
 
 
 def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
@@ -43,7 +33,7 @@ def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
         for c in range(mu.shape[2]):
             Soo = S[k, s, c][np.ix_(o, o)]
             res = x[t, o] - mu[k, s, c, o]
-            lp.append(logw[k, s, c] + _np_marginal_logpdf(x[t], mu[k, s, c], S[k, s, c], m[t]))
+            lp.append(logw[k, s, c] + np_marginal_logpdf(x[t], mu[k, s, c], S[k, s, c], m[t]))
             means.append(jm[k, s, c] + cc[k, s, c][:, o] @ np.linalg.solve(Soo, res))
         lp = np.array(lp)
         w = np.exp(lp - lp.max())

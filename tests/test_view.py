@@ -11,21 +11,11 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scenes import F64, observed, paper_view
+from scenes import F64, np_marginal_logpdf, observed, paper_view
 
 from torchmimesis.gaussian import GaussianScorer
 from torchmimesis.mimesis import Mimesis
 from torchmimesis.occlusion import observe
-
-def _np_marginal_logpdf(x, mu, S, m):
-    o = np.flatnonzero(m)
-    if o.size == 0:
-        return 0.0
-    r = x[o] - mu[o]
-    Soo = S[np.ix_(o, o)]
-    _, logdet = np.linalg.slogdet(Soo)
-    return -0.5 * (r @ np.linalg.solve(Soo, r) + logdet + o.size * math.log(2 * math.pi))
-
 
 def test_scorer_equals_explicit_marginals():
     g = torch.Generator().manual_seed(0)
@@ -44,7 +34,7 @@ def test_scorer_equals_explicit_marginals():
             for k in range(K):
                 for n in range(N):
                     for c in range(M):
-                        ref = _np_marginal_logpdf(xn[b, t], mun[k, n, c], Sn[k, n, c], mn[b, t])
+                        ref = np_marginal_logpdf(xn[b, t], mun[k, n, c], Sn[k, n, c], mn[b, t])
                         assert abs(float(got[b, t, k, n, c]) - ref) < 1e-8
 
 
@@ -82,7 +72,7 @@ def test_scorer_wrapped_longitudes_equal_explicit_marginals(seed, spread, missin
                         if o.size == 0:
                             ref = 0.0
                         elif missing == "marginal":
-                            ref = _np_marginal_logpdf(r, np.zeros(D), Sn[k, n, c], mn[b, t])
+                            ref = np_marginal_logpdf(r, np.zeros(D), Sn[k, n, c], mn[b, t])
                         else:  # the paper's rule: hidden residuals set to 0 in the full density
                             rz = np.where(mn[b, t], r, 0.0)
                             _, logdet = np.linalg.slogdet(Sn[k, n, c])
@@ -163,7 +153,7 @@ def test_visibility_evidence_scores_equal_explicit_forward(small_setup):
         lb = np.zeros((uv.shape[0], N))
         for t in range(uv.shape[0]):
             for n in range(N):
-                c = [logw[k, n, j] + _np_marginal_logpdf(x[t], mu[k, n, j], S[k, n, j], m[t])
+                c = [logw[k, n, j] + np_marginal_logpdf(x[t], mu[k, n, j], S[k, n, j], m[t])
                      + np.where(v[t], lp[k, n, j], lq[k, n, j]).sum() for j in range(M)]
                 lb[t, n] = logsumexp(c)
         with np.errstate(divide="ignore"):  # left-to-right: log 0 = -inf off the band
@@ -217,7 +207,7 @@ def test_view_model_emissions_equal_explicit_marginals_in_every_space(small_setu
             for (k, n, c) in [(0, 0, 0), (1, 2, 1), (2, 5, 0)]:
                 r = xn[t] - mu[k, n, c]
                 r = np.where(circ, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
-                ref = _np_marginal_logpdf(r, np.zeros(keep.size), S[k, n, c], mn[t]) \
+                ref = np_marginal_logpdf(r, np.zeros(keep.size), S[k, n, c], mn[t]) \
                     + np.where(v[t], lp[k, n, c], lq[k, n, c]).sum()
                 assert abs(float(comp[0, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref)), (strategy, t, k, n, c)
             lb_ref = logsumexp(comp[0, t].numpy() + logw, axis=-1)
