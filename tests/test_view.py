@@ -1,103 +1,18 @@
 """view: the symbols converted for one view, their scorer, the visibility model and the view cache.
 
-References: explicit sub-block Gaussian algebra in NumPy (with wrapped longitudes), an independent
+(The scorer itself, GaussianScorer, is tested in test_gaussian.py.) References: explicit sub-block
+Gaussian algebra in NumPy (with wrapped longitudes), an independent
 Monte Carlo draw through observe() for the visibility model, and a NumPy forward recursion over
 Gaussian-mixture plus Bernoulli emissions.
 """
-import math
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scenes import F64, np_marginal_logpdf, observed, paper_view
 
-from torchmimesis.gaussian import GaussianScorer
 from torchmimesis.mimesis import Mimesis
 from torchmimesis.occlusion import observe
-
-def test_scorer_equals_explicit_marginals():
-    g = torch.Generator().manual_seed(0)
-    K, N, M, D = 2, 3, 2, 8
-    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
-    S = A @ A.transpose(-1, -2) + 0.2 * torch.eye(D, dtype=F64)
-    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
-    x = torch.randn(2, 5, D, generator=g, dtype=F64)
-    mask = torch.rand(2, 5, D, generator=g) > 0.4
-    mask[0, 0] = False
-    mask[0, 1] = True
-    got = GaussianScorer(mu, S).component_log_prob(x, mask)
-    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
-    for b in range(2):
-        for t in range(5):
-            for k in range(K):
-                for n in range(N):
-                    for c in range(M):
-                        ref = np_marginal_logpdf(xn[b, t], mun[k, n, c], Sn[k, n, c], mn[b, t])
-                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-8
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 10_000), st.floats(0.05, 2.0), st.sampled_from(["marginal", "paper"]))
-def test_scorer_wrapped_longitudes_equal_explicit_marginals(seed, spread, missing):
-    """Longitude dims (every other one) near the atan2 cut: observations on both sides of it, means
-    outside [-pi, pi); the reference wraps each residual explicitly (NumPy)."""
-    g = torch.Generator().manual_seed(seed)
-    K, N, M, D = 2, 2, 2, 6
-    circ = torch.zeros(D, dtype=torch.bool)
-    circ[0::2] = True
-    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64) * 0.3
-    S = A @ A.transpose(-1, -2) + 0.05 * torch.eye(D, dtype=F64)
-    mu = torch.randn(K, N, M, D, generator=g, dtype=F64)
-    mu[..., 0::2] = math.pi + spread * torch.randn(K, N, M, 3, generator=g, dtype=F64)  # around the cut
-    mu[0, 0, 0, 0] += 2 * math.pi  # a mean two pi away from its branch
-    x = torch.randn(2, 7, D, generator=g, dtype=F64)
-    x[..., 0::2] = torch.remainder(math.pi + spread * torch.randn(2, 7, 3, generator=g, dtype=F64) + math.pi,
-                                   2 * math.pi) - math.pi  # observed in [-pi, pi)
-    x[1, :, 0::2] = 0.1 * torch.randn(7, 3, generator=g, dtype=F64)  # a sequence far from the cut
-    mask = torch.rand(2, 7, D, generator=g) > 0.3
-    mask[0, 0] = False
-    got = GaussianScorer(mu, S, circular=circ).component_log_prob(x, mask, missing=missing)
-    Sn, mun, xn, mn = S.numpy(), mu.numpy(), x.numpy(), mask.numpy()
-    cn = circ.numpy()
-    for b in range(2):
-        for t in range(7):
-            for k in range(K):
-                for n in range(N):
-                    for c in range(M):
-                        r = xn[b, t] - mun[k, n, c]
-                        r = np.where(cn, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
-                        o = np.flatnonzero(mn[b, t])
-                        if o.size == 0:
-                            ref = 0.0
-                        elif missing == "marginal":
-                            ref = np_marginal_logpdf(r, np.zeros(D), Sn[k, n, c], mn[b, t])
-                        else:  # the paper's rule: hidden residuals set to 0 in the full density
-                            rz = np.where(mn[b, t], r, 0.0)
-                            _, logdet = np.linalg.slogdet(Sn[k, n, c])
-                            ref = -0.5 * (rz @ np.linalg.solve(Sn[k, n, c], rz) + logdet + D * math.log(2 * math.pi))
-                        assert abs(float(got[b, t, k, n, c]) - ref) < 1e-7 * max(1.0, abs(ref))
-
-
-def test_scorer_float32_on_pixel_scale_data_stays_close_to_float64():
-    """Pixel coordinates ~300 with 0.5-2 px spreads: float32 must not cancel (residual path)."""
-    g = torch.Generator().manual_seed(1)
-    K, N, M, D = 2, 3, 2, 32
-    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
-    S = 0.05 * A @ A.transpose(-1, -2) + 0.25 * torch.eye(D, dtype=F64)
-    mu = 320.0 + 100.0 * torch.randn(K, N, M, D, generator=g, dtype=F64)
-    x = mu[0, 1, 0] + torch.randn(2, 9, D, generator=g, dtype=F64)
-    mask = torch.rand(2, 9, D, generator=g) > 0.3
-    ref = GaussianScorer(mu, S).component_log_prob(x, mask)
-    got = GaussianScorer(mu.float(), S.float()).component_log_prob(x.float(), mask)
-    near = ref > -1e4  # the components the frames are drawn from (far ones only need to stay far)
-    assert near.any()
-    assert float((got.double() - ref)[near].abs().max()) < 0.05
-
-
-# ------------------------------------------------------------------------- end to end
-
 
 def _np_forward_loglik(log_b, log_pi, log_A):
     """log p(x_1..T) by the log-space forward recursion, in NumPy: log_b [T, N]."""
