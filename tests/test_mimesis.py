@@ -198,7 +198,7 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
 
 def _np_bag_score(mim, uv, vis, T_CD, strategy, stride):
     """Reference bag-of-frames score: every stride-th frame's best log emission over all symbols and
-    states, by the independent ``emissions.gmm_component_log_prob`` plus the Bernoulli visibility
+    states, by the independent ``gaussian.gmm_component_log_prob`` plus the Bernoulli visibility
     term written out from ``visibility_model`` (NumPy sums)."""
     from torchmimesis.gaussian import gmm_component_log_prob
 

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from .decode import Decoder, state_means
-from .inference import forward
+from .inference import log_likelihood
 from .sequence_pose import mirror_hypotheses, sequence_poses
 from .view import STRATEGIES, ViewCache, ViewModel, check_strategy, observation_features
 
@@ -460,8 +460,7 @@ class Mimesis:
             Tm = max(e.log_b.shape[1] for e in pending)
             lb_all = torch.cat([torch.nn.functional.pad(e.log_b, (0, 0, 0, 0, 0, Tm - e.log_b.shape[1]))
                                 for e in pending])
-            _, ll_all = forward(lb_all, self.log_pi, self.log_A, torch.cat([e.lengths for e in pending]),
-                                return_alpha=False)
+            ll_all = log_likelihood(lb_all, self.log_pi, self.log_A, torch.cat([e.lengths for e in pending]))
             start = 0
             for e in pending:
                 e.loglik = ll_all[start:start + e.log_b.shape[0]]
