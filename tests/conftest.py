@@ -27,7 +27,7 @@ def dtype(request):
 
 @pytest.fixture
 def mdb_dir():
-    """The real 20-DOF motion folder `../shared/data/mdb`; the test is skipped when it is absent."""
+    """The real 20-DOF motion set (mdb), looked for beside the repository; the test is skipped when it is absent."""
     if not MDB_DIR.is_dir():
         pytest.skip(f"real motion data not found at {MDB_DIR}")
     return MDB_DIR

@@ -4,10 +4,10 @@
      knee (positive = flexed), ankle pitch, roll, shoulder pitch (zero = arms horizontal FORWARD,
      axis +y, positive = arm down: +pi/2 hangs), shoulder swing (axis +z of the forward arm: abduction when
      hanging, negative = right arm out, positive = left arm out), shoulder twist (axis +x = along the
-     upper arm), elbow (axis +y, negative = flexed); reading verified by rendering every mdb motion (H2)), 16 markers as fixed
+     upper arm), elbow (axis +y, negative = flexed); reading verified by rendering every motion of the real set), 16 markers as fixed
      child links, a head point. Frame {D} = link "trunk": origin at the waist marker, x forward, y left, z up.
      Lengths in metres (about 1.70 m tall: floor at z = -0.89, top of head at z = +0.81).
-     Joint limits = per-column min/max over every frame of ../shared/data/mdb (6624 frames) -/+ 0.15 rad.
+     Joint limits = per-column min/max over every frame of the real mdb motion set (6624 frames) -/+ 0.15 rad.
      (10 ashibum files end with an extra row, a copy of the one before with r_shoulder_twist - 2 pi, that
      #num_of_poses does not count; load_beh drops it, and the limits are taken without it.) Axes/signs are a hypothesis checked by rendering. -->
 <robot name="torchmimesis_humanoid">
