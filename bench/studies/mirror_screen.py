@@ -9,7 +9,7 @@ the full decision (the best symbol's forward log-likelihood under each pose) wit
 each strategy, screening space and stride. A "lost" mirror is one that wins in full but that the
 screen would drop; the last column says whether those losses had the better yaw.
 
-Run:  python bench/studies/mirror_screen.py          (about 4 minutes on 2 CPU cores)
+Run:  python bench/studies/mirror_screen.py          (about 7 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ the symbols' log-likelihoods, which pick the motion and decide between the pose 
 computed with the pixel noise raised to that value, while the Viterbi path and the conditioned
 generation keep the measurement noise).
 
-Run:  python bench/studies/view2_study.py            (about 9 minutes on 2 CPU cores)
+Run:  python bench/studies/view2_study.py            (about 6-9 minutes on 2 CPU cores)
 """
 from __future__ import annotations
 
