@@ -633,7 +633,7 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
     share of a motion's patterns and any seeded two-thirds training split covers it: proto-
     symbols trained on such a split recognize the held-out patterns in joint space (100% for
     the split seeds 0-5 of seed 0, 20 states, 3 mixtures), while no single joint's mean
-    separates the motions (``bench/synthetic_baseline.py``).
+    separates the motions (``bench/studies/synthetic_baseline.py``).
 
     Args:
         seed: the seed of a ``torch.Generator``; the same seed gives identical tensors.

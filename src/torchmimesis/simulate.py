@@ -56,7 +56,7 @@ BUNDLED_SYMBOLS = "synthetic_symbols.safetensors"
 #: deg std): with 20 states x 3 full-covariance components from 10-20 patterns per motion, the
 #: EM default of 1e-6 over-fits (held-out joint-space recognition of the synthetic set 70%;
 #: 93% with 1e-3). 1e-2 is chosen on a validation split inside the training split
-#: (``bench/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3; the test
+#: (``bench/studies/reg_covar.py``: fit on 2/3 of the training patterns, imitate the other 1/3; the test
 #: patterns are never used): conditioned joint-angle error 4.07 / 3.72 / 3.42 / 3.36 deg for
 #: 1e-3 / 3e-3 / 1e-2 / 3e-2 (synthetic, paper views), 3.53 / 3.41 / 3.43 / 3.86 deg on the
 #: real mdb data (5 random views, 1 px), recognition 96.6-97.4 % and 100 %.
