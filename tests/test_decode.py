@@ -102,3 +102,42 @@ def test_decoder_stage_equals_the_pure_function(small_setup):
     for a, b in zip(out, ref):
         assert torch.equal(a, b)
     assert int(out[0]) == int(loglik.argmax())
+
+
+def test_decoder_functions_bad_input():
+    from torchmimesis.decode import conditioned_joints, state_means
+
+    g = torch.Generator().manual_seed(0)
+    B, T, K, N, M, D, J = 2, 4, 2, 3, 2, 5, 3
+    log_b = torch.randn(B, T, K, N, generator=g, dtype=F64)
+    log_pi, log_A = torch.zeros(K, N, dtype=F64), torch.zeros(K, N, N, dtype=F64)
+    L, idx = torch.tensor([4, 2]), torch.tensor([0, 1])
+    with pytest.raises(ValueError, match="log_b"):
+        recognized_path(log_b[0], idx, log_pi, log_A, L)
+    with pytest.raises(ValueError, match="index"):
+        recognized_path(log_b, torch.tensor([0, 2]), log_pi, log_A, L)
+    with pytest.raises(ValueError, match="lengths"):
+        recognized_path(log_b, idx, log_pi, log_A, torch.tensor([5, 2]))
+    with pytest.raises(ValueError, match="log_pi"):
+        recognized_path(log_b, idx, log_pi[:, :2], log_A, L)
+    x = torch.randn(B, T, J, generator=g, dtype=F64)
+    with pytest.raises(ValueError, match="sigma"):
+        gaussian_smooth(x, L, -1.0)
+    with pytest.raises(ValueError, match="lengths"):
+        gaussian_smooth(x, torch.tensor([1.5, 2.0]), 1.0)
+    with pytest.raises(TypeError, match="x"):
+        gaussian_smooth(x.numpy(), L, 1.0)
+    kw = dict(means=torch.zeros(K, N, M, D, dtype=F64), covars=torch.eye(D, dtype=F64).expand(K, N, M, D, D),
+              cross=torch.zeros(K, N, M, J, D, dtype=F64), joint_means=torch.zeros(K, N, M, J, dtype=F64),
+              log_weights=torch.zeros(K, N, M, dtype=F64))
+    xo, mo = torch.zeros(B, T, D, dtype=F64), torch.ones(B, T, D, dtype=torch.bool)
+    comp, states = torch.zeros(B, T, K, N, M, dtype=F64), torch.zeros(B, T, dtype=torch.long)
+    assert conditioned_joints(xo, mo, comp, idx, states, **kw).shape == (B, T, J)
+    with pytest.raises(ValueError, match="mask"):
+        conditioned_joints(xo, mo.float(), comp, idx, states, **kw)
+    with pytest.raises(ValueError, match="comp"):
+        conditioned_joints(xo, mo, comp[..., :1], idx, states, **kw)
+    with pytest.raises(ValueError, match="states"):
+        conditioned_joints(xo, mo, comp, idx, states[:, :2], **kw)
+    with pytest.raises(ValueError, match="weights"):
+        state_means(kw["joint_means"], torch.ones(K, N, dtype=F64))

@@ -142,3 +142,25 @@ def test_sequence_poses_bad_input(camera):
     vis[:, :2] = True  # two static markers: never enough
     with pytest.raises(ValueError, match=r"uv\[0\]: visible: no frame has the 3 visible.*0:2, 1:2"):
         sequence_poses([uv, uv], [vis, vis], h, camera)
+
+
+def test_pose_helpers_bad_input(camera):
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import mirror_hypotheses, mirror_pose, robust_mean_pose, sequence_poses
+
+    h = Humanoid.default()
+    uv, vis = torch.zeros(4, 16, 2, dtype=F64), torch.ones(4, 16, dtype=torch.bool)
+    with pytest.raises(ValueError, match="non-empty lists"):
+        sequence_poses([], [], h, camera)
+    with pytest.raises(ValueError, match=r"visible\[0\]"):
+        sequence_poses([uv], [vis.float()], h, camera)
+    with pytest.raises(ValueError, match="one entry per sequence"):
+        mirror_hypotheses([view()], [uv, uv], [vis, vis], h, camera)
+    with pytest.raises(ValueError, match="noise_px"):
+        mirror_hypotheses([view()], [uv], [vis], h, camera, noise_px=float("nan"))
+    with pytest.raises(ValueError, match="iterations"):
+        mirror_hypotheses([view()], [uv], [vis], h, camera, iterations=-1)
+    with pytest.raises(ValueError, match="Ts"):
+        robust_mean_pose(torch.zeros(0, 4, 4, dtype=F64))
+    with pytest.raises(ValueError, match=r"T must be a \[4, 4\]"):
+        mirror_pose(torch.eye(3, dtype=F64))

@@ -176,7 +176,7 @@ def test_view_model_moves_with_to(small_setup):
 
 
 def test_view_model_bad_input(small_setup):
-    from torchmimesis.view import ViewModel
+    from torchmimesis.view import ViewModel, noise_for_strategy, observation_features
 
     mim = small_setup["mim"]
     view, _, _ = mim.view(paper_view(0), "I")
@@ -186,3 +186,10 @@ def test_view_model_bad_input(small_setup):
         mim.view(paper_view(0), "III")
     with pytest.raises(ValueError, match="strategy"):
         mim.observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 16, dtype=torch.bool), "pixels")
+    with pytest.raises(ValueError, match="visible a bool"):
+        observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 15, dtype=torch.bool), "I",
+                             mim.camera)
+    with pytest.raises(ValueError, match="strategy"):
+        noise_for_strategy("III", 1.0, mim.camera)
+    # the ray and eq-8 noise is the pixel noise over the focal length in pixels (180 px here)
+    assert noise_for_strategy("ray", 1.8, mim.camera) == pytest.approx(0.01)

@@ -25,9 +25,29 @@ from .inference import viterbi
 __all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder"]
 
 
+def _check_lengths(lengths, B: int, T: int) -> None:
+    if not isinstance(lengths, Tensor) or lengths.shape != (B,) or lengths.is_floating_point() \
+            or lengths.dtype == torch.bool:
+        raise ValueError(f"lengths must be an integer [B] = [{B}] tensor, got "
+                         f"{list(lengths.shape) if isinstance(lengths, Tensor) else type(lengths).__name__}")
+    if B and (int(lengths.min()) < 1 or int(lengths.max()) > T):
+        raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got {lengths.tolist()}")
+
+
+def _check_tensor(t, name: str, ndim: int, shape: str) -> None:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor {shape}, got {type(t).__name__}")
+    if t.dim() != ndim:
+        raise ValueError(f"{name} must have shape {shape}, got {list(t.shape)}")
+
+
 def gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
     """Gaussian temporal smoothing of ``x [B, T, J]`` within each sequence's ``lengths [B]``
     (edge-normalized; std ``sigma`` frames, 0: unchanged)."""
+    _check_tensor(x, "x", 3, "[B, T, J]")
+    _check_lengths(lengths, x.shape[0], x.shape[1])
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not (math.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"sigma must be a finite number >= 0 (frames), got {sigma!r}")
     if sigma <= 0:
         return x
     B, T, J = x.shape
@@ -52,7 +72,15 @@ def recognized_path(log_b: Tensor, index: Tensor, log_pi: Tensor, log_A: Tensor,
     Returns:
         ``[B, T]`` long states, -1 on padding (one Viterbi pass per distinct recognized symbol).
     """
-    B, T = log_b.shape[:2]
+    _check_tensor(log_b, "log_b", 4, "[B, T, K, N]")
+    B, T, K, N = log_b.shape
+    if log_pi.shape != (K, N) or log_A.shape != (K, N, N):
+        raise ValueError(f"log_pi must be [K, N] = [{K}, {N}] and log_A [K, N, N], got {list(log_pi.shape)} "
+                         f"and {list(log_A.shape)}")
+    if not isinstance(index, Tensor) or index.shape != (B,) or index.is_floating_point() \
+            or (B and (int(index.min()) < 0 or int(index.max()) >= K)):
+        raise ValueError(f"index must be an integer [B] = [{B}] tensor of symbols in [0, {K})")
+    _check_lengths(lengths, B, T)
     states = torch.full((B, T), -1, dtype=torch.long, device=log_b.device)
     for k in index.unique().tolist():
         rk = (index == k).nonzero().squeeze(-1)
@@ -77,7 +105,16 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
     Returns:
         ``[B, T, J]`` joint angles.
     """
+    _check_tensor(x, "x", 3, "[B, T, D]")
     B, T, D = x.shape
+    if not isinstance(mask, Tensor) or mask.shape != x.shape or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be a bool tensor of x's shape {list(x.shape)}")
+    if not isinstance(states, Tensor) or states.shape != (B, T) or not isinstance(index, Tensor) \
+            or index.shape != (B,):
+        raise ValueError(f"states must be [B, T] = [{B}, {T}] and index [B] = [{B}]")
+    if means.dim() != 4 or means.shape[-1] != D or comp.shape != (B, T) + tuple(means.shape[:3]):
+        raise ValueError(f"means must be [K, N, M, D = {D}] and comp [B, T, K, N, M], got {list(means.shape)} "
+                         f"and {list(comp.shape)}")
     t_idx = torch.arange(T, device=x.device)
     s = states.clamp_min(0)
     kk = index.view(B, 1).expand(B, T)
@@ -99,6 +136,9 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
 def state_means(joint_means: Tensor, weights: Tensor) -> Tensor:
     """Each state's joint-space mixture mean ``[K, N, J]`` (the paper's output) from
     ``joint_means [K, N, M, J]`` and the mixture ``weights [K, N, M]``."""
+    _check_tensor(joint_means, "joint_means", 4, "[K, N, M, J]")
+    if not isinstance(weights, Tensor) or weights.shape != joint_means.shape[:3]:
+        raise ValueError(f"weights must have shape [K, N, M] = {list(joint_means.shape[:3])}")
     return (weights.unsqueeze(-1) * joint_means).sum(-2)
 
 

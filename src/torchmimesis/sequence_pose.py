@@ -35,6 +35,9 @@ def robust_mean_pose(Ts: Tensor) -> Tensor:
     translations are averaged and the rotations averaged by the chordal L2 mean (the mean matrix
     projected onto SO(3) by SVD).
     """
+    if not isinstance(Ts, Tensor) or Ts.dim() != 3 or Ts.shape[1:] != (4, 4) or Ts.shape[0] < 1:
+        raise ValueError(f"Ts must be a [F, 4, 4] tensor with F >= 1, got "
+                         f"{list(Ts.shape) if isinstance(Ts, Tensor) else type(Ts).__name__}")
     t = Ts[:, :3, 3]
     med = t.median(0).values
     dev = (t - med).norm(dim=-1)
@@ -175,6 +178,8 @@ def mirror_pose(T: Tensor) -> Tensor:
     turned by -yaw about the line of sight; the two poses reproject the static markers almost
     equally well.
     """
+    if not isinstance(T, Tensor) or T.shape != (4, 4):
+        raise ValueError(f"T must be a [4, 4] tensor, got {list(T.shape) if isinstance(T, Tensor) else type(T).__name__}")
     R, t = T[:3, :3], T[:3, 3]
     v = t / t.norm()
     n = R[:, 0]
@@ -356,6 +361,14 @@ def sequence_poses(uv: list, visible: list, humanoid, camera, method: str = "pla
 
     if method not in ("planar", "refined", "paper"):
         raise ValueError(f"method must be 'planar', 'refined' or 'paper', got {method!r}")
+    if not isinstance(uv, (list, tuple)) or not isinstance(visible, (list, tuple)) or len(uv) != len(visible) \
+            or not uv:
+        raise ValueError("uv and visible must be non-empty lists of the same length ([T_i, K, 2] and [T_i, K])")
+    for b, (u, v) in enumerate(zip(uv, visible)):
+        if not isinstance(u, Tensor) or u.dim() != 3 or u.shape[-1] != 2 or not isinstance(v, Tensor) \
+                or v.shape != u.shape[:-1] or v.dtype != torch.bool:
+            raise ValueError(f"uv[{b}] must be a [T, K, 2] tensor and visible[{b}] a bool [T, K] tensor, got "
+                             f"{list(getattr(u, 'shape', []))} and {list(getattr(v, 'shape', []))}")
     ep_method = "refined" if method == "planar" else method
     h = humanoid
     model = h.static_marker_positions().to(dtype)
@@ -420,6 +433,14 @@ def mirror_hypotheses(poses: list, uv: list, visible: list, humanoid, camera, no
         ``(hypotheses, static_rms)``: a list of ``(b, T_mirror [4, 4])`` and the B estimates'
         static-marker reprojection RMS (pixels).
     """
+    if not (len(poses) == len(uv) == len(visible)):
+        raise ValueError(f"poses, uv and visible must have one entry per sequence, got {len(poses)}, {len(uv)} "
+                         f"and {len(visible)}")
+    if isinstance(noise_px, bool) or not isinstance(noise_px, (int, float)) or not (math.isfinite(noise_px)
+                                                                                     and noise_px >= 0):
+        raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
     hyps, rms = [], []
     for b, (T0, u, v) in enumerate(zip(poses, uv, visible)):
         _, rms0 = refine_pose_with_motion(T0, u, v, None, humanoid, camera, noise_px=noise_px, iterations=0,

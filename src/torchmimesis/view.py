@@ -57,6 +57,7 @@ def noise_for_strategy(strategy: str, noise_px: float, camera) -> float:
     """Measurement noise std in the strategy's units: pixels for "I", radians (ray slopes, angles)
     for "II" and "ray" (``noise_px`` times the pixel size over the focal length: near the optical
     axis one pixel subtends that angle)."""
+    check_strategy(strategy)
     if strategy == "I":
         return noise_px
     return noise_px * float(camera.pixel_size.reshape(-1)[0]) / float(camera.focal)
@@ -75,6 +76,11 @@ def observation_features(uv: Tensor, visible: Tensor, strategy: str, camera, dty
     Returns:
         Features and mask; hidden markers' entries are 0 and masked.
     """
+    check_strategy(strategy)
+    if not isinstance(uv, Tensor) or uv.dim() < 2 or uv.shape[-1] != 2 or not isinstance(visible, Tensor) \
+            or visible.shape != uv.shape[:-1] or visible.dtype != torch.bool:
+        raise ValueError(f"uv must be a [..., K, 2] tensor and visible a bool tensor of shape [..., K], got "
+                         f"{list(getattr(uv, 'shape', []))} and {list(getattr(visible, 'shape', []))}")
     uv0 = torch.where(visible.unsqueeze(-1), uv, torch.zeros_like(uv)).to(dtype)
     if strategy == "I":
         x = uv0
