@@ -1,6 +1,6 @@
 """Accuracy and cost of the proto-symbol conversions (convert.py): a table.
 
-For the Gaussians of a few small trained symbols (``torchmimesis.data.synthetic_motions()`` when
+For the Gaussians of a few small trained symbols (``torchmimesis.synthetic.synthetic_motions()`` when
 present, else the real 20-DOF motions of the mdb folder, else random SPD covariances of the
 paper's size), rescaled to 1x and 3x the paper's joint covariance (0.015 rad^2 per joint on average, correlations kept), the
 three propagation methods are compared with a plain Monte Carlo reference of 100,000 particles
@@ -47,7 +47,7 @@ def trained_symbols(n_states, n_mix, seed):
     from torchmimesis.symbols import ProtoSymbols
     data, source = None, None
     try:
-        from torchmimesis.data import synthetic_motions
+        from torchmimesis.synthetic import synthetic_motions
         data, source = synthetic_motions(seed=seed), "synthetic_motions()"
     except (ImportError, AttributeError):
         pass

@@ -46,7 +46,7 @@ def small_setup():
     """Small proto-symbols (three synthetic motions, 6 states, 2 mixtures) trained once, with the
     held-out patterns, the bundled humanoid and camera, and a default recognizer."""
     from torchmimesis.camera import Camera
-    from torchmimesis.data import synthetic_motions
+    from torchmimesis.synthetic import synthetic_motions
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
     from torchmimesis.simulate import split_dataset, train_symbols

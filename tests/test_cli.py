@@ -20,7 +20,7 @@ MOTIONS = ("raise_arms", "squat")
 
 def _write_beh_folder(root, n_patterns=4, labels=None):
     """A .beh motion folder of the synthetic raise_arms and squat (``labels`` renames them)."""
-    from torchmimesis.data import synthetic_motions
+    from torchmimesis.synthetic import synthetic_motions
 
     ds = synthetic_motions(seed=0, n_patterns=n_patterns, motions=list(MOTIONS))
     for motion, pats in ds.items():
@@ -222,7 +222,7 @@ def test_load_dataset_bad_input(tmp_path):
 
 def _observation(tmp_path):
     from torchmimesis.camera import Camera
-    from torchmimesis.data import synthetic_motions
+    from torchmimesis.synthetic import synthetic_motions
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.occlusion import observe
     from torchmimesis.simulate import paper_views

@@ -223,7 +223,7 @@ def test_visibility_equals_pixel_bounds_and_occlusion_on_sampled_configurations(
     """visibility() (chunked) against its definition written out here: the pixel inside the
     image (bounds by hand on the projection) and in front of the camera, and not occluded
     (`occluded` has its own brute-force sight-line test)."""
-    from torchmimesis.data import synthetic_motions
+    from torchmimesis.synthetic import synthetic_motions
     from torchmimesis.kinematics import Humanoid
 
     h = Humanoid.default()

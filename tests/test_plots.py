@@ -255,5 +255,5 @@ def test_real_motions_read_as_their_names(mdb_dir, humanoid):
 
 
 def test_synthetic_motions_read_as_their_names(humanoid):
-    from torchmimesis.data import synthetic_motions
+    from torchmimesis.synthetic import synthetic_motions
     _check(synthetic_motions(seed=0), SYN_CHECKS, humanoid)

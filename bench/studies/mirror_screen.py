@@ -13,8 +13,6 @@ Run:  python bench/studies/mirror_screen.py          (about 7 minutes on 2 CPU c
 """
 from __future__ import annotations
 
-import torch
-
 
 def main():
     from torchmimesis.camera import Camera

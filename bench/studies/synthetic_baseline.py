@@ -20,7 +20,8 @@ from pathlib import Path
 
 import torch
 
-from torchmimesis.data import load_motion_dir, synthetic_motions
+from torchmimesis.data import load_motion_dir
+from torchmimesis.synthetic import synthetic_motions
 
 
 def pattern_means(dataset):

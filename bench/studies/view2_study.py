@@ -86,8 +86,8 @@ def broad_recognition(recognition_noise_px: float):
 
 def _mirrored(theta):
     """A joint trajectory ``[T, 20]`` mirrored left-right: the sides swapped in the anatomical
-    joint table of ``data.semantic_to_columns`` (same meaning on both sides)."""
-    from torchmimesis.data import _SEMANTIC_SIGN, semantic_to_columns
+    joint table of ``synthetic.semantic_to_columns`` (same meaning on both sides)."""
+    from torchmimesis.synthetic import _SEMANTIC_SIGN, semantic_to_columns
 
     sign = torch.tensor(_SEMANTIC_SIGN, dtype=theta.dtype)
     return semantic_to_columns((theta.reshape(theta.shape[0], 2, 10) * sign).flip(1))

@@ -53,7 +53,7 @@ _EXPORTS = {
     # data
     "load_beh": "data",
     "load_motion_dir": "data",
-    "synthetic_motions": "data",
+    "synthetic_motions": "synthetic",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -92,7 +92,9 @@ def load_dataset(data: str | None, seed: int = 0, max_patterns: int | None = Non
     from . import data as _data
 
     if _is_synthetic(data):
-        ds = _data.synthetic_motions(seed=seed)
+        from .synthetic import synthetic_motions
+
+        ds = synthetic_motions(seed=seed)
     else:
         if not Path(data).is_dir():
             raise FileNotFoundError(f"data: motion folder {str(data)!r} not found")

@@ -26,7 +26,8 @@ def run(args) -> int:
 
     import torch
 
-    from ..data import load_motion_dir, synthetic_motions
+    from ..data import load_motion_dir
+    from ..synthetic import synthetic_motions
     from ..kinematics import Humanoid
     from ..plots import render_motions
 
