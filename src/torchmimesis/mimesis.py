@@ -317,14 +317,10 @@ class Mimesis:
         """Move the recognizer (its Cartesian symbols, in place as ``nn.Module.to`` does, and copies of
         the humanoid and camera) to ``device``; cached views are dropped and rebuilt there on use.
         The joint-space symbols it was built from are left where they are. Returns self."""
-        self.cartesian = self.cartesian.to(device)
-        self.humanoid = self.humanoid.to(device=device)
-        self.camera = self.camera.to(device=device)
+        v = self.views.to(device)
+        self.cartesian, self.humanoid, self.camera, self.device = v.cartesian, v.humanoid, v.camera, v.device
         self.log_pi, self.log_A = self.log_pi.to(device), self.log_A.to(device)
         self.joint_state_means = self.joint_state_means.to(device)
-        self.device = self.cartesian.means.device
-        self.views.to(device)
-        self.views.cartesian = self.cartesian
         return self
 
     @property

@@ -28,7 +28,7 @@ import math
 import torch
 from torch import Tensor
 
-from .rigid import check_rigid
+from .rigid import check_rigid, transform_points
 
 __all__ = [
     "observe",
@@ -319,11 +319,6 @@ def body_capsules(humanoid):
     }
 
 
-def _transform(T: Tensor, p: Tensor) -> Tensor:
-    """p_C = R p + t for T [4,4] and p [..., 3]."""
-    return p @ T[:3, :3].transpose(-1, -2) + T[:3, 3]
-
-
 def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT_MARGIN,
              tol: float = OCCLUSION_TOL) -> Tensor:
     """Self-occlusion test of every marker against every capsule, vectorized.
@@ -368,7 +363,7 @@ def visibility(p_D: Tensor, T_CD: Tensor, camera, capsules: dict | None = None, 
     if not isinstance(p_D, Tensor) or p_D.dim() != 3 or p_D.shape[-1] != 3:
         raise ValueError(f"p_D must be a [P, K, 3] tensor, got "
                          f"{list(p_D.shape) if isinstance(p_D, Tensor) else type(p_D).__name__}")
-    _check_T(T_CD)
+    check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
     if occlusion and capsules is None:
         if humanoid is None:
             raise ValueError("visibility: give capsules (body_capsules(humanoid)) or humanoid when occlusion=True")
@@ -376,10 +371,10 @@ def visibility(p_D: Tensor, T_CD: Tensor, camera, capsules: dict | None = None, 
     T = T_CD.to(p_D)
     out = []
     for s in range(0, p_D.shape[0], chunk):
-        p_C = _transform(T, p_D[s: s + chunk])
+        p_C = transform_points(T, p_D[s: s + chunk])
         vis = camera.in_view(p_C)
         if occlusion:
-            extra_C = _transform(T, capsules["extra_D"].to(p_D)).unsqueeze(0).expand(p_C.shape[0], -1, 3)
+            extra_C = transform_points(T, capsules["extra_D"].to(p_D)).unsqueeze(0).expand(p_C.shape[0], -1, 3)
             vis = vis & ~occluded(p_C, extra_C, capsules)
         out.append(vis)
     return torch.cat(out)
@@ -405,14 +400,6 @@ def visibility_log_probs(visible: Tensor, prior: float = 0.5) -> tuple[Tensor, T
     p = (visible.sum(-2).to(torch.float64) + prior) / (S + 2.0 * prior)
     return torch.log(p), torch.log1p(-p)
 
-def _check_T(T_CD: Tensor, name: str = "T_CD") -> None:
-    if not isinstance(T_CD, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor [4, 4], got {type(T_CD).__name__}")
-    if T_CD.shape != (4, 4):
-        raise ValueError(f"{name} must have shape [4, 4], got {list(T_CD.shape)}")
-    check_rigid(T_CD, name=name, atol=1e-5)
-
-
 def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: float = 0.0,
             occlusion: bool = True, generator: torch.Generator | None = None):
     """Simulate the camera's view of a demonstrator performing ``joint_angles``.
@@ -434,13 +421,13 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
         raise TypeError(f"joint_angles must be a torch.Tensor [T, {humanoid.n_joints}], got {type(joint_angles).__name__}")
     if joint_angles.dim() != 2 or joint_angles.shape[-1] != humanoid.n_joints:
         raise ValueError(f"joint_angles must have shape [T, {humanoid.n_joints}], got {list(joint_angles.shape)}")
-    _check_T(T_CD)
+    check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
     if noise_px < 0 or not math.isfinite(noise_px):
         raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
     theta = joint_angles.to(dtype=humanoid.dtype, device=humanoid.device)
     T = T_CD.to(dtype=humanoid.dtype, device=humanoid.device)
     p_D = humanoid.marker_positions(theta)  # [T, K, 3]
-    p_C = _transform(T, p_D)
+    p_C = transform_points(T, p_D)
     visible = visibility(p_D, T, camera, humanoid=humanoid, occlusion=occlusion)
     uv = camera.project(p_C, check=False)  # NaN where not projectable (masked below)
     visible = visible & torch.isfinite(uv).all(-1)

@@ -121,14 +121,11 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     sig = max(float(noise_px), 0.5)
     R, t = T0[:3, :3].clone(), T0[:3, 3].clone()
 
-    def proj(pc):
-        return camera.project(pc, check=False)
-
     def residuals(xi, R, t, w):
         """``xi [B, 6]`` pose increments -> ``[B, 2n]`` weighted residuals, all in one batch."""
         Rn = torch.matrix_exp(skew(xi[:, :3])) @ R  # [B, 3, 3]
         pc = P.unsqueeze(0) @ Rn.transpose(-1, -2) + (t + xi[:, 3:]).unsqueeze(-2)  # [B, n, 3]
-        return ((proj(pc) - U) * w.unsqueeze(-1)).reshape(xi.shape[0], -1)
+        return ((camera.project(pc, check=False) - U) * w.unsqueeze(-1)).reshape(xi.shape[0], -1)
 
     lam = 1e-3
     eps = 1e-6
@@ -163,7 +160,7 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
     out = make_transform(nearest_rotation(R), t)
     if return_rms:
         pc = P[is_static] @ out[:3, :3].T + out[:3, 3]
-        sq = (proj(pc) - U[is_static]).square().sum(-1) * count_w[is_static].square()
+        sq = (camera.project(pc, check=False) - U[is_static]).square().sum(-1) * count_w[is_static].square()
         n = n_obs if n_obs is not None else int(is_static.sum())
         rms = math.sqrt((float(sq.sum()) + ss_within) / max(n, 1))
         return out, rms
