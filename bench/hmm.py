@@ -253,7 +253,7 @@ def main(argv=None):
     emis()
     te, _ = timed(emis, R)
     peak = matmul_peak()
-    rows.append(("emission", f"gmm_log_prob float32 [900x60 frames x 540 comps, D=32]", te,
+    rows.append(("emission", "gmm_log_prob float32 [900x60 frames x 540 comps, D=32]", te,
                  f"{flops / te / 1e9:.1f} GFLOP/s = {flops / te / 1e9 / peak:.0%} of the "
                  f"float32 matmul peak {peak:.1f} GFLOP/s"))
     try:

@@ -77,9 +77,7 @@ def test_paper_rule_hand_computation():
     cov = torch.tensor([[[[[2.0, 0.5, 0.0], [0.5, 1.0, 0.3], [0.0, 0.3, 1.5]]]]], dtype=torch.float64)
     x = torch.tensor([[[2.0, 0.0, 5.0]]], dtype=torch.float64)
     mask = torch.tensor([[[True, False, True]]])
-    r = torch.tensor([1.0, 0.0, 2.0], dtype=torch.float64)
-    S = cov[0, 0, 0]
-    # det and inverse by hand (cofactors), independent of torch.linalg
+    # the residual (1, 0, 2) with the missing one zeroed; det and inverse by hand (cofactors), independent of torch.linalg
     a, b, c, d, e, f = 2.0, 0.5, 0.0, 1.0, 0.3, 1.5
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     inv00 = (d * f - e * e) / det

@@ -1,6 +1,5 @@
 """ProtoSymbols: batched training/scoring of K symbols, hmmlearn parity, generation, save/load."""
 import json
-import math
 import struct
 
 import numpy as np
