@@ -10,7 +10,7 @@ import pytest
 import torch
 from scenes import F64, np_marginal_logpdf, observed, paper_view
 
-from torchmimesis.decode import decode, gaussian_smooth, recognized_path
+from torchmimesis.decode import gaussian_smooth, recognized_path
 
 
 def test_conditioned_generation_equals_explicit_sub_block_algebra(small_setup):
@@ -83,8 +83,10 @@ def test_gaussian_smooth_equals_direct_normalized_convolution():
     assert torch.equal(gaussian_smooth(x, lengths, 0.0), x)
 
 
-def test_decoder_stage_equals_the_pure_function(small_setup):
-    """Decoder(view).forward is decode() on the view's moments, tensors in and out."""
+def test_decoder_stage_recognizes_decodes_and_generates(small_setup):
+    """The Decoder stage of a view: the argmax symbol, the log-space max-product path under it
+    (written out in NumPy), the paper's state means along that path, and the smoothed conditioned
+    generation equal to an independent NumPy smoothing of the unsmoothed one."""
     from torchmimesis.decode import Decoder
 
     mim = small_setup["mim"]
@@ -94,14 +96,34 @@ def test_decoder_stage_equals_the_pure_function(small_setup):
     x, m = mim.observation_features(uv[None], vis[None], "I")
     L = torch.tensor([uv.shape[0]])
     comp, log_b = view(x, m, L)
-    loglik = torch.randn(1, len(mim.names), dtype=F64)
-    out = Decoder(view, mim.log_pi, mim.log_A, mim.joint_state_means, smoothing=1.0)(x, m, L, comp, log_b, loglik)
-    ref = decode(x, m, L, comp, log_b, loglik, log_pi=mim.log_pi, log_A=mim.log_A, means=view.means,
-                 covars=view.covars, cross=view.cross, joint_means=view.joint_means, log_weights=view.log_weights,
-                 joint_state_means=mim.joint_state_means, smoothing=1.0)
-    for a, b in zip(out, ref):
-        assert torch.equal(a, b)
-    assert int(out[0]) == int(loglik.argmax())
+    loglik = torch.randn(1, len(mim.names), dtype=F64, generator=torch.Generator().manual_seed(3))
+    index, states, joints, paper = Decoder(view, mim.log_pi, mim.log_A, mim.joint_state_means)(
+        x, m, L, comp, log_b, loglik)
+    k = int(loglik.argmax())
+    assert int(index[0]) == k
+    # max-product recursion with back-pointers, NumPy (ties: lowest state, as the library)
+    lb, lp, lA = log_b[0, :, k].numpy(), mim.log_pi[k].numpy(), mim.log_A[k].numpy()
+    with np.errstate(divide="ignore"):
+        d, back = lp + lb[0], []
+        for t in range(1, lb.shape[0]):
+            cand = d[:, None] + lA
+            back.append(cand.argmax(0))
+            d = cand.max(0) + lb[t]
+    path = [int(d.argmax())]
+    for bp in reversed(back):
+        path.append(int(bp[path[-1]]))
+    assert states[0].tolist() == path[::-1]
+    jsm = mim.joint_state_means[k].numpy()
+    np.testing.assert_array_equal(paper[0].numpy(), jsm[states[0].numpy()])
+    sigma = 1.0
+    smoothed = Decoder(view, mim.log_pi, mim.log_A, mim.joint_state_means, smoothing=sigma)(
+        x, m, L, comp, log_b, loglik)[2][0].numpy()
+    raw = joints[0].numpy()
+    half = int(np.ceil(3 * sigma))
+    for t in (0, 5, raw.shape[0] - 1):
+        js = [j for j in range(t - half, t + half + 1) if 0 <= j < raw.shape[0]]
+        w = np.exp(-0.5 * ((np.array(js) - t) / sigma) ** 2)
+        np.testing.assert_allclose(smoothed[t], (w[:, None] * raw[js]).sum(0) / w.sum(), atol=1e-12)
 
 
 def test_decoder_functions_bad_input():
