@@ -38,15 +38,15 @@ arguments below about -87 (denormal results) is ~40x slower on CPU.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple, Union
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS"]
+from .checks import LengthsLike, check_lengths
 
-LengthsLike = Union[Tensor, Sequence[int], None]
+__all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS"]
 
 
 # ----------------------------------------------------------------------------- checks
@@ -57,40 +57,6 @@ def _check_float(name: str, t, ndim: int) -> None:
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
     if t.dim() != ndim:
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
-
-
-def check_lengths(lengths: LengthsLike, B: int, T: int, device) -> Tensor:
-    """Validate ``lengths`` and return it as a LongTensor ``[B]`` on ``device``.
-
-    Args:
-        lengths: ``[B]`` integers in ``[1, T]``, a sequence of ints, or ``None`` (all ``T``).
-        B: batch size.
-        T: padded number of frames.
-        device: target device.
-
-    Raises:
-        ValueError: wrong shape, a length below 1 or above ``T``.
-        TypeError: a floating-point or non-integer ``lengths``.
-    """
-    if lengths is None:
-        return torch.full((B,), T, dtype=torch.long, device=device)
-    if not isinstance(lengths, Tensor):
-        try:
-            lengths = torch.as_tensor(list(lengths))
-        except (TypeError, ValueError) as e:  # pragma: no cover - exotic input
-            raise TypeError(f"lengths must be a 1-D integer tensor or sequence of ints: {e}") from None
-    if lengths.is_floating_point() or lengths.is_complex() or lengths.dtype == torch.bool:
-        raise TypeError(f"lengths must hold integers, got dtype {lengths.dtype}")
-    if lengths.dim() != 1 or lengths.shape[0] != B:
-        raise ValueError(f"lengths must have shape [{B}] (one per sequence), got {tuple(lengths.shape)}")
-    lengths = lengths.to(device=device, dtype=torch.long)
-    if B > 0:
-        lo, hi = int(lengths.min()), int(lengths.max())
-        if lo < 1:
-            raise ValueError(f"lengths must be >= 1, got a length of {lo}")
-        if hi > T:
-            raise ValueError(f"lengths must be <= T = {T} (the padded number of frames), got {hi}")
-    return lengths
 
 
 def _check_model(log_b: Tensor, log_pi: Optional[Tensor], log_A: Tensor) -> Tuple[int, int, int, int]:
