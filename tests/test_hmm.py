@@ -182,9 +182,10 @@ def test_em_follows_hmmlearn_per_iteration():
         new[4] = new[4] + dm[..., :, None] * dm[..., None, :]
         p = new
     np.testing.assert_allclose(got, want, rtol=1e-8)
-    hmm = from_np(*params).fit(tseqs, n_iter=n_iter, tol=-math.inf, init=False, reg_covar=0.0,
+    # fit needs reg_covar > 0; 1e-12 is far below the data's variances (the same trajectory)
+    hmm = from_np(*params).fit(tseqs, n_iter=n_iter, tol=-math.inf, init=False, reg_covar=1e-12,
                                progress=False)
-    ours = np.array(hmm.fit_history)
+    ours = np.array(hmm.fit_history)[:n_iter]     # the last entry evaluates the final M-step
     assert ours[0] == pytest.approx(want[0], rel=1e-10)
     assert ours[1] >= want[1]            # from the same start, the exact M-step gains more
     assert (np.diff(ours) >= 0).all()
@@ -413,7 +414,7 @@ def test_bad_nan_where_observed():
 
 @pytest.mark.parametrize("bad", [[6], [0], [-1]])
 def test_bad_lengths(bad):
-    with pytest.raises(ValueError, match="lengths must lie in"):
+    with pytest.raises(ValueError, match=r"lengths must be (>= 1|<= T = 5)"):
         _model().log_likelihood(torch.zeros(1, 5, 3, **F64), lengths=torch.tensor(bad))
 
 
@@ -427,7 +428,7 @@ def test_bad_empty_sequences():
 def test_bad_nan_in_training_data():
     x = torch.zeros(10, 3, **F64)
     x[3, 0] = float("nan")
-    with pytest.raises(ValueError, match=r"sequences\[0\] contains NaN"):
+    with pytest.raises(ValueError, match=r"sequences\[0\] must be finite.*1 NaN"):
         GaussianMixtureHMM(3, 1, 3).fit([x], progress=False)
 
 

@@ -198,7 +198,8 @@ def test_generate_emits_joint_space_of_a_converted_set():
     e_cond = (y_cond[0] - theta).pow(2).mean().sqrt()
     assert e_cond < 0.5 * e_mean
     with pytest.raises(ValueError, match="emit='joint' needs joint_means"):
-        img.with_emissions(img.means, img.covars, space="image").generate(x, mask, emit="joint")
+        img.with_emissions(img.means, img.covars, space="image",
+                           noise_covar=noise).generate(x, mask, emit="joint")
 
 
 def test_sample_and_expected_trajectory_shapes():
@@ -336,7 +337,7 @@ def test_bad_scoring_inputs():
         ps.log_likelihood(x, mask=torch.ones(1, 4, 2, dtype=torch.bool))
     with pytest.raises(TypeError, match="mask must be a bool tensor"):
         ps.log_likelihood(x, mask=torch.ones(1, 4, 3))
-    with pytest.raises(ValueError, match=r"lengths must lie in \[1, T\]"):
+    with pytest.raises(ValueError, match=r"lengths must be <= T = 4"):
         ps.log_likelihood(x.nan_to_num(), lengths=torch.tensor([5]))
     with pytest.raises(ValueError, match="symbol indices must lie"):
         ps.viterbi(x.nan_to_num(), symbol=torch.tensor([3]))

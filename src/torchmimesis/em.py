@@ -28,8 +28,12 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from .checks import (check_choice, check_finite, check_float_tensor, check_int, check_number,
+                     check_tensor)
 from .gaussian import stacked_component_log_prob
 from .inference import backward, forward
+from .validate import (check_data_scale, check_n_iter, check_reg_covar, check_tol, check_update,
+                       data_limit)
 
 TOPOLOGIES = ("left-to-right", "ergodic")
 _TINY = 1e-300
@@ -38,13 +42,14 @@ _TINY = 1e-300
 # ----------------------------------------------------------------------------- checks
 
 def check_topology(topology: str, max_jump: int, n_states: int) -> None:
-    """ValueError naming the argument unless ``topology`` is known and ``max_jump``, ``n_states`` are ints >= 1."""
-    if topology not in TOPOLOGIES:
-        raise ValueError(f"topology must be one of {TOPOLOGIES}, got {topology!r}")
-    if not isinstance(max_jump, int) or max_jump < 1:
-        raise ValueError(f"max_jump must be an int >= 1, got {max_jump!r}")
-    if not isinstance(n_states, int) or n_states < 1:
-        raise ValueError(f"n_states must be an int >= 1, got {n_states!r}")
+    """``topology`` is known and ``max_jump``, ``n_states`` are integers >= 1 (not bools).
+
+    Raises:
+        ValueError: an unknown topology or a value below 1.  TypeError: not an integer.
+    """
+    check_choice(topology, "topology", TOPOLOGIES)
+    check_int(max_jump, "max_jump", low=1)
+    check_int(n_states, "n_states", low=1)
 
 
 def min_frames(n_states: int, topology: str, max_jump: int) -> int:
@@ -68,61 +73,53 @@ def allowed_transitions(n_states: int, topology: str = "left-to-right", max_jump
     return (d >= 0) & (d <= max_jump)
 
 
-def check_sequences(sequences, name: str, dim: int | None = None) -> list[Tensor]:
-    """Validate a list of ``[T_i, D]`` float tensors (finite, ``T_i >= 1``, one D)."""
+def check_sequences(sequences, name: str, dim: int | None = None,
+                    dtype: torch.dtype = torch.float64) -> list[Tensor]:
+    """Validate training sequences: a list of ``[T_i, D]`` tensors with one D.
+
+    Args:
+        sequences: a list (or tuple) of ``[T_i, D]`` float32/float64 tensors, one ``[T, D]``
+            tensor (one sequence), or one ``[S, T, D]`` tensor (S sequences of equal length).
+        name: how messages name the argument.
+        dim: the required D, or None (the first sequence's).
+        dtype: the model's dtype, which bounds the data's magnitude (:func:`data_limit`).
+
+    Returns:
+        The sequences as a list of ``[T_i, D]`` tensors.
+
+    Raises:
+        TypeError: not tensors, or complex, integer, bool, float16 or bfloat16 tensors.
+        ValueError: no sequence, a sequence of 0 frames, another D, NaN or inf (training data
+            must be complete), or values so large that their squares overflow ``dtype``.
+    """
     if isinstance(sequences, Tensor):
+        check_tensor(sequences, name)
         if sequences.dim() == 2:
             sequences = [sequences]
         elif sequences.dim() == 3:
             sequences = list(sequences)
         else:
-            raise ValueError(f"{name} must be a list of [T, D] tensors, got a tensor of shape "
-                             f"{tuple(sequences.shape)}")
+            raise ValueError(f"{name} must be a list of [T, D] tensors (or one [T, D] or "
+                             f"[S, T, D] tensor), got a tensor of shape {list(sequences.shape)}")
+    if isinstance(sequences, (str, bytes, dict)) or not hasattr(sequences, "__iter__"):
+        raise TypeError(f"{name} must be a list of [T, D] tensors, got {type(sequences).__name__}")
     sequences = list(sequences)
     if len(sequences) == 0:
         raise ValueError(f"{name} is empty: expected at least one [T, D] sequence")
     out = []
     for i, s in enumerate(sequences):
-        if not isinstance(s, Tensor):
-            raise TypeError(f"{name}[{i}] must be a torch.Tensor [T, D], got {type(s).__name__}")
-        if s.dim() != 2:
-            raise ValueError(f"{name}[{i}] must have shape [T, D], got {tuple(s.shape)}")
+        check_float_tensor(s, f"{name}[{i}]", ndim=2, shape="[T, D]")
         if s.shape[0] < 1:
             raise ValueError(f"{name}[{i}] has 0 frames: every sequence needs at least one")
-        if not s.is_floating_point():
-            raise TypeError(f"{name}[{i}] must be a floating tensor, got {s.dtype}")
+        if s.shape[1] < 1:
+            raise ValueError(f"{name}[{i}] has D = 0: every frame needs at least one value")
         if dim is not None and s.shape[1] != dim:
             raise ValueError(f"{name}[{i}] has D = {s.shape[1]}, expected D = {dim}")
         dim = s.shape[1]
-        if not torch.isfinite(s).all():
-            raise ValueError(f"{name}[{i}] contains NaN or inf (training data must be complete)")
+        check_finite(s, f"{name}[{i}]")
+        check_data_scale(s, f"{name}[{i}]", dtype)
         out.append(s)
     return out
-
-
-
-def check_stochastic(p: Tensor, name: str, atol: float | None = None) -> None:
-    """Non-negative and summing to 1 along the last dim (else ValueError naming ``name``)."""
-    if atol is None:
-        atol = 1e-6 if p.dtype == torch.float64 else 1e-4
-    if bool((p < 0).any()):
-        raise ValueError(f"{name} has negative probabilities")
-    s = p.sum(-1)
-    if not bool(torch.allclose(s, torch.ones_like(s), atol=atol, rtol=0)):
-        raise ValueError(f"{name} must sum to 1 along its last dimension (max error "
-                         f"{float((s - 1).abs().max()):.3g})")
-
-
-def check_covars(c: Tensor, name: str) -> None:
-    """Symmetric positive definite ``[..., D, D]`` (else ValueError naming ``name``)."""
-    tol = 1e-8 if c.dtype == torch.float64 else 1e-4
-    scale = c.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(1e-30)
-    if bool(((c - c.transpose(-1, -2)).abs() > tol * scale).any()):
-        raise ValueError(f"{name} must be symmetric")
-    _, info = torch.linalg.cholesky_ex(c)
-    if bool((info != 0).any()):
-        raise ValueError(f"{name} must be positive definite ({int((info != 0).sum())} matrices "
-                         f"are not)")
 
 
 # ----------------------------------------------------------------------------- layout
@@ -196,7 +193,7 @@ def own_component_log_prob(X: Tensor, means: Tensor, covars: Tensor) -> Tensor:
 
 # ----------------------------------------------------------------------------- E-step / M-step
 
-STAT_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames")
+STAT_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames", "shift")
 
 
 def _band_offsets(transmat: Tensor) -> list[int] | None:
@@ -252,8 +249,14 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     Returns:
         Additive statistics: ``start [K, N]`` (sum of gamma at t = 0), ``trans [K, N, N]``
         (expected transition counts), ``post [K, N, M]`` (sum of component responsibilities r),
-        ``sum_x [K, N, M, D]`` (sum r x), ``sum_xx [K, N, M, D, D]`` (sum r x x^T),
-        ``loglik [K]`` (total log-likelihood per symbol), ``n_seq [K]``, ``n_frames [K]``.
+        ``sum_x [K, N, M, D]`` (sum r (x - shift)), ``sum_xx [K, N, M, D, D]``
+        (sum r (x - shift)(x - shift)^T), ``loglik [K]`` (total log-likelihood per symbol),
+        ``n_seq [K]``, ``n_frames [K]``, and ``shift [K, D]``, the mean of each symbol's
+        component means. The moments are taken about ``shift``, a function of the parameters
+        only (the same for every minibatch, so the sums stay additive), which keeps the
+        covariance ``sum_xx / n - (sum_x / n)(sum_x / n)^T`` accurate under any constant offset
+        of the data; uncentred moments would lose every digit once the offset's square dwarfs
+        the variance.
     """
     S, T, K, D = X.shape
     N, M = weights.shape[1], weights.shape[2]
@@ -297,30 +300,59 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     sxxc = torch.zeros(K, C, D, D, dtype=X.dtype, device=X.device)
     sxxc[..., iu, ju] = tri
     sxxc[..., ju, iu] = tri
-    # back to uncentred (additive, centre-free) statistics
-    c = centre[:, None]                                                    # [K, 1, D]
-    outer = sxc[..., :, None] * c[..., None, :]
-    sum_xx = (sxxc + outer + outer.transpose(-1, -2)
-              + post[..., None, None] * (c[..., :, None] * c[..., None, :]))
-    sum_x = sxc + post[..., None] * c
     return {
         "start": gamma[:, 0].sum(0),
         "trans": trans,
         "post": post.view(K, N, M),
-        "sum_x": sum_x.view(K, N, M, D),
-        "sum_xx": sum_xx.view(K, N, M, D, D),
+        "sum_x": sxc.reshape(K, N, M, D),
+        "sum_xx": sxxc.view(K, N, M, D, D),
         "loglik": loglik.sum(0),
         "n_seq": has.sum(0).to(X.dtype),
         "n_frames": lengths.sum(0).to(X.dtype),
+        "shift": centre,
     }
 
 
 def sum_stats(*stats: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Add statistics dicts (minibatches; ``torch.distributed.all_reduce`` does the same per key)."""
+    """Add statistics dicts (minibatches; ``torch.distributed.all_reduce`` does the same per key,
+    except ``shift``, which every part computed from the same parameters shares).
+
+    Raises:
+        ValueError: no statistics, or parts whose ``shift`` differs (computed from different
+            parameters).
+    """
+    if not stats:
+        raise ValueError("sum_stats needs at least one statistics dict")
     out = {k: v.clone() for k, v in stats[0].items()}
-    for s in stats[1:]:
+    for i, s in enumerate(stats[1:], 1):
         for k in out:
+            if k == "shift":
+                if not torch.equal(out[k], s[k]):
+                    raise ValueError(f"stats[{i}] has another shift than stats[0]: statistics "
+                                     f"can only be added when computed from the same parameters")
+                continue
             out[k] = out[k] + s[k]
+    return out
+
+
+def _project_psd(cov: Tensor, reg_covar: float) -> Tensor:
+    """``cov + reg_covar I`` with a positive definite guarantee.
+
+    In exact arithmetic ``cov`` (a weighted sample covariance) is positive semi-definite; the
+    rare matrix that rounding leaves with an eigenvalue below ``-reg_covar / 2`` has its negative
+    eigenvalues set to 0 first, so every result has eigenvalues >= ``reg_covar / 2`` (>=
+    ``reg_covar`` for a projected one). Matrices that need no projection are returned bit for bit.
+    """
+    D = cov.shape[-1]
+    eye = torch.eye(D, dtype=cov.dtype, device=cov.device)
+    out = cov + reg_covar * eye
+    _, info = torch.linalg.cholesky_ex(cov + (0.5 * reg_covar) * eye)
+    bad = info != 0
+    if bool(bad.any()):
+        c = cov[bad]
+        ev, V = torch.linalg.eigh(c)
+        fixed = (V * ev.clamp_min(0.0)[..., None, :]) @ V.transpose(-1, -2)
+        out[bad] = 0.5 * (fixed + fixed.transpose(-1, -2)) + reg_covar * eye
     return out
 
 
@@ -331,14 +363,28 @@ def m_step(stats: dict[str, Tensor], startprob: Tensor, transmat: Tensor, weight
 
     The current parameters are only used where the statistics carry no information (a state
     never visited, a component with zero responsibility): those keep their previous values, so
-    degenerate data never produces NaN. ``reg_covar`` is added to every covariance diagonal.
-    ``update`` picks what is re-estimated, like hmmlearn's ``params`` (s, t, w, m, c).
+    degenerate data never produces NaN. ``reg_covar`` is added to every covariance diagonal
+    and every new covariance is positive definite (see :func:`_project_psd`; with
+    ``reg_covar = 0``, the exact ML step, semi-definite). ``update`` picks what is
+    re-estimated, like hmmlearn's ``params`` (s, t, w, m, c); covariances re-estimated with
+    the means held fixed are taken about those fixed means (the ML covariance given them).
+
+    Args:
+        stats: from :func:`e_step` (or :func:`sum_stats`).
+        startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
+        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``: the current parameters.
+        reg_covar: >= 0.  update: letters from ``"stmcw"``.
 
     Returns:
         ``(startprob, transmat, weights, means, covars)``.
+
+    Raises:
+        ValueError / TypeError: ``reg_covar`` negative, NaN or inf; ``update`` not letters of
+            ``"stmcw"``.
     """
+    reg_covar = check_number(reg_covar, "reg_covar", low=0.0)
+    check_update(update)
     dt = means.dtype
-    eye = torch.eye(means.shape[-1], dtype=dt, device=means.device)
     if "s" in update:
         tot = stats["start"].sum(-1, keepdim=True)
         startprob = torch.where(tot > _TINY, stats["start"] / tot.clamp_min(_TINY), startprob)
@@ -351,13 +397,19 @@ def m_step(stats: dict[str, Tensor], startprob: Tensor, transmat: Tensor, weight
         weights = torch.where(tot > _TINY, post / tot.clamp_min(_TINY), weights)
     ok = (post > 1e-10 * post.sum((-1, -2), keepdim=True).clamp_min(_TINY)) & (post > _TINY)
     n = post.clamp_min(_TINY)[..., None]
-    new_means = stats["sum_x"] / n
+    shift = stats["shift"].to(dt)[:, None, None, :]                        # [K, 1, 1, D]
+    d = stats["sum_x"] / n                                                 # new mean - shift
     if "c" in update:
-        cov = stats["sum_xx"] / n[..., None] - new_means[..., :, None] * new_means[..., None, :]
-        cov = 0.5 * (cov + cov.transpose(-1, -2)) + reg_covar * eye
+        if "m" not in update:          # about the fixed means: ML given them
+            d_fix = d - (means - shift)
+            extra = d_fix[..., :, None] * d_fix[..., None, :]
+        else:
+            extra = 0.0
+        cov = stats["sum_xx"] / n[..., None] - d[..., :, None] * d[..., None, :] + extra
+        cov = _project_psd(0.5 * (cov + cov.transpose(-1, -2)), reg_covar)
         covars = torch.where(ok[..., None, None], cov, covars)
     if "m" in update:
-        means = torch.where(ok[..., None], new_means, means)
+        means = torch.where(ok[..., None], shift + d, means)
     return startprob, transmat, weights, means, covars
 
 
@@ -484,50 +536,112 @@ def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: 
 
 # ----------------------------------------------------------------------------- EM loop
 
+def _nonfinite_cause(X: Tensor, lengths: Tensor, params, it: int, reg_covar: float) -> str:
+    """Why an E-step gave a non-finite log-likelihood, for the error message."""
+    valid = torch.arange(X.shape[1], device=X.device)[None, :, None] < lengths[:, None, :]
+    amax = float(torch.where(valid[..., None], X.abs(), torch.zeros((), dtype=X.dtype,
+                                                                    device=X.device)).max())
+    covars = params[4]
+    ev = torch.linalg.eigvalsh(0.5 * (covars + covars.transpose(-1, -2)))
+    lo, hi = float(ev[..., 0].min()), float(ev[..., -1].max())
+    return (f"EM's log-likelihood is not finite at iteration {it}: the data reach "
+            f"{amax:.3g} in magnitude (limit {data_limit(X.dtype):.2g} in {X.dtype}) and the "
+            f"covariances' eigenvalues span [{lo:.3g}, {hi:.3g}] with reg_covar = {reg_covar:g}; "
+            f"rescale the data or raise reg_covar")
+
+
 def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
            tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
            update: str = "stmcw", desc: str = "EM"):
     """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
 
+    Each iteration evaluates the current parameters (E-step) and, unless it stops, re-estimates
+    them (M-step). It stops when
+
+    - the total log-likelihood gain is below ``tol * |previous|`` (``"tolerance"``: converged),
+    - the log-likelihood decreased (``"decrease"``: not converged; EM's fixed-point map then
+      works against the likelihood, through rounding or the ``reg_covar`` term),
+    - or ``n_iter`` M-steps are done (``"n_iter"``: the last parameters are still evaluated).
+
+    A change within rounding (``64 eps |loglik|``) counts as no change. The parameters returned
+    are always the best iterate of the history, never worse than any evaluated one.
+
     Args:
-        params: initial ``(startprob, transmat, weights, means, covars)`` stacked over K.
-        tol: stop when the total log-likelihood gain is below ``tol * |loglik|`` (relative).
+        params: initial ``(startprob, transmat, weights, means, covars)`` stacked over K
+            (``[K, N]``, ``[K, N, N]``, ``[K, N, M]``, ``[K, N, M, D]``, ``[K, N, M, D, D]``).
+        n_iter: most M-steps (an integer >= 0; 0 evaluates the initial parameters only).
+        tol: relative tolerance (``-inf``: never stop on it).
+        reg_covar: > 0, added to every covariance diagonal.
+        update: letters of ``"stmcw"``, the parameters re-estimated.
 
     Returns:
-        ``(params, history, per_symbol_history, converged)``: history is the total
-        log-likelihood at the start of every iteration (as hmmlearn's ``monitor_.history``),
-        per_symbol_history ``[iterations, K]``.
+        ``(params, history, per_symbol_history, info)``: ``history[i]`` is the total
+        log-likelihood of the parameters after ``i`` M-steps (``history[0]``: the initial ones;
+        hmmlearn's ``monitor_.history`` holds the same values without the last), so it has up to
+        ``n_iter + 1`` entries; ``per_symbol_history [len(history), K]``; ``info`` a dict with
+        ``converged`` (True only when the tolerance was met without a decrease),
+        ``stop_reason`` (``"tolerance"``, ``"decrease"`` or ``"n_iter"``), ``best_iteration``
+        (the index into ``history`` of the returned parameters), ``best_log_likelihood``
+        (``history[best_iteration]``, the maximum) and ``n_iterations`` (M-steps done).
+
+    Raises:
+        TypeError / ValueError: ``n_iter`` not an integer >= 0, ``tol`` NaN, ``reg_covar`` not a
+            finite number > 0, ``update`` not letters of ``"stmcw"``, or an E-step whose
+            log-likelihood is not finite (the message gives the data's magnitude and the
+            covariances' eigenvalue range).
     """
-    startprob, transmat, weights, means, covars = params
-    K = startprob.shape[0]
-    X, lengths = pad_by_symbol(sequences, symbols, K, dtype=means.dtype, device=means.device)
+    n_iter = check_n_iter(n_iter)
+    tol = check_tol(tol)
+    reg_covar = check_reg_covar(reg_covar)
+    check_update(update)
+    K = params[0].shape[0]
+    X, lengths = pad_by_symbol(sequences, symbols, K, dtype=params[3].dtype,
+                               device=params[3].device)
+    noise = 64.0 * torch.finfo(X.dtype).eps
     history: list[float] = []
     per_symbol: list[Tensor] = []
-    converged = False
+    best, best_it, stop = params, 0, "n_iter"
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=n_iter, desc=desc, leave=False)
+        bar = tqdm(total=n_iter + 1, desc=desc, leave=False)
     try:
-        for it in range(n_iter):
-            stats = e_step(X, lengths, startprob, transmat, weights, means, covars)
-            ll = float(stats["loglik"].sum())
+        for it in range(n_iter + 1):
+            try:
+                stats = e_step(X, lengths, *params)
+                ll = float(stats["loglik"].sum())
+            except ValueError as e:
+                raise ValueError(_nonfinite_cause(X, lengths, params, it, reg_covar)
+                                 + f" ({e})") from None
             if not math.isfinite(ll):
-                raise FloatingPointError(f"EM log-likelihood became {ll} at iteration {it}")
+                raise ValueError(_nonfinite_cause(X, lengths, params, it, reg_covar))
             per_symbol.append(stats["loglik"].detach().cpu())
-            prev = history[-1] if history else None
             history.append(ll)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loglik=f"{ll:.6g}")
-            if prev is not None and ll - prev < tol * abs(prev):
-                converged = True
+            if it == 0:
+                best, best_it = params, 0
+            else:
+                best_ll = history[best_it]
+                gain = ll - best_ll
+                if abs(gain) <= noise * abs(best_ll):
+                    gain = 0.0
+                if gain < 0:
+                    stop = "decrease"
+                    break
+                if ll >= best_ll:
+                    best, best_it = params, it
+                if gain < tol * abs(history[it - 1]):
+                    stop = "tolerance"
+                    break
+            if it == n_iter:
                 break
-            startprob, transmat, weights, means, covars = m_step(
-                stats, startprob, transmat, weights, means, covars, reg_covar=reg_covar,
-                update=update)
+            params = m_step(stats, *params, reg_covar=reg_covar, update=update)
     finally:
         if bar is not None:
             bar.close()
-    hist_k = torch.stack(per_symbol) if per_symbol else torch.zeros(0, K)
-    return (startprob, transmat, weights, means, covars), history, hist_k, converged
+    hist_k = torch.stack(per_symbol)
+    info = {"converged": stop == "tolerance", "stop_reason": stop, "best_iteration": best_it,
+            "best_log_likelihood": history[best_it], "n_iterations": len(history) - 1}
+    return best, history, hist_k, info

@@ -23,10 +23,13 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .em import (allowed_transitions, check_covars, check_sequences, check_stochastic,
-                 check_topology, fit_em, init_params, min_frames)
-from .gaussian import cholesky_safe, gmm_component_log_prob, gmm_log_prob
+from .checks import (check_bool_tensor, check_float_dtype, check_int, check_lengths,
+                     check_tensor)
+from .em import allowed_transitions, check_sequences, check_topology, fit_em, init_params, min_frames
+from .gaussian import gmm_component_log_prob, gmm_log_prob
 from .inference import log_likelihood, viterbi
+from .validate import (as_param_tensor, check_covars, check_data_scale, check_n_iter,
+                       check_reg_covar, check_stochastic, check_tol, check_update)
 
 GENERATION_METHODS = ("mean", "responsibility", "conditional")
 
@@ -38,49 +41,39 @@ def check_observations(x: Tensor, mask: Tensor | None, lengths, dim: int, params
     """Validate a batch against models of dimension ``dim`` whose parameters are like ``params``.
 
     Args:
-        x: ``[B, T, D]`` floating point on ``params``' device (NaN/inf allowed only where
-            ``mask`` is False or beyond ``lengths``).
+        x: ``[B, T, D]`` real floating point on ``params``' device (NaN/inf allowed only where
+            ``mask`` is False or beyond ``lengths``); cast to ``params``' dtype.
         mask: ``[B, T, D]`` bool (True = observed) or None.
-        lengths: ``[B]`` integers in ``[1, T]`` or None.
+        lengths: ``[B]`` integers in ``[1, T]`` (a tensor or a list of ints) or None.
         owner: how error messages name the models (e.g. ``"the symbols (space 'image')"``).
 
     Returns:
         ``(x, mask, lengths)``: ``x`` in ``params``' dtype with non-finite unobserved entries set
         to 0, ``mask`` None when everything is observed, ``lengths`` long or None.
+
+    Raises:
+        TypeError: ``x`` not a real floating tensor (complex, integer, bool), a non-bool mask,
+            float or bool lengths.
+        ValueError: wrong shape, device or D; NaN or inf where observed; observed values so
+            large that their squares overflow ``params``' dtype; lengths out of ``[1, T]``.
     """
-    if not isinstance(x, Tensor):
-        raise TypeError(f"x must be a torch.Tensor [B, T, D], got {type(x).__name__}")
-    if x.dim() != 3:
-        raise ValueError(f"x must have shape [B, T, D], got {list(x.shape)}")
+    check_tensor(x, "x", ndim=3, shape="[B, T, D]")
+    if not x.is_floating_point():
+        raise TypeError(f"x must be a floating-point tensor [B, T, D], got dtype {x.dtype}")
     B, T, D = x.shape
     if D != dim:
         raise ValueError(f"x has D = {D} but {owner} have D = {dim}")
-    if not x.is_floating_point():
-        raise TypeError(f"x must be floating point, got {x.dtype}")
     if x.device != params.device:
         raise ValueError(f"x is on {x.device} but {owner} are on {params.device}")
     if T < 1 or B < 1:
         raise ValueError(f"x must have B >= 1 and T >= 1, got {list(x.shape)}")
     if lengths is not None:
-        lengths = torch.as_tensor(lengths, device=x.device)
-        if lengths.dtype.is_floating_point or lengths.dtype == torch.bool:
-            raise TypeError(f"lengths must be integers, got {lengths.dtype}")
-        if tuple(lengths.shape) != (B,):
-            raise ValueError(f"lengths must have shape [B] = [{B}], got {list(lengths.shape)}")
-        if bool((lengths < 1).any()) or bool((lengths > T).any()):
-            raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got min "
-                             f"{int(lengths.min())}, max {int(lengths.max())}")
-        lengths = lengths.long()
+        lengths = check_lengths(lengths, B, T, x.device)
         valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
     else:
         valid = None
     if mask is not None:
-        if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
-            raise TypeError(f"mask must be a bool tensor [B, T, D] (True = observed), got "
-                            f"{getattr(mask, 'dtype', type(mask).__name__)}")
-        if tuple(mask.shape) != (B, T, D):
-            raise ValueError(f"mask must have shape [B, T, D] = [{B}, {T}, {D}], got "
-                             f"{list(mask.shape)}")
+        check_bool_tensor(mask, "mask", shape=(B, T, D), like="x")
         if mask.device != x.device:
             raise ValueError(f"mask is on {mask.device} but x is on {x.device}")
         bad = ~torch.isfinite(x) & mask
@@ -99,7 +92,24 @@ def check_observations(x: Tensor, mask: Tensor | None, lengths, dim: int, params
             x = torch.where(keep, x, torch.zeros_like(x))
     if mask is not None and bool(mask.all()):
         mask = None
-    return x.to(params.dtype), mask, lengths
+    x = x.to(params.dtype)
+    seen = mask
+    if valid is not None:
+        seen = valid[..., None] if seen is None else seen & valid[..., None]
+    check_data_scale(x, "x", params.dtype, where=seen)
+    return x, mask, lengths
+
+
+def unobserved(mask: Tensor | None, lengths: Tensor | None, B: int, T: int) -> Tensor | None:
+    """Bool ``[B]``: sequences with no observed value inside their lengths (every frame wholly
+    masked), or None when there is none. Their log-likelihood is exactly 0 (log p of nothing)."""
+    if mask is None:
+        return None
+    seen = mask.any(-1)                                                    # [B, T]
+    if lengths is not None:
+        seen = seen & (torch.arange(T, device=mask.device)[None, :] < lengths[:, None])
+    none = ~seen.any(-1)
+    return none if bool(none.any()) else None
 
 
 def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Tensor,
@@ -115,10 +125,15 @@ def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Ten
         missing: ``"marginal"`` or ``"paper"`` (see :mod:`torchmimesis.gaussian`).
 
     Returns:
-        ``[B, K]`` log p(x | lambda_k).
+        ``[B, K]`` log p(x | lambda_k); exactly 0 for a sequence with no observed value (a
+        wholly masked frame contributes 0, see :mod:`torchmimesis.gaussian`).
     """
     log_b = gmm_log_prob(x, weights, means, covars, mask=mask, missing=missing)
-    return log_likelihood(log_b, torch.log(startprob), torch.log(transmat), lengths)
+    ll = log_likelihood(log_b, torch.log(startprob), torch.log(transmat), lengths)
+    none = unobserved(mask, lengths, x.shape[0], x.shape[1])
+    if none is not None:          # exactly 0 rather than the rounding of a sum of ones
+        ll = torch.where(none[:, None], torch.zeros((), dtype=ll.dtype, device=ll.device), ll)
+    return ll
 
 
 def decode(x: Tensor, mask: Tensor | None, lengths: Tensor | None, symbol: Tensor,
@@ -209,10 +224,16 @@ def sample_hmm(startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tens
 
     Returns:
         ``x [T, D]`` and ``states [T]`` (long). Random numbers are drawn on the CPU from
-        ``generator`` (same generator state -> same sample on every device).
+        ``generator`` (same generator state -> same sample on every device). Each output is
+        ``mu + L z`` with ``L`` the covariance's own Cholesky factor: no jitter is ever added.
+
+    Raises:
+        TypeError / ValueError: ``n_frames`` not an integer >= 1; a covariance on the sampled
+            path that is not positive definite.
     """
-    if not isinstance(n_frames, int) or n_frames < 1:
-        raise ValueError(f"n_frames must be an int >= 1, got {n_frames!r}")
+    n_frames = check_int(n_frames, "n_frames", low=1)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
     dev, dt = means.device, means.dtype
     D = means.shape[-1]
     pi = startprob.detach().cpu().double()
@@ -228,7 +249,10 @@ def sample_hmm(startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tens
         comps[t] = int(torch.multinomial(W[s], 1, generator=generator))
     z = torch.randn(n_frames, D, generator=generator, dtype=torch.float64).to(device=dev, dtype=dt)
     states, comps = states.to(dev), comps.to(dev)
-    L = cholesky_safe(covars[states, comps])
+    L, info = torch.linalg.cholesky_ex(covars[states, comps])
+    if bool((info != 0).any()):
+        raise ValueError("covars must be positive definite to sample from (Cholesky fails for a "
+                         "component on the sampled path)")
     x = means[states, comps] + (L @ z[..., None])[..., 0]
     return x, states
 
@@ -267,8 +291,8 @@ def expected_state_path(startprob: Tensor, transmat: Tensor, n_frames: int | Non
     durs = [d if math.isfinite(d) else fill for d in durs]
     total = sum(durs)
     target = total if n_frames is None else float(n_frames)
-    if n_frames is not None and (not isinstance(n_frames, int) or n_frames < 1):
-        raise ValueError(f"n_frames must be an int >= 1, got {n_frames!r}")
+    if n_frames is not None:
+        check_int(n_frames, "n_frames", low=1)
     # integer durations by cumulative rounding (sum is exact)
     edges = [round(target * sum(durs[: i + 1]) / total) for i in range(len(durs))]
     edges = [max(1, e) for e in edges] if n_frames is None else edges
@@ -290,13 +314,18 @@ class GaussianMixtureHMM(nn.Module):
 
     Parameters are buffers, read and set with hmmlearn's names without the trailing underscore:
     ``.startprob [N]``, ``.transmat [N, N]``, ``.weights [N, M]``, ``.means [N, M, D]``,
-    ``.covars [N, M, D, D]``.
+    ``.covars [N, M, D, D]``. They are validated wherever they enter (:meth:`set_params`,
+    :meth:`from_params`, ``load_state_dict``): finite, stochastic ``startprob``, ``transmat``
+    rows and ``weights``, symmetric positive definite ``covars``.
 
     Args:
-        n_states: N.  n_mix: M.  dim: D.
+        n_states: N.  n_mix: M.  dim: D (integers >= 1).
         topology: ``"left-to-right"`` (transitions ``i -> i..i+max_jump``) or ``"ergodic"``.
         max_jump: largest forward jump of the left-to-right topology.
-        dtype, device: of the parameters.
+        dtype: float32 or float64.  device: of the parameters.
+
+    After :meth:`fit`: ``.fit_history`` (log-likelihood of the parameters after each M-step),
+    ``.converged`` and ``.fit_info`` (see :meth:`fit`).
 
     Example:
         >>> hmm = GaussianMixtureHMM(5, 2, 3).fit([torch.randn(40, 3, dtype=torch.float64)],
@@ -309,9 +338,10 @@ class GaussianMixtureHMM(nn.Module):
                  max_jump: int = 1, dtype=torch.float64, device="cpu"):
         super().__init__()
         check_topology(topology, max_jump, n_states)
-        for name, v in (("n_mix", n_mix), ("dim", dim)):
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        check_int(n_mix, "n_mix", low=1)
+        check_int(dim, "dim", low=1)
+        check_float_dtype(dtype)
+        n_states, n_mix, dim, max_jump = int(n_states), int(n_mix), int(dim), int(max_jump)
         self.n_states, self.n_mix, self.dim = n_states, n_mix, dim
         self.topology, self.max_jump = topology, max_jump
         N, M, D = n_states, n_mix, dim
@@ -329,51 +359,68 @@ class GaussianMixtureHMM(nn.Module):
         self.register_buffer("covars", torch.eye(D, **f).expand(N, M, D, D).clone())
         self.fit_history: list[float] = []
         self.converged = False
+        self.fit_info: dict = {}
 
     # -- construction
     @classmethod
     def from_params(cls, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
                     covars: Tensor, topology: str | None = None, max_jump: int = 1
                     ) -> "GaussianMixtureHMM":
-        """Build from parameters (hmmlearn shapes). The topology tag is inferred from the zeros
-        of ``transmat`` when not given (it only matters for re-fitting's initialization)."""
+        """Build from parameters (hmmlearn shapes; checked as in :meth:`set_params`). The
+        topology tag is inferred from the zeros of ``transmat`` when not given (it only matters
+        for re-fitting's initialization)."""
         means = torch.as_tensor(means)
+        if means.is_complex() or not means.is_floating_point():
+            raise TypeError(f"means must be a float32 or float64 tensor [N, M, D], got dtype "
+                            f"{means.dtype}")
         if means.dim() != 3:
-            raise ValueError(f"means must have shape [N, M, D], got {tuple(means.shape)}")
+            raise ValueError(f"means must have shape [N, M, D], got {list(means.shape)}")
         N, M, D = means.shape
-        f = dict(dtype=means.dtype, device=means.device)
+        f = dict(dtype=check_float_dtype(means.dtype, "means' dtype"), device=means.device)
         if topology is None:
-            tm = torch.as_tensor(transmat)
+            tm = as_param_tensor(transmat, "transmat", (N, N), means.dtype, "cpu")
             topology = "ergodic" if bool((torch.tril(tm, -1) > 0).any()) else "left-to-right"
             if topology == "left-to-right" and N > 1:
                 d = torch.arange(N)[None, :] - torch.arange(N)[:, None]
-                nz = (tm.cpu() > 0) & (d > 0)
+                nz = (tm > 0) & (d > 0)
                 max_jump = max(1, int(d[nz].max()) if nz.any() else 1)
         hmm = cls(N, M, D, topology=topology, max_jump=max_jump, **f)
         hmm.set_params(startprob, transmat, weights, means, covars)
         return hmm
 
-    def set_params(self, startprob, transmat, weights, means, covars) -> "GaussianMixtureHMM":
-        """Set all parameters (checked) from tensors or arrays of hmmlearn's shapes."""
+    def _checked(self, startprob, transmat, weights, means, covars) -> dict:
         f = dict(dtype=self.means.dtype, device=self.means.device)
         N, M, D = self.n_states, self.n_mix, self.dim
         vals = {}
         for name, v, shape in (("startprob", startprob, (N,)), ("transmat", transmat, (N, N)),
                                ("weights", weights, (N, M)), ("means", means, (N, M, D)),
                                ("covars", covars, (N, M, D, D))):
-            v = torch.as_tensor(v).to(**f)
-            if tuple(v.shape) != shape:
-                raise ValueError(f"{name} must have shape {list(shape)}, got {list(v.shape)}")
-            if not torch.isfinite(v).all():
-                raise ValueError(f"{name} contains NaN or inf")
-            vals[name] = v
+            vals[name] = as_param_tensor(v, name, shape, **f)
         check_stochastic(vals["startprob"], "startprob")
         check_stochastic(vals["transmat"], "transmat")
         check_stochastic(vals["weights"], "weights")
         check_covars(vals["covars"], "covars")
-        for k, v in vals.items():
+        return vals
+
+    def set_params(self, startprob, transmat, weights, means, covars) -> "GaussianMixtureHMM":
+        """Set all parameters from tensors or arrays of hmmlearn's shapes, checked: finite,
+        real, stochastic ``startprob [N]``, rows of ``transmat [N, N]`` and ``weights [N, M]``,
+        symmetric positive definite ``covars [N, M, D, D]`` (Cholesky succeeds).
+
+        Raises:
+            TypeError: complex or bool values.  ValueError: the first check that fails.
+        """
+        for k, v in self._checked(startprob, transmat, weights, means, covars).items():
             setattr(self, k, v.clone())
         return self
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        names = ("startprob", "transmat", "weights", "means", "covars")
+        if all(prefix + n in state_dict for n in names):
+            self._checked(*(state_dict[prefix + n] for n in names))
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
 
     def _stacked(self):
         return (self.startprob[None], self.transmat[None], self.weights[None], self.means[None],
@@ -386,18 +433,32 @@ class GaussianMixtureHMM(nn.Module):
         """Baum-Welch on a list of ``[T_i, D]`` sequences (one padded batch).
 
         Args:
-            sequences: list of ``[T_i, D]`` tensors (or one ``[T, D]`` / ``[B, T, D]`` tensor).
-            n_iter: maximum EM iterations.  tol: relative convergence tolerance.
+            sequences: list of ``[T_i, D]`` float32/float64 tensors, or one ``[T, D]`` tensor
+                (one sequence), or one ``[S, T, D]`` tensor (S sequences of equal length).
+            n_iter: most M-steps (integer >= 0).  tol: relative convergence tolerance.
             seed: seeds the k-means initialization (same seed -> same model).
-            progress: tqdm bar.  reg_covar: added to every covariance diagonal.
+            progress: tqdm bar.  reg_covar: > 0, added to every covariance diagonal.
             init: False starts from the current parameters (hmmlearn's ``init_params=""``).
-            update: which parameters EM re-estimates (hmmlearn's ``params``: s, t, w, m, c).
+            update: which parameters EM re-estimates (hmmlearn's ``params``: letters of
+                ``"stmcw"``).
 
         Returns:
-            self, with ``.fit_history`` (total log-likelihood at the start of each iteration)
-            and ``.converged``.
+            self, holding the best iterate of EM (never worse than any evaluated one), with
+            ``.fit_history`` (total log-likelihood of the parameters after 0, 1, ... M-steps),
+            ``.converged`` (True only when the tolerance was met without a decrease) and
+            ``.fit_info`` (``converged``, ``stop_reason``, ``best_iteration``,
+            ``best_log_likelihood``, ``n_iterations``; see :func:`torchmimesis.em.fit_em`).
+
+        Raises:
+            TypeError / ValueError: bad sequences (see :func:`torchmimesis.em.check_sequences`:
+                complex, integer, float16, NaN, values whose squares overflow), ``n_iter``,
+                ``tol``, ``reg_covar`` <= 0, ``update``, ``seed``, or sequences too short for a
+                left-to-right model.
         """
-        seqs = check_sequences(sequences, "sequences", self.dim)
+        n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
+        check_update(update)
+        seed = check_int(seed, "seed")
+        seqs = check_sequences(sequences, "sequences", self.dim, dtype=self.means.dtype)
         need = min_frames(self.n_states, self.topology, self.max_jump)
         shortest = min(s.shape[0] for s in seqs)
         if init and shortest < need:
@@ -413,12 +474,13 @@ class GaussianMixtureHMM(nn.Module):
                                  self.max_jump, seed=seed, reg_covar=reg_covar, **f)
         else:
             params = self._stacked()
-        params, hist, _, conv = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
+        params, hist, _, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                        reg_covar=reg_covar, progress=progress, update=update)
         for name, v in zip(("startprob", "transmat", "weights", "means", "covars"), params):
             setattr(self, name, v[0].clone())
         self.fit_history = hist
-        self.converged = conv
+        self.converged = info["converged"]
+        self.fit_info = info
         return self
 
     # -- inference

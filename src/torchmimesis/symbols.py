@@ -21,12 +21,15 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from .checks import check_choice, check_float_dtype, check_int
 from .convert import SPACES
-from .em import check_sequences, check_stochastic, check_topology, fit_em, init_params, min_frames
+from .em import check_sequences, check_topology, fit_em, init_params, min_frames
 from .files import atomic_write
 from .gaussian import gmm_log_prob
 from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
-                  expected_state_path, generate_along_path, sample_hmm, score)
+                  expected_state_path, generate_along_path, sample_hmm, score, unobserved)
+from .validate import (check_covars, check_n_iter, check_names, check_psd, check_reg_covar,
+                       check_stochastic, check_tol)
 
 FORMAT = "torchmimesis.ProtoSymbols"
 FORMAT_VERSION = 1
@@ -50,6 +53,19 @@ class ProtoSymbols(nn.Module):
 
     All parameters are buffers (``.to(device)`` moves them). Scoring, decoding and generation
     are the pure functions of :mod:`torchmimesis.hmm`; training is :mod:`torchmimesis.em`.
+
+    Every parameter is validated here (and by :meth:`load` and ``load_state_dict``): float32 or
+    float64 tensors of one dtype and device, finite, K, N, M, D >= 1, stochastic ``startprob``,
+    ``transmat`` rows and ``weights``; ``covars`` symmetric and positive definite, or, with a
+    ``noise_covar``, positive semi-definite with ``covars + noise_covar`` positive definite (a
+    converted set's covariances are singular where markers depend on fewer joints than their
+    coordinates); ``noise_covar`` symmetric positive semi-definite; ``joint_covars`` symmetric
+    positive definite; names distinct non-empty strings.
+
+    Raises:
+        TypeError: a parameter that is not a tensor, of another dtype or of an integer,
+            complex or half dtype; names that are not strings.
+        ValueError: the first other check that fails, naming the parameter.
     """
 
     def __init__(self, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
@@ -58,62 +74,23 @@ class ProtoSymbols(nn.Module):
                  joint_covars: Tensor | None = None, cross_covars: Tensor | None = None,
                  meta: dict | None = None):
         super().__init__()
-        if not isinstance(means, Tensor) or means.dim() != 4:
-            raise ValueError(f"means must be a tensor [K, N, M, D], got "
-                             f"{getattr(means, 'shape', type(means).__name__)}")
-        if not means.is_floating_point():
-            raise TypeError(f"means must be floating point, got {means.dtype}")
-        K, N, M, D = means.shape
-        f = dict(dtype=means.dtype, device=means.device)
-        req = {"startprob": (startprob, (K, N)), "transmat": (transmat, (K, N, N)),
-               "weights": (weights, (K, N, M)), "means": (means, (K, N, M, D)),
-               "covars": (covars, (K, N, M, D, D))}
-        for name, (v, shape) in req.items():
-            _check_tensor(v, name, shape, means)
-        check_stochastic(startprob, "startprob")
-        check_stochastic(transmat, "transmat")
-        check_stochastic(weights, "weights")
-        names = [str(n) for n in names]
-        if len(names) != K:
-            raise ValueError(f"names has {len(names)} entries, expected K = {K}")
-        if len(set(names)) != K:
-            raise ValueError(f"names must be distinct, got {names}")
-        if space not in SPACES:
-            raise ValueError(f"space must be one of {SPACES}, got {space!r}")
-        if noise_covar is not None:
-            _check_tensor(noise_covar, "noise_covar", (D, D), means)
-        J = None
-        if joint_means is not None:
-            if joint_means.dim() != 4 or tuple(joint_means.shape[:3]) != (K, N, M):
-                raise ValueError(f"joint_means must have shape [K, N, M, J] = [{K}, {N}, {M}, J], "
-                                 f"got {list(joint_means.shape)}")
-            J = joint_means.shape[-1]
-            _check_tensor(joint_means, "joint_means", (K, N, M, J), means)
-        if joint_covars is not None:
-            if J is None:
-                raise ValueError("joint_covars given without joint_means")
-            _check_tensor(joint_covars, "joint_covars", (K, N, M, J, J), means)
-        if cross_covars is not None:
-            if J is None:
-                raise ValueError("cross_covars given without joint_means")
-            _check_tensor(cross_covars, "cross_covars", (K, N, M, J, D), means)
-        if meta is not None:
-            try:
-                json.dumps(meta)
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"meta must be JSON-serialisable: {e}") from None
-        self.register_buffer("startprob", startprob.to(**f))
-        self.register_buffer("transmat", transmat.to(**f))
-        self.register_buffer("weights", weights.to(**f))
-        self.register_buffer("means", means)
-        self.register_buffer("covars", covars.to(**f))
-        for name, v in zip(_OPTIONAL, (noise_covar, joint_means, joint_covars, cross_covars)):
-            self.register_buffer(name, None if v is None else v.to(**f))
-        self.names = names
+        vals = _validated(startprob, transmat, weights, means, covars, names, space, noise_covar,
+                          joint_means, joint_covars, cross_covars, meta)
+        for name in ("startprob", "transmat", "weights", "means", "covars") + _OPTIONAL:
+            self.register_buffer(name, vals[name])
+        self.names = vals["names"]
         self.space = space
         self.meta = dict(meta) if meta else {}
         self.fit_history: list[float] = []
         self.fit_history_per_symbol: Tensor | None = None
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        get = lambda n: state_dict.get(prefix + n, getattr(self, n))  # noqa: E731
+        _validated(*(get(n) for n in ("startprob", "transmat", "weights", "means", "covars")),
+                   self.names, self.space, *(get(n) for n in _OPTIONAL), None)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -206,16 +183,33 @@ class ProtoSymbols(nn.Module):
         """Train one HMM per class, all K together in one batched EM pass per iteration.
 
         Args:
-            dataset: ``{name: [Tensor[T_i, D], ...]}`` (one D for every sequence).
-            n_states, n_mix: N and M.  topology, max_jump: see :class:`GaussianMixtureHMM`.
-            n_iter: maximum iterations.  tol: relative tolerance on the total log-likelihood.
-            seed: k-means seed (same seed -> same model).  reg_covar: added to covariance
-                diagonals.  progress: tqdm bar.  dtype/device: of the model (default float64,
-                the data's device).
+            dataset: ``{name: sequences}`` with non-empty string names; each class's
+                sequences are a list of ``[T_i, D]`` float32/float64 tensors, one ``[T, D]``
+                tensor (one sequence) or one ``[S, T, D]`` tensor (S sequences of equal
+                length); one D for every sequence.
+            n_states, n_mix: N and M (integers >= 1).  topology, max_jump: see
+                :class:`GaussianMixtureHMM`.
+            n_iter: most M-steps (integer >= 0).  tol: relative tolerance on the total
+                log-likelihood.
+            seed: k-means seed (same seed -> same model).  reg_covar: > 0, added to
+                covariance diagonals.  progress: tqdm bar.  dtype/device: of the model
+                (float32 or float64, default float64; default device: the data's).
 
         Returns:
-            ProtoSymbols with ``.fit_history`` (total log-likelihood per iteration) and
-            ``.fit_history_per_symbol [iterations, K]``.
+            ProtoSymbols holding the best iterate of EM (never worse than any evaluated
+            one), with ``.fit_history`` (total log-likelihood of the parameters after 0, 1,
+            ... M-steps) and ``.fit_history_per_symbol [len(fit_history), K]``. ``meta``
+            records the options and EM's outcome: ``converged`` (True only when the tolerance
+            was met without a decrease), ``stop_reason`` (``"tolerance"``, ``"decrease"`` or
+            ``"n_iter"``), ``best_iteration`` (index into ``fit_history`` of the returned
+            parameters), ``best_log_likelihood`` (the maximum of ``fit_history``),
+            ``n_iterations`` (M-steps done) and ``n_sequences`` per class.
+
+        Raises:
+            TypeError / ValueError: a dataset that is not a dict of such sequences (complex,
+                integer, float16, NaN, values whose squares overflow ``dtype``), options out
+                of range (``reg_covar <= 0``, ``n_iter < 0``, non-integer ``n_states``),
+                sequences too short for a left-to-right model, or an EM failure with its cause.
         """
         if not isinstance(dataset, dict):
             raise TypeError(f"dataset must be a dict {{name: [Tensor[T, D], ...]}}, got "
@@ -223,18 +217,23 @@ class ProtoSymbols(nn.Module):
         if len(dataset) == 0:
             raise ValueError("dataset is empty: expected at least one class")
         check_topology(topology, max_jump, n_states)
-        if not isinstance(n_mix, int) or n_mix < 1:
-            raise ValueError(f"n_mix must be an int >= 1, got {n_mix!r}")
-        names = list(dataset)
-        seqs, syms, D = [], [], None
+        check_int(n_mix, "n_mix", low=1)
+        n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
+        seed = check_int(seed, "seed")
+        check_float_dtype(dtype)
+        check_choice(space, "space", SPACES)
+        for key in dataset:
+            if not isinstance(key, str) or not key:
+                raise TypeError(f"dataset keys must be non-empty strings (the symbol names), "
+                                f"got {key!r} ({type(key).__name__})")
+        names = check_names(list(dataset), len(dataset), "dataset keys")
+        seqs, syms, D, counts = [], [], None, {}
         for k, name in enumerate(names):
             items = dataset[name]
-            if isinstance(items, Tensor) and items.dim() == 2:
-                items = [items]
-            if len(items) == 0:
+            if isinstance(items, (list, tuple)) and len(items) == 0:
                 raise ValueError(f"dataset[{name!r}] is empty: every class needs at least one "
                                  f"sequence")
-            cs = check_sequences(items, f"dataset[{name!r}]", D)
+            cs = check_sequences(items, f"dataset[{name!r}]", D, dtype=dtype)
             D = cs[0].shape[1]
             need = min_frames(n_states, topology, max_jump)
             short = min(s.shape[0] for s in cs)
@@ -246,16 +245,15 @@ class ProtoSymbols(nn.Module):
                     f"max_jump or topology='ergodic'")
             seqs += cs
             syms += [k] * len(cs)
+            counts[name] = len(cs)
         device = device if device is not None else seqs[0].device
         params = init_params(seqs, syms, len(names), n_states, n_mix, topology, max_jump,
                              seed=seed, reg_covar=reg_covar, dtype=dtype, device=device)
-        params, hist, hist_k, conv = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
+        params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                             reg_covar=reg_covar, progress=progress,
                                             desc=f"EM {len(names)} symbols")
         m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
-             "seed": seed, "reg_covar": reg_covar, "converged": conv,
-             "n_sequences": {n: len(dataset[n]) if not isinstance(dataset[n], Tensor) else 1
-                             for n in names}}
+             "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts}
         m.update(meta or {})
         out = cls(*params, names=names, space=space, meta=m)
         out.fit_history = hist
@@ -288,7 +286,8 @@ class ProtoSymbols(nn.Module):
             lengths: ``[B]`` in ``[1, T]``; frames beyond are padding and ignored.
 
         Returns:
-            ``[B, K]`` log p(x | lambda_k).
+            ``[B, K]`` log p(x | lambda_k); exactly 0 for every symbol on a sequence with no
+            observed value (the probability of observing nothing is 1).
         """
         x, mask, lengths = self._check_obs(x, mask, lengths)
         return score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
@@ -296,8 +295,25 @@ class ProtoSymbols(nn.Module):
 
     def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                   missing: str = "marginal") -> tuple[Tensor, Tensor]:
-        """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods."""
-        scores = self.log_likelihood(x, mask, lengths, missing=missing)
+        """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods.
+
+        Args: as :meth:`log_likelihood`.
+
+        Raises:
+            ValueError: a sequence with no observed value inside its length (mask False
+                everywhere): every symbol explains it equally, so no symbol can be recognized;
+                the message lists those sequences.
+        """
+        x, mask, lengths = self._check_obs(x, mask, lengths)
+        none = unobserved(mask, lengths, x.shape[0], x.shape[1])
+        if none is not None:
+            idx = none.nonzero().squeeze(-1).tolist()
+            shown = ", ".join(f"x[{i}]" for i in idx[:10]) + (" ..." if len(idx) > 10 else "")
+            raise ValueError(f"{len(idx)} sequence(s) have no observed value (mask is False on "
+                             f"every frame inside lengths): {shown}; a wholly unobserved "
+                             f"sequence cannot be recognized")
+        scores = score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
+                       self.scoring_covars(), missing=missing)
         return scores.argmax(-1), scores
 
     def _symbol_index(self, symbol, B: int, device) -> Tensor:
@@ -365,7 +381,14 @@ class ProtoSymbols(nn.Module):
 
         States from pi and A, components from c, outputs from (mu, Sigma) of the ``emit`` space
         (``"scored"``, ``"joint"``, or explicit ``means [K, N, M, D']`` and ``covars``).
-        Scored-space samples include ``noise_covar``.
+        Scored-space samples include ``noise_covar``. Every output is drawn with the
+        covariance's own Cholesky factor (validated at construction; explicit ``covars``
+        ``[K, N, M, D', D']`` are checked here): no jitter is ever added.
+
+        Raises:
+            ValueError / TypeError: an unknown symbol, ``n_frames`` not an integer >= 1,
+                ``emit`` unknown, explicit ``covars`` missing, of the wrong shape or not
+                symmetric positive definite.
         """
         k = self._symbol_index(symbol, 1, self.means.device)[0]
         mu, cov, _ = self._emit_params(emit, means, covars, None)
@@ -373,6 +396,12 @@ class ProtoSymbols(nn.Module):
             raise ValueError("sampling needs covars for the given means")
         if mu is self.means:
             cov = self.scoring_covars()
+        elif means is not None:
+            if not isinstance(cov, Tensor) or tuple(cov.shape) != tuple(mu.shape) + (mu.shape[-1],):
+                raise ValueError(f"covars must have shape {list(mu.shape) + [mu.shape[-1]]} "
+                                 f"(means' shape + [D']), got "
+                                 f"{list(getattr(cov, 'shape', [])) or type(cov).__name__}")
+            check_covars(cov, "covars")
         return sample_hmm(self.startprob[k], self.transmat[k], self.weights[k], mu[k], cov[k],
                           n_frames, generator)
 
@@ -454,31 +483,41 @@ class ProtoSymbols(nn.Module):
     def save(self, path) -> Path:
         """Write one safetensors file atomically (nothing is left behind on failure).
 
+        The bytes depend only on the model: metadata keys and tensors are written in sorted
+        order, so saving the same symbols twice (or after a load round trip) gives identical
+        files.
+
         Returns:
             The destination as a :class:`~pathlib.Path`.
         """
-        from safetensors.torch import save as st_save
         tensors = self._tensors()
         md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
               "names": json.dumps(self.names), "space": self.space,
-              "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}),
+              "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}, sort_keys=True),
               "dtype": str(self.means.dtype).replace("torch.", ""),
-              "meta": json.dumps(self.meta)}
-        blob = st_save(tensors, metadata=md)
-        md["data_sha256"] = hashlib.sha256(_data_section(blob)).hexdigest()
-        blob2 = st_save(tensors, metadata=md)
-        assert _data_section(blob2) == _data_section(blob)
-        return atomic_write(path, blob2)
+              "meta": json.dumps(self.meta, sort_keys=True)}
+        return atomic_write(path, _serialize(tensors, md))
 
     @classmethod
     def load(cls, path, device=None, dtype=None) -> "ProtoSymbols":
-        """Read a file written by :meth:`save` (never executes code).
+        """Read a file written by :meth:`save` (never executes code); the parameters are
+        validated as by the constructor.
+
+        Args:
+            path: the ``.safetensors`` file.
+            device: where to put the tensors (default: CPU).
+            dtype: ``torch.float32`` or ``torch.float64`` (default: the file's).
 
         Raises:
-            ValueError: truncated or corrupt file, not a ProtoSymbols file, or a format version
-                newer than this library reads.
+            TypeError: ``dtype`` is not float32 or float64.
+            ValueError: truncated or corrupt file, not a ProtoSymbols file, a format version
+                newer than this library reads, or parameters that are not a valid model; each
+                message starts with the path.
+            OSError: the file cannot be read.
         """
         from safetensors.torch import load as st_load
+        if dtype is not None:
+            check_float_dtype(dtype)
         path = Path(path)
         blob = path.read_bytes()
         header = _parse_header(blob, path)
@@ -513,12 +552,39 @@ class ProtoSymbols(nn.Module):
         if dtype is not None:
             f["dtype"] = dtype
         tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
+        if "startprob" not in tensors or not all(
+                k in tensors for k in ("transmat", "weights", "means", "covars")):
+            raise ValueError(f"{path}: corrupt file (a model tensor is missing)")
         try:
             return cls(tensors["startprob"], tensors["transmat"], tensors["weights"],
                        tensors["means"], tensors["covars"], names, space=space,
                        **{n: tensors.get(n) for n in _OPTIONAL}, meta=meta)
-        except (ValueError, TypeError, KeyError) as e:
-            raise ValueError(f"{path}: corrupt file ({e})") from None
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{path}: the file's parameters are not a valid model ({e})") from None
+
+
+def _serialize(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
+    """The safetensors bytes of ``tensors`` (float32/float64, CPU, contiguous) with
+    ``metadata`` and the SHA-256 of the data section, in one canonical layout: tensors in
+    sorted name order, the header JSON with sorted keys, padded with spaces to 8 bytes."""
+    codes = {torch.float64: "F64", torch.float32: "F32"}
+    header: dict = {}
+    chunks, off = [], 0
+    for name in sorted(tensors):
+        t = tensors[name]
+        if t.dtype not in codes:
+            raise TypeError(f"{name} must be float32 or float64 to be saved, got {t.dtype}")
+        raw = t.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        header[name] = {"dtype": codes[t.dtype], "shape": list(t.shape),
+                        "data_offsets": [off, off + len(raw)]}
+        chunks.append(raw)
+        off += len(raw)
+    data = b"".join(chunks)
+    md = dict(metadata, data_sha256=hashlib.sha256(data).hexdigest())
+    header["__metadata__"] = {k: md[k] for k in sorted(md)}
+    h = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    h += b" " * (-len(h) % 8)
+    return struct.pack("<Q", len(h)) + h + data
 
 
 def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
@@ -533,6 +599,71 @@ def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
         raise ValueError(f"{name} is on {v.device}, expected {ref.device} (as means)")
     if not bool(torch.isfinite(v).all()):
         raise ValueError(f"{name} contains NaN or inf")
+
+
+def _validated(startprob, transmat, weights, means, covars, names, space, noise_covar,
+               joint_means, joint_covars, cross_covars, meta) -> dict:
+    """The checked parameters of a :class:`ProtoSymbols` (see its docstring for the rules)."""
+    if not isinstance(means, Tensor) or means.dim() != 4:
+        raise ValueError(f"means must be a tensor [K, N, M, D], got "
+                         f"{list(means.shape) if isinstance(means, Tensor) else type(means).__name__}")
+    if means.is_complex() or means.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"means must be a float32 or float64 tensor, got dtype {means.dtype}")
+    K, N, M, D = means.shape
+    if min(K, N, M, D) < 1:
+        raise ValueError(f"means must have K, N, M, D >= 1 (at least one symbol, state, "
+                         f"component and dimension), got shape {list(means.shape)}")
+    req = {"startprob": (startprob, (K, N)), "transmat": (transmat, (K, N, N)),
+           "weights": (weights, (K, N, M)), "means": (means, (K, N, M, D)),
+           "covars": (covars, (K, N, M, D, D))}
+    for name, (v, shape) in req.items():
+        _check_tensor(v, name, shape, means)
+    check_stochastic(startprob, "startprob")
+    check_stochastic(transmat, "transmat")
+    check_stochastic(weights, "weights")
+    names = check_names(names, K)
+    check_choice(space, "space", SPACES)
+    if noise_covar is not None:
+        _check_tensor(noise_covar, "noise_covar", (D, D), means)
+        check_psd(noise_covar, "noise_covar")
+        check_psd(covars, "covars")
+        try:
+            check_covars(covars + noise_covar, "covars + noise_covar")
+        except ValueError as e:
+            raise ValueError(f"{e} (the scoring covariances; give a noise_covar > 0)") from None
+    else:
+        try:
+            check_covars(covars, "covars")
+        except ValueError as e:
+            raise ValueError(f"{e} (a set without noise_covar is scored with covars itself)"
+                             ) from None
+    J = None
+    if joint_means is not None:
+        if not isinstance(joint_means, Tensor) or joint_means.dim() != 4 \
+                or tuple(joint_means.shape[:3]) != (K, N, M):
+            raise ValueError(f"joint_means must have shape [K, N, M, J] = [{K}, {N}, {M}, J], "
+                             f"got {list(getattr(joint_means, 'shape', []))}")
+        J = joint_means.shape[-1]
+        _check_tensor(joint_means, "joint_means", (K, N, M, J), means)
+    if joint_covars is not None:
+        if J is None:
+            raise ValueError("joint_covars given without joint_means")
+        _check_tensor(joint_covars, "joint_covars", (K, N, M, J, J), means)
+        check_covars(joint_covars, "joint_covars")
+    if cross_covars is not None:
+        if J is None:
+            raise ValueError("cross_covars given without joint_means")
+        _check_tensor(cross_covars, "cross_covars", (K, N, M, J, D), means)
+    if meta is not None:
+        if not isinstance(meta, dict):
+            raise TypeError(f"meta must be a dict, got {type(meta).__name__}")
+        try:
+            json.dumps(meta, sort_keys=True)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"meta must be JSON-serialisable: {e}") from None
+    return {"startprob": startprob, "transmat": transmat, "weights": weights, "means": means,
+            "covars": covars, "noise_covar": noise_covar, "joint_means": joint_means,
+            "joint_covars": joint_covars, "cross_covars": cross_covars, "names": names}
 
 
 def _parse_header(blob: bytes, path) -> dict:

@@ -1,0 +1,227 @@
+"""Validation of HMM model parameters and of EM's options and training data.
+
+A model that passes these checks can be scored, decoded and sampled without any repair: its
+probabilities are stochastic, its covariances symmetric and positive definite (each has its own
+Cholesky factor, so sampling never adds jitter). They run wherever parameters enter the library:
+the :class:`~torchmimesis.hmm.GaussianMixtureHMM` and
+:class:`~torchmimesis.symbols.ProtoSymbols` constructors, ``set_params``, ``load`` and
+``load_state_dict``. The EM checks reject options and data for which Baum-Welch cannot return a
+valid model (``reg_covar <= 0``, unknown ``update`` letters, data whose squares overflow).
+
+``TypeError`` is raised for the wrong kind of value, ``ValueError`` for a value of the right kind
+that is out of range; every message names the argument.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from .checks import check_float_tensor, check_int, check_number
+
+__all__ = ["UPDATE_LETTERS", "check_stochastic", "check_covars", "check_psd", "check_names",
+           "check_update", "check_reg_covar", "check_n_iter", "check_tol", "data_limit",
+           "check_data_scale", "as_param_tensor"]
+
+#: The parameters EM can re-estimate: startprob, transmat, means, covars, weights.
+UPDATE_LETTERS = "stmcw"
+
+
+def _first(bad: Tensor) -> list[int]:
+    return [int(i) for i in bad.nonzero()[0].tolist()] if bad.dim() else []
+
+
+def check_stochastic(p: Tensor, name: str, atol: Optional[float] = None) -> Tensor:
+    """``p [..., n]`` is finite, non-negative and sums to 1 along its last dimension.
+
+    Args:
+        atol: tolerance on the sums (default 1e-6 in float64, 1e-4 below).
+
+    Raises:
+        ValueError: naming ``name``, the first offending row and the largest error.
+    """
+    if atol is None:
+        atol = 1e-6 if p.dtype == torch.float64 else 1e-4
+    if p.dim() < 1 or p.shape[-1] < 1:
+        raise ValueError(f"{name} must have at least one entry along its last dimension, got "
+                         f"shape {list(p.shape)}")
+    if not bool(torch.isfinite(p).all()):
+        raise ValueError(f"{name} must be finite (probabilities), got NaN or inf")
+    if bool((p < 0).any()):
+        raise ValueError(f"{name} has negative probabilities, first at index {_first(p < 0)}")
+    s = p.sum(-1)
+    err = (s - 1).abs()
+    if bool((err > atol).any()):
+        raise ValueError(f"{name} must sum to 1 along its last dimension (max error "
+                         f"{float(err.max()):.3g}, first at row {_first(err > atol)})")
+    return p
+
+
+def _sym_tol(dtype) -> float:
+    return 1e-8 if dtype == torch.float64 else 1e-4
+
+
+def _check_symmetric(c: Tensor, name: str) -> Tensor:
+    if c.dim() < 2 or c.shape[-1] != c.shape[-2] or c.shape[-1] < 1:
+        raise ValueError(f"{name} must be [..., D, D] square matrices with D >= 1, got shape "
+                         f"{list(c.shape)}")
+    if not bool(torch.isfinite(c).all()):
+        raise ValueError(f"{name} must be finite, got NaN or inf")
+    scale = c.abs().amax(dim=(-1, -2)).clamp_min(torch.finfo(c.dtype).tiny)
+    asym = (c - c.transpose(-1, -2)).abs().amax(dim=(-1, -2)) / scale
+    bad = asym > _sym_tol(c.dtype)
+    if bool(bad.any()):
+        raise ValueError(f"{name} must be symmetric (relative asymmetry up to "
+                         f"{float(asym.max()):.3g}, first at index {_first(bad)})")
+    return scale
+
+
+def check_covars(c: Tensor, name: str) -> Tensor:
+    """``c [..., D, D]`` is finite, symmetric (relative tolerance 1e-8 in float64, 1e-4 below)
+    and positive definite: its Cholesky factorization succeeds without jitter.
+
+    Raises:
+        ValueError: naming ``name``, how many matrices fail and the first one's index.
+    """
+    _check_symmetric(c, name)
+    _, info = torch.linalg.cholesky_ex(0.5 * (c + c.transpose(-1, -2)))
+    bad = info != 0
+    if bool(bad.any()):
+        raise ValueError(f"{name} must be positive definite: {int(bad.sum())} of "
+                         f"{bad.numel()} matrices are not (Cholesky fails), first at index "
+                         f"{_first(bad)}")
+    return c
+
+
+def check_psd(c: Tensor, name: str) -> Tensor:
+    """``c [..., D, D]`` is finite, symmetric and positive SEMI-definite (the covariances of a
+    converted set, singular where markers depend on fewer joints than they have coordinates):
+    eigenvalues down to ``-1000 D eps`` times the matrix's largest entry count as zero.
+
+    Raises:
+        ValueError: naming ``name`` and the first matrix with a negative eigenvalue.
+    """
+    scale = _check_symmetric(c, name)
+    D = c.shape[-1]
+    tol = 1000.0 * D * torch.finfo(c.dtype).eps
+    eye = torch.eye(D, dtype=c.dtype, device=c.device)
+    shifted = 0.5 * (c + c.transpose(-1, -2)) + (tol * scale)[..., None, None] * eye
+    _, info = torch.linalg.cholesky_ex(shifted)
+    bad = info != 0
+    if bool(bad.any()):
+        raise ValueError(f"{name} must be positive semi-definite: {int(bad.sum())} of "
+                         f"{bad.numel()} matrices have a negative eigenvalue, first at index "
+                         f"{_first(bad)}")
+    return c
+
+
+def check_names(names, K: int, name: str = "names") -> list[str]:
+    """``names`` is a sequence of ``K`` distinct, non-empty strings (not one string).
+
+    Raises:
+        TypeError: a string, a non-sequence, or an entry that is not a string.
+        ValueError: not ``K`` entries, an empty entry, or repeated entries.
+    """
+    if isinstance(names, (str, bytes)) or not isinstance(names, Sequence):
+        raise TypeError(f"{name} must be a list of {K} strings (one per symbol), got "
+                        f"{type(names).__name__}")
+    names = list(names)
+    for i, n in enumerate(names):
+        if not isinstance(n, str):
+            raise TypeError(f"{name}[{i}] must be a string, got {n!r} ({type(n).__name__})")
+        if not n:
+            raise ValueError(f"{name}[{i}] is empty: every symbol needs a name")
+    if len(names) != K:
+        raise ValueError(f"{name} has {len(names)} entries, expected K = {K}")
+    if len(set(names)) != K:
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"{name} must be distinct, got {names} (repeated: {dup})")
+    return names
+
+
+def check_update(update) -> str:
+    """``update`` is a non-empty string of distinct letters from ``"stmcw"`` (startprob,
+    transmat, means, covars, weights), the parameters EM re-estimates.
+
+    Raises:
+        TypeError: not a string.  ValueError: empty, an unknown or a repeated letter.
+    """
+    if not isinstance(update, str):
+        raise TypeError(f"update must be a string of letters from {UPDATE_LETTERS!r}, got "
+                        f"{update!r} ({type(update).__name__})")
+    unknown = sorted(set(update) - set(UPDATE_LETTERS))
+    if not update or unknown or len(set(update)) != len(update):
+        why = (f"unknown letters {unknown}" if unknown else
+               "an empty string" if not update else "repeated letters")
+        raise ValueError(f"update must be a non-empty string of distinct letters from "
+                         f"{UPDATE_LETTERS!r} (s: startprob, t: transmat, m: means, c: covars, "
+                         f"w: weights), got {update!r} ({why})")
+    return update
+
+
+def check_reg_covar(reg_covar) -> float:
+    """``reg_covar`` is a finite number > 0: without it a collapsing component makes a singular
+    covariance, and EM's log-likelihood unbounded."""
+    return check_number(reg_covar, "reg_covar", low=0.0, low_open=True)
+
+
+def check_n_iter(n_iter) -> int:
+    """``n_iter`` is an integer >= 0 (the most M-steps; 0 evaluates the initial model only)."""
+    return check_int(n_iter, "n_iter", low=0)
+
+
+def check_tol(tol) -> float:
+    """``tol`` is a real number, not NaN (``-inf`` runs all ``n_iter`` iterations)."""
+    return check_number(tol, "tol", finite=False)
+
+
+def data_limit(dtype) -> float:
+    """Largest magnitude of data that EM and scoring accept in ``dtype``: ``1e-4`` times the
+    square root of the largest float (about 1.3e150 in float64, 1.8e15 in float32), so squares
+    and their sums over many frames and dimensions stay finite."""
+    return math.sqrt(torch.finfo(dtype).max) * 1e-4
+
+
+def check_data_scale(x: Tensor, name: str, dtype, where: Optional[Tensor] = None) -> Tensor:
+    """Every (observed, where ``where`` is given) value of ``x`` is below :func:`data_limit`.
+
+    Raises:
+        ValueError: naming ``name``, the largest magnitude and the limit.
+    """
+    if x.numel() == 0:
+        return x
+    a = x.detach().abs()
+    if where is not None:
+        a = torch.where(where, a, torch.zeros((), dtype=a.dtype, device=a.device))
+    amax = float(a.max())
+    lim = data_limit(dtype)
+    if amax >= lim:
+        raise ValueError(f"{name} has values up to {amax:.3g} in magnitude: the Gaussian "
+                         f"statistics square the data, which overflows {str(dtype).replace('torch.', '')} "
+                         f"above about {lim:.2g}; rescale the data (e.g. to metres or radians)")
+    return x
+
+
+def as_param_tensor(v, name: str, shape: tuple, dtype, device) -> Tensor:
+    """A real parameter given as a tensor, array or nested list -> ``dtype`` on ``device``,
+    of exactly ``shape`` and finite.
+
+    Raises:
+        TypeError: complex or bool values, or something that is not numbers.
+        ValueError: another shape, NaN or inf.
+    """
+    if not isinstance(v, Tensor):
+        try:
+            v = torch.as_tensor(v)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise TypeError(f"{name} must be a real tensor of shape {list(shape)}, got "
+                            f"{type(v).__name__} ({e})") from None
+    if v.is_complex() or v.dtype == torch.bool:
+        raise TypeError(f"{name} must hold real numbers, got dtype {v.dtype}")
+    if tuple(v.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(v.shape)}")
+    v = v.to(dtype=dtype, device=device)
+    check_float_tensor(v, name, finite=True, dtypes=(dtype,))
+    return v
