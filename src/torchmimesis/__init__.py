@@ -31,6 +31,7 @@ _EXPORTS = {
     "GaussianScorer": "gaussian",
     "GaussianMixtureHMM": "hmm",
     "ProtoSymbols": "symbols",
+    "SymbolSpace": "space",
     # moving symbols between spaces
     "symbols_to_cartesian": "convert",
     "symbols_transform": "convert",
