@@ -59,3 +59,13 @@ def small_setup():
     mim = Mimesis(syms, h, cam, noise_px=1.0)
     return {"symbols": syms, "humanoid": h, "camera": cam, "mim": mim, "test": test, "train": train}
 
+
+
+# Property-based tests: the same examples on every run (derandomized: a fixed seed per test), no
+# per-example deadline (a shared CI machine is slow at times), no example database on disk.
+# HYPOTHESIS_PROFILE=dev draws fresh random examples instead.
+from hypothesis import settings as _hyp_settings  # noqa: E402
+
+_hyp_settings.register_profile("ci", derandomize=True, deadline=None, database=None, print_blob=True)
+_hyp_settings.register_profile("dev", deadline=None)
+_hyp_settings.load_profile(__import__("os").environ.get("HYPOTHESIS_PROFILE", "ci"))
