@@ -41,6 +41,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
+from .checks import check_float_tensor
+
 __all__ = [
     "GaussianScorer",
     "cholesky_safe",
@@ -132,10 +134,11 @@ def cholesky_safe(covars: Tensor, floor: float = 0.0, *, max_tries: int = 8) -> 
         ``L [..., D, D]`` lower-triangular, ``L L^T = covars + floor I (+ jitter I where needed)``.
 
     Raises:
+        TypeError: ``covars`` is not a float32 or float64 tensor.
         ValueError: ``covars`` is not square, holds NaN/inf, or a matrix stays non-positive-definite
             after ``max_tries`` jitter steps (the message gives the first failing index).
     """
-    _check_float("covars", covars)
+    check_float_tensor(covars, "covars")
     if covars.dim() < 2 or covars.shape[-1] != covars.shape[-2]:
         raise ValueError(f"covars must be [..., D, D], got shape {tuple(covars.shape)}")
     if not torch.isfinite(covars).all():
@@ -500,10 +503,15 @@ def condition_gaussian(mean_a: Tensor, mean_b: Tensor, cov_ab: Tensor, cov_bb: T
         ``cov_aa - cov_ab cov_bb^{-1} cov_ba`` when ``cov_aa`` is given; without ``cov_aa`` it is the
         REDUCTION term ``cov_ab cov_bb^{-1} cov_ba`` (subtract it from your prior covariance).
         With every dimension of ``b`` masked the mean is ``mean_a`` and the reduction is 0.
+
+    Raises:
+        TypeError: an argument that is not a float32 or float64 tensor.
+        ValueError: mismatched shapes, or NaN/inf in a mean or covariance (naming it) or in
+            ``x_b`` where observed.
     """
     for name, t in (("mean_a", mean_a), ("mean_b", mean_b), ("cov_ab", cov_ab), ("cov_bb", cov_bb),
                     ("x_b", x_b)):
-        _check_float(name, t)
+        check_float_tensor(t, name, finite=name != "x_b")
     Bd = mean_b.shape[-1]
     A = mean_a.shape[-1]
     if cov_bb.shape[-2:] != (Bd, Bd):
@@ -513,7 +521,7 @@ def condition_gaussian(mean_a: Tensor, mean_b: Tensor, cov_ab: Tensor, cov_bb: T
     if x_b.shape[-1] != Bd:
         raise ValueError(f"x_b must have {Bd} dims in its last axis, got {tuple(x_b.shape)}")
     if cov_aa is not None:
-        _check_float("cov_aa", cov_aa)
+        check_float_tensor(cov_aa, "cov_aa", finite=True)
         if cov_aa.shape[-2:] != (A, A):
             raise ValueError(f"cov_aa must be [..., {A}, {A}], got {tuple(cov_aa.shape)}")
     dtype = mean_a.dtype

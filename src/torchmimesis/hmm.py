@@ -29,7 +29,7 @@ from .em import allowed_transitions, check_sequences, check_topology, fit_em, in
 from .gaussian import gmm_component_log_prob, gmm_log_prob
 from .inference import log_likelihood, viterbi
 from .validate import (as_param_tensor, check_covars, check_data_scale, check_n_iter,
-                       check_reg_covar, check_stochastic, check_tol, check_update)
+                       check_reg_covar, check_seed, check_stochastic, check_tol, check_update)
 
 GENERATION_METHODS = ("mean", "responsibility", "conditional")
 
@@ -457,7 +457,7 @@ class GaussianMixtureHMM(nn.Module):
         """
         n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
         check_update(update)
-        seed = check_int(seed, "seed")
+        seed = check_seed(seed)
         seqs = check_sequences(sequences, "sequences", self.dim, dtype=self.means.dtype)
         need = min_frames(self.n_states, self.topology, self.max_jump)
         shortest = min(s.shape[0] for s in seqs)

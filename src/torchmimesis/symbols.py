@@ -28,8 +28,8 @@ from .files import atomic_write
 from .gaussian import gmm_log_prob
 from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
                   expected_state_path, generate_along_path, sample_hmm, score, unobserved)
-from .validate import (check_covars, check_n_iter, check_names, check_psd, check_reg_covar,
-                       check_stochastic, check_tol)
+from .validate import (check_covars, check_device, check_n_iter, check_names, check_path, check_psd,
+                       check_reg_covar, check_seed, check_stochastic, check_tol)
 
 FORMAT = "torchmimesis.ProtoSymbols"
 FORMAT_VERSION = 1
@@ -219,9 +219,11 @@ class ProtoSymbols(nn.Module):
         check_topology(topology, max_jump, n_states)
         check_int(n_mix, "n_mix", low=1)
         n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
-        seed = check_int(seed, "seed")
+        seed = check_seed(seed)
         check_float_dtype(dtype)
         check_choice(space, "space", SPACES)
+        if device is not None:
+            device = check_device(device)
         for key in dataset:
             if not isinstance(key, str) or not key:
                 raise TypeError(f"dataset keys must be non-empty strings (the symbol names), "
@@ -490,6 +492,7 @@ class ProtoSymbols(nn.Module):
         Returns:
             The destination as a :class:`~pathlib.Path`.
         """
+        check_path(path)
         tensors = self._tensors()
         md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
               "names": json.dumps(self.names), "space": self.space,
@@ -518,7 +521,9 @@ class ProtoSymbols(nn.Module):
         from safetensors.torch import load as st_load
         if dtype is not None:
             check_float_dtype(dtype)
-        path = Path(path)
+        if device is not None:
+            device = check_device(device)
+        path = Path(check_path(path))
         blob = path.read_bytes()
         header = _parse_header(blob, path)
         md = header.get("__metadata__")
@@ -551,7 +556,10 @@ class ProtoSymbols(nn.Module):
             f["device"] = device
         if dtype is not None:
             f["dtype"] = dtype
-        tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
+        try:
+            tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
+        except (RuntimeError, AssertionError) as e:   # a device this build or machine lacks
+            raise ValueError(f"{path}: cannot put the parameters on device {device} ({e})") from None
         if "startprob" not in tensors or not all(
                 k in tensors for k in ("transmat", "weights", "means", "covars")):
             raise ValueError(f"{path}: corrupt file (a model tensor is missing)")
