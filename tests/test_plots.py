@@ -257,3 +257,50 @@ def test_real_motions_read_as_their_names(mdb_dir, humanoid):
 def test_synthetic_motions_read_as_their_names(humanoid):
     from torchmimesis.synthetic import synthetic_motions
     _check(synthetic_motions(seed=0), SYN_CHECKS, humanoid)
+
+
+@pytest.mark.parametrize("labels", [("kick/../../x", "../y"), ("a/b", "a_b"), ("A", "a"), ("", "motion")])
+def test_render_file_names_stay_inside_and_distinct(tmp_path, humanoid, labels):
+    """Labels that leave the folder or share a sanitised name still give one file each, inside it."""
+    zero = torch.zeros(3, 20, dtype=torch.float64)
+    out = tmp_path / "a" / "png"
+    files = render_motions({lab: [zero] for lab in labels}, humanoid, out, n_frames=1, dpi=20, progress=False)
+    assert len(files) == 2 and len({f.name.lower() for f in files}) == 2
+    assert all(f.parent == out for f in files)
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == sorted([str(tmp_path / "a"), str(out)]
+                                                                  + [str(f) for f in files])
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"pattern": -1}, ValueError, "pattern"), ({"pattern": 0.5}, TypeError, "pattern"),
+    ({"n_frames": 2.0}, TypeError, "n_frames"), ({"dpi": 0}, ValueError, "dpi"),
+])
+def test_render_motions_bad_options(tmp_path, humanoid, kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        render_motions(_tiny(), humanoid, tmp_path / "png", progress=False, **kwargs)
+    assert not list(tmp_path.rglob("*.png"))
+
+
+@pytest.mark.parametrize("change, exc, match", [
+    ({"uv": [[0.0, 0.0]]}, TypeError, "uv"), ({"uv": "INT"}, TypeError, "uv"),
+    ({"visible": "FLOAT"}, TypeError, "visible"), ({"theta_observed": "SHORT"}, ValueError, "theta_observed"),
+    ({"dpi": -5}, ValueError, "dpi"),
+])
+def test_render_imitation_bad_input(tmp_path, humanoid, change, exc, match):
+    uv = torch.rand(4, 16, 2, dtype=torch.float64) * 300
+    args = {"uv": uv, "visible": torch.ones(4, 16, dtype=torch.bool), "theta": torch.zeros(4, 20, dtype=torch.float64)}
+    extra = {}
+    for k, v in change.items():
+        if v == "INT":
+            args[k] = uv.long()
+        elif v == "FLOAT":
+            args[k] = args[k].double()
+        elif v == "SHORT":
+            extra[k] = torch.zeros(2, 20, dtype=torch.float64)
+        elif k in args:
+            args[k] = v
+        else:
+            extra[k] = v
+    with pytest.raises(exc, match=match):
+        render_imitation(args["uv"], args["visible"], args["theta"], humanoid, tmp_path / "x.png", **extra)
+    assert list(tmp_path.iterdir()) == []

@@ -138,3 +138,21 @@ def test_synthetic_subset_counts_dtype():
     assert list(d) == ["kick", "squat"] and len(d["kick"]) == 2
     assert len(d["squat"]) == DEFAULT_PATTERN_COUNTS["squat"]
     assert all(x.shape == (30, 20) and x.dtype == torch.float32 for v in d.values() for x in v)
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"n_patterns": 2.7}, TypeError, "n_patterns"), ({"n_patterns": True}, TypeError, "n_patterns"),
+    ({"n_patterns": {"kick": 1.5}}, TypeError, "n_patterns"), ({"n_patterns": {"fly": 2}}, ValueError, "n_patterns"),
+    ({"n_patterns": -1}, ValueError, "n_patterns"), ({"frames": (30.5, 40)}, ValueError, "frames"),
+    ({"frames": 30}, ValueError, "frames"), ({"frames": (1, 1)}, ValueError, "frames"),
+    ({"noise": -0.1}, ValueError, "noise"), ({"noise": float("nan")}, ValueError, "noise"),
+    ({"dtype": torch.int64}, TypeError, "dtype"), ({"dtype": torch.float16}, TypeError, "dtype"),
+    ({"motions": "walk"}, TypeError, "motions"), ({"motions": ()}, ValueError, "motions"),
+    ({"seed": True}, TypeError, "seed"),
+    ({"joint_limits": (torch.ones(20), torch.zeros(20))}, ValueError, "joint_limits"),
+    ({"joint_limits": (torch.full((20,), float("nan")), torch.ones(20))}, ValueError, "joint_limits"),
+])
+def test_synthetic_refuses_what_it_would_truncate_or_ignore(kwargs, exc, match):
+    kwargs.setdefault("motions", ("kick",))
+    with pytest.raises(exc, match=match):
+        synthetic_motions(n_patterns=kwargs.pop("n_patterns", 1), **kwargs)

@@ -14,17 +14,34 @@ the 20 joint columns in the order of the ``.beh`` files (see :mod:`torchmimesis.
     33,q1,...,q20            (one row per frame: sampling time, then the joint angles)
 
 Every header line is optional; a header that is present must be consistent with the rows.
+
+An observation file (what ``torchmimesis recognize`` reads, :func:`load_observation`) holds one
+observed sequence of 2D markers: ``uv [T, K, 2]`` (pixels) and optionally ``visible [T, K]``
+(bool), as a NumPy archive (``.npz``), a safetensors file (``.safetensors``) or a dict of tensors
+saved by ``torch.save`` (``.pt``, read with ``weights_only=True``: a file that holds any other
+pickled object is refused, since unpickling it could run code).
+
+Every malformed file raises ``ValueError`` naming the file (and the line, for ``.beh``) and what
+was expected; a missing, unreadable or misplaced path raises the matching ``OSError``
+(``FileNotFoundError``, ``PermissionError``, ``IsADirectoryError``) with the path as its
+``filename``.
 """
 from __future__ import annotations
 
+import errno
+import fnmatch
 import io
 import math
+import os
 import re
+import warnings
 from pathlib import Path
 
 import torch
 
-__all__ = ["load_beh", "load_motion_dir", "N_JOINTS"]
+from .checks import check_choice, check_float_dtype, check_int
+
+__all__ = ["load_beh", "load_motion_dir", "load_observation", "N_JOINTS", "OBSERVATION_SUFFIXES"]
 
 #: Number of joint columns of the bundled humanoid and of the real data.
 N_JOINTS = 20
@@ -59,16 +76,24 @@ def load_beh(path, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
+        IsADirectoryError: ``path`` is a folder.
+        PermissionError: ``path`` cannot be read.
+        TypeError: ``dtype`` is not float32 or float64 (an integer dtype would truncate the
+            angles), ``dof`` is not an int, ``strict`` not a bool.
         ValueError: a bad header (``#dof`` not ``dof``, ``#num_of_poses`` not the row count,
             ``#angle_type`` not 1, a non-integer value), or a bad row (not ``1 + dof``
             comma-separated numbers, NaN or inf), or no rows at all. The message names the
             file and the line number.
     """
     path = Path(path)
-    if not isinstance(dof, int) or dof < 1:
-        raise ValueError(f"dof: expected a positive int, got {dof!r}")
+    check_int(dof, "dof", low=1)
+    check_float_dtype(dtype, "dtype")
+    if not isinstance(strict, bool):
+        raise TypeError(f"strict must be a bool, got {strict!r}")
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, expected a .beh file", str(path))
     if not path.is_file():
-        raise FileNotFoundError(f"path: no .beh file at {path}")
+        raise FileNotFoundError(errno.ENOENT, "no .beh file at this path", str(path))
     label = None
     n_poses = None
     n_poses_line = 0
@@ -154,34 +179,262 @@ def _natural_key(p: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(p))]
 
 
+def _walk_files(directory: Path, pattern: str, unreadable: str) -> list[Path]:
+    """Every file below ``directory`` whose name matches ``pattern``, following links to folders
+    (each folder once, so a link cycle ends)."""
+    def onerror(exc: OSError):
+        if unreadable == "skip":
+            warnings.warn(f"load_motion_dir: skipped the folder {exc.filename}, which cannot be read "
+                          f"({exc.strerror})", stacklevel=4)
+            return
+        raise type(exc)(exc.errno, f"cannot read this folder ({exc.strerror}); pass unreadable='skip' "
+                        f"to skip such folders", exc.filename)
+
+    files, seen = [], set()
+    for root, dirs, names in os.walk(directory, onerror=onerror, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        for n in names:
+            p = Path(root) / n
+            if fnmatch.fnmatchcase(n, pattern) and p.is_file():
+                files.append(p)
+    return files
+
+
 def load_motion_dir(directory, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
-                    device="cpu", pattern: str = "*.beh", strict: bool = False) -> dict[str, list[torch.Tensor]]:
+                    device="cpu", pattern: str = "*.beh", strict: bool = False,
+                    unreadable: str = "raise") -> dict[str, list[torch.Tensor]]:
     """Read every ``.beh`` file below a folder (recursively) into a motion dataset.
 
     Patterns are grouped by their ``#label``; labels are sorted, and the patterns of a label
     follow the natural order of their paths (``kick2`` before ``kick10``), so the result is
-    deterministic.
+    deterministic. Links to folders are followed (each folder read once).
 
     Args:
         directory: a folder such as ``mdb/`` (one sub-folder per motion) or a single motion folder.
         dof, dtype, device, strict: as :func:`load_beh`.
-        pattern: file glob (default ``*.beh``).
+        pattern: file-name glob (default ``*.beh``).
+        unreadable: what a sub-folder or file that cannot be read (no permission, an I/O error)
+            gets: ``"raise"`` (default: the error, naming it) or ``"skip"`` (a ``UserWarning``
+            naming it, then the rest is read). A malformed file always raises.
 
     Returns:
         ``{label: [Tensor[T_i, dof], ...]}``.
 
     Raises:
-        FileNotFoundError: ``directory`` is not a folder.
-        ValueError: no file matches, or a file is malformed (see :func:`load_beh`).
+        FileNotFoundError: ``directory`` does not exist.
+        NotADirectoryError: ``directory`` is a file.
+        PermissionError, OSError: a folder or file below it cannot be read (with
+            ``unreadable="raise"``); the error's ``filename`` names it.
+        TypeError: ``dtype`` is not float32 or float64, or ``pattern`` not a string.
+        ValueError: no file matches, ``unreadable`` is not ``"raise"`` or ``"skip"``, or a file
+            is malformed (see :func:`load_beh`).
     """
     directory = Path(directory)
+    check_choice(unreadable, "unreadable", ("raise", "skip"))
+    check_float_dtype(dtype, "dtype")
+    check_int(dof, "dof", low=1)
+    if not isinstance(pattern, str) or not pattern:
+        raise TypeError(f"pattern must be a non-empty str (a file-name glob), got {pattern!r}")
+    if not directory.exists():
+        raise FileNotFoundError(errno.ENOENT, "directory: no such folder", str(directory))
     if not directory.is_dir():
-        raise FileNotFoundError(f"directory: not a folder: {directory}")
-    files = sorted((p for p in directory.rglob(pattern) if p.is_file()), key=_natural_key)
+        raise NotADirectoryError(errno.ENOTDIR, "directory: not a folder", str(directory))
+    files = sorted(_walk_files(directory, pattern, unreadable), key=_natural_key)
     if not files:
         raise ValueError(f"directory: no {pattern} files under {directory}")
     out: dict[str, list[torch.Tensor]] = {}
     for f in files:
-        label, theta = load_beh(f, dof=dof, dtype=dtype, device=device, strict=strict)
+        try:
+            label, theta = load_beh(f, dof=dof, dtype=dtype, device=device, strict=strict)
+        except OSError as exc:
+            if unreadable != "skip" or isinstance(exc, FileNotFoundError):
+                raise
+            warnings.warn(f"load_motion_dir: skipped the file {f}, which cannot be read ({exc.strerror})",
+                          stacklevel=2)
+            continue
         out.setdefault(label, []).append(theta)
+    if not out:
+        raise ValueError(f"directory: no readable {pattern} files under {directory}")
     return {k: out[k] for k in sorted(out)}
+
+
+# ----------------------------------------------------------------------- observation files
+
+#: The observation file types :func:`load_observation` reads, by suffix.
+OBSERVATION_SUFFIXES = (".npz", ".pt", ".safetensors")
+
+_OBS_KEYS = "'uv' [T, K, 2] (pixels) and optionally 'visible' [T, K] (bool)"
+
+
+def _parse_error(path: Path, kind: str, exc: Exception) -> ValueError:
+    text = " ".join(str(exc).split())[:300]
+    return ValueError(f"{path}: not a readable {kind} ({type(exc).__name__}{': ' + text if text else ''})")
+
+
+def _system_error(exc: BaseException) -> bool:
+    """An error of the file system (to pass on as it is), not of the file's content."""
+    return isinstance(exc, OSError) and exc.errno is not None
+
+
+def _read_npz(path: Path) -> tuple[dict, list]:
+    import numpy as np
+
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        if _system_error(exc):
+            raise
+        if isinstance(exc, ValueError) and "pickled" in str(exc):
+            raise ValueError(f"{path}: not a NumPy .npz archive (it reads as pickled data, which is refused "
+                             f"since unpickling can run code); expected {_OBS_KEYS}") from None
+        raise _parse_error(path, "NumPy .npz archive", exc) from None
+    if isinstance(z, np.ndarray):
+        raise ValueError(f"{path}: holds a single NumPy array (a .npy file), expected a .npz archive of the "
+                         f"named arrays {_OBS_KEYS}")
+    with z:
+        keys = list(z.files)
+        out = {}
+        for k in ("uv", "visible"):
+            if k in keys:
+                try:
+                    out[k] = z[k]
+                except Exception as exc:
+                    if _system_error(exc):
+                        raise
+                    if isinstance(exc, ValueError) and "allow_pickle" in str(exc):
+                        raise ValueError(f"{path}: array {k!r} holds Python objects (refused: unpickling can "
+                                         f"run code); expected numbers") from None
+                    raise _parse_error(path, f"array {k!r} of a .npz archive", exc) from None
+    return out, keys
+
+
+def _read_safetensors(path: Path) -> tuple[dict, list]:
+    from safetensors.torch import load_file
+
+    try:
+        d = load_file(str(path))
+    except Exception as exc:
+        if _system_error(exc):
+            raise
+        raise _parse_error(path, "safetensors file", exc) from None
+    return d, list(d)
+
+
+def _read_pt(path: Path) -> tuple[dict, list]:
+    import pickle
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            d = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:
+        if _system_error(exc):
+            raise
+        if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in str(exc):
+            raise ValueError(f"{path}: refused: it holds pickled Python objects other than tensors, and "
+                             f"unpickling them could run code (torch.load weights_only=True); save a dict of "
+                             f"tensors {_OBS_KEYS}, or use .npz or .safetensors") from None
+        raise _parse_error(path, "torch .pt file", exc) from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: holds a {type(d).__name__}, expected a dict with {_OBS_KEYS}")
+    return d, [str(k) for k in d]
+
+
+def _as_array(value, path: Path, key: str) -> torch.Tensor:
+    """``value`` (a NumPy array, a tensor, nested lists of numbers) as a real tensor (NumPy
+    numbers as float64), or a ValueError naming the file and the key."""
+    import numpy as np
+
+    kind = value.dtype.kind if isinstance(value, np.ndarray) else None
+    if kind == "c" or (isinstance(value, torch.Tensor) and value.is_complex()):
+        raise ValueError(f"{path}: {key!r} must be real numbers, got complex dtype {value.dtype}")
+    try:
+        if kind is not None:
+            if kind not in "biuf":
+                raise TypeError(f"dtype {value.dtype}")
+            return torch.from_numpy(value.astype(bool if kind == "b" else np.float64))
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"{path}: {key!r} must be an array of real numbers, got {type(value).__name__} "
+                         f"({' '.join(str(exc).split())[:200]})") from None
+    if t.is_complex():
+        raise ValueError(f"{path}: {key!r} must be real numbers, got complex dtype {t.dtype}")
+    return t
+
+
+def load_observation(path, n_markers: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One observed marker sequence from a file: ``(uv [T, K, 2], visible [T, K])``.
+
+    Args:
+        path: a ``.npz`` (NumPy archive), ``.safetensors`` or ``.pt`` (a dict of tensors saved by
+            ``torch.save``; loaded with ``weights_only=True``) file holding ``uv`` ``[T, K, 2]``
+            (pixels; any real dtype) and optionally ``visible`` ``[T, K]`` (bool, or numbers that
+            are all 0 or 1). Other keys are ignored.
+        n_markers: the required K (the humanoid's marker count), or None for any K >= 1.
+
+    Returns:
+        ``uv`` as float64 ``[T, K, 2]`` and ``visible`` as bool ``[T, K]`` on the CPU; without
+        ``visible`` in the file, a marker is visible where both its coordinates are finite.
+
+    Raises:
+        FileNotFoundError: no such file. IsADirectoryError: ``path`` is a folder.
+        PermissionError: the file cannot be read.
+        ValueError: naming the file and what is wrong: an unknown suffix, a file that is not of
+            its suffix's format (a ``.npy`` named ``.npz``, a text file named ``.pt``, a truncated
+            file), a pickled object (refused), no ``uv`` (the message lists the keys found), a
+            ``uv`` or ``visible`` of the wrong dtype or shape, no frame (T = 0), or a ``uv`` that
+            is NaN or infinite where ``visible`` is True.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, expected an observation file "
+                                "(.npz, .pt or .safetensors)", str(path))
+    if not path.exists():
+        raise FileNotFoundError(errno.ENOENT, "no such observation file", str(path))
+    if n_markers is not None:
+        check_int(n_markers, "n_markers", low=1)
+    suffix = path.suffix.lower()
+    readers = {".npz": _read_npz, ".safetensors": _read_safetensors, ".pt": _read_pt}
+    if suffix not in readers:
+        raise ValueError(f"{path}: unknown observation file type {path.suffix!r}; expected one of "
+                         f"{', '.join(OBSERVATION_SUFFIXES)}")
+    d, keys = readers[suffix](path)
+    if "uv" not in d:
+        raise ValueError(f"{path}: no 'uv' in the file; expected {_OBS_KEYS}, found "
+                         f"{sorted(keys) if keys else 'nothing'}")
+    uv = _as_array(d["uv"], path, "uv")
+    if uv.dtype == torch.bool:
+        raise ValueError(f"{path}: 'uv' must be pixel coordinates (real numbers), got dtype bool")
+    if uv.dim() != 3 or uv.shape[-1] != 2:
+        raise ValueError(f"{path}: 'uv' must have shape [T, K, 2], got {list(uv.shape)}")
+    T, K = uv.shape[0], uv.shape[1]
+    if T == 0 or K == 0:
+        raise ValueError(f"{path}: 'uv' must hold at least one frame of at least one marker, got "
+                         f"shape {list(uv.shape)}")
+    if n_markers is not None and K != n_markers:
+        raise ValueError(f"{path}: 'uv' has {K} markers, expected {n_markers} (shape [T, {n_markers}, 2])")
+    uv = uv.to(torch.float64)
+    finite = torch.isfinite(uv).all(-1)
+    if "visible" in d:
+        vis = _as_array(d["visible"], path, "visible")
+        if tuple(vis.shape) != (T, K):
+            raise ValueError(f"{path}: 'visible' must have shape [T, K] = [{T}, {K}] (that of 'uv'), got "
+                             f"{list(vis.shape)}")
+        if vis.dtype != torch.bool:
+            if not bool(((vis == 0) | (vis == 1)).all()):
+                raise ValueError(f"{path}: 'visible' must be bool (or 0 and 1), got dtype {vis.dtype} with "
+                                 f"other values")
+            vis = vis != 0
+        bad = vis & ~finite
+        if bool(bad.any()):
+            t, k = (int(i) for i in torch.nonzero(bad)[0])
+            raise ValueError(f"{path}: 'uv' is NaN or infinite where 'visible' is True ({int(bad.sum())} "
+                             f"markers, first frame {t} marker {k})")
+    else:
+        vis = finite
+    return uv.contiguous(), vis.contiguous()

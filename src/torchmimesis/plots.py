@@ -11,7 +11,8 @@ from pathlib import Path
 
 import torch
 
-from .files import atomic_write
+from .checks import check_bool_tensor, check_float_tensor, check_int
+from .files import atomic_write, ensure_folder, safe_file_name, safe_file_names
 
 __all__ = ["render_motions", "render_pattern", "render_imitation", "draw_skeleton", "skeleton_frames",
            "bone_indices", "safe_file_name", "FRONT", "SIDE"]
@@ -194,8 +195,8 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
     """
     from matplotlib.figure import Figure
 
-    if not isinstance(n_frames, int) or n_frames < 1:
-        raise ValueError(f"n_frames: expected a positive int, got {n_frames!r}")
+    check_int(n_frames, "n_frames", low=1)
+    check_int(dpi, "dpi", low=1, high=2400)
     path = Path(path)
     if ground is True:
         ground = "flat"
@@ -264,21 +265,19 @@ def render_pattern(theta: torch.Tensor, humanoid, path, title: str = "", n_frame
     return _save_png(fig, path, dpi)
 
 
-def safe_file_name(label: str) -> str:
-    """``label`` as a file-name stem: letters, digits, ``-`` and ``_`` kept, anything else ``_``."""
-    return "".join(ch if (ch.isalnum() or ch in "-_") else "_" for ch in str(label)) or "motion"
-
-
 def render_motions(dataset: dict, humanoid, path, n_frames: int = 8, pattern: int = 0,
                    ground="flat", dpi: int = 80, progress: bool = True) -> list[Path]:
     """Render one PNG per motion: ``<path>/<label>.png``, a strip of poses of one of its patterns.
+
+    The file names are :func:`~torchmimesis.files.safe_file_names` of the labels: inside
+    ``path`` whatever a label holds, and distinct for distinct labels.
 
     Args:
         dataset: ``{label: [Tensor[T_i, J], ...]}`` (e.g. :func:`~torchmimesis.data.load_motion_dir`).
         humanoid: the :class:`~torchmimesis.kinematics.Humanoid` to draw with.
         path: output folder (created).
         n_frames: poses per strip.
-        pattern: which pattern of each motion to draw (index, clamped to the last one).
+        pattern: which pattern of each motion to draw (index >= 0, clamped to the last one).
         ground: where the floor is, see :func:`skeleton_frames` (display only).
         dpi: resolution.
         progress: tqdm progress bar over the motions.
@@ -288,20 +287,22 @@ def render_motions(dataset: dict, humanoid, path, n_frames: int = 8, pattern: in
     """
     if not isinstance(dataset, dict) or not dataset:
         raise ValueError("dataset: expected a non-empty dict {label: [Tensor[T, J], ...]}")
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
+    check_int(pattern, "pattern", low=0)
+    check_int(n_frames, "n_frames", low=1)
+    out = ensure_folder(path)
     from tqdm.auto import tqdm
 
     written = []
     labels = sorted(dataset)
+    stems = safe_file_names(labels)
     for label in tqdm(labels, desc="render", unit="motion", disable=not progress):
         pats = dataset[label]
         if not pats:
             raise ValueError(f"dataset[{label!r}]: no patterns")
-        i = min(max(int(pattern), 0), len(pats) - 1)
+        i = min(pattern, len(pats) - 1)
         theta = torch.as_tensor(pats[i])
         title = f"{label}  (pattern {i} of {len(pats)}, {theta.shape[0]} frames)"
-        written.append(render_pattern(theta, humanoid, out / f"{safe_file_name(label)}.png", title=title,
+        written.append(render_pattern(theta, humanoid, out / f"{stems[label]}.png", title=title,
                                       n_frames=n_frames, ground=ground, dpi=dpi))
     return written
 
@@ -335,14 +336,20 @@ def render_imitation(uv: torch.Tensor, visible: torch.Tensor, theta: torch.Tenso
     from matplotlib import colormaps
     from matplotlib.figure import Figure
 
-    if uv.ndim != 3 or uv.shape[-1] != 2:
-        raise ValueError(f"uv: expected [T, K, 2], got {tuple(uv.shape)}")
-    if tuple(visible.shape) != tuple(uv.shape[:2]):
-        raise ValueError(f"visible: expected {tuple(uv.shape[:2])}, got {tuple(visible.shape)}")
-    if theta.ndim != 2 or theta.shape[0] != uv.shape[0]:
+    check_float_tensor(uv, "uv", ndim=3, shape="[T, K, 2]")
+    if uv.shape[-1] != 2 or uv.shape[0] == 0:
+        raise ValueError(f"uv: expected [T, K, 2] with T >= 1, got {tuple(uv.shape)}")
+    check_bool_tensor(visible, "visible", shape=uv.shape[:2], like="uv[..., 0]")
+    check_float_tensor(theta, "theta", ndim=2, shape="[T, J]")
+    if theta.shape[0] != uv.shape[0]:
         raise ValueError(f"theta: expected [{uv.shape[0]}, J], got {tuple(theta.shape)}")
-    if not isinstance(n_frames, int) or n_frames < 1:
-        raise ValueError(f"n_frames: expected a positive int, got {n_frames!r}")
+    if theta_observed is not None:
+        check_float_tensor(theta_observed, "theta_observed", ndim=2, shape="[T, J]")
+        if tuple(theta_observed.shape) != tuple(theta.shape):
+            raise ValueError(f"theta_observed: expected {tuple(theta.shape)} (the shape of theta), got "
+                             f"{tuple(theta_observed.shape)}")
+    check_int(n_frames, "n_frames", low=1)
+    check_int(dpi, "dpi", low=1, high=2400)
     uv, vis = uv.detach().cpu(), visible.detach().cpu()
     W, H = (float(v) for v in (image_size.tolist() if isinstance(image_size, torch.Tensor) else image_size))
     bones = bone_indices(humanoid)

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .checks import check_choice, check_int, check_number
 from .rigid import PAPER_VIEWS, pose_to_matrix
 
 __all__ = [
@@ -91,6 +92,10 @@ def load_dataset(data: str | None, seed: int = 0, max_patterns: int | None = Non
     """
     from . import data as _data
 
+    if data is not None and (not isinstance(data, (str, Path)) or str(data) == ""):
+        raise ValueError(f"data: expected None, 'synthetic' or a motion folder, got {data!r}")
+    if max_patterns is not None:
+        check_int(max_patterns, "max_patterns", low=1)
     if _is_synthetic(data):
         from .synthetic import synthetic_motions
 
@@ -115,6 +120,8 @@ def split_dataset(dataset: dict, train_fraction: float = 2.0 / 3.0, seed: int = 
     Each motion keeps ``round(train_fraction * n)`` patterns for training (at least one, and at
     least one left for testing when it has two or more).
     """
+    check_number(train_fraction, "train_fraction", low=0.0, high=1.0, low_open=True)
+    check_int(seed, "seed", low=0)
     g = torch.Generator().manual_seed(seed)
     train, test = {}, {}
     for name in dataset:
@@ -137,6 +144,11 @@ def train_symbols(train: dict, n_states: int = 20, n_mix: int = 3, n_iter: int =
     """
     from .symbols import ProtoSymbols
 
+    for name, value in (("n_states", n_states), ("n_mix", n_mix), ("n_iter", n_iter)):
+        check_int(value, name, low=1)
+    empty = [k for k, v in train.items() if not len(v)]
+    if not train or empty:
+        raise ValueError(f"train: every motion needs at least one training pattern; none for {empty or 'any'}")
     ds = {k: [s.to(device=device, dtype=torch.float64) for s in v] for k, v in train.items()}
     min_len = min(s.shape[0] for v in ds.values() for s in v)
     n_states = min(n_states, min_len)
@@ -402,15 +414,23 @@ def _median(v):
     return float(torch.tensor(v).median())
 
 
+def _fmt(fmt: str, value, scale: float) -> str:
+    """``value * scale`` in ``fmt``; "n/a" for a value that is undefined (NaN or None: no sequence)."""
+    if value is None or value != value:
+        return "n/a"
+    return fmt.format(value * scale)
+
+
 def format_table(metrics: dict, names: list[str]) -> str:
-    """Table I beside the paper's numbers, then one confusion matrix per strategy."""
+    """Table I beside the paper's numbers, then one confusion matrix per strategy (an undefined
+    figure, such as the mean error when every sequence failed, prints as "n/a")."""
     strats = list(metrics)
     head = f"{'Table I':<38}{'paper':>10}" + "".join(f"{'strategy ' + s:>14}" for s in strats)
     rows = [head, "-" * len(head)]
 
     def row(title, key, paper, fmt, scale=1.0):
         p = "" if paper is None else fmt.format(paper * scale)
-        vals = "".join(f"{fmt.format(metrics[s][key] * scale):>14}" for s in strats)
+        vals = "".join(f"{_fmt(fmt, metrics[s][key], scale):>14}" for s in strats)
         rows.append(f"{title:<38}{p:>10}{vals}")
 
     row("position error (mm)", "position_error_mm", PAPER_TABLE["position_error_mm"], "{:.2f}")
@@ -443,16 +463,18 @@ def save_figures(items: list, out_dir, strategy: str, humanoid, camera) -> list[
     ``Imitation`` in ``item["results"][strategy]``); files are
     ``<out_dir>/mimesis_<strategy>_<label>.png``, the label made safe for a file name.
     """
-    from .plots import render_imitation, safe_file_name
+    from .files import ensure_folder, safe_file_name, safe_file_names
+    from .plots import render_imitation
 
-    out = Path(out_dir)
+    out = ensure_folder(out_dir)
+    stems = safe_file_names(it["label"] for it in items)
     written, done = [], set()
     for it in items:
         r = it.get("results", {}).get(strategy)
         if r is None or it["label"] in done:
             continue
         done.add(it["label"])
-        path = out / f"mimesis_{safe_file_name(strategy)}_{safe_file_name(it['label'])}.png"
+        path = out / f"mimesis_{safe_file_name(strategy)}_{stems[it['label']]}.png"
         render_imitation(it["uv"], it["visible"], r.joint_angles, humanoid, path, theta_observed=it["theta"],
                          image_size=camera.image_size,
                          title_2d=f"{it['label']}: 2D observation (view {it['view']})",
@@ -495,14 +517,25 @@ def run_simulation(data: str | None = None, views: str = "paper", noise_px: floa
     from .mimesis import Mimesis
     from .symbols import ProtoSymbols
 
+    strategies = tuple(strategies)
+    for s in strategies:
+        check_choice(s, "strategies", ("I", "II", "ray"))
+    if not strategies:
+        raise ValueError("strategies: expected at least one of 'I', 'II', 'ray'")
+    check_number(noise_px, "noise_px", low=0.0)
+    check_number(smoothing, "smoothing", low=0.0)
+    check_int(seed, "seed", low=0)
     t0 = time.perf_counter()
     torch.manual_seed(seed)
     device = torch.device(device)
     humanoid = Humanoid.default(device=device)
     camera = Camera.default(device=device)
-    strategies = tuple(strategies)
     dataset = load_dataset(data, seed=0)
     train, test = split_dataset(dataset, BUNDLED_CONFIG["train_fraction"], seed=seed)
+    if not any(test.values()):
+        raise ValueError(f"data: no test pattern: every motion of {data or 'the data'} has fewer than two "
+                         f"patterns, and the split keeps at least one of each for training (two-thirds "
+                         f"train, the rest test)")
     config = train_config(data, train, split_seed=seed, train_fraction=BUNDLED_CONFIG["train_fraction"],
                           n_states=BUNDLED_CONFIG["n_states"], n_mix=BUNDLED_CONFIG["n_mix"],
                           n_iter=BUNDLED_CONFIG["n_iter"])

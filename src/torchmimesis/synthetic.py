@@ -10,9 +10,11 @@ amplitude, timing and style, and clipped to the humanoid's joint limits.
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 
+from .checks import check_float_dtype, check_number
 from .data import N_JOINTS
 
 __all__ = ["synthetic_motions", "semantic_to_columns", "MOTIONS", "DEFAULT_PATTERN_COUNTS"]
@@ -478,27 +480,47 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
         ``{motion: [Tensor[T_i, 20], ...]}`` in the order of ``motions``.
 
     Raises:
-        ValueError: an unknown motion, a count below 1, bad ``frames``, or limits of the wrong shape.
+        TypeError: a seed or count that is not an int (a float would be truncated), ``motions``
+            given as one string, a ``dtype`` other than float32 or float64.
+        ValueError: an unknown motion or none, a count below 1 or for a motion not generated, bad
+            ``frames`` (not two ints, or not ``2 <= min <= max``), a negative or non-finite
+            ``noise``, or limits of the wrong shape or not finite.
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed: expected an int, got {type(seed).__name__}")
+    if isinstance(motions, str):
+        raise TypeError(f"motions: expected a list of motion names, got the string {motions!r}")
+    motions = tuple(motions)
     for m in motions:
         if m not in _GENERATORS:
             raise ValueError(f"motions: unknown motion {m!r}; expected some of {MOTIONS}")
+    if not motions:
+        raise ValueError(f"motions: expected at least one of {MOTIONS}")
     if n_patterns is None:
         counts = {m: DEFAULT_PATTERN_COUNTS[m] for m in motions}
     elif isinstance(n_patterns, dict):
-        counts = {m: int(n_patterns.get(m, DEFAULT_PATTERN_COUNTS[m])) for m in motions}
+        unknown = sorted(set(n_patterns) - set(motions), key=str)
+        if unknown:
+            raise ValueError(f"n_patterns: counts for motions not generated: {unknown}; motions are {motions}")
+        counts = {m: n_patterns.get(m, DEFAULT_PATTERN_COUNTS[m]) for m in motions}
     else:
-        counts = {m: int(n_patterns) for m in motions}
+        counts = {m: n_patterns for m in motions}
+    for m, c in counts.items():
+        if isinstance(c, bool) or not isinstance(c, numbers.Integral):
+            raise TypeError(f"n_patterns: expected integer counts, got {c!r} for {m!r}")
     if any(c < 1 for c in counts.values()):
         raise ValueError(f"n_patterns: every count must be >= 1, got {counts}")
     try:
-        fmin, fmax = int(frames[0]), int(frames[1])
-    except (TypeError, IndexError, ValueError):
+        fmin, fmax = frames
+    except (TypeError, ValueError):
         raise ValueError(f"frames: expected (min, max) ints, got {frames!r}") from None
+    if any(isinstance(f, bool) or not isinstance(f, numbers.Integral) for f in (fmin, fmax)):
+        raise ValueError(f"frames: expected (min, max) ints, got {frames!r}")
+    fmin, fmax = int(fmin), int(fmax)
     if not 2 <= fmin <= fmax:
         raise ValueError(f"frames: expected 2 <= min <= max, got {frames!r}")
+    check_number(noise, "noise", low=0.0)
+    check_float_dtype(dtype, "dtype")
     if joint_limits is None:
         from .kinematics import Humanoid
         joint_limits = Humanoid.default().joint_limits
@@ -507,6 +529,8 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
     if lo.shape != (N_JOINTS,) or hi.shape != (N_JOINTS,):
         raise ValueError(f"joint_limits: expected two [{N_JOINTS}] tensors, got {tuple(lo.shape)}, "
                          f"{tuple(hi.shape)}")
+    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or bool((lo >= hi).any()):
+        raise ValueError("joint_limits: expected finite limits with lower < upper for every joint")
     out: dict[str, list[torch.Tensor]] = {}
     for ci, m in enumerate(motions):
         r = _Rng(int(seed) * 1009 + MOTIONS.index(m) * 7919 + 1)

@@ -6,7 +6,7 @@ CAMERA_FIELDS = ("focal", "pixel_size", "center", "kappa", "image_size")
 
 
 def add_parser(sub) -> None:
-    from .common import add_subcommand
+    from .common import add_subcommand, file_suffix, number
 
     p = add_subcommand(
         sub, "recognize", help="recognize and imitate one observed sequence (uv/visible file)",
@@ -25,12 +25,12 @@ def add_parser(sub) -> None:
                         "image_size ([width, height] pixels) (default: the bundled 640x480 camera)")
     p.add_argument("--strategy", choices=["I", "II", "ray"], default="I",
                    help="I (image space, default), II (camera spherical, eq 8) or ray ((x/z, y/z))")
-    p.add_argument("--noise-px", type=float, default=1.0, metavar="PX",
+    p.add_argument("--noise-px", type=number(low=0.0), default=1.0, metavar="PX",
                    help="pixel noise std assumed by the recognition model (default 1)")
     p.add_argument("--conversion", choices=["jacobian", "monte_carlo", "unscented"], default="jacobian",
                    help="joint-to-Cartesian conversion of the symbols: the linearization (jacobian, default), "
                         "particles (monte_carlo) or sigma points (unscented)")
-    p.add_argument("--out", default=None, metavar="FILE",
+    p.add_argument("--out", type=file_suffix(".npz"), default=None, metavar="FILE",
                    help="write the imitation to this .npz: joint_angles [T, 20] (conditioned generation), "
                         "joint_angles_paper [T, 20] (state means), states [T], T_CD [4, 4]")
     p.set_defaults(run=run)
@@ -40,22 +40,28 @@ def load_camera(path: str, device="cpu"):
     """A :class:`~torchmimesis.camera.Camera` from a JSON object with :data:`CAMERA_FIELDS`.
 
     Raises:
-        FileNotFoundError: no such file.
+        FileNotFoundError: no such file. IsADirectoryError: a folder.
+        PermissionError: the file cannot be read.
         ValueError: not JSON, not an object, a field missing or unknown, or a value the camera
             refuses (the message names the file and the field).
     """
     import json
+    import math
     from pathlib import Path
 
     from ..camera import Camera
 
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"--camera {path}: is a folder, expected a JSON camera file")
     if not p.is_file():
         raise FileNotFoundError(f"--camera: camera file {path!r} not found")
     try:
         doc = json.loads(p.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"--camera {path}: not a JSON file ({exc})") from None
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"--camera: {exc.strerror}", str(path)) from None
     if not isinstance(doc, dict):
         raise ValueError(f"--camera {path}: expected a JSON object with the fields {list(CAMERA_FIELDS)}, "
                          f"got {type(doc).__name__}")
@@ -67,67 +73,35 @@ def load_camera(path: str, device="cpu"):
     for k in CAMERA_FIELDS:
         v = doc[k]
         flat = v if isinstance(v, list) else [v]
-        if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
-            raise ValueError(f"--camera {path}: {k}: expected a number or a list of numbers, got {v!r}")
+        if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                               for x in flat):
+            raise ValueError(f"--camera {path}: {k}: expected a finite number or a list of finite numbers, "
+                             f"got {v!r}")
     try:
         return Camera(**{k: doc[k] for k in CAMERA_FIELDS}, device=device)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"--camera {path}: {exc}") from None
 
 
-def load_observation(path: str):
-    """``(uv [T, K, 2], visible [T, K])`` from a .npz / .pt / .safetensors file with keys ``uv``, ``visible``."""
-    from pathlib import Path
-
-    import torch
-
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"observation file {path!r} not found")
-    if p.suffix == ".npz":
-        import numpy as np
-
-        with np.load(p, allow_pickle=False) as z:
-            if "uv" not in z:
-                raise ValueError(f"{path}: expected arrays 'uv' [T, K, 2] and optionally 'visible' [T, K]")
-            uv = torch.from_numpy(z["uv"].astype("float64"))
-            vis = torch.from_numpy(z["visible"].astype(bool)) if "visible" in z else None
-    elif p.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        d = load_file(str(p))
-        if "uv" not in d:
-            raise ValueError(f"{path}: expected tensors 'uv' [T, K, 2] and optionally 'visible' [T, K]")
-        uv, vis = d["uv"].double(), d.get("visible")
-        vis = vis.bool() if vis is not None else None
-    else:
-        d = torch.load(p, weights_only=True, map_location="cpu")
-        if not isinstance(d, dict) or "uv" not in d:
-            raise ValueError(f"{path}: expected a dict with 'uv' [T, K, 2] and optionally 'visible' [T, K]")
-        uv = torch.as_tensor(d["uv"]).double()
-        vis = torch.as_tensor(d["visible"]).bool() if "visible" in d else None
-    if vis is None:
-        vis = torch.isfinite(uv).all(-1)
-    return uv, vis
-
-
 def run(args) -> int:
     import io
-    import json
 
     import numpy as np
 
-    from ..files import atomic_write
+    from ..data import load_observation
+    from ..files import atomic_write, check_writable
     from ..mimesis import Mimesis
     from ..rigid import matrix_to_pose
     from ..symbols import ProtoSymbols
-    from .common import setup
+    from .common import print_json, setup
 
+    if args.out:
+        check_writable(args.out)
     humanoid, camera, device = setup(args)
     if args.camera is not None:
         camera = load_camera(args.camera, device=device)
     symbols = ProtoSymbols.load(args.symbols, device=device)
-    uv, vis = load_observation(args.observation)
+    uv, vis = load_observation(args.observation, n_markers=len(humanoid.marker_names))
     mim = Mimesis(symbols, humanoid, camera, noise_px=args.noise_px, conversion=args.conversion)
     r = mim.imitate(uv.to(device), vis.to(device), strategy=args.strategy)
     res = {"label": r.label, "index": r.index, "scores": dict(zip(mim.names, r.scores.tolist())),
@@ -140,7 +114,7 @@ def run(args) -> int:
                  states=r.states.cpu().numpy(), T_CD=r.T_CD.cpu().numpy())
         res["out"] = str(atomic_write(args.out, buf.getvalue()))
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
     else:
         print(f"recognized: {r.label}")
         width = max(len(n) for n in res["scores"]) + 2

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 
 def add_parser(sub) -> None:
-    from .common import add_subcommand
+    from .common import add_subcommand, integer
 
     p = add_subcommand(
         sub, "render", help="draw skeleton strips of every motion in a folder (PNG)",
@@ -15,29 +15,28 @@ def add_parser(sub) -> None:
                    help="motion folder of .beh files, one sub-folder per motion (default: the synthetic nine "
                         "motions drawn with --seed)")
     p.add_argument("--out", default="out/render", metavar="DIR", help="output folder for the PNGs (default out/render)")
-    p.add_argument("--pattern", type=int, default=0,
-                   help="which pattern of each motion to draw (index, clamped to the last; default 0)")
-    p.add_argument("--frames", type=int, default=8, help="poses per strip (default 8)")
+    p.add_argument("--pattern", type=integer(0), default=0,
+                   help="which pattern of each motion to draw (index >= 0, clamped to the last; default 0)")
+    p.add_argument("--frames", type=integer(1), default=8, help="poses per strip, >= 1 (default 8)")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    import json
-
-    import torch
-
     from ..data import load_motion_dir
-    from ..synthetic import synthetic_motions
+    from ..files import check_writable
     from ..kinematics import Humanoid
     from ..plots import render_motions
+    from ..synthetic import synthetic_motions
+    from .common import check_device, print_json
 
-    device = torch.device(args.device)
+    device = check_device(args.device)
+    check_writable(args.out, folder=True)
     dataset = load_motion_dir(args.data) if args.data else synthetic_motions(seed=args.seed)
     humanoid = Humanoid.default(device=device)
     files = render_motions(dataset, humanoid, args.out, n_frames=args.frames, pattern=args.pattern,
                            progress=not args.json)
     if args.json:
-        print(json.dumps([str(f) for f in files]))
+        print_json([str(f) for f in files])
     else:
         for f in files:
             print(f)

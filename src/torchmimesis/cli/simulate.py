@@ -4,8 +4,21 @@ from __future__ import annotations
 STRATEGIES = {"I": ("I",), "II": ("II",), "ray": ("ray",), "both": ("I", "II"), "all": ("I", "II", "ray")}
 
 
+def views_spec(text: str) -> str:
+    """An argparse ``type=`` for ``--views``: ``paper`` or ``random:N`` with an integer N >= 1."""
+    import argparse
+
+    if text == "paper":
+        return text
+    if text.startswith("random:"):
+        n = text.split(":", 1)[1]
+        if n.strip().lstrip("+").isdigit() and int(n) >= 1:
+            return f"random:{int(n)}"
+    raise argparse.ArgumentTypeError(f"expected 'paper' or 'random:N' with an integer N >= 1, got {text!r}")
+
+
 def add_parser(sub) -> None:
-    from .common import add_subcommand
+    from .common import add_subcommand, number
 
     p = add_subcommand(
         sub, "simulate", help="the paper's simulation: Table I (recognition and imitation from one camera)",
@@ -14,11 +27,11 @@ def add_parser(sub) -> None:
                     "views (or random ones) with self-occlusion and optional pixel noise, recognize and "
                     "imitate each by Strategy I and II, and print Table I beside the paper's numbers "
                     "with a confusion matrix per strategy.")
-    p.add_argument("--views", default="paper", metavar="{paper,random:N}",
+    p.add_argument("--views", type=views_spec, default="paper", metavar="{paper,random:N}",
                    help="'paper' (the paper's three views) or 'random:N' (N random upright views, any yaw, "
                         "2-6 m away; default paper)")
-    p.add_argument("--noise-px", type=float, default=0.0, metavar="PX",
-                   help="std (pixels) of the Gaussian noise added to the observed markers (default 0)")
+    p.add_argument("--noise-px", type=number(low=0.0), default=0.0, metavar="PX",
+                   help="std (pixels, >= 0) of the Gaussian noise added to the observed markers (default 0)")
     p.add_argument("--data", default=None, metavar="DIR",
                    help="motion folder of .beh files, one sub-folder per motion (default: the synthetic "
                         "nine motions)")
@@ -33,8 +46,9 @@ def add_parser(sub) -> None:
                         "particles (monte_carlo) are then projected per view (default unscented)")
     p.add_argument("--no-visibility-evidence", action="store_true",
                    help="score only the visible markers' positions, not which markers are hidden")
-    p.add_argument("--smoothing", type=float, default=0.0,
-                   help="std (frames) of the temporal smoothing of the conditioned generation (default 0: off)")
+    p.add_argument("--smoothing", type=number(low=0.0), default=0.0,
+                   help="std (frames, >= 0) of the temporal smoothing of the conditioned generation "
+                        "(default 0: off)")
     p.add_argument("--symbols", default=None, metavar="FILE",
                    help="a saved proto-symbol file (.safetensors, joint space) to use instead of the bundled "
                         "or trained ones")
@@ -43,17 +57,19 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    import json
-
+    from ..files import check_writable
     from ..simulate import format_table, run_simulation
+    from .common import print_json
 
+    if args.out is not None:
+        check_writable(args.out, folder=True)
     res = run_simulation(data=args.data, views=args.views, noise_px=args.noise_px,
                          strategies=STRATEGIES[args.strategy], conversion=args.conversion,
                          visibility_evidence=not args.no_visibility_evidence, smoothing=args.smoothing,
                          symbols=args.symbols, retrain=args.retrain, out=args.out, seed=args.seed,
                          device=args.device, progress=not args.json)
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
         return 0
     print(f"proto-symbols: {len(res['names'])} motions, {res['n_states']} states, {res['n_mix']} mixtures "
           f"({res['symbols_source']}); {res['n_test_sequences']} test sequences ({res['views']} views, "
