@@ -65,14 +65,14 @@ def view(yaw=0.3, dist=3.5):
     return T
 
 
-def make_symbols(means, covars, space="joint"):
+def make_symbols(means, covars, space="joint", noise_covar=None):
     from torchmimesis.symbols import ProtoSymbols
     K, N, M = means.shape[:3]
     startprob = torch.full((K, N), 1.0 / N, dtype=means.dtype)
     transmat = torch.full((K, N, N), 1.0 / N, dtype=means.dtype)
     weights = torch.full((K, N, M), 1.0 / M, dtype=means.dtype)
     return ProtoSymbols(startprob, transmat, weights, means, covars,
-                        names=[f"s{k}" for k in range(K)], space=space)
+                        names=[f"s{k}" for k in range(K)], space=space, noise_covar=noise_covar)
 
 
 def joint_symbols(humanoid, K=2, N=2, M=1, var=0.015, seed=0):
@@ -435,12 +435,12 @@ def test_bad_options_are_refused(humanoid, camera):
         symbols_to_cartesian(sym, humanoid, "particles")
     with pytest.raises(ValueError, match=r"noise_m must be a float std, a \[48\]"):
         symbols_to_cartesian(sym, humanoid, noise_m=torch.ones(3, dtype=F64))
-    with pytest.raises(ValueError, match="noise_m must be a finite std >= 0"):
+    with pytest.raises(ValueError, match="noise_m must be >= 0"):
         symbols_to_cartesian(sym, humanoid, noise_m=-1.0)
     cam = symbols_transform(symbols_to_cartesian(sym, humanoid), view())
-    with pytest.raises(ValueError, match="param must be 'spherical' or 'ray'"):
+    with pytest.raises(ValueError, match="param must be one of 'spherical', 'ray'"):
         symbols_to_spherical(cam, "polar")
-    with pytest.raises(ValueError, match="space must be 'image'"):
+    with pytest.raises(ValueError, match="space must be one of 'image'"):
         convert_for_view(symbols_to_cartesian(sym, humanoid), view(), camera, space="joint")
     with pytest.raises(TypeError, match="expects a ProtoSymbols"):
         symbols_to_image(cam.means, camera)
@@ -500,7 +500,8 @@ def test_marker_space_symbols_without_joint_moments_convert_too(humanoid, camera
     # e.g. symbols trained directly on marker positions: no joint_means / cross_covars to carry
     sym = joint_symbols(humanoid, K=1, N=2, var=1e-3, seed=4)
     lin = symbols_to_cartesian(sym, humanoid)
-    bare = make_symbols(lin.means, lin.covars, space="cartesian")
+    # the converted covariances are rank-deficient: a marker-space set needs its noise to be scored
+    bare = make_symbols(lin.means, lin.covars, space="cartesian", noise_covar=lin.noise_covar)
     assert bare.cross_covars is None
     T = view(yaw=0.2)
     for method in ("jacobian", "monte_carlo", "unscented"):

@@ -145,7 +145,7 @@ def test_decoder_functions_bad_input():
     x = torch.randn(B, T, J, generator=g, dtype=F64)
     with pytest.raises(ValueError, match="sigma"):
         gaussian_smooth(x, L, -1.0)
-    with pytest.raises(ValueError, match="lengths"):
+    with pytest.raises(TypeError, match="lengths"):
         gaussian_smooth(x, torch.tensor([1.5, 2.0]), 1.0)
     with pytest.raises(TypeError, match="x"):
         gaussian_smooth(x.numpy(), L, 1.0)
@@ -155,7 +155,7 @@ def test_decoder_functions_bad_input():
     xo, mo = torch.zeros(B, T, D, dtype=F64), torch.ones(B, T, D, dtype=torch.bool)
     comp, states = torch.zeros(B, T, K, N, M, dtype=F64), torch.zeros(B, T, dtype=torch.long)
     assert conditioned_joints(xo, mo, comp, idx, states, **kw).shape == (B, T, J)
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(TypeError, match="mask"):
         conditioned_joints(xo, mo.float(), comp, idx, states, **kw)
     with pytest.raises(ValueError, match="comp"):
         conditioned_joints(xo, mo, comp[..., :1], idx, states, **kw)

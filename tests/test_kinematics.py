@@ -700,3 +700,135 @@ def test_installed_wheel_finds_the_urdf(tmp_path):
     out = _run([sys.executable, "-c", code], env=env, cwd=tmp_path).split("\n")
     assert out[0].startswith(str(target))            # the installed copy, not the source tree
     assert out[1] == "20 16 (16, 3)"
+
+
+# ----------------------------------------------------------------------------- untrusted URDF text
+_ROBOT = '<robot name="r"><link name="a"/><link name="b"/>' \
+         '<joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>' \
+         '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>'
+_LAUGHS = ('<?xml version="1.0"?>\n<!DOCTYPE lolz [<!ENTITY lol "lol">'
+           + "".join(f'<!ENTITY lol{i} "{("&lol%s;" % (i - 1 if i > 1 else "")) * 10}">' for i in range(1, 10))
+           + ']>\n' + _ROBOT.replace('name="b"', 'name="&lol9;"'))
+
+
+def _many(tag: str, n: int) -> str:
+    """A URDF with n + 1 links in a chain of fixed joints (tag "link"), or with n joints between two
+    links (tag "joint"; not a tree, but the count is checked first)."""
+    if tag == "joint":
+        joints = "".join(f'<joint name="j{i}" type="fixed"><parent link="l0"/><child link="l1"/></joint>'
+                         for i in range(n))
+        return f'<robot name="r"><link name="l0"/><link name="l1"/>{joints}</robot>'
+    links = "".join(f'<link name="l{i}"/>' for i in range(n + 1))
+    joints = "".join(f'<joint name="j{i}" type="fixed"><parent link="l{i}"/><child link="l{i + 1}"/></joint>'
+                     for i in range(n))
+    return f'<robot name="r">{links}{joints}</robot>'
+
+
+_ATTACKS = {
+    "doctype": ('<!DOCTYPE robot>' + _ROBOT, "DOCTYPE"),
+    "internal_entity": ('<!DOCTYPE robot [<!ENTITY z "0.5">]>' + _ROBOT.replace('xyz="0 0 1"', 'xyz="0 0 &z;"'),
+                        "DOCTYPE"),
+    "entity_without_doctype": (_ROBOT.replace("<robot", '<!ENTITY z "0.5"><robot'), "ENTITY"),
+    "external_entity": ('<!DOCTYPE robot [<!ENTITY leak SYSTEM "file:///etc/passwd">]>'
+                        + _ROBOT.replace('name="b"', 'name="&leak;"'), "DOCTYPE"),
+    "parameter_entity": ('<!DOCTYPE robot [<!ENTITY % p SYSTEM "http://example.invalid/x.dtd"> %p;]>' + _ROBOT,
+                         "DOCTYPE"),
+    "billion_laughs": (_LAUGHS, "DOCTYPE"),
+    "oversized": (_ROBOT.replace("</robot>", "<!--" + "x" * kin.MAX_URDF_BYTES + "--></robot>"), "MAX_URDF_BYTES"),
+    "too_many_links": (_many("link", kin.MAX_URDF_LINKS), "MAX_URDF_LINKS"),
+    "too_many_joints": (_many("joint", kin.MAX_URDF_JOINTS + 1), "MAX_URDF_JOINTS"),
+}
+
+
+def _enter(entry: str, text: str, tmp_path, monkeypatch):
+    """Hand URDF text to the library through one of its ways in."""
+    if entry == "constructor_str":
+        return Humanoid(text, ["a"], [])
+    if entry == "constructor_bytes":
+        return Humanoid(text.encode("utf-8"), ["a"], [])
+    if entry == "from_urdf":
+        p = tmp_path / "x.urdf"
+        p.write_text(text)
+        return Humanoid.from_urdf(p, ["a"], [])
+    pkg = tmp_path / "pkg"                      # "default": a tampered installation
+    (pkg / "assets").mkdir(parents=True, exist_ok=True)
+    (pkg / "assets" / "humanoid.urdf").write_text(text)
+    monkeypatch.setattr(kin.resources, "files", lambda name: pkg)
+    return Humanoid.default()
+
+
+_ENTRIES = ["constructor_str", "constructor_bytes", "from_urdf", "default"]
+
+
+@pytest.mark.parametrize("entry", _ENTRIES)
+@pytest.mark.parametrize("attack", sorted(_ATTACKS))
+def test_every_urdf_entry_refuses_every_attack_before_parsing(entry, attack, tmp_path, monkeypatch, no_xml_parser):
+    """DOCTYPE, internal / external / parameter entities, billion laughs, an oversized text and too
+    many links or joints: refused with a ValueError naming the argument and the rule, on every way in,
+    before any XML parser sees the text."""
+    text, rule = _ATTACKS[attack]
+    with pytest.raises(ValueError, match=rule) as err:
+        _enter(entry, text, tmp_path, monkeypatch)
+    arg = {"from_urdf": "path", "default": "humanoid.urdf"}.get(entry, "urdf")
+    assert str(err.value).startswith(f"{arg}: ")
+
+
+@pytest.mark.parametrize("entry", _ENTRIES)
+def test_every_urdf_entry_accepts_text_within_the_limits(entry, tmp_path, monkeypatch):
+    """The limits are inclusive: a URDF with exactly MAX_URDF_LINKS links loads (and a plain one)."""
+    if entry == "default":
+        h = _enter(entry, URDF.read_text(), tmp_path, monkeypatch)
+        assert h.n_joints == 20
+        return
+    h = _enter(entry, _ROBOT, tmp_path, monkeypatch)
+    assert h.joint_names == ["j"]
+    text = _many("link", kin.MAX_URDF_LINKS - 1).replace('type="fixed"', 'type="revolute"', 1) \
+        .replace('</joint>', '<axis xyz="0 0 1"/></joint>', 1)
+    assert text.count("<link ") == kin.MAX_URDF_LINKS
+    h = Humanoid(text, ["l0"], [])
+    assert h.n_joints == 1
+
+
+def test_from_urdf_reads_at_most_the_limit(tmp_path, monkeypatch):
+    """A huge file is never read whole: from_urdf asks for MAX_URDF_BYTES + 1 bytes at most."""
+    p = tmp_path / "big.urdf"
+    p.write_bytes(b" " * (kin.MAX_URDF_BYTES + 100))
+    asked = []
+    real_open = open
+
+    class Spy:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def read(self, n=-1):
+            asked.append(n)
+            return self.fh.read(n)
+
+    monkeypatch.setattr(kin, "open", lambda *a, **k: Spy(real_open(*a, **k)), raising=False)
+    with pytest.raises(ValueError, match="path: .*MAX_URDF_BYTES"):
+        Humanoid.from_urdf(p, ["a"], [])
+    assert asked and all(0 <= n <= kin.MAX_URDF_BYTES + 1 for n in asked)
+
+
+def test_internal_entity_never_moves_a_marker(no_xml_parser):
+    """The silent-wrong-result form of the attack: an entity used as a joint offset is refused,
+    not expanded (it would move the marker by 0.5 m)."""
+    text = ('<!DOCTYPE robot [<!ENTITY z "0.5">]>'
+            + _ROBOT.replace('<axis', '<origin xyz="0 0 &z;"/><axis'))
+    with pytest.raises(ValueError, match="urdf: .*DOCTYPE"):
+        Humanoid(text, ["a", "b"], [])
+
+
+@pytest.mark.parametrize("bad", [torch.complex128, torch.int64, torch.bool])
+@pytest.mark.parametrize("fn", ["marker_positions", "marker_jacobian"])
+def test_joint_angles_of_the_wrong_kind(hum, fn, bad):
+    """Complex, integer or bool joint angles: TypeError naming theta (never a silent cast)."""
+    th = torch.zeros(2, hum.n_joints, dtype=bad)
+    with pytest.raises(TypeError, match="theta: expected a real floating-point tensor"):
+        getattr(hum, fn)(th)

@@ -244,13 +244,13 @@ def test_mirror_screen_scores_match_reference_and_bound_the_forward_loglik(small
 def test_mirror_screen_bad_input(small_setup):
     mim = small_setup["mim"]
     h, cam = small_setup["humanoid"], small_setup["camera"]
-    for bad in (-1, 1.5, True, "4"):
-        with pytest.raises(ValueError, match="mirror_screen_stride"):
+    for bad, err in ((-1, ValueError), (1.5, TypeError), (True, TypeError), ("4", TypeError)):
+        with pytest.raises(err, match="mirror_screen_stride"):
             Mimesis(small_setup["symbols"], h, cam, mirror_screen_stride=bad)
     label, th, uv, vis = observed(small_setup, paper_view(0))[0]
     T0 = paper_view(0)
-    for bad in (0, -2, 2.0):
-        with pytest.raises(ValueError, match="stride"):
+    for bad, err in ((0, ValueError), (-2, ValueError), (2.0, TypeError)):
+        with pytest.raises(err, match="stride"):
             mim.mirror_screen_scores(uv, vis, T0, T0, stride=bad)
     with pytest.raises(ValueError, match="strategy"):
         mim.mirror_screen_scores(uv, vis, T0, T0, strategy="III")
@@ -283,12 +283,17 @@ def test_config_is_frozen_checked_and_read_as_attributes(small_setup):
     assert cfg.scoring_noise_px == 2.0 and MimesisConfig(noise_px=0.0).scoring_noise_px == 0.5
     with pytest.raises(AttributeError, match="no attribute"):
         mim.not_an_option
-    bad = {"visibility_samples": 0, "visibility_resolution": (0.0, 3.0), "cache_resolution": (1e-3,),
-           "noise_px": float("nan"), "smoothing": -1.0, "min_noise_px": 0.0, "n_particles": 0, "cache_size": 2.5,
+    bad = {"visibility_samples": 0, "visibility_resolution": (0.0, 3.0),
+           "noise_px": float("nan"), "smoothing": -1.0, "min_noise_px": 0.0, "n_particles": 0,
            "strategy": "III", "conversion": "exact", "pose_method": "pnp", "missing": "zero", "seed": -1,
-           "pose_hypotheses": "yes", "visibility_evidence": 1, "mirror_screen_stride": -1}
+           "mirror_screen_stride": -1}
     for name, value in bad.items():
         with pytest.raises(ValueError, match=name):
+            Mimesis(*args, **{name: value})
+    # the wrong kind of value (a float count, a string or int flag, one number for two): TypeError
+    for name, value in {"cache_resolution": (1e-3,), "cache_size": 2.5, "pose_hypotheses": "yes",
+                        "visibility_evidence": 1}.items():
+        with pytest.raises(TypeError, match=name):
             Mimesis(*args, **{name: value})
     # options tried and not adopted are not options
     for name in ("recognition_noise_px", "visibility_weight", "generation", "refine_joints", "pose_refinement",
@@ -304,7 +309,7 @@ def test_given_poses_and_lengths_bad_input(small_setup):
     label, th, uv, vis = observed(small_setup, paper_view(0))[0]
     with pytest.raises(ValueError, match="T_CD must hold one"):
         mim.imitate_batch([uv, uv], [vis, vis], T_CD=[paper_view(0)])
-    with pytest.raises(ValueError, match="lengths"):
+    with pytest.raises(TypeError, match="lengths"):
         mim.imitate_batch(uv[None], vis[None], lengths=torch.tensor([2.5]))
     with pytest.raises(ValueError, match="lengths"):
         mim.imitate_batch(uv[None], vis[None], lengths=torch.tensor([uv.shape[0] + 1]))
@@ -325,3 +330,262 @@ def test_to_moves_the_recognizer_and_rebuilds_its_views(small_setup, device):
     assert r1.label == r0.label and r1.joint_angles.device.type == device.type
     torch.testing.assert_close(r1.joint_angles.cpu(), r0.joint_angles, rtol=0, atol=1e-9)
     torch.testing.assert_close(r1.scores.cpu(), r0.scores, rtol=1e-10, atol=1e-8)
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+# Each class of input is tried on every entry point that takes it; every error is a TypeError
+# (the wrong kind of value) or a ValueError (the right kind, out of range) naming the argument.
+
+_BAD_OPTIONS = [  # (option, value, error): every one refused when the recognizer is built
+    ("missing", "bogus", ValueError), ("smoothing", -1, ValueError), ("smoothing", float("nan"), ValueError),
+    ("smoothing", float("inf"), ValueError), ("smoothing", True, TypeError), ("min_noise_px", -1, ValueError),
+    ("min_noise_px", 0.0, ValueError), ("min_noise_px", float("nan"), ValueError), ("noise_px", float("nan"), ValueError),
+    ("noise_px", float("inf"), ValueError), ("noise_px", -1.0, ValueError), ("noise_px", "1", TypeError),
+    ("noise_px", 1 + 1j, TypeError), ("cache_size", -1, ValueError), ("cache_size", 0, ValueError),
+    ("cache_size", True, TypeError), ("cache_size", 2.0, TypeError), ("cache_resolution", (0, 0), ValueError),
+    ("cache_resolution", (1e200, 0.02), ValueError), ("cache_resolution", (5e-4, 1e200), ValueError),
+    ("cache_resolution", (1e-300, 0.02), ValueError), ("cache_resolution", (float("nan"), 0.02), ValueError),
+    ("cache_resolution", 0.5, TypeError), ("cache_resolution", "ab", TypeError),
+    ("visibility_resolution", (0.03, -3.0), ValueError), ("visibility_resolution", (0.03, 400.0), ValueError),
+    ("visibility_samples", 0, ValueError), ("visibility_samples", True, TypeError),
+    ("visibility_samples", 10 ** 9, ValueError), ("n_particles", 0, ValueError), ("n_particles", True, TypeError),
+    ("n_particles", 2000.0, TypeError), ("n_particles", 10 ** 9, ValueError), ("pose_hypotheses", 1, TypeError),
+    ("pose_hypotheses", None, TypeError), ("mirror_screen_stride", -1, ValueError),
+    ("mirror_screen_stride", True, TypeError), ("seed", 1.5, TypeError), ("seed", True, TypeError),
+    ("seed", "0", TypeError), ("seed", -1, ValueError), ("progress", 1, TypeError),
+    ("visibility_evidence", "no", TypeError), ("strategy", "iii", ValueError), ("strategy", None, ValueError),
+    ("conversion", "exact", ValueError), ("pose_method", None, ValueError),
+]
+
+
+@pytest.mark.parametrize("name,value,err", _BAD_OPTIONS, ids=[f"{n}={v!r}" for n, v, _ in _BAD_OPTIONS])
+@pytest.mark.parametrize("how", ["kwargs", "config"])
+def test_every_bad_option_is_refused_at_construction(small_setup, name, value, err, how):
+    """Out-of-range, non-finite and wrong-kind options raise when the recognizer (or its config)
+    is built, naming the option; none is accepted to fail later."""
+    args = (small_setup["symbols"], small_setup["humanoid"], small_setup["camera"])
+    with pytest.raises(err, match=name):
+        if how == "kwargs":
+            Mimesis(*args, **{name: value})
+        else:
+            MimesisConfig(**{name: value})
+
+
+@pytest.mark.parametrize("name", ["recognition_noise_px", "pose_refinement", "visibility_weight", "view_conversion",
+                                  "scorer", "generation", "refine_joints"])
+def test_options_not_in_the_api_say_they_do_not_exist(small_setup, name):
+    args = (small_setup["symbols"], small_setup["humanoid"], small_setup["camera"])
+    assert name not in {f.name for f in dataclasses.fields(MimesisConfig)}
+    with pytest.raises(TypeError, match=rf"unknown option\(s\) \['{name}'\]: no such option exists"):
+        Mimesis(*args, **{name: 1})
+    with pytest.raises(TypeError, match=name):
+        MimesisConfig(**{name: 1})
+
+
+def test_noise_px_zero_is_a_noiseless_observation(small_setup):
+    """noise_px = 0 is allowed (noiseless observations); scoring then assumes min_noise_px."""
+    args = (small_setup["symbols"], small_setup["humanoid"], small_setup["camera"])
+    assert Mimesis(*args, noise_px=0.0).config.scoring_noise_px == 0.5
+
+
+def _bad_T(kind: str) -> object:
+    T = paper_view(0).clone()
+    if kind == "last_row":
+        T[3] = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=F64)
+    elif kind == "not_orthonormal":
+        T[:3, :3] *= 2.0
+    elif kind == "reflection":
+        T[:3, 0] *= -1.0
+    elif kind == "nan":
+        T[0, 3] = float("nan")
+    elif kind == "inf":
+        T[1, 3] = float("inf")
+    elif kind == "complex":
+        T = T.to(torch.complex128)
+    elif kind == "int":
+        T = T.round().long()
+    elif kind == "bool":
+        T = T != 0
+    elif kind == "shape":
+        T = T[:3]
+    elif kind == "batched":
+        T = T[None]
+    elif kind == "list":
+        T = T.tolist()
+    return T
+
+
+_T_KINDS = {"last_row": ValueError, "not_orthonormal": ValueError, "reflection": ValueError, "nan": ValueError,
+            "inf": ValueError, "complex": TypeError, "int": TypeError, "bool": TypeError, "shape": ValueError,
+            "batched": ValueError, "list": TypeError}
+_T_ENTRIES = {
+    "imitate_batch": lambda mim, uv, vis, T: mim.imitate_batch([uv], [vis], T_CD=[T]),
+    "view": lambda mim, uv, vis, T: mim.view(T),
+    "views.key": lambda mim, uv, vis, T: mim.views.key(T),
+    "visibility_model": lambda mim, uv, vis, T: mim.visibility_model(T),
+    "mirror_screen_scores": lambda mim, uv, vis, T: mim.mirror_screen_scores(uv, vis, paper_view(0), T),
+    "bag_score": lambda mim, uv, vis, T: mim.bag_score(*mim.observation_features(uv, vis, "I"), T, "I"),
+    "observe": lambda mim, uv, vis, T: __import__("torchmimesis.occlusion", fromlist=["observe"]).observe(
+        mim.humanoid, torch.zeros(2, 20, dtype=F64), T, mim.camera),
+}
+
+
+@pytest.mark.parametrize("entry", sorted(_T_ENTRIES))
+@pytest.mark.parametrize("kind", sorted(_T_KINDS))
+def test_T_CD_that_is_not_a_rigid_transform_is_refused_everywhere(small_setup, entry, kind):
+    """A last row other than (0, 0, 0, 1), a rotation that is not orthonormal (or a reflection), NaN,
+    inf, complex / integer / bool values, the wrong shape: one clear error naming T_CD, on every
+    entry a pose takes (never a silent cast or a result from a non-rigid map)."""
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    with pytest.raises(_T_KINDS[kind], match="T_CD|T_mirror"):
+        _T_ENTRIES[entry](mim, uv, vis, _bad_T(kind))
+
+
+@pytest.mark.parametrize("given", ["fewer", "more", "tensor_fewer", "not_a_sequence"])
+def test_not_one_T_CD_per_sequence_names_T_CD_and_the_batch_size(small_setup, given):
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    T = paper_view(0)
+    T_CD = {"fewer": [T], "more": [T, T, T], "tensor_fewer": T[None], "not_a_sequence": 3}[given]
+    err = TypeError if given == "not_a_sequence" else ValueError
+    with pytest.raises(err, match="T_CD") as e:
+        mim.imitate_batch([uv, uv], [vis, vis], T_CD=T_CD)
+    if err is ValueError:
+        assert "batch size is 2" in str(e.value)
+
+
+def test_given_T_CD_list_or_tensor_or_float32_gives_the_same_result(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    T = paper_view(0)
+    a = mim.imitate_batch([uv], [vis], T_CD=[T])[0]
+    b = mim.imitate_batch([uv], [vis], T_CD=T[None])[0]
+    c = mim.imitate_batch([uv], [vis], T_CD=[T.float()])[0]
+    assert a.label == b.label == c.label and torch.equal(a.states, b.states)
+    torch.testing.assert_close(a.scores, b.scores, rtol=0, atol=0)
+
+
+_UV_KINDS = {  # (uv transform, visible transform, error, message)
+    "complex_uv": (lambda u: u.to(torch.complex128), None, TypeError, "uv.*real"),
+    "int_uv": (lambda u: u.nan_to_num().round().long(), None, TypeError, r"uv(\[0\])? must be a float32 or float64"),
+    "bool_uv": (lambda u: u.nan_to_num() > 0, None, TypeError, r"uv(\[0\])? must be a float32 or float64"),
+    "float16_uv": (lambda u: u.half(), None, TypeError, r"uv(\[0\])? must be a float32 or float64"),
+    "complex_visible": (None, lambda v: v.to(torch.complex64), TypeError, r"visible(\[0\])? must be a bool"),
+    "int_visible": (None, lambda v: v.long(), TypeError, r"visible(\[0\])? must be a bool"),
+    "nan_where_visible": (lambda u: u.index_put((torch.tensor([0]), torch.tensor([0])),
+                                                torch.tensor(float("nan"), dtype=F64)), None, ValueError, "NaN|finite"),
+    "inf_where_visible": (lambda u: u.index_put((torch.tensor([1]), torch.tensor([0])),
+                                                torch.tensor(float("inf"), dtype=F64)), None, ValueError, "inf|finite"),
+    "no_frames": (lambda u: u[:0], lambda v: v[:0], ValueError, "at least one frame"),
+    "nothing_visible": (None, lambda v: torch.zeros_like(v), ValueError, "every marker is hidden"),
+}
+_UV_ENTRIES = {
+    "imitate": lambda mim, u, v: mim.imitate(u, v),
+    "imitate_batch_list": lambda mim, u, v: mim.imitate_batch([u], [v]),
+    "imitate_batch_padded": lambda mim, u, v: mim.imitate_batch(u[None], v[None]),
+    "mirror_screen_scores": lambda mim, u, v: mim.mirror_screen_scores(u, v, paper_view(0), paper_view(0)),
+    "estimate_poses": lambda mim, u, v: mim.estimate_poses([u], [v]),
+}
+
+
+@pytest.mark.parametrize("entry", sorted(_UV_ENTRIES))
+@pytest.mark.parametrize("kind", sorted(_UV_KINDS))
+def test_observations_of_the_wrong_kind_are_refused_everywhere(small_setup, entry, kind):
+    """Complex, integer, bool or float16 pixels, a non-bool mask, NaN/inf where visible, no frames,
+    nothing visible: a clear error on every entry an observation takes (complex is never silently
+    cast to its real part)."""
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    fu, fv, err, msg = _UV_KINDS[kind]
+    if entry == "estimate_poses" and kind == "nothing_visible":
+        msg = "no frame has the 3 visible"
+    u = fu(uv) if fu else uv
+    v = fv(vis) if fv else vis
+    if kind.endswith("_where_visible"):
+        v = v.clone()
+        v[:2, 0] = True
+    with pytest.raises(err, match=msg):
+        _UV_ENTRIES[entry](mim, u, v)
+
+
+def test_nan_is_allowed_where_hidden(small_setup):
+    """Hidden markers' pixels are ignored: NaN (what observe gives), inf or any number there
+    gives the same imitation."""
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    assert not bool(vis.all()) and bool(torch.isnan(uv[~vis]).all())
+    r0 = mim.imitate(uv, vis)
+    for fill in (float("inf"), 1e9, 0.0):
+        r = mim.imitate(torch.where(vis.unsqueeze(-1), uv, torch.full_like(uv, fill)), vis)
+        assert r.label == r0.label and torch.equal(r.states, r0.states)
+        torch.testing.assert_close(r.scores, r0.scores, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("lengths,err,msg", [
+    ([2.5], TypeError, "integers"), (torch.tensor([2.5]), TypeError, "integers"), ([True], TypeError, "integers"),
+    (torch.tensor([True]), TypeError, "integers"), ([0], ValueError, ">= 1"), ([10 ** 6], ValueError, "<= T"),
+    ([5, 5], ValueError, r"shape \[1\]"), ("5", TypeError, "lengths"), (torch.tensor([[5]]), ValueError, "shape"),
+])
+def test_lengths_of_a_padded_batch(small_setup, lengths, err, msg):
+    """Floats and bools are refused (never truncated), so are out-of-range or misshapen lengths."""
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    with pytest.raises(err, match=msg):
+        mim.imitate_batch(uv[None], vis[None], lengths=lengths)
+
+
+def test_lengths_as_a_list_of_ints_equal_a_tensor(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    T = uv.shape[0]
+    U = torch.stack([uv, uv])
+    V = torch.stack([vis, vis])
+    a = mim.imitate_batch(U, V, lengths=[T, T - 7])
+    b = mim.imitate_batch(U, V, lengths=torch.tensor([T, T - 7]))
+    c = mim.imitate(uv[: T - 7], vis[: T - 7])
+    assert [r.label for r in a] == [r.label for r in b]
+    assert torch.equal(a[1].states, b[1].states) and torch.equal(a[1].states, c.states)
+    with pytest.raises(ValueError, match="lengths is only for a padded"):
+        mim.imitate_batch([uv], [vis], lengths=[T])
+
+
+def test_empty_batches_are_refused(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    with pytest.raises(ValueError, match="B = 0"):
+        mim.imitate_batch(uv[None][:0], vis[None][:0])
+    with pytest.raises(ValueError, match="non-empty lists"):
+        mim.imitate_batch([], [])
+    with pytest.raises(TypeError, match="lists of tensors"):
+        mim.imitate_batch("uv", "vis")
+
+
+def test_symbols_with_no_proto_symbol_or_of_the_wrong_type(small_setup):
+    """K = 0 symbols never reach the recognizer: refused where they are made, or by Mimesis."""
+    h, cam, syms = small_setup["humanoid"], small_setup["camera"], small_setup["symbols"]
+    with pytest.raises(ValueError, match="K|symbol|at least one"):
+        Mimesis(syms.__class__(syms.startprob[:0], syms.transmat[:0], syms.weights[:0], syms.means[:0],
+                               syms.covars[:0], names=[], space=syms.space), h, cam)
+    with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
+        Mimesis({"walk": []}, h, cam)
+    with pytest.raises(TypeError, match="camera must be a torchmimesis Camera"):
+        Mimesis(syms, h, "camera")
+
+
+def test_pose_failure_names_how_many_static_markers_were_visible(small_setup):
+    mim = small_setup["mim"]
+    label, th, uv, vis = observed(small_setup, paper_view(0))[0]
+    v2 = vis.clone()
+    v2[:, 2:6] = False    # at most two static markers in any frame
+    with pytest.raises(ValueError, match=r"at most 2 visible in a frame\); frames \(frame:visible static markers\)"):
+        mim.imitate(uv, v2)
+    with pytest.raises(TypeError, match="T_CD_estimated"):
+        mim.imitate_batch([uv], [vis], T_CD=[paper_view(0)], T_CD_estimated=1)
+    with pytest.raises(ValueError, match=r"x must have shape \[T, D\]"):
+        mim.bag_score(uv, vis, paper_view(0), "I")
+    x, m = mim.observation_features(uv, vis, "I")
+    with pytest.raises(TypeError, match="x must be"):
+        mim.bag_score(x.tolist(), m, paper_view(0), "I")
+    with pytest.raises(TypeError, match="mask must be a bool"):
+        mim.bag_score(x, m.double(), paper_view(0), "I")

@@ -97,8 +97,9 @@ def test_batched_sight_and_marker_distances_equal_the_segment_forms(dtype):
 
 def test_point_segment_distance_bad_input():
     x = torch.zeros(4, 3, dtype=F64)
-    for args, name in (((torch.zeros(4, 2), x, x), "p"), ((x, [0.0, 0, 0], x), "q0"), ((x, x, torch.zeros(())), "q1")):
-        with pytest.raises(ValueError, match=f"{name} must be a"):
+    for args, name, err in (((torch.zeros(4, 2, dtype=F64), x, x), "p", ValueError),
+                            ((x, [0.0, 0, 0], x), "q0", TypeError), ((x, x, torch.zeros((), dtype=F64)), "q1", ValueError)):
+        with pytest.raises(err, match=f"{name} must be a"):
             point_segment_distance(*args)
 
 
@@ -266,7 +267,7 @@ def test_visibility_bad_inputs(camera):
         visibility(torch.zeros(4, 16, 3, dtype=F64), torch.eye(3, dtype=F64), camera, occlusion=False)
     with pytest.raises(ValueError, match="capsules"):
         visibility(torch.zeros(4, 16, 3, dtype=F64), T, camera)
-    with pytest.raises(ValueError, match="visible"):
+    with pytest.raises(TypeError, match="visible"):
         visibility_log_probs(torch.zeros(3, 4))
     with pytest.raises(ValueError, match="prior"):
         visibility_log_probs(torch.zeros(3, 4, dtype=torch.bool), prior=0.0)

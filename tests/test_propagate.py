@@ -181,7 +181,7 @@ def test_bad_method_and_samples():
     m, C = torch.zeros(1, 2, dtype=F64), torch.eye(2, dtype=F64)[None]
     with pytest.raises(ValueError, match="method must be one of"):
         pg.propagate(polar, m, C, "taylor")
-    with pytest.raises(ValueError, match="n_samples must be an int >= 2"):
+    with pytest.raises(ValueError, match="n_samples must be >= 2"):
         propagate_monte_carlo(polar, m, C, 1)
     with pytest.raises(ValueError, match="moment_match needs n_samples > J"):
         propagate_monte_carlo(polar, m, C, 2)

@@ -167,7 +167,7 @@ def test_check_rigid_batched_dtype_device_and_type():
         check_rigid(torch.eye(4, dtype=F64, device="meta"), "T_CD", device="cpu")
     with pytest.raises(TypeError, match="T_CD: expected a torch.Tensor"):
         check_rigid([[1.0, 0, 0, 0]] * 4, "T_CD")
-    with pytest.raises(TypeError, match="T: expected a floating-point tensor"):
+    with pytest.raises(TypeError, match="T: expected a real floating-point tensor"):
         check_rigid(torch.eye(4, dtype=torch.long))
     # the tolerance: a 1e-5 deviation passes at atol=1e-4, not at the float64 default 1e-6
     near = T[0].clone()

@@ -152,7 +152,7 @@ def test_pose_helpers_bad_input(camera):
     uv, vis = torch.zeros(4, 16, 2, dtype=F64), torch.ones(4, 16, dtype=torch.bool)
     with pytest.raises(ValueError, match="non-empty lists"):
         sequence_poses([], [], h, camera)
-    with pytest.raises(ValueError, match=r"visible\[0\]"):
+    with pytest.raises(TypeError, match=r"visible\[0\]"):
         sequence_poses([uv], [vis.float()], h, camera)
     with pytest.raises(ValueError, match="one entry per sequence"):
         mirror_hypotheses([view()], [uv, uv], [vis, vis], h, camera)
@@ -162,5 +162,5 @@ def test_pose_helpers_bad_input(camera):
         mirror_hypotheses([view()], [uv], [vis], h, camera, iterations=-1)
     with pytest.raises(ValueError, match="Ts"):
         robust_mean_pose(torch.zeros(0, 4, 4, dtype=F64))
-    with pytest.raises(ValueError, match=r"T must be a \[4, 4\]"):
+    with pytest.raises(ValueError, match=r"T: expected a \[4, 4\]"):
         mirror_pose(torch.eye(3, dtype=F64))

@@ -186,7 +186,7 @@ def test_view_model_bad_input(small_setup):
         mim.view(paper_view(0), "III")
     with pytest.raises(ValueError, match="strategy"):
         mim.observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 16, dtype=torch.bool), "pixels")
-    with pytest.raises(ValueError, match="visible a bool"):
+    with pytest.raises(ValueError, match=r"visible must have shape \[3, 16\]"):
         observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 15, dtype=torch.bool), "I",
                              mim.camera)
     with pytest.raises(ValueError, match="strategy"):

@@ -32,17 +32,21 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+
+from .checks import check_float_dtype, check_int
 
 __all__ = ["Camera", "cartesian_to_spherical", "spherical_to_cartesian",
            "project_points", "backproject_pixels"]
 
 
 def _check_last(x, n, name):
+    """x: a real floating-point tensor [..., n] (complex, integer and bool refused)."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
-        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+        raise TypeError(f"{name}: expected a real floating-point tensor, got dtype {x.dtype}")
     if x.ndim < 1 or x.shape[-1] != n:
         raise ValueError(f"{name}: expected shape [..., {n}], got {list(x.shape)}")
 
@@ -61,6 +65,7 @@ def project_points(p, focal, pixel_size, center, kappa, check=True):
     Returns:
         [..., 2] pixels (u, v).
     """
+    _check_last(p, 3, "p")
     z = p[..., 2]
     front = z > 0
     zs = torch.where(front, z, torch.ones_like(z))
@@ -97,6 +102,7 @@ def backproject_pixels(uv, focal, pixel_size, center, kappa, check=True):
     Returns:
         [..., 3] rays (dx, dy, focal); any positive multiple is a point seen at uv.
     """
+    _check_last(uv, 2, "uv")
     t = (uv - center) * pixel_size                                  # eq 5
     den = 1 + kappa * (t * t).sum(-1)                               # eq 6
     ok = den > 0
@@ -165,10 +171,18 @@ class Camera:
     def __init__(self, focal, pixel_size, center, kappa, image_size, dtype=torch.float64,
                  device="cpu"):
         dtype = dtype if dtype is not None else torch.float64
-        if not dtype.is_floating_point:
-            raise TypeError(f"dtype: expected a floating-point dtype, got {dtype}")
+        check_float_dtype(dtype)
 
         def tens(v, n, name):
+            if isinstance(v, torch.Tensor):
+                kind = "b" if v.dtype == torch.bool else "c" if v.is_complex() else "f"
+            else:
+                try:
+                    kind = np.asarray(v).dtype.kind
+                except (TypeError, ValueError):
+                    kind = "O"
+            if kind not in "fiu":    # bool, complex, strings and objects are refused
+                raise TypeError(f"{name}: expected {'2 real numbers' if n == 2 else 'a real number'}, got {v!r}")
             t = torch.as_tensor(v, dtype=dtype, device=device)
             if n == 2 and t.ndim == 0:
                 t = t.expand(2).clone()
@@ -187,12 +201,9 @@ class Camera:
             raise ValueError(f"focal: expected a positive focal length (m), got {float(self.focal)}")
         if bool((self.pixel_size <= 0).any()):
             raise ValueError(f"pixel_size: expected positive sizes (m), got {self.pixel_size.tolist()}")
-        try:
-            w, h = (int(s) for s in image_size)
-        except Exception as e:  # noqa: BLE001
-            raise TypeError(f"image_size: expected (width, height) integers, got {image_size!r}") from e
-        if w <= 0 or h <= 0 or (w, h) != tuple(image_size):
-            raise ValueError(f"image_size: expected positive integer (width, height), got {image_size!r}")
+        if isinstance(image_size, (str, bytes)) or not isinstance(image_size, (tuple, list)) or len(image_size) != 2:
+            raise TypeError(f"image_size: expected (width, height) integers, got {image_size!r}")
+        w, h = (check_int(s, f"image_size ({nm})", low=1) for s, nm in zip(image_size, ("width", "height")))
         self.image_size = (w, h)
 
     # ------------------------------------------------------------------ construction

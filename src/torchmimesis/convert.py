@@ -47,6 +47,7 @@ from torch import Tensor
 from .propagate import (DEFAULT_CHUNK, METHODS, _check_method, _psd_project, _symmetrize,
                         batched_jacobian, propagate_linearized, propagate_monte_carlo,
                         propagate_unscented, sample_gaussians, sigma_points, weighted_moments)
+from .checks import check_choice, check_float_tensor, check_int, check_number
 from .rigid import check_rigid
 
 __all__ = [
@@ -81,6 +82,25 @@ DEFAULT_NOISE_RAD = 0.01   # 10 mrad on angles / ray slopes (about 2 px of Camer
 # rigid map and marker-space maps
 # --------------------------------------------------------------------------------------------
 
+def _check_markers(x, name: str = "x", per: int = 3) -> None:
+    """``x``: a float32/float64 ``[..., per K]`` tensor of marker-major coordinates."""
+    check_float_tensor(x, name, shape=f"[..., {per}K]")
+    if x.dim() < 1 or x.shape[-1] % per:
+        raise ValueError(f"{name} must be [..., {per}K] marker-major coordinates, got shape {list(x.shape)}")
+
+
+def _check_sampling(n_samples, chunk_size, generator, progress, max_dropped=None) -> None:
+    """The Monte Carlo options every conversion shares."""
+    check_int(n_samples, "n_samples", low=1)
+    check_int(chunk_size, "chunk_size", low=1)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+    if not isinstance(progress, bool):
+        raise TypeError(f"progress must be True or False, got {progress!r}")
+    if max_dropped is not None:
+        check_number(max_dropped, "max_dropped", low=0.0, high=1.0)
+
+
 def rigid_transform_moments(T: Tensor, mu: Tensor, Sigma: Tensor, cross: Optional[Tensor] = None):
     """Eq 23-25 for marker-major vectors: ``mu_i -> R mu_i + t`` per marker, ``Sigma -> B Sigma B^T``
     and ``cross -> cross B^T`` with ``B = blockdiag(R, ..., R)``. Exact (the map is affine).
@@ -88,6 +108,16 @@ def rigid_transform_moments(T: Tensor, mu: Tensor, Sigma: Tensor, cross: Optiona
     Args:
         T: ``[4, 4]`` rigid.  mu: ``[..., 3K]``.  Sigma: ``[..., 3K, 3K]``.  cross: ``[..., J, 3K]``.
     """
+    check_float_tensor(T, "T", ndim=2, shape="[4, 4]")
+    check_rigid(T, "T", batched=False, atol=1e-5 if T.dtype == torch.float64 else 1e-3)
+    _check_markers(mu, "mu")
+    check_float_tensor(Sigma, "Sigma", shape="[..., 3K, 3K]")
+    if Sigma.shape[-2:] != (mu.shape[-1], mu.shape[-1]):
+        raise ValueError(f"Sigma must be [..., {mu.shape[-1]}, {mu.shape[-1]}] to match mu, got {list(Sigma.shape)}")
+    if cross is not None:
+        check_float_tensor(cross, "cross", shape="[..., J, 3K]")
+        if cross.dim() < 2 or cross.shape[-1] != mu.shape[-1]:
+            raise ValueError(f"cross must be [..., J, {mu.shape[-1]}] to match mu, got {list(cross.shape)}")
     R, t = T[:3, :3], T[:3, 3]
     K = mu.shape[-1] // 3
     mu_out = (mu.unflatten(-1, (K, 3)) @ R.mT + t).flatten(-2)
@@ -112,7 +142,10 @@ def markers_to_spherical(x: Tensor, lon_ref: Optional[Tensor] = None) -> Tensor:
     straddling the +-pi cut average correctly.
     """
     from .camera import cartesian_to_spherical
+    _check_markers(x)
     K = x.shape[-1] // 3
+    if lon_ref is not None:
+        check_float_tensor(lon_ref, "lon_ref", shape=f"[..., {K}]")
     s = cartesian_to_spherical(x.unflatten(-1, (K, 3)))
     if lon_ref is not None:
         lon = s[..., 1]
@@ -128,6 +161,7 @@ def markers_to_ray(x: Tensor) -> Tensor:
     for the observations. Smooth and well-conditioned near the optical axis (unlike the longitude
     of eq 8) and linear in the projective sense; needs ``z > 0``.
     """
+    _check_markers(x)
     K = x.shape[-1] // 3
     p = x.unflatten(-1, (K, 3))
     return (p[..., :2] / p[..., 2:3]).flatten(-2)
@@ -243,6 +277,7 @@ def _check_symbols(symbols, allowed: tuple, op: str, hint: str) -> None:
 def _noise(noise, D: int, dtype, device, name: str) -> Tensor:
     """float std | Tensor [D] stds | Tensor [D, D] covariance -> [D, D] covariance."""
     if isinstance(noise, Tensor):
+        check_float_tensor(noise, name, finite=True)
         noise = noise.to(dtype=dtype, device=device)
         if noise.shape == (D,):
             if (noise < 0).any():
@@ -254,9 +289,7 @@ def _noise(noise, D: int, dtype, device, name: str) -> Tensor:
             return noise.clone()
         raise ValueError(f"{name} must be a float std, a [{D}] tensor of stds or a [{D}, {D}] "
                          f"covariance, got shape {tuple(noise.shape)}")
-    noise = float(noise)
-    if not (noise >= 0) or not math.isfinite(noise):
-        raise ValueError(f"{name} must be a finite std >= 0, got {noise}")
+    noise = check_number(noise, name, low=0.0)
     return torch.eye(D, dtype=dtype, device=device) * noise ** 2
 
 
@@ -320,6 +353,9 @@ def symbols_to_cartesian(symbols, humanoid, method: str = "jacobian", *, noise_m
     _check_symbols(symbols, ("joint",), "to_cartesian",
                    "to_cartesian converts joint-space symbols only (a converted set already is in marker space)")
     method = _check_method(method)
+    _check_sampling(n_samples, chunk_size, generator, progress)
+    if not isinstance(cache, bool) or not isinstance(moment_match, bool):
+        raise TypeError(f"cache and moment_match must be True or False, got {cache!r} and {moment_match!r}")
     means, covars = symbols.means, symbols.covars
     if not hasattr(humanoid, "marker_positions"):
         raise TypeError(f"humanoid must be a Humanoid (with marker_positions), got {type(humanoid).__name__}")
@@ -600,6 +636,9 @@ def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=
                    "to_image projects camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
     if not hasattr(camera, "project"):
         raise TypeError(f"camera must be a Camera (with project), got {type(camera).__name__}")
+    if method is not None:
+        _check_method(method)
+    _check_sampling(n_samples, chunk_size, generator, progress, max_dropped)
     c_dtype = getattr(camera, "dtype", symbols.means.dtype)
     c_device = getattr(camera, "device", symbols.means.device)
     if c_dtype != symbols.means.dtype or torch.device(c_device) != symbols.means.device:
@@ -652,8 +691,10 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
     """
     _check_symbols(symbols, ("camera",), "to_spherical",
                    "to_spherical needs camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
-    if param not in ("spherical", "ray"):
-        raise ValueError(f"param must be 'spherical' or 'ray', got {param!r}")
+    check_choice(param, "param", ("spherical", "ray"))
+    if method is not None:
+        _check_method(method)
+    _check_sampling(n_samples, chunk_size, generator, progress, max_dropped)
     D = symbols.means.shape[-1]
     K = D // 3
     dtype, device = symbols.means.dtype, symbols.means.device
@@ -738,9 +779,9 @@ def wrap_spherical(x: Tensor, symbols) -> Tensor:
     """
     c = longitude_center(symbols)
     K = c.shape[0]
-    if not isinstance(x, Tensor) or x.shape[-1] != 3 * K:
-        raise ValueError(f"x must be [..., {3 * K}] spherical coordinates, got "
-                         f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
+    check_float_tensor(x, "x", shape=f"[..., {3 * K}]")
+    if x.dim() < 1 or x.shape[-1] != 3 * K:
+        raise ValueError(f"x must be [..., {3 * K}] spherical coordinates, got {tuple(x.shape)}")
     s = x.unflatten(-1, (K, 3))
     return torch.stack([s[..., 0], _wrap_to(s[..., 1], c.to(x.dtype)), s[..., 2]], -1).flatten(-2)
 
@@ -749,8 +790,7 @@ def convert_for_view(cartesian_symbols, T_CD, camera=None, space: str = "image",
     """One call for a view: ``transform(T_CD)`` then ``to_image(camera)`` (``space="image"``),
     ``to_spherical("spherical")`` or ``to_spherical("ray")``. Keyword arguments go to the last
     step. With a particle cache on ``cartesian_symbols`` no forward kinematics runs."""
-    if space not in ("image", "spherical", "ray", "camera"):
-        raise ValueError(f"space must be 'image', 'spherical', 'ray' or 'camera', got {space!r}")
+    check_choice(space, "space", ("image", "spherical", "ray", "camera"))
     cam_symbols = symbols_transform(cartesian_symbols, T_CD)
     if space == "camera":
         return cam_symbols

@@ -19,35 +19,33 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .checks import check_bool_tensor, check_float_tensor, check_lengths, check_number, check_tensor
 from .gaussian import condition_gaussian, wrap_angle
 from .inference import viterbi
 
 __all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder"]
 
 
-def _check_lengths(lengths, B: int, T: int) -> None:
-    if not isinstance(lengths, Tensor) or lengths.shape != (B,) or lengths.is_floating_point() \
-            or lengths.dtype == torch.bool:
-        raise ValueError(f"lengths must be an integer [B] = [{B}] tensor, got "
-                         f"{list(lengths.shape) if isinstance(lengths, Tensor) else type(lengths).__name__}")
-    if B and (int(lengths.min()) < 1 or int(lengths.max()) > T):
-        raise ValueError(f"lengths must lie in [1, T] = [1, {T}], got {lengths.tolist()}")
-
-
 def _check_tensor(t, name: str, ndim: int, shape: str) -> None:
-    if not isinstance(t, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor {shape}, got {type(t).__name__}")
-    if t.dim() != ndim:
-        raise ValueError(f"{name} must have shape {shape}, got {list(t.shape)}")
+    check_float_tensor(t, name, ndim=ndim, shape=shape)
+
+
+def _check_index(index, B: int, K: int, name: str = "index") -> None:
+    check_tensor(index, name, ndim=1, shape=f"[B] = [{B}]")
+    if index.is_floating_point() or index.dtype == torch.bool or index.shape != (B,):
+        raise TypeError(f"{name} must be an integer [B] = [{B}] tensor of symbols in [0, {K}), got dtype "
+                        f"{index.dtype} and shape {list(index.shape)}")
+    if B and (int(index.min()) < 0 or int(index.max()) >= K):
+        raise ValueError(f"{name} must hold symbols in [0, {K}), got {index.tolist()}")
 
 
 def gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
     """Gaussian temporal smoothing of ``x [B, T, J]`` within each sequence's ``lengths [B]``
-    (edge-normalized; std ``sigma`` frames, 0: unchanged)."""
+    (integers in ``[1, T]``, a tensor or a list of ints; edge-normalized; std ``sigma`` frames, 0:
+    unchanged)."""
     _check_tensor(x, "x", 3, "[B, T, J]")
-    _check_lengths(lengths, x.shape[0], x.shape[1])
-    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not (math.isfinite(sigma) and sigma >= 0):
-        raise ValueError(f"sigma must be a finite number >= 0 (frames), got {sigma!r}")
+    lengths = check_lengths(lengths, x.shape[0], x.shape[1], device=x.device)
+    sigma = check_number(sigma, "sigma", low=0.0)
     if sigma <= 0:
         return x
     B, T, J = x.shape
@@ -74,13 +72,13 @@ def recognized_path(log_b: Tensor, index: Tensor, log_pi: Tensor, log_A: Tensor,
     """
     _check_tensor(log_b, "log_b", 4, "[B, T, K, N]")
     B, T, K, N = log_b.shape
+    check_float_tensor(log_pi, "log_pi", ndim=2, shape=f"[K, N] = [{K}, {N}]")
+    check_float_tensor(log_A, "log_A", ndim=3, shape=f"[K, N, N] = [{K}, {N}, {N}]")
     if log_pi.shape != (K, N) or log_A.shape != (K, N, N):
         raise ValueError(f"log_pi must be [K, N] = [{K}, {N}] and log_A [K, N, N], got {list(log_pi.shape)} "
                          f"and {list(log_A.shape)}")
-    if not isinstance(index, Tensor) or index.shape != (B,) or index.is_floating_point() \
-            or (B and (int(index.min()) < 0 or int(index.max()) >= K)):
-        raise ValueError(f"index must be an integer [B] = [{B}] tensor of symbols in [0, {K})")
-    _check_lengths(lengths, B, T)
+    _check_index(index, B, K)
+    lengths = check_lengths(lengths, B, T, device=log_b.device)
     states = torch.full((B, T), -1, dtype=torch.long, device=log_b.device)
     for k in index.unique().tolist():
         rk = (index == k).nonzero().squeeze(-1)
@@ -107,11 +105,15 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
     """
     _check_tensor(x, "x", 3, "[B, T, D]")
     B, T, D = x.shape
-    if not isinstance(mask, Tensor) or mask.shape != x.shape or mask.dtype != torch.bool:
-        raise ValueError(f"mask must be a bool tensor of x's shape {list(x.shape)}")
-    if not isinstance(states, Tensor) or states.shape != (B, T) or not isinstance(index, Tensor) \
-            or index.shape != (B,):
-        raise ValueError(f"states must be [B, T] = [{B}, {T}] and index [B] = [{B}]")
+    check_bool_tensor(mask, "mask", shape=x.shape, like="x")
+    check_tensor(states, "states", ndim=2, shape=f"[B, T] = [{B}, {T}]")
+    if states.shape != (B, T) or states.is_floating_point() or states.dtype == torch.bool:
+        raise ValueError(f"states must be an integer [B, T] = [{B}, {T}] tensor, got {states.dtype} "
+                         f"{list(states.shape)}")
+    for nm, t, nd in (("means", means, 4), ("covars", covars, 5), ("cross", cross, 5), ("joint_means", joint_means, 4),
+                      ("log_weights", log_weights, 3), ("comp", comp, 5)):
+        check_float_tensor(t, nm, ndim=nd)
+    _check_index(index, B, means.shape[0])
     if means.dim() != 4 or means.shape[-1] != D or comp.shape != (B, T) + tuple(means.shape[:3]):
         raise ValueError(f"means must be [K, N, M, D = {D}] and comp [B, T, K, N, M], got {list(means.shape)} "
                          f"and {list(comp.shape)}")
@@ -137,7 +139,8 @@ def state_means(joint_means: Tensor, weights: Tensor) -> Tensor:
     """Each state's joint-space mixture mean ``[K, N, J]`` (the paper's output) from
     ``joint_means [K, N, M, J]`` and the mixture ``weights [K, N, M]``."""
     _check_tensor(joint_means, "joint_means", 4, "[K, N, M, J]")
-    if not isinstance(weights, Tensor) or weights.shape != joint_means.shape[:3]:
+    check_float_tensor(weights, "weights", ndim=3, shape="[K, N, M]")
+    if weights.shape != joint_means.shape[:3]:
         raise ValueError(f"weights must have shape [K, N, M] = {list(joint_means.shape[:3])}")
     return (weights.unsqueeze(-1) * joint_means).sum(-2)
 
@@ -157,6 +160,9 @@ def decode(x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor
     Returns:
         ``(index [B], states [B, T], joints [B, T, J], joints_paper [B, T, J])``.
     """
+    check_float_tensor(loglik, "loglik", ndim=2, shape="[B, K]")
+    if loglik.shape[-1] == 0:
+        raise ValueError("loglik must have at least one symbol (K >= 1)")
     index = loglik.argmax(-1)
     states = recognized_path(log_b, index, log_pi, log_A, lengths)
     theta = conditioned_joints(x, mask, comp, index, states, means=means, covars=covars, cross=cross,
@@ -182,7 +188,7 @@ class Decoder(nn.Module):
         self.register_buffer("log_pi", log_pi)
         self.register_buffer("log_A", log_A)
         self.register_buffer("joint_state_means", joint_state_means)
-        self.smoothing = float(smoothing)
+        self.smoothing = check_number(smoothing, "smoothing", low=0.0)
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor, loglik: Tensor):
         v = self.view

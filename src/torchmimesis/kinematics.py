@@ -23,8 +23,11 @@ Frame {D}: the URDF root link; for the bundled humanoid its origin is the waist 
 y to the demonstrator's left, z up; metres and radians.
 
 URDF text is checked before anything parses it, on every way in (`Humanoid.default`,
-`Humanoid.from_urdf`, the `Humanoid` constructor): it must be UTF-8 and may not contain a
-DOCTYPE or an ENTITY declaration, so no XML entity (external or internal) is ever expanded.
+`Humanoid.from_urdf`, the `Humanoid` constructor, `Humanoid.to`): it must be UTF-8, at most
+`MAX_URDF_BYTES` bytes with at most `MAX_URDF_LINKS` links and `MAX_URDF_JOINTS` joints, and may
+not contain a DOCTYPE or an ENTITY declaration, so no XML entity (external or internal) is ever
+expanded and no DTD is read. Both parsers that read it (pytorch-kinematics' URDF parser for the
+tree, and its `build_chain_from_urdf` for `Humanoid.chain`) only ever see the checked bytes.
 """
 from __future__ import annotations
 
@@ -35,9 +38,10 @@ from typing import Sequence
 
 import torch
 
-from .urdf import _CPU_CHUNK, _CUDA_CHUNK, _MOVABLE, _FastTree, _Model, _read_urdf, _rpy_matrix
+from .urdf import (_CPU_CHUNK, _CUDA_CHUNK, _MOVABLE, MAX_URDF_BYTES, MAX_URDF_JOINTS, MAX_URDF_LINKS, _FastTree,
+                   _Model, _read_urdf, _rpy_matrix)
 
-__all__ = ["Humanoid"]
+__all__ = ["Humanoid", "MAX_URDF_BYTES", "MAX_URDF_LINKS", "MAX_URDF_JOINTS"]
 
 MARKER_NAMES = (
     "waist", "chest", "l_shoulder", "r_shoulder", "l_hip", "r_hip",
@@ -115,7 +119,8 @@ class Humanoid:
     link origins. Positions are in the root link's frame ({D} for the humanoid).
 
     Args:
-        urdf_text: the URDF (str, or UTF-8 bytes); refused when it holds a DOCTYPE or ENTITY.
+        urdf_text: the URDF (str, or UTF-8 bytes); refused when it holds a DOCTYPE or ENTITY or
+            is larger than `MAX_URDF_BYTES` / `MAX_URDF_LINKS` / `MAX_URDF_JOINTS`.
         markers, static_markers, bones, head, dtype, device: as in `from_urdf`.
 
     Attributes:
@@ -225,7 +230,7 @@ class Humanoid:
             raise TypeError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
         try:
             with open(path, "rb") as fh:
-                data = fh.read()
+                data = fh.read(MAX_URDF_BYTES + 1)     # never more than the limit (and one byte) in memory
         except OSError as exc:
             raise ValueError(f"path: cannot read URDF {os.fspath(path)!r} ({exc})") from None
         return cls(data, markers, static_markers, bones=bones, head=head, dtype=dtype, device=device,
@@ -264,6 +269,9 @@ class Humanoid:
     def _check_theta(self, theta, argname="theta"):
         if not isinstance(theta, torch.Tensor):
             raise TypeError(f"{argname}: expected a torch.Tensor, got {type(theta).__name__}")
+        if not theta.is_floating_point():
+            raise TypeError(f"{argname}: expected a real floating-point tensor ({self.dtype}), got dtype "
+                            f"{theta.dtype} (complex, integer and bool joint angles are refused)")
         if theta.dim() == 0 or theta.shape[-1] != self.n_joints:
             raise ValueError(f"{argname}: expected shape [..., {self.n_joints}] (one column per joint), "
                              f"got {list(theta.shape)}")

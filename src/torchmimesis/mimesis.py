@@ -21,43 +21,54 @@ spherical coordinates of eq 8, the paper's Strategy II) and ``"ray"`` (the well-
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
+from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_lengths, check_number
 from .decode import Decoder, state_means
 from .inference import log_likelihood
+from .rigid import check_rigid
 from .sequence_pose import mirror_hypotheses, sequence_poses
-from .view import STRATEGIES, ViewCache, ViewModel, check_strategy, observation_features
+from .view import (RESOLUTION_RANGE, STRATEGIES, ViewCache, ViewModel, _resolution, check_strategy,
+                   observation_features)
 
-__all__ = ["Mimesis", "MimesisConfig", "Imitation", "STRATEGIES"]
+__all__ = ["Mimesis", "MimesisConfig", "Imitation", "STRATEGIES", "MAX_SAMPLES", "RESOLUTION_RANGE"]
+
+#: The largest ``n_particles`` and ``visibility_samples`` (samples per Gaussian; beyond this the
+#: conversion's memory, not its accuracy, is what grows).
+MAX_SAMPLES = 1_000_000
 
 
 @dataclasses.dataclass(frozen=True)
 class MimesisConfig:
-    """The options of :class:`Mimesis` (frozen; checked on construction).
+    """The options of :class:`Mimesis` (frozen; every option is checked on construction, so a bad
+    one raises there, never later: ``TypeError`` for the wrong kind of value (a bool where a
+    number is expected, a float seed, a string flag), ``ValueError`` for a value out of range;
+    the message names the option and what it takes).
 
     Attributes:
         strategy: default strategy: "I", "II" or "ray".
-        noise_px: pixel noise std of the observations; scoring assumes at least ``min_noise_px``
-            so every emission is a proper density (in spherical and ray space it is converted to
-            radians by the focal length).
+        noise_px: pixel noise std of the observations (finite, >= 0; 0 for noiseless
+            observations); scoring assumes at least ``min_noise_px`` so every emission is a proper
+            density (in spherical and ray space it is converted to radians by the focal length).
         conversion: the joint-to-Cartesian conversion: "jacobian" (eq 9-11), "monte_carlo"
             (eq 12-14) or "unscented". After "monte_carlo" / "unscented" each view projects the
             cached particles / sigma points (no forward kinematics per view).
-        n_particles: particles per Gaussian of a Monte Carlo conversion.
-        smoothing: std (frames) of the temporal smoothing of the conditioned generation (0: off).
+        n_particles: particles per Gaussian of a Monte Carlo conversion (1 to ``MAX_SAMPLES``).
+        smoothing: std (frames, finite, >= 0) of the temporal smoothing of the conditioned
+            generation (0: off).
         pose_method: "planar" (the static markers' pixels averaged over the sequence, a
             homography and Gauss-Newton; ``estimate_pose`` where fewer than four static markers
             were seen), "refined" or "paper" (``estimate_pose``'s methods).
         missing: "marginal" (exact marginal of the observed dims) or "paper" (missing residuals
             set to zero, the paper's rule).
-        cache_size: number of views (and visibility models) kept.
-        cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this.
-        min_noise_px: the smallest pixel noise std assumed when scoring.
+        cache_size: number of views (and visibility models) kept (an int >= 1).
+        cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this
+            (each in ``RESOLUTION_RANGE``, degrees at most 360).
+        min_noise_px: the smallest pixel noise std assumed when scoring (finite, > 0).
         pose_hypotheses: also try the mirrored solution of the planar pose ambiguity where it
             reprojects the static markers about as well, and keep the pose under which the best
             symbol explains the observation better.
@@ -97,32 +108,21 @@ class MimesisConfig:
 
     def __post_init__(self):
         check_strategy(self.strategy)
-        choices = {"conversion": ("jacobian", "monte_carlo", "unscented"), "pose_method": ("planar", "refined", "paper"),
-                   "missing": ("marginal", "paper")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("noise_px", "smoothing", "min_noise_px"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        if self.min_noise_px <= 0:
-            raise ValueError(f"min_noise_px must be > 0 (every emission must be a proper density), got {self.min_noise_px}")
-        for name, low in (("n_particles", 1), ("cache_size", 1), ("visibility_samples", 1),
-                          ("mirror_screen_stride", 0), ("seed", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+        check_choice(self.conversion, "conversion", ("jacobian", "monte_carlo", "unscented"))
+        check_choice(self.pose_method, "pose_method", ("planar", "refined", "paper"))
+        check_choice(self.missing, "missing", ("marginal", "paper"))
+        check_number(self.noise_px, "noise_px", low=0.0)
+        check_number(self.smoothing, "smoothing", low=0.0)
+        check_number(self.min_noise_px, "min_noise_px", low=0.0, low_open=True)
+        for name, low, high in (("n_particles", 1, MAX_SAMPLES), ("cache_size", 1, None),
+                                ("visibility_samples", 1, MAX_SAMPLES), ("mirror_screen_stride", 0, None),
+                                ("seed", 0, 2 ** 63 - 1)):
+            check_int(getattr(self, name), name, low=low, high=high)
         for name in ("cache_resolution", "visibility_resolution"):
-            v = getattr(self, name)
-            ok = isinstance(v, (tuple, list)) and len(v) == 2 and all(
-                isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) and r > 0 for r in v)
-            if not ok:
-                raise ValueError(f"{name} must be two finite numbers > 0 (metres, degrees), got {v!r}")
-            object.__setattr__(self, name, (float(v[0]), float(v[1])))
+            object.__setattr__(self, name, _resolution(getattr(self, name), name))
         for name in ("pose_hypotheses", "visibility_evidence", "progress"):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
     @property
     def scoring_noise_px(self) -> float:
@@ -182,6 +182,12 @@ class _Scored:
 # ------------------------------------------------------------------------------ checks
 
 def _check_symbols(symbols, h) -> None:
+    from .symbols import ProtoSymbols
+
+    if not isinstance(symbols, ProtoSymbols):
+        raise TypeError(f"symbols must be ProtoSymbols, got {type(symbols).__name__}")
+    if len(symbols.names) == 0:
+        raise ValueError("symbols: no proto-symbol (K = 0); recognition needs at least one")
     meta = getattr(symbols, "meta", None) or {}
     if symbols.space == "joint":
         if symbols.dim != h.n_joints:
@@ -202,22 +208,23 @@ def _check_symbols(symbols, h) -> None:
         raise ValueError(f"symbols: {len(jn)} joints in symbols.meta but the humanoid has {h.n_joints}")
 
 def _check_observation(uv: Tensor, visible: Tensor, humanoid, camera, noise_px: float, name="uv") -> None:
+    """One sequence's ``uv [T, K, 2]`` (float32/64) and ``visible [T, K]`` (bool): at least one frame
+    and one visible marker, finite pixels where visible (NaN or anything is allowed where hidden),
+    within reach of the camera's image."""
     K = humanoid.n_markers
-    if not isinstance(uv, Tensor) or not isinstance(visible, Tensor):
-        raise TypeError(f"{name} and visible must be torch.Tensors")
-    if uv.dim() != 3 or uv.shape[-2:] != (K, 2):
+    vname = "visible" + name[2:]
+    check_float_tensor(uv, name, ndim=3, shape=f"[T, {K}, 2]")
+    if uv.shape[-2:] != (K, 2):
         raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
-    if visible.shape != uv.shape[:-1]:
-        raise ValueError(f"visible must have shape {list(uv.shape[:-1])} (= uv's [T, K]), got {list(visible.shape)}")
-    if visible.dtype != torch.bool:
-        raise TypeError(f"visible must be a bool tensor, got {visible.dtype}")
+    check_bool_tensor(visible, vname, shape=uv.shape[:-1], like=f"{name}'s [T, K]")
     if uv.shape[0] < 1:
-        raise ValueError(f"{name} must have at least one frame")
+        raise ValueError(f"{name} must have at least one frame (T >= 1), got shape {list(uv.shape)}")
     if not visible.any():
-        raise ValueError("visible: every marker is hidden in every frame; nothing to recognize")
+        raise ValueError(f"{vname}: every marker is hidden in every frame; nothing to recognize")
     obs = uv[visible]
     if not torch.isfinite(obs).all():
-        raise ValueError(f"{name}: NaN or inf pixels where visible is True")
+        raise ValueError(f"{name}: NaN or inf pixels where visible is True (pixels must be finite "
+                         "wherever visible is True; anything, NaN included, is allowed where it is False)")
     W, H = (float(s) for s in camera.image_size)
     tol = 0.05 * max(W, H) + 5.0 * noise_px
     lo, hi = obs.min(0).values, obs.max(0).values
@@ -226,29 +233,58 @@ def _check_observation(uv: Tensor, visible: Tensor, humanoid, camera, noise_px: 
             f"{name}: visible pixels span u in [{lo[0]:.1f}, {hi[0]:.1f}], v in [{lo[1]:.1f}, {hi[1]:.1f}] "
             f"but the camera's image is {W:g} x {H:g}: camera does not match the observation")
 
+
 def _sequences(uv, visible, lengths, check) -> list:
     """The batch as a list of ``(uv [T_i, K, 2], visible [T_i, K])``, checked."""
     if isinstance(uv, Tensor):
+        check_float_tensor(uv, "uv", shape="[B, T, K, 2] (or a list of [T, K, 2] tensors)")
         if uv.dim() != 4:
             raise ValueError(f"uv must be a list of [T, K, 2] tensors or a padded [B, T, K, 2] tensor, "
                              f"got {list(uv.shape)}")
-        if not isinstance(visible, Tensor) or visible.shape != uv.shape[:-1]:
-            raise ValueError(f"visible must have shape {list(uv.shape[:-1])}")
+        check_bool_tensor(visible, "visible", shape=uv.shape[:-1], like="uv's [B, T, K]")
         Bn = uv.shape[0]
-        if lengths is None:
-            lengths = torch.full((Bn,), uv.shape[1], dtype=torch.long)
-        if not isinstance(lengths, Tensor) or lengths.shape != (Bn,) or lengths.is_floating_point() \
-                or (lengths < 1).any() or (lengths > uv.shape[1]).any():
-            raise ValueError(f"lengths must be an integer [B] tensor with 1 <= lengths <= T = {uv.shape[1]}")
-        seqs = [(uv[b, : int(lengths[b])], visible[b, : int(lengths[b])]) for b in range(Bn)]
+        if Bn == 0:
+            raise ValueError("uv: the batch is empty (B = 0); give at least one sequence")
+        lengths = check_lengths(lengths, Bn, uv.shape[1], device=torch.device("cpu")).tolist()
+        seqs = [(uv[b, : lengths[b]], visible[b, : lengths[b]]) for b in range(Bn)]
     else:
+        if lengths is not None:
+            raise ValueError("lengths is only for a padded [B, T, K, 2] uv; lists carry their own lengths")
+        if isinstance(uv, (str, bytes)) or not isinstance(uv, Sequence) \
+                or isinstance(visible, (str, bytes)) or not isinstance(visible, Sequence):
+            raise TypeError(f"uv and visible must be lists of tensors or padded tensors, got "
+                            f"{type(uv).__name__} and {type(visible).__name__}")
         uv, visible = list(uv), list(visible)
         if len(uv) != len(visible) or len(uv) == 0:
-            raise ValueError("uv and visible must be non-empty lists of the same length")
+            raise ValueError(f"uv and visible must be non-empty lists of the same length, got {len(uv)} and "
+                             f"{len(visible)}")
         seqs = list(zip(uv, visible))
     for i, (u, v) in enumerate(seqs):
         check(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
     return seqs
+
+
+def _check_poses(T_CD, B: int, dtype, device) -> list:
+    """``T_CD``: ``[B, 4, 4]`` tensor or a sequence of B ``[4, 4]`` rigid transforms (float32/64) ->
+    a list of B ``[4, 4]`` in ``dtype`` on ``device``."""
+    if isinstance(T_CD, Tensor):
+        check_float_tensor(T_CD, "T_CD", shape="[B, 4, 4]")
+        if T_CD.dim() != 3:
+            raise ValueError(f"T_CD must be a [B, 4, 4] tensor (B = {B}, one pose per sequence) or a list of "
+                             f"[4, 4], got shape {list(T_CD.shape)}")
+        T_CD = list(T_CD.unbind(0))
+    elif isinstance(T_CD, (str, bytes)) or not isinstance(T_CD, Sequence):
+        raise TypeError(f"T_CD must be a [B, 4, 4] tensor or a list of [4, 4] tensors, got {type(T_CD).__name__}")
+    if len(T_CD) != B:
+        raise ValueError(f"T_CD must hold one [4, 4] pose per sequence: the batch size is {B}, got {len(T_CD)} "
+                         "pose(s)")
+    out = []
+    for i, T in enumerate(T_CD):
+        nm = "T_CD" if B == 1 else f"T_CD[{i}]"
+        check_float_tensor(T, nm, ndim=2, shape="[4, 4]")
+        check_rigid(T, nm, batched=False)
+        out.append(T.to(device=device, dtype=dtype))
+    return out
 
 
 class Mimesis:
@@ -272,18 +308,23 @@ class Mimesis:
     def __init__(self, symbols, humanoid, camera, config: MimesisConfig | None = None, **options):
         unknown = sorted(set(options) - _FIELDS)
         if unknown:
-            raise TypeError(f"Mimesis: unknown option(s) {unknown}; the options are {sorted(_FIELDS)}")
+            raise TypeError(f"Mimesis: unknown option(s) {unknown}: no such option exists; the options are "
+                            f"{sorted(_FIELDS)}")
         if config is None:
             config = MimesisConfig(**options)
         elif not isinstance(config, MimesisConfig):
             raise TypeError(f"config must be a MimesisConfig, got {type(config).__name__}")
         elif options:
             config = dataclasses.replace(config, **options)
+        from .camera import Camera
+
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a torchmimesis Camera, got {type(camera).__name__}")
         self.config = config
         self.humanoid = humanoid
         self.camera = camera
-        self.names = list(symbols.names)
         _check_symbols(symbols, humanoid)
+        self.names = list(symbols.names)
         if symbols.space == "joint":
             self.joint_symbols = symbols
             self.cartesian = self._to_cartesian(symbols)
@@ -346,7 +387,7 @@ class Mimesis:
     def view(self, T_CD: Tensor, strategy: str | None = None) -> tuple[ViewModel, tuple, bool]:
         """The view model of ``T_CD [4, 4]`` for ``strategy`` (cached): ``(model, key, cache hit)``.
         ``model.symbols`` are the symbols converted to the strategy's space."""
-        return self.views.get(T_CD, strategy or self.config.strategy)
+        return self.views.get(T_CD, self.config.strategy if strategy is None else strategy)
 
     def visibility_model(self, T_CD: Tensor) -> tuple[Tensor, Tensor]:
         """``(log p_seen, log p_hidden)``, each ``[K, N, M, n_markers]``, for the view ``T_CD``
@@ -372,6 +413,10 @@ class Mimesis:
     def bag_score(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str) -> float:
         """``sum_t max_{k, n} log b_{k,n}(x_t)`` of features ``x`` / ``mask [T, D]`` in ``space``
         under the view ``T_CD`` (the mirror screen's score, nats)."""
+        check_float_tensor(x, "x", ndim=2, shape="[T, D]")
+        check_bool_tensor(mask, "mask", shape=x.shape, like="x")
+        if x.shape[0] == 0:
+            raise ValueError("x must have at least one frame (T >= 1)")
         view, _, _ = self.view(T_CD, space)
         L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
         _, _, _, log_b = self._emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
@@ -389,10 +434,9 @@ class Mimesis:
         Returns:
             ``(score of T_CD, score of T_mirror)`` (floats, nats).
         """
-        strategy = check_strategy(strategy or self.config.strategy)
+        strategy = check_strategy(self.config.strategy if strategy is None else strategy)
         stride = self.config.mirror_screen_stride if stride is None else stride
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise ValueError(f"stride must be an int >= 1, got {stride!r}")
+        check_int(stride, "stride", low=1)
         self._check_obs(uv, visible)
         space = "ray" if strategy == "II" else strategy
         x, m = self.observation_features(uv[::stride].to(self.device), visible[::stride].to(self.device), space)
@@ -468,12 +512,19 @@ class Mimesis:
         """Recognize one observed sequence and generate its imitation.
 
         Args:
-            uv: ``[T, K, 2]`` marker pixels (anything where hidden).
-            visible: bool ``[T, K]``.
+            uv: ``[T, K, 2]`` marker pixels, float32 or float64, T >= 1: finite wherever visible
+                is True, anything (NaN included) where it is False.
+            visible: bool ``[T, K]``, True = observed; at least one True.
             strategy: "I", "II" or "ray" (default: the configuration's).
 
         Returns:
             :class:`Imitation`.
+
+        Raises:
+            TypeError: uv not a real floating tensor (complex, integer, bool), visible not bool.
+            ValueError: wrong shapes, zero frames, nothing visible, NaN/inf where visible, pixels
+                outside the camera's image, a pose that cannot be estimated (the message says how
+                many static markers were visible and how many are needed).
         """
         return self.imitate_batch([uv], [visible], strategy=strategy)[0]
 
@@ -483,25 +534,33 @@ class Mimesis:
         """Recognize and imitate many sequences; sequences that share a view are scored together.
 
         Args:
-            uv: list of ``[T_i, K, 2]`` or a padded ``[B, T, K, 2]`` tensor.
+            uv: non-empty list of ``[T_i, K, 2]`` or a padded ``[B, T, K, 2]`` tensor (B >= 1), as
+                for :meth:`imitate`.
             visible: list of ``[T_i, K]`` or ``[B, T, K]``.
-            lengths: ``[B]`` valid frames of a padded batch (default: all).
+            lengths: ``[B]`` valid frames of a padded batch, integers in ``[1, T]`` (a LongTensor or a
+                list of ints; default: all); not given with lists.
             strategy: "I", "II" or "ray" (default: the configuration's).
-            T_CD: optional poses ``[B, 4, 4]`` (skips the pose estimation): known ones, or estimates
-                from :meth:`estimate_poses` with ``T_CD_estimated=True`` (then the mirrored-pose
-                hypotheses still apply).
+            T_CD: optional poses, a ``[B, 4, 4]`` tensor or a list of B ``[4, 4]`` rigid transforms
+                (skips the pose estimation): known ones, or estimates from :meth:`estimate_poses`
+                with ``T_CD_estimated=True`` (then the mirrored-pose hypotheses still apply).
 
         Returns:
             list of B :class:`Imitation`.
+
+        Raises:
+            TypeError / ValueError: as :meth:`imitate`, for each sequence (named ``uv[i]``); an
+            empty batch; float, bool or out-of-range lengths; not one ``T_CD`` per sequence
+            (the message gives the batch size); a ``T_CD`` that is not a finite proper rigid
+            transform.
         """
-        strategy = check_strategy(strategy or self.config.strategy)
+        if not isinstance(T_CD_estimated, bool):
+            raise TypeError(f"T_CD_estimated must be True or False, got {T_CD_estimated!r}")
+        strategy = check_strategy(self.config.strategy if strategy is None else strategy)
         seqs = _sequences(uv, visible, lengths, self._check_obs)
         B = len(seqs)
         t0 = time.perf_counter()
         if T_CD is not None:
-            if len(T_CD) != B:
-                raise ValueError(f"T_CD must hold one [4, 4] pose per sequence ({B}), got {len(T_CD)}")
-            poses = [T_CD[i].to(device=self.device, dtype=self.dtype) for i in range(B)]
+            poses = _check_poses(T_CD, B, self.dtype, self.device)
             diags = [{"pose": "given"} for _ in seqs]
         else:
             poses, diags = self.estimate_poses([u for u, _ in seqs], [v for _, v in seqs])

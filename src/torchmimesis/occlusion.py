@@ -23,11 +23,10 @@ the chest marker is seen from behind as well.
 """
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
+from .checks import check_bool_tensor, check_float_tensor, check_int, check_number
 from .rigid import check_rigid, transform_points
 
 __all__ = [
@@ -72,6 +71,14 @@ HEAD_ABOVE_SHOULDERS = 0.22
 SIGHT_MARGIN = 0.02
 #: A sight line must pass this much (m) inside a capsule to count as blocked.
 OCCLUSION_TOL = 1e-3
+
+
+def _check_points(x, name: str, fn: str) -> Tensor:
+    """``x``: a float32/float64 ``[..., 3]`` tensor (TypeError / ValueError naming ``fn``'s ``name``)."""
+    check_float_tensor(x, f"{fn}: {name}", shape="[..., 3]")
+    if x.dim() < 1 or x.shape[-1] != 3:
+        raise ValueError(f"{fn}: {name} must be a [..., 3] tensor, got {list(x.shape)}")
+    return x
 
 
 def _closest_parameters(a: Tensor, b: Tensor, c: Tensor, e: Tensor, f: Tensor, rr: Tensor, eps: float):
@@ -121,6 +128,9 @@ def segment_segment_distance(p0: Tensor, p1: Tensor, q0: Tensor, q1: Tensor, eps
     Returns:
         ``[...]`` distances.
     """
+    for name, t in (("p0", p0), ("p1", p1), ("q0", q0), ("q1", q1)):
+        _check_points(t, name, "segment_segment_distance")
+    check_number(eps, "eps", low=0.0)
     d1 = p1 - p0
     d2 = q1 - q0
     r = p0 - q0
@@ -149,9 +159,8 @@ def point_segment_distance(p: Tensor, q0: Tensor, q1: Tensor, eps: float = 1e-12
         ``[...]`` distances.
     """
     for name, t in (("p", p), ("q0", q0), ("q1", q1)):
-        if not isinstance(t, Tensor) or t.dim() < 1 or t.shape[-1] != 3:
-            raise ValueError(f"point_segment_distance: {name} must be a [..., 3] tensor, got "
-                             f"{list(t.shape) if isinstance(t, Tensor) else type(t).__name__}")
+        _check_points(t, name, "point_segment_distance")
+    check_number(eps, "eps", low=0.0)
     d = q1 - q0
     r = p - q0
     e = (d * d).sum(-1)
@@ -319,6 +328,13 @@ def body_capsules(humanoid):
     }
 
 
+def _check_capsules(capsules) -> None:
+    keys = ("a", "b", "radius", "attached", "extra_D")
+    if not isinstance(capsules, dict) or any(k not in capsules for k in keys):
+        raise TypeError(f"capsules must be the dict of body_capsules(humanoid) (keys {list(keys)}), got "
+                        f"{type(capsules).__name__}")
+
+
 def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT_MARGIN,
              tol: float = OCCLUSION_TOL) -> Tensor:
     """Self-occlusion test of every marker against every capsule, vectorized.
@@ -332,6 +348,14 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
         bool ``[T, K]``: True where some capsule not attached to the marker blocks the segment
         from the camera origin to the marker.
     """
+    check_float_tensor(p_C, "p_C", ndim=3, shape="[T, K, 3]")
+    check_float_tensor(extra_C, "extra_C", ndim=3, shape="[T, E, 3]")
+    if p_C.shape[-1] != 3 or extra_C.shape[-1] != 3 or extra_C.shape[0] != p_C.shape[0]:
+        raise ValueError(f"p_C must be [T, K, 3] and extra_C [T, E, 3] with the same T, got {list(p_C.shape)} "
+                         f"and {list(extra_C.shape)}")
+    _check_capsules(capsules)
+    check_number(margin, "margin", low=0.0)
+    check_number(tol, "tol")
     pts = torch.cat([p_C, extra_C], dim=-2)  # [T, K+2, 3]
     qa = pts[:, capsules["a"]]  # [T, C, 3]
     qb = pts[:, capsules["b"]]
@@ -360,15 +384,23 @@ def visibility(p_D: Tensor, T_CD: Tensor, camera, capsules: dict | None = None, 
     Returns:
         bool ``[P, K]``: True where marker k of configuration p is in view and not occluded.
     """
-    if not isinstance(p_D, Tensor) or p_D.dim() != 3 or p_D.shape[-1] != 3:
-        raise ValueError(f"p_D must be a [P, K, 3] tensor, got "
-                         f"{list(p_D.shape) if isinstance(p_D, Tensor) else type(p_D).__name__}")
+    check_float_tensor(p_D, "p_D", ndim=3, shape="[P, K, 3]")
+    if p_D.shape[-1] != 3:
+        raise ValueError(f"p_D must be a [P, K, 3] tensor, got {list(p_D.shape)}")
+    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
     check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
+    if not isinstance(occlusion, bool):
+        raise TypeError(f"occlusion must be True or False, got {occlusion!r}")
+    check_int(chunk, "chunk", low=1)
     if occlusion and capsules is None:
         if humanoid is None:
             raise ValueError("visibility: give capsules (body_capsules(humanoid)) or humanoid when occlusion=True")
         capsules = body_capsules(humanoid)
+    if occlusion:
+        _check_capsules(capsules)
     T = T_CD.to(p_D)
+    if p_D.shape[0] == 0:
+        return torch.zeros(p_D.shape[:2], dtype=torch.bool, device=p_D.device)
     out = []
     for s in range(0, p_D.shape[0], chunk):
         p_C = transform_points(T, p_D[s: s + chunk])
@@ -392,10 +424,10 @@ def visibility_log_probs(visible: Tensor, prior: float = 0.5) -> tuple[Tensor, T
     Returns:
         ``(log p_seen, log p_hidden)``, each ``[..., K]``.
     """
-    if visible.dtype != torch.bool or visible.dim() < 2:
-        raise ValueError(f"visible must be a bool [..., S, K] tensor, got {visible.dtype} {list(visible.shape)}")
-    if not (prior > 0 and math.isfinite(prior)):
-        raise ValueError(f"prior must be a finite number > 0, got {prior}")
+    check_bool_tensor(visible, "visible")
+    if visible.dim() < 2 or visible.shape[-2] == 0:
+        raise ValueError(f"visible must be a bool [..., S, K] tensor with S >= 1 samples, got {list(visible.shape)}")
+    prior = check_number(prior, "prior", low=0.0, low_open=True)
     S = visible.shape[-2]
     p = (visible.sum(-2).to(torch.float64) + prior) / (S + 2.0 * prior)
     return torch.log(p), torch.log1p(-p)
@@ -416,14 +448,26 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
 
     Returns:
         ``(uv [T, K, 2], visible [T, K])``: pixels (NaN where hidden) and the visibility mask.
+        With T = 0 frames both are empty (``[0, K, 2]`` and ``[0, K]``).
+
+    Raises:
+        TypeError: joint_angles or T_CD not a float32/float64 tensor (complex, integer and bool
+            are refused), noise_px not a number, occlusion not a bool, generator not a
+            ``torch.Generator``.
+        ValueError: wrong shapes, NaN/inf joint angles, T_CD not a finite proper rigid
+            transform, noise_px negative or not finite.
     """
-    if not isinstance(joint_angles, Tensor):
-        raise TypeError(f"joint_angles must be a torch.Tensor [T, {humanoid.n_joints}], got {type(joint_angles).__name__}")
-    if joint_angles.dim() != 2 or joint_angles.shape[-1] != humanoid.n_joints:
-        raise ValueError(f"joint_angles must have shape [T, {humanoid.n_joints}], got {list(joint_angles.shape)}")
+    J = humanoid.n_joints
+    check_float_tensor(joint_angles, "joint_angles", ndim=2, shape=f"[T, {J}]", finite=True)
+    if joint_angles.shape[-1] != J:
+        raise ValueError(f"joint_angles must have shape [T, {J}], got {list(joint_angles.shape)}")
+    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
     check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
-    if noise_px < 0 or not math.isfinite(noise_px):
-        raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px}")
+    noise_px = check_number(noise_px, "noise_px", low=0.0)
+    if not isinstance(occlusion, bool):
+        raise TypeError(f"occlusion must be True or False, got {occlusion!r}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
     theta = joint_angles.to(dtype=humanoid.dtype, device=humanoid.device)
     T = T_CD.to(dtype=humanoid.dtype, device=humanoid.device)
     p_D = humanoid.marker_positions(theta)  # [T, K, 3]

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera, project_points
+from .checks import check_int, check_number
 from .rigid import check_rigid, make_transform, nearest_rotation, skew
 
 __all__ = ["estimate_pose", "PoseInfo", "reprojection_error", "kabsch", "rough_scale",
@@ -419,8 +420,13 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         raise ValueError(f"reduce: expected 'frame' or 'sequence', got {reduce!r}")
     if on_invalid not in ("raise", "nan"):
         raise ValueError(f"on_invalid: expected 'raise' or 'nan', got {on_invalid!r}")
-    if not 0 < omega < 2:
-        raise ValueError(f"omega: SOR needs 0 < omega < 2, got {omega}")
+    omega = check_number(omega, "omega", low=0.0, high=2.0, low_open=True, high_open=True)
+    check_number(sor_tol, "sor_tol", low=0.0)
+    if max_sweeps is not None:
+        check_int(max_sweeps, "max_sweeps", low=1)
+    check_int(lm_iterations, "lm_iterations", low=0)
+    if not isinstance(return_info, bool):
+        raise TypeError(f"return_info must be True or False, got {return_info!r}")
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a torchmimesis Camera, got {type(camera).__name__}")
     if not isinstance(uv, torch.Tensor) or not uv.is_floating_point():
@@ -450,6 +456,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
                          f"dim), got {list(visible.shape)}")
     if reduce == "sequence" and uv.ndim < 3:
         raise ValueError(f"uv: reduce='sequence' needs [..., T, K, 2], got {list(uv.shape)}")
+    if reduce == "sequence" and uv.shape[-3] == 0:
+        raise ValueError(f"uv: reduce='sequence' needs at least one frame (T >= 1), got shape {list(uv.shape)}")
     if K != S or n_markers == S:
         uv_s, vis = uv.index_select(-2, sidx), visible.index_select(-1, sidx)
     else:
@@ -498,7 +506,8 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
                        f"frames {_frames_str(coincident, batch)}")
         if bool(few.any()):
             msg.append(f"fewer than three visible static markers at frames {_frames_str(few, batch)} "
-                       f"(found {sorted(set(nvis[few].tolist()))})")
+                       f"(found {', '.join(str(n) for n in sorted(set(nvis[few].tolist())))} of the {S} static "
+                       "markers visible; 3 are needed)")
         if bool(collinear.any()):
             j = int(collinear.nonzero()[0, 0])
             seen = [names[s] for s in range(S) if bool(visf[j, s])]
@@ -587,8 +596,10 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     nfr = fvalid.sum(-1)
     seq_invalid = nfr == 0
     if on_invalid == "raise" and bool(seq_invalid.any()):
+        most = int(nvis.reshape(G, Tn).max(-1).values[seq_invalid].max())
         raise ValueError(f"uv/visible: fewer than three visible, non-collinear static markers in "
-                         f"every frame of sequences {_frames_str(seq_invalid, sb) if sb else [0]}; "
+                         f"every frame of sequences {_frames_str(seq_invalid, sb) if sb else [0]} "
+                         f"(at most {most} of the {S} static markers visible in a frame); "
                          "need at least one frame with three")
     Rg, tg = R_p.reshape(G, Tn, 3, 3), t_p.reshape(G, Tn, 3)
     Rnan = torch.where(fvalid[..., None, None], Rg, torch.full_like(Rg, float("nan")))

@@ -34,6 +34,8 @@ from typing import Callable, Optional
 import torch
 from torch import Tensor
 
+from .checks import check_choice, check_float_tensor, check_int, check_number
+
 __all__ = [
     "propagate_linearized",
     "propagate_monte_carlo",
@@ -57,17 +59,15 @@ DEFAULT_CHUNK = 1 << 15    # configurations per call of f
 # --------------------------------------------------------------------------------------------
 
 def _check_gaussians(means: Tensor, covars: Tensor, name: str = "means") -> None:
-    if not isinstance(means, Tensor) or not isinstance(covars, Tensor):
-        raise TypeError(f"{name} and covars must be tensors, got {type(means).__name__} and "
-                        f"{type(covars).__name__}")
+    """``means [G, J]`` and ``covars [G, J, J]``: finite float32/float64 tensors of one dtype and device."""
+    check_float_tensor(means, name, shape="[G, J]")
+    check_float_tensor(covars, "covars", shape="[G, J, J]")
     if means.dim() != 2:
         raise ValueError(f"{name} must be [G, J], got shape {tuple(means.shape)}")
     G, J = means.shape
     if covars.shape != (G, J, J):
         raise ValueError(f"covars must be [G, J, J] = {(G, J, J)} to match {name}, got "
                          f"{tuple(covars.shape)}")
-    if not means.is_floating_point():
-        raise ValueError(f"{name} must be a floating tensor, got {means.dtype}")
     if covars.dtype != means.dtype or covars.device != means.device:
         raise ValueError(f"covars ({covars.dtype}, {covars.device}) must have the dtype and device "
                          f"of {name} ({means.dtype}, {means.device})")
@@ -98,6 +98,9 @@ def psd_sqrt(covars: Tensor) -> Tensor:
     Returns:
         ``[..., J, J]``.
     """
+    check_float_tensor(covars, "covars", shape="[..., J, J]", finite=True)
+    if covars.dim() < 2 or covars.shape[-1] != covars.shape[-2]:
+        raise ValueError(f"covars must be square matrices [..., J, J], got shape {list(covars.shape)}")
     sym = 0.5 * (covars + covars.mT)
     L, info = torch.linalg.cholesky_ex(sym)
     bad = info != 0
@@ -157,6 +160,10 @@ def batched_jacobian(f: Callable[[Tensor], Tensor], x: Tensor, chunk_size: int =
     Returns:
         ``[B, D, J]``.
     """
+    if not callable(f):
+        raise TypeError(f"f must be a callable [B, J] -> [B, D], got {type(f).__name__}")
+    check_float_tensor(x, "x", ndim=2, shape="[B, J]")
+    check_int(chunk_size, "chunk_size", low=1)
     out = []
     for s in range(0, x.shape[0], chunk_size):
         xs = x[s:s + chunk_size].detach().clone().requires_grad_(True)
@@ -195,6 +202,16 @@ def weighted_moments(theta: Tensor, y: Tensor, wm: Optional[Tensor] = None, wc: 
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D] = sum_i wc_i (theta_i - theta_mean)
         (y_i - mu)^T``.
     """
+    check_float_tensor(theta, "theta", ndim=3, shape="[G, S, J]")
+    check_float_tensor(y, "y", ndim=3, shape="[G, S, D]")
+    if y.shape[:2] != theta.shape[:2] or y.shape[1] == 0:
+        raise ValueError(f"theta [G, S, J] and y [G, S, D] must share G and S >= 1, got {list(theta.shape)} and "
+                         f"{list(y.shape)}")
+    for nm, w in (("wm", wm), ("wc", wc)):
+        if w is not None:
+            check_float_tensor(w, nm, shape="[S] or [G, S]")
+    if theta_mean is not None:
+        check_float_tensor(theta_mean, "theta_mean", ndim=2, shape="[G, J]")
     G, S = y.shape[:2]
     if wm is None:
         wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
@@ -237,6 +254,9 @@ def propagate_linearized(f: Callable[[Tensor], Tensor], means: Tensor, covars: T
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and ``J`` if asked).
     """
     _check_gaussians(means, covars)
+    if not callable(f):
+        raise TypeError(f"f must be a callable [B, J] -> [B, D], got {type(f).__name__}")
+    check_int(chunk_size, "chunk_size", low=1)
     with torch.no_grad():
         mu = _map_chunked(f, means, chunk_size)
     if jacobian is None:
@@ -276,6 +296,10 @@ def sample_gaussians(means: Tensor, covars: Tensor, n_samples: int, generator: O
     Returns:
         ``[G, n_samples, J]``.
     """
+    _check_gaussians(means, covars)
+    check_int(n_samples, "n_samples", low=1)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
     G, J = means.shape
     if moment_match and n_samples <= J:
         raise ValueError(f"moment_match needs n_samples > J = {J}, got n_samples={n_samples}")
@@ -312,10 +336,8 @@ def propagate_monte_carlo(f: Callable[[Tensor], Tensor], means: Tensor, covars: 
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the particles if asked).
     """
     _check_gaussians(means, covars)
-    if not isinstance(n_samples, int) or n_samples < 2:
-        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
-    if not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_int(n_samples, "n_samples", low=2)
+    check_int(chunk_size, "chunk_size", low=1)
     G, J = means.shape
     group = max(1, chunk_size // n_samples)
     starts = range(0, G, group)
@@ -353,11 +375,11 @@ def sigma_points(means: Tensor, covars: Tensor, alpha: float = 1.0, beta: float 
     Returns:
         ``points [G, 2J+1, J]``, ``wm [2J+1]``, ``wc [2J+1]``.
     """
+    _check_gaussians(means, covars)
     G, J = means.shape
-    if kappa is None:
-        kappa = 3.0 - J
-    if not (alpha > 0):
-        raise ValueError(f"alpha must be > 0, got {alpha}")
+    alpha = check_number(alpha, "alpha", low=0.0, low_open=True)
+    beta = check_number(beta, "beta")
+    kappa = 3.0 - J if kappa is None else check_number(kappa, "kappa")
     lam = alpha ** 2 * (J + kappa) - J
     if not (J + lam > 0):
         raise ValueError(f"alpha^2 (J + kappa) must be > 0 (J = {J}), got alpha={alpha}, kappa={kappa}")
@@ -395,6 +417,7 @@ def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Te
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the points if asked).
     """
     _check_gaussians(means, covars)
+    check_int(chunk_size, "chunk_size", low=1)
     G, J = means.shape
     if G == 0:
         raise ValueError("means must hold at least one Gaussian (G >= 1)")
@@ -424,6 +447,4 @@ def propagate(f: Callable[[Tensor], Tensor], means: Tensor, covars: Tensor, meth
 
 
 def _check_method(method: str) -> str:
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    return method
+    return check_choice(method, "method", METHODS)

@@ -67,7 +67,7 @@ def _check_tensor(x, name, shape_tail):
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
-        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+        raise TypeError(f"{name}: expected a real floating-point tensor, got dtype {x.dtype}")
     n = len(shape_tail)
     if x.ndim < n or tuple(x.shape[x.ndim - n:]) != tuple(shape_tail):
         want = ", ".join(["..."] + [str(s) for s in shape_tail])
@@ -88,6 +88,8 @@ def _rot(axis, ang):
 
 def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] rotation and [..., 3] translation -> [..., 4, 4] homogeneous transform."""
+    _check_tensor(R, "R", (3, 3))
+    _check_tensor(t, "t", (3,))
     shape = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
     T = torch.zeros(*shape, 4, 4, dtype=R.dtype, device=R.device)
     T[..., :3, :3] = R
@@ -229,6 +231,7 @@ def skew(w: torch.Tensor) -> torch.Tensor:
 
 def nearest_rotation(M: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] -> the closest proper rotation in the Frobenius norm (polar factor, via SVD)."""
+    _check_tensor(M, "M", (3, 3))
     U, _, Vh = torch.linalg.svd(M)
     d = torch.sign(torch.linalg.det(U @ Vh))
     d = torch.where(d == 0, torch.ones_like(d), d)

@@ -22,10 +22,31 @@ import math
 import torch
 from torch import Tensor
 
-from .rigid import make_transform, nearest_rotation, skew, yaw_error_deg
+from .checks import (check_bool_tensor, check_choice, check_finite, check_float_dtype, check_float_tensor, check_int,
+                     check_number)
+from .rigid import check_rigid, make_transform, nearest_rotation, skew, yaw_error_deg
 
 __all__ = ["sequence_poses", "mirror_hypotheses", "planar_pose", "mirror_pose", "refine_pose_with_motion",
            "robust_mean_pose", "PoseEstimator"]
+
+
+def _check_sequence(uv, visible, humanoid, name: str = "uv") -> None:
+    """One sequence: ``uv [T, K, 2]`` float32/float64 (T >= 1), ``visible [T, K]`` bool, finite
+    pixels where visible."""
+    K = humanoid.n_markers
+    vname = "visible" + name[2:]
+    check_float_tensor(uv, name, ndim=3, shape=f"[T, {K}, 2]")
+    if uv.shape[-2:] != (K, 2):
+        raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
+    if uv.shape[0] == 0:
+        raise ValueError(f"{name} must have at least one frame (T >= 1)")
+    check_bool_tensor(visible, vname, shape=uv.shape[:-1], like=f"{name}'s [T, K]")
+    check_finite(uv, name, where=visible.unsqueeze(-1).to(uv.device))
+
+
+def _check_pose_matrix(T, name: str) -> None:
+    check_float_tensor(T, name, ndim=2, shape="[4, 4]")
+    check_rigid(T, name, batched=False)
 
 
 def robust_mean_pose(Ts: Tensor) -> Tensor:
@@ -35,9 +56,10 @@ def robust_mean_pose(Ts: Tensor) -> Tensor:
     translations are averaged and the rotations averaged by the chordal L2 mean (the mean matrix
     projected onto SO(3) by SVD).
     """
-    if not isinstance(Ts, Tensor) or Ts.dim() != 3 or Ts.shape[1:] != (4, 4) or Ts.shape[0] < 1:
-        raise ValueError(f"Ts must be a [F, 4, 4] tensor with F >= 1, got "
-                         f"{list(Ts.shape) if isinstance(Ts, Tensor) else type(Ts).__name__}")
+    check_float_tensor(Ts, "Ts", ndim=3, shape="[F, 4, 4]")
+    if Ts.shape[1:] != (4, 4) or Ts.shape[0] < 1:
+        raise ValueError(f"Ts must be a [F, 4, 4] tensor with F >= 1, got {list(Ts.shape)}")
+    check_rigid(Ts, "Ts")
     t = Ts[:, :3, 3]
     med = t.median(0).values
     dev = (t - med).norm(dim=-1)
@@ -92,6 +114,18 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         ``[4, 4]`` refined T_CD (and the static markers' reprojection RMS in pixels when
         ``return_rms``).
     """
+    _check_pose_matrix(T0, "T0")
+    _check_sequence(uv, visible, humanoid)
+    if theta is not None:
+        check_float_tensor(theta, "theta", ndim=2, shape=f"[T, {humanoid.n_joints}]", finite=True)
+        if tuple(theta.shape) != (uv.shape[0], humanoid.n_joints):
+            raise ValueError(f"theta must have shape [{uv.shape[0]}, {humanoid.n_joints}] (one row per frame of uv), "
+                             f"got {list(theta.shape)}")
+    check_number(noise_px, "noise_px", low=0.0)
+    check_number(limb_sigma_m, "limb_sigma_m", low=0.0, low_open=True)
+    check_int(iterations, "iterations", low=0)
+    if not isinstance(return_rms, bool):
+        raise TypeError(f"return_rms must be True or False, got {return_rms!r}")
     dt = T0.dtype
     uv, visible = uv.to(T0.device), visible.to(T0.device)
     ss_within, n_obs = 0.0, None
@@ -175,8 +209,7 @@ def mirror_pose(T: Tensor) -> Tensor:
     turned by -yaw about the line of sight; the two poses reproject the static markers almost
     equally well.
     """
-    if not isinstance(T, Tensor) or T.shape != (4, 4):
-        raise ValueError(f"T must be a [4, 4] tensor, got {list(T.shape) if isinstance(T, Tensor) else type(T).__name__}")
+    _check_pose_matrix(T, "T")
     R, t = T[:3, :3], T[:3, 3]
     v = t / t.norm()
     n = R[:, 0]
@@ -212,7 +245,12 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     Returns:
         ``T_CD [4, 4]``, or None when fewer than four static markers were ever seen or they are
         not coplanar (use ``estimate_pose`` then).
+
+    Raises:
+        TypeError / ValueError: uv, visible as for :func:`sequence_poses`; iterations not an int >= 0.
     """
+    _check_sequence(uv, visible, humanoid)
+    check_int(iterations, "iterations", low=0)
     model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
     cnt, mean_uv, _ = _static_mean_pixels(uv, visible, humanoid)
     seen = cnt > 0
@@ -284,8 +322,9 @@ def _static_frames_error(n_static: Tensor) -> str:
     counts = n_static.tolist()
     shown = ", ".join(f"{f}:{c}" for f, c in list(enumerate(counts))[:20])
     more = "" if len(counts) <= 20 else f", ... ({len(counts)} frames)"
-    return (f"visible: no frame has the 3 visible, non-collinear static markers the pose needs; "
-            f"frames (frame:visible static markers) {shown}{more}")
+    most = max(counts) if counts else 0
+    return (f"visible: no frame has the 3 visible, non-collinear static markers the pose needs (at most "
+            f"{most} visible in a frame); frames (frame:visible static markers) {shown}{more}")
 
 
 def _usable_frames(visible: Tensor, humanoid, model: Tensor) -> Tensor:
@@ -351,27 +390,35 @@ def sequence_poses(uv: list, visible: list, humanoid, camera, method: str = "pla
         reprojection RMS where known).
 
     Raises:
-        ValueError: naming the sequence (``uv[b]``) where no frame has three visible,
-            non-collinear static markers.
+        TypeError: uv not float32/float64 tensors (complex, integer refused), visible not bool.
+        ValueError: an empty list, a sequence of zero frames, wrong shapes, NaN/inf pixels where
+            visible; naming the sequence (``uv[b]``) where no frame has three visible,
+            non-collinear static markers (with how many were visible).
     """
     from .pose import estimate_pose
 
-    if method not in ("planar", "refined", "paper"):
-        raise ValueError(f"method must be 'planar', 'refined' or 'paper', got {method!r}")
-    if not isinstance(uv, (list, tuple)) or not isinstance(visible, (list, tuple)) or len(uv) != len(visible) \
-            or not uv:
-        raise ValueError("uv and visible must be non-empty lists of the same length ([T_i, K, 2] and [T_i, K])")
+    check_choice(method, "method", ("planar", "refined", "paper"))
+    check_float_dtype(dtype)
+    if not isinstance(uv, (list, tuple)) or not isinstance(visible, (list, tuple)):
+        raise TypeError(f"uv and visible must be lists of [T_i, K, 2] and [T_i, K] tensors, got "
+                        f"{type(uv).__name__} and {type(visible).__name__}")
+    if len(uv) != len(visible) or not uv:
+        raise ValueError(f"uv and visible must be non-empty lists of the same length ([T_i, K, 2] and [T_i, K]), "
+                         f"got {len(uv)} and {len(visible)}")
+    K = humanoid.n_markers
     for b, (u, v) in enumerate(zip(uv, visible)):
-        if not isinstance(u, Tensor) or u.dim() != 3 or u.shape[-1] != 2 or not isinstance(v, Tensor) \
-                or v.shape != u.shape[:-1] or v.dtype != torch.bool:
-            raise ValueError(f"uv[{b}] must be a [T, K, 2] tensor and visible[{b}] a bool [T, K] tensor, got "
-                             f"{list(getattr(u, 'shape', []))} and {list(getattr(v, 'shape', []))}")
+        check_float_tensor(u, f"uv[{b}]", ndim=3, shape=f"[T, {K}, 2]")
+        if u.shape[-2:] != (K, 2):
+            raise ValueError(f"uv[{b}] must have shape [T, {K}, 2], got {list(u.shape)}")
+        if u.shape[0] == 0:
+            raise ValueError(f"uv[{b}] must have at least one frame (T >= 1)")
+        check_bool_tensor(v, f"visible[{b}]", shape=u.shape[:-1], like=f"uv[{b}]'s [T, K]")
+        check_finite(u, f"uv[{b}]", where=v.unsqueeze(-1))
     ep_method = "refined" if method == "planar" else method
     h = humanoid
     model = h.static_marker_positions().to(dtype)
     B = len(uv)
     Tm = max(int(u.shape[0]) for u in uv)
-    K = h.n_markers
     U = torch.zeros(B, Tm, K, 2, dtype=camera.dtype, device=device)
     V = torch.zeros(B, Tm, K, dtype=torch.bool, device=device)
     n_good = []
@@ -430,14 +477,14 @@ def mirror_hypotheses(poses: list, uv: list, visible: list, humanoid, camera, no
         ``(hypotheses, static_rms)``: a list of ``(b, T_mirror [4, 4])`` and the B estimates'
         static-marker reprojection RMS (pixels).
     """
+    for nm, v in (("poses", poses), ("uv", uv), ("visible", visible)):
+        if not isinstance(v, (list, tuple)):
+            raise TypeError(f"{nm} must be a list (one entry per sequence), got {type(v).__name__}")
     if not (len(poses) == len(uv) == len(visible)):
         raise ValueError(f"poses, uv and visible must have one entry per sequence, got {len(poses)}, {len(uv)} "
                          f"and {len(visible)}")
-    if isinstance(noise_px, bool) or not isinstance(noise_px, (int, float)) or not (math.isfinite(noise_px)
-                                                                                     and noise_px >= 0):
-        raise ValueError(f"noise_px must be a finite number >= 0, got {noise_px!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
+    check_number(noise_px, "noise_px", low=0.0)
+    check_int(iterations, "iterations", low=0)
     hyps, rms = [], []
     for b, (T0, u, v) in enumerate(zip(poses, uv, visible)):
         _, rms0 = refine_pose_with_motion(T0, u, v, None, humanoid, camera, noise_px=noise_px, iterations=0,
@@ -456,8 +503,8 @@ class PoseEstimator(torch.nn.Module):
 
     def __init__(self, humanoid, camera, method: str = "planar", dtype=torch.float64):
         super().__init__()
-        if method not in ("planar", "refined", "paper"):
-            raise ValueError(f"method must be 'planar', 'refined' or 'paper', got {method!r}")
+        check_choice(method, "method", ("planar", "refined", "paper"))
+        check_float_dtype(dtype)
         self.humanoid, self.camera, self.method, self.dtype = humanoid, camera, method, dtype
 
     def forward(self, uv: Tensor, visible: Tensor) -> Tensor:

@@ -19,6 +19,14 @@ from dataclasses import dataclass, field
 import torch
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
+
+#: The largest URDF accepted, in bytes of UTF-8 text (the bundled humanoid is about 10 kB; a
+#: robot description without inline meshes is well under 1 MB). Checked before any parser runs.
+MAX_URDF_BYTES = 4 * 1024 * 1024
+#: The most ``<link>`` elements a URDF may declare (the bundled humanoid has 38).
+MAX_URDF_LINKS = 1000
+#: The most ``<joint>`` elements a URDF may declare (the bundled humanoid has 37).
+MAX_URDF_JOINTS = 1000
 _CPU_CHUNK = 4096          # configurations per fast-FK pass on CPU (cache-sized)
 _CUDA_CHUNK = 1 << 20      # on CUDA: bounds memory only
 
@@ -49,26 +57,44 @@ class _Model:
 
 
 def _urdf_bytes(data, argname: str) -> bytes:
-    """URDF text or bytes -> UTF-8 bytes, refusing anything that could expand an XML entity.
+    """URDF text or bytes -> UTF-8 bytes, refusing anything that could expand an XML entity and
+    anything larger than the limits.
 
     Every way a URDF enters (`Humanoid.default`, `Humanoid.from_urdf`, the `Humanoid`
-    constructor) goes through here before any XML parser sees it."""
+    constructor, `Humanoid.to`) goes through here before any XML parser sees it: the text must be
+    UTF-8, at most `MAX_URDF_BYTES` bytes, without a DOCTYPE or ENTITY declaration (so no entity,
+    internal or external, is ever defined or expanded, and no DTD is fetched), and with at most
+    `MAX_URDF_LINKS` ``<link`` and `MAX_URDF_JOINTS` ``<joint`` tags."""
     if isinstance(data, str):
+        if len(data) > MAX_URDF_BYTES:        # a str has at least one byte per character
+            raise ValueError(f"{argname}: URDF is {len(data)} characters, more than the limit of "
+                             f"{MAX_URDF_BYTES} bytes (MAX_URDF_BYTES)")
         text = data
     elif isinstance(data, (bytes, bytearray)):
+        if len(data) > MAX_URDF_BYTES:
+            raise ValueError(f"{argname}: URDF is {len(data)} bytes, more than the limit of "
+                             f"{MAX_URDF_BYTES} bytes (MAX_URDF_BYTES)")
         try:
             text = bytes(data).decode("utf-8")
         except UnicodeDecodeError as exc:
             raise ValueError(f"{argname}: URDF must be UTF-8 text ({exc})") from None
     else:
         raise TypeError(f"{argname}: expected URDF text (str or bytes), got {type(data).__name__}")
+    out = text.encode("utf-8")
+    if len(out) > MAX_URDF_BYTES:
+        raise ValueError(f"{argname}: URDF is {len(out)} bytes, more than the limit of {MAX_URDF_BYTES} bytes "
+                         "(MAX_URDF_BYTES)")
     upper = text.upper()
     for token in ("<!DOCTYPE", "<!ENTITY"):
         if token in upper:
             raise ValueError(
                 f"{argname}: URDF contains a {token[2:]} declaration; DTDs and XML entities are "
-                "refused so that loading never reads other files")
-    return text.encode("utf-8")
+                "refused so that loading never reads other files or expands entities")
+    for tag, limit, const in (("<link", MAX_URDF_LINKS, "MAX_URDF_LINKS"), ("<joint", MAX_URDF_JOINTS, "MAX_URDF_JOINTS")):
+        n = len(re.findall(re.escape(tag) + r"[\s/>]", text))
+        if n > limit:
+            raise ValueError(f"{argname}: URDF has {n} {tag}> elements, more than the limit of {limit} ({const})")
+    return out
 
 
 def _where(path) -> str:

@@ -39,18 +39,36 @@ from torch import Tensor, nn
 
 from .gaussian import GaussianScorer, cholesky_safe
 from .occlusion import body_capsules, visibility, visibility_log_probs
-from .rigid import matrix_to_pose, pose_to_matrix
+from .checks import (check_bool_tensor, check_choice, check_float_dtype, check_float_tensor, check_int,
+                     check_number)
+from .rigid import check_rigid, matrix_to_pose, pose_to_matrix
 
-__all__ = ["STRATEGIES", "ViewModel", "ViewCache", "noise_for_strategy", "observation_features"]
+__all__ = ["STRATEGIES", "ViewModel", "ViewCache", "noise_for_strategy", "observation_features", "check_strategy",
+           "check_view", "RESOLUTION_RANGE"]
 
 #: The observation spaces: Strategy I (pixels), Strategy II (eq 8) and the ray form.
 STRATEGIES = ("I", "II", "ray")
 
+#: The accepted range of each entry of a view key's or a visibility model's resolution
+#: ``(metres, degrees)`` (degrees also at most 360): a finer one would overflow the rounded key.
+RESOLUTION_RANGE = (1e-9, 1e3)
+
 
 def check_strategy(strategy: str) -> str:
-    if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-    return strategy
+    """``strategy`` is one of :data:`STRATEGIES` (ValueError naming them otherwise)."""
+    return check_choice(strategy, "strategy", STRATEGIES)
+
+
+def check_view(T_CD, name: str = "T_CD") -> Tensor:
+    """``T_CD`` is one ``[4, 4]`` float32/float64 proper rigid transform (finite, orthonormal
+    rotation with det +1, last row ``(0, 0, 0, 1)``); returned unchanged.
+
+    Raises:
+        TypeError: not a tensor, complex, integer or bool.
+        ValueError: another shape, NaN or inf, not rigid (:func:`~torchmimesis.rigid.check_rigid`).
+    """
+    check_float_tensor(T_CD, name, ndim=2, shape="[4, 4]")
+    return check_rigid(T_CD, name, batched=False)
 
 
 def noise_for_strategy(strategy: str, noise_px: float, camera) -> float:
@@ -58,6 +76,7 @@ def noise_for_strategy(strategy: str, noise_px: float, camera) -> float:
     for "II" and "ray" (``noise_px`` times the pixel size over the focal length: near the optical
     axis one pixel subtends that angle)."""
     check_strategy(strategy)
+    noise_px = check_number(noise_px, "noise_px", low=0.0)
     if strategy == "I":
         return noise_px
     return noise_px * float(camera.pixel_size.reshape(-1)[0]) / float(camera.focal)
@@ -77,10 +96,11 @@ def observation_features(uv: Tensor, visible: Tensor, strategy: str, camera, dty
         Features and mask; hidden markers' entries are 0 and masked.
     """
     check_strategy(strategy)
-    if not isinstance(uv, Tensor) or uv.dim() < 2 or uv.shape[-1] != 2 or not isinstance(visible, Tensor) \
-            or visible.shape != uv.shape[:-1] or visible.dtype != torch.bool:
-        raise ValueError(f"uv must be a [..., K, 2] tensor and visible a bool tensor of shape [..., K], got "
-                         f"{list(getattr(uv, 'shape', []))} and {list(getattr(visible, 'shape', []))}")
+    check_float_tensor(uv, "uv", shape="[..., K, 2]")
+    if uv.dim() < 2 or uv.shape[-1] != 2:
+        raise ValueError(f"uv must have shape [..., K, 2], got {list(uv.shape)}")
+    check_bool_tensor(visible, "visible", shape=uv.shape[:-1], like="uv's [..., K]")
+    check_float_dtype(dtype)
     uv0 = torch.where(visible.unsqueeze(-1), uv, torch.zeros_like(uv)).to(dtype)
     if strategy == "I":
         x = uv0
@@ -101,6 +121,15 @@ def observation_features(uv: Tensor, visible: Tensor, strategy: str, camera, dty
             m = visible.unsqueeze(-1).expand(*visible.shape, 2)
     x = torch.where(m, x, torch.zeros_like(x))
     return x.reshape(*x.shape[:-2], -1), m.reshape(*m.shape[:-2], -1)
+
+
+def _resolution(v, name: str) -> tuple[float, float]:
+    """``(metres, degrees)``, each in :data:`RESOLUTION_RANGE` (degrees at most 360), as floats."""
+    if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)) or len(v) != 2:
+        raise TypeError(f"{name} must be two numbers (metres, degrees), got {v!r}")
+    lo, hi = RESOLUTION_RANGE
+    return (check_number(v[0], f"{name}[0] (metres)", low=lo, high=hi),
+            check_number(v[1], f"{name}[1] (degrees)", low=lo, high=min(hi, 360.0)))
 
 
 class ViewModel(nn.Module):
@@ -225,18 +254,21 @@ class ViewCache:
         self.cartesian = cartesian
         self.humanoid = humanoid
         self.camera = camera
-        self.noise_px = float(noise_px)
-        self.missing = missing
-        self.cache_size = int(cache_size)
-        self.cache_resolution = tuple(float(r) for r in cache_resolution)
-        self.visibility_evidence = bool(visibility_evidence)
-        self.visibility_samples = int(visibility_samples)
-        self.visibility_resolution = tuple(float(r) for r in visibility_resolution)
-        self.seed = int(seed)
+        self.noise_px = check_number(noise_px, "noise_px", low=0.0, low_open=True)
+        self.missing = check_choice(missing, "missing", ("marginal", "paper"))
+        self.cache_size = check_int(cache_size, "cache_size", low=1)
+        self.cache_resolution = _resolution(cache_resolution, "cache_resolution")
+        if not isinstance(visibility_evidence, bool):
+            raise TypeError(f"visibility_evidence must be True or False, got {visibility_evidence!r}")
+        self.visibility_evidence = visibility_evidence
+        self.visibility_samples = check_int(visibility_samples, "visibility_samples", low=1)
+        self.visibility_resolution = _resolution(visibility_resolution, "visibility_resolution")
+        self.seed = check_int(seed, "seed", low=0)
         self.dtype = cartesian.means.dtype
         self.device = cartesian.means.device
+        check_choice(conversion, "conversion", ("jacobian", "monte_carlo", "unscented"))
         self.method = "jacobian" if conversion == "jacobian" else None  # None: the particle cache
-        self.n_particles = int(n_particles)
+        self.n_particles = check_int(n_particles, "n_particles", low=1)
         self.clear()
 
     def clear(self) -> None:
@@ -267,7 +299,8 @@ class ViewCache:
     # ------------------------------------------------------------------------- keys
     def key(self, T_CD: Tensor) -> tuple:
         """The key of a view: the pose (x, y, z, alpha, beta, gamma) rounded to ``cache_resolution``."""
-        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        check_view(T_CD)
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu(), check=False)
         qm, qd = self.cache_resolution
         q = torch.cat([torch.round(pose[:3] / qm), torch.round(pose[3:] / qd)])
         return tuple(int(v) for v in q.tolist())
@@ -326,7 +359,8 @@ class ViewCache:
         (seen-probabilities change slowly with the view, and one view costs about 0.1 s of
         occlusion tests on a CPU core).
         """
-        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu())
+        check_view(T_CD)
+        pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu(), check=False)
         tm, td = self.visibility_resolution
         for j, (p0, model) in enumerate(self._vis):
             d_ang = torch.remainder(pose[3:] - p0[3:] + 180.0, 360.0) - 180.0
@@ -341,6 +375,7 @@ class ViewCache:
 
     def compute_visibility_model(self, T_view: Tensor) -> tuple[Tensor, Tensor]:
         """The visibility model of exactly ``T_view`` (no reuse): see :meth:`visibility_model`."""
+        check_view(T_view, "T_view")
         h = self.humanoid
         vdt = torch.float32
         cart = self.cartesian
