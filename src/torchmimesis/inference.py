@@ -27,6 +27,12 @@ of two exact kernels picked from the finite pattern of ``log_A``:
     states cannot reach a state the data will need) the entry is recomputed with the exact
     logsumexp, so the result always equals the logsumexp recursion.
 The kernel can also be chosen explicitly (``kernel="band"`` / ``"dense"``; both are exact).
+
+Tensor-only kernels (for modules that are exported with ``torch.export`` or TorchScript, where
+no Python branch may depend on a tensor's values): :func:`band_offsets` / :func:`band_weights`
+(computed once, from the model), :func:`transition_band` and :func:`transition_dense` (one
+exact transition step each, the dense one a plain logsumexp over ``[K, B, N, N]``) and
+:func:`normalize_step` (the max-normalization that keeps carried forward variables O(1)).
 :func:`log_likelihood` is the scoring-only forward pass: it keeps one ``[K, B, N]`` row instead
 of the whole alpha tensor. Viterbi is the max-plus recursion on the same kernels. Expected
 transition counts need no time loop: each
@@ -46,7 +52,8 @@ from torch import Tensor
 
 from .checks import LengthsLike, check_lengths
 
-__all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS"]
+__all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS",
+           "band_offsets", "band_weights", "transition_band", "transition_dense", "normalize_step"]
 
 
 # ----------------------------------------------------------------------------- checks
@@ -118,7 +125,7 @@ def _shift(a: Tensor, dim: int = -1) -> Tensor:
     return a.detach().amax(dim, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
 
 
-def _cut(dtype) -> float:
+def _cut(dtype: torch.dtype) -> float:
     """Most negative exponent worth evaluating: below it ``exp`` is negligible next to 1 and
     hits the very slow denormal/underflow path of the CPU (about 40x slower on a typical x86 CPU)."""
     return 700.0 if dtype == torch.float64 else 80.0
@@ -287,6 +294,68 @@ class _Trans:
                 exact = _lse(a.unsqueeze(-1) + lm.unsqueeze(1), dim=-2)  # [K, B, N]
                 out = torch.where(redo, exact, out)
         return out
+
+
+# ----------------------------------------------------------------------------- tensor-only kernels
+def band_offsets(log_A: Tensor) -> Optional[Tuple[int, int]]:
+    """``(dmin, dmax)``: the diagonals ``dmin <= j - i <= dmax`` (0 included) that hold every
+    finite entry of ``log_A [K, N, N]``, when that band is at most ``N / 2`` wide; else ``None``
+    (the dense kernel is the faster one)."""
+    _check_float("log_A", log_A, 3)
+    N = log_A.shape[-1]
+    ii, jj = torch.isfinite(log_A).any(0).nonzero(as_tuple=True)
+    offs = (jj - ii).tolist() or [0]
+    dmin, dmax = min(min(offs), 0), max(max(offs), 0)
+    return (dmin, dmax) if (dmax - dmin + 1) * 2 <= N else None
+
+
+def band_weights(log_A: Tensor, dmin: int, dmax: int) -> Tensor:
+    """``[W, K, 1, N]`` with slab ``q`` holding ``log_A[k, j - dmax + q, j]`` (-inf outside the
+    matrix), ``W = dmax - dmin + 1``: the operand of :func:`transition_band`."""
+    _check_float("log_A", log_A, 3)
+    N = log_A.shape[-1]
+    W = dmax - dmin + 1
+    ar = torch.arange(N, device=log_A.device)
+    i_f = ar[:, None] - dmax + torch.arange(W, device=log_A.device)[None, :]  # [N(j), W]
+    ok = (i_f >= 0) & (i_f < N)
+    ninf = torch.full((), -math.inf, dtype=log_A.dtype, device=log_A.device)
+    D = torch.where(ok, log_A[:, i_f.clamp(0, N - 1), ar[:, None].expand(N, W)], ninf)  # [K, N, W]
+    return D.permute(2, 0, 1).unsqueeze(2).contiguous()
+
+
+def transition_band(a: Tensor, band: Tensor, dmin: int, dmax: int) -> Tensor:
+    """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` for a banded ``log_A`` given as
+    ``band = band_weights(log_A, dmin, dmax) [W, K, 1, N]``; ``a [K, B, N] -> [K, B, N]``.
+    Exact, tensor-only (the band is a static property of the model)."""
+    N = a.shape[-1]
+    ap = F.pad(a, (dmax, -dmin), value=-math.inf)
+    y = ap[..., 0:N] + band[0]
+    m_raw = y
+    ys = [y]
+    for q in range(1, dmax - dmin + 1):
+        y = ap[..., q:q + N] + band[q]
+        ys.append(y)
+        m_raw = torch.maximum(m_raw, y)
+    m = torch.where(m_raw == -math.inf, torch.zeros_like(m_raw), m_raw).detach()
+    c = _cut(a.dtype)
+    s = torch.exp((ys[0] - m).clamp(min=-c))
+    for y in ys[1:]:
+        s = s + torch.exp((y - m).clamp(min=-c))
+    return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
+
+
+def transition_dense(a: Tensor, log_A: Tensor) -> Tensor:
+    """``logsumexp_i(a[k, b, i] + log_A[k, i, j])``: ``a [K, B, N]``, ``log_A [K, N, N]`` ->
+    ``[K, B, N]``; exact at any dynamic range, tensor-only (``O(K B N^2)`` memory)."""
+    return _lse(a.unsqueeze(-1) + log_A.unsqueeze(1), dim=-2)
+
+
+def normalize_step(a: Tensor) -> Tuple[Tensor, Tensor]:
+    """``(a - m, m)`` with ``m [K, B]`` the max of ``a [K, B, N]`` over states (0 where every
+    state is -inf): the carried forward variable stays O(1) and ``m`` is added to the running
+    log-normalizer."""
+    m = _shift(a)
+    return a - m, m.squeeze(-1)
 
 
 # ----------------------------------------------------------------------------- recursions
