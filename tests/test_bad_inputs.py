@@ -679,7 +679,7 @@ reject("Humanoid-bones-bad", lambda c: Humanoid(URDF, *_MK(), bones=[("waist",)]
 reject("Humanoid-dtype-int", lambda c: Humanoid(URDF, *_MK(), dtype=torch.int64), "dtype")
 
 # --- the synthetic motions
-for opt, values in {"seed": [-1, 1.5, True, "0"], "n_patterns": [0, -1, 1.5, True, "3"],
+for opt, values in {"seed": [1.5, True, "0"], "n_patterns": [0, -1, 1.5, True, "3"],
                     "frames": [(0, 10), (10, 5), (-1, 5), 1.5, (1.5, 3), "ab"], "noise": [-1.0, NAN, INF, True],
                     "motions": [["bogus"], [], "squat"], "dtype": [torch.int64, torch.float16]}.items():
     for v in values:

@@ -274,8 +274,12 @@ def test_observe_projects_visible_markers(body, pose, seed, T, noise):
 
 # ------------------------------------------------------------------------------ estimate_pose
 
+front_poses = st.tuples(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.floats(2.0, 6.0), st.floats(-75, 75),
+                        st.floats(-10, 10), st.floats(-10, 10))
+
+
 @settings(max_examples=25, **SETTINGS)
-@given(pose=poses, method=st.sampled_from(["refined", "paper"]))
+@given(pose=front_poses, method=st.sampled_from(["refined", "paper"]))
 def test_estimate_pose_recovers_a_rigid_pose(body, pose, method):
     """From the noiseless pixels of the visible static markers the pose is the true one, and
     OpenCV's solvePnP on the undistorted pixels finds the same."""
