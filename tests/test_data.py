@@ -419,3 +419,21 @@ def test_load_observation_paths(tmp_path):
     assert e.value.filename == str(tmp_path / "d.npz")
     with pytest.raises(ValueError, match="n_markers"):
         load_observation(_save(tmp_path / "o.npz", uv=UV), n_markers=0)
+
+
+@pytest.mark.parametrize("call", ["load_beh", "load_motion_dir", "load_observation"])
+@pytest.mark.parametrize("bad", [3, None, b"mdb", ["mdb"]])
+def test_path_of_the_wrong_kind(call, bad):
+    import torchmimesis.data as data
+
+    with pytest.raises(TypeError, match="path|directory"):
+        getattr(data, call)(bad)
+
+
+@pytest.mark.parametrize("device", ["bogus", "", "cuda:x"])
+def test_unknown_device(tmp_path, device):
+    f = _write(tmp_path / "k.beh", HEADER.format(n=1), [_row([0.0] * 20)])
+    with pytest.raises(ValueError, match="device"):
+        load_beh(f, device=device)
+    with pytest.raises(ValueError, match="device"):
+        load_motion_dir(tmp_path, device=device)

@@ -47,6 +47,21 @@ __all__ = ["load_beh", "load_motion_dir", "load_observation", "N_JOINTS", "OBSER
 N_JOINTS = 20
 
 
+def _check_path(path, name: str) -> Path:
+    """``path`` (a str or os.PathLike) as a Path; a TypeError naming ``name`` otherwise."""
+    if isinstance(path, bytes) or not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"{name} must be a str or os.PathLike path, got {type(path).__name__}")
+    return Path(path)
+
+
+def _check_device(device) -> torch.device:
+    """``device`` as a torch.device; a ValueError naming ``device`` when torch does not know it."""
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {device!r}") from None
+
+
 def _int_field(value: str, key: str, where: str) -> int:
     try:
         return int(value)
@@ -78,16 +93,17 @@ def load_beh(path, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
         FileNotFoundError: ``path`` does not exist.
         IsADirectoryError: ``path`` is a folder.
         PermissionError: ``path`` cannot be read.
-        TypeError: ``dtype`` is not float32 or float64 (an integer dtype would truncate the
-            angles), ``dof`` is not an int, ``strict`` not a bool.
-        ValueError: a bad header (``#dof`` not ``dof``, ``#num_of_poses`` not the row count,
-            ``#angle_type`` not 1, a non-integer value), or a bad row (not ``1 + dof``
-            comma-separated numbers, NaN or inf), or no rows at all. The message names the
-            file and the line number.
+        TypeError: ``path`` is not a str or path, ``dtype`` is not float32 or float64 (an
+            integer dtype would truncate the angles), ``dof`` is not an int, ``strict`` not a bool.
+        ValueError: an unknown ``device``; a bad header (``#dof`` not ``dof``,
+            ``#num_of_poses`` not the row count, ``#angle_type`` not 1, a non-integer value), a
+            bad row (not ``1 + dof`` comma-separated numbers, NaN or inf), or no rows at all:
+            the message names the file and the line number.
     """
-    path = Path(path)
+    path = _check_path(path, "path")
     check_int(dof, "dof", low=1)
     check_float_dtype(dtype, "dtype")
+    device = _check_device(device)
     if not isinstance(strict, bool):
         raise TypeError(f"strict must be a bool, got {strict!r}")
     if path.is_dir():
@@ -230,13 +246,15 @@ def load_motion_dir(directory, dof: int = N_JOINTS, dtype: torch.dtype = torch.f
         NotADirectoryError: ``directory`` is a file.
         PermissionError, OSError: a folder or file below it cannot be read (with
             ``unreadable="raise"``); the error's ``filename`` names it.
-        TypeError: ``dtype`` is not float32 or float64, or ``pattern`` not a string.
-        ValueError: no file matches, ``unreadable`` is not ``"raise"`` or ``"skip"``, or a file
-            is malformed (see :func:`load_beh`).
+        TypeError: ``directory`` is not a str or path, ``dtype`` is not float32 or float64, or
+            ``pattern`` not a string.
+        ValueError: an unknown ``device``, no file matches, ``unreadable`` is not ``"raise"``
+            or ``"skip"``, or a file is malformed (see :func:`load_beh`).
     """
-    directory = Path(directory)
+    directory = _check_path(directory, "directory")
     check_choice(unreadable, "unreadable", ("raise", "skip"))
     check_float_dtype(dtype, "dtype")
+    device = _check_device(device)
     check_int(dof, "dof", low=1)
     if not isinstance(pattern, str) or not pattern:
         raise TypeError(f"pattern must be a non-empty str (a file-name glob), got {pattern!r}")
@@ -382,6 +400,7 @@ def load_observation(path, n_markers: int | None = None) -> tuple[torch.Tensor, 
         ``visible`` in the file, a marker is visible where both its coordinates are finite.
 
     Raises:
+        TypeError: ``path`` is not a str or path.
         FileNotFoundError: no such file. IsADirectoryError: ``path`` is a folder.
         PermissionError: the file cannot be read.
         ValueError: naming the file and what is wrong: an unknown suffix, a file that is not of
@@ -390,7 +409,7 @@ def load_observation(path, n_markers: int | None = None) -> tuple[torch.Tensor, 
             ``uv`` or ``visible`` of the wrong dtype or shape, no frame (T = 0), or a ``uv`` that
             is NaN or infinite where ``visible`` is True.
     """
-    path = Path(path)
+    path = _check_path(path, "path")
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, "is a folder, expected an observation file "
                                 "(.npz, .pt or .safetensors)", str(path))
