@@ -358,3 +358,220 @@ def test_bad_constructor():
         ProtoSymbols(*args, names=["a", "b", "c"], noise_covar=torch.eye(2, **F64))
     with pytest.raises(ValueError, match="meta must be JSON-serialisable"):
         ProtoSymbols(*args, names=["a", "b", "c"], meta={"x": object()})
+
+
+# ----------------------------------------------------------------------------- validation
+
+def _parts(ps):
+    return dict(startprob=ps.startprob, transmat=ps.transmat, weights=ps.weights, means=ps.means,
+                covars=ps.covars, names=list(ps.names))
+
+
+def _set(t, index, value):
+    t = t.clone()
+    t[index] = value
+    return t
+
+
+def _rank_one(c):
+    v = c[..., :, :1]
+    return v @ v.transpose(-1, -2)
+
+
+BAD_PARAMS = {
+    "covars-not-symmetric": ("covars", lambda c: c + 0.3 * torch.triu(torch.ones_like(c), 1),
+                             "symmetric"),
+    "covars-negative-definite": ("covars", lambda c: -c, "positive definite"),
+    "covars-zero": ("covars", torch.zeros_like, "positive definite"),
+    "covars-singular": ("covars", _rank_one, "positive definite"),
+    "covars-nan": ("covars", lambda c: _set(c, (0, 2, 0, 1, 1), float("nan")), "NaN"),
+    "startprob-negative": ("startprob", lambda p: _set(_set(p, (0, 0), 1.5), (0, 1), -0.5 - float(p[0, 2:].sum())),
+                           "negative"),
+    "startprob-not-summing": ("startprob", lambda p: p * 0.5, "sum to 1"),
+    "transmat-not-summing": ("transmat", lambda p: p * 1.1, "sum to 1"),
+    "weights-nan": ("weights", lambda w: w * float("nan"), "NaN"),
+    "weights-inf": ("weights", lambda w: _set(w, (0, 0, 0), float("inf")), "NaN or inf"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_PARAMS))
+def test_invalid_parameters_are_refused_at_construction_and_load(case, tmp_path):
+    """The same class of bad parameter is refused by the constructor, by load (a file written
+    with it) and by load_state_dict, each naming the parameter."""
+    name, bad, match = BAD_PARAMS[case]
+    ps = random_symbols()
+    parts = _parts(ps)
+    parts[name] = bad(parts[name])
+    with pytest.raises(ValueError, match=f"{name}.*{match}|{match}.*{name}|{name} contains {match}"):
+        ProtoSymbols(**parts)
+    # a file holding the bad values (written by bypassing the checks) is refused on load
+    broken = random_symbols()
+    getattr(broken, name).copy_(parts[name])
+    p = broken.save(tmp_path / "bad.safetensors")
+    with pytest.raises(ValueError, match=r"bad\.safetensors: the file's parameters are not a valid model"):
+        ProtoSymbols.load(p)
+    good = random_symbols()
+    with pytest.raises(ValueError, match=name):
+        good.load_state_dict({**good.state_dict(), name: parts[name]})
+    torch.testing.assert_close(good.covars, random_symbols().covars)    # left unchanged
+    # the single HMM: set_params, from_params and load_state_dict
+    h = ps.hmm(0)
+    one = {n: parts[n][0] for n in ("startprob", "transmat", "weights", "means", "covars")}
+    with pytest.raises(ValueError, match=name):
+        h.set_params(**one)
+    with pytest.raises(ValueError, match=name):
+        GaussianMixtureHMM.from_params(**one, topology="ergodic")
+    with pytest.raises(ValueError, match=name):
+        h.load_state_dict({**h.state_dict(), name: one[name]})
+
+
+@pytest.mark.parametrize("names,error,match", [
+    (["a", "a", "b"], ValueError, "distinct"), (["a", "", "b"], ValueError, r"names\[1\] is empty"),
+    (["a", 2, "b"], TypeError, r"names\[1\] must be a string"), ("abc", TypeError, "list of 3 strings"),
+    (["a", "b"], ValueError, "names has 2 entries"), (None, TypeError, "names")])
+def test_bad_names_are_refused(names, error, match):
+    with pytest.raises(error, match=match):
+        ProtoSymbols(**{**_parts(random_symbols()), "names": names})
+
+
+@pytest.mark.parametrize("shape", [(0, 4, 2, 3), (3, 0, 2, 3), (3, 4, 0, 3), (3, 4, 2, 0)])
+def test_empty_dimensions_are_refused(shape):
+    K, N, M, D = shape
+    with pytest.raises(ValueError, match="K, N, M, D >= 1"):
+        ProtoSymbols(torch.ones(K, N, **F64), torch.ones(K, N, N, **F64), torch.ones(K, N, M, **F64),
+                     torch.zeros(K, N, M, D, **F64), torch.zeros(K, N, M, D, D, **F64),
+                     names=[str(k) for k in range(K)])
+
+
+def test_converted_covariances_may_be_singular_with_noise():
+    """A converted set's covariances are singular (markers depend on fewer joints): accepted
+    with a noise_covar that makes the scoring covariances positive definite, refused without,
+    and refused when negative even with noise."""
+    ps = random_symbols()
+    G = torch.tensor([[1.0, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]], **F64)    # rank 3 in 4-D
+    mu, cov = ps.means @ G.T, G @ ps.covars @ G.T
+    noise = 1e-4 * torch.eye(4, **F64)
+    ok = ps.with_emissions(mu, cov, space="cartesian", noise_covar=noise)
+    torch.linalg.cholesky(ok.scoring_covars())
+    with pytest.raises(ValueError, match="covars must be positive definite.*without noise_covar"):
+        ps.with_emissions(mu, cov, space="cartesian")
+    with pytest.raises(ValueError, match="covars must be positive semi-definite"):
+        ps.with_emissions(mu, -cov, space="cartesian", noise_covar=10 * torch.eye(4, **F64))
+    with pytest.raises(ValueError, match="noise_covar must be positive semi-definite"):
+        ps.with_emissions(mu, cov, space="cartesian", noise_covar=-noise)
+
+
+def test_sample_uses_the_models_own_cholesky_factor(monkeypatch):
+    """No jitter: sampling never goes through cholesky_safe; one state, one component: the
+    sample covariance is the model's (a model with -Sigma cannot even be built)."""
+    import torchmimesis.gaussian as gaussian
+    monkeypatch.setattr(gaussian, "cholesky_safe", lambda *a, **k: pytest.fail("jitter path"))
+    Q = torch.tensor([[1.0, 0.4, 0.0], [0.4, 0.5, 0.1], [0.0, 0.1, 0.2]], **F64)
+    one = ProtoSymbols(torch.ones(1, 1, **F64), torch.ones(1, 1, 1, **F64), torch.ones(1, 1, 1, **F64),
+                       torch.zeros(1, 1, 1, 3, **F64), Q[None, None, None], names=["q"])
+    x, _ = one.sample("q", 20000, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(torch.cov(x.T), Q, atol=0.03, rtol=0)
+    with pytest.raises(ValueError, match="positive definite"):
+        ProtoSymbols(one.startprob, one.transmat, one.weights, one.means, -one.covars, names=["q"])
+    with pytest.raises(ValueError, match="covars must be positive definite"):
+        one.sample("q", 5, means=one.means, covars=-one.covars)
+    with pytest.raises(ValueError, match="covars must have shape"):
+        one.sample("q", 5, means=one.means, covars=one.covars[..., :2, :2])
+    for bad, error in ((0, ValueError), (2.0, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="n_frames"):
+            one.sample("q", bad)
+
+
+def test_load_with_a_bad_dtype_or_device_names_it(tmp_path):
+    p = random_symbols().save(tmp_path / "m.safetensors")
+    for dtype in (torch.int64, torch.float16, torch.complex128, "float64"):
+        with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):
+            ProtoSymbols.load(p, dtype=dtype)
+    with pytest.raises(ValueError, match="device"):
+        ProtoSymbols.load(p, device="bogus")
+    for bad in (3, None, ["m"]):
+        with pytest.raises(TypeError, match="path"):
+            ProtoSymbols.load(bad)
+        with pytest.raises(TypeError, match="path"):
+            random_symbols().save(bad)
+    assert ProtoSymbols.load(p, dtype=torch.float32).means.dtype == torch.float32
+
+
+def test_save_is_byte_reproducible(tmp_path):
+    """The same symbols saved twice, saved after a load round trip, or with their meta keys
+    inserted in another order: identical bytes; an independent reader (safetensors) reads the
+    file back."""
+    from safetensors.torch import load_file
+    ps = _with_extras()
+    ps.meta = {"b": 1, "a": {"y": 2, "x": [3, 4]}}
+    a = ps.save(tmp_path / "a.safetensors").read_bytes()
+    b = ps.save(tmp_path / "b.safetensors").read_bytes()
+    assert a == b
+    back = ProtoSymbols.load(tmp_path / "a.safetensors")
+    assert back.save(tmp_path / "c.safetensors").read_bytes() == a
+    back.meta = {"a": {"x": [3, 4], "y": 2}, "b": 1}
+    assert back.save(tmp_path / "d.safetensors").read_bytes() == a
+    got = load_file(str(tmp_path / "a.safetensors"))
+    for n in ("startprob", "transmat", "weights", "means", "covars", "noise_covar", "joint_means",
+              "joint_covars", "cross_covars"):
+        assert torch.equal(got[n], getattr(ps, n)), n
+    assert [f.name for f in tmp_path.iterdir() if f.name.endswith(".tmp")] == []
+
+
+# ----------------------------------------------------------------------------- unobserved sequences
+
+def test_a_wholly_unobserved_sequence_cannot_be_recognized():
+    """mask False everywhere inside lengths: log-likelihood exactly 0 for every symbol (log p
+    of nothing), and recognize refuses, naming the sequences; partly observed ones are fine."""
+    ps = random_symbols()
+    x = torch.randn(4, 6, 3, **F64)
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[1] = False                           # nothing observed
+    mask[2, :, :2] = False                    # one dimension observed
+    mask[3, :3] = False                       # observed only in padding (lengths 3)
+    lengths = [6, 6, 6, 3]
+    ll = ps.log_likelihood(x, mask, lengths)
+    assert torch.equal(ll[1], torch.zeros(3, **F64)) and torch.equal(ll[3], torch.zeros(3, **F64))
+    assert (ll[[0, 2]] < 0).all()
+    with pytest.raises(ValueError, match=r"2 sequence\(s\) have no observed value.*x\[1\], x\[3\]"):
+        ps.recognize(x, mask, lengths)
+    with pytest.raises(ValueError, match="no observed value"):
+        ps.viterbi(x, mask, lengths)               # symbol=None recognizes first
+    idx, _ = ps.recognize(x[[0, 2]], mask[[0, 2]])
+    assert idx.shape == (2,)
+    h = ps.hmm(0)
+    assert float(h.log_likelihood(x[1:2], mask[1:2])[0]) == 0.0
+
+
+@pytest.mark.parametrize("lengths,error,match", [
+    ([4.0], TypeError, "integers"), ([True], TypeError, "integers"),
+    (torch.tensor([4.0]), TypeError, "integers"), ("4", TypeError, "lengths"),
+    ([4, 4], ValueError, r"shape \[1\]"), ([0], ValueError, ">= 1"), ([5], ValueError, "<= T")])
+def test_bad_lengths_are_refused_everywhere(lengths, error, match):
+    ps = random_symbols()
+    x = torch.randn(1, 4, 3, **F64)
+    for call in (ps.log_likelihood, ps.recognize, ps.viterbi, ps.generate, ps.hmm(1).log_likelihood,
+                 ps.hmm(1).viterbi):
+        with pytest.raises(error, match=match):
+            call(x, None, lengths)
+    assert torch.equal(ps.log_likelihood(x, None, [3]), ps.log_likelihood(x, None, torch.tensor([3])))
+
+
+@pytest.mark.parametrize("dtype", [torch.complex128, torch.int64, torch.bool])
+def test_observations_of_another_kind_are_refused(dtype):
+    ps = random_symbols()
+    x = torch.randn(1, 4, 3, **F64).to(dtype)
+    for call in (ps.log_likelihood, ps.recognize, ps.hmm(0).log_likelihood):
+        with pytest.raises(TypeError, match="x must be"):
+            call(x)
+
+
+def test_observations_whose_squares_overflow_are_refused():
+    ps = random_symbols()
+    x = torch.zeros(1, 4, 3, **F64)
+    x[0, 2, 1] = 1e200
+    with pytest.raises(ValueError, match="x has values up to 1e\\+200"):
+        ps.log_likelihood(x)
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[0, 2, 1] = False                     # unobserved values may hold anything
+    assert torch.isfinite(ps.log_likelihood(x, mask)).all()

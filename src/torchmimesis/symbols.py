@@ -396,7 +396,7 @@ class ProtoSymbols(nn.Module):
         mu, cov, _ = self._emit_params(emit, means, covars, None)
         if cov is None:
             raise ValueError("sampling needs covars for the given means")
-        if mu is self.means:
+        if means is None and mu is self.means:
             cov = self.scoring_covars()
         elif means is not None:
             if not isinstance(cov, Tensor) or tuple(cov.shape) != tuple(mu.shape) + (mu.shape[-1],):
