@@ -397,8 +397,10 @@ class SymbolSpace(nn.Module):
                        marker="*", zorder=3)
             ax.annotate(name, (float(xy[k, 0]), float(xy[k, 1])), textcoords="offset points", xytext=(6, 6),
                         fontsize=9, zorder=4)
-        ax.set_xlabel("axis 1")
-        ax.set_ylabel("axis 2" if self.dim >= 2 else "")
+        lam = self.eigenvalues.detach().to("cpu", torch.float64).clamp_min(0.0)
+        pct = (100 * lam / lam.sum().clamp_min(1e-300)).tolist()
+        ax.set_xlabel(f"axis 1 ({pct[0]:.0f} % of the eigenvalues)")
+        ax.set_ylabel(f"axis 2 ({pct[1]:.0f} %)" if self.dim >= 2 else "")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         if title is None:
