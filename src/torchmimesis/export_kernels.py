@@ -163,16 +163,17 @@ class MaskedGaussians(nn.Module):
         self.D = D
         self.log2pi = _LOG2PI
         P = 0.5 * (P + P.transpose(-1, -2))
-        self.register_buffer("mu", mu.unsqueeze(0))  # [1, G, D]
-        self.register_buffer("P", P.unsqueeze(0))  # [1, G, D, D]
-        self.register_buffer("logdet", logdet.unsqueeze(0))  # [1, G]
+        # own copies (a buffer sharing storage with another tensor is saved twice by torch.export)
+        self.register_buffer("mu", mu.unsqueeze(0).clone())  # [1, G, D]
+        self.register_buffer("P", P.unsqueeze(0).clone())  # [1, G, D, D]
+        self.register_buffer("logdet", logdet.unsqueeze(0).clone())  # [1, G]
         circ = circular.to(mu.device) if has_circ else torch.zeros(D, dtype=torch.bool, device=mu.device)
         self.register_buffer("circular", circ)
         self.register_buffer("ref", (ref.to(**f64) if (has_circ and ref is not None)
                                      else torch.zeros(D, **f64)))
         iu = torch.triu_indices(D, D, device=mu.device)
-        self.register_buffer("iu0", iu[0])
-        self.register_buffer("iu1", iu[1])
+        self.register_buffer("iu0", iu[0].clone())
+        self.register_buffer("iu1", iu[1].clone())
         Wq, centre = quad_weights(mu, P, logdet, iu[0], iu[1], _LOG2PI)
         self.register_buffer("Wq", Wq.to(dtype).contiguous())  # [F, G]
         self.register_buffer("centre", centre.to(dtype))
@@ -219,8 +220,8 @@ class HMMForward(nn.Module):
     def __init__(self, log_pi: Tensor, log_A: Tensor, band: Optional[Tuple[int, int]]):
         super().__init__()
         from .inference import band_weights
-        self.register_buffer("log_pi", log_pi)
-        self.register_buffer("log_A", log_A)
+        self.register_buffer("log_pi", log_pi.clone())
+        self.register_buffer("log_A", log_A.clone())
         self.dense = band is None
         self.dmin = 0 if band is None else int(band[0])
         self.dmax = 0 if band is None else int(band[1])

@@ -24,6 +24,7 @@ checks its inputs' ranks and fixed sizes itself (the sidecar lists them).
 """
 from __future__ import annotations
 
+import json
 from typing import Optional, Tuple
 
 import torch
@@ -33,7 +34,7 @@ from .export_kernels import (HMMForward, MaskedGaussians, features, partial_embe
                              project, quad_weights)
 from .inference import band_offsets, normalize_step
 
-__all__ = ["JointRecognizer", "ViewRecognizer", "CameraRecognizer", "StreamingRecognizer",
+__all__ = ["symbols_fingerprint", "JointRecognizer", "ViewRecognizer", "CameraRecognizer", "StreamingRecognizer",
            "StreamingViewRecognizer", "StreamingCameraRecognizer", "ViewDecoder"]
 
 State = Tuple[Tensor, Tensor, Tensor]
@@ -71,9 +72,25 @@ def _check_symbols(symbols, what: str) -> None:
     from .symbols import ProtoSymbols
     if not isinstance(symbols, ProtoSymbols):
         raise TypeError(f"symbols must be a ProtoSymbols, got {type(symbols).__name__}")
+    if symbols.means.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"symbols must be float32 or float64, got {symbols.means.dtype}")
     for name in ("means", "covars", "startprob", "transmat", "weights"):
         if not bool(torch.isfinite(getattr(symbols, name)).all()):
             raise ValueError(f"symbols: {name} contains NaN or inf; cannot build the {what}")
+
+
+def symbols_fingerprint(symbols) -> str:
+    """SHA-256 of a symbol set's names, space and parameter tensors (as float64): the sidecar of
+    an exported recognizer names the symbols it was built from with it."""
+    import hashlib
+    h = hashlib.sha256()
+    h.update(json.dumps([list(symbols.names), symbols.space]).encode())
+    for name in ("startprob", "transmat", "weights", "means", "covars", "noise_covar"):
+        t = getattr(symbols, name, None)
+        if t is not None:
+            h.update(name.encode())
+            h.update(t.detach().to("cpu", torch.float64).contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def _dtype(dtype, symbols) -> torch.dtype:
@@ -91,14 +108,14 @@ class _Scoring(nn.Module):
         self.gauss = gauss
         K, N, M = log_w.shape
         self.K, self.N, self.M = K, N, M
-        self.register_buffer("log_w", log_w.to(dtype))
+        self.register_buffer("log_w", log_w.to(dtype).clone())
         self.hmm = hmm
         self.has_visibility = vis is not None
         if vis is not None:
             lp, lq = vis[0].to(dtype), vis[1].to(dtype)
             n = lp.shape[-1]
             self.register_buffer("vis_w", (lp - lq).reshape(-1, n).transpose(0, 1).contiguous())  # [n, G]
-            self.register_buffer("vis_c", lq.sum(-1).reshape(-1))  # [G]
+            self.register_buffer("vis_c", lq.sum(-1).reshape(-1).clone())  # [G]
         else:
             self.register_buffer("vis_w", torch.zeros(1, 1, dtype=dtype))
             self.register_buffer("vis_c", torch.zeros(1, dtype=dtype))
@@ -183,6 +200,7 @@ class JointRecognizer(_Scoring):
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
         self.names = list(symbols.names)
         self.space = symbols.space
+        self.fingerprint = symbols_fingerprint(symbols)
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
         return self.scores(x, mask, lengths)
@@ -198,6 +216,7 @@ class StreamingRecognizer(_Scoring):
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
         self.names = list(symbols.names)
         self.space = symbols.space
+        self.fingerprint = symbols_fingerprint(symbols)
 
     @torch.jit.export
     def init_state(self, B: int) -> State:
@@ -209,10 +228,10 @@ class StreamingRecognizer(_Scoring):
 
 # ----------------------------------------------------------------------------- fixed view
 def _camera_buffers(module: nn.Module, camera, dtype) -> None:
-    module.register_buffer("focal", camera.focal.to(dtype).reshape(()))
-    module.register_buffer("pixel_size", camera.pixel_size.to(dtype).reshape(2))
-    module.register_buffer("center", camera.center.to(dtype).reshape(2))
-    module.register_buffer("kappa", camera.kappa.to(dtype).reshape(()))
+    module.register_buffer("focal", camera.focal.to(dtype).reshape(()).clone())
+    module.register_buffer("pixel_size", camera.pixel_size.to(dtype).reshape(2).clone())
+    module.register_buffer("center", camera.center.to(dtype).reshape(2).clone())
+    module.register_buffer("kappa", camera.kappa.to(dtype).reshape(()).clone())
 
 
 def view_model_for(symbols, humanoid, camera, T_CD: Tensor, strategy: str, **options):
@@ -242,7 +261,9 @@ class _ViewScoring(_Scoring):
         self.n_markers = humanoid.n_markers
         self.names = list(mim.names)
         self.marker_names = list(humanoid.marker_names)
-        self.register_buffer("T_CD", T_view.to(dt))  # the view the symbols were converted for
+        self.register_buffer("T_CD", T_view.to(dt).clone())  # the view the symbols were converted for
+        self.fingerprint = symbols_fingerprint(symbols)
+        self.space = view.space
         return view, mim
 
     def features(self, uv: Tensor, visible: Tensor) -> Tuple[Tensor, Tensor]:
@@ -324,9 +345,9 @@ class _CameraScoring(_Scoring):
                                       torch.zeros(1, dtype=torch.float64), dtype=dt)
         _Scoring.__init__(self, placeholder, torch.log(mim.cartesian.weights), hmm, None, dt)
         f64 = dict(dtype=torch.float64, device=cache.x_D.device)
-        self.register_buffer("x_D", cache.x_D.to(**f64).reshape(G, S, n, 3).contiguous())  # [G, S, n, 3]
-        wm = cache.wm.to(**f64)
-        wc = cache.wc.to(**f64)
+        self.register_buffer("x_D", cache.x_D.to(**f64).reshape(G, S, n, 3).clone())  # [G, S, n, 3]
+        wm = cache.wm.to(**f64).clone()
+        wc = cache.wc.to(**f64).clone()
         self.register_buffer("wm", wm)
         self.register_buffer("wc", wc)
         self.psd = bool(float(wc[0]) < 0)
@@ -338,6 +359,8 @@ class _CameraScoring(_Scoring):
         self.names = list(mim.names)
         self.marker_names = list(humanoid.marker_names)
         self.eps = float(torch.finfo(torch.float64).eps)
+        self.fingerprint = symbols_fingerprint(symbols)
+        self.space = "image" if strategy == "I" else "ray"
         return mim
 
     def view_gaussians(self, T_CD: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
@@ -465,13 +488,13 @@ class ViewDecoder(_ViewScoring):
                  dtype: Optional[torch.dtype] = None, **options):
         view, mim = self._init_view(symbols, humanoid, camera, T_CD, strategy, dtype, options)
         dt = self.log_w.dtype
-        self.register_buffer("means", view.means.to(dt))  # [K, N, M, D]
-        self.register_buffer("covars", view.covars.to(dt))  # [K, N, M, D, D]
-        self.register_buffer("cross", view.cross.to(dt))  # [K, N, M, J, D]
-        self.register_buffer("joint_means", view.joint_means.to(dt))  # [K, N, M, J]
+        self.register_buffer("means", view.means.to(dt).clone())  # [K, N, M, D]
+        self.register_buffer("covars", view.covars.to(dt).clone())  # [K, N, M, D, D]
+        self.register_buffer("cross", view.cross.to(dt).clone())  # [K, N, M, J, D]
+        self.register_buffer("joint_means", view.joint_means.to(dt).clone())  # [K, N, M, J]
         circ = view.circular
         self.decode_circular = circ is not None
-        self.register_buffer("circ", circ if circ is not None else torch.zeros(view.means.shape[-1], dtype=torch.bool))
+        self.register_buffer("circ", circ.clone() if circ is not None else torch.zeros(view.means.shape[-1], dtype=torch.bool))
 
     def _viterbi(self, lb: Tensor, index: Tensor, lengths: Tensor) -> Tensor:
         """``lb [B, T, N]`` (the recognized symbol's log emissions) -> states ``[B, T]``."""
