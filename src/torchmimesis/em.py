@@ -11,14 +11,19 @@ used by both :class:`torchmimesis.hmm.GaussianMixtureHMM` (K = 1) and
   scored only under its own symbol (:func:`own_component_log_prob`).
 - :func:`e_step` returns ADDITIVE sufficient statistics (a dict of tensors, see
   :func:`sum_stats`): statistics of two halves of a data set summed equal those of the whole,
-  so minibatches and ``torch.distributed.all_reduce`` work unchanged.
+  so minibatches and ``torch.distributed.all_reduce`` work unchanged. The moments are taken
+  about a per-symbol shift (the mean of its component means), so the covariances stay
+  accurate under any constant offset of the data.
 - :func:`m_step` maps statistics to parameters (exact maximum likelihood, plus ``reg_covar`` on
-  the covariance diagonal, like scikit-learn's ``reg_covar`` / hmmlearn's ``min_covar``).
+  the covariance diagonal, like scikit-learn's ``reg_covar`` / hmmlearn's ``min_covar``; every
+  covariance positive definite).
 - :func:`init_params` is the initialization: a uniform segmentation of each sequence into the N
   states, then a seeded k-means per state for the M components.
-- :func:`fit_em` runs the loop (relative-tolerance convergence, tqdm progress bar).
+- :func:`fit_em` runs the loop (relative-tolerance convergence, a stop on any decrease, the
+  best iterate returned, tqdm progress bar).
 
-The input checks and topology helpers shared by both classes live here too.
+The topology helpers shared by both classes live here too; the checks of data and options in
+:mod:`torchmimesis.validate`.
 """
 from __future__ import annotations
 
@@ -28,12 +33,10 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .checks import (check_choice, check_finite, check_float_tensor, check_int, check_number,
-                     check_tensor)
+from .checks import check_choice, check_int, check_number
 from .gaussian import stacked_component_log_prob
 from .inference import backward, forward
-from .validate import (check_data_scale, check_n_iter, check_reg_covar, check_tol, check_update,
-                       data_limit)
+from .validate import check_n_iter, check_reg_covar, check_tol, check_update, data_limit
 
 TOPOLOGIES = ("left-to-right", "ergodic")
 _TINY = 1e-300
@@ -71,55 +74,6 @@ def allowed_transitions(n_states: int, topology: str = "left-to-right", max_jump
     i = torch.arange(n_states, device=device)
     d = i[None, :] - i[:, None]
     return (d >= 0) & (d <= max_jump)
-
-
-def check_sequences(sequences, name: str, dim: int | None = None,
-                    dtype: torch.dtype = torch.float64) -> list[Tensor]:
-    """Validate training sequences: a list of ``[T_i, D]`` tensors with one D.
-
-    Args:
-        sequences: a list (or tuple) of ``[T_i, D]`` float32/float64 tensors, one ``[T, D]``
-            tensor (one sequence), or one ``[S, T, D]`` tensor (S sequences of equal length).
-        name: how messages name the argument.
-        dim: the required D, or None (the first sequence's).
-        dtype: the model's dtype, which bounds the data's magnitude (:func:`data_limit`).
-
-    Returns:
-        The sequences as a list of ``[T_i, D]`` tensors.
-
-    Raises:
-        TypeError: not tensors, or complex, integer, bool, float16 or bfloat16 tensors.
-        ValueError: no sequence, a sequence of 0 frames, another D, NaN or inf (training data
-            must be complete), or values so large that their squares overflow ``dtype``.
-    """
-    if isinstance(sequences, Tensor):
-        check_tensor(sequences, name)
-        if sequences.dim() == 2:
-            sequences = [sequences]
-        elif sequences.dim() == 3:
-            sequences = list(sequences)
-        else:
-            raise ValueError(f"{name} must be a list of [T, D] tensors (or one [T, D] or "
-                             f"[S, T, D] tensor), got a tensor of shape {list(sequences.shape)}")
-    if isinstance(sequences, (str, bytes, dict)) or not hasattr(sequences, "__iter__"):
-        raise TypeError(f"{name} must be a list of [T, D] tensors, got {type(sequences).__name__}")
-    sequences = list(sequences)
-    if len(sequences) == 0:
-        raise ValueError(f"{name} is empty: expected at least one [T, D] sequence")
-    out = []
-    for i, s in enumerate(sequences):
-        check_float_tensor(s, f"{name}[{i}]", ndim=2, shape="[T, D]")
-        if s.shape[0] < 1:
-            raise ValueError(f"{name}[{i}] has 0 frames: every sequence needs at least one")
-        if s.shape[1] < 1:
-            raise ValueError(f"{name}[{i}] has D = 0: every frame needs at least one value")
-        if dim is not None and s.shape[1] != dim:
-            raise ValueError(f"{name}[{i}] has D = {s.shape[1]}, expected D = {dim}")
-        dim = s.shape[1]
-        check_finite(s, f"{name}[{i}]")
-        check_data_scale(s, f"{name}[{i}]", dtype)
-        out.append(s)
-    return out
 
 
 # ----------------------------------------------------------------------------- layout

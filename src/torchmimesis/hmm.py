@@ -25,10 +25,10 @@ from torch import Tensor, nn
 
 from .checks import (check_bool_tensor, check_float_dtype, check_int, check_lengths,
                      check_tensor)
-from .em import allowed_transitions, check_sequences, check_topology, fit_em, init_params, min_frames
+from .em import allowed_transitions, check_topology, fit_em, init_params, min_frames
 from .gaussian import gmm_component_log_prob, gmm_log_prob
 from .inference import log_likelihood, viterbi
-from .validate import (as_param_tensor, check_covars, check_data_scale, check_n_iter,
+from .validate import (as_param_tensor, check_covars, check_sequences, check_data_scale, check_n_iter,
                        check_reg_covar, check_seed, check_stochastic, check_tol, check_update)
 
 GENERATION_METHODS = ("mean", "responsibility", "conditional")

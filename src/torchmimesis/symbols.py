@@ -5,16 +5,13 @@ by a symbol in every space; conversions (``torchmimesis.convert``) only replace 
 keep the joint-space moments (``joint_means``, ``joint_covars``, ``cross_covars``) beside them,
 so a state path found in image space indexes the joint-space Gaussians directly.
 
-File format (:meth:`ProtoSymbols.save`): one safetensors file (tensors only, so loading never
-executes code) whose ``__metadata__`` holds ``format = "torchmimesis.ProtoSymbols"``,
-``format_version``, JSON ``names``, ``space``, ``shapes``, ``meta`` and the SHA-256 of the
-tensor bytes, written atomically (:func:`torchmimesis.files.atomic_write`).
+File format (:meth:`ProtoSymbols.save`, :mod:`torchmimesis.symbol_file`): one safetensors file
+(tensors only, so loading never executes code) in a canonical byte layout, written atomically
+(:func:`torchmimesis.files.atomic_write`).
 """
 from __future__ import annotations
 
-import hashlib
 import json
-import struct
 from pathlib import Path
 from typing import Sequence
 
@@ -23,16 +20,16 @@ from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
 from .convert import SPACES
-from .em import check_sequences, check_topology, fit_em, init_params, min_frames
+from .em import check_topology, fit_em, init_params, min_frames
+from . import symbol_file
 from .files import atomic_write
 from .gaussian import gmm_log_prob
 from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
                   expected_state_path, generate_along_path, sample_hmm, score, unobserved)
-from .validate import (check_covars, check_device, check_n_iter, check_names, check_path, check_psd,
-                       check_reg_covar, check_seed, check_stochastic, check_tol)
+from .validate import (check_covars, check_device, check_sequences, check_n_iter, check_names, check_path,
+                       check_reg_covar, check_seed, check_tol, validate_symbol_params)
 
-FORMAT = "torchmimesis.ProtoSymbols"
-FORMAT_VERSION = 1
+FORMAT, FORMAT_VERSION = symbol_file.FORMAT, symbol_file.FORMAT_VERSION
 _OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")
 
 
@@ -74,8 +71,9 @@ class ProtoSymbols(nn.Module):
                  joint_covars: Tensor | None = None, cross_covars: Tensor | None = None,
                  meta: dict | None = None):
         super().__init__()
-        vals = _validated(startprob, transmat, weights, means, covars, names, space, noise_covar,
-                          joint_means, joint_covars, cross_covars, meta)
+        check_choice(space, "space", SPACES)
+        vals = validate_symbol_params(startprob, transmat, weights, means, covars, names,
+                                      noise_covar, joint_means, joint_covars, cross_covars, meta)
         for name in ("startprob", "transmat", "weights", "means", "covars") + _OPTIONAL:
             self.register_buffer(name, vals[name])
         self.names = vals["names"]
@@ -87,8 +85,8 @@ class ProtoSymbols(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
         get = lambda n: state_dict.get(prefix + n, getattr(self, n))  # noqa: E731
-        _validated(*(get(n) for n in ("startprob", "transmat", "weights", "means", "covars")),
-                   self.names, self.space, *(get(n) for n in _OPTIONAL), None)
+        validate_symbol_params(*(get(n) for n in ("startprob", "transmat", "weights", "means", "covars")),
+                               self.names, *(get(n) for n in _OPTIONAL), None)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 
@@ -499,7 +497,7 @@ class ProtoSymbols(nn.Module):
               "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}, sort_keys=True),
               "dtype": str(self.means.dtype).replace("torch.", ""),
               "meta": json.dumps(self.meta, sort_keys=True)}
-        return atomic_write(path, _serialize(tensors, md))
+        return atomic_write(path, symbol_file.encode(tensors, md))
 
     @classmethod
     def load(cls, path, device=None, dtype=None) -> "ProtoSymbols":
@@ -512,45 +510,18 @@ class ProtoSymbols(nn.Module):
             dtype: ``torch.float32`` or ``torch.float64`` (default: the file's).
 
         Raises:
-            TypeError: ``dtype`` is not float32 or float64.
+            TypeError: ``dtype`` is not float32 or float64, ``path`` not a path.
             ValueError: truncated or corrupt file, not a ProtoSymbols file, a format version
-                newer than this library reads, or parameters that are not a valid model; each
-                message starts with the path.
+                newer than this library reads, parameters that are not a valid model, or an
+                unknown device; each message about the file starts with its path.
             OSError: the file cannot be read.
         """
-        from safetensors.torch import load as st_load
         if dtype is not None:
             check_float_dtype(dtype)
         if device is not None:
             device = check_device(device)
         path = Path(check_path(path))
-        blob = path.read_bytes()
-        header = _parse_header(blob, path)
-        md = header.get("__metadata__")
-        if not isinstance(md, dict) or md.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a torchmimesis ProtoSymbols file (metadata format = "
-                             f"{None if not isinstance(md, dict) else md.get('format')!r})")
-        try:
-            version = int(md["format_version"])
-        except (KeyError, ValueError):
-            raise ValueError(f"{path}: corrupt metadata (format_version)") from None
-        if version > FORMAT_VERSION:
-            raise ValueError(f"{path}: format version {version} is newer than this torchmimesis "
-                             f"reads ({FORMAT_VERSION}); upgrade torchmimesis")
-        digest = md.get("data_sha256")
-        if digest is not None and hashlib.sha256(_data_section(blob)).hexdigest() != digest:
-            raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
-        try:
-            tensors = st_load(blob)
-            names = json.loads(md["names"])
-            meta = json.loads(md.get("meta", "{}"))
-            shapes = json.loads(md["shapes"])
-            space = md["space"]
-        except Exception as e:  # safetensors raises its own error types
-            raise ValueError(f"{path}: corrupt file ({type(e).__name__}: {e})") from None
-        for k, shp in shapes.items():
-            if k not in tensors or list(tensors[k].shape) != shp:
-                raise ValueError(f"{path}: corrupt file (tensor {k!r} missing or of wrong shape)")
+        tensors, info = symbol_file.decode(path.read_bytes(), path)
         f = {}
         if device is not None:
             f["device"] = device
@@ -560,147 +531,9 @@ class ProtoSymbols(nn.Module):
             tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
         except (RuntimeError, AssertionError) as e:   # a device this build or machine lacks
             raise ValueError(f"{path}: cannot put the parameters on device {device} ({e})") from None
-        if "startprob" not in tensors or not all(
-                k in tensors for k in ("transmat", "weights", "means", "covars")):
-            raise ValueError(f"{path}: corrupt file (a model tensor is missing)")
         try:
             return cls(tensors["startprob"], tensors["transmat"], tensors["weights"],
-                       tensors["means"], tensors["covars"], names, space=space,
-                       **{n: tensors.get(n) for n in _OPTIONAL}, meta=meta)
+                       tensors["means"], tensors["covars"], info["names"], space=info["space"],
+                       **{n: tensors.get(n) for n in _OPTIONAL}, meta=info["meta"])
         except (ValueError, TypeError) as e:
             raise ValueError(f"{path}: the file's parameters are not a valid model ({e})") from None
-
-
-def _serialize(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
-    """The safetensors bytes of ``tensors`` (float32/float64, CPU, contiguous) with
-    ``metadata`` and the SHA-256 of the data section, in one canonical layout: tensors in
-    sorted name order, the header JSON with sorted keys, padded with spaces to 8 bytes."""
-    codes = {torch.float64: "F64", torch.float32: "F32"}
-    header: dict = {}
-    chunks, off = [], 0
-    for name in sorted(tensors):
-        t = tensors[name]
-        if t.dtype not in codes:
-            raise TypeError(f"{name} must be float32 or float64 to be saved, got {t.dtype}")
-        raw = t.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
-        header[name] = {"dtype": codes[t.dtype], "shape": list(t.shape),
-                        "data_offsets": [off, off + len(raw)]}
-        chunks.append(raw)
-        off += len(raw)
-    data = b"".join(chunks)
-    md = dict(metadata, data_sha256=hashlib.sha256(data).hexdigest())
-    header["__metadata__"] = {k: md[k] for k in sorted(md)}
-    h = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
-    h += b" " * (-len(h) % 8)
-    return struct.pack("<Q", len(h)) + h + data
-
-
-def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
-    if not isinstance(v, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor of shape {list(shape)}, got "
-                        f"{type(v).__name__}")
-    if tuple(v.shape) != tuple(shape):
-        raise ValueError(f"{name} must have shape {list(shape)}, got {list(v.shape)}")
-    if v.dtype != ref.dtype:
-        raise TypeError(f"{name} has dtype {v.dtype}, expected {ref.dtype} (as means)")
-    if v.device != ref.device:
-        raise ValueError(f"{name} is on {v.device}, expected {ref.device} (as means)")
-    if not bool(torch.isfinite(v).all()):
-        raise ValueError(f"{name} contains NaN or inf")
-
-
-def _validated(startprob, transmat, weights, means, covars, names, space, noise_covar,
-               joint_means, joint_covars, cross_covars, meta) -> dict:
-    """The checked parameters of a :class:`ProtoSymbols` (see its docstring for the rules)."""
-    if not isinstance(means, Tensor) or means.dim() != 4:
-        raise ValueError(f"means must be a tensor [K, N, M, D], got "
-                         f"{list(means.shape) if isinstance(means, Tensor) else type(means).__name__}")
-    if means.is_complex() or means.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"means must be a float32 or float64 tensor, got dtype {means.dtype}")
-    K, N, M, D = means.shape
-    if min(K, N, M, D) < 1:
-        raise ValueError(f"means must have K, N, M, D >= 1 (at least one symbol, state, "
-                         f"component and dimension), got shape {list(means.shape)}")
-    req = {"startprob": (startprob, (K, N)), "transmat": (transmat, (K, N, N)),
-           "weights": (weights, (K, N, M)), "means": (means, (K, N, M, D)),
-           "covars": (covars, (K, N, M, D, D))}
-    for name, (v, shape) in req.items():
-        _check_tensor(v, name, shape, means)
-    check_stochastic(startprob, "startprob")
-    check_stochastic(transmat, "transmat")
-    check_stochastic(weights, "weights")
-    names = check_names(names, K)
-    check_choice(space, "space", SPACES)
-    if noise_covar is not None:
-        _check_tensor(noise_covar, "noise_covar", (D, D), means)
-        check_psd(noise_covar, "noise_covar")
-        check_psd(covars, "covars")
-        try:
-            check_covars(covars + noise_covar, "covars + noise_covar")
-        except ValueError as e:
-            raise ValueError(f"{e} (the scoring covariances; give a noise_covar > 0)") from None
-    else:
-        try:
-            check_covars(covars, "covars")
-        except ValueError as e:
-            raise ValueError(f"{e} (a set without noise_covar is scored with covars itself)"
-                             ) from None
-    J = None
-    if joint_means is not None:
-        if not isinstance(joint_means, Tensor) or joint_means.dim() != 4 \
-                or tuple(joint_means.shape[:3]) != (K, N, M):
-            raise ValueError(f"joint_means must have shape [K, N, M, J] = [{K}, {N}, {M}, J], "
-                             f"got {list(getattr(joint_means, 'shape', []))}")
-        J = joint_means.shape[-1]
-        _check_tensor(joint_means, "joint_means", (K, N, M, J), means)
-    if joint_covars is not None:
-        if J is None:
-            raise ValueError("joint_covars given without joint_means")
-        _check_tensor(joint_covars, "joint_covars", (K, N, M, J, J), means)
-        check_covars(joint_covars, "joint_covars")
-    if cross_covars is not None:
-        if J is None:
-            raise ValueError("cross_covars given without joint_means")
-        _check_tensor(cross_covars, "cross_covars", (K, N, M, J, D), means)
-    if meta is not None:
-        if not isinstance(meta, dict):
-            raise TypeError(f"meta must be a dict, got {type(meta).__name__}")
-        try:
-            json.dumps(meta, sort_keys=True)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"meta must be JSON-serialisable: {e}") from None
-    return {"startprob": startprob, "transmat": transmat, "weights": weights, "means": means,
-            "covars": covars, "noise_covar": noise_covar, "joint_means": joint_means,
-            "joint_covars": joint_covars, "cross_covars": cross_covars, "names": names}
-
-
-def _parse_header(blob: bytes, path) -> dict:
-    if len(blob) < 8:
-        raise ValueError(f"{path}: truncated or corrupt file ({len(blob)} bytes)")
-    (n,) = struct.unpack("<Q", blob[:8])
-    if n > len(blob) - 8 or n > 100_000_000:
-        raise ValueError(f"{path}: truncated or corrupt file (header of {n} bytes, file of "
-                         f"{len(blob)})")
-    try:
-        header = json.loads(blob[8:8 + n].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise ValueError(f"{path}: corrupt file (unreadable header)") from None
-    if not isinstance(header, dict):
-        raise ValueError(f"{path}: corrupt file (header is not an object)")
-    end = 0
-    for k, v in header.items():
-        if k == "__metadata__":
-            continue
-        try:
-            end = max(end, int(v["data_offsets"][1]))
-        except (TypeError, KeyError, ValueError, IndexError):
-            raise ValueError(f"{path}: corrupt file (bad entry {k!r})") from None
-    if 8 + n + end != len(blob):
-        raise ValueError(f"{path}: truncated or corrupt file (expected {8 + n + end} bytes, "
-                         f"found {len(blob)})")
-    return header
-
-
-def _data_section(blob: bytes) -> bytes:
-    (n,) = struct.unpack("<Q", blob[:8])
-    return blob[8 + n:]

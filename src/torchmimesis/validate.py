@@ -13,17 +13,19 @@ that is out of range; every message names the argument.
 """
 from __future__ import annotations
 
+import json
 import math
 from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
 
-from .checks import check_float_tensor, check_int, check_number
+from .checks import check_finite, check_float_tensor, check_int, check_number, check_tensor
 
 __all__ = ["UPDATE_LETTERS", "check_stochastic", "check_covars", "check_psd", "check_names",
            "check_update", "check_reg_covar", "check_n_iter", "check_tol", "data_limit",
-           "check_data_scale", "as_param_tensor", "check_seed", "check_path", "check_device"]
+           "check_data_scale", "as_param_tensor", "check_seed", "check_path", "check_device",
+           "validate_symbol_params", "check_sequences"]
 
 #: The parameters EM can re-estimate: startprob, transmat, means, covars, weights.
 UPDATE_LETTERS = "stmcw"
@@ -261,3 +263,151 @@ def check_device(device, name: str = "device") -> torch.device:
     except (RuntimeError, ValueError) as e:
         raise ValueError(f"{name} must name a torch device such as 'cpu' or 'cuda:0', got "
                          f"{device!r} ({e})") from None
+
+
+def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
+    if not isinstance(v, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape {list(shape)}, got "
+                        f"{type(v).__name__}")
+    if tuple(v.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(v.shape)}")
+    if v.dtype != ref.dtype:
+        raise TypeError(f"{name} has dtype {v.dtype}, expected {ref.dtype} (as means)")
+    if v.device != ref.device:
+        raise ValueError(f"{name} is on {v.device}, expected {ref.device} (as means)")
+    if not bool(torch.isfinite(v).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def validate_symbol_params(startprob, transmat, weights, means, covars, names, noise_covar=None,
+                           joint_means=None, joint_covars=None, cross_covars=None,
+                           meta=None) -> dict:
+    """Check the parameters of K stacked proto-symbols (:class:`~torchmimesis.symbols.ProtoSymbols`).
+
+    Args:
+        startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
+        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``: float32/float64 tensors of one
+        dtype and device, K, N, M, D >= 1.
+        names: K distinct non-empty strings.
+        noise_covar ``[D, D]``, joint_means ``[K, N, M, J]``, joint_covars ``[K, N, M, J, J]``,
+        cross_covars ``[K, N, M, J, D]``: optional.  meta: a JSON-serialisable dict or None.
+
+    Rules: finite; stochastic ``startprob``, ``transmat`` rows, ``weights``; ``covars``
+    symmetric positive definite, or with a ``noise_covar`` positive semi-definite and
+    ``covars + noise_covar`` positive definite; ``noise_covar`` symmetric positive
+    semi-definite; ``joint_covars`` symmetric positive definite.
+
+    Returns:
+        The parameters by name, ``names`` as a list.
+
+    Raises:
+        TypeError / ValueError: the first check that fails, naming the parameter.
+    """
+    if not isinstance(means, Tensor) or means.dim() != 4:
+        raise ValueError(f"means must be a tensor [K, N, M, D], got "
+                         f"{list(means.shape) if isinstance(means, Tensor) else type(means).__name__}")
+    if means.is_complex() or means.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"means must be a float32 or float64 tensor, got dtype {means.dtype}")
+    K, N, M, D = means.shape
+    if min(K, N, M, D) < 1:
+        raise ValueError(f"means must have K, N, M, D >= 1 (at least one symbol, state, "
+                         f"component and dimension), got shape {list(means.shape)}")
+    req = {"startprob": (startprob, (K, N)), "transmat": (transmat, (K, N, N)),
+           "weights": (weights, (K, N, M)), "means": (means, (K, N, M, D)),
+           "covars": (covars, (K, N, M, D, D))}
+    for name, (v, shape) in req.items():
+        _check_tensor(v, name, shape, means)
+    check_stochastic(startprob, "startprob")
+    check_stochastic(transmat, "transmat")
+    check_stochastic(weights, "weights")
+    names = check_names(names, K)
+    if noise_covar is not None:
+        _check_tensor(noise_covar, "noise_covar", (D, D), means)
+        check_psd(noise_covar, "noise_covar")
+        check_psd(covars, "covars")
+        try:
+            check_covars(covars + noise_covar, "covars + noise_covar")
+        except ValueError as e:
+            raise ValueError(f"{e} (the scoring covariances; give a noise_covar > 0)") from None
+    else:
+        try:
+            check_covars(covars, "covars")
+        except ValueError as e:
+            raise ValueError(f"{e} (a set without noise_covar is scored with covars itself)"
+                             ) from None
+    J = None
+    if joint_means is not None:
+        if not isinstance(joint_means, Tensor) or joint_means.dim() != 4 \
+                or tuple(joint_means.shape[:3]) != (K, N, M):
+            raise ValueError(f"joint_means must have shape [K, N, M, J] = [{K}, {N}, {M}, J], "
+                             f"got {list(getattr(joint_means, 'shape', []))}")
+        J = joint_means.shape[-1]
+        _check_tensor(joint_means, "joint_means", (K, N, M, J), means)
+    if joint_covars is not None:
+        if J is None:
+            raise ValueError("joint_covars given without joint_means")
+        _check_tensor(joint_covars, "joint_covars", (K, N, M, J, J), means)
+        check_covars(joint_covars, "joint_covars")
+    if cross_covars is not None:
+        if J is None:
+            raise ValueError("cross_covars given without joint_means")
+        _check_tensor(cross_covars, "cross_covars", (K, N, M, J, D), means)
+    if meta is not None:
+        if not isinstance(meta, dict):
+            raise TypeError(f"meta must be a dict, got {type(meta).__name__}")
+        try:
+            json.dumps(meta, sort_keys=True)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"meta must be JSON-serialisable: {e}") from None
+    return {"startprob": startprob, "transmat": transmat, "weights": weights, "means": means,
+            "covars": covars, "noise_covar": noise_covar, "joint_means": joint_means,
+            "joint_covars": joint_covars, "cross_covars": cross_covars, "names": names}
+
+
+def check_sequences(sequences, name: str, dim: int | None = None,
+                    dtype: torch.dtype = torch.float64) -> list[Tensor]:
+    """Validate training sequences: a list of ``[T_i, D]`` tensors with one D.
+
+    Args:
+        sequences: a list (or tuple) of ``[T_i, D]`` float32/float64 tensors, one ``[T, D]``
+            tensor (one sequence), or one ``[S, T, D]`` tensor (S sequences of equal length).
+        name: how messages name the argument.
+        dim: the required D, or None (the first sequence's).
+        dtype: the model's dtype, which bounds the data's magnitude (:func:`data_limit`).
+
+    Returns:
+        The sequences as a list of ``[T_i, D]`` tensors.
+
+    Raises:
+        TypeError: not tensors, or complex, integer, bool, float16 or bfloat16 tensors.
+        ValueError: no sequence, a sequence of 0 frames, another D, NaN or inf (training data
+            must be complete), or values so large that their squares overflow ``dtype``.
+    """
+    if isinstance(sequences, Tensor):
+        check_tensor(sequences, name)
+        if sequences.dim() == 2:
+            sequences = [sequences]
+        elif sequences.dim() == 3:
+            sequences = list(sequences)
+        else:
+            raise ValueError(f"{name} must be a list of [T, D] tensors (or one [T, D] or "
+                             f"[S, T, D] tensor), got a tensor of shape {list(sequences.shape)}")
+    if isinstance(sequences, (str, bytes, dict)) or not hasattr(sequences, "__iter__"):
+        raise TypeError(f"{name} must be a list of [T, D] tensors, got {type(sequences).__name__}")
+    sequences = list(sequences)
+    if len(sequences) == 0:
+        raise ValueError(f"{name} is empty: expected at least one [T, D] sequence")
+    out = []
+    for i, s in enumerate(sequences):
+        check_float_tensor(s, f"{name}[{i}]", ndim=2, shape="[T, D]")
+        if s.shape[0] < 1:
+            raise ValueError(f"{name}[{i}] has 0 frames: every sequence needs at least one")
+        if s.shape[1] < 1:
+            raise ValueError(f"{name}[{i}] has D = 0: every frame needs at least one value")
+        if dim is not None and s.shape[1] != dim:
+            raise ValueError(f"{name}[{i}] has D = {s.shape[1]}, expected D = {dim}")
+        dim = s.shape[1]
+        check_finite(s, f"{name}[{i}]")
+        check_data_scale(s, f"{name}[{i}]", dtype)
+        out.append(s)
+    return out

@@ -1,0 +1,123 @@
+"""The proto-symbol file: one safetensors file, in one canonical byte layout.
+
+A file holds tensors only, so loading never executes code. Its ``__metadata__`` holds
+``format = "torchmimesis.ProtoSymbols"``, ``format_version``, JSON ``names``, ``space``,
+``shapes``, ``dtype``, ``meta`` and ``data_sha256``, the SHA-256 of the tensor bytes. The
+layout is canonical: tensors in sorted name order, the header JSON with sorted keys (``meta``
+too), padded with spaces to a multiple of 8 bytes, so the same model always gives the same
+bytes. Any safetensors reader reads the file.
+
+:func:`encode` builds the bytes, :func:`decode` checks and reads them; every problem of a file
+is a ``ValueError`` whose message starts with the file's path.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+
+import torch
+from torch import Tensor
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "encode", "decode"]
+
+FORMAT = "torchmimesis.ProtoSymbols"
+FORMAT_VERSION = 1
+_CODES = {torch.float64: "F64", torch.float32: "F32"}
+
+
+def encode(tensors: dict[str, Tensor], metadata: dict[str, str]) -> bytes:
+    """The file's bytes: ``tensors`` (float32/float64) with ``metadata`` (strings) and the
+    SHA-256 of the data section, in the canonical layout (see the module docstring)."""
+    header: dict = {}
+    chunks, off = [], 0
+    for name in sorted(tensors):
+        t = tensors[name]
+        if t.dtype not in _CODES:
+            raise TypeError(f"{name} must be float32 or float64 to be saved, got {t.dtype}")
+        raw = t.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        header[name] = {"dtype": _CODES[t.dtype], "shape": list(t.shape),
+                        "data_offsets": [off, off + len(raw)]}
+        chunks.append(raw)
+        off += len(raw)
+    data = b"".join(chunks)
+    md = dict(metadata, data_sha256=hashlib.sha256(data).hexdigest())
+    header["__metadata__"] = {k: md[k] for k in sorted(md)}
+    h = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    h += b" " * (-len(h) % 8)
+    return struct.pack("<Q", len(h)) + h + data
+
+
+def decode(blob: bytes, path) -> tuple[dict[str, Tensor], dict]:
+    """Check and read a file's bytes.
+
+    Returns:
+        ``(tensors, info)``: the tensors by name, and ``info`` with ``names`` (list),
+        ``space`` (str) and ``meta`` (dict) decoded from the metadata.
+
+    Raises:
+        ValueError: truncated or corrupt (header, checksum, shapes), not a ProtoSymbols file,
+            or a format version newer than this library reads; naming ``path``.
+    """
+    from safetensors.torch import load as st_load
+    header = _parse_header(blob, path)
+    md = header.get("__metadata__")
+    if not isinstance(md, dict) or md.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a torchmimesis ProtoSymbols file (metadata format = "
+                         f"{None if not isinstance(md, dict) else md.get('format')!r})")
+    try:
+        version = int(md["format_version"])
+    except (KeyError, ValueError):
+        raise ValueError(f"{path}: corrupt metadata (format_version)") from None
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{path}: format version {version} is newer than this torchmimesis "
+                         f"reads ({FORMAT_VERSION}); upgrade torchmimesis")
+    digest = md.get("data_sha256")
+    if digest is not None and hashlib.sha256(_data_section(blob)).hexdigest() != digest:
+        raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
+    try:
+        tensors = st_load(blob)
+        info = {"names": json.loads(md["names"]), "meta": json.loads(md.get("meta", "{}")),
+                "space": md["space"]}
+        shapes = json.loads(md["shapes"])
+        items = list(shapes.items())
+    except Exception as e:  # safetensors raises its own error types
+        raise ValueError(f"{path}: corrupt file ({type(e).__name__}: {e})") from None
+    for k, shp in items:
+        if k not in tensors or list(tensors[k].shape) != shp:
+            raise ValueError(f"{path}: corrupt file (tensor {k!r} missing or of wrong shape)")
+    if not all(k in tensors for k in ("startprob", "transmat", "weights", "means", "covars")):
+        raise ValueError(f"{path}: corrupt file (a model tensor is missing)")
+    return tensors, info
+
+
+def _parse_header(blob: bytes, path) -> dict:
+    if len(blob) < 8:
+        raise ValueError(f"{path}: truncated or corrupt file ({len(blob)} bytes)")
+    (n,) = struct.unpack("<Q", blob[:8])
+    if n > len(blob) - 8 or n > 100_000_000:
+        raise ValueError(f"{path}: truncated or corrupt file (header of {n} bytes, file of "
+                         f"{len(blob)})")
+    try:
+        header = json.loads(blob[8:8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: corrupt file (unreadable header)") from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: corrupt file (header is not an object)")
+    end = 0
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        try:
+            end = max(end, int(v["data_offsets"][1]))
+        except (TypeError, KeyError, ValueError, IndexError):
+            raise ValueError(f"{path}: corrupt file (bad entry {k!r})") from None
+    if 8 + n + end != len(blob):
+        raise ValueError(f"{path}: truncated or corrupt file (expected {8 + n + end} bytes, "
+                         f"found {len(blob)})")
+    return header
+
+
+def _data_section(blob: bytes) -> bytes:
+    (n,) = struct.unpack("<Q", blob[:8])
+    return blob[8 + n:]
