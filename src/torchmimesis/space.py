@@ -44,7 +44,8 @@ from .files import atomic_write
 from .hmm import GaussianMixtureHMM, score
 from .symbols import ProtoSymbols
 
-__all__ = ["SymbolSpace", "DISTANCES", "stack_symbols", "symbols_fingerprint"]
+__all__ = ["SymbolSpace", "DISTANCES", "stack_symbols", "symbols_fingerprint", "kl_distances", "check_weights",
+           "draw_map"]
 
 DISTANCES = ("kl", "bhattacharyya")
 FORMAT = "torchmimesis.SymbolSpace"
@@ -270,32 +271,9 @@ class SymbolSpace(nn.Module):
 
     # ------------------------------------------------------------------ synthesis
     def weights_vector(self, weights) -> Tensor:
-        """``[K]`` weights from a dict ``{name: weight}`` (absent names: 0) or K numbers, checked:
-        finite and summing to 1 (within 1e-6)."""
-        K = self.n_symbols
-        if isinstance(weights, dict):
-            unknown = [n for n in weights if n not in self.names]
-            if unknown:
-                raise ValueError(f"weights names unknown symbols {unknown}; known: {self.names}")
-            vals = [0.0] * K
-            for n, v in weights.items():
-                vals[self.names.index(n)] = check_number(v, f"weights[{n!r}]")
-            c = torch.tensor(vals, dtype=torch.float64)
-        elif isinstance(weights, Tensor):
-            check_float_tensor(weights, "weights", ndim=1, shape="[K]", finite=True)
-            c = weights.detach().to("cpu", torch.float64)
-        elif isinstance(weights, (list, tuple)):
-            c = torch.tensor([check_number(v, f"weights[{i}]") for i, v in enumerate(weights)],
-                             dtype=torch.float64)
-        else:
-            raise TypeError(f"weights must be a dict {{name: weight}}, a [K] tensor or a list of K numbers, "
-                            f"got {type(weights).__name__}")
-        if c.shape != (K,):
-            raise ValueError(f"weights must hold K = {K} numbers (one per symbol {self.names}), got "
-                             f"{list(c.shape)}")
-        if abs(float(c.sum()) - 1.0) > 1e-6:
-            raise ValueError(f"weights must sum to 1, got {float(c.sum()):.6g}")
-        return c
+        """``[K]`` float64 weights from a dict ``{name: weight}`` (absent names: 0) or K numbers,
+        checked: finite and summing to 1 (within 1e-6); see :func:`check_weights`."""
+        return check_weights(weights, self.names)
 
     def synthesize(self, weights) -> GaussianMixtureHMM:
         """A new proto-symbol interpolated (or extrapolated) from the symbols with non-zero weight.
@@ -373,44 +351,7 @@ class SymbolSpace(nn.Module):
         Returns:
             The path written.
         """
-        from matplotlib.figure import Figure
-
-        Y = self.coordinates.detach().to("cpu", torch.float64)
-        xy = Y[:, :2] if self.dim >= 2 else torch.cat([Y, torch.zeros_like(Y)], 1)
-        cmap = _colours(self.n_symbols)
-        fig = Figure(figsize=(7.0, 6.0))
-        ax = fig.add_subplot(1, 1, 1)
-        share = None
-        if observations is not None:
-            pts, labels = _check_observations(observations, self.dim)
-            P = pts.detach().to("cpu", torch.float64)
-            P2 = P[:, :2] if self.dim >= 2 else torch.cat([P, torch.zeros_like(P)], 1)
-            near = self.nearest(pts.to(self.coordinates)).tolist()
-            ok = [lab == self.names[j] for lab, j in zip(labels, near)]
-            share = sum(ok) / max(len(ok), 1)
-            for i, lab in enumerate(labels):
-                col = cmap[self.names.index(lab)] if lab in self.names else "0.6"
-                ax.scatter([float(P2[i, 0])], [float(P2[i, 1])], s=14, color=col, alpha=0.7,
-                           marker="o" if ok[i] else "x", zorder=2)
-        for k, name in enumerate(self.names):
-            ax.scatter([float(xy[k, 0])], [float(xy[k, 1])], s=140, color=cmap[k], edgecolors="k",
-                       marker="*", zorder=3)
-            ax.annotate(name, (float(xy[k, 0]), float(xy[k, 1])), textcoords="offset points", xytext=(6, 6),
-                        fontsize=9, zorder=4)
-        lam = self.eigenvalues.detach().to("cpu", torch.float64).clamp_min(0.0)
-        pct = (100 * lam / lam.sum().clamp_min(1e-300)).tolist()
-        ax.set_xlabel(f"axis 1 ({pct[0]:.0f} % of the eigenvalues)")
-        ax.set_ylabel(f"axis 2 ({pct[1]:.0f} %)" if self.dim >= 2 else "")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(alpha=0.3)
-        if title is None:
-            unit = "sqrt(nats per frame)"
-            title = f"proto-symbol space ({self.distance}, {self.dim} axes, stress {self.stress:.3f}; {unit})"
-            if share is not None:
-                title += f"\nlocated: {100 * share:.1f} % nearest their own symbol (x: nearest another)"
-        ax.set_title(title, fontsize=9)
-        fig.tight_layout()
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+        return draw_map(self, path, observations=observations, title=title, dpi=dpi)
 
     def plot_generated(self, weights, humanoid, path, n_frames: int | None = None, frames: int = 8,
                        title: str | None = None) -> Path:
@@ -481,6 +422,77 @@ class SymbolSpace(nn.Module):
 
 
 # ----------------------------------------------------------------------------- helpers
+
+def check_weights(weights, names: list) -> Tensor:
+    """``[K]`` float64 weights over the symbols ``names`` from a dict ``{name: weight}`` (absent
+    names: 0), a ``[K]`` tensor or K numbers, checked: finite and summing to 1 (within 1e-6)."""
+    K = len(names)
+    if isinstance(weights, dict):
+        unknown = [n for n in weights if n not in names]
+        if unknown:
+            raise ValueError(f"weights names unknown symbols {unknown}; known: {names}")
+        vals = [0.0] * K
+        for n, v in weights.items():
+            vals[names.index(n)] = check_number(v, f"weights[{n!r}]")
+        c = torch.tensor(vals, dtype=torch.float64)
+    elif isinstance(weights, Tensor):
+        check_float_tensor(weights, "weights", ndim=1, shape="[K]", finite=True)
+        c = weights.detach().to("cpu", torch.float64)
+    elif isinstance(weights, (list, tuple)):
+        c = torch.tensor([check_number(v, f"weights[{i}]") for i, v in enumerate(weights)],
+                         dtype=torch.float64)
+    else:
+        raise TypeError(f"weights must be a dict {{name: weight}}, a [K] tensor or a list of K numbers, "
+                        f"got {type(weights).__name__}")
+    if c.shape != (K,):
+        raise ValueError(f"weights must hold K = {K} numbers (one per symbol {names}), got "
+                         f"{list(c.shape)}")
+    if abs(float(c.sum()) - 1.0) > 1e-6:
+        raise ValueError(f"weights must sum to 1, got {float(c.sum()):.6g}")
+    return c
+
+
+def draw_map(space, path, observations=None, title: str | None = None, dpi: int = 100) -> Path:
+    """The picture of :meth:`SymbolSpace.plot`."""
+    from matplotlib.figure import Figure
+
+    Y = space.coordinates.detach().to("cpu", torch.float64)
+    xy = Y[:, :2] if space.dim >= 2 else torch.cat([Y, torch.zeros_like(Y)], 1)
+    cmap = _colours(space.n_symbols)
+    fig = Figure(figsize=(7.0, 6.0))
+    ax = fig.add_subplot(1, 1, 1)
+    share = None
+    if observations is not None:
+        pts, labels = _check_observations(observations, space.dim)
+        P = pts.detach().to("cpu", torch.float64)
+        P2 = P[:, :2] if space.dim >= 2 else torch.cat([P, torch.zeros_like(P)], 1)
+        near = space.nearest(pts.to(space.coordinates)).tolist()
+        ok = [lab == space.names[j] for lab, j in zip(labels, near)]
+        share = sum(ok) / max(len(ok), 1)
+        for i, lab in enumerate(labels):
+            col = cmap[space.names.index(lab)] if lab in space.names else "0.6"
+            ax.scatter([float(P2[i, 0])], [float(P2[i, 1])], s=14, color=col, alpha=0.7,
+                       marker="o" if ok[i] else "x", zorder=2)
+    for k, name in enumerate(space.names):
+        ax.scatter([float(xy[k, 0])], [float(xy[k, 1])], s=140, color=cmap[k], edgecolors="k",
+                   marker="*", zorder=3)
+        ax.annotate(name, (float(xy[k, 0]), float(xy[k, 1])), textcoords="offset points", xytext=(6, 6),
+                    fontsize=9, zorder=4)
+    lam = space.eigenvalues.detach().to("cpu", torch.float64).clamp_min(0.0)
+    pct = (100 * lam / lam.sum().clamp_min(1e-300)).tolist()
+    ax.set_xlabel(f"axis 1 ({pct[0]:.0f} % of the eigenvalues)")
+    ax.set_ylabel(f"axis 2 ({pct[1]:.0f} %)" if space.dim >= 2 else "")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    if title is None:
+        unit = "sqrt(nats per frame)"
+        title = f"proto-symbol space ({space.distance}, {space.dim} axes, stress {space.stress:.3f}; {unit})"
+        if share is not None:
+            title += f"\nlocated: {100 * share:.1f} % nearest their own symbol (x: nearest another)"
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+
 
 def kl_distances(symbols: ProtoSymbols, n_samples: int, n_frames: int, seed: int) -> tuple[Tensor, Tensor]:
     """``(D [K, K], se [K, K])``: the symmetrised Monte Carlo divergence rates of the symbols, all
