@@ -42,7 +42,8 @@ from torchmimesis import (Camera, GaussianMixtureHMM, GaussianScorer, Humanoid, 
                           gmm_log_prob, invert_transform, load_beh, load_motion_dir, matrix_to_pose,
                           observe, pose_to_matrix, position_error_mm, propagate_linearized,
                           propagate_monte_carlo, propagate_unscented, sequence_poses, symbols_to_cartesian,
-                          symbols_transform, synthetic_motions, transform_points, visibility, yaw_error_deg)
+                          symbols_to_image, symbols_to_spherical, symbols_transform, synthetic_motions,
+                          transform_points, visibility, yaw_error_deg)
 
 NAN, INF = float("nan"), float("inf")
 ERR = (ValueError, TypeError)
@@ -409,8 +410,6 @@ def _seq(mut):
 for cls, mut in dict(FLOAT_CLASSES, **{"rank3": lambda v: v[None], "rank1": lambda v: v[0],
                                        "D-mismatch": lambda v: v[:, :-1], "T0": lambda v: v[:0]}).items():
     reject(f"ProtoSymbols.fit-dataset-{cls}", _seq(mut), "dataset")
-reject("ProtoSymbols.fit-dataset-3d-class", lambda c: _fit(c, {"a": torch.stack(c.ds["squat"]),
-                                                               "b": c.ds["punch"]}), "dataset")
 reject("ProtoSymbols.fit-dataset-list", lambda c: _fit(c, list(c.ds.values())), "dataset")
 reject("ProtoSymbols.fit-dataset-empty", lambda c: _fit(c, {}), "dataset")
 reject("ProtoSymbols.fit-dataset-empty-class", lambda c: _fit(c, {"a": [], "b": c.ds["punch"]}), "dataset")
@@ -723,6 +722,151 @@ reject("ProtoSymbols.save-path-int", lambda c: c.syms.save(3), "path")
 def _good_file(c):
     """One good symbol file."""
     return c.file
+
+
+# --- the conversions to image and spherical space
+_CAMSYM = lambda c: symbols_transform(c.cart, c.T_CD)  # noqa: E731
+for opt, v in [("method", "bogus"), ("noise_px", -1.0), ("noise_px", NAN), ("n_samples", 0), ("n_samples", True),
+               ("max_dropped", -0.1), ("max_dropped", 2.0), ("max_dropped", NAN)]:
+    reject(f"symbols_to_image-{opt}-{v!r}", (lambda opt, v: lambda c: symbols_to_image(_CAMSYM(c), c.cam, **{opt: v}))(opt, v),
+           opt)
+for opt, v in [("param", "bogus"), ("method", "bogus"), ("noise_rad", -1.0), ("noise_rad", INF), ("n_samples", 0),
+               ("max_dropped", -1.0)]:
+    reject(f"symbols_to_spherical-{opt}-{v!r}", (lambda opt, v: lambda c: symbols_to_spherical(_CAMSYM(c), **{opt: v}))(opt, v),
+           opt)
+reject("symbols_to_image-camera-bogus", lambda c: symbols_to_image(_CAMSYM(c), "cam"), "camera")
+reject("symbols_to_image-joint-space", lambda c: symbols_to_image(c.syms, c.cam), r"symbols|space")
+reject("symbols_to_spherical-joint-space", lambda c: symbols_to_spherical(c.syms), r"symbols|space")
+reject("symbols_to_image-symbols-not-symbols", lambda c: symbols_to_image("s", c.cam), r"symbols|ProtoSymbols")
+
+# --- one HMM and the proto-symbols: generation and expected trajectories
+for v in (0, -1, 2.5, True):
+    reject(f"GaussianMixtureHMM.sample-n_frames-{v!r}", (lambda v: lambda c: _H(c).sample(v))(v), "n_frames")
+    reject(f"GaussianMixtureHMM.expected_trajectory-n_frames-{v!r}",
+           (lambda v: lambda c: _H(c).expected_trajectory(v))(v), "n_frames")
+    reject(f"ProtoSymbols.expected_trajectory-n_frames-{v!r}",
+           (lambda v: lambda c: c.syms.expected_trajectory(0, v))(v), "n_frames")
+reject("ProtoSymbols.expected_trajectory-emit-bogus", lambda c: c.syms.expected_trajectory(0, 5, emit="bogus"), "emit")
+reject("GaussianMixtureHMM.generate-method-bogus", lambda c: _H(c).generate(c.x, method="bogus"), "method")
+tensor_arg("GaussianMixtureHMM.from_params", "covars", lambda c: _H(c).covars.clone(),
+           lambda c, v: GaussianMixtureHMM.from_params(_H(c).startprob, _H(c).transmat, _H(c).weights, _H(c).means, v),
+           shapes={"size": lambda v: v[..., :-1]})
+reject("GaussianMixtureHMM.from_params-covars-negative",
+       lambda c: GaussianMixtureHMM.from_params(_H(c).startprob, _H(c).transmat, _H(c).weights, _H(c).means,
+                                                -_H(c).covars), "covars")
+reject("GaussianMixtureHMM.from_params-transmat-not-stochastic",
+       lambda c: GaussianMixtureHMM.from_params(_H(c).startprob, _H(c).transmat * 2, _H(c).weights, _H(c).means,
+                                                _H(c).covars), "transmat")
+
+# --- the body, more
+reject("Humanoid.marker_positions-method-bogus", lambda c: c.h.marker_positions(c.theta, method="bogus"), "method")
+reject("Humanoid.marker_positions-float32", lambda c: c.h.marker_positions(c.theta.float()), r"theta|dtype")
+reject("Humanoid.to-dtype-int", lambda c: c.h.to(dtype=torch.int64), "dtype")
+reject("Camera.to-dtype-int", lambda c: c.cam.to(dtype=torch.int64), "dtype")
+reject("Camera.backproject-outside-disc", lambda c: c.cam.backproject(torch.tensor([[1e5, 1e5]], dtype=F64)), "uv")
+
+# --- the recognizer's stages
+reject("ViewModel-symbols-joint-space", lambda c: tm.ViewModel(c.syms), r"symbols|space|cross")
+reject("ViewModel-missing-bogus", lambda c: tm.ViewModel(convert_for_view(c.cart, c.T_CD, c.cam), missing="bogus"),
+       "missing")
+reject("ViewModel-symbols-not-symbols", lambda c: tm.ViewModel("s"), r"symbols|ProtoSymbols")
+reject("Mimesis.view-T_CD-not-rigid", lambda c: c.mim.view(c.T_CD * 2), "T_CD")
+reject("Mimesis.view-strategy-bogus", lambda c: c.mim.view(c.T_CD, "bogus"), "strategy")
+reject("Mimesis.visibility_model-T_CD-nan", lambda c: c.mim.visibility_model(_nan(c.T_CD)), "T_CD")
+for opt, v in [("noise_px", 0.0), ("noise_px", -1.0), ("noise_px", NAN), ("conversion", "bogus"), ("cache_size", 0),
+               ("missing", "bogus"), ("cache_resolution", (0, 0)), ("visibility_samples", 0), ("seed", -1)]:
+    reject(f"ViewCache-{opt}-{v!r}",
+           (lambda opt, v: lambda c: tm.ViewCache(c.cart, c.h, c.cam, **dict(dict(noise_px=1.0), **{opt: v})))(opt, v), opt)
+reject("ViewCache.get-T_CD-not-rigid", lambda c: c.mim.views.get(c.T_CD * 2, "I"), "T_CD")
+reject("Decoder-smoothing-negative", lambda c: tm.Decoder(c.mim.view(c.T_CD)[0], c.mim.log_pi, c.mim.log_A,
+                                                          c.mim.joint_state_means, smoothing=-1.0), "smoothing")
+reject("Decoder-smoothing-nan", lambda c: tm.Decoder(c.mim.view(c.T_CD)[0], c.mim.log_pi, c.mim.log_A,
+                                                     c.mim.joint_state_means, smoothing=NAN), "smoothing")
+reject("Mimesis.estimate_poses-count-mismatch", lambda c: c.mim.estimate_poses([c.uv, c.uv], [c.vis]), r"uv|visible")
+
+
+# --- the proto-symbol space
+def _space(c):
+    if not hasattr(c, "_space"):
+        c._space = tm.SymbolSpace.fit(c.syms, n_samples=4, n_frames=8)
+    return c._space
+
+
+for opt, values in {"dim": [0, -1, 2, True, 1.5], "distance": ["bogus", None], "n_samples": [1, 0, True, 2.5],
+                    "n_frames": [0, -1, True], "seed": [-1, True, 1.5]}.items():
+    for v in values:
+        reject(f"SymbolSpace.fit-{opt}-{v!r}",
+               (lambda opt, v: lambda c: tm.SymbolSpace.fit(c.syms, **dict(dict(n_samples=4, n_frames=8), **{opt: v})))(opt, v),
+               opt)
+reject("SymbolSpace.fit-one-symbol", lambda c: tm.SymbolSpace.fit({"a": c.syms.hmm(0)}, n_samples=4, n_frames=8),
+       "symbols")
+reject("SymbolSpace.fit-symbols-not-symbols", lambda c: tm.SymbolSpace.fit("s"), "symbols")
+tensor_arg("SymbolSpace.locate", "scores", lambda c: c.syms.log_likelihood(c.x),
+           lambda c, v: _space(c).locate(v, [c.x.shape[1]]), shapes=FIXED, skip=("float16",))
+for cls, (mk, m) in LENGTHS.items():
+    if cls in ("too-long",):
+        continue
+    reject(f"SymbolSpace.locate-lengths-{cls}",
+           (lambda mk: lambda c: _space(c).locate(c.syms.log_likelihood(c.x), mk(c.x.shape[1])))(mk), m)
+    reject(f"SymbolSpace.locate_motion-lengths-{cls}",
+           (lambda mk: lambda c: _space(c).locate_motion(c.x, lengths=mk(c.x.shape[1])))(mk), m)
+tensor_arg("SymbolSpace.locate_motion", "x", lambda c: c.x, lambda c, v: _space(c).locate_motion(v), shapes=FIXED,
+           skip=("float16",))
+tensor_arg("SymbolSpace.nearest", "points", lambda c: _space(c).coordinates.clone(),
+           lambda c, v: _space(c).nearest(v), shapes={"rank-1": lambda v: v[0], "rank+1": lambda v: v[None]},
+           skip=("float16",))
+for kind, w in {"not-summing": {"squat": 0.3}, "nan": {"squat": NAN, "punch": 1.0}, "unknown": {"bogus": 1.0},
+                "string": "squat", "count": [1.0], "bool": {"squat": True}, "tensor-2d": torch.ones(1, 2) / 2,
+                "inf": [INF, -INF], "none": None}.items():
+    reject(f"SymbolSpace.synthesize-weights-{kind}", (lambda w: lambda c: _space(c).synthesize(w))(w), "weights")
+    reject(f"SymbolSpace.generate-weights-{kind}", (lambda w: lambda c: _space(c).generate(w))(w), "weights")
+for v in (0, -1, True, 2.5):
+    reject(f"SymbolSpace.generate-n_frames-{v!r}",
+           (lambda v: lambda c: _space(c).generate({"squat": 0.5, "punch": 0.5}, v))(v), "n_frames")
+for kind, pt in {"string": "ab", "nan": [NAN], "size": [0.0, 0.0, 0.0], "complex": [1j], "2d": [[0.0]]}.items():
+    reject(f"SymbolSpace.point_to_weights-point-{kind}", (lambda pt: lambda c: _space(c).point_to_weights(pt))(pt),
+           "point")
+reject("SymbolSpace.point_to_weights-n_nearest-0", lambda c: _space(c).point_to_weights([0.0], n_nearest=0),
+       "n_nearest")
+
+# --- the deployable recognizers
+from torchmimesis import export as tm_export  # noqa: E402
+from torchmimesis import recognizers as tm_rec  # noqa: E402
+
+for cls_name in ("JointRecognizer", "StreamingRecognizer"):
+    reject(f"{cls_name}-symbols-not-symbols", (lambda n: lambda c: getattr(tm_rec, n)("s"))(cls_name),
+           r"symbols|ProtoSymbols")
+    reject(f"{cls_name}-dtype-int", (lambda n: lambda c: getattr(tm_rec, n)(c.syms, dtype=torch.int64))(cls_name),
+           "dtype")
+    reject(f"{cls_name}-dtype-float16", (lambda n: lambda c: getattr(tm_rec, n)(c.syms, dtype=torch.float16))(cls_name),
+           "dtype")
+for cls_name in ("ViewRecognizer", "StreamingViewRecognizer", "ViewDecoder"):
+    reject(f"{cls_name}-T_CD-not-rigid",
+           (lambda n: lambda c: getattr(tm_rec, n)(c.cart, c.h, c.cam, c.T_CD * 2))(cls_name), "T_CD")
+    reject(f"{cls_name}-strategy-bogus",
+           (lambda n: lambda c: getattr(tm_rec, n)(c.cart, c.h, c.cam, c.T_CD, strategy="bogus"))(cls_name), "strategy")
+    reject(f"{cls_name}-camera-bogus",
+           (lambda n: lambda c: getattr(tm_rec, n)(c.cart, c.h, "cam", c.T_CD))(cls_name), "camera")
+for cls_name in ("CameraRecognizer", "StreamingCameraRecognizer"):
+    reject(f"{cls_name}-strategy-bogus",
+           (lambda n: lambda c: getattr(tm_rec, n)(c.syms, c.h, c.cam, strategy="bogus"))(cls_name), "strategy")
+    reject(f"{cls_name}-cartesian-symbols",
+           (lambda n: lambda c: getattr(tm_rec, n)(c.cart, c.h, c.cam))(cls_name), "symbols")
+reject("export.save-module-bogus", lambda c: tm_export.save("m", "x.pt2"), "module")
+reject("export.save-format-bogus", lambda c: tm_export.save(tm_rec.JointRecognizer(c.syms), "x.pt2", format="bogus"),
+       "format")
+reject("export.save-suffix-wrong", lambda c: tm_export.save(tm_rec.JointRecognizer(c.syms), "x.onnx"), "path")
+reject("export.save-example-wrong-count",
+       lambda c: tm_export.save(tm_rec.JointRecognizer(c.syms), "x.pt2", example=(c.x,)), "example")
+reject("export.save-example-one-sequence",
+       lambda c: tm_export.save(tm_rec.JointRecognizer(c.syms), "x.pt2",
+                                example=(c.x, torch.ones_like(c.x, dtype=torch.bool), torch.tensor([10]))), "example")
+reject("export.save-camera-without-example",
+       lambda c: tm_export.save(tm_rec.CameraRecognizer(c.syms, c.h, c.cam), "x.pt2"), "example")
+for v in (1, 0, -1, True, 2.5):
+    reject(f"export.example_inputs-B-{v!r}",
+           (lambda v: lambda c: tm_export.example_inputs(tm_rec.JointRecognizer(c.syms), B=v))(v), r"\bB\b")
+reject("export.example_inputs-module-bogus", lambda c: tm_export.example_inputs("m"), "module")
 
 
 @pytest.mark.parametrize("call, match, check", CASES)
@@ -1129,6 +1273,15 @@ def test_complex_never_silently_real(c):
         c.syms.log_likelihood(c.x.to(torch.complex128) + 1j)
 
 
+def test_fit_3d_class_is_its_sequences(c):
+    """A class given as one [S, T, D] tensor is S sequences: the model of the list of them."""
+    a = _fit(c, {"a": torch.stack(c.ds["squat"]), "b": c.ds["punch"]})
+    b = _fit(c, {"a": list(c.ds["squat"]), "b": c.ds["punch"]})
+    _close(a, b)
+    assert a.fit_history == pytest.approx(b.fit_history)
+    assert a.meta["n_sequences"]["a"] == len(c.ds["squat"])
+
+
 def test_imitate_given_pose_equals_estimated(c):
     """imitate_batch with the true T_CD recognizes as with the estimated pose (a noiseless view)."""
     a = c.mim.imitate_batch([c.uv], [c.vis], T_CD=c.T_CD[None])[0]
@@ -1196,6 +1349,9 @@ def _cli_files(c, d: Path) -> dict:
     _write_beh(d / "onebeh" / "squat" / "squat1.beh", c.ds["squat"][0])
     _write_beh(d / "badbeh" / "squat" / "squat1.beh", c.ds["squat"][0])
     (d / "badbeh" / "squat" / "squat2.beh").write_text("#dof 20\n33,1,2\n")
+    for lab in ("squat", "punch"):
+        for i, th in enumerate(c.ds[lab]):
+            _write_beh(d / "twobeh" / lab / f"{lab}{i + 1}.beh", th)
     (d / "afile").write_text("x")
     return f
 
@@ -1281,6 +1437,23 @@ CLI_CASES = [
     ("simulate-data-one-pattern", ["simulate", "--data", "onebeh"], r"onebeh|test|split|pattern"),
     ("simulate-device-bogus", ["simulate", "--device", "bogus"], "--device"),
     ("simulate-out-file", ["simulate", "--out", "afile"], "afile"),
+    ("space-symbols-missing", ["space", "nope.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5"], "nope.safetensors"),
+    ("space-symbols-text", ["space", "text.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5"], "text.safetensors"),
+    ("space-symbols-folder", ["space", "folder.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5"], "folder.safetensors"),
+    ("space-dim-zero", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--dim", "0"], "--dim"),
+    ("space-dim-too-big", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--dim", "5"], "dim"),
+    ("space-samples-one", ["space", "good.safetensors", "--data", "twobeh", "--samples", "1"], "--samples"),
+    ("space-frames-zero", ["space", "good.safetensors", "--data", "twobeh", "--frames", "0"], "--frames"),
+    ("space-blend-syntax", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--blend", "xyz"], "--blend"),
+    ("space-blend-nan", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--blend", "squat:nan,punch:1"], "blend"),
+    ("space-blend-unknown", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--blend", "bogus:1"], r"blend|bogus"),
+    ("space-blend-not-summing", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--blend", "squat:0.3"], r"blend|sum"),
+    ("space-data-missing", ["space", "good.safetensors", "--data", "nope"], "nope"),
+    ("space-data-other-labels", ["space", "good.safetensors", "--data", "onebeh", "--samples", "4", "--frames", "5"],
+     r"onebeh|squat|punch|label|test|split"),
+    ("space-out-folder", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--out", "emptydir"], "emptydir"),
+    ("space-out-under-file", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--out", "afile/m.png"], "afile"),
+    ("space-device-bogus", ["space", "good.safetensors", "--data", "twobeh", "--samples", "4", "--frames", "5", "--device", "bogus"], "--device"),
     ("render-frames-zero", ["render", "--frames", "0", "--data", "onebeh"], "--frames"),
     ("render-frames-negative", ["render", "--frames", "-1", "--data", "onebeh"], "--frames"),
     ("render-pattern-negative", ["render", "--pattern", "-1", "--data", "onebeh"], "--pattern"),

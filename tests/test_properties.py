@@ -270,6 +270,9 @@ def test_observe_projects_visible_markers(body, pose, seed, T, noise):
     assert (p[..., 2][v] > 0).all()
     err = np.abs(uv.numpy()[v] - ref[v])
     assert err.size == 0 or err.max() < (1e-6 if noise == 0 else 8 * noise)
+    if noise == 0:  # a visible marker is inside the image
+        W, H = cam.image_size
+        assert ((ref[v] >= -0.5) & (ref[v] <= np.array([W, H]) - 0.5)).all()
 
 
 # ------------------------------------------------------------------------------ estimate_pose
