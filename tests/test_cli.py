@@ -643,17 +643,23 @@ def _fail_write(monkeypatch, exc):
 
 @pytest.mark.parametrize("exc, status, word", [(KeyboardInterrupt(), 130, "interrupted"),
                                                (OSError(28, "No space left on device"), 2, "no space left")])
-def test_interrupted_or_failed_write_leaves_nothing(tiny, tmp_path, capsys, monkeypatch, exc, status, word):
-    _, sym = tiny
+@pytest.mark.parametrize("command", ["recognize", "train"])
+def test_interrupted_or_failed_write_leaves_nothing(command, tiny, tmp_path, capsys, monkeypatch, exc, status,
+                                                    word):
+    data, sym = tiny
     _, obs = _observation(tmp_path)
     out = tmp_path / "out"
     out.mkdir()
+    dest = out / ("r.npz" if command == "recognize" else "s.safetensors")
+    argv = ([command, str(sym), str(obs), "--out", str(dest)] if command == "recognize" else
+            [command, "--json", "--data", str(data), "--n-states", "2", "--n-mix", "1", "--n-iter", "1", "--out",
+             str(dest)])
     _fail_write(monkeypatch, exc)
-    rc, _, err = _run(["recognize", str(sym), str(obs), "--out", str(out / "r.npz")], capsys)
+    rc, stdout, err = _run(argv, capsys)
     assert rc == status and len(err) == 1 and word in err[0], err
-    assert list(out.iterdir()) == []
+    assert stdout == "" and list(out.iterdir()) == []
     if status == 2:
-        assert str(out / "r.npz") in err[0]  # the destination is named, not the temporary file
+        assert str(dest) in err[0]  # the destination is named, not the temporary file
 
 
 @pytest.mark.parametrize("argv, named", [
@@ -752,3 +758,13 @@ def test_simulate_out_names_stay_inside_the_folder(tmp_path, capsys, labels):
     assert new == {str(out.parent.parent), str(out.parent), str(out)} | set(d["figures"])
     for f in d["figures"]:
         assert os.path.dirname(f) == str(out) and os.path.basename(f).startswith("mimesis_I_")
+
+
+def test_the_installed_command_prints_one_line(tiny, bad_files):
+    """The same contract from a real process (``python -m torchmimesis.cli``): one line, status 2."""
+    _, sym = tiny
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "torchmimesis.cli", "recognize", str(sym), str(bad_files / "text.pt")],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and "text.pt" in r.stderr and "Traceback" not in r.stderr
