@@ -482,3 +482,93 @@ def test_check_lengths_accepts_exactly_integers_in_1_T_one_per_sequence(lengths,
     else:
         with pytest.raises((ValueError, TypeError), match="lengths"):
             check_lengths(arg, B, T)
+
+
+# ------------------------------------------------------------------------------ the space
+
+@pytest.fixture(scope="module")
+def space3():
+    from torchmimesis import SymbolSpace
+
+    s = _random_symbols(np.random.default_rng(3), 3, 3, 2, 2)
+    s = ProtoSymbols(s.startprob, torch.tensor([[[0.6, 0.4, 0.0], [0.0, 0.7, 0.3], [0.0, 0.0, 1.0]]] * 3, dtype=F64),
+                     s.weights, s.means, s.covars, names=s.names)
+    return SymbolSpace.fit(s, n_samples=4, n_frames=6)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(w=st.lists(st.floats(-2.0, 2.0, allow_nan=False), min_size=2, max_size=2))
+def test_synthesized_symbol_is_a_valid_hmm(space3, w):
+    """Any weights summing to 1 (negative ones extrapolate) give stochastic A, pi, c and
+    symmetric positive definite covariances."""
+    weights = [w[0], w[1], 1.0 - w[0] - w[1]]
+    h = space3.synthesize(weights)
+    for a in ("startprob", "transmat", "weights"):
+        p = getattr(h, a)
+        assert (p >= 0).all() and torch.allclose(p.sum(-1), torch.ones_like(p.sum(-1)), atol=1e-9)
+    cov = h.covars
+    assert torch.isfinite(cov).all() and torch.allclose(cov, cov.mT, atol=1e-9)
+    assert float(torch.linalg.eigvalsh(cov).min()) > 0
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_synthesized_one_hot_is_the_symbol(space3, k):
+    """All the weight on one symbol gives that symbol back (its scoring parameters)."""
+    h = space3.synthesize([1.0 if i == k else 0.0 for i in range(3)])
+    s = space3.symbols
+    for a, ref in (("startprob", s.startprob[k]), ("transmat", s.transmat[k]), ("weights", s.weights[k]),
+                   ("means", s.means[k]), ("covars", s.scoring_covars()[k])):
+        torch.testing.assert_close(getattr(h, a), ref, rtol=1e-7, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------ the command line
+
+@pytest.fixture(scope="module")
+def cli_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    s = _random_symbols(np.random.default_rng(5), 2, 2, 1, 20)
+    s.save(d / "s.safetensors")
+    return d
+
+
+def _cli_run(argv, cwd, capsys):
+    import os
+
+    from torchmimesis.cli import main
+
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        try:
+            rc = main(argv)
+        except SystemExit as e:
+            rc = e.code
+    finally:
+        os.chdir(old)
+    return rc, capsys.readouterr()
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(blob=st.binary(max_size=400), suffix=st.sampled_from([".npz", ".pt", ".safetensors", ".npy", ".txt", ""]),
+       command=st.sampled_from(["recognize", "export"]))
+def test_cli_any_input_file_is_one_line(cli_dir, capsys, blob, suffix, command):
+    """Any bytes as the observation (recognize) or the symbols (export): exit 2, one line on
+    stderr naming the file, no traceback, nothing left in the folder."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory(dir=cli_dir) as d:
+        d = Path(d)
+        shutil.copy(cli_dir / "s.safetensors", d / "s.safetensors")
+        name = f"in{suffix}"
+        (d / name).write_bytes(blob)
+        before = sorted(p.name for p in d.iterdir())
+        argv = (["recognize", "--json", "s.safetensors", name, "--out", "r.npz"] if command == "recognize"
+                else ["export", "--json", name, "x.json"])
+        rc, cap = _cli_run(argv, d, capsys)
+        lines = [ln for ln in cap.err.splitlines() if ln.strip()]
+        assert "Traceback" not in cap.err
+        assert rc == 2, (rc, cap.err)
+        assert len(lines) == 1 and name in lines[0], cap.err
+        assert sorted(p.name for p in d.iterdir()) == before
