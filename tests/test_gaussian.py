@@ -529,3 +529,29 @@ def test_wrap_angle():
     torch.testing.assert_close(torch.cos(w), torch.cos(a))
     torch.testing.assert_close(torch.sin(w), torch.sin(a))
     torch.testing.assert_close(w[3], a[3])
+
+
+# ----------------------------------------------------------------------------- bad input kinds
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int64, torch.complex128])
+def test_cholesky_safe_refuses_other_dtypes(dtype):
+    with pytest.raises(TypeError, match="covars must be"):
+        cholesky_safe(torch.eye(3, dtype=torch.float64).to(dtype))
+
+
+@pytest.mark.parametrize("name", ["mean_a", "mean_b", "cov_ab", "cov_bb"])
+@pytest.mark.parametrize("bad", ["nan", "inf", "float16", "complex"])
+def test_condition_gaussian_names_the_bad_argument(name, bad):
+    args = {"mean_a": torch.zeros(2, dtype=torch.float64), "mean_b": torch.zeros(3, dtype=torch.float64),
+            "cov_ab": torch.zeros(2, 3, dtype=torch.float64), "cov_bb": torch.eye(3, dtype=torch.float64),
+            "x_b": torch.ones(3, dtype=torch.float64)}
+    t = args[name].clone()
+    if bad in ("nan", "inf"):
+        t.view(-1)[0] = float(bad)
+        error = ValueError
+    else:
+        t = t.to(torch.float16 if bad == "float16" else torch.complex128)
+        error = TypeError
+    args[name] = t
+    with pytest.raises(error, match=name):
+        condition_gaussian(**args)

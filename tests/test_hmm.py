@@ -507,3 +507,59 @@ def test_bad_hmm_inputs():
         hmm.generate(x, method="posterior")
     with pytest.raises(ValueError, match="means"):
         hmm.generate(x, means=torch.zeros(2, 1, 4, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("name", ["startprob", "transmat", "weights", "means", "covars"])
+@pytest.mark.parametrize("kind", ["complex", "bool", "text"])
+def test_set_params_refuses_values_that_are_not_real(name, kind):
+    """A complex parameter would lose its imaginary part in the cast: refused, naming it."""
+    params = dict(zip(("startprob", "transmat", "weights", "means", "covars"),
+                      (torch.as_tensor(p, **F64) for p in random_model(3, 2, 3, 0))))
+    v = params[name]
+    params[name] = {"complex": v.to(torch.complex128), "bool": v > 0,
+                    "text": [["a"] * v.shape[-1]]}[kind]
+    with pytest.raises(TypeError, match=name):
+        GaussianMixtureHMM(3, 2, 3).set_params(**params)
+
+
+@pytest.mark.parametrize("name,value,error", [
+    ("n_states", True, TypeError), ("n_mix", True, TypeError), ("dim", True, TypeError),
+    ("dim", 0, ValueError), ("n_mix", 1.0, TypeError), ("max_jump", False, TypeError)])
+def test_constructor_refuses_bools_and_floats(name, value, error):
+    kw = {"n_states": 3, "n_mix": 2, "dim": 3, "max_jump": 1, name: value}
+    with pytest.raises(error, match=name):
+        GaussianMixtureHMM(**kw)
+
+
+@pytest.mark.parametrize("bad,error", [(0, ValueError), (True, TypeError), (3.0, TypeError)])
+def test_sample_refuses_bad_frame_counts(bad, error):
+    with pytest.raises(error, match="n_frames"):
+        _model().sample(bad)
+    with pytest.raises(error, match="n_frames"):
+        _model().expected_trajectory(bad)
+
+
+def test_lengths_as_a_list_and_complex_x():
+    hmm = _model()
+    x = torch.randn(2, 5, 3, **F64)
+    torch.testing.assert_close(hmm.log_likelihood(x, lengths=[5, 3]),
+                               hmm.log_likelihood(x, lengths=torch.tensor([5, 3])), rtol=0, atol=0)
+    with pytest.raises(TypeError, match="lengths must hold integers"):
+        hmm.log_likelihood(x, lengths=[5.0, 3.0])
+    with pytest.raises(TypeError, match="x must be real"):
+        hmm.log_likelihood(x.to(torch.complex128))
+
+
+def test_overflowing_densities_name_the_cause():
+    """Observations below the magnitude limit that still overflow the quadratic form against a
+    tiny covariance: the message names x's magnitude and the covariances, not log_b."""
+    pi, A, w, mu, cov = random_model(2, 1, 2, 0)
+    hmm = from_np(pi, A, w, mu, cov * 1e-12)
+    x = torch.full((1, 3, 2), 1e149, **F64)
+    x[0, :, 1] = -1e149
+    try:
+        ll = hmm.log_likelihood(x)
+    except ValueError as e:
+        assert "x reaches" in str(e) and "log_b" not in str(e)
+    else:
+        assert not torch.isnan(ll).any()

@@ -112,6 +112,17 @@ def unobserved(mask: Tensor | None, lengths: Tensor | None, B: int, T: int) -> T
     return none if bool(none.any()) else None
 
 
+def _finite_log_b(log_b: Tensor, x: Tensor, covars: Tensor) -> Tensor:
+    """``log_b`` unchanged, or a ValueError naming the cause when a density overflowed (NaN or
+    +inf: observations far beyond the scale that the covariances can square)."""
+    if bool(torch.isnan(log_b).any() | (log_b == math.inf).any()):
+        ev = torch.linalg.eigvalsh(covars.double())
+        raise ValueError(f"the Gaussian log-densities of x overflow: x reaches "
+                         f"{float(x.abs().max()):.3g} while the covariances' smallest eigenvalue "
+                         f"is {float(ev[..., 0].min()):.3g}; rescale x (or the model)")
+    return log_b
+
+
 def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Tensor,
           transmat: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
           missing: str = "marginal") -> Tensor:
@@ -128,7 +139,8 @@ def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Ten
         ``[B, K]`` log p(x | lambda_k); exactly 0 for a sequence with no observed value (a
         wholly masked frame contributes 0, see :mod:`torchmimesis.gaussian`).
     """
-    log_b = gmm_log_prob(x, weights, means, covars, mask=mask, missing=missing)
+    log_b = _finite_log_b(gmm_log_prob(x, weights, means, covars, mask=mask, missing=missing),
+                          x, covars)
     ll = log_likelihood(log_b, torch.log(startprob), torch.log(transmat), lengths)
     none = unobserved(mask, lengths, x.shape[0], x.shape[1])
     if none is not None:          # exactly 0 rather than the rounding of a sum of ones
@@ -148,7 +160,8 @@ def decode(x: Tensor, mask: Tensor | None, lengths: Tensor | None, symbol: Tenso
     """
     B = x.shape[0]
     uniq, pos = torch.unique(symbol, return_inverse=True)
-    log_b = gmm_log_prob(x, weights[uniq], means[uniq], covars[uniq], mask=mask, missing=missing)
+    log_b = _finite_log_b(gmm_log_prob(x, weights[uniq], means[uniq], covars[uniq], mask=mask,
+                                       missing=missing), x, covars)
     path, _ = viterbi(log_b, torch.log(startprob[uniq]), torch.log(transmat[uniq]), lengths)
     return path[torch.arange(B, device=x.device), pos]                     # [B, T]
 
