@@ -412,6 +412,9 @@ def test_bad_inputs(syms, space):
         space.locate(torch.zeros(2, 4, dtype=F64), [3.0, 2.0])
     with pytest.raises(ValueError, match="x"):
         space.locate_motion(torch.zeros(2, 5, 7, dtype=F64))
+    for bad in (float("nan"), float("-inf")):
+        with pytest.raises(ValueError, match="points"):
+            space.nearest(torch.full((1, space.dim), bad, dtype=F64))
     with pytest.raises(ValueError, match="point"):
         space.point_to_weights([0.0] * (space.dim + 1))
     with pytest.raises(ValueError, match="n_frames"):
@@ -440,6 +443,7 @@ def test_synthesis_needs_one_number_of_states():
 
 # ----------------------------------------------------------------------------- device, CLI, real data
 
+
 def test_device(device, syms):
     s = syms.to(device)
     sp = SymbolSpace.fit(s, n_samples=8, n_frames=20)
@@ -460,7 +464,20 @@ def test_cli_space_json(tmp_path, capsys, small_setup):
     K = len(res["names"])
     assert len(res["distances"]) == K and 0.0 <= res["located_share"] <= 1.0 and res["n_located"] > 0
     assert (tmp_path / "m.png").is_file() and (tmp_path / "s.png").is_file()
-    assert main(["space", str(path), "--blend", "squat:0.5,punch:0.4"]) == 2
+    capsys.readouterr()
+    other = tmp_path / "other"
+    other.mkdir()
+    rows = "\n".join(",".join([str(33 * (t + 1))] + ["0.1"] * 20) for t in range(30))
+    (other / "wave0.beh").write_text(f"#dof\t20\n#num_of_poses\t30\n#sampling_time\t33\n#angle_type\t1\n"
+                                     f"#label\twave\n{rows}\n")
+    for argv, option in ((["--blend", "squat:0.5,punch:0.4"], "--blend"), (["--blend", "squat:nan,punch:1"], "--blend"),
+                         (["--dim", "3"], "--dim"), (["--data", str(other)], "--data")):
+        assert main(["space", str(path)] + argv) == 2
+        assert option in capsys.readouterr().err
+    for argv in (["--dim", "0"], ["--samples", "1"], ["--frames", "0"]):
+        with pytest.raises(SystemExit) as e:
+            main(["space", str(path)] + argv)
+        assert e.value.code == 2 and argv[0] in capsys.readouterr().err
 
 
 def test_real_data_located(mdb_dir):

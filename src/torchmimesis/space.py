@@ -264,7 +264,7 @@ class SymbolSpace(nn.Module):
 
     def nearest(self, points: Tensor) -> Tensor:
         """Index ``[B]`` of the symbol point nearest each of ``points [B, dim]``."""
-        check_float_tensor(points, "points", ndim=2, shape="[B, dim]")
+        check_float_tensor(points, "points", ndim=2, shape="[B, dim]", finite=True)
         if points.shape[1] != self.dim:
             raise ValueError(f"points must have shape [B, {self.dim}], got {list(points.shape)}")
         return torch.cdist(points.to(self.coordinates), self.coordinates).argmin(-1)

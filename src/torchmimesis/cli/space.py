@@ -1,9 +1,11 @@
 """``torchmimesis space``: the map of a symbol file, with the held-out sequences located in it."""
 from __future__ import annotations
 
+import math
+
 
 def add_parser(sub) -> None:
-    from .common import add_subcommand
+    from .common import add_subcommand, integer
 
     p = add_subcommand(
         sub, "space", help="map the proto-symbols (distances between their HMMs, MDS) and locate motions",
@@ -19,9 +21,9 @@ def add_parser(sub) -> None:
                         "the split is the symbols' own (their train_config) when they carry one")
     p.add_argument("--distance", choices=["kl", "bhattacharyya"], default="kl",
                    help="kl (Monte Carlo divergence rate, default) or bhattacharyya (closed form)")
-    p.add_argument("--dim", type=int, default=None, help="axes of the map (default: every positive eigenvalue)")
-    p.add_argument("--samples", type=int, default=64, help="sequences sampled per symbol for kl (default 64)")
-    p.add_argument("--frames", type=int, default=60, help="frames per sampled sequence (default 60)")
+    p.add_argument("--dim", type=integer(1), default=None, help="axes of the map (default: every positive eigenvalue)")
+    p.add_argument("--samples", type=integer(2), default=64, help="sequences sampled per symbol for kl (default 64)")
+    p.add_argument("--frames", type=integer(1), default=60, help="frames per sampled sequence (default 60)")
     p.add_argument("--observe", choices=["joint", "camera"], default="joint",
                    help="locate the test sequences from their joint angles (default) or from the camera "
                         "scores of Mimesis.imitate, every sequence seen from the paper's three views")
@@ -41,9 +43,12 @@ def parse_blend(spec: str) -> dict:
         if not sep or not name:
             raise ValueError(f"--blend: expected NAME:WEIGHT[,NAME:WEIGHT...], got {spec!r}")
         try:
-            out[name] = float(w)
+            v = float(w)
         except ValueError:
-            raise ValueError(f"--blend: weight {w!r} of {name!r} is not a number") from None
+            v = float("nan")
+        if not math.isfinite(v):
+            raise ValueError(f"--blend: weight {w!r} of {name!r} is not a finite number")
+        out[name] = v
     return out
 
 
@@ -73,13 +78,12 @@ def locate_split(space, test: dict, observe: str, humanoid=None, camera=None, se
 
 
 def run(args) -> int:
-    import json
     import time
 
     from ..simulate import bundled_symbols_path, load_dataset, split_dataset
-    from ..space import SymbolSpace
+    from ..space import SymbolSpace, check_weights
     from ..symbols import ProtoSymbols
-    from .common import setup
+    from .common import print_json, setup
 
     humanoid, camera, device = setup(args)
     t0 = time.perf_counter()
@@ -87,35 +91,45 @@ def run(args) -> int:
     symbols = ProtoSymbols.load(path, device=device)
     if symbols.space != "joint":
         raise ValueError(f"symbols: expected joint-space proto-symbols, {path} holds space {symbols.space!r}")
-    space = SymbolSpace.fit(symbols, dim=args.dim, distance=args.distance, n_samples=args.samples,
-                            n_frames=args.frames, seed=args.seed)
-    t_fit = time.perf_counter() - t0
+    if args.dim is not None and args.dim > symbols.n_symbols - 1:
+        raise ValueError(f"--dim: expected at most K - 1 = {symbols.n_symbols - 1} (the symbols' number less one), "
+                         f"got {args.dim}")
+    blend = None
+    if args.blend:
+        blend = parse_blend(args.blend)
+        try:
+            check_weights(blend, list(symbols.names))
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"--blend: {e}") from None
     cfg = (symbols.meta or {}).get("train_config") or {}
     fraction = float(cfg.get("train_fraction") or 2.0 / 3.0)
     split_seed = int(cfg.get("split_seed", args.seed)) if cfg else args.seed
     dataset = load_dataset(args.data, seed=0)
     _, test = split_dataset(dataset, fraction, seed=split_seed)
-    test = {k: v for k, v in test.items() if v and k in space.names}
+    test = {k: v for k, v in test.items() if v and k in symbols.names}
+    if not test:
+        raise ValueError(f"--data {args.data or 'synthetic'}: no held-out sequence of the symbols' motions "
+                         f"{symbols.names} to locate (motions there: {sorted(dataset)})")
+    space = SymbolSpace.fit(symbols, dim=args.dim, distance=args.distance, n_samples=args.samples,
+                            n_frames=args.frames, seed=args.seed)
+    t_fit = time.perf_counter() - t0
     res = {"symbols": str(path), "names": space.names, "distance": space.distance, "dim": space.dim,
            "distances": space.distances.tolist(), "stress": space.stress,
            "eigenvalues": space.eigenvalues.tolist(), "coordinates": space.coordinates.tolist(),
            "seconds_fit": t_fit, "observe": args.observe}
     if space.standard_errors is not None:
         res["standard_errors"] = space.standard_errors.tolist()
-    points, labels = None, []
-    if test:
-        points, labels = locate_split(space, test, args.observe, humanoid, camera, seed=args.seed)
-        near = space.nearest(points).tolist()
-        ok = [lab == space.names[j] for lab, j in zip(labels, near)]
-        res["located_share"] = sum(ok) / len(ok)
-        res["n_located"] = len(ok)
-        res["located_per_label"] = {n: sum(o for o, lab in zip(ok, labels) if lab == n) /
-                                    max(1, sum(1 for lab in labels if lab == n)) for n in space.names if n in test}
+    points, labels = locate_split(space, test, args.observe, humanoid, camera, seed=args.seed)
+    near = space.nearest(points).tolist()
+    ok = [lab == space.names[j] for lab, j in zip(labels, near)]
+    res["located_share"] = sum(ok) / len(ok)
+    res["n_located"] = len(ok)
+    res["located_per_label"] = {n: sum(o for o, lab in zip(ok, labels) if lab == n) /
+                                max(1, sum(1 for lab in labels if lab == n)) for n in space.names if n in test}
     if args.out:
-        obs = (points, labels) if points is not None else None
-        res["map"] = str(space.plot(args.out, observations=obs))
+        res["map"] = str(space.plot(args.out, observations=(points, labels)))
     if args.strip or args.blend:
-        blend = parse_blend(args.blend) if args.blend else {space.names[0]: 0.5, space.names[1]: 0.5}
+        blend = blend or {space.names[0]: 0.5, space.names[1]: 0.5}
         res["blend"] = blend
         theta = space.generate(blend, args.frames)
         res["blend_point"] = space.locate_motion(theta[None])[0].tolist()
@@ -123,7 +137,7 @@ def run(args) -> int:
             res["strip"] = str(space.plot_generated(blend, humanoid, args.strip, n_frames=args.frames))
     res["seconds"] = time.perf_counter() - t0
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
         return 0
     names = space.names
     w = max(len(n) for n in names) + 2
@@ -137,9 +151,8 @@ def run(args) -> int:
               f"({args.samples} sequences x {args.frames} frames per symbol)")
     lam = space.eigenvalues.tolist()
     print("eigenvalues: " + ", ".join(f"{v:.3g}" for v in lam))
-    if "located_share" in res:
-        print(f"located ({args.observe}): {100 * res['located_share']:.1f} % of {res['n_located']} held-out "
-              f"sequences nearest their own symbol")
+    print(f"located ({args.observe}): {100 * res['located_share']:.1f} % of {res['n_located']} held-out "
+          f"sequences nearest their own symbol")
     for key in ("map", "strip"):
         if key in res:
             print(f"{key} written to {res[key]}")
