@@ -156,3 +156,10 @@ def test_synthetic_refuses_what_it_would_truncate_or_ignore(kwargs, exc, match):
     kwargs.setdefault("motions", ("kick",))
     with pytest.raises(exc, match=match):
         synthetic_motions(n_patterns=kwargs.pop("n_patterns", 1), **kwargs)
+
+
+def test_synthetic_any_int_seed():
+    """Seeds far beyond 64 bits (``--seed`` takes up to 2**63 - 1) still give patterns."""
+    for seed in (2 ** 63 - 1, -2 ** 70, 10 ** 30):
+        d = synthetic_motions(seed=seed, n_patterns=1, motions=("kick",))
+        assert torch.isfinite(d["kick"][0]).all()

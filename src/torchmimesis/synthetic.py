@@ -444,6 +444,11 @@ def _noise(r: _Rng, T: int, amp: float) -> torch.Tensor:
     return (a[None] * torch.sin(2 * math.pi * f[None] * sec[:, None, None] + ph[None])).sum(1)
 
 
+def _generator_seed(s: int) -> int:
+    """``s`` where a torch.Generator takes it (-2**63 to 2**64 - 1), else ``s`` modulo 2**64."""
+    return s if -2 ** 63 <= s < 2 ** 64 else s % 2 ** 64
+
+
 def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: float = 0.03,
                       joint_limits=None, motions=MOTIONS, dtype: torch.dtype = torch.float64,
                       device="cpu") -> dict[str, list[torch.Tensor]]:
@@ -533,7 +538,7 @@ def synthetic_motions(seed: int = 0, n_patterns=None, frames=(54, 69), noise: fl
         raise ValueError("joint_limits: expected finite limits with lower < upper for every joint")
     out: dict[str, list[torch.Tensor]] = {}
     for ci, m in enumerate(motions):
-        r = _Rng(int(seed) * 1009 + MOTIONS.index(m) * 7919 + 1)
+        r = _Rng(_generator_seed(int(seed) * 1009 + MOTIONS.index(m) * 7919 + 1))
         pats = []
         for i in range(counts[m]):
             r.i = i
