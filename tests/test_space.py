@@ -365,6 +365,11 @@ def test_save_load_round_trip_and_other_symbols_refused(tmp_path, syms, space):
     syms.save(bad)
     with pytest.raises(ValueError, match="not a torchmimesis SymbolSpace"):
         SymbolSpace.load(bad, syms)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        SymbolSpace.load(tmp_path / "missing.safetensors", syms)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a file")
+    with pytest.raises(ValueError, match="safetensors"):
+        SymbolSpace.load(tmp_path / "junk.safetensors", syms)
 
 
 def test_plots_write_pngs(tmp_path, space):

@@ -395,12 +395,12 @@ class SymbolSpace(nn.Module):
 
         stacked, n_states, n_mix = stack_symbols(symbols)
         path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"space file {str(path)!r} not found")
         try:
             with safe_open(str(path), framework="pt") as f:
                 md = f.metadata() or {}
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except FileNotFoundError:
-            raise
         except Exception as e:  # safetensors raises its own error types
             raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {e})") from None
         if md.get("format") != FORMAT:
