@@ -208,3 +208,66 @@ def test_bad_constructor_arguments():
         Camera(1e-3, 1e-5, (1, 1, 1), 0.0, (2, 2))
     with pytest.raises((TypeError, ValueError), match="image_size"):
         Camera(1e-3, 1e-5, (1, 1), 0.0, (640.5, 480))
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _camera_entries():
+    from torchmimesis.camera import backproject_pixels, project_points
+
+    c = _cam()
+    k = (c.focal, c.pixel_size, c.center, c.kappa)
+    return {
+        "project": (3, lambda x: c.project(x)), "backproject": (2, lambda x: c.backproject(x)),
+        "in_view": (3, c.in_view), "pixel_in_image": (2, c.pixel_in_image),
+        "undistort_pixels": (2, lambda x: c.undistort_pixels(x)), "distort_pixels": (2, lambda x: c.distort_pixels(x)),
+        "project_jacobian": (3, c.project_jacobian), "project_points": (3, lambda x: project_points(x, *k)),
+        "backproject_pixels": (2, lambda x: backproject_pixels(x, *k)),
+        "cartesian_to_spherical": (3, cartesian_to_spherical), "spherical_to_cartesian": (3, spherical_to_cartesian),
+    }
+
+
+@pytest.mark.parametrize("entry", sorted(_camera_entries()))
+@pytest.mark.parametrize("kind", ["complex", "int", "bool", "list", "last_dim"])
+def test_every_camera_function_refuses_points_of_the_wrong_kind(entry, kind):
+    """Complex (never cast to the real part), integer, bool, non-tensor or misshapen input: a
+    TypeError / ValueError naming the argument, from every function of the camera model."""
+    n, fn = _camera_entries()[entry]
+    x = torch.full((4, n), 0.5, dtype=torch.float64)
+    bad = {"complex": x.to(torch.complex128), "int": x.long(), "bool": x > 0, "list": x.tolist(),
+           "last_dim": torch.zeros(4, n + 1, dtype=torch.float64)}[kind]
+    err = ValueError if kind == "last_dim" else TypeError
+    with pytest.raises(err, match=r"^(p|uv|uv_ideal|s): "):
+        fn(bad)
+
+
+def test_distort_pixels_nan_names_uv_ideal():
+    c = _cam()
+    with pytest.raises(ValueError, match="uv_ideal: 1 NaN or inf"):
+        c.distort_pixels(torch.tensor([[float("nan"), 240.0]], dtype=torch.float64))
+    assert torch.isnan(c.distort_pixels(torch.tensor([[float("nan"), 240.0]], dtype=torch.float64), check=False)).all()
+
+
+@pytest.mark.parametrize("name,value,err", [
+    ("focal", True, TypeError), ("focal", 1e-3 + 1j, TypeError), ("focal", "1", TypeError), ("focal", None, TypeError),
+    ("focal", torch.tensor(1e-3 + 0j), TypeError), ("focal", float("nan"), ValueError), ("focal", -1e-3, ValueError),
+    ("pixel_size", (5e-6, True), TypeError), ("pixel_size", (5e-6, 0.0), ValueError), ("center", (1, 2, 3), ValueError),
+    ("kappa", float("inf"), ValueError), ("image_size", (640.5, 480), TypeError), ("image_size", (True, 480), TypeError),
+    ("image_size", (0, 480), ValueError), ("image_size", 640, TypeError), ("dtype", torch.float16, TypeError),
+    ("dtype", torch.int64, TypeError), ("device", "bogus", ValueError),
+])
+def test_camera_constructor_refuses_bad_parameters(name, value, err):
+    kw = dict(focal=0.9e-3, pixel_size=(5e-6, 5e-6), center=(319.5, 239.5), kappa=-1.8e5, image_size=(640, 480))
+    kw[name] = value
+    with pytest.raises(err, match=name):
+        Camera(**kw)
+
+
+def test_camera_default_refuses_a_bogus_device():
+    with pytest.raises(ValueError, match="device: cannot use 'bogus'"):
+        Camera.default(device="bogus")
+
+
+def test_camera_parameters_keep_float64_precision():
+    """Python floats go straight to float64 (never through float32)."""
+    c = Camera(focal=0.9e-3, pixel_size=(5e-6, 6e-6), center=(320.1, 240.7), kappa=-1.8e5, image_size=(640, 480))
+    assert float(c.pixel_size[1]) == 6e-6 and float(c.center[0]) == 320.1 and float(c.focal) == 0.9e-3

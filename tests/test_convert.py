@@ -402,8 +402,67 @@ def test_transform_that_is_not_rigid_is_refused(humanoid):
     T[:3, :3] *= 1.1
     with pytest.raises(ValueError, match="T_CD: not a rigid transform"):
         symbols_transform(cart, T)
-    with pytest.raises(ValueError, match=r"T_CD: expected a \[4, 4\]"):
+    with pytest.raises(ValueError, match=r"T_CD must have shape \[4, 4\]"):
         symbols_transform(cart, view()[None])
+
+
+@pytest.mark.parametrize("fn", ["symbols_transform", "convert_for_view"])
+@pytest.mark.parametrize("kind,err", [("list", TypeError), ("numpy", TypeError), ("complex", TypeError),
+                                      ("int", TypeError), ("last_row", ValueError), ("nan", ValueError)])
+def test_T_CD_of_the_wrong_kind_is_refused(humanoid, camera, fn, kind, err):
+    """Every T_CD entry of the conversions takes a float tensor only (no silent as_tensor of a list or
+    an array, no cast of complex or integer values) and checks it is rigid."""
+    cart = symbols_to_cartesian(joint_symbols(humanoid, K=1, N=1), humanoid)
+    T = view()
+    T = {"list": T.tolist, "numpy": T.numpy, "complex": lambda: T.to(torch.complex128), "int": T.long,
+         "last_row": lambda: torch.cat([T[:3], torch.tensor([[1.0, 2.0, 3.0, 4.0]], dtype=F64)]),
+         "nan": lambda: T.clone().fill_(float("nan"))}[kind]()
+    with pytest.raises(err, match="T_CD"):
+        if fn == "symbols_transform":
+            symbols_transform(cart, T)
+        else:
+            convert_for_view(cart, T, camera)
+
+
+@pytest.mark.parametrize("fn", ["markers_to_ray", "markers_to_spherical"])
+@pytest.mark.parametrize("kind,err", [("complex", TypeError), ("int", TypeError), ("list", TypeError),
+                                      ("not_3K", ValueError)])
+def test_marker_maps_refuse_the_wrong_kind(fn, kind, err):
+    from torchmimesis import convert as cv
+
+    x = torch.ones(2, 48, dtype=F64)
+    bad = {"complex": x.to(torch.complex128), "int": x.long(), "list": x.tolist(), "not_3K": x[:, :47]}[kind]
+    with pytest.raises(err, match="^x "):
+        getattr(cv, fn)(bad)
+
+
+def test_rigid_transform_moments_and_wrap_spherical_refuse_bad_input():
+    from torchmimesis.convert import rigid_transform_moments, wrap_spherical
+
+    mu, S = torch.zeros(2, 6, dtype=F64), torch.eye(6, dtype=F64).expand(2, 6, 6)
+    T = view()
+    with pytest.raises(ValueError, match="T: not a rigid transform"):
+        rigid_transform_moments(2 * T, mu, S)
+    with pytest.raises(TypeError, match="mu"):
+        rigid_transform_moments(T, mu.to(torch.complex128), S)
+    with pytest.raises(ValueError, match="Sigma must be"):
+        rigid_transform_moments(T, mu, S[..., :5])
+    with pytest.raises(ValueError, match="cross must be"):
+        rigid_transform_moments(T, mu, S, torch.zeros(2, 3, 5, dtype=F64))
+    with pytest.raises(ValueError, match="needs symbols in space 'spherical'|longitude_center needs"):
+        wrap_spherical(mu, make_symbols(torch.zeros(1, 1, 1, 6, dtype=F64), torch.eye(6, dtype=F64).expand(1, 1, 1, 6, 6)))
+
+
+@pytest.mark.parametrize("name,value,err", [
+    ("n_samples", 0, ValueError), ("n_samples", 10.0, TypeError), ("n_samples", True, TypeError),
+    ("chunk_size", 0, ValueError), ("generator", 3, TypeError), ("progress", 1, TypeError), ("cache", "y", TypeError),
+    ("noise_m", True, TypeError), ("noise_m", float("nan"), ValueError), ("noise_m", "0.01", TypeError),
+    ("noise_m", torch.ones(48, dtype=torch.complex128), TypeError), ("method", "exact", ValueError),
+])
+def test_conversion_options_are_refused_naming_them(humanoid, name, value, err):
+    sym = joint_symbols(humanoid, K=1, N=1)
+    with pytest.raises(err, match=name):
+        symbols_to_cartesian(sym, humanoid, **{name: value})
 
 
 def test_dtype_mismatches_are_refused(humanoid):

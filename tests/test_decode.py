@@ -163,3 +163,63 @@ def test_decoder_functions_bad_input():
         conditioned_joints(xo, mo, comp, idx, states[:, :2], **kw)
     with pytest.raises(ValueError, match="weights"):
         state_means(kw["joint_means"], torch.ones(K, N, dtype=F64))
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _decode_entries():
+    from torchmimesis.decode import gaussian_smooth, recognized_path
+
+    g = torch.Generator().manual_seed(0)
+    B, T, K, N = 2, 5, 2, 3
+    log_b = torch.randn(B, T, K, N, generator=g, dtype=F64)
+    log_pi, log_A = torch.log(torch.full((K, N), 1 / N, dtype=F64)), torch.log(torch.full((K, N, N), 1 / N, dtype=F64))
+    x = torch.randn(B, T, 3, generator=g, dtype=F64)
+    return {
+        "gaussian_smooth": lambda L: gaussian_smooth(x, L, 1.0),
+        "recognized_path": lambda L: recognized_path(log_b, torch.tensor([0, 1]), log_pi, log_A, L),
+    }
+
+
+@pytest.mark.parametrize("entry", ["gaussian_smooth", "recognized_path"])
+@pytest.mark.parametrize("lengths,err,msg", [
+    ([2.5, 3.0], TypeError, "integers"), (torch.tensor([2.5, 3.0]), TypeError, "integers"),
+    ([True, True], TypeError, "integers"), (torch.tensor([True, False]), TypeError, "integers"),
+    ([0, 3], ValueError, ">= 1"), ([3, 6], ValueError, "<= T = 5"), ([3], ValueError, r"shape \[2\]"),
+    ("35", TypeError, "lengths"), (torch.tensor([3, 4], dtype=torch.complex64), TypeError, "integers"),
+])
+def test_lengths_of_the_wrong_kind_are_refused_by_every_decoder_function(entry, lengths, err, msg):
+    with pytest.raises(err, match=msg):
+        _decode_entries()[entry](lengths)
+
+
+@pytest.mark.parametrize("entry", ["gaussian_smooth", "recognized_path"])
+def test_lengths_as_a_list_of_ints_equal_a_long_tensor(entry):
+    f = _decode_entries()[entry]
+    assert torch.equal(f([5, 3]), f(torch.tensor([5, 3])))
+
+
+def test_decoder_inputs_of_the_wrong_kind():
+    from torchmimesis.decode import Decoder, decode, gaussian_smooth, state_means
+
+    x = torch.zeros(1, 4, 3, dtype=F64)
+    with pytest.raises(TypeError, match="x must be real"):
+        gaussian_smooth(x.to(torch.complex128), [4], 1.0)
+    with pytest.raises(ValueError, match="sigma must be <= 10000"):
+        gaussian_smooth(x, [4], 1e308)
+    with pytest.raises(TypeError, match="sigma"):
+        gaussian_smooth(x, [4], True)
+    with pytest.raises(TypeError, match="weights must be a float32 or float64"):
+        state_means(torch.zeros(1, 1, 1, 2, dtype=F64), torch.ones(1, 1, 1, dtype=torch.long))
+    with pytest.raises(TypeError, match="joint_means must be a float32 or float64"):
+        state_means(torch.zeros(1, 1, 1, 2, dtype=torch.long), torch.ones(1, 1, 1, dtype=F64))
+    with pytest.raises(TypeError, match="index must be an integer"):
+        recognized_path(torch.zeros(1, 4, 2, 3, dtype=F64), torch.tensor([0.0]), torch.zeros(2, 3, dtype=F64),
+                        torch.zeros(2, 3, 3, dtype=F64), [4])
+    with pytest.raises(ValueError, match="index must hold symbols in"):
+        recognized_path(torch.zeros(1, 4, 2, 3, dtype=F64), torch.tensor([2]), torch.zeros(2, 3, dtype=F64),
+                        torch.zeros(2, 3, 3, dtype=F64), [4])
+    with pytest.raises(ValueError, match="at least one symbol"):
+        decode(x, x > 0, [4], None, None, torch.zeros(1, 0, dtype=F64), log_pi=None, log_A=None, means=None,
+               covars=None, cross=None, joint_means=None, log_weights=None, joint_state_means=None)
+    with pytest.raises(ValueError, match="smoothing"):
+        Decoder(None, torch.zeros(1, 1), torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), smoothing=-1.0)

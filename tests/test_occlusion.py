@@ -272,3 +272,110 @@ def test_visibility_bad_inputs(camera):
     with pytest.raises(ValueError, match="prior"):
         visibility_log_probs(torch.zeros(3, 4, dtype=torch.bool), prior=0.0)
 
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def test_observe_with_zero_frames_is_an_empty_observation(camera):
+    """T = 0: an empty result (uv [0, K, 2], visible [0, K]), not an internal error."""
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    uv, vis = observe(h, torch.zeros(0, 20, dtype=F64), paper_view(0), camera, noise_px=1.0,
+                      generator=torch.Generator().manual_seed(0))
+    assert uv.shape == (0, 16, 2) and vis.shape == (0, 16) and vis.dtype == torch.bool
+    assert visibility(torch.zeros(0, 16, 3, dtype=F64), paper_view(0), camera, humanoid=h).shape == (0, 16)
+
+
+@pytest.mark.parametrize("kind,err,msg", [
+    ("complex", TypeError, "joint_angles.*real"), ("int", TypeError, "joint_angles must be a float32 or float64"),
+    ("bool", TypeError, "joint_angles must be a float32 or float64"), ("nan", ValueError, "joint_angles must be finite"),
+    ("inf", ValueError, "joint_angles must be finite"), ("shape", ValueError, r"joint_angles must have shape \[T, 20\]"),
+    ("list", TypeError, "joint_angles must be a torch.Tensor"),
+])
+def test_observe_refuses_joint_angles_of_the_wrong_kind(camera, kind, err, msg):
+    from torchmimesis.kinematics import Humanoid
+
+    th = torch.zeros(3, 20, dtype=F64)
+    th = {"complex": lambda: th.to(torch.complex128), "int": th.long, "bool": lambda: th > 0,
+          "nan": lambda: torch.full_like(th, float("nan")), "inf": lambda: torch.full_like(th, float("inf")),
+          "shape": lambda: th[:, :19], "list": th.tolist}[kind]()
+    with pytest.raises(err, match=msg):
+        observe(Humanoid.default(), th, paper_view(0), camera)
+
+
+@pytest.mark.parametrize("name,value,err", [
+    ("noise_px", -1.0, ValueError), ("noise_px", float("nan"), ValueError), ("noise_px", float("inf"), ValueError),
+    ("noise_px", True, TypeError), ("noise_px", "1", TypeError), ("noise_px", 1j, TypeError),
+    ("occlusion", "no", TypeError), ("occlusion", 1, TypeError), ("generator", 0, TypeError),
+])
+def test_observe_refuses_bad_options(camera, name, value, err):
+    from torchmimesis.kinematics import Humanoid
+
+    with pytest.raises(err, match=name):
+        observe(Humanoid.default(), torch.zeros(3, 20, dtype=F64), paper_view(0), camera, **{name: value})
+
+
+@pytest.mark.parametrize("fn", ["observe", "visibility"])
+@pytest.mark.parametrize("kind", ["last_row", "complex", "int", "nan", "not_orthonormal", "shape"])
+def test_T_CD_is_checked_as_a_rigid_transform(camera, fn, kind):
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    T = paper_view(0).clone()
+    if kind == "last_row":
+        T[3] = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=F64)
+    elif kind == "complex":
+        T = T.to(torch.complex128)
+    elif kind == "int":
+        T = T.long()
+    elif kind == "nan":
+        T[0, 0] = float("nan")
+    elif kind == "not_orthonormal":
+        T[:3, :3] *= 1.1
+    else:
+        T = T[None]
+    err = TypeError if kind in ("complex", "int") else ValueError
+    with pytest.raises(err, match="T_CD"):
+        if fn == "observe":
+            observe(h, torch.zeros(2, 20, dtype=F64), T, camera)
+        else:
+            visibility(torch.zeros(2, 16, 3, dtype=F64), T, camera, humanoid=h)
+
+
+def test_wrong_objects_for_humanoid_camera_and_capsules(camera):
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    th = torch.zeros(2, 20, dtype=F64)
+    with pytest.raises(TypeError, match="humanoid must be a Humanoid"):
+        observe("h", th, paper_view(0), camera)
+    with pytest.raises(TypeError, match="camera must be a torchmimesis Camera"):
+        observe(h, th, paper_view(0), "cam")
+    with pytest.raises(TypeError, match="camera must be a torchmimesis Camera"):
+        visibility(torch.zeros(2, 16, 3, dtype=F64), paper_view(0), None, humanoid=h)
+    with pytest.raises(TypeError, match="capsules must be the dict"):
+        visibility(torch.zeros(2, 16, 3, dtype=F64), paper_view(0), camera, capsules={"a": 1})
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        visibility(torch.zeros(2, 16, 3, dtype=F64), paper_view(0), camera, humanoid=h, chunk=0)
+    with pytest.raises(TypeError, match="p_D must be real"):
+        visibility(torch.zeros(2, 16, 3, dtype=torch.complex128), paper_view(0), camera, humanoid=h)
+    caps = body_capsules(h)
+    p = torch.zeros(2, 16, 3, dtype=F64)
+    with pytest.raises(ValueError, match="extra_C"):
+        occluded(p, torch.zeros(3, 1, 3, dtype=F64), caps)
+    with pytest.raises(TypeError, match="p_C must be a float32 or float64"):
+        occluded(p.long(), torch.zeros(2, 1, 3, dtype=F64), caps)
+    with pytest.raises(ValueError, match="margin"):
+        occluded(p, torch.zeros(2, 1, 3, dtype=F64), caps, margin=-1.0)
+
+
+@pytest.mark.parametrize("fn", ["segment_segment_distance", "point_segment_distance"])
+@pytest.mark.parametrize("kind,err", [("complex", TypeError), ("int", TypeError), ("shape", ValueError)])
+def test_distance_helpers_refuse_points_of_the_wrong_kind(fn, kind, err):
+    from torchmimesis import occlusion as occ
+
+    x = torch.zeros(4, 3, dtype=F64)
+    bad = {"complex": x.to(torch.complex128), "int": x.long(), "shape": x[:, :2]}[kind]
+    args = (bad, x, x, x) if fn == "segment_segment_distance" else (bad, x, x)
+    with pytest.raises(err, match=f"{fn}: p"):
+        getattr(occ, fn)(*args)

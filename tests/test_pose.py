@@ -250,3 +250,86 @@ def test_runs_on_device(device):
     Te, info = estimate_pose(uv.to(device), vis.to(device), hum, cam, return_info=True)
     assert Te.device.type == device.type
     assert bool((position_error(Te.cpu(), T) < 1e-6).all())
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _obs0():
+    h, cam = Humanoid.default(), Camera.default()
+    T = pose_to_matrix(torch.tensor(PAPER_VIEWS[0], dtype=torch.float64))
+    p = transform_points(T, h.marker_positions(torch.zeros(4, h.n_joints, dtype=torch.float64)))
+    return h, cam, cam.project(p), torch.ones(4, h.n_markers, dtype=torch.bool)
+
+
+def test_zero_frames_give_an_empty_result_per_frame_and_an_error_per_sequence():
+    h, cam, uv, vis = _obs0()
+    T = estimate_pose(uv[:0], vis[:0], h, cam)
+    assert T.shape == (0, 4, 4)
+    with pytest.raises(ValueError, match=r"reduce='sequence' needs at least one frame \(T >= 1\)"):
+        estimate_pose(uv[:0], vis[:0], h, cam, reduce="sequence")
+    with pytest.raises(ValueError, match="at least one frame"):
+        estimate_pose(uv[None, :0], vis[None, :0], h, cam, reduce="sequence")
+
+
+@pytest.mark.parametrize("reduce", ["frame", "sequence"])
+@pytest.mark.parametrize("kind,err,msg", [
+    ("complex_uv", TypeError, "uv: expected a floating-point tensor"), ("int_uv", TypeError, "uv: expected"),
+    ("int_visible", TypeError, "visible: expected a bool"), ("nan_visible", ValueError, "NaN or inf pixels"),
+    ("float32_uv", TypeError, "dtype"),
+])
+def test_estimate_pose_refuses_observations_of_the_wrong_kind(reduce, kind, err, msg):
+    h, cam, uv, vis = _obs0()
+    if kind == "complex_uv":
+        uv = uv.to(torch.complex128)
+    elif kind == "int_uv":
+        uv = uv.round().long()
+    elif kind == "int_visible":
+        vis = vis.long()
+    elif kind == "nan_visible":
+        uv = uv.clone()
+        uv[1, 2] = float("nan")
+    else:
+        uv = uv.float()
+    with pytest.raises(err, match=msg):
+        estimate_pose(uv, vis, h, cam, reduce=reduce)
+
+
+def test_nan_pixels_are_allowed_where_hidden():
+    h, cam, uv, vis = _obs0()
+    T0 = estimate_pose(uv, vis, h, cam)
+    uv2, vis2 = uv.clone(), vis.clone()
+    uv2[:, 10], vis2[:, 10] = float("nan"), False          # a limb marker, not static
+    torch.testing.assert_close(estimate_pose(uv2, vis2, h, cam), T0, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name,value,err", [
+    ("omega", 2.0, ValueError), ("omega", float("nan"), ValueError), ("omega", True, TypeError),
+    ("sor_tol", -1.0, ValueError), ("max_sweeps", 0, ValueError), ("max_sweeps", 2.5, TypeError),
+    ("lm_iterations", -1, ValueError), ("lm_iterations", 1.0, TypeError), ("return_info", 1, TypeError),
+    ("method", "pnp", ValueError), ("reduce", "time", ValueError), ("on_invalid", "skip", ValueError),
+])
+def test_estimate_pose_refuses_bad_options(name, value, err):
+    h, cam, uv, vis = _obs0()
+    with pytest.raises(err, match=name):
+        estimate_pose(uv, vis, h, cam, **{name: value})
+
+
+@pytest.mark.parametrize("reduce", ["frame", "sequence"])
+def test_too_few_static_markers_says_how_many_were_visible_and_how_many_are_needed(reduce):
+    h, cam, uv, vis = _obs0()
+    vis = vis.clone()
+    vis[:, 2:6] = False                                     # two of the six static markers left
+    with pytest.raises(ValueError) as e:
+        estimate_pose(uv, vis, h, cam, reduce=reduce)
+    msg = str(e.value)
+    assert ("found 2 of the 6 static markers visible; 3 are needed" in msg if reduce == "frame"
+            else "at most 2 of the 6 static markers visible in a frame" in msg and "need at least one frame with three" in msg)
+
+
+def test_reprojection_error_refuses_a_non_rigid_T_CD():
+    h, cam, uv, vis = _obs0()
+    T = pose_to_matrix(torch.tensor(PAPER_VIEWS[0], dtype=torch.float64)).clone()
+    T[3] = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    with pytest.raises(ValueError, match="T_CD: not a rigid transform"):
+        reprojection_error(T, uv, vis, h, cam)
+    with pytest.raises(TypeError, match="T_CD"):
+        reprojection_error(T.to(torch.complex128), uv, vis, h, cam)

@@ -191,3 +191,55 @@ def test_bad_method_and_samples():
         propagate_unscented(polar, m, C, alpha=0.0)
     with pytest.raises(ValueError, match="must map"):
         propagate_linearized(lambda x: x.sum(), m, C)
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _gauss_entries():
+    m, C = torch.zeros(2, 2, dtype=F64), torch.eye(2, dtype=F64).expand(2, 2, 2).clone()
+    return m, C, {
+        "propagate_linearized": lambda m, C: propagate_linearized(polar, m, C),
+        "propagate_monte_carlo": lambda m, C: propagate_monte_carlo(polar, m, C, 10),
+        "propagate_unscented": lambda m, C: propagate_unscented(polar, m, C),
+        "propagate": lambda m, C: pg.propagate(polar, m, C, "jacobian"),
+        "sample_gaussians": lambda m, C: pg.sample_gaussians(m, C, 10),
+        "sigma_points": lambda m, C: pg.sigma_points(m, C),
+    }
+
+
+@pytest.mark.parametrize("entry", ["propagate_linearized", "propagate_monte_carlo", "propagate_unscented", "propagate",
+                                   "sample_gaussians", "sigma_points"])
+@pytest.mark.parametrize("which,kind,err", [
+    ("means", "complex", TypeError), ("means", "int", TypeError), ("means", "list", TypeError),
+    ("means", "nan", ValueError), ("covars", "complex", TypeError), ("covars", "int", TypeError),
+    ("covars", "inf", ValueError), ("covars", "shape", ValueError),
+])
+def test_every_propagator_refuses_gaussians_of_the_wrong_kind(entry, which, kind, err):
+    m, C, entries = _gauss_entries()
+    x = m if which == "means" else C
+    bad = {"complex": lambda: x.to(torch.complex128), "int": x.long, "list": x.tolist,
+           "nan": lambda: torch.full_like(x, float("nan")), "inf": lambda: torch.full_like(x, float("inf")),
+           "shape": lambda: x[..., :1]}[kind]()
+    with pytest.raises(err, match="means|covars"):
+        entries[entry](bad if which == "means" else m, bad if which == "covars" else C)
+
+
+@pytest.mark.parametrize("call,err,msg", [
+    (lambda m, C: pg.psd_sqrt(C.to(torch.complex128)), TypeError, "covars"),
+    (lambda m, C: pg.psd_sqrt(C[..., :1, :]), ValueError, "square"),
+    (lambda m, C: pg.batched_jacobian(polar, m.long()), TypeError, "x"),
+    (lambda m, C: pg.batched_jacobian("f", m), TypeError, "f must be a callable"),
+    (lambda m, C: pg.batched_jacobian(polar, m, chunk_size=0), ValueError, "chunk_size"),
+    (lambda m, C: pg.weighted_moments(m[:, None].to(torch.complex128), m[:, None]), TypeError, "theta"),
+    (lambda m, C: pg.weighted_moments(m[:, None], m[:, None, :0][:, :0]), ValueError, "share G and S"),
+    (lambda m, C: pg.sample_gaussians(m, C, 10, generator=3), TypeError, "generator"),
+    (lambda m, C: pg.sample_gaussians(m, C, 2.5), TypeError, "n_samples"),
+    (lambda m, C: pg.sigma_points(m, C, alpha=float("nan")), ValueError, "alpha"),
+    (lambda m, C: pg.sigma_points(m, C, beta=True), TypeError, "beta"),
+    (lambda m, C: propagate_unscented(polar, m, C, chunk_size=0), ValueError, "chunk_size"),
+    (lambda m, C: propagate_linearized(polar, m, C, chunk_size=1.5), TypeError, "chunk_size"),
+    (lambda m, C: propagate_monte_carlo(polar, m, C, 10.0), TypeError, "n_samples"),
+])
+def test_propagation_helpers_refuse_bad_input(call, err, msg):
+    m, C, _ = _gauss_entries()
+    with pytest.raises(err, match=msg):
+        call(m, C)

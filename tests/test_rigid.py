@@ -210,3 +210,73 @@ def test_position_error_mm_closed_form():
         position_error_mm(a, torch.eye(3, dtype=F64))
     with pytest.raises(TypeError, match="T_est"):
         position_error_mm([0.0], a)
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _rigid_entries():
+    from torchmimesis import rigid as rg
+
+    T = pose_to_matrix(torch.tensor([0.1, 0.2, 1.0, 30.0, -10.0, 5.0], dtype=torch.float64))
+    return {
+        "matrix_to_pose": ("T", lambda x: rg.matrix_to_pose(x)), "check_rigid": ("T", lambda x: rg.check_rigid(x)),
+        "transform_points": ("T", lambda x: rg.transform_points(x, torch.zeros(2, 3, dtype=torch.float64))),
+        "invert_transform": ("T", rg.invert_transform), "yaw_error_deg": ("T_est", lambda x: rg.yaw_error_deg(x, T)),
+        "yaw_error_deg_true": ("T_true", lambda x: rg.yaw_error_deg(T, x)),
+        "position_error": ("T_est", lambda x: rg.position_error(x, T)),
+        "position_error_mm": ("T_true", lambda x: rg.position_error_mm(T, x)),
+    }
+
+
+@pytest.mark.parametrize("entry", sorted(_rigid_entries()))
+@pytest.mark.parametrize("kind", ["complex", "int", "bool", "float16", "list", "shape"])
+def test_every_transform_function_refuses_the_wrong_kind(entry, kind):
+    """Complex, integer, bool, float16, non-tensor or misshapen transforms: TypeError / ValueError
+    naming the argument (never a silent cast, never an internal torch error)."""
+    name, fn = _rigid_entries()[entry]
+    T = torch.eye(4, dtype=torch.float64)
+    bad = {"complex": T.to(torch.complex128), "int": T.long(), "bool": T > 0, "float16": T.half(), "list": T.tolist(),
+           "shape": T[:3]}[kind]
+    err = ValueError if kind == "shape" else TypeError
+    with pytest.raises(err, match=f"^{name}: "):
+        fn(bad)
+
+
+@pytest.mark.parametrize("fn,args", [
+    ("pose_to_matrix", lambda: (torch.zeros(6, dtype=torch.complex128),)),
+    ("make_transform", lambda: (torch.eye(3, dtype=torch.complex128), torch.zeros(3, dtype=torch.float64))),
+    ("make_transform", lambda: (torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.long))),
+    ("nearest_rotation", lambda: (torch.eye(3).long(),)),
+    ("skew", lambda: (torch.zeros(3, dtype=torch.complex64),)),
+])
+def test_builders_refuse_complex_and_integer_input(fn, args):
+    from torchmimesis import rigid as rg
+
+    with pytest.raises(TypeError, match="real floating-point"):
+        getattr(rg, fn)(*args())
+
+
+@pytest.mark.parametrize("which", ["T_est", "T_true"])
+@pytest.mark.parametrize("value", [float("inf"), -float("inf"), float("nan")])
+def test_yaw_error_of_a_non_finite_rotation_is_nan(which, value):
+    """A failed (non-finite) estimate never reads as a finite yaw error."""
+    from torchmimesis.rigid import yaw_error_deg
+
+    T = pose_to_matrix(torch.tensor([0.0, 0.3, 1.0, -45.0, 0.0, 0.0], dtype=torch.float64))
+    bad = T.clone()
+    bad[0, 1] = value
+    err = yaw_error_deg(bad, T) if which == "T_est" else yaw_error_deg(T, bad)
+    assert torch.isnan(err)
+    assert float(yaw_error_deg(T, T)) == 0.0
+
+
+def test_check_rigid_messages_name_the_argument_and_what_was_found():
+    T = torch.eye(4, dtype=torch.float64)
+    T[3] = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"T_CD: not a rigid transform: the last row deviates from \(0, 0, 0, 1\)"):
+        check_rigid(T, "T_CD")
+    T = torch.diag(torch.tensor([2.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"T_CD: not a rigid transform: R\^T R deviates"):
+        check_rigid(T, "T_CD")
+    T = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"T_CD: not a rigid transform: det R = -1"):
+        check_rigid(T, "T_CD")

@@ -164,3 +164,86 @@ def test_pose_helpers_bad_input(camera):
         robust_mean_pose(torch.zeros(0, 4, 4, dtype=F64))
     with pytest.raises(ValueError, match=r"T: expected a \[4, 4\]"):
         mirror_pose(torch.eye(3, dtype=F64))
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+def _seq_entries(h, camera):
+    from torchmimesis.sequence_pose import (PoseEstimator, mirror_hypotheses, planar_pose, refine_pose_with_motion,
+                                            sequence_poses)
+
+    T0 = view()
+    return {
+        "sequence_poses": lambda u, v: sequence_poses([u], [v], h, camera),
+        "planar_pose": lambda u, v: planar_pose(u, v, h, camera),
+        "refine_pose_with_motion": lambda u, v: refine_pose_with_motion(T0, u, v, None, h, camera),
+        "mirror_hypotheses": lambda u, v: mirror_hypotheses([T0], [u], [v], h, camera),
+        "PoseEstimator": lambda u, v: PoseEstimator(h, camera)(u, v),
+    }
+
+
+@pytest.mark.parametrize("entry", ["sequence_poses", "planar_pose", "refine_pose_with_motion", "mirror_hypotheses",
+                                   "PoseEstimator"])
+@pytest.mark.parametrize("kind,err,msg", [
+    ("complex", TypeError, "uv.*real"), ("int", TypeError, "uv.*float32 or float64"),
+    ("int_visible", TypeError, "visible.*bool"), ("no_frames", ValueError, "at least one frame"),
+    ("nan_visible", ValueError, "finite"), ("shape", ValueError, "shape"),
+])
+def test_every_pose_helper_refuses_observations_of_the_wrong_kind(camera, entry, kind, err, msg):
+    from torchmimesis.kinematics import Humanoid
+
+    h = Humanoid.default()
+    uv, vis = torch.full((4, 16, 2), 300.0, dtype=F64), torch.ones(4, 16, dtype=torch.bool)
+    if kind == "complex":
+        uv = uv.to(torch.complex128)
+    elif kind == "int":
+        uv = uv.long()
+    elif kind == "int_visible":
+        vis = vis.long()
+    elif kind == "no_frames":
+        uv, vis = uv[:0], vis[:0]
+    elif kind == "nan_visible":
+        uv[0, 0, 0] = float("nan")
+    else:
+        uv, vis = uv[:, :15], vis[:, :15]
+    with pytest.raises(err, match=msg):
+        _seq_entries(h, camera)[entry](uv, vis)
+
+
+def test_pose_helpers_refuse_bad_options_and_poses(camera):
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.sequence_pose import (PoseEstimator, mirror_hypotheses, mirror_pose, refine_pose_with_motion,
+                                            robust_mean_pose, sequence_poses)
+
+    h = Humanoid.default()
+    uv, vis = torch.full((4, 16, 2), 300.0, dtype=F64), torch.ones(4, 16, dtype=torch.bool)
+    T = view()
+    bad_T = T.clone()
+    bad_T[3] = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=F64)
+    with pytest.raises(ValueError, match="T: not a rigid transform"):
+        mirror_pose(bad_T)
+    with pytest.raises(TypeError, match="T"):
+        mirror_pose(T.to(torch.complex128))
+    with pytest.raises(ValueError, match="Ts: not a rigid transform"):
+        robust_mean_pose(bad_T[None])
+    with pytest.raises(ValueError, match="T0: not a rigid transform"):
+        refine_pose_with_motion(bad_T, uv, vis, None, h, camera)
+    with pytest.raises(ValueError, match=r"theta must have shape \[4, 20\]"):
+        refine_pose_with_motion(T, uv, vis, torch.zeros(3, 20, dtype=F64), h, camera)
+    with pytest.raises(TypeError, match="theta"):
+        refine_pose_with_motion(T, uv, vis, torch.zeros(4, 20, dtype=torch.complex128), h, camera)
+    for name, value, err in (("noise_px", -1.0, ValueError), ("limb_sigma_m", 0.0, ValueError),
+                             ("iterations", 1.5, TypeError), ("return_rms", 1, TypeError)):
+        with pytest.raises(err, match=name):
+            refine_pose_with_motion(T, uv, vis, None, h, camera, **{name: value})
+    with pytest.raises(TypeError, match="poses must be a list"):
+        mirror_hypotheses(T, [uv], [vis], h, camera)
+    with pytest.raises(TypeError, match="noise_px"):
+        mirror_hypotheses([T], [uv], [vis], h, camera, noise_px="1")
+    with pytest.raises(TypeError, match="uv and visible must be lists"):
+        sequence_poses(uv, vis, h, camera)
+    with pytest.raises(TypeError, match="dtype"):
+        sequence_poses([uv], [vis], h, camera, dtype=torch.int64)
+    with pytest.raises(ValueError, match="method"):
+        PoseEstimator(h, camera, method="pnp")
+    with pytest.raises(TypeError, match="dtype"):
+        PoseEstimator(h, camera, dtype=torch.float16)

@@ -193,3 +193,69 @@ def test_view_model_bad_input(small_setup):
         noise_for_strategy("III", 1.0, mim.camera)
     # the ray and eq-8 noise is the pixel noise over the focal length in pixels (180 px here)
     assert noise_for_strategy("ray", 1.8, mim.camera) == pytest.approx(0.01)
+
+
+# ----------------------------------------------------------------------------- classes of bad input
+@pytest.mark.parametrize("name,value,err", [
+    ("noise_px", 0.0, ValueError), ("noise_px", float("nan"), ValueError), ("noise_px", True, TypeError),
+    ("cache_size", 0, ValueError), ("cache_size", 1.5, TypeError), ("cache_resolution", (0.0, 1.0), ValueError),
+    ("cache_resolution", (1e-300, 1.0), ValueError), ("cache_resolution", 1.0, TypeError),
+    ("visibility_resolution", (1.0, 720.0), ValueError), ("visibility_samples", 0, ValueError),
+    ("visibility_evidence", 1, TypeError), ("seed", -1, ValueError), ("seed", 0.5, TypeError),
+    ("missing", "zero", ValueError), ("conversion", "exact", ValueError), ("n_particles", 0, ValueError),
+])
+def test_view_cache_refuses_bad_options(small_setup, name, value, err):
+    from torchmimesis.view import ViewCache
+
+    mim = small_setup["mim"]
+    kw = dict(noise_px=1.0)
+    kw[name] = value
+    with pytest.raises(err, match=name):
+        ViewCache(mim.cartesian, mim.humanoid, mim.camera, **kw)
+
+
+@pytest.mark.parametrize("entry", ["key", "get", "visibility_model", "compute_visibility_model", "check_view"])
+@pytest.mark.parametrize("kind,err", [("last_row", ValueError), ("complex", TypeError), ("int", TypeError),
+                                      ("nan", ValueError), ("list", TypeError), ("batched", ValueError)])
+def test_view_keys_refuse_a_T_CD_that_is_not_rigid(small_setup, entry, kind, err):
+    """The view cache's keys round the pose of T_CD: a non-rigid, complex, integer or NaN T_CD
+    is refused before it could become a key (never cast, never an overflow)."""
+    from torchmimesis.view import check_view
+
+    views = small_setup["mim"].views
+    T = paper_view(0)
+    T = {"last_row": lambda: torch.cat([T[:3], torch.tensor([[1.0, 2.0, 3.0, 4.0]], dtype=F64)]),
+         "complex": lambda: T.to(torch.complex128), "int": T.long, "nan": lambda: torch.full_like(T, float("nan")),
+         "list": T.tolist, "batched": lambda: T[None]}[kind]()
+    call = {"key": views.key, "get": lambda t: views.get(t, "I"), "visibility_model": views.visibility_model,
+            "compute_visibility_model": views.compute_visibility_model, "check_view": check_view}[entry]
+    with pytest.raises(err, match="T_CD|T_view"):
+        call(T)
+
+
+@pytest.mark.parametrize("kind,err,msg", [
+    ("complex_uv", TypeError, "uv must be real"), ("int_uv", TypeError, "uv must be a float32 or float64"),
+    ("int_visible", TypeError, "visible must be a bool"), ("shape", ValueError, r"uv must have shape \[\.\.\., K, 2\]"),
+])
+def test_observation_features_refuse_the_wrong_kind(small_setup, kind, err, msg):
+    from torchmimesis.view import observation_features
+
+    cam = small_setup["camera"]
+    uv, vis = torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 16, dtype=torch.bool)
+    uv, vis = {"complex_uv": (uv.to(torch.complex128), vis), "int_uv": (uv.long(), vis), "int_visible": (uv, vis.long()),
+               "shape": (uv[..., :1], vis)}[kind]
+    for strategy in ("I", "II", "ray"):
+        with pytest.raises(err, match=msg):
+            observation_features(uv, vis, strategy, cam)
+    with pytest.raises(TypeError, match="dtype"):
+        observation_features(torch.zeros(3, 16, 2, dtype=F64), torch.ones(3, 16, dtype=torch.bool), "I", cam,
+                             dtype=torch.int64)
+
+
+def test_noise_for_strategy_refuses_bad_noise(small_setup):
+    from torchmimesis.view import noise_for_strategy
+
+    cam = small_setup["camera"]
+    for bad, err in ((-1.0, ValueError), (float("nan"), ValueError), ("1", TypeError), (True, TypeError)):
+        with pytest.raises(err, match="noise_px"):
+            noise_for_strategy("ray", bad, cam)

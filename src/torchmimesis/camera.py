@@ -172,6 +172,10 @@ class Camera:
                  device="cpu"):
         dtype = dtype if dtype is not None else torch.float64
         check_float_dtype(dtype)
+        try:
+            device = torch.empty(0, device=device).device
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device: cannot use {device!r} ({exc})") from None
 
         def tens(v, n, name):
             if isinstance(v, torch.Tensor):
@@ -181,6 +185,8 @@ class Camera:
                     kind = np.asarray(v).dtype.kind
                 except (TypeError, ValueError):
                     kind = "O"
+                if isinstance(v, (list, tuple)) and any(isinstance(e, (bool, np.bool_)) for e in v):
+                    kind = "b"      # NumPy would read (5e-6, True) as two floats
             if kind not in "fiu":    # bool, complex, strings and objects are refused
                 raise TypeError(f"{name}: expected {'2 real numbers' if n == 2 else 'a real number'}, got {v!r}")
             t = torch.as_tensor(v, dtype=dtype, device=device)
@@ -323,8 +329,12 @@ class Camera:
         return ray[..., :2] / self.pixel_size + self.center
 
     def distort_pixels(self, uv_ideal: torch.Tensor, check: bool = True) -> torch.Tensor:
-        """Inverse of `undistort_pixels`: ideal pinhole pixels [..., 2] -> distorted pixels."""
+        """Inverse of `undistort_pixels`: ideal pinhole pixels [..., 2] -> distorted pixels (with
+        ``check``, NaN / inf pixels and pixels outside the projectable disc raise ValueError)."""
         self._check(uv_ideal, 2, "uv_ideal")
+        if check and not bool(torch.isfinite(uv_ideal).all()):
+            raise ValueError(f"uv_ideal: {int((~torch.isfinite(uv_ideal)).sum())} NaN or inf value(s); need finite "
+                             "pixels (or check=False for NaN where they cannot be distorted)")
         d = (uv_ideal - self.center) * self.pixel_size
         p = torch.cat([d, torch.broadcast_to(self.focal, d.shape[:-1])[..., None]], -1)
         return project_points(p, self.focal, self.pixel_size, self.center, self.kappa, check)

@@ -425,8 +425,7 @@ def symbols_transform(symbols, T_CD):
                    "transform maps {D} marker-space symbols; convert joint-space symbols with "
                    "to_cartesian(humanoid) first")
     means = symbols.means
-    if not isinstance(T_CD, Tensor):
-        T_CD = torch.as_tensor(T_CD, dtype=means.dtype, device=means.device)
+    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
     # a view's T_CD may come from a float32 pose or a file: 1e-5 (float64) / 1e-3 tolerance
     T = check_rigid(T_CD, "T_CD", dtype=means.dtype, device=means.device, batched=False,
                     atol=1e-5 if means.dtype == torch.float64 else 1e-3)

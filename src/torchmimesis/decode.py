@@ -23,7 +23,11 @@ from .checks import check_bool_tensor, check_float_tensor, check_lengths, check_
 from .gaussian import condition_gaussian, wrap_angle
 from .inference import viterbi
 
-__all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder"]
+__all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder",
+           "MAX_SMOOTHING"]
+
+#: The largest temporal smoothing std (frames): the kernel has ``6 sigma + 1`` taps.
+MAX_SMOOTHING = 1e4
 
 
 def _check_tensor(t, name: str, ndim: int, shape: str) -> None:
@@ -45,7 +49,7 @@ def gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
     unchanged)."""
     _check_tensor(x, "x", 3, "[B, T, J]")
     lengths = check_lengths(lengths, x.shape[0], x.shape[1], device=x.device)
-    sigma = check_number(sigma, "sigma", low=0.0)
+    sigma = check_number(sigma, "sigma", low=0.0, high=MAX_SMOOTHING)
     if sigma <= 0:
         return x
     B, T, J = x.shape
@@ -188,7 +192,7 @@ class Decoder(nn.Module):
         self.register_buffer("log_pi", log_pi)
         self.register_buffer("log_A", log_A)
         self.register_buffer("joint_state_means", joint_state_means)
-        self.smoothing = check_number(smoothing, "smoothing", low=0.0)
+        self.smoothing = check_number(smoothing, "smoothing", low=0.0, high=MAX_SMOOTHING)
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor, loglik: Tensor):
         v = self.view

@@ -28,14 +28,19 @@ import torch
 from torch import Tensor
 
 from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_lengths, check_number
-from .decode import Decoder, state_means
+from .decode import MAX_SMOOTHING, Decoder, state_means
 from .inference import log_likelihood
+from .occlusion import check_camera, check_humanoid
 from .rigid import check_rigid
 from .sequence_pose import mirror_hypotheses, sequence_poses
 from .view import (RESOLUTION_RANGE, STRATEGIES, ViewCache, ViewModel, _resolution, check_strategy,
                    observation_features)
 
-__all__ = ["Mimesis", "MimesisConfig", "Imitation", "STRATEGIES", "MAX_SAMPLES", "RESOLUTION_RANGE"]
+__all__ = ["Mimesis", "MimesisConfig", "Imitation", "STRATEGIES", "MAX_SAMPLES", "MAX_NOISE_PX", "MAX_SMOOTHING",
+           "RESOLUTION_RANGE"]
+
+#: The largest ``noise_px`` and ``min_noise_px`` (pixels; a std far beyond any image's size).
+MAX_NOISE_PX = 1e4
 
 #: The largest ``n_particles`` and ``visibility_samples`` (samples per Gaussian; beyond this the
 #: conversion's memory, not its accuracy, is what grows).
@@ -51,14 +56,14 @@ class MimesisConfig:
 
     Attributes:
         strategy: default strategy: "I", "II" or "ray".
-        noise_px: pixel noise std of the observations (finite, >= 0; 0 for noiseless
+        noise_px: pixel noise std of the observations (0 to ``MAX_NOISE_PX``; 0 for noiseless
             observations); scoring assumes at least ``min_noise_px`` so every emission is a proper
             density (in spherical and ray space it is converted to radians by the focal length).
         conversion: the joint-to-Cartesian conversion: "jacobian" (eq 9-11), "monte_carlo"
             (eq 12-14) or "unscented". After "monte_carlo" / "unscented" each view projects the
             cached particles / sigma points (no forward kinematics per view).
         n_particles: particles per Gaussian of a Monte Carlo conversion (1 to ``MAX_SAMPLES``).
-        smoothing: std (frames, finite, >= 0) of the temporal smoothing of the conditioned
+        smoothing: std (frames, 0 to ``MAX_SMOOTHING``) of the temporal smoothing of the conditioned
             generation (0: off).
         pose_method: "planar" (the static markers' pixels averaged over the sequence, a
             homography and Gauss-Newton; ``estimate_pose`` where fewer than four static markers
@@ -68,7 +73,8 @@ class MimesisConfig:
         cache_size: number of views (and visibility models) kept (an int >= 1).
         cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this
             (each in ``RESOLUTION_RANGE``, degrees at most 360).
-        min_noise_px: the smallest pixel noise std assumed when scoring (finite, > 0).
+        min_noise_px: the smallest pixel noise std assumed when scoring (> 0, at most
+            ``MAX_NOISE_PX``).
         pose_hypotheses: also try the mirrored solution of the planar pose ambiguity where it
             reprojects the static markers about as well, and keep the pose under which the best
             symbol explains the observation better.
@@ -111,9 +117,9 @@ class MimesisConfig:
         check_choice(self.conversion, "conversion", ("jacobian", "monte_carlo", "unscented"))
         check_choice(self.pose_method, "pose_method", ("planar", "refined", "paper"))
         check_choice(self.missing, "missing", ("marginal", "paper"))
-        check_number(self.noise_px, "noise_px", low=0.0)
-        check_number(self.smoothing, "smoothing", low=0.0)
-        check_number(self.min_noise_px, "min_noise_px", low=0.0, low_open=True)
+        check_number(self.noise_px, "noise_px", low=0.0, high=MAX_NOISE_PX)
+        check_number(self.smoothing, "smoothing", low=0.0, high=MAX_SMOOTHING)
+        check_number(self.min_noise_px, "min_noise_px", low=0.0, high=MAX_NOISE_PX, low_open=True)
         for name, low, high in (("n_particles", 1, MAX_SAMPLES), ("cache_size", 1, None),
                                 ("visibility_samples", 1, MAX_SAMPLES), ("mirror_screen_stride", 0, None),
                                 ("seed", 0, 2 ** 63 - 1)):
@@ -316,10 +322,8 @@ class Mimesis:
             raise TypeError(f"config must be a MimesisConfig, got {type(config).__name__}")
         elif options:
             config = dataclasses.replace(config, **options)
-        from .camera import Camera
-
-        if not isinstance(camera, Camera):
-            raise TypeError(f"camera must be a torchmimesis Camera, got {type(camera).__name__}")
+        check_camera(camera)
+        check_humanoid(humanoid)
         self.config = config
         self.humanoid = humanoid
         self.camera = camera

@@ -26,12 +26,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .checks import check_bool_tensor, check_float_tensor, check_int, check_number
+from .checks import check_bool_tensor, check_finite, check_float_tensor, check_int, check_number
 from .rigid import check_rigid, transform_points
 
 __all__ = [
     "observe",
     "visibility",
+    "check_humanoid",
+    "check_camera",
     "visibility_log_probs",
     "body_capsules",
     "occluded",
@@ -71,6 +73,24 @@ HEAD_ABOVE_SHOULDERS = 0.22
 SIGHT_MARGIN = 0.02
 #: A sight line must pass this much (m) inside a capsule to count as blocked.
 OCCLUSION_TOL = 1e-3
+
+
+def check_humanoid(humanoid, name: str = "humanoid") -> None:
+    """``humanoid`` is a demonstrator model: a :class:`~torchmimesis.kinematics.Humanoid` or any
+    object with its marker interface (TypeError naming ``name`` otherwise)."""
+    need = ("n_joints", "n_markers", "marker_names", "static_marker_indices", "marker_positions",
+            "static_marker_positions")
+    missing = [a for a in need if not hasattr(humanoid, a)]
+    if missing:
+        raise TypeError(f"{name} must be a Humanoid (lacks {', '.join(missing)}), got {type(humanoid).__name__}")
+
+
+def check_camera(camera, name: str = "camera") -> None:
+    """``camera`` is a :class:`~torchmimesis.camera.Camera` (TypeError naming ``name`` otherwise)."""
+    from .camera import Camera
+
+    if not isinstance(camera, Camera):
+        raise TypeError(f"{name} must be a torchmimesis Camera, got {type(camera).__name__}")
 
 
 def _check_points(x, name: str, fn: str) -> Tensor:
@@ -384,6 +404,7 @@ def visibility(p_D: Tensor, T_CD: Tensor, camera, capsules: dict | None = None, 
     Returns:
         bool ``[P, K]``: True where marker k of configuration p is in view and not occluded.
     """
+    check_camera(camera)
     check_float_tensor(p_D, "p_D", ndim=3, shape="[P, K, 3]")
     if p_D.shape[-1] != 3:
         raise ValueError(f"p_D must be a [P, K, 3] tensor, got {list(p_D.shape)}")
@@ -457,10 +478,13 @@ def observe(humanoid, joint_angles: Tensor, T_CD: Tensor, camera, noise_px: floa
         ValueError: wrong shapes, NaN/inf joint angles, T_CD not a finite proper rigid
             transform, noise_px negative or not finite.
     """
+    check_humanoid(humanoid)
+    check_camera(camera)
     J = humanoid.n_joints
-    check_float_tensor(joint_angles, "joint_angles", ndim=2, shape=f"[T, {J}]", finite=True)
+    check_float_tensor(joint_angles, "joint_angles", ndim=2, shape=f"[T, {J}]")
     if joint_angles.shape[-1] != J:
         raise ValueError(f"joint_angles must have shape [T, {J}], got {list(joint_angles.shape)}")
+    check_finite(joint_angles, "joint_angles")
     check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
     check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
     noise_px = check_number(noise_px, "noise_px", low=0.0)

@@ -66,8 +66,8 @@ PAPER_VIEWS = ((0.0, 0.3, 1.0, -45.0, 0.0, 0.0),
 def _check_tensor(x, name, shape_tail):
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name}: expected a real floating-point tensor, got dtype {x.dtype}")
+    if x.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{name}: expected a real floating-point tensor (float32 or float64), got dtype {x.dtype}")
     n = len(shape_tail)
     if x.ndim < n or tuple(x.shape[x.ndim - n:]) != tuple(shape_tail):
         want = ", ".join(["..."] + [str(s) for s in shape_tail])
@@ -245,11 +245,14 @@ def yaw_error_deg(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
     demonstrator's horizontal plane, between his true forward axis x_D and the estimated forward
     axis projected onto that plane, i.e. |atan2(Q[1, 0], Q[0, 0])| with Q = R_true^T R_est.
     For a pure difference in alpha (same beta, gamma) it is |alpha_est - alpha_true| wrapped.
+    NaN where either rotation holds a NaN or inf (a failed estimate is never a finite error).
     """
     _check_tensor(T_est, "T_est", (4, 4))
     _check_tensor(T_true, "T_true", (4, 4))
     Q = T_true[..., :3, :3].transpose(-1, -2) @ T_est[..., :3, :3]
-    return torch.rad2deg(torch.atan2(Q[..., 1, 0], Q[..., 0, 0]).abs())
+    err = torch.rad2deg(torch.atan2(Q[..., 1, 0], Q[..., 0, 0]).abs())
+    ok = torch.isfinite(T_est[..., :3, :3]).flatten(-2).all(-1) & torch.isfinite(T_true[..., :3, :3]).flatten(-2).all(-1)
+    return torch.where(ok, err, torch.full_like(err, float("nan")))
 
 
 def position_error(T_est: torch.Tensor, T_true: torch.Tensor) -> torch.Tensor:
