@@ -277,8 +277,9 @@ def test_observe_projects_visible_markers(body, pose, seed, T, noise):
 
 # ------------------------------------------------------------------------------ estimate_pose
 
-front_poses = st.tuples(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.floats(2.0, 6.0), st.floats(-75, 75),
-                        st.floats(-10, 10), st.floats(-10, 10))
+# yaw 0 is the profile view (the static markers lie in the body's plane): keep at least 20 degrees from it
+front_poses = st.tuples(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.floats(2.0, 6.0),
+                        st.one_of(st.floats(20, 160), st.floats(-160, -20)), st.floats(-10, 10), st.floats(-10, 10))
 
 
 @settings(max_examples=25, **SETTINGS)
