@@ -1,4 +1,5 @@
-"""The torchmimesis command line: simulate (the paper's Table I), train, recognize, render, export.
+"""The torchmimesis command line: simulate (the paper's Table I), train, recognize, render, export,
+space.
 
 One module per subcommand; each defines ``add_parser(subparsers)`` and ``run(args)``, and ``run``
 imports the library only when it runs, so ``--help`` stays fast.
@@ -20,7 +21,7 @@ DESCRIPTION = ("HMM proto-symbol mimesis from one monocular camera: recognize a 
                "--device, --json and --debug; 'torchmimesis COMMAND --help' describes each. Exit status: "
                "0 success, 1 the run completed but something it was asked to produce failed, 2 an error "
                "in the arguments, files or device (one line on stderr naming it), 3 an internal error, "
-               "130 interrupted.")
+               "130 interrupted, 141 stdout closed early.")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,8 +41,8 @@ def main(argv=None) -> int:
     or file and what was expected; the exit status is 2 for an error in the arguments, the
     files or the device (as argparse does for its own), 3 for an internal error, 130 when
     interrupted, 141 when stdout is closed early (``| head``), 1 when a command completed but
-    a target failed. ``--debug`` (before or after the subcommand) prints the traceback first. The messages are made in one place,
-    :func:`torchmimesis.cli.common.error_message`.
+    a target failed. ``--debug`` (before or after the subcommand) prints the traceback first.
+    The messages are made in one place, :func:`torchmimesis.cli.common.error_message`.
     """
     args = build_parser().parse_args(argv)
     prog = f"torchmimesis {args.command}"
