@@ -869,6 +869,26 @@ for v in (1, 0, -1, True, 2.5):
 reject("export.example_inputs-module-bogus", lambda c: tm_export.example_inputs("m"), "module")
 
 
+# --- another device ("meta": no data, so any use of it in the math fails): where the inputs must
+# be on the model's device, the mismatch is named
+META = lambda v: v.to("meta")  # noqa: E731
+reject("ProtoSymbols.log_likelihood-x-device", lambda c: c.syms.log_likelihood(META(c.x)), r"\bx\b.*(device|meta)")
+reject("ProtoSymbols.log_likelihood-mask-device",
+       lambda c: c.syms.log_likelihood(c.x, mask=META(torch.ones_like(c.x, dtype=torch.bool))), r"mask.*(device|meta)")
+reject("Camera.project-p-device", lambda c: c.cam.project(META(c.p_C)), r"\bp\b.*(device|meta)")
+reject("Camera.backproject-uv-device", lambda c: c.cam.backproject(META(c.uv_ok)), r"uv.*(device|meta)")
+reject("estimate_pose-uv-device", lambda c: estimate_pose(META(c.uv), META(c.vis), c.h, c.cam), r"uv|device")
+reject("gmm_log_prob-x-device", lambda c: gmm_log_prob(META(S(c).x), S(c).weights, S(c).means, S(c).covars), r"\bx\b|device")
+reject("check_rigid-device", lambda c: check_rigid(c.T_CD, device="meta"), r"\bT\b.*(device|meta)")
+
+# --- names
+reject("ProtoSymbols-names-empty-string", lambda c: _with(c, names=["", "b"]), "names")
+reject("ProtoSymbols-names-none", lambda c: _with(c, names=None), "names")
+reject("ProtoSymbols.fit-dataset-empty-name", lambda c: _fit(c, {"": c.ds["squat"], "b": c.ds["punch"]}), "dataset")
+reject("ProtoSymbols.fit-dataset-int-name", lambda c: _fit(c, {1: c.ds["squat"], "b": c.ds["punch"]}), "dataset")
+reject("ProtoSymbols.index-unknown", lambda c: c.syms.index("bogus"), r"symbol|bogus")
+
+
 @pytest.mark.parametrize("call, match, check", CASES)
 def test_rejects(c, call, match, check):
     """The call raises ValueError or TypeError and the message names the argument (or, for a
@@ -1288,6 +1308,50 @@ def test_imitate_given_pose_equals_estimated(c):
     b = c.mim.imitate(c.uv, c.vis)
     assert a.label == b.label
     assert torch.isfinite(a.joint_angles).all()
+
+
+def test_strided_inputs_equal_contiguous(c):
+    """Non-contiguous views (a transposed copy, a stepped slice, an expanded tensor) give the
+    values of their contiguous copies."""
+    xt = c.x.transpose(1, 2).contiguous().transpose(1, 2)
+    assert not xt.is_contiguous()
+    torch.testing.assert_close(c.syms.log_likelihood(xt), c.syms.log_likelihood(c.x))
+    x2 = torch.cat([c.x, c.x], 1)[:, ::2]
+    torch.testing.assert_close(c.syms.log_likelihood(x2), c.syms.log_likelihood(x2.contiguous()))
+    pe = c.p_C[:1].expand(4, -1, -1)
+    torch.testing.assert_close(c.cam.project(pe), c.cam.project(pe.contiguous()))
+    uv = c.uv.transpose(0, 1).contiguous().transpose(0, 1)
+    torch.testing.assert_close(estimate_pose(uv, c.vis, c.h, c.cam), estimate_pose(c.uv, c.vis, c.h, c.cam))
+
+
+def test_requires_grad_inputs(c):
+    """Inputs that require grad give the same values and finite gradients."""
+    x = c.x.clone().requires_grad_()
+    ll = c.syms.log_likelihood(x)
+    torch.testing.assert_close(ll.detach(), c.syms.log_likelihood(c.x))
+    ll.sum().backward()
+    assert torch.isfinite(x.grad).all()
+    p = c.p_C.clone().requires_grad_()
+    c.cam.project(p).sum().backward()
+    assert torch.isfinite(p.grad).all()
+
+
+def test_numpy_scalar_options_are_numbers(c):
+    """NumPy integers and floats are accepted as options, as the equal Python numbers."""
+    a = _fit(c, n_states=np.int64(3), n_mix=np.int32(1), n_iter=np.int64(2), reg_covar=np.float64(1e-3))
+    b = _fit(c, n_states=3, n_mix=1, n_iter=2, reg_covar=1e-3)
+    _close(a, b)
+    m = Mimesis(c.syms, c.h, c.cam, noise_px=np.float32(1.0), cache_size=np.int64(8))
+    assert m.imitate(c.uv, c.vis).label == c.mim.imitate(c.uv, c.vis).label
+    T1 = estimate_pose(c.uv, c.vis, c.h, c.cam, lm_iterations=np.int64(50))
+    torch.testing.assert_close(T1, estimate_pose(c.uv, c.vis, c.h, c.cam))
+
+
+def test_in_view_of_nan_is_false(c):
+    """A NaN point or pixel is not in view (the predicates never call NaN visible)."""
+    p = _nan(c.p_C)
+    assert not bool(c.cam.in_view(p)[0, 0])
+    assert not bool(c.cam.pixel_in_image(_nan(c.uv_ok))[0])
 
 
 # ------------------------------------------------------------------------------ the command line
