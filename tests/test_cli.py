@@ -210,12 +210,58 @@ def test_load_dataset_bad_input(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="data"):
         load_dataset(str(tmp_path / "nowhere"))
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(NotADirectoryError, match="data: .* is a file, expected a motion folder"):
+        load_dataset(str(tmp_path / "afile"))
+    for bad, exc in (("", ValueError), (3, ValueError)):
+        with pytest.raises(exc, match="data"):
+            load_dataset(bad)
+    with pytest.raises(ValueError, match="max_patterns"):
+        load_dataset(None, max_patterns=0)
     with pytest.raises(ValueError, match="motions"):
         load_dataset(None, motions=["fly"])
     with pytest.raises(ValueError, match="views"):
         parse_views("random:0", None, None, seed=0)
     with pytest.raises(ValueError, match="views"):
         parse_views("sideways", None, None, seed=0)
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"train_fraction": 0.0}, ValueError, "train_fraction"), ({"train_fraction": 1.5}, ValueError, "train_fraction"),
+    ({"train_fraction": float("nan")}, ValueError, "train_fraction"), ({"seed": -1}, ValueError, "seed"),
+    ({"seed": 1.5}, TypeError, "seed"),
+])
+def test_split_dataset_bad_input(kwargs, exc, match):
+    import torch
+
+    from torchmimesis.simulate import split_dataset
+
+    with pytest.raises(exc, match=match):
+        split_dataset({"a": [torch.zeros(3, 20)] * 3}, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"n_states": 0}, ValueError, "n_states"), ({"n_mix": 1.5}, TypeError, "n_mix"), ({"n_iter": -1}, ValueError, "n_iter"),
+    ({"train": {"a": []}}, ValueError, "train"), ({"train": {}}, ValueError, "train"),
+])
+def test_train_symbols_bad_input(kwargs, exc, match):
+    import torch
+
+    from torchmimesis.simulate import train_symbols
+
+    train = kwargs.pop("train", {"a": [torch.zeros(5, 20)]})
+    with pytest.raises(exc, match=match):
+        train_symbols(train, progress=False, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"strategies": ("I", "IV")}, "strategies"), ({"strategies": ()}, "strategies"),
+                                           ({"noise_px": -1.0}, "noise_px"), ({"smoothing": float("nan")}, "smoothing"),
+                                           ({"seed": -3}, "seed")])
+def test_run_simulation_bad_input_before_any_work(kwargs, match):
+    from torchmimesis.simulate import run_simulation
+
+    with pytest.raises(ValueError, match=match):
+        run_simulation(data="/nonexistent/folder", progress=False, **kwargs)
 
 
 # ---------------------------------------------------------------- train / recognize / export

@@ -101,6 +101,8 @@ def load_dataset(data: str | None, seed: int = 0, max_patterns: int | None = Non
 
         ds = synthetic_motions(seed=seed)
     else:
+        if Path(data).exists() and not Path(data).is_dir():
+            raise NotADirectoryError(f"data: {str(data)!r} is a file, expected a motion folder of .beh files")
         if not Path(data).is_dir():
             raise FileNotFoundError(f"data: motion folder {str(data)!r} not found")
         ds = _data.load_motion_dir(data)
