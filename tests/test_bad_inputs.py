@@ -1584,3 +1584,37 @@ def test_label_file_names_are_sanitised(tmp_path, label):
     name = safe_file_name(label)
     assert name and "/" not in name and "\\" not in name and "\x00" not in name and not name.startswith(".")
     assert (tmp_path / (name + ".png")).resolve().parent == tmp_path.resolve()
+
+
+def test_cli_render_labels_stay_inside_out(c, tmp_path, capsys, monkeypatch):
+    """Labels such as 'kick/../../x' become file names inside --out: nothing is written elsewhere."""
+    for i, lab in enumerate(["kick/../../x", "../up", "a b"]):
+        _write_beh(tmp_path / "data" / f"m{i}" / f"m{i}.beh", c.ds["squat"][0][:6], label=lab)
+    before = _tree(tmp_path)
+    rc, out, err = _cli(["render", "--data", "data", "--out", "out", "--frames", "2"], capsys, tmp_path, monkeypatch)
+    assert rc == 0, err
+    new = _tree(tmp_path) - before
+    assert new and all(p == "out" or p.startswith("out/") for p in new), new
+    assert len([p for p in new if p.endswith(".png")]) == 3
+
+
+@pytest.mark.parametrize("command", ["export-json", "export-npz", "recognize-out", "train"])
+def test_cli_interrupt_leaves_nothing(c, tmp_path, capsys, monkeypatch, command):
+    """Ctrl-C while a file is being written: exit status 130, one line, no file left behind."""
+    import torchmimesis.files as files
+
+    _cli_files(c, tmp_path)
+    before = _tree(tmp_path)
+
+    def interrupted(fd):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(files.os, "fsync", interrupted)
+    argv = {"export-json": ["export", "good.safetensors", "x.json"],
+            "export-npz": ["export", "good.safetensors", "x.npz"],
+            "recognize-out": ["recognize", "good.safetensors", "obs.npz", "--out", "r.npz"],
+            "train": ["train", *T_SMALL, "--data", "twobeh", "--out", "t.safetensors"]}[command]
+    rc, out, err = _cli(argv, capsys, tmp_path, monkeypatch)
+    assert rc == 130, err
+    assert "Traceback" not in err and len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
+    assert _tree(tmp_path) == before, _tree(tmp_path) ^ before

@@ -573,3 +573,24 @@ def test_cli_any_input_file_is_one_line(cli_dir, capsys, blob, suffix, command):
         assert rc == 2, (rc, cap.err)
         assert len(lines) == 1 and name in lines[0], cap.err
         assert sorted(p.name for p in d.iterdir()) == before
+
+
+# ------------------------------------------------------------------------------ sampling
+
+@settings(max_examples=15, **SETTINGS)
+@given(seed=st.integers(0, 2 ** 31 - 1), D=st.integers(1, 3))
+def test_sample_has_the_model_moments(seed, D):
+    """Frames sampled from a one-state, one-component symbol have its mean and covariance
+    (within five standard errors): sampling adds no jitter of its own."""
+    rng = np.random.default_rng(seed)
+    s = _random_symbols(rng, 1, 1, 1, D)
+    n = 4000
+    y, states = s.sample(0, n, generator=torch.Generator().manual_seed(seed))
+    assert y.shape == (n, D) and (states == 0).all()
+    mu, cov = s.means[0, 0, 0].numpy(), s.covars[0, 0, 0].numpy()
+    y = y.numpy()
+    sd = np.sqrt(np.diag(cov))
+    np.testing.assert_array_less(np.abs(y.mean(0) - mu), 5 * sd / math.sqrt(n))
+    emp = np.cov(y.T).reshape(D, D)
+    se = np.sqrt((cov ** 2 + np.outer(np.diag(cov), np.diag(cov))) / n)  # of a Wishart entry
+    np.testing.assert_array_less(np.abs(emp - cov), 5 * se + 1e-12)
