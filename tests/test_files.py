@@ -240,3 +240,10 @@ def test_safe_file_names_are_distinct():
     assert len({n.lower() for n in names.values()}) == 4
     assert all(n.startswith(("a_b_", "A_B_")) for k, n in names.items() if k != "kick")
     assert safe_file_names(["a/b", "a_b"]) == safe_file_names(["a/b", "a_b"])  # deterministic
+
+
+def test_a_name_near_the_length_limit(tmp_path):
+    """A destination name of 250 characters still gets a temporary name the file system takes."""
+    name = "n" * 246 + ".npz"
+    atomic_write(tmp_path / name, _np_savez)
+    assert _listing(tmp_path) == [name]

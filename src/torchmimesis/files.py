@@ -132,7 +132,7 @@ def atomic_write(path, content: Content, *, encoding: str = "utf-8") -> Path:
         raise IsADirectoryError(errno.EISDIR, "is a folder, expected a file name", str(path))
     ensure_folder(path.parent)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:64]}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     except OSError as exc:  # a read-only or full folder: name the destination, not a random name
         raise type(exc)(exc.errno, exc.strerror, str(path)) from None
     try:
