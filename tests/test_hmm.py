@@ -563,3 +563,18 @@ def test_overflowing_densities_name_the_cause():
         assert "x reaches" in str(e) and "log_b" not in str(e)
     else:
         assert not torch.isnan(ll).any()
+
+
+def test_from_params_takes_tensors_and_set_params_takes_arrays_exactly():
+    """from_params, a constructor, takes tensors (as ProtoSymbols does); set_params also takes
+    hmmlearn's NumPy arrays and nested lists, keeping float64 values exact."""
+    params = random_model(3, 2, 2, 1)
+    for i, kind in enumerate(("list", "numpy")):
+        args = [torch.as_tensor(p, **F64) for p in params]
+        args[i * 4] = params[i * 4].tolist() if kind == "list" else params[i * 4]
+        with pytest.raises(TypeError, match=("startprob", "covars")[i] + " must be a torch.Tensor"):
+            GaussianMixtureHMM.from_params(*args)
+    hmm = GaussianMixtureHMM(3, 2, 2, topology="ergodic").set_params(
+        *(p.tolist() for p in params))
+    for name, p in zip(("startprob", "transmat", "weights", "means", "covars"), params):
+        assert torch.equal(getattr(hmm, name), torch.as_tensor(p, **F64)), name

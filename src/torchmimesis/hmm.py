@@ -379,10 +379,21 @@ class GaussianMixtureHMM(nn.Module):
     def from_params(cls, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
                     covars: Tensor, topology: str | None = None, max_jump: int = 1
                     ) -> "GaussianMixtureHMM":
-        """Build from parameters (hmmlearn shapes; checked as in :meth:`set_params`). The
-        topology tag is inferred from the zeros of ``transmat`` when not given (it only matters
-        for re-fitting's initialization)."""
-        means = torch.as_tensor(means)
+        """Build from parameter tensors (hmmlearn shapes ``[N]``, ``[N, N]``, ``[N, M]``,
+        ``[N, M, D]``, ``[N, M, D, D]``; float32/float64 like ``means``, checked as in
+        :meth:`set_params`). The topology tag is inferred from the zeros of ``transmat`` when
+        not given (it only matters for re-fitting's initialization).
+
+        Raises:
+            TypeError: a parameter that is not a tensor (arrays go through :meth:`set_params`
+                of a constructed model), or not real.
+            ValueError: see :meth:`set_params`.
+        """
+        for name, v in (("startprob", startprob), ("transmat", transmat), ("weights", weights),
+                        ("means", means), ("covars", covars)):
+            if not isinstance(v, Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(v).__name__} (for "
+                                f"arrays: GaussianMixtureHMM(N, M, D).set_params(...))")
         if means.is_complex() or not means.is_floating_point():
             raise TypeError(f"means must be a float32 or float64 tensor [N, M, D], got dtype "
                             f"{means.dtype}")

@@ -17,6 +17,7 @@ import json
 import math
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -219,8 +220,11 @@ def as_param_tensor(v, name: str, shape: tuple, dtype, device) -> Tensor:
         ValueError: another shape, NaN or inf.
     """
     if not isinstance(v, Tensor):
-        try:
-            v = torch.as_tensor(v)
+        try:                 # through NumPy: a list of floats stays float64 (torch: float32)
+            a = np.asarray(v)
+            if a.dtype.kind not in "biufc":
+                raise TypeError(f"dtype {a.dtype}")
+            v = torch.from_numpy(a)
         except (TypeError, ValueError, RuntimeError) as e:
             raise TypeError(f"{name} must be a real tensor of shape {list(shape)}, got "
                             f"{type(v).__name__} ({e})") from None
