@@ -48,6 +48,7 @@ ERRORS = [
     (FileExistsError(17, "File exists", "out/x"), 2, ["out/x", "file exists"]),
     (NotADirectoryError(20, "Not a directory", "afile/x.npz"), 2, ["afile/x.npz", "not a directory"]),
     (OSError(28, "No space left on device", "out/x.npz"), 2, ["out/x.npz", "no space left"]),
+    (OSError(5, "Input/output error"), 2, ["error: input/output error"]),
     (OSError(18, "Invalid cross-device link", "a.tmp", None, "b"), 2, ["a.tmp -> b", "cross-device"]),
     (FileNotFoundError("data: motion folder 'mdb' not found"), 2, ["data: motion folder 'mdb' not found"]),
     (ValueError("obs.npz: 'uv' must have shape [T, K, 2],\n  got [3]"), 2, ["obs.npz", "got [3]"]),

@@ -226,10 +226,10 @@ def print_json(obj) -> None:
 
 def _os_message(exc: OSError) -> str:
     name = exc.filename
-    if name is None:
-        return str(exc)
     what = exc.strerror or type(exc).__name__
     what = what[:1].lower() + what[1:]
+    if name is None:  # a message of the library's own, or an error of no particular file
+        return what if exc.errno is not None and exc.strerror else str(exc)
     where = f"{name} -> {exc.filename2}" if exc.filename2 is not None else f"{name}"
     hint = ""
     if isinstance(exc, PermissionError):
