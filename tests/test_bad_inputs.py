@@ -889,6 +889,50 @@ reject("ProtoSymbols.fit-dataset-int-name", lambda c: _fit(c, {1: c.ds["squat"],
 reject("ProtoSymbols.index-unknown", lambda c: c.syms.index("bogus"), r"symbol|bogus")
 
 
+# --- the pure HMM recursions (log space: -inf is a zero probability and valid, +inf and NaN are not)
+from torchmimesis import inference as tm_inf  # noqa: E402
+
+
+def _lb(c):
+    return torch.log_softmax(torch.randn(2, 4, 2, 3, generator=torch.Generator().manual_seed(0), dtype=F64), -1)
+
+
+def _lpi(c):
+    return torch.log(torch.tensor([[1.0, 0.0, 0.0], [0.5, 0.5, 0.0]], dtype=F64))
+
+
+def _lA(c):
+    return torch.log(torch.tensor([[[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]]] * 2, dtype=F64))
+
+
+def _pinf(v):
+    v = v.clone()
+    v.reshape(-1)[-1] = INF
+    return v
+
+
+_INF_OPTS = {"inf": _pinf}
+for fn in ("forward", "log_likelihood", "posteriors", "viterbi"):
+    f = getattr(tm_inf, fn)
+    tensor_arg(f"inference.{fn}", "log_b", _lb, (lambda f: lambda c, v: f(v, _lpi(c), _lA(c)))(f),
+               shapes=dict(FIXED, **_INF_OPTS))
+    tensor_arg(f"inference.{fn}", "log_pi", _lpi, (lambda f: lambda c, v: f(_lb(c), v, _lA(c)))(f),
+               shapes=dict({"size": lambda v: v[..., :-1], "rank+1": lambda v: v[None]}, **_INF_OPTS),
+               skip=("int64", "bool"))
+    tensor_arg(f"inference.{fn}", "log_A", _lA, (lambda f: lambda c, v: f(_lb(c), _lpi(c), v))(f),
+               shapes=dict({"size": lambda v: v[..., :-1], "rank-1": lambda v: v[0]}, **_INF_OPTS),
+               skip=("int64", "bool"))
+    for cls, (mk, m) in dict(LENGTHS, **{"wrong-count": (lambda T: torch.tensor([T] * 3), "lengths")}).items():
+        reject(f"inference.{fn}-lengths-{cls}", (lambda f, mk: lambda c: f(_lb(c), _lpi(c), _lA(c), mk(4)))(f, mk), m)
+    reject(f"inference.{fn}-kernel-bogus", (lambda f: lambda c: f(_lb(c), _lpi(c), _lA(c), kernel="bogus"))(f), "kernel")
+reject("inference.forward-K-mismatch", lambda c: tm_inf.forward(_lb(c), _lpi(c)[:1], _lA(c)), r"log_pi|K")
+reject("inference.forward-N-mismatch", lambda c: tm_inf.forward(_lb(c)[..., :2], _lpi(c), _lA(c)), r"log_b|N")
+reject("inference.forward-dtype-mismatch", lambda c: tm_inf.forward(_lb(c).float(), _lpi(c), _lA(c)), r"dtype|log_")
+tensor_arg("inference.backward", "log_b", _lb, lambda c, v: tm_inf.backward(v, _lA(c)), shapes=dict(FIXED, **_INF_OPTS))
+tensor_arg("inference.backward", "log_A", _lA, lambda c, v: tm_inf.backward(_lb(c), v),
+           shapes=dict({"size": lambda v: v[..., :-1]}, **_INF_OPTS), skip=("int64", "bool"))
+
+
 @pytest.mark.parametrize("call, match, check", CASES)
 def test_rejects(c, call, match, check):
     """The call raises ValueError or TypeError and the message names the argument (or, for a
@@ -1308,6 +1352,27 @@ def test_imitate_given_pose_equals_estimated(c):
     b = c.mim.imitate(c.uv, c.vis)
     assert a.label == b.label
     assert torch.isfinite(a.joint_angles).all()
+
+
+def test_log_zero_probabilities_are_valid(c):
+    """-inf in log_b, log_pi and log_A is a zero probability: the likelihood equals the brute-force
+    sum over the paths that avoid it."""
+    import itertools
+    lb, lpi, lA = _lb(c), _lpi(c), _lA(c)
+    lb = lb.clone()
+    lb[0, 1, 0, 1] = -INF
+    got = tm_inf.log_likelihood(lb, lpi, lA)
+    B, T, K, N = lb.shape
+    ref = torch.full((B, K), -INF, dtype=F64)
+    for b, k in itertools.product(range(B), range(K)):
+        terms = []
+        for path in itertools.product(range(N), repeat=T):
+            v = lpi[k, path[0]] + lb[b, 0, k, path[0]]
+            for t in range(1, T):
+                v = v + lA[k, path[t - 1], path[t]] + lb[b, t, k, path[t]]
+            terms.append(v)
+        ref[b, k] = torch.logsumexp(torch.stack(terms), 0)
+    torch.testing.assert_close(got, ref)
 
 
 def test_strided_inputs_equal_contiguous(c):
