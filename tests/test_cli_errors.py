@@ -92,6 +92,23 @@ def test_debug_shows_the_traceback_then_the_line(where, exc, status, capsys, mon
     assert rc == status and len(err) == 1 and "Traceback" not in err[0]
 
 
+def test_an_error_closes_open_progress_bars(capsys, monkeypatch):
+    import torchmimesis.cli.train as train
+    from tqdm.auto import tqdm
+
+    bars = []
+
+    def run(args):
+        bars.append(tqdm(total=10, desc="EM", leave=True))
+        bars[-1].update(3)
+        raise ValueError("data: a bad pattern")
+
+    monkeypatch.setattr(train, "run", run)
+    rc, _, err = _run(["train"], capsys)
+    assert rc == 2 and err[-1] == "torchmimesis train: error: data: a bad pattern"
+    assert bars[0] not in list(type(bars[0])._instances)
+
+
 def test_a_closed_stdout_ends_quietly(capsys, monkeypatch):
     import torchmimesis.cli.train as train
 

@@ -259,9 +259,23 @@ def error_message(exc: BaseException) -> tuple[str, int]:
             f"(rerun with --debug for the traceback)", EXIT_INTERNAL)
 
 
+def _close_progress_bars() -> None:
+    """Close (and clear) the progress bars an error left open, so the message starts its own line."""
+    tqdm = sys.modules.get("tqdm")
+    if tqdm is None:
+        return
+    for bar in list(getattr(tqdm.tqdm, "_instances", ())):
+        try:
+            bar.leave = False
+            bar.close()
+        except Exception:  # a bar that cannot close must not hide the error itself
+            pass
+
+
 def report_error(prog: str, exc: BaseException, debug: bool = False) -> int:
     """Print the one-line message of ``exc`` (after its traceback when ``debug``) on stderr; the
-    exit status."""
+    exit status. Progress bars still open are closed first."""
+    _close_progress_bars()
     message, status = error_message(exc)
     if debug:
         import traceback
