@@ -1,8 +1,8 @@
 """Benchmark: the proto-symbol space of the bundled synthetic symbols (and of the real set when present).
 
-    python bench/space.py                  # full run
-    python bench/space.py --quick          # fewer repeats, the real-data symbols with 5 EM iterations
-    python bench/space.py --data path/to/mdb --device cuda
+    python bench/space.py --data path/to/mdb    # full run, with the real-data rows
+    python bench/space.py --quick               # fewer repeats (and 5 EM iterations on --data)
+    python bench/space.py --device cuda
 
 One table: the time of the K x K KL matrix (9 symbols x 20 states x 3 mixtures, 64 sampled sequences
 of 60 frames per symbol, one batched scoring pass) and of the Bhattacharyya matrix (medians of
@@ -34,9 +34,6 @@ from torchmimesis.space import SymbolSpace, kl_distances  # noqa: E402
 from torchmimesis.space_math import bhattacharyya_matrix  # noqa: E402
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "mdb"
-
-
 def timed(fn, repeats):
     out, times = None, []
     for _ in range(repeats):
@@ -54,6 +51,8 @@ def share(space, points, labels):
 
 
 def blends(space, n_samples=8):
+    """Per pair: the blend's located expected motion and the mean of its located samples, each as
+    (|p - mid|, |p - a|, |p - b|) against the symbol points."""
     Y, names = space.coordinates, space.names
     rows = []
     for a in range(len(names)):
@@ -97,8 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--data", default=str(REAL) if REAL.is_dir() else None,
-                    help="real .beh motion folder (default: the repository's sibling data folder when present)")
+    ap.add_argument("--data", default=None, help="a real .beh motion folder: adds its rows (trained on 2/3)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)

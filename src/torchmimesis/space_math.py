@@ -141,8 +141,8 @@ def mixture_bhattacharyya(w1: Tensor, mu1: Tensor, cov1: Tensor, w2: Tensor, mu2
     sums om, by ``sum_ij sqrt(phi_ij psi_ij) BC(f_i, g_j)`` (Cauchy-Schwarz on the split
     ``f = sum_ij phi_ij f_i``, ``g = sum_ij psi_ij g_j``). The bound kept is the larger of
 
-    - the variational bound (Hershey and Olsen, 2008): the couplings maximised by ``n_iter``
-      exact block updates ``phi_ij ~ pi_i psi_ij BC_ij^2`` (rows), ``psi_ij ~ om_j phi_ij BC_ij^2``
+    - the variational bound (in the manner of Hershey and Olsen, 2008): the couplings maximised
+      by ``n_iter`` exact block updates ``phi_ij ~ pi_i psi_ij BC_ij^2`` (rows), ``psi_ij ~ om_j phi_ij BC_ij^2``
       (columns), from the product coupling ``pi_i om_j``; the objective is concave, so the
       updates climb to its maximum;
     - the matched-component bound ``sum_m sqrt(pi_m om_m) BC(f_m, g_m)`` (component m against
