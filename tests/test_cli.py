@@ -226,6 +226,20 @@ def test_load_dataset_bad_input(tmp_path):
         parse_views("sideways", None, None, seed=0)
 
 
+def test_random_views_bad_input():
+    from torchmimesis.camera import Camera
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.simulate import random_views
+
+    h, cam = Humanoid.default(), Camera.default()
+    assert random_views(2, h, cam, seed=1).shape == (2, 4, 4)
+    for kwargs, match in (({"n": 0}, "n"), ({"distance": (3.0, 2.0)}, "distance"), ({"distance": (0.0, 2.0)}, "distance"),
+                          ({"distance": (1.0, float("inf"))}, "distance"), ({"min_visible": 17}, "min_visible")):
+        kwargs = dict({"n": 1}, **kwargs)
+        with pytest.raises(ValueError, match=match):
+            random_views(kwargs.pop("n"), h, cam, **kwargs)
+
+
 @pytest.mark.parametrize("kwargs, exc, match", [
     ({"train_fraction": 0.0}, ValueError, "train_fraction"), ({"train_fraction": 1.5}, ValueError, "train_fraction"),
     ({"train_fraction": float("nan")}, ValueError, "train_fraction"), ({"seed": -1}, ValueError, "seed"),

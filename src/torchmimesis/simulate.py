@@ -255,16 +255,31 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
     +-10 deg), turned by a uniform yaw, at a uniform distance in ``distance``, shifted across
     the field of view; a view is redrawn until at least ``min_visible`` markers of the zero pose
     project inside the image.
+
+    Raises:
+        ValueError: ``n`` below 1, a bad ``distance``, or no view found that shows
+            ``min_visible`` markers (after ``1000 n`` draws).
     """
+    check_int(n, "n", low=1)
+    check_int(min_visible, "min_visible", low=0)
+    try:
+        lo, hi = (check_number(v, "distance", low=0.0, low_open=True) for v in distance)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"distance: expected (near, far) in metres, 0 < near <= far; {exc}") from None
+    if lo > hi:
+        raise ValueError(f"distance: expected (near, far) with near <= far, got {distance!r}")
     g = torch.Generator().manual_seed(seed)
     p0 = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=humanoid.dtype,
                                                device=humanoid.device)).to(dtype=dtype, device="cpu")
+    if min_visible > p0.shape[0]:
+        raise ValueError(f"min_visible: the humanoid has {p0.shape[0]} markers, got min_visible={min_visible}")
     out = []
     tries = 0
     while len(out) < n:
         tries += 1
         if tries > 1000 * max(n, 1):
-            raise RuntimeError("random_views: could not place the demonstrator in the image")
+            raise ValueError(f"min_visible: no view in {tries - 1} draws puts {min_visible} markers inside the "
+                             f"camera's image; lower min_visible or use a wider camera")
         u = torch.rand(5, generator=g, dtype=dtype)
         d = distance[0] + (distance[1] - distance[0]) * float(u[2])
         # rigid.py's convention: alpha = the demonstrator's yaw, beta = the camera's pitch (+-10 deg)
