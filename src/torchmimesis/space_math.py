@@ -116,14 +116,14 @@ def gaussian_bhattacharyya(mu1: Tensor, cov1: Tensor, mu2: Tensor, cov2: Tensor,
     """Bhattacharyya distance between Gaussians ``[..., D]``, ``[..., D, D]`` (broadcast) -> ``[...]``:
     ``(mu1 - mu2)^T S^-1 (mu1 - mu2) / 8 + log(det S / sqrt(det S1 det S2)) / 2``, ``S = (S1 + S2) / 2``
     (``logdet1``, ``logdet2``: the log-determinants of ``cov1``, ``cov2`` when already known)."""
-    L = torch.linalg.cholesky(cov1 + cov2)  # of 2 S: one pass fewer over the largest tensor
+    S = 0.5 * (cov1 + cov2)  # exactly S1 when S1 = S2, so a Gaussian against itself is 0
+    L = torch.linalg.cholesky(S)
     diff = (mu1 - mu2).expand(L.shape[:-1])
     w = torch.linalg.solve_triangular(L, diff[..., None], upper=False)[..., 0]
-    D = L.shape[-1]
-    ld = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) - D * math.log(2.0)  # log det S
+    ld = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     ld1 = _logdet(cov1) if logdet1 is None else logdet1
     ld2 = _logdet(cov2) if logdet2 is None else logdet2
-    return 0.25 * (w ** 2).sum(-1) + 0.5 * (ld - 0.5 * (ld1 + ld2))
+    return 0.125 * (w ** 2).sum(-1) + 0.5 * (ld - 0.5 * (ld1 + ld2))
 
 
 def _logdet(S: Tensor) -> Tensor:
