@@ -1683,3 +1683,181 @@ def test_cli_interrupt_leaves_nothing(c, tmp_path, capsys, monkeypatch, command)
     assert rc == 130, err
     assert "Traceback" not in err and len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
     assert _tree(tmp_path) == before, _tree(tmp_path) ^ before
+
+
+# ------------------------------------------------------------------------------ more files
+
+def _obs_files(c, d: Path) -> dict:
+    """name -> (path, what the ValueError names) of observation files the reader must refuse."""
+    from safetensors.torch import save_file
+    uv, vis = c.uv.numpy(), c.vis.numpy()
+    out = {}
+
+    def npz(name, **arrays):
+        np.savez(d / name, **arrays)
+        out[name] = d / name
+
+    npz("no-uv.npz", visible=vis)
+    npz("uv-bool.npz", uv=uv > 0)
+    npz("uv-rank2.npz", uv=uv[:, :, 0])
+    npz("uv-last3.npz", uv=np.concatenate([uv, uv[..., :1]], -1))
+    npz("uv-T0.npz", uv=uv[:0])
+    npz("uv-K0.npz", uv=uv[:, :0])
+    npz("uv-strings.npz", uv=np.array([["a", "b"]]))
+    npz("visible-shape.npz", uv=uv, visible=vis[:, :5])
+    npz("visible-values.npz", uv=uv, visible=vis.astype(float) * 2)
+    npz("nan-visible.npz", uv=np.where(vis[..., None], np.nan, uv), visible=vis)
+    npz("uv-complex.npz", uv=uv.astype(complex), visible=vis)
+    (d / "pickled.npz").write_bytes(b"\x80\x04K\x01.")
+    out["pickled.npz"] = d / "pickled.npz"
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"uv": 1}], dtype=object), allow_pickle=True)
+    import zipfile
+    with zipfile.ZipFile(d / "object-array.npz", "w") as z:
+        z.writestr("uv.npy", buf.getvalue())
+    out["object-array.npz"] = d / "object-array.npz"
+    save_file({"visible": torch.tensor(vis)}, d / "no-uv.safetensors")
+    out["no-uv.safetensors"] = d / "no-uv.safetensors"
+    save_file({"uv": torch.tensor(uv)[:, :, 0].contiguous()}, d / "uv-rank2.safetensors")
+    out["uv-rank2.safetensors"] = d / "uv-rank2.safetensors"
+    torch.save({"uv": torch.tensor(uv), "visible": torch.tensor(vis)[:, :3]}, d / "visible-shape.pt")
+    out["visible-shape.pt"] = d / "visible-shape.pt"
+    torch.save(torch.tensor(uv), d / "bare-tensor.pt")
+    out["bare-tensor.pt"] = d / "bare-tensor.pt"
+    with open(d / "pickled-class.pt", "wb") as fh:
+        pickle.dump(SimpleNamespace(uv=1), fh)
+    out["pickled-class.pt"] = d / "pickled-class.pt"
+    (d / "obs.txt").write_text("uv")
+    out["obs.txt"] = d / "obs.txt"
+    return out
+
+
+OBS_KINDS = ["no-uv.npz", "uv-bool.npz", "uv-rank2.npz", "uv-last3.npz", "uv-T0.npz", "uv-K0.npz", "uv-strings.npz",
+             "visible-shape.npz", "visible-values.npz", "nan-visible.npz", "uv-complex.npz", "pickled.npz",
+             "object-array.npz", "no-uv.safetensors", "uv-rank2.safetensors", "visible-shape.pt", "bare-tensor.pt",
+             "pickled-class.pt", "obs.txt"]
+
+
+@pytest.mark.parametrize("name", OBS_KINDS)
+def test_load_observation_refuses_bad_file(c, tmp_path, name):
+    """Observation files: one ValueError naming the file (never a pickle executed)."""
+    from torchmimesis.data import load_observation
+    p = _obs_files(c, tmp_path)[name]
+    with pytest.raises(ValueError, match=p.name):
+        load_observation(p)
+
+
+def test_load_observation_n_markers(c, tmp_path):
+    from torchmimesis.data import load_observation
+    np.savez(tmp_path / "o.npz", uv=c.uv.numpy(), visible=c.vis.numpy())
+    with pytest.raises(ValueError, match="o.npz"):
+        load_observation(tmp_path / "o.npz", n_markers=5)
+    uv, vis = load_observation(tmp_path / "o.npz", n_markers=16)
+    assert torch.equal(vis, c.vis) and torch.equal(torch.isnan(uv), torch.isnan(c.uv))
+    torch.testing.assert_close(uv[vis], c.uv[vis])
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".pt", ".safetensors"])
+def test_load_observation_formats_agree(c, tmp_path, suffix):
+    """The three formats give the same observation; without 'visible' it is where uv is finite."""
+    from safetensors.torch import save_file
+    from torchmimesis.data import load_observation
+    p = tmp_path / f"o{suffix}"
+    if suffix == ".npz":
+        np.savez(p, uv=c.uv.numpy())
+    elif suffix == ".pt":
+        torch.save({"uv": c.uv}, p)
+    else:
+        save_file({"uv": c.uv.contiguous()}, p)
+    uv, vis = load_observation(p)
+    assert torch.equal(vis, c.vis)
+    torch.testing.assert_close(uv[vis], c.uv[vis])
+
+
+@pytest.fixture(scope="module")
+def space_file(c, tmp_path_factory):
+    d = tmp_path_factory.mktemp("space")
+    return _space(c).save(d / "space.safetensors")
+
+
+@pytest.mark.parametrize("kind", ["missing", "folder", "empty", "random", "truncated", "symbols-file", "text",
+                                  "other-symbols"])
+def test_space_load_refuses_bad_file(c, tmp_path, space_file, kind):
+    """SymbolSpace.load: a bad file, or a space of other symbols, is refused naming the file or
+    the symbols (FileNotFoundError / IsADirectoryError for a missing path or a folder)."""
+    p = tmp_path / "s.safetensors"
+    symbols = c.syms
+    if kind == "folder":
+        p.mkdir()
+    elif kind == "empty":
+        p.write_bytes(b"")
+    elif kind == "random":
+        p.write_bytes(bytes(range(256)) * 3)
+    elif kind == "truncated":
+        p.write_bytes(space_file.read_bytes()[:-20])
+    elif kind == "symbols-file":
+        p.write_bytes(c.file.read_bytes())
+    elif kind == "text":
+        p.write_text("a space")
+    elif kind == "other-symbols":
+        p.write_bytes(space_file.read_bytes())
+        symbols = _fit(c, seed=3, n_iter=1)
+    exc = (FileNotFoundError, IsADirectoryError, ValueError) if kind in ("missing", "folder") else ValueError
+    with pytest.raises(exc, match=r"s\.safetensors|symbols"):
+        tm.SymbolSpace.load(p, symbols)
+
+
+def test_space_save_load_round_trip(c, space_file):
+    s = tm.SymbolSpace.load(space_file, c.syms)
+    torch.testing.assert_close(s.coordinates, _space(c).coordinates)
+    torch.testing.assert_close(s.distances, _space(c).distances)
+
+
+@pytest.fixture(scope="module")
+def exported(c, tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    return tm_export.save(tm_rec.JointRecognizer(c.syms), d / "j.pt", format="torchscript")
+
+
+@pytest.mark.parametrize("kind", ["no-sidecar", "sidecar-not-json", "sidecar-other-format", "sidecar-newer",
+                                  "model-changed", "renamed-suffix", "sidecar-wrong-sha", "missing-model"])
+def test_export_load_refuses_bad_file(c, tmp_path, exported, kind):
+    """export.load checks the model file against its sidecar before loading it."""
+    model, side = exported
+    p = tmp_path / "j.pt"
+    p.write_bytes(model.read_bytes())
+    sp = tmp_path / "j.pt.json"
+    sp.write_text(side.read_text())
+    info = json.loads(side.read_text())
+    if kind == "no-sidecar":
+        sp.unlink()
+    elif kind == "sidecar-not-json":
+        sp.write_text("{not json")
+    elif kind == "sidecar-other-format":
+        sp.write_text(json.dumps(dict(info, format="other")))
+    elif kind == "sidecar-newer":
+        sp.write_text(json.dumps(dict(info, format_version=99)))
+    elif kind == "model-changed":
+        p.write_bytes(model.read_bytes() + b"\0")
+    elif kind == "renamed-suffix":
+        p2 = tmp_path / "j.pt2"
+        p.rename(p2)
+        sp.rename(tmp_path / "j.pt2.json")
+        p = p2
+    elif kind == "sidecar-wrong-sha":
+        sp.write_text(json.dumps(dict(info, sha256="0" * 64)))
+    elif kind == "missing-model":
+        p.unlink()
+    with pytest.raises((ValueError, FileNotFoundError), match=r"j\.pt"):
+        tm_export.load(p)
+
+
+def test_export_round_trip_scores(c, exported):
+    """The loaded file scores as the symbols do (the reference: ProtoSymbols.log_likelihood)."""
+    fn, info = tm_export.load(exported[0])
+    x = torch.cat([c.x, c.x])
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[1, 3:, :4] = False
+    L = torch.tensor([10, 7])
+    torch.testing.assert_close(fn(x, mask, L), c.syms.log_likelihood(x, mask, L))
+    assert info.get("names", c.syms.names) == c.syms.names
