@@ -271,3 +271,11 @@ def test_camera_parameters_keep_float64_precision():
     """Python floats go straight to float64 (never through float32)."""
     c = Camera(focal=0.9e-3, pixel_size=(5e-6, 6e-6), center=(320.1, 240.7), kappa=-1.8e5, image_size=(640, 480))
     assert float(c.pixel_size[1]) == 6e-6 and float(c.center[0]) == 320.1 and float(c.focal) == 0.9e-3
+
+
+@pytest.mark.parametrize("kw,err", [({"dtype": torch.int64}, TypeError), ({"dtype": torch.float16}, TypeError),
+                                    ({"dtype": torch.complex128}, TypeError), ({"device": "bogus"}, ValueError)])
+def test_camera_to_refuses_a_dtype_or_device_it_cannot_compute_in(kw, err):
+    with pytest.raises(err, match=next(iter(kw))):
+        _cam().to(**kw)
+    assert _cam().to(dtype=torch.float32).dtype == torch.float32

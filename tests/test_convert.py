@@ -596,3 +596,12 @@ def test_spherical_means_and_observations_share_one_longitude_window_per_marker(
         cv.wrap_spherical(raw[:32], sph)
     with pytest.raises(ValueError, match="needs symbols in space 'spherical'"):
         cv.longitude_center(cam)
+
+
+def test_get_cache_and_longitude_center_refuse_other_objects():
+    from torchmimesis.convert import get_cache, longitude_center
+
+    with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
+        get_cache(3)
+    with pytest.raises(ValueError, match="longitude_center needs symbols in space 'spherical'"):
+        longitude_center(make_symbols(torch.zeros(1, 1, 1, 3, dtype=F64), torch.eye(3, dtype=F64).expand(1, 1, 1, 3, 3)))

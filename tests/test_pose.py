@@ -333,3 +333,31 @@ def test_reprojection_error_refuses_a_non_rigid_T_CD():
         reprojection_error(T, uv, vis, h, cam)
     with pytest.raises(TypeError, match="T_CD"):
         reprojection_error(T.to(torch.complex128), uv, vis, h, cam)
+
+
+def test_pure_pose_pieces_refuse_bad_input():
+    from torchmimesis.pose import frame_from_three, kabsch, rough_scale, sor_scales
+
+    N, S = 2, 6
+    rays = torch.ones(N, S, 3, dtype=torch.float64)
+    mask = torch.ones(N, S, dtype=torch.bool)
+    D = torch.ones(S, S, dtype=torch.float64)
+    model = torch.zeros(S, 3, dtype=torch.float64)
+    k0 = torch.ones(N, dtype=torch.float64)
+    for call, err, msg in [
+        (lambda: rough_scale(rays.to(torch.complex128), D, mask), TypeError, "rays"),
+        (lambda: rough_scale(rays, D, mask.double()), TypeError, "mask"),
+        (lambda: rough_scale(rays, D[:5], mask), ValueError, "model_dist"),
+        (lambda: sor_scales(rays, D, mask, k0[:1]), ValueError, "k0"),
+        (lambda: sor_scales(rays, D, mask, k0, omega=2.0), ValueError, "omega"),
+        (lambda: sor_scales(rays, D, mask, k0, max_sweeps=0), ValueError, "max_sweeps"),
+        (lambda: sor_scales(rays, D, mask, k0, rescale=1), TypeError, "rescale"),
+        (lambda: sor_scales(rays, D, mask, k0, exact_sweeps=1.0), TypeError, "exact_sweeps"),
+        (lambda: kabsch(model.long(), rays, mask), TypeError, "model"),
+        (lambda: kabsch(model[:5], rays, mask), ValueError, "model"),
+        (lambda: kabsch(model, rays[..., :2], mask), ValueError, "points"),
+        (lambda: frame_from_three(model[0], model[1].to(torch.complex128), model[2]), TypeError, "p1"),
+        (lambda: frame_from_three(model[0], model[1], model[2, :2]), ValueError, "p2"),
+    ]:
+        with pytest.raises(err, match=msg):
+            call()

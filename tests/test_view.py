@@ -259,3 +259,35 @@ def test_noise_for_strategy_refuses_bad_noise(small_setup):
     for bad, err in ((-1.0, ValueError), (float("nan"), ValueError), ("1", TypeError), (True, TypeError)):
         with pytest.raises(err, match="noise_px"):
             noise_for_strategy("ray", bad, cam)
+
+
+def test_view_model_methods_refuse_bad_input(small_setup):
+    from torchmimesis.view import ViewModel
+
+    mim = small_setup["mim"]
+    for strategy, D0 in (("I", 32), ("II", 48), ("ray", 32)):
+        view, key, _ = mim.view(paper_view(0), strategy)
+        x, m = torch.zeros(1, 3, D0, dtype=F64), torch.ones(1, 3, D0, dtype=torch.bool)
+        xs, ms = view.select(x, m)
+        comp, log_b = view(xs, ms, [3])                          # lengths as a list of ints
+        assert torch.equal(log_b, view(xs, ms, torch.tensor([3]))[1])
+        with pytest.raises(ValueError, match=rf"x must have shape \[\.\.\., {D0}\]"):
+            view.select(x[..., :-1], m[..., :-1])
+        with pytest.raises(TypeError, match="x must be real"):
+            view.select(x.to(torch.complex128), m)
+        with pytest.raises(TypeError, match="mask must be a bool"):
+            view.select(x, m.double())
+        with pytest.raises(TypeError, match="lengths must hold integers"):
+            view(xs, ms, [2.5])
+        with pytest.raises(ValueError, match="lengths must be <= T = 3"):
+            view(xs, ms, [4])
+        with pytest.raises(ValueError, match="x must have shape"):
+            view(xs[..., :-1], ms[..., :-1], [3])
+        with pytest.raises(TypeError, match="mask"):
+            view.visibility_log_prob(ms.long())
+        with pytest.raises(TypeError, match="key must be a tuple of 6 ints"):
+            mim.views.key_matrix(key[:5])
+    with pytest.raises(ValueError, match="observation space"):
+        ViewModel(mim.cartesian)
+    with pytest.raises(TypeError, match="visibility must be"):
+        ViewModel(view.symbols, visibility=torch.zeros(3))

@@ -229,8 +229,12 @@ class Camera:
 
     def to(self, device=None, dtype=None) -> "Camera":
         """A copy with parameter tensors on `device` / in `dtype` (None keeps the current one)."""
-        dtype = dtype if dtype is not None else self.dtype
+        dtype = check_float_dtype(dtype if dtype is not None else self.dtype)
         device = device if device is not None else self.device
+        try:
+            device = torch.empty(0, device=device).device
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device: cannot use {device!r} ({exc})") from None
         cam = Camera.__new__(Camera)
         cam.focal = self.focal.to(device=device, dtype=dtype)
         cam.pixel_size = self.pixel_size.to(device=device, dtype=dtype)

@@ -244,6 +244,8 @@ def get_cache(symbols) -> Optional[ConversionCache]:
     Args:
         symbols: a converted ``ProtoSymbols`` (any object with ``means``).
     """
+    if not hasattr(symbols, "means"):
+        raise TypeError(f"symbols must be ProtoSymbols (with means), got {type(symbols).__name__}")
     cache = getattr(symbols, _CACHE_ATTR, None)
     if cache is None:
         return None

@@ -30,10 +30,6 @@ __all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smo
 MAX_SMOOTHING = 1e4
 
 
-def _check_tensor(t, name: str, ndim: int, shape: str) -> None:
-    check_float_tensor(t, name, ndim=ndim, shape=shape)
-
-
 def _check_index(index, B: int, K: int, name: str = "index") -> None:
     check_tensor(index, name, ndim=1, shape=f"[B] = [{B}]")
     if index.is_floating_point() or index.dtype == torch.bool or index.shape != (B,):
@@ -47,7 +43,7 @@ def gaussian_smooth(x: Tensor, lengths: Tensor, sigma: float) -> Tensor:
     """Gaussian temporal smoothing of ``x [B, T, J]`` within each sequence's ``lengths [B]``
     (integers in ``[1, T]``, a tensor or a list of ints; edge-normalized; std ``sigma`` frames, 0:
     unchanged)."""
-    _check_tensor(x, "x", 3, "[B, T, J]")
+    check_float_tensor(x, "x", ndim=3, shape="[B, T, J]")
     lengths = check_lengths(lengths, x.shape[0], x.shape[1], device=x.device)
     sigma = check_number(sigma, "sigma", low=0.0, high=MAX_SMOOTHING)
     if sigma <= 0:
@@ -74,7 +70,7 @@ def recognized_path(log_b: Tensor, index: Tensor, log_pi: Tensor, log_A: Tensor,
     Returns:
         ``[B, T]`` long states, -1 on padding (one Viterbi pass per distinct recognized symbol).
     """
-    _check_tensor(log_b, "log_b", 4, "[B, T, K, N]")
+    check_float_tensor(log_b, "log_b", ndim=4, shape="[B, T, K, N]")
     B, T, K, N = log_b.shape
     check_float_tensor(log_pi, "log_pi", ndim=2, shape=f"[K, N] = [{K}, {N}]")
     check_float_tensor(log_A, "log_A", ndim=3, shape=f"[K, N, N] = [{K}, {N}, {N}]")
@@ -107,7 +103,7 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
     Returns:
         ``[B, T, J]`` joint angles.
     """
-    _check_tensor(x, "x", 3, "[B, T, D]")
+    check_float_tensor(x, "x", ndim=3, shape="[B, T, D]")
     B, T, D = x.shape
     check_bool_tensor(mask, "mask", shape=x.shape, like="x")
     check_tensor(states, "states", ndim=2, shape=f"[B, T] = [{B}, {T}]")
@@ -142,7 +138,7 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
 def state_means(joint_means: Tensor, weights: Tensor) -> Tensor:
     """Each state's joint-space mixture mean ``[K, N, J]`` (the paper's output) from
     ``joint_means [K, N, M, J]`` and the mixture ``weights [K, N, M]``."""
-    _check_tensor(joint_means, "joint_means", 4, "[K, N, M, J]")
+    check_float_tensor(joint_means, "joint_means", ndim=4, shape="[K, N, M, J]")
     check_float_tensor(weights, "weights", ndim=3, shape="[K, N, M]")
     if weights.shape != joint_means.shape[:3]:
         raise ValueError(f"weights must have shape [K, N, M] = {list(joint_means.shape[:3])}")

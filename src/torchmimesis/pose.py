@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera, project_points
-from .checks import check_int, check_number
+from .checks import check_bool_tensor, check_float_tensor, check_int, check_number
 from .rigid import check_rigid, make_transform, nearest_rotation, skew
 
 __all__ = ["estimate_pose", "PoseInfo", "reprojection_error", "kabsch", "rough_scale",
@@ -81,6 +81,20 @@ class PoseInfo:
 
 
 # ---------------------------------------------------------------------------------- pure pieces
+def _check_sets(points, name: str, mask, other=None, other_name: str = "", other_shape: str = "") -> None:
+    """points [N, S, 3] float32/float64, mask [N, S] bool, other (model [S, 3] or model_dist [S, S])."""
+    check_float_tensor(points, name, ndim=3, shape="[N, S, 3]")
+    if points.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape [N, S, 3], got {list(points.shape)}")
+    check_bool_tensor(mask, "mask", shape=points.shape[:2], like=f"{name}'s [N, S]")
+    if other is not None:
+        S = points.shape[1]
+        want = (S, 3) if other_shape == "[S, 3]" else (S, S)
+        check_float_tensor(other, other_name, ndim=2, shape=other_shape)
+        if tuple(other.shape) != want:
+            raise ValueError(f"{other_name} must have shape {list(want)} ({other_shape}), got {list(other.shape)}")
+
+
 def rough_scale(rays: torch.Tensor, model_dist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Eq 16: k = min over visible pairs of D_model(i, j) / |d_i - d_j|.
 
@@ -90,6 +104,7 @@ def rough_scale(rays: torch.Tensor, model_dist: torch.Tensor, mask: torch.Tensor
     Returns:
         [N] rough scale (inf where fewer than two visible markers).
     """
+    _check_sets(rays, "rays", mask, model_dist, "model_dist", "[S, S]")
     dd = torch.linalg.vector_norm(rays[:, :, None] - rays[:, None], dim=-1)     # [N, S, S]
     pair = mask[:, :, None] & mask[:, None] & ~torch.eye(mask.shape[1], dtype=torch.bool,
                                                           device=mask.device)
@@ -138,7 +153,17 @@ def sor_scales(rays, model_dist, mask, k0, omega=1.2, tol=1e-13, max_sweeps=1000
     Returns:
         (k [N, S], sweeps run).
     """
+    _check_sets(rays, "rays", mask, model_dist, "model_dist", "[S, S]")
     N, S, _ = rays.shape
+    check_float_tensor(k0, "k0", shape="[N] or [N, S]")
+    if tuple(k0.shape) not in ((N,), (N, S)):
+        raise ValueError(f"k0 must have shape [{N}] or [{N}, {S}], got {list(k0.shape)}")
+    check_number(omega, "omega", low=0.0, high=2.0, low_open=True, high_open=True)
+    check_number(tol, "tol", low=0.0)
+    check_int(max_sweeps, "max_sweeps", low=1)
+    check_int(exact_sweeps, "exact_sweeps", low=0)
+    if not isinstance(rescale, bool):
+        raise TypeError(f"rescale must be True or False, got {rescale!r}")
     k = (k0[:, None] if k0.ndim == 1 else k0).expand(N, S).clone()
     k = torch.where(mask, k, torch.ones_like(k))
     w = mask.to(rays.dtype)
@@ -221,6 +246,10 @@ def _necker_start(k, rays, mask):
 def frame_from_three(p0, p1, p2):
     """Eq 19-22: [..., 3] waist p0, left hip p1, chest p2 -> [..., 3, 3] [e_x e_y e_z] (columns),
     e_y = (p1 - p0)/|.|, e_z = (p2 - p0)/|.|, e_x = e_y x e_z (not orthonormalised)."""
+    for name, p in (("p0", p0), ("p1", p1), ("p2", p2)):
+        check_float_tensor(p, name, shape="[..., 3]")
+        if p.dim() < 1 or p.shape[-1] != 3:
+            raise ValueError(f"{name} must have shape [..., 3], got {list(p.shape)}")
     ey = (p1 - p0) / torch.linalg.vector_norm(p1 - p0, dim=-1, keepdim=True)
     ez = (p2 - p0) / torch.linalg.vector_norm(p2 - p0, dim=-1, keepdim=True)
     ex = torch.linalg.cross(ey, ez)
@@ -237,6 +266,7 @@ def kabsch(model: torch.Tensor, points: torch.Tensor, mask: torch.Tensor):
     Returns:
         (R [N, 3, 3], t [N, 3]).
     """
+    _check_sets(points, "points", mask, model, "model", "[S, 3]")
     w = mask.to(points.dtype)
     n = w.sum(-1).clamp(min=1)
     pts = torch.where(mask[..., None], points, torch.zeros_like(points))

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from .gaussian import GaussianScorer, cholesky_safe
 from .occlusion import body_capsules, visibility, visibility_log_probs
 from .checks import (check_bool_tensor, check_choice, check_float_dtype, check_float_tensor, check_int,
-                     check_number)
+                     check_lengths, check_number)
 from .rigid import check_rigid, matrix_to_pose, pose_to_matrix
 
 __all__ = ["STRATEGIES", "ViewModel", "ViewCache", "noise_for_strategy", "observation_features", "check_strategy",
@@ -151,8 +151,15 @@ class ViewModel(nn.Module):
 
     def __init__(self, symbols, visibility: tuple[Tensor, Tensor] | None = None, missing: str = "marginal"):
         super().__init__()
-        if missing not in ("marginal", "paper"):
-            raise ValueError(f"missing must be 'marginal' or 'paper', got {missing!r}")
+        check_choice(missing, "missing", ("marginal", "paper"))
+        if getattr(symbols, "space", None) not in ("image", "spherical", "ray"):
+            raise ValueError(f"symbols must be ProtoSymbols in an observation space ('image', 'spherical' or 'ray'), got "
+                             f"space {getattr(symbols, 'space', type(symbols).__name__)!r}")
+        for attr in ("cross_covars", "joint_means"):
+            if getattr(symbols, attr, None) is None:
+                raise ValueError(f"symbols: the converted symbols lack {attr} (the decoder conditions on it)")
+        if visibility is not None and (not isinstance(visibility, (tuple, list)) or len(visibility) != 2):
+            raise TypeError("visibility must be (log p_seen, log p_hidden) or None")
         self.symbols = symbols
         self.space = symbols.space
         self.missing = missing
@@ -189,6 +196,12 @@ class ViewModel(nn.Module):
 
     def select(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """The scored dims of features in the symbols' space ``[..., D0] -> [..., D]``."""
+        check_float_tensor(x, "x", shape="[..., D]")
+        check_bool_tensor(mask, "mask", shape=x.shape, like="x")
+        D0 = self.keep.numel() * 3 // 2 if self.space == "spherical" else self.keep.numel()   # rho dropped
+        if x.dim() < 1 or x.shape[-1] != D0:
+            raise ValueError(f"x must have shape [..., {D0}] (the features of the {self.space!r} space), got "
+                             f"{list(x.shape)}")
         if self.space == "spherical":
             return x[..., self.keep], mask[..., self.keep]
         return x, mask
@@ -196,9 +209,13 @@ class ViewModel(nn.Module):
     def visibility_log_prob(self, mask: Tensor) -> Tensor | None:
         """``log P(visible pattern | component)``: ``mask [B, T, D] -> [B, T, K, N, M]`` (None
         without a visibility model). A marker's visibility is its first coordinate's mask bit."""
+        check_bool_tensor(mask, "mask")
         if self.log_seen is None:
             return None
         lp, lq = self.log_seen, self.log_hidden
+        if mask.dim() < 1 or mask.shape[-1] != 2 * lp.shape[-1]:
+            raise ValueError(f"mask must have shape [..., {2 * lp.shape[-1]}] (two dims per marker), got "
+                             f"{list(mask.shape)}")
         K, N, M, n = lp.shape
         vis = mask[..., 0::2].to(lp.dtype)  # [B, T, n]: each marker's first coordinate
         term = vis @ (lp - lq).reshape(-1, n).transpose(0, 1) + lq.sum(-1).reshape(-1)  # [B, T, K*N*M]
@@ -214,6 +231,12 @@ class ViewModel(nn.Module):
             ``(comp [B, T, K, N, M], log_b [B, T, K, N])``: each component's log density (the
             visibility evidence included) and each state's mixture log density; 0 on padding.
         """
+        check_float_tensor(x, "x", ndim=3, shape=f"[B, T, {self.means.shape[-1]}]")
+        if x.shape[-1] != self.means.shape[-1]:
+            raise ValueError(f"x must have shape [B, T, {self.means.shape[-1]}] (the scored dims, after select), got "
+                             f"{list(x.shape)}")
+        check_bool_tensor(mask, "mask", shape=x.shape, like="x")
+        lengths = check_lengths(lengths, x.shape[0], x.shape[1], device=x.device)
         comp = self.scorer.component_log_prob(x, mask, missing=self.missing)
         vterm = self.visibility_log_prob(mask)
         if vterm is not None:
@@ -307,6 +330,9 @@ class ViewCache:
 
     def key_matrix(self, key: tuple) -> Tensor:
         """The view ``[4, 4]`` a key stands for (the rounded pose)."""
+        if not isinstance(key, tuple) or len(key) != 6 or not all(isinstance(k, int) and not isinstance(k, bool)
+                                                                 for k in key):
+            raise TypeError(f"key must be a tuple of 6 ints (a key from ViewCache.key), got {key!r}")
         qm, qd = self.cache_resolution
         k = torch.tensor(key, dtype=torch.float64)
         pose = torch.cat([k[:3] * qm, k[3:] * qd])
