@@ -594,3 +594,100 @@ def test_sample_has_the_model_moments(seed, D):
     emp = np.cov(y.T).reshape(D, D)
     se = np.sqrt((cov ** 2 + np.outer(np.diag(cov), np.diag(cov))) / n)  # of a Wishart entry
     np.testing.assert_array_less(np.abs(emp - cov), 5 * se + 1e-12)
+
+
+# ------------------------------------------------------------------------------ more loaders
+
+json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10 ** 6, 10 ** 6),
+                                     st.floats(allow_nan=False), st.text(max_size=5)),
+                           lambda inner: st.one_of(st.lists(inner, max_size=3),
+                                                   st.dictionaries(st.text(max_size=5), inner, max_size=3)),
+                           max_leaves=8)
+camera_docs = st.fixed_dictionaries({}, optional={k: json_values for k in
+                                                  ("focal", "pixel_size", "center", "kappa", "image_size", "x")})
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(doc=st.one_of(camera_docs, json_values))
+def test_load_camera_any_json(tmp_path_factory, doc):
+    """The camera file reader on any JSON value builds a camera or raises ValueError naming the file."""
+    import json
+
+    from torchmimesis.cli.recognize import load_camera
+
+    p = tmp_path_factory.mktemp("cam") / "cam.json"
+    p.write_text(json.dumps(doc))
+    try:
+        cam = load_camera(str(p))
+    except ValueError as e:
+        assert "cam.json" in str(e), e
+        return
+    assert isinstance(cam, Camera) and float(cam.focal) > 0
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(blob=st.binary(max_size=400))
+def test_from_urdf_any_bytes(tmp_path_factory, blob):
+    """Humanoid.from_urdf on any bytes raises ValueError/TypeError (or builds a body), never another exception."""
+    p = tmp_path_factory.mktemp("urdf") / "r.urdf"
+    p.write_bytes(blob)
+    try:
+        Humanoid.from_urdf(p, ["waist"])
+    except (ValueError, TypeError) as e:
+        assert str(e)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(blob=st.binary(max_size=400))
+def test_space_load_any_bytes(tmp_path_factory, space3, blob):
+    """SymbolSpace.load on any bytes raises ValueError naming the file."""
+    from torchmimesis import SymbolSpace
+
+    p = tmp_path_factory.mktemp("sp") / "m.safetensors"
+    p.write_bytes(blob)
+    with pytest.raises(ValueError, match="m.safetensors"):
+        SymbolSpace.load(p, space3.symbols)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(doc=json_values)
+def test_export_sidecar_any_json(tmp_path_factory, doc):
+    """export.read_sidecar on any JSON sidecar raises ValueError naming the sidecar or the file."""
+    import json
+
+    from torchmimesis import export
+
+    d = tmp_path_factory.mktemp("side")
+    (d / "m.pt").write_bytes(b"model")
+    (d / "m.pt.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"m\.pt"):
+        export.read_sidecar(d / "m.pt")
+
+
+@pytest.mark.slow
+@settings(max_examples=10, **SETTINGS)
+@given(seed=st.integers(0, 2 ** 31 - 1), lengths=st.lists(st.integers(2, 10), min_size=1, max_size=3),
+       pose=front_poses)
+def test_imitate_batch_padded_equals_one_by_one(body, recognizer, seed, lengths, pose):
+    """A padded batch with lengths gives, sequence by sequence, what imitate gives on each
+    sequence alone (padding is never read)."""
+    h, cam = body
+    mim, ds = recognizer
+    T_CD = pose_to_matrix(torch.tensor(pose, dtype=F64))
+    seqs = [observe(h, ds["punch"][i % 2][: L], T_CD, cam) for i, L in enumerate(lengths)]
+    Tm = max(lengths)
+    uv = torch.full((len(seqs), Tm, h.n_markers, 2), float(seed % 7) * 100.0, dtype=F64)
+    vis = torch.zeros(len(seqs), Tm, h.n_markers, dtype=torch.bool)
+    for b, (u, v) in enumerate(seqs):
+        uv[b, : u.shape[0]], vis[b, : v.shape[0]] = torch.nan_to_num(u, nan=-5.0), v
+    try:
+        one = [mim.imitate(u, v) for u, v in seqs]
+    except (ValueError, TypeError):
+        with pytest.raises((ValueError, TypeError)):
+            mim.imitate_batch(uv, vis, lengths=torch.tensor(lengths))
+        return
+    got = mim.imitate_batch(uv, vis, lengths=torch.tensor(lengths))
+    for r, ref in zip(got, one):
+        assert r.label == ref.label
+        torch.testing.assert_close(r.scores, ref.scores, rtol=1e-9, atol=1e-6)
+        torch.testing.assert_close(r.joint_angles, ref.joint_angles, rtol=1e-7, atol=1e-7)
