@@ -139,7 +139,11 @@ CASES: list = []  # (id, call(c) -> anything, match, check): see test_rejects
 
 def reject(id_, call, match, check=None):
     """A case: ``call(c)`` raises ValueError/TypeError naming ``match``; or, when ``check`` is
-    given, it may instead return a result that ``check(c, result)`` accepts."""
+    given, it may instead return a result that ``check(c, result)`` accepts. A bare name is
+    matched as a whole word (``p`` must not match the ``p`` of "expected")."""
+    import re
+    if re.fullmatch(r"\w+", match):
+        match = rf"\b{match}\b"
     CASES.append(pytest.param(call, match, check, id=id_))
 
 
