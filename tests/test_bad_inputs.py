@@ -937,6 +937,56 @@ tensor_arg("inference.backward", "log_A", _lA, lambda c, v: tm_inf.backward(_lb(
            shapes=dict({"size": lambda v: v[..., :-1]}, **_INF_OPTS), skip=("int64", "bool"))
 
 
+# --- options of the pure functions
+_GC = lambda c, **kw: gmm_component_log_prob(S(c).x, S(c).means, S(c).covars, **kw)  # noqa: E731
+for opt, values in {"method": ["bogus", None], "missing": ["bogus", None], "floor": [-1.0, NAN, INF, True],
+                    "chunk_rows": [0, -1, 1.5, True]}.items():
+    for v in values:
+        reject(f"gmm_component_log_prob-{opt}-{v!r}", (lambda opt, v: lambda c: _GC(c, **{opt: v}))(opt, v), opt)
+        reject(f"gmm_log_prob-{opt}-{v!r}",
+               (lambda opt, v: lambda c: gmm_log_prob(S(c).x, S(c).weights, S(c).means, S(c).covars, **{opt: v}))(opt, v),
+               opt)
+reject("gmm_log_prob-weights-negative", lambda c: gmm_log_prob(S(c).x, -S(c).weights, S(c).means, S(c).covars), "weights")
+for opt, values in {"floor": [-1.0, NAN, INF, True], "max_tries": [-1, 1.5, True]}.items():
+    for v in values:
+        reject(f"cholesky_safe-{opt}-{v!r}", (lambda opt, v: lambda c: cholesky_safe(S(c).covars, **{opt: v}))(opt, v), opt)
+reject("cholesky_safe-not-positive-definite", lambda c: cholesky_safe(-S(c).covars, max_tries=1), "covars")
+for v in (-1.0, NAN, True):
+    reject(f"condition_gaussian-floor-{v!r}", (lambda v: lambda c: condition_gaussian(**_CG(c), floor=v))(v), "floor")
+tensor_arg("condition_gaussian", "mask_b", lambda c: torch.ones(3, dtype=torch.bool),
+           lambda c, v: condition_gaussian(**_CG(c), mask_b=v), classes=BOOL_CLASSES)
+for opt, values in {"circular": [torch.ones(2, dtype=torch.bool), torch.ones(3), "x"],
+                    "mask_cache_numel": [-1, 1.5, True]}.items():
+    for v in values:
+        reject(f"GaussianScorer-{opt}-{type(v).__name__}{getattr(v, 'shape', '')}-{v!r}"[:80],
+               (lambda opt, v: lambda c: GaussianScorer(S(c).means, S(c).covars, **{opt: v}))(opt, v), opt)
+for fn, opt, v in [(propagate_linearized, "chunk_size", 0), (propagate_linearized, "chunk_size", True),
+                   (propagate_monte_carlo, "n_samples", 0), (propagate_monte_carlo, "n_samples", -5),
+                   (propagate_monte_carlo, "n_samples", 1.5), (propagate_unscented, "alpha", 0.0),
+                   (propagate_unscented, "alpha", NAN), (propagate_unscented, "beta", INF),
+                   (propagate_unscented, "kappa", NAN), (propagate_unscented, "chunk_size", 0)]:
+    kw = {"n_samples": 50} if fn is propagate_monte_carlo and opt != "n_samples" else {}
+    reject(f"{fn.__name__}-{opt}-{v!r}",
+           (lambda fn, opt, v, kw: lambda c: fn(_F, torch.zeros(2, 3, dtype=F64), torch.eye(3, dtype=F64).expand(2, 3, 3),
+                                                 **dict(kw, **{opt: v})))(fn, opt, v, kw), opt)
+reject("propagate_linearized-f-not-callable",
+       lambda c: propagate_linearized("f", torch.zeros(2, 3, dtype=F64), torch.eye(3, dtype=F64).expand(2, 3, 3)), r"\bf\b")
+reject("propagate_linearized-f-wrong-rows",
+       lambda c: propagate_linearized(lambda th: th[:1], torch.zeros(2, 3, dtype=F64),
+                                      torch.eye(3, dtype=F64).expand(2, 3, 3)), r"\bf\b|rows|shape")
+reject("propagate_linearized-covars-not-psd",
+       lambda c: propagate_linearized(_F, torch.zeros(2, 3, dtype=F64), -torch.eye(3, dtype=F64).expand(2, 3, 3)),
+       "covars")
+for opt, v in [("occlusion", "no"), ("chunk", 0), ("chunk", -1), ("chunk", 1.5)]:
+    reject(f"visibility-{opt}-{v!r}", (lambda opt, v: lambda c: visibility(c.p_D, c.T_CD, c.cam, humanoid=c.h,
+                                                                          **{opt: v}))(opt, v), opt)
+reject("visibility-no-humanoid", lambda c: visibility(c.p_D, c.T_CD, c.cam), r"humanoid|capsules")
+reject("check_rigid-atol-negative", lambda c: check_rigid(c.T_CD, atol=-1.0), "atol")
+reject("check_rigid-atol-nan", lambda c: check_rigid(c.T_CD, atol=NAN), "atol")
+reject("sequence_poses-dtype-int", lambda c: sequence_poses([c.uv], [c.vis], c.h, c.cam, dtype=torch.int64), "dtype")
+reject("estimate_pose-humanoid-bogus", lambda c: estimate_pose(c.uv, c.vis, "h", c.cam), "humanoid")
+
+
 @pytest.mark.parametrize("call, match, check", CASES)
 def test_rejects(c, call, match, check):
     """The call raises ValueError or TypeError and the message names the argument (or, for a
