@@ -431,6 +431,7 @@ def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: 
         ``(startprob [K, N], transmat [K, N, N], weights [K, N, M], means [K, N, M, D],
         covars [K, N, M, D, D])``.
     """
+    reg_covar = check_number(reg_covar, "reg_covar", low=0.0)
     K, N, M = n_symbols, n_states, n_mix
     D = sequences[0].shape[1]
     gen = torch.Generator(device="cpu").manual_seed(int(seed))

@@ -514,7 +514,11 @@ class GaussianMixtureHMM(nn.Module):
     def log_likelihood(self, x: Tensor, mask: Tensor | None = None,
                        lengths: Tensor | None = None, missing: str = "marginal") -> Tensor:
         """``log p(x)`` per sequence, ``x [B, T, D]`` (mask ``[B, T, D]`` True = observed;
-        missing dims marginalized; padded frames beyond ``lengths [B]`` ignored) -> ``[B]``."""
+        missing dims marginalized; padded frames beyond ``lengths [B]`` ignored) -> ``[B]``.
+
+        A wholly masked frame contributes 0 and a sequence with no observed value scores
+        exactly 0. ``lengths`` may be a tensor or a list of ints (floats and bools are refused);
+        see :func:`check_observations` for the errors."""
         x, mask, lengths = self._check(x, mask, lengths)
         return score(x, mask, lengths, *self._stacked(), missing=missing)[:, 0]
 
