@@ -164,7 +164,7 @@ def datasets(draw):
         n_seq = 1 if kind == "one-sequence" else draw(st.integers(1, 3))
         seqs = []
         for i in range(n_seq):
-            T = draw(st.integers(3, 5)) if kind == "short" else draw(st.integers(6, 14))
+            T = draw(st.integers(2, 4)) if kind == "short" else draw(st.integers(6, 14))
             walk = np.cumsum(rng.normal(size=(T, D)), 0) * 0.3 + k
             if kind == "constant-joint":
                 walk[:, 0] = 0.25
@@ -177,19 +177,24 @@ def datasets(draw):
 
 @pytest.mark.slow
 @settings(max_examples=40, **SETTINGS)
-@given(case=datasets(), N=st.integers(1, 3), M=st.integers(1, 2), n_iter=st.integers(1, 6))
-def test_fit_returns_a_valid_model_that_is_the_best_of_its_history(case, N, M, n_iter):
+@given(case=datasets(), N=st.integers(1, 4), M=st.integers(1, 2), n_iter=st.integers(1, 6),
+       topology=st.sampled_from(["left-to-right", "ergodic"]))
+def test_fit_returns_a_valid_model_that_is_the_best_of_its_history(case, N, M, n_iter, topology):
     """On any small dataset EM returns finite parameters, stochastic A / pi / c, symmetric
     positive definite covariances, and its log-likelihood (recomputed by a NumPy forward
-    algorithm) is the best of the history it reports."""
+    algorithm) is the best of the history it reports. Ergodic models may have more states than
+    a sequence has frames."""
     data, kind, dtype = case
-    assume(min(s.shape[0] for v in data.values() for s in v) >= N)  # left-to-right needs T >= N
-    event(f"dataset: {kind}")
-    _check_fit(data, N, M, n_iter, dtype)
+    shortest = min(s.shape[0] for v in data.values() for s in v)
+    if topology == "left-to-right":
+        assume(shortest >= N)  # it cannot skip states
+    event(f"dataset: {kind}" + (", fewer frames than states" if shortest < N else ""))
+    _check_fit(data, N, M, n_iter, dtype, topology)
 
 
-def _check_fit(data, N, M, n_iter, dtype):
-    s = ProtoSymbols.fit(data, n_states=N, n_mix=M, n_iter=n_iter, progress=False, dtype=dtype, reg_covar=1e-3)
+def _check_fit(data, N, M, n_iter, dtype, topology="left-to-right"):
+    s = ProtoSymbols.fit(data, n_states=N, n_mix=M, n_iter=n_iter, progress=False, dtype=dtype, reg_covar=1e-3,
+                         topology=topology)
     for a in ("startprob", "transmat", "weights", "means", "covars"):
         assert torch.isfinite(getattr(s, a)).all(), a
     for a in ("startprob", "transmat", "weights"):
@@ -224,6 +229,31 @@ def test_fit_survives_offsets_and_scales(dtype, offset, scale, seed):
     data = {"a": [torch.tensor(np.cumsum(rng.normal(size=(30, 3)), 0) * scale + offset, dtype=dtype)
                   for _ in range(3)]}
     _check_fit(data, 4, 2, 8, dtype)
+
+
+@pytest.mark.parametrize("kind", ["fewer-frames-than-states", "constant-joint", "identical-sequences",
+                                  "one-sequence", "one-frame"])
+@settings(max_examples=3, **SETTINGS)
+@given(seed=st.integers(0, 2 ** 31 - 1), dtype=st.sampled_from([torch.float64, torch.float32]))
+def test_fit_degenerate_sets(kind, seed, dtype):
+    """The degenerate sets EM must survive, each with a valid model that is its best iterate."""
+    rng = np.random.default_rng(seed)
+    walk = lambda T: np.cumsum(rng.normal(size=(T, 3)), 0)  # noqa: E731
+    topology, N = "left-to-right", 3
+    if kind == "fewer-frames-than-states":
+        seqs, topology, N = [walk(2), walk(3)], "ergodic", 4
+    elif kind == "constant-joint":
+        seqs = [walk(12), walk(10)]
+        for q in seqs:
+            q[:, 1] = 0.7
+    elif kind == "identical-sequences":
+        seqs = [walk(12)] * 3
+    elif kind == "one-sequence":
+        seqs = [walk(15)]
+    else:
+        seqs, topology, N = [walk(1), walk(1), walk(1)], "ergodic", 2
+    data = {"a": [torch.tensor(q, dtype=dtype) for q in seqs], "b": [torch.tensor(walk(12) + 3, dtype=dtype)]}
+    _check_fit(data, N, 2, 6, dtype, topology)
 
 
 # ------------------------------------------------------------------------------ observe
