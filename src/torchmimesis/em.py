@@ -507,7 +507,7 @@ def _nonfinite_cause(X: Tensor, lengths: Tensor, params, it: int, reg_covar: flo
 
 def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
            tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
-           update: str = "stmcw", desc: str = "EM"):
+           update: str = "stmcw", desc: str = "EM", reduce=None):
     """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
 
     Each iteration evaluates the current parameters (E-step) and, unless it stops, re-estimates
@@ -528,6 +528,10 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
         tol: relative tolerance (``-inf``: never stop on it).
         reg_covar: > 0, added to every covariance diagonal.
         update: letters of ``"stmcw"``, the parameters re-estimated.
+        reduce: None, or a :class:`torchmimesis.distributed.StatsReducer` that sums each
+            iteration's statistics over the ranks of a process group (``sequences`` are then
+            this rank's shard and every decision uses the reduced log-likelihood, so every rank
+            takes the same steps).
 
     Returns:
         ``(params, history, per_symbol_history, info)``: ``history[i]`` is the total
@@ -564,10 +568,16 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
         for it in range(n_iter + 1):
             try:
                 stats = e_step(X, lengths, *params)
-                ll = float(stats["loglik"].sum())
-            except ValueError as e:
+            except Exception as e:
+                if reduce is not None:        # the other ranks stop at this iteration too
+                    reduce.fail(it)
+                if not isinstance(e, ValueError):
+                    raise
                 raise ValueError(_nonfinite_cause(X, lengths, params, it, reg_covar)
                                  + f" ({e})") from None
+            if reduce is not None:
+                stats = reduce(stats, it)
+            ll = float(stats["loglik"].sum())
             if not math.isfinite(ll):
                 raise ValueError(_nonfinite_cause(X, lengths, params, it, reg_covar))
             per_symbol.append(stats["loglik"].detach().cpu())
