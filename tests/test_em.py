@@ -13,6 +13,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from torchmimesis import em
 from torchmimesis.em import e_step, fit_em, init_params, m_step, pad_by_symbol
@@ -440,3 +441,21 @@ def test_real_motion_set_gives_a_valid_model(mdb_dir):
         got = sum(float(ps.log_likelihood(s[None])[0, k]) for k, n in enumerate(ps.names)
                   for s in ds[n])
         assert abs(got - hist[b]) <= 1e-8 * abs(hist[b])
+
+
+# ----------------------------------------------------------------------------- property
+
+
+@settings(max_examples=20, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), offset=st.floats(-1e8, 1e8), log_scale=st.floats(-6, 6),
+       n_states=st.integers(1, 5), n_mix=st.integers(1, 3), ergodic=st.booleans())
+def test_any_offset_and_scale_gives_a_valid_model(seed, offset, log_scale, n_states, n_mix,
+                                                  ergodic):
+    """Whatever the offset, scale and model size: finite, positive definite, best iterate."""
+    scale = 10.0 ** log_scale
+    seqs = [x * scale + offset for x in random_walks(n=2, T=20, D=2, seed=seed)]
+    reg = 1e-3 * scale ** 2
+    hmm = GaussianMixtureHMM(n_states, n_mix, 2, topology="ergodic" if ergodic else "left-to-right")
+    hmm.fit(seqs, n_iter=4, reg_covar=reg, progress=False, seed=seed)
+    assert_valid_fit(hmm, seqs, reg, rtol=1e-6)
