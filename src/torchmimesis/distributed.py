@@ -132,8 +132,9 @@ def agree(summary: dict, error: BaseException | None, group, what: str = "fit") 
     """
     rank, size = rank_and_size(group)
     msg = None if error is None else (type(error).__name__, str(error))
-    gathered: list = [None] * size
-    _dist().all_gather_object(gathered, {"summary": summary, "error": msg}, group=group)
+    gathered: list = [{"summary": summary, "error": msg}] * size
+    if group is not None:
+        _dist().all_gather_object(gathered, gathered[rank], group=group)
     for r, g in enumerate(gathered):
         if g["error"] is not None:
             kind, text = g["error"]

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
 from .convert import SPACES
+from .distributed import StatsReducer, agree, initial_params, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
 from . import symbol_file
 from .files import atomic_write
@@ -176,8 +177,8 @@ class ProtoSymbols(nn.Module):
     def fit(cls, dataset: dict, n_states: int = 20, n_mix: int = 3,
             topology: str = "left-to-right", max_jump: int = 1, n_iter: int = 20,
             tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-3, progress: bool = True,
-            space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None
-            ) -> "ProtoSymbols":
+            space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None,
+            process_group=None) -> "ProtoSymbols":
         """Train one HMM per class, all K together in one batched EM pass per iteration.
 
         Args:
@@ -190,8 +191,17 @@ class ProtoSymbols(nn.Module):
             n_iter: most M-steps (integer >= 0).  tol: relative tolerance on the total
                 log-likelihood.
             seed: k-means seed (same seed -> same model).  reg_covar: > 0, added to
-                covariance diagonals.  progress: tqdm bar.  dtype/device: of the model
-                (float32 or float64, default float64; default device: the data's).
+                covariance diagonals.  progress: tqdm bar (rank 0 only).  dtype/device: of
+                the model (float32 or float64, default float64; default device: the data's).
+            process_group: ``None`` (train on the union of every rank's ``dataset`` when
+                ``torch.distributed`` is initialised with several ranks, else on this
+                ``dataset``), ``False`` (this process's data only) or a ``ProcessGroup``. In a
+                distributed fit each rank passes its shard (a symbol may have an empty list on
+                a rank), the statistics are all-reduced once per iteration, the initialization
+                is computed on rank 0 from the union and broadcast, and every rank returns the
+                same parameters: those of the single-process fit on the union taken in rank
+                order (see :mod:`torchmimesis.distributed`). ``meta["distributed"]`` then
+                records ``world_size`` and ``allreduce_bytes_per_iteration``.
 
         Returns:
             ProtoSymbols holding the best iterate of EM (never worse than any evaluated
@@ -208,52 +218,61 @@ class ProtoSymbols(nn.Module):
                 integer, float16, NaN, values whose squares overflow ``dtype``), options out
                 of range (``reg_covar <= 0``, ``n_iter < 0``, non-integer ``n_states``),
                 sequences too short for a left-to-right model, or an EM failure with its cause.
+                In a distributed fit every rank raises when any rank's input is bad, when a rank
+                holds no sequence or no rank holds one of a symbol, or when the ranks disagree
+                on the names, the dimension, the dtype or an option (checked before the first
+                iteration, so no rank waits forever).
         """
-        if not isinstance(dataset, dict):
-            raise TypeError(f"dataset must be a dict {{name: [Tensor[T, D], ...]}}, got "
-                            f"{type(dataset).__name__}")
-        if len(dataset) == 0:
-            raise ValueError("dataset is empty: expected at least one class")
-        check_topology(topology, max_jump, n_states)
-        check_int(n_mix, "n_mix", low=1)
-        n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
-        seed = check_seed(seed)
-        check_float_dtype(dtype)
-        check_choice(space, "space", SPACES)
-        if device is not None:
-            device = check_device(device)
-        for key in dataset:
-            if not isinstance(key, str) or not key:
-                raise TypeError(f"dataset keys must be non-empty strings (the symbol names), "
-                                f"got {key!r} ({type(key).__name__})")
-        names = check_names(list(dataset), len(dataset), "dataset keys")
-        seqs, syms, D, counts = [], [], None, {}
-        for k, name in enumerate(names):
-            items = dataset[name]
-            if isinstance(items, (list, tuple)) and len(items) == 0:
-                raise ValueError(f"dataset[{name!r}] is empty: every class needs at least one "
-                                 f"sequence")
-            cs = check_sequences(items, f"dataset[{name!r}]", D, dtype=dtype)
-            D = cs[0].shape[1]
-            need = min_frames(n_states, topology, max_jump)
-            short = min(s.shape[0] for s in cs)
-            if short < need:
-                raise ValueError(
-                    f"n_states={n_states} needs sequences of at least {need} frames with a "
-                    f"left-to-right topology and max_jump={max_jump} (it cannot skip states), "
-                    f"but dataset[{name!r}] has one of {short}: use fewer states, a larger "
-                    f"max_jump or topology='ergodic'")
-            seqs += cs
-            syms += [k] * len(cs)
-            counts[name] = len(cs)
-        device = device if device is not None else seqs[0].device
-        params = init_params(seqs, syms, len(names), n_states, n_mix, topology, max_jump,
-                             seed=seed, reg_covar=reg_covar, dtype=dtype, device=device)
+        group = resolve_group(process_group)
+        try:
+            check_topology(topology, max_jump, n_states)
+            check_int(n_mix, "n_mix", low=1)
+            n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
+            seed = check_seed(seed)
+            check_float_dtype(dtype)
+            check_choice(space, "space", SPACES)
+            if device is not None:
+                device = check_device(device)
+            names, seqs, syms, counts = _training_data(dataset, n_states, topology, max_jump, dtype,
+                                                       allow_empty=group is not None)
+            error = None
+        except (TypeError, ValueError) as e:
+            if group is None:
+                raise
+            names, seqs, syms, counts, error = None, [], [], {}, e
+        K = len(names) if names else 0
+        init = lambda s, k: init_params(s, k, K, n_states, n_mix, topology, max_jump,  # noqa: E731
+                                        seed=seed, reg_covar=reg_covar, dtype=dtype,
+                                        device=device if device is not None else s[0].device)
+        reduce, extra = None, {}
+        if group is None:
+            params = init(seqs, syms)
+        else:
+            rank, size = rank_and_size(group)
+            D = int(seqs[0].shape[1]) if seqs else None
+            summary = {"symbol names": names, "dimension D": D, "dtype": str(dtype),
+                       "options": {"n_states": n_states, "n_mix": n_mix, "topology": topology,
+                                   "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
+                                   "seed": seed, "reg_covar": reg_covar, "space": space},
+                       "n_sequences": len(seqs), "counts": counts, "per_rank": ("counts",)}
+            sums = agree(summary, error, group, what="ProtoSymbols.fit")
+            counts = {n: sum(s["counts"][n] for s in sums) for n in names}
+            absent = [n for n in names if counts[n] == 0]
+            if absent:
+                raise ValueError(f"distributed ProtoSymbols.fit: no rank holds a sequence of "
+                                 f"{absent}; every symbol needs at least one")
+            device = device if device is not None else seqs[0].device
+            shape = (K, n_states, n_mix, D)
+            params = initial_params(seqs, syms, shape, init, dtype, device, group)
+            reduce = StatsReducer(shape, dtype, device, group)
+            progress = progress and rank == 0
+            extra = {"distributed": {"world_size": size,
+                                     "allreduce_bytes_per_iteration": reduce.nbytes}}
         params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                             reg_covar=reg_covar, progress=progress,
-                                            desc=f"EM {len(names)} symbols")
+                                            desc=f"EM {K} symbols", reduce=reduce)
         m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
-             "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts}
+             "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts, **extra}
         m.update(meta or {})
         out = cls(*params, names=names, space=space, meta=m)
         out.fit_history = hist
@@ -537,3 +556,42 @@ class ProtoSymbols(nn.Module):
                        **{n: tensors.get(n) for n in _OPTIONAL}, meta=info["meta"])
         except (ValueError, TypeError) as e:
             raise ValueError(f"{path}: the file's parameters are not a valid model ({e})") from None
+
+
+def _training_data(dataset, n_states: int, topology: str, max_jump: int, dtype,
+                   allow_empty: bool = False):
+    """Checked training data of :meth:`ProtoSymbols.fit`: ``(names, sequences, symbol indices,
+    {name: count})``; ``allow_empty`` lets a class have no sequence (a shard of a distributed fit)."""
+    if not isinstance(dataset, dict):
+        raise TypeError(f"dataset must be a dict {{name: [Tensor[T, D], ...]}}, got "
+                        f"{type(dataset).__name__}")
+    if len(dataset) == 0:
+        raise ValueError("dataset is empty: expected at least one class")
+    for key in dataset:
+        if not isinstance(key, str) or not key:
+            raise TypeError(f"dataset keys must be non-empty strings (the symbol names), "
+                            f"got {key!r} ({type(key).__name__})")
+    names = check_names(list(dataset), len(dataset), "dataset keys")
+    seqs, syms, D, counts = [], [], None, {}
+    for k, name in enumerate(names):
+        items = dataset[name]
+        if isinstance(items, (list, tuple)) and len(items) == 0:
+            if allow_empty:
+                counts[name] = 0
+                continue
+            raise ValueError(f"dataset[{name!r}] is empty: every class needs at least one "
+                             f"sequence")
+        cs = check_sequences(items, f"dataset[{name!r}]", D, dtype=dtype)
+        D = cs[0].shape[1]
+        need = min_frames(n_states, topology, max_jump)
+        short = min(s.shape[0] for s in cs)
+        if short < need:
+            raise ValueError(
+                f"n_states={n_states} needs sequences of at least {need} frames with a "
+                f"left-to-right topology and max_jump={max_jump} (it cannot skip states), "
+                f"but dataset[{name!r}] has one of {short}: use fewer states, a larger "
+                f"max_jump or topology='ergodic'")
+        seqs += cs
+        syms += [k] * len(cs)
+        counts[name] = len(cs)
+    return names, seqs, syms, counts

@@ -1,0 +1,238 @@
+"""EM over shards with torch.distributed (gloo, CPU, float64), in spawned processes.
+
+Reference: the single-process fit on the union of the shards, computed in this (parent)
+process. Every distributed fit must equal it to 1e-10 for every split of the sequences over
+the ranks (even, uneven, a rank with no sequence of some symbol, interleaved), every rank must
+hold the same bits, and bad inputs (a rank without data, ranks that disagree on the names, the
+dimension or an option, a bad input on one rank only) must raise on every rank without a hang
+(the process group has a short timeout, so a hang would fail the test as a timeout error).
+"""
+import datetime
+import os
+import pickle
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from torchmimesis.distributed import (agree, resolve_group, shard, shard_dataset, stats_nbytes,
+                                      stats_numel)
+from torchmimesis.symbols import ProtoSymbols
+
+NAMES = ("a", "b", "c")
+OPTS = dict(n_states=3, n_mix=2, n_iter=4, tol=float("-inf"), seed=0, progress=False,
+            dtype=torch.float64)
+PARAMS = ("startprob", "transmat", "weights", "means", "covars")
+TIMEOUT = datetime.timedelta(seconds=60)
+
+
+def toy_dataset(D=3, counts=(5, 4, 3), seed=0):
+    """Three symbols of smooth noisy curves, 12-20 frames each (deterministic)."""
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, (name, n) in enumerate(zip(NAMES, counts)):
+        seqs = []
+        for _ in range(n):
+            T = int(torch.randint(12, 21, (1,), generator=g))
+            t = torch.linspace(0, 1, T, dtype=torch.float64)[:, None]
+            base = torch.cat([torch.sin((3 + k) * t + d) for d in range(D)], 1)
+            seqs.append(base + 0.1 * torch.randn(T, D, generator=g, dtype=torch.float64))
+        out[name] = seqs
+    return out
+
+
+def split_by_counts(dataset, per_rank):
+    """``per_rank[r][name]`` consecutive sequences of each symbol for rank r."""
+    shards = [{} for _ in per_rank]
+    for name, seqs in dataset.items():
+        pos = 0
+        for r, c in enumerate(per_rank):
+            shards[r][name] = seqs[pos:pos + c[name]]
+            pos += c[name]
+        assert pos == len(seqs)
+    return shards
+
+
+def split_by_index(dataset, world, rule):
+    """Rank r gets the sequences i of each symbol with ``rule(i) == r`` (in index order)."""
+    return [{n: [s for i, s in enumerate(v) if rule(i) == r] for n, v in dataset.items()}
+            for r in range(world)]
+
+
+def union(shards):
+    """The single-process data set the distributed fit trains on: rank order within a symbol."""
+    return {n: [s for sh in shards for s in sh[n]] for n in shards[0]}
+
+
+def splits(world):
+    ds = toy_dataset()
+    out = {"even": [shard_dataset(ds, r, world) for r in range(world)]}
+    if world == 2:
+        out["uneven, rank 1 without b"] = split_by_counts(ds, [{"a": 1, "b": 4, "c": 1},
+                                                               {"a": 4, "b": 0, "c": 2}])
+        out["rank 0 only a"] = split_by_counts(ds, [{"a": 5, "b": 0, "c": 0},
+                                                    {"a": 0, "b": 4, "c": 3}])
+        out["interleaved"] = split_by_index(ds, 2, lambda i: i % 2)
+    else:
+        out["uneven, a symbol on one rank"] = split_by_counts(
+            ds, [{"a": 3, "b": 0, "c": 1}, {"a": 1, "b": 4, "c": 0}, {"a": 1, "b": 0, "c": 2}])
+        out["reversed blocks"] = split_by_index(ds, 3, lambda i: 2 - i % 3)
+    return out
+
+
+def bad_cases(rank):
+    """(name, this rank's dataset, options override) for inputs that must raise everywhere."""
+    ds = toy_dataset()
+    good = shard_dataset(ds, rank, 2)
+    other_names = dict(good)
+    if rank == 1:
+        other_names = {("d" if n == "c" else n): v for n, v in good.items()}
+    return [
+        ("no data on rank 1", good if rank == 0 else {n: [] for n in NAMES}, {}),
+        ("empty dict on rank 1", good if rank == 0 else {}, {}),
+        ("names differ", other_names, {}),
+        ("dimension differs", good if rank == 0 else shard_dataset(toy_dataset(D=4), 1, 2), {}),
+        ("n_states differs", good, {"n_states": 3 if rank == 0 else 4}),
+        ("NaN on rank 0", {n: [torch.full_like(v[0], float("nan"))] + v[1:] for n, v in good.items()}
+         if rank == 0 else good, {}),
+        ("no rank holds c", {"a": good["a"], "b": good["b"], "c": []}, {}),
+    ]
+
+
+def _worker(rank, world, store, out_dir, with_bad):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world,
+                            timeout=TIMEOUT)
+    res = {"fits": {}, "errors": {}}
+    try:
+        for name, shards in splits(world).items():
+            sym = ProtoSymbols.fit(shards[rank], **OPTS)
+            res["fits"][name] = ({p: getattr(sym, p).clone() for p in PARAMS},
+                                 list(sym.fit_history), sym.meta["distributed"],
+                                 sym.meta["n_sequences"])
+        if with_bad:
+            for name, data, over in bad_cases(rank):
+                try:
+                    ProtoSymbols.fit(data, **{**OPTS, **over})
+                    res["errors"][name] = None
+                except (ValueError, TypeError) as e:
+                    res["errors"][name] = f"{type(e).__name__}: {e}"
+            # a fit that works after the errors: the group is still usable
+            sym = ProtoSymbols.fit(shard_dataset(toy_dataset(), rank, world), **OPTS)
+            res["after errors"] = {p: getattr(sym, p).clone() for p in PARAMS}
+        # an explicitly local fit under the initialised group
+        res["local"] = ProtoSymbols.fit(toy_dataset(), process_group=False, **OPTS).means.clone()
+    finally:
+        dist.destroy_process_group()
+    with open(os.path.join(out_dir, f"rank{rank}.pkl"), "wb") as f:
+        pickle.dump(res, f)
+
+
+def run_ranks(tmp_path, world, with_bad=False):
+    store = tmp_path / "store"
+    mp.start_processes(_worker, args=(world, str(store), str(tmp_path), with_bad), nprocs=world,
+                       join=True, start_method="spawn")
+    out = []
+    for r in range(world):
+        with open(tmp_path / f"rank{r}.pkl", "rb") as f:
+            out.append(pickle.load(f))
+    return out
+
+
+def max_diff(a: dict, b) -> float:
+    return max(float((a[p] - getattr(b, p)).abs().max()) for p in PARAMS)
+
+
+def check_parity(results, world):
+    ref_cache = {}
+    for name, shards in splits(world).items():
+        ref = ProtoSymbols.fit(union(shards), **OPTS)
+        ref_cache[name] = ref
+        p0, hist0, comm0, counts0 = results[0]["fits"][name]
+        assert max_diff(p0, ref) < 1e-10, name
+        assert max(abs(a - b) for a, b in zip(hist0, ref.fit_history)) < 1e-8 * abs(ref.fit_history[-1])
+        assert counts0 == {n: len(v) for n, v in union(shards).items()}
+        K, N, M, D = ref.means.shape
+        # the communication is the statistics' size: the same for every split
+        assert comm0 == {"world_size": world,
+                         "allreduce_bytes_per_iteration": stats_nbytes(K, N, M, D, world_size=world)}
+        for r in range(1, world):
+            pr = results[r]["fits"][name][0]
+            for p in PARAMS:       # every rank holds the same bits
+                assert torch.equal(pr[p], p0[p]), (name, r, p)
+    return ref_cache
+
+
+def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(tmp_path):
+    results = run_ranks(tmp_path, 2, with_bad=True)
+    check_parity(results, 2)
+    expect = {
+        "no data on rank 1": "rank 1 of 2 holds no sequence at all",
+        "empty dict on rank 1": "dataset is empty",
+        "names differ": "disagree on symbol names",
+        "dimension differs": "disagree on dimension D",
+        "n_states differs": "disagree on options",
+        "NaN on rank 0": "NaN",
+        "no rank holds c": "no rank holds a sequence of ['c']",
+    }
+    for name, text in expect.items():
+        for r in range(2):
+            msg = results[r]["errors"][name]
+            assert msg is not None and text in msg, (name, r, msg)
+    # the rank whose own input is bad keeps its error type and says which rank it is
+    assert results[0]["errors"]["NaN on rank 0"].startswith("ValueError: rank 0 of 2:")
+    assert "rank 0 of 2 refused its input" in results[1]["errors"]["NaN on rank 0"]
+    ref = ProtoSymbols.fit(toy_dataset(), **OPTS)
+    for r in range(2):
+        assert max_diff(results[r]["after errors"], ref) < 1e-10
+        assert torch.equal(results[r]["local"], ref.means)     # process_group=False: local fit
+
+
+def test_three_ranks_equal_single_process(tmp_path):
+    check_parity(run_ranks(tmp_path, 3), 3)
+
+
+# ----------------------------------------------------------------------------- without processes
+
+def test_shards_are_consecutive_slices():
+    items = list(range(7))
+    parts = [shard(items, r, 3) for r in range(3)]
+    assert parts == [[0, 1, 2], [3, 4], [5, 6]]
+    assert shard(items[:1], 2, 3) == []
+    ds = toy_dataset()
+    assert union([shard_dataset(ds, r, 4) for r in range(4)]) == ds
+
+
+def test_bytes_per_iteration_count_the_statistics():
+    K, N, M, D = 9, 20, 3, 20
+    n = K * N + K * N * N + K * N * M + K * N * M * D + K * N * M * D * D + 3 * K
+    assert stats_numel(K, N, M, D) == n
+    assert stats_nbytes(K, N, M, D, torch.float64, world_size=2) == (n + 2) * 8
+    assert stats_nbytes(K, N, M, D, torch.float32) == (n + 1) * 4
+
+
+def test_resolve_group_without_init():
+    assert not dist.is_initialized()
+    assert resolve_group(None) is None and resolve_group(False) is None
+    with pytest.raises(TypeError, match="process_group"):
+        resolve_group("world")
+
+
+def test_single_process_fit_unchanged_by_the_option():
+    ds = toy_dataset()
+    a = ProtoSymbols.fit(ds, **OPTS)
+    b = ProtoSymbols.fit(ds, process_group=False, **OPTS)
+    for p in PARAMS:
+        assert torch.equal(getattr(a, p), getattr(b, p))
+    assert "distributed" not in a.meta
+
+
+def test_agree_names_the_rank_and_field():
+    base = {"symbol names": ["a"], "n_sequences": 1}
+    assert agree(base, None, None) == [base]
+    with pytest.raises(ValueError, match="rank 0 of 1 holds no sequence"):
+        agree({**base, "n_sequences": 0}, None, None)
+    with pytest.raises(TypeError, match="rank 0 of 1: bad"):
+        agree(base, TypeError("bad"), None)
