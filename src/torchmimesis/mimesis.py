@@ -27,11 +27,10 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_lengths, check_number
+from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_number
 from .decode import MAX_SMOOTHING, Decoder, state_means
 from .inference import log_likelihood
-from .occlusion import check_camera, check_humanoid
-from .rigid import check_rigid
+from .observations import check_batch, check_camera, check_humanoid, check_observation, check_poses
 from .sequence_pose import mirror_hypotheses, sequence_poses
 from .view import (RESOLUTION_RANGE, STRATEGIES, ViewCache, ViewModel, _resolution, check_strategy,
                    observation_features)
@@ -213,86 +212,6 @@ def _check_symbols(symbols, h) -> None:
     if jn is not None and len(jn) != h.n_joints:
         raise ValueError(f"symbols: {len(jn)} joints in symbols.meta but the humanoid has {h.n_joints}")
 
-def _check_observation(uv: Tensor, visible: Tensor, humanoid, camera, noise_px: float, name="uv") -> None:
-    """One sequence's ``uv [T, K, 2]`` (float32/64) and ``visible [T, K]`` (bool): at least one frame
-    and one visible marker, finite pixels where visible (NaN or anything is allowed where hidden),
-    within reach of the camera's image."""
-    K = humanoid.n_markers
-    vname = "visible" + name[2:]
-    check_float_tensor(uv, name, ndim=3, shape=f"[T, {K}, 2]")
-    if uv.shape[-2:] != (K, 2):
-        raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
-    check_bool_tensor(visible, vname, shape=uv.shape[:-1], like=f"{name}'s [T, K]")
-    if uv.shape[0] < 1:
-        raise ValueError(f"{name} must have at least one frame (T >= 1), got shape {list(uv.shape)}")
-    if not visible.any():
-        raise ValueError(f"{vname}: every marker is hidden in every frame; nothing to recognize")
-    obs = uv[visible]
-    if not torch.isfinite(obs).all():
-        raise ValueError(f"{name}: NaN or inf pixels where visible is True (pixels must be finite "
-                         "wherever visible is True; anything, NaN included, is allowed where it is False)")
-    W, H = (float(s) for s in camera.image_size)
-    tol = 0.05 * max(W, H) + 5.0 * noise_px
-    lo, hi = obs.min(0).values, obs.max(0).values
-    if lo[0] < -tol or lo[1] < -tol or hi[0] > W + tol or hi[1] > H + tol:
-        raise ValueError(
-            f"{name}: visible pixels span u in [{lo[0]:.1f}, {hi[0]:.1f}], v in [{lo[1]:.1f}, {hi[1]:.1f}] "
-            f"but the camera's image is {W:g} x {H:g}: camera does not match the observation")
-
-
-def _sequences(uv, visible, lengths, check) -> list:
-    """The batch as a list of ``(uv [T_i, K, 2], visible [T_i, K])``, checked."""
-    if isinstance(uv, Tensor):
-        check_float_tensor(uv, "uv", shape="[B, T, K, 2] (or a list of [T, K, 2] tensors)")
-        if uv.dim() != 4:
-            raise ValueError(f"uv must be a list of [T, K, 2] tensors or a padded [B, T, K, 2] tensor, "
-                             f"got {list(uv.shape)}")
-        check_bool_tensor(visible, "visible", shape=uv.shape[:-1], like="uv's [B, T, K]")
-        Bn = uv.shape[0]
-        if Bn == 0:
-            raise ValueError("uv: the batch is empty (B = 0); give at least one sequence")
-        lengths = check_lengths(lengths, Bn, uv.shape[1], device=torch.device("cpu")).tolist()
-        seqs = [(uv[b, : lengths[b]], visible[b, : lengths[b]]) for b in range(Bn)]
-    else:
-        if lengths is not None:
-            raise ValueError("lengths is only for a padded [B, T, K, 2] uv; lists carry their own lengths")
-        if isinstance(uv, (str, bytes)) or not isinstance(uv, Sequence) \
-                or isinstance(visible, (str, bytes)) or not isinstance(visible, Sequence):
-            raise TypeError(f"uv and visible must be lists of tensors or padded tensors, got "
-                            f"{type(uv).__name__} and {type(visible).__name__}")
-        uv, visible = list(uv), list(visible)
-        if len(uv) != len(visible) or len(uv) == 0:
-            raise ValueError(f"uv and visible must be non-empty lists of the same length, got {len(uv)} and "
-                             f"{len(visible)}")
-        seqs = list(zip(uv, visible))
-    for i, (u, v) in enumerate(seqs):
-        check(u, v, name="uv" if len(seqs) == 1 else f"uv[{i}]")
-    return seqs
-
-
-def _check_poses(T_CD, B: int, dtype, device) -> list:
-    """``T_CD``: ``[B, 4, 4]`` tensor or a sequence of B ``[4, 4]`` rigid transforms (float32/64) ->
-    a list of B ``[4, 4]`` in ``dtype`` on ``device``."""
-    if isinstance(T_CD, Tensor):
-        check_float_tensor(T_CD, "T_CD", shape="[B, 4, 4]")
-        if T_CD.dim() != 3:
-            raise ValueError(f"T_CD must be a [B, 4, 4] tensor (B = {B}, one pose per sequence) or a list of "
-                             f"[4, 4], got shape {list(T_CD.shape)}")
-        T_CD = list(T_CD.unbind(0))
-    elif isinstance(T_CD, (str, bytes)) or not isinstance(T_CD, Sequence):
-        raise TypeError(f"T_CD must be a [B, 4, 4] tensor or a list of [4, 4] tensors, got {type(T_CD).__name__}")
-    if len(T_CD) != B:
-        raise ValueError(f"T_CD must hold one [4, 4] pose per sequence: the batch size is {B}, got {len(T_CD)} "
-                         "pose(s)")
-    out = []
-    for i, T in enumerate(T_CD):
-        nm = "T_CD" if B == 1 else f"T_CD[{i}]"
-        check_float_tensor(T, nm, ndim=2, shape="[4, 4]")
-        check_rigid(T, nm, batched=False)
-        out.append(T.to(device=device, dtype=dtype))
-    return out
-
-
 class Mimesis:
     """Recognize and imitate a demonstrator's motion from one camera's 2D marker observations.
 
@@ -386,7 +305,7 @@ class Mimesis:
         return cart
 
     def _check_obs(self, uv: Tensor, visible: Tensor, name="uv") -> None:
-        _check_observation(uv, visible, self.humanoid, self.camera, self.config.noise_px, name)
+        check_observation(uv, visible, self.humanoid, self.camera, self.config.noise_px, name)
 
     def view(self, T_CD: Tensor, strategy: str | None = None) -> tuple[ViewModel, tuple, bool]:
         """The view model of ``T_CD [4, 4]`` for ``strategy`` (cached): ``(model, key, cache hit)``.
@@ -560,11 +479,11 @@ class Mimesis:
         if not isinstance(T_CD_estimated, bool):
             raise TypeError(f"T_CD_estimated must be True or False, got {T_CD_estimated!r}")
         strategy = check_strategy(self.config.strategy if strategy is None else strategy)
-        seqs = _sequences(uv, visible, lengths, self._check_obs)
+        seqs = check_batch(uv, visible, lengths, self._check_obs)
         B = len(seqs)
         t0 = time.perf_counter()
         if T_CD is not None:
-            poses = _check_poses(T_CD, B, self.dtype, self.device)
+            poses = check_poses(T_CD, B, self.dtype, self.device)
             diags = [{"pose": "given"} for _ in seqs]
         else:
             poses, diags = self.estimate_poses([u for u, _ in seqs], [v for _, v in seqs])

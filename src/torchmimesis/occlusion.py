@@ -27,13 +27,12 @@ import torch
 from torch import Tensor
 
 from .checks import check_bool_tensor, check_finite, check_float_tensor, check_int, check_number
+from .observations import check_camera, check_humanoid
 from .rigid import check_rigid, transform_points
 
 __all__ = [
     "observe",
     "visibility",
-    "check_humanoid",
-    "check_camera",
     "visibility_log_probs",
     "body_capsules",
     "occluded",
@@ -73,24 +72,6 @@ HEAD_ABOVE_SHOULDERS = 0.22
 SIGHT_MARGIN = 0.02
 #: A sight line must pass this much (m) inside a capsule to count as blocked.
 OCCLUSION_TOL = 1e-3
-
-
-def check_humanoid(humanoid, name: str = "humanoid") -> None:
-    """``humanoid`` is a demonstrator model: a :class:`~torchmimesis.kinematics.Humanoid` or any
-    object with its marker interface (TypeError naming ``name`` otherwise)."""
-    need = ("n_joints", "n_markers", "marker_names", "static_marker_indices", "marker_positions",
-            "static_marker_positions")
-    missing = [a for a in need if not hasattr(humanoid, a)]
-    if missing:
-        raise TypeError(f"{name} must be a Humanoid (lacks {', '.join(missing)}), got {type(humanoid).__name__}")
-
-
-def check_camera(camera, name: str = "camera") -> None:
-    """``camera`` is a :class:`~torchmimesis.camera.Camera` (TypeError naming ``name`` otherwise)."""
-    from .camera import Camera
-
-    if not isinstance(camera, Camera):
-        raise TypeError(f"{name} must be a torchmimesis Camera, got {type(camera).__name__}")
 
 
 def _check_points(x, name: str, fn: str) -> Tensor:

@@ -22,31 +22,12 @@ import math
 import torch
 from torch import Tensor
 
-from .checks import (check_bool_tensor, check_choice, check_finite, check_float_dtype, check_float_tensor, check_int,
-                     check_number)
+from .checks import check_choice, check_float_dtype, check_float_tensor, check_int, check_number
+from .observations import check_pose_matrix, check_sequence
 from .rigid import check_rigid, make_transform, nearest_rotation, skew, yaw_error_deg
 
 __all__ = ["sequence_poses", "mirror_hypotheses", "planar_pose", "mirror_pose", "refine_pose_with_motion",
            "robust_mean_pose", "PoseEstimator"]
-
-
-def _check_sequence(uv, visible, humanoid, name: str = "uv") -> None:
-    """One sequence: ``uv [T, K, 2]`` float32/float64 (T >= 1), ``visible [T, K]`` bool, finite
-    pixels where visible."""
-    K = humanoid.n_markers
-    vname = "visible" + name[2:]
-    check_float_tensor(uv, name, ndim=3, shape=f"[T, {K}, 2]")
-    if uv.shape[-2:] != (K, 2):
-        raise ValueError(f"{name} must have shape [T, {K}, 2], got {list(uv.shape)}")
-    if uv.shape[0] == 0:
-        raise ValueError(f"{name} must have at least one frame (T >= 1)")
-    check_bool_tensor(visible, vname, shape=uv.shape[:-1], like=f"{name}'s [T, K]")
-    check_finite(uv, name, where=visible.unsqueeze(-1).to(uv.device))
-
-
-def _check_pose_matrix(T, name: str) -> None:
-    check_float_tensor(T, name, ndim=2, shape="[4, 4]")
-    check_rigid(T, name, batched=False)
 
 
 def robust_mean_pose(Ts: Tensor) -> Tensor:
@@ -114,8 +95,8 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         ``[4, 4]`` refined T_CD (and the static markers' reprojection RMS in pixels when
         ``return_rms``).
     """
-    _check_pose_matrix(T0, "T0")
-    _check_sequence(uv, visible, humanoid)
+    check_pose_matrix(T0, "T0")
+    check_sequence(uv, visible, humanoid.n_markers)
     if theta is not None:
         check_float_tensor(theta, "theta", ndim=2, shape=f"[T, {humanoid.n_joints}]", finite=True)
         if tuple(theta.shape) != (uv.shape[0], humanoid.n_joints):
@@ -209,7 +190,7 @@ def mirror_pose(T: Tensor) -> Tensor:
     turned by -yaw about the line of sight; the two poses reproject the static markers almost
     equally well.
     """
-    _check_pose_matrix(T, "T")
+    check_pose_matrix(T, "T")
     R, t = T[:3, :3], T[:3, 3]
     v = t / t.norm()
     n = R[:, 0]
@@ -249,7 +230,7 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     Raises:
         TypeError / ValueError: uv, visible as for :func:`sequence_poses`; iterations not an int >= 0.
     """
-    _check_sequence(uv, visible, humanoid)
+    check_sequence(uv, visible, humanoid.n_markers)
     check_int(iterations, "iterations", low=0)
     model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
     cnt, mean_uv, _ = _static_mean_pixels(uv, visible, humanoid)
@@ -407,13 +388,7 @@ def sequence_poses(uv: list, visible: list, humanoid, camera, method: str = "pla
                          f"got {len(uv)} and {len(visible)}")
     K = humanoid.n_markers
     for b, (u, v) in enumerate(zip(uv, visible)):
-        check_float_tensor(u, f"uv[{b}]", ndim=3, shape=f"[T, {K}, 2]")
-        if u.shape[-2:] != (K, 2):
-            raise ValueError(f"uv[{b}] must have shape [T, {K}, 2], got {list(u.shape)}")
-        if u.shape[0] == 0:
-            raise ValueError(f"uv[{b}] must have at least one frame (T >= 1)")
-        check_bool_tensor(v, f"visible[{b}]", shape=u.shape[:-1], like=f"uv[{b}]'s [T, K]")
-        check_finite(u, f"uv[{b}]", where=v.unsqueeze(-1))
+        check_sequence(u, v, K, f"uv[{b}]")
     ep_method = "refined" if method == "planar" else method
     h = humanoid
     model = h.static_marker_positions().to(dtype)

@@ -41,7 +41,8 @@ from .gaussian import GaussianScorer, cholesky_safe
 from .occlusion import body_capsules, visibility, visibility_log_probs
 from .checks import (check_bool_tensor, check_choice, check_float_dtype, check_float_tensor, check_int,
                      check_lengths, check_number)
-from .rigid import check_rigid, matrix_to_pose, pose_to_matrix
+from .observations import check_pose_matrix
+from .rigid import matrix_to_pose, pose_to_matrix
 
 __all__ = ["STRATEGIES", "ViewModel", "ViewCache", "noise_for_strategy", "observation_features", "check_strategy",
            "check_view", "RESOLUTION_RANGE"]
@@ -67,8 +68,7 @@ def check_view(T_CD, name: str = "T_CD") -> Tensor:
         TypeError: not a tensor, complex, integer or bool.
         ValueError: another shape, NaN or inf, not rigid (:func:`~torchmimesis.rigid.check_rigid`).
     """
-    check_float_tensor(T_CD, name, ndim=2, shape="[4, 4]")
-    return check_rigid(T_CD, name, batched=False)
+    return check_pose_matrix(T_CD, name)
 
 
 def noise_for_strategy(strategy: str, noise_px: float, camera) -> float:
