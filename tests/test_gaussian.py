@@ -555,3 +555,41 @@ def test_condition_gaussian_names_the_bad_argument(name, bad):
     args[name] = t
     with pytest.raises(error, match=name):
         condition_gaussian(**args)
+
+
+@pytest.mark.parametrize("value,error", [(-1.0, ValueError), (True, TypeError), (math.nan, ValueError),
+                                         (math.inf, ValueError), ("0.1", TypeError)])
+def test_a_bad_variance_floor_is_refused_by_name(value, error):
+    """A negative floor could make a positive definite matrix indefinite."""
+    x = torch.zeros(1, 2, 2, dtype=torch.float64)
+    mu = torch.zeros(1, 1, 1, 2, dtype=torch.float64)
+    cov = torch.eye(2, dtype=torch.float64).expand(1, 1, 1, 2, 2)
+    w = torch.ones(1, 1, 1, dtype=torch.float64)
+    calls = [lambda: cholesky_safe(torch.eye(2, dtype=torch.float64), value),
+             lambda: gmm_component_log_prob(x, mu, cov, floor=value),
+             lambda: gmm_log_prob(x, w, mu, cov, floor=value),
+             lambda: condition_gaussian(mu[0, 0, 0], mu[0, 0, 0], cov[0, 0, 0], cov[0, 0, 0],
+                                        x[0, 0], floor=value)]
+    for call in calls:
+        with pytest.raises(error, match="floor"):
+            call()
+
+
+@pytest.mark.parametrize("value,error", [(0, ValueError), (-1, ValueError), (1.5, TypeError),
+                                         (True, TypeError)])
+def test_bad_integer_options_are_refused_by_name(value, error):
+    x = torch.zeros(1, 2, 2, dtype=torch.float64)
+    mu = torch.zeros(1, 1, 1, 2, dtype=torch.float64)
+    cov = torch.eye(2, dtype=torch.float64).expand(1, 1, 1, 2, 2)
+    w = torch.ones(1, 1, 1, dtype=torch.float64)
+    with pytest.raises(error, match="chunk_rows"):
+        gmm_component_log_prob(x, mu, cov, chunk_rows=value)
+    with pytest.raises(error, match="chunk_rows"):
+        gmm_log_prob(x, w, mu, cov, chunk_rows=value)
+    with pytest.raises(error, match="chunk_frames"):
+        GaussianScorer(mu[0, 0], cov[0, 0]).component_log_prob(x, chunk_frames=value)
+    if value != 0:                       # 0 jitter attempts and 0 cached entries are valid
+        with pytest.raises(error, match="max_tries"):
+            cholesky_safe(torch.eye(2, dtype=torch.float64), max_tries=value)
+        with pytest.raises(error, match="mask_cache_numel"):
+            GaussianScorer(mu[0, 0], cov[0, 0], mask_cache_numel=value)

@@ -41,7 +41,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from .checks import check_float_tensor
+from .checks import check_float_tensor, check_int, check_number
 
 __all__ = [
     "GaussianScorer",
@@ -134,11 +134,14 @@ def cholesky_safe(covars: Tensor, floor: float = 0.0, *, max_tries: int = 8) -> 
         ``L [..., D, D]`` lower-triangular, ``L L^T = covars + floor I (+ jitter I where needed)``.
 
     Raises:
-        TypeError: ``covars`` is not a float32 or float64 tensor.
+        TypeError: ``covars`` is not a float32 or float64 tensor; ``floor`` not a number,
+            ``max_tries`` not an integer.
         ValueError: ``covars`` is not square, holds NaN/inf, or a matrix stays non-positive-definite
             after ``max_tries`` jitter steps (the message gives the first failing index).
     """
     check_float_tensor(covars, "covars")
+    floor = check_number(floor, "floor", low=0.0)
+    max_tries = check_int(max_tries, "max_tries", low=0)
     if covars.dim() < 2 or covars.shape[-1] != covars.shape[-2]:
         raise ValueError(f"covars must be [..., D, D], got shape {tuple(covars.shape)}")
     if not torch.isfinite(covars).all():
@@ -310,10 +313,10 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
     B, T, D = x.shape
     K, N, M = means.shape[:3]
     C, KN = K * N * M, K * N
+    floor = check_number(floor, "floor", low=0.0)
     if chunk_rows is None:
         chunk_rows = 1024 if x.device.type == "cpu" else 65536
-    if int(chunk_rows) < 1:
-        raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
+    chunk_rows = check_int(chunk_rows, "chunk_rows", low=1)
     dtype, device = x.dtype, x.device
     pdtype = _param_dtype(dtype)
     mu = means.reshape(C, D).to(pdtype)
@@ -524,6 +527,7 @@ def condition_gaussian(mean_a: Tensor, mean_b: Tensor, cov_ab: Tensor, cov_bb: T
         check_float_tensor(cov_aa, "cov_aa", finite=True)
         if cov_aa.shape[-2:] != (A, A):
             raise ValueError(f"cov_aa must be [..., {A}, {A}], got {tuple(cov_aa.shape)}")
+    floor = check_number(floor, "floor", low=0.0)
     dtype = mean_a.dtype
     eye = torch.eye(Bd, dtype=dtype, device=mean_a.device)
     if mask_b is not None:
@@ -625,8 +629,7 @@ class GaussianScorer(nn.Module):
                                 f"{getattr(circular, 'dtype', type(circular).__name__)}")
             if tuple(circular.shape) != (D,):
                 raise ValueError(f"circular must have shape [{D}], got {list(circular.shape)}")
-        if not isinstance(mask_cache_numel, int) or mask_cache_numel < 0:
-            raise ValueError(f"mask_cache_numel must be an int >= 0, got {mask_cache_numel!r}")
+        mask_cache_numel = check_int(mask_cache_numel, "mask_cache_numel", low=0)
         self.lead = tuple(means.shape[:-1])
         self.D = D
         mu = means.reshape(-1, D)
@@ -737,8 +740,7 @@ class GaussianScorer(nn.Module):
             raise ValueError(f"x is on {x.device} but the scorer is on {self.mu.device}")
         if missing not in ("marginal", "paper"):
             raise ValueError(f"missing must be 'marginal' or 'paper', got {missing!r}")
-        if not isinstance(chunk_frames, int) or chunk_frames < 1:
-            raise ValueError(f"chunk_frames must be an int >= 1, got {chunk_frames!r}")
+        chunk_frames = check_int(chunk_frames, "chunk_frames", low=1)
         if mask is None:
             mask = torch.ones(x.shape, dtype=torch.bool, device=x.device)
         _check_mask(mask, x)
