@@ -18,6 +18,7 @@ import torch.multiprocessing as mp
 
 from torchmimesis.distributed import (agree, resolve_group, shard, shard_dataset, stats_nbytes,
                                       stats_numel)
+from torchmimesis.hmm import GaussianMixtureHMM
 from torchmimesis.symbols import ProtoSymbols
 
 NAMES = ("a", "b", "c")
@@ -122,6 +123,12 @@ def _worker(rank, world, store, out_dir, with_bad):
             # a fit that works after the errors: the group is still usable
             sym = ProtoSymbols.fit(shard_dataset(toy_dataset(), rank, world), **OPTS)
             res["after errors"] = {p: getattr(sym, p).clone() for p in PARAMS}
+        # one HMM on uneven shards of symbol a: 1 sequence on rank 0, 4 on rank 1
+        a = toy_dataset()["a"]
+        mine = a[:1] if rank == 0 else a[1:]
+        if world == 2:
+            h = GaussianMixtureHMM(3, 2, 3).fit(mine, n_iter=4, tol=float("-inf"), progress=False)
+            res["hmm"] = {p: getattr(h, p).clone() for p in PARAMS}
         # an explicitly local fit under the initialised group
         res["local"] = ProtoSymbols.fit(toy_dataset(), process_group=False, **OPTS).means.clone()
     finally:
@@ -185,7 +192,10 @@ def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(tmp_path
     assert results[0]["errors"]["NaN on rank 0"].startswith("ValueError: rank 0 of 2:")
     assert "rank 0 of 2 refused its input" in results[1]["errors"]["NaN on rank 0"]
     ref = ProtoSymbols.fit(toy_dataset(), **OPTS)
+    h = GaussianMixtureHMM(3, 2, 3).fit(toy_dataset()["a"], n_iter=4, tol=float("-inf"),
+                                        progress=False)
     for r in range(2):
+        assert max_diff(results[r]["hmm"], h) < 1e-10
         assert max_diff(results[r]["after errors"], ref) < 1e-10
         assert torch.equal(results[r]["local"], ref.means)     # process_group=False: local fit
 

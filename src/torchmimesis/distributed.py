@@ -296,6 +296,44 @@ class StatsReducer:
         return out
 
 
+def prepare_fit(group, error: BaseException | None, names: list | None, sequences: list,
+                symbols: list, counts: dict, options: dict, n_states: int, n_mix: int, dtype,
+                device, init: Callable, what: str = "fit"):
+    """Everything a distributed fit does before its first iteration.
+
+    Args:
+        error: this rank's own check error (or None); ``names``, ``sequences`` (``[T_i, D]``),
+            ``symbols`` (their indices) and ``counts`` (``{name: n}``) this rank's checked shard.
+        options: the training options every rank must share.
+        init: ``init(all_sequences, all_symbols) -> params``, run on rank 0 over the union.
+
+    Returns:
+        ``(params, reducer, counts, info)``: the broadcast initial parameters, a
+        :class:`StatsReducer`, the global ``{name: n}`` and ``{"world_size",
+        "allreduce_bytes_per_iteration"}``.
+
+    Raises:
+        ValueError / TypeError on every rank: see :func:`agree`; also no rank holding a sequence
+            of some symbol.
+    """
+    rank, size = rank_and_size(group)
+    D = int(sequences[0].shape[1]) if sequences else None
+    summary = {"symbol names": names, "dimension D": D, "dtype": str(dtype), "options": options,
+               "n_sequences": len(sequences), "counts": counts, "per_rank": ("counts",)}
+    sums = agree(summary, error, group, what=what)
+    total = {n: sum(s["counts"].get(n, 0) for s in sums) for n in names}
+    absent = [n for n in names if total[n] == 0]
+    if absent:
+        raise ValueError(f"distributed {what}: no rank holds a sequence of {absent}; every "
+                         f"symbol needs at least one")
+    device = device if device is not None else sequences[0].device
+    shape = (len(names), n_states, n_mix, D)
+    params = initial_params(sequences, symbols, shape, init, dtype, device, group)
+    reducer = StatsReducer(shape, dtype, device, group)
+    return params, reducer, total, {"world_size": size,
+                                    "allreduce_bytes_per_iteration": reducer.nbytes}
+
+
 # ----------------------------------------------------------------------------- sharding
 
 def shard(items: Sequence, rank: int, world_size: int) -> list:

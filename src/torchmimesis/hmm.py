@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from .checks import (check_bool_tensor, check_float_dtype, check_int, check_lengths,
                      check_tensor)
+from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import allowed_transitions, check_topology, fit_em, init_params, min_frames
 from .gaussian import gmm_component_log_prob, gmm_log_prob
 from .inference import log_likelihood, viterbi
@@ -453,7 +454,7 @@ class GaussianMixtureHMM(nn.Module):
     # -- training
     def fit(self, sequences, n_iter: int = 20, tol: float = 1e-4, seed: int = 0,
             progress: bool = True, reg_covar: float = 1e-3, init: bool = True,
-            update: str = "stmcw") -> "GaussianMixtureHMM":
+            update: str = "stmcw", process_group=None) -> "GaussianMixtureHMM":
         """Baum-Welch on a list of ``[T_i, D]`` sequences (one padded batch).
 
         Args:
@@ -465,6 +466,11 @@ class GaussianMixtureHMM(nn.Module):
             init: False starts from the current parameters (hmmlearn's ``init_params=""``).
             update: which parameters EM re-estimates (hmmlearn's ``params``: letters of
                 ``"stmcw"``).
+            process_group: ``None`` (under an initialised ``torch.distributed`` with several
+                ranks: train on the union of every rank's ``sequences``), ``False`` (this
+                process's sequences only) or a ``ProcessGroup``; as in
+                :meth:`torchmimesis.symbols.ProtoSymbols.fit` (the starting parameters are rank
+                0's, broadcast, also with ``init=False``).
 
         Returns:
             self, holding the best iterate of EM (never worse than any evaluated one), with
@@ -479,27 +485,46 @@ class GaussianMixtureHMM(nn.Module):
                 ``tol``, ``reg_covar`` <= 0, ``update``, ``seed``, or sequences too short for a
                 left-to-right model.
         """
-        n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
-        check_update(update)
-        seed = check_seed(seed)
-        seqs = check_sequences(sequences, "sequences", self.dim, dtype=self.means.dtype)
-        need = min_frames(self.n_states, self.topology, self.max_jump)
-        shortest = min(s.shape[0] for s in seqs)
-        if init and shortest < need:
-            raise ValueError(
-                f"n_states={self.n_states} needs sequences of at least {need} frames with a "
-                f"left-to-right topology and max_jump={self.max_jump} (it cannot skip states), "
-                f"but the shortest sequence has {shortest}: use fewer states, a larger max_jump "
-                f"or topology='ergodic'")
+        group = resolve_group(process_group)
+        try:
+            n_iter, tol = check_n_iter(n_iter), check_tol(tol)
+            reg_covar = check_reg_covar(reg_covar)
+            check_update(update)
+            seed = check_seed(seed)
+            seqs = check_sequences(sequences, "sequences", self.dim, dtype=self.means.dtype)
+            need = min_frames(self.n_states, self.topology, self.max_jump)
+            shortest = min(s.shape[0] for s in seqs)
+            if init and shortest < need:
+                raise ValueError(
+                    f"n_states={self.n_states} needs sequences of at least {need} frames with a "
+                    f"left-to-right topology and max_jump={self.max_jump} (it cannot skip "
+                    f"states), but the shortest sequence has {shortest}: use fewer states, a "
+                    f"larger max_jump or topology='ergodic'")
+            error = None
+        except (TypeError, ValueError) as e:
+            if group is None:
+                raise
+            seqs, error = [], e
         f = dict(dtype=self.means.dtype, device=self.means.device)
         syms = [0] * len(seqs)
-        if init:
-            params = init_params(seqs, syms, 1, self.n_states, self.n_mix, self.topology,
-                                 self.max_jump, seed=seed, reg_covar=reg_covar, **f)
+        start = lambda s, k: (init_params(s, k, 1, self.n_states, self.n_mix,  # noqa: E731
+                                          self.topology, self.max_jump, seed=seed,
+                                          reg_covar=reg_covar, **f) if init else self._stacked())
+        reduce = None
+        if group is None:
+            params = start(seqs, syms)
         else:
-            params = self._stacked()
+            options = {"n_states": self.n_states, "n_mix": self.n_mix, "topology": self.topology,
+                       "max_jump": self.max_jump, "n_iter": n_iter, "tol": tol, "seed": seed,
+                       "reg_covar": reg_covar, "init": init, "update": update}
+            params, reduce, _, _ = prepare_fit(group, error, ["hmm"], seqs, syms,
+                                               {"hmm": len(seqs)}, options, self.n_states,
+                                               self.n_mix, f["dtype"], f["device"], start,
+                                               what="GaussianMixtureHMM.fit")
+            progress = progress and rank_and_size(group)[0] == 0
         params, hist, _, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
-                                       reg_covar=reg_covar, progress=progress, update=update)
+                                       reg_covar=reg_covar, progress=progress, update=update,
+                                       reduce=reduce)
         for name, v in zip(("startprob", "transmat", "weights", "means", "covars"), params):
             setattr(self, name, v[0].clone())
         self.fit_history = hist

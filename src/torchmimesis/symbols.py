@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
 from .convert import SPACES
-from .distributed import StatsReducer, agree, initial_params, rank_and_size, resolve_group
+from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
 from . import symbol_file
 from .files import atomic_write
@@ -248,26 +248,14 @@ class ProtoSymbols(nn.Module):
         if group is None:
             params = init(seqs, syms)
         else:
-            rank, size = rank_and_size(group)
-            D = int(seqs[0].shape[1]) if seqs else None
-            summary = {"symbol names": names, "dimension D": D, "dtype": str(dtype),
-                       "options": {"n_states": n_states, "n_mix": n_mix, "topology": topology,
-                                   "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
-                                   "seed": seed, "reg_covar": reg_covar, "space": space},
-                       "n_sequences": len(seqs), "counts": counts, "per_rank": ("counts",)}
-            sums = agree(summary, error, group, what="ProtoSymbols.fit")
-            counts = {n: sum(s["counts"][n] for s in sums) for n in names}
-            absent = [n for n in names if counts[n] == 0]
-            if absent:
-                raise ValueError(f"distributed ProtoSymbols.fit: no rank holds a sequence of "
-                                 f"{absent}; every symbol needs at least one")
-            device = device if device is not None else seqs[0].device
-            shape = (K, n_states, n_mix, D)
-            params = initial_params(seqs, syms, shape, init, dtype, device, group)
-            reduce = StatsReducer(shape, dtype, device, group)
-            progress = progress and rank == 0
-            extra = {"distributed": {"world_size": size,
-                                     "allreduce_bytes_per_iteration": reduce.nbytes}}
+            options = {"n_states": n_states, "n_mix": n_mix, "topology": topology,
+                       "max_jump": max_jump, "n_iter": n_iter, "tol": tol, "seed": seed,
+                       "reg_covar": reg_covar, "space": space}
+            params, reduce, counts, comm = prepare_fit(group, error, names, seqs, syms, counts,
+                                                       options, n_states, n_mix, dtype, device,
+                                                       init, what="ProtoSymbols.fit")
+            progress = progress and rank_and_size(group)[0] == 0
+            extra = {"distributed": comm}
         params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                             reg_covar=reg_covar, progress=progress,
                                             desc=f"EM {K} symbols", reduce=reduce)
