@@ -18,6 +18,7 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
@@ -108,6 +109,20 @@ def space_of(c):
     if not hasattr(c, "space"):
         c.space = tm.SymbolSpace.fit(c.syms, n_samples=4, n_frames=8)
     return c.space
+
+
+# ------------------------------------------------------------------------------ random models
+
+def random_symbols(rng, K, N, M, D, dtype=F64):
+    """Random stochastic A, pi, c and SPD covariances (no topology zeros)."""
+    A = rng.dirichlet(np.ones(N), size=(K, N))
+    pi = rng.dirichlet(np.ones(N), size=K)
+    w = rng.dirichlet(np.ones(M), size=(K, N))
+    mu = rng.normal(size=(K, N, M, D))
+    L = rng.normal(size=(K, N, M, D, D)) * 0.5
+    cov = L @ np.swapaxes(L, -1, -2) + 0.3 * np.eye(D)
+    t = lambda a: torch.tensor(a, dtype=dtype)  # noqa: E731
+    return ProtoSymbols(t(pi), t(A), t(w), t(mu), t(cov), names=[f"s{k}" for k in range(K)])
 
 
 # ------------------------------------------------------------------------------ file permissions
