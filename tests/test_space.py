@@ -159,6 +159,29 @@ def test_mixture_bhattacharyya_bounds_the_integral():
         assert 0.0 <= self_d < 1e-12
 
 
+def test_component_bhattacharyya_every_pair_closed_form():
+    """All M1 x M2 component pairs from one batched factorisation equal the NumPy closed form pair by pair."""
+    from torchmimesis.space_math import component_bhattacharyya
+
+    rng = np.random.default_rng(6)
+    mu1, mu2 = rng.normal(size=(5, 2, 3)), rng.normal(size=(5, 3, 3))
+    q1, q2 = rng.normal(size=(5, 2, 3, 3)), rng.normal(size=(5, 3, 3, 3))
+    c1 = q1 @ np.swapaxes(q1, -1, -2) + 0.3 * np.eye(3)
+    c2 = q2 @ np.swapaxes(q2, -1, -2) + 0.3 * np.eye(3)
+    t = lambda a: torch.tensor(a, dtype=F64)  # noqa: E731
+    got = component_bhattacharyya(t(mu1), t(c1), t(mu2), t(c2)).numpy()
+    assert got.shape == (5, 2, 3)
+    for n in range(5):
+        for i in range(2):
+            for j in range(3):
+                assert abs(got[n, i, j] - np_bhattacharyya(mu1[n, i], c1[n, i], mu2[n, j], c2[n, j])) < 1e-10
+    same = component_bhattacharyya(t(mu1), t(c1), t(mu1), t(c1)).numpy()
+    assert np.all(np.diagonal(same, axis1=-2, axis2=-1) == 0.0)  # a component against itself: exactly 0
+    bad = t(np.broadcast_to(-np.eye(3), (5, 2, 3, 3)).copy())
+    with pytest.raises(ValueError, match="covariances"):
+        component_bhattacharyya(t(mu1), bad, t(mu1), bad, torch.zeros(5, 2, dtype=F64), torch.zeros(5, 2, dtype=F64))
+
+
 def test_distances_order_invariant_bhattacharyya(syms):
     D = SymbolSpace.fit(syms, distance="bhattacharyya").distances
     perm = [3, 1, 0, 2]
@@ -330,11 +353,58 @@ def test_generate_is_the_expected_motion_of_the_blend(space):
     y = space.generate({"s0": 0.5, "s1": 0.5}, 25)
     assert y.shape == (25, 3)
     h = space.synthesize({"s0": 0.5, "s1": 0.5})
-    ref, _ = h.expected_trajectory(25)
-    torch.testing.assert_close(y, ref)
+    # NumPy reference: frame j shows the state mean of the median state of P(s_t) = pi A^t, t = (j + 1/2) H / 25
+    H = h.expected_trajectory()[0].shape[0]
+    pi, A = h.startprob.numpy(), h.transmat.numpy()
+    med = [int(np.searchsorted(np.cumsum(pi @ np.linalg.matrix_power(A, t)), 0.5 - 1e-12)) for t in range(H)]
+    path = [med[min(H - 1, int(np.floor((j + 0.5) * H / 25)))] for j in range(25)]
+    mean_h = (h.weights[..., None] * h.means).sum(-2).numpy()
+    np.testing.assert_allclose(y.numpy(), mean_h[path], atol=1e-12, rtol=0)
+    assert all(b - a >= 0 for a, b in zip(path, path[1:]))  # left-to-right: the path never goes back
     s = space.symbols
     state_mean = lambda k: (s.weights[k][..., None] * s.means[k]).sum(-2)  # noqa: E731
     torch.testing.assert_close((h.weights[..., None] * h.means).sum(-2), 0.5 * (state_mean(0) + state_mean(1)))
+
+
+def test_median_state_path_follows_the_state_distribution():
+    """A chain that jumps over state 1 in 40 % of its sequences still passes through it: at each frame the
+    path is the median of P(s_t) (brute force over sampled chains), not the most likely successor's path."""
+    A = torch.tensor([[0.8, 0.08, 0.12, 0.0], [0.0, 0.8, 0.2, 0.0], [0.0, 0.0, 0.8, 0.2], [0.0, 0.0, 0.0, 1.0]], dtype=F64)
+    pi = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=F64)
+    from torchmimesis.hmm import expected_state_path
+    from torchmimesis.space_math import median_state_path
+
+    assert 1 not in expected_state_path(pi, A).tolist()
+    path = median_state_path(pi, A)
+    H = path.shape[0]
+    rng = np.random.default_rng(0)
+    runs = np.zeros((4000, H), dtype=int)
+    for r in range(4000):
+        s = 0
+        for t in range(H):
+            runs[r, t] = s
+            s = rng.choice(4, p=A[s].numpy())
+    ref = np.median(runs, axis=0)
+    assert 1 in path.tolist()
+    assert np.mean(np.abs(path.numpy() - ref) <= 0.5) > 0.9  # Monte Carlo median, ties at the state boundaries
+    assert median_state_path(pi, A, 7).shape == (7,)
+    with pytest.raises(ValueError, match="n_frames"):
+        median_state_path(pi, A, 0)
+
+
+def test_located_blend_position_along_its_pair(space, syms):
+    """In a map of every positive eigenvalue, a point's position along the segment from symbol a to b is
+    ``1/2 + (ell_b - ell_a) / (2 D_ab)`` (ell: per-frame log-likelihoods): the projection computed in NumPy."""
+    assert space.dim == space.n_symbols - 1
+    Y = space.coordinates.numpy()
+    g = torch.Generator().manual_seed(5)
+    x = torch.stack([syms.sample(k, 30, generator=g)[0] for k in range(4)])
+    ell = (syms.log_likelihood(x) / 30).numpy()
+    pts = space.locate_motion(x).numpy()
+    for a, b in ((0, 1), (1, 3), (2, 0)):
+        D = float(space.distances[a, b])
+        t = (pts - Y[a]) @ (Y[b] - Y[a]) / ((Y[b] - Y[a]) @ (Y[b] - Y[a]))
+        np.testing.assert_allclose(t, 0.5 + (ell[:, b] - ell[:, a]) / (2 * D), atol=1e-8)
 
 
 def test_point_to_weights_round_trip(space):

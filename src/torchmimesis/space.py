@@ -306,12 +306,18 @@ class SymbolSpace(nn.Module):
                                               max_jump=int(meta.get("max_jump", 1)))
 
     def generate(self, weights, n_frames: int | None = None) -> Tensor:
-        """The expected motion of the synthesized symbol: ``[n_frames, D]`` (the expected state
-        path from its transitions, each state's mixture mean; no sampling, no Viterbi).
-        ``n_frames=None``: the durations its transitions imply."""
+        """The expected motion of the synthesized symbol: ``[n_frames, D]``, no sampling, no Viterbi.
+
+        Frame t shows the mixture mean of the state the blend's chain is in at t by its state
+        distribution (:func:`~torchmimesis.space_math.median_state_path`: the median state of
+        ``P(s_t)`` for a left-to-right chain), so the motion keeps the timing of the blend as a
+        whole. ``n_frames=None``: the durations its transitions imply."""
         if n_frames is not None:
             check_int(n_frames, "n_frames", low=1)
-        return self.synthesize(weights).expected_trajectory(n_frames)[0]
+        h = self.synthesize(weights)
+        with torch.no_grad():
+            states = sm.median_state_path(h.startprob, h.transmat, n_frames).to(h.means.device)
+            return (h.weights[..., None] * h.means).sum(-2)[states]
 
     def point_to_weights(self, point, n_nearest: int | None = None) -> dict:
         """Weights over the symbols nearest a point of the map that reproduce it.

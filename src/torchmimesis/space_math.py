@@ -24,10 +24,13 @@ import math
 import torch
 from torch import Tensor
 
+from .checks import check_int
+from .hmm import expected_state_path
+
 __all__ = ["symbol_seed", "sample_symbols", "kl_from_scores", "gaussian_bhattacharyya",
-           "mixture_bhattacharyya", "state_occupancy", "bhattacharyya_matrix", "classical_mds",
+           "component_bhattacharyya", "coupling_bound", "mixture_bhattacharyya", "state_occupancy", "bhattacharyya_matrix", "classical_mds",
            "mds_stress", "locate_points", "moment_match", "spd_function", "blend_symbols",
-           "barycentric_weights"]
+           "barycentric_weights", "state_distributions", "median_state_path"]
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -116,18 +119,70 @@ def gaussian_bhattacharyya(mu1: Tensor, cov1: Tensor, mu2: Tensor, cov2: Tensor,
     """Bhattacharyya distance between Gaussians ``[..., D]``, ``[..., D, D]`` (broadcast) -> ``[...]``:
     ``(mu1 - mu2)^T S^-1 (mu1 - mu2) / 8 + log(det S / sqrt(det S1 det S2)) / 2``, ``S = (S1 + S2) / 2``
     (``logdet1``, ``logdet2``: the log-determinants of ``cov1``, ``cov2`` when already known)."""
-    S = 0.5 * (cov1 + cov2)  # exactly S1 when S1 = S2, so a Gaussian against itself is 0
-    L = torch.linalg.cholesky(S)
-    diff = (mu1 - mu2).expand(L.shape[:-1])
-    w = torch.linalg.solve_triangular(L, diff[..., None], upper=False)[..., 0]
-    ld = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    S = 0.5 * (cov1 + cov2)  # exactly S1 when S1 = S2 (halving is exact), so a Gaussian against itself is 0
     ld1 = _logdet(cov1) if logdet1 is None else logdet1
     ld2 = _logdet(cov2) if logdet2 is None else logdet2
-    return 0.125 * (w ** 2).sum(-1) + 0.5 * (ld - 0.5 * (ld1 + ld2))
+    return _bhattacharyya_from_sum(S, mu1 - mu2, ld1, ld2)
+
+
+def _bhattacharyya_from_sum(S: Tensor, diff: Tensor, ld1: Tensor, ld2: Tensor) -> Tensor:
+    """The Gaussian Bhattacharyya distance from ``S = (S1 + S2) / 2 [..., D, D]``, ``diff = mu1 - mu2``
+    (broadcast to ``S``'s batch) and the two log-determinants: one batched Cholesky factor ``S = U^T U``
+    gives both the quadratic form ``|diff^T U^-1|^2`` and ``log det S``."""
+    U, info = torch.linalg.cholesky_ex(S, upper=True)
+    if bool((info != 0).any()):
+        raise ValueError("covariances: (S1 + S2) / 2 is not positive definite")
+    diff = diff.expand(U.shape[:-1])[..., None, :]
+    w = torch.linalg.solve_triangular(U, diff, upper=True, left=False)[..., 0, :]  # diff^T U^-1
+    ld = 2 * torch.log(torch.diagonal(U, dim1=-2, dim2=-1)).sum(-1)
+    return 0.125 * (w * w).sum(-1) + 0.5 * (ld - 0.5 * (ld1 + ld2))
 
 
 def _logdet(S: Tensor) -> Tensor:
     return 2 * torch.log(torch.diagonal(torch.linalg.cholesky(S), dim1=-2, dim2=-1)).sum(-1)
+
+
+def component_bhattacharyya(mu1: Tensor, cov1: Tensor, mu2: Tensor, cov2: Tensor,
+                            logdet1: Tensor | None = None, logdet2: Tensor | None = None) -> Tensor:
+    """Bhattacharyya distances between every component of one mixture and every component of another.
+
+    Args:
+        mu1 ``[..., M1, D]``, cov1 ``[..., M1, D, D]``; mu2 ``[..., M2, D]``, cov2 ``[..., M2, D, D]``
+        (one leading shape); logdet1 ``[..., M1]``, logdet2 ``[..., M2]`` when known.
+
+    Returns:
+        ``[..., M1, M2]``: all ``M1 x M2`` pairs from one batched Cholesky factorisation of their
+        ``(S1 + S2) / 2``.
+    """
+    ld1 = _logdet(cov1) if logdet1 is None else logdet1
+    ld2 = _logdet(cov2) if logdet2 is None else logdet2
+    S = cov1[..., :, None, :, :] + cov2[..., None, :, :, :]                 # [..., M1, M2, D, D]
+    S.mul_(0.5)
+    diff = mu1[..., :, None, :] - mu2[..., None, :, :]                      # [..., M1, M2, D]
+    return _bhattacharyya_from_sum(S, diff, ld1[..., :, None], ld2[..., None, :])
+
+
+def coupling_bound(w1: Tensor, w2: Tensor, DB: Tensor, n_iter: int = 30) -> Tensor:
+    """The Bhattacharyya distance bound of :func:`mixture_bhattacharyya` from the component distances
+    ``DB [..., M1, M2]`` and the weights ``w1 [..., M1]``, ``w2 [..., M2]`` -> ``[...]``."""
+    lp = torch.log(w1)[..., :, None]
+    lo = torch.log(w2)[..., None, :]
+    lphi = lp + lo
+    lpsi = lphi
+    two = -2.0 * DB
+    # a row (column) of -inf, a zero-weight component, stays -inf: its normaliser is clamped, never inf - inf
+    big = -torch.finfo(DB.dtype).max
+    for _ in range(n_iter):
+        a = lpsi + two
+        lphi = (lp + a) - torch.logsumexp(a, -1, keepdim=True).clamp_min(big)
+        a = lphi + two
+        lpsi = (lo + a) - torch.logsumexp(a, -2, keepdim=True).clamp_min(big)
+    best = torch.logsumexp(0.5 * (lphi + lpsi) - DB, dim=(-2, -1))
+    if w1.shape[-1] == w2.shape[-1]:
+        diag = DB.diagonal(dim1=-2, dim2=-1)
+        matched = torch.logsumexp(0.5 * (torch.log(w1) + torch.log(w2)) - diag, -1)
+        best = torch.maximum(best, matched)
+    return (-best).clamp_min(0.0)
 
 
 def mixture_bhattacharyya(w1: Tensor, mu1: Tensor, cov1: Tensor, w2: Tensor, mu2: Tensor,
@@ -155,31 +210,14 @@ def mixture_bhattacharyya(w1: Tensor, mu1: Tensor, cov1: Tensor, w2: Tensor, mu2
     Returns:
         ``[...]`` the distance ``-log(bound on BC)`` >= 0 (a zero-weight component is ignored).
     """
-    ld1 = (_logdet(cov1) if logdet1 is None else logdet1)[..., :, None]
-    ld2 = (_logdet(cov2) if logdet2 is None else logdet2)[..., None, :]
-    DB = gaussian_bhattacharyya(mu1[..., :, None, :], cov1[..., :, None, :, :],
-                                mu2[..., None, :, :], cov2[..., None, :, :, :], ld1, ld2)  # [..., M1, M2]
-    lp = torch.log(w1)[..., :, None]
-    lo = torch.log(w2)[..., None, :]
-    ninf = torch.tensor(float("-inf"), dtype=DB.dtype, device=DB.device)
-    lphi = lp + lo
-    lpsi = lphi.clone()
-    two = -2.0 * DB
-
-    def norm(a, dim):
-        s = torch.logsumexp(a, dim, keepdim=True)
-        return torch.where(torch.isfinite(s), a - s, ninf)
-
-    for _ in range(n_iter):
-        lphi = lp + norm(lpsi + two, -1)
-        lpsi = lo + norm(lphi + two, -2)
-    var = torch.logsumexp(0.5 * (lphi + lpsi) - DB, dim=(-2, -1))
-    best = var
-    if w1.shape[-1] == w2.shape[-1]:
-        diag = DB.diagonal(dim1=-2, dim2=-1)
-        matched = torch.logsumexp(0.5 * (torch.log(w1) + torch.log(w2)) - diag, -1)
-        best = torch.maximum(var, matched)
-    return (-best).clamp_min(0.0)
+    lead = torch.broadcast_shapes(w1.shape[:-1], w2.shape[:-1], mu1.shape[:-2], mu2.shape[:-2],
+                                  cov1.shape[:-3], cov2.shape[:-3])
+    M1, M2, D = mu1.shape[-2], mu2.shape[-2], mu1.shape[-1]
+    ld1 = None if logdet1 is None else logdet1.expand(*lead, M1)
+    ld2 = None if logdet2 is None else logdet2.expand(*lead, M2)
+    DB = component_bhattacharyya(mu1.expand(*lead, M1, D), cov1.expand(*lead, M1, D, D),
+                                 mu2.expand(*lead, M2, D), cov2.expand(*lead, M2, D, D), ld1, ld2)
+    return coupling_bound(w1.expand(*lead, M1), w2.expand(*lead, M2), DB, n_iter)
 
 
 def state_occupancy(startprob: Tensor, transmat: Tensor, n_frames: int) -> Tensor:
@@ -193,6 +231,48 @@ def state_occupancy(startprob: Tensor, transmat: Tensor, n_frames: int) -> Tenso
     return acc / n_frames
 
 
+def state_distributions(startprob: Tensor, transmat: Tensor, n_frames: int) -> Tensor:
+    """``P(s_t = i)`` of one HMM for ``t < n_frames``: ``startprob [N]``, ``transmat [N, N]`` -> ``[T, N]``."""
+    p = startprob
+    out = [p]
+    for _ in range(1, n_frames):
+        p = p @ transmat
+        out.append(p)
+    return torch.stack(out)
+
+
+def median_state_path(startprob: Tensor, transmat: Tensor, n_frames: int | None = None) -> Tensor:
+    """The deterministic state path of one HMM that follows its state distribution ``P(s_t)``.
+
+    Over the chain's own horizon H (the frames of its expected durations, as
+    :func:`torchmimesis.hmm.expected_state_path` counts them), frame t is in the median state of
+    ``P(s_t)`` when the chain is left-to-right (its states are ordered: the smallest i with
+    ``P(s_t <= i) >= 1/2``), else in the most probable state. Unlike a path of expected durations
+    along the most likely successors, it passes through every state the chain is likely to be in
+    at each frame, with the timing of the whole distribution: states a jump skips only in some
+    sequences, and the durations a jump shortens, count as much as they weigh. With ``n_frames``
+    the path is resampled to that length (frame j takes the state at ``floor((j + 1/2) H / n_frames)``).
+
+    Args:
+        startprob: ``[N]``; transmat: ``[N, N]``; n_frames: None (H frames) or >= 1.
+
+    Returns:
+        ``states [T]`` long.
+    """
+    if n_frames is not None:
+        check_int(n_frames, "n_frames", low=1)
+    H = int(expected_state_path(startprob, transmat, None).shape[0])
+    P = state_distributions(startprob.double(), transmat.double(), H)      # [H, N]
+    if bool((torch.tril(transmat, -1) > 0).any()):
+        states = P.argmax(-1)
+    else:
+        states = (P.cumsum(-1) < 0.5).sum(-1).clamp_max(P.shape[-1] - 1)
+    if n_frames is None:
+        return states
+    j = torch.arange(n_frames, dtype=torch.float64, device=states.device)
+    return states[((j + 0.5) * H / n_frames).floor().long().clamp_max(H - 1)]
+
+
 def bhattacharyya_matrix(startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
                          covars: Tensor, n_frames: int = 60, n_iter: int = 30) -> Tensor:
     """Closed-form distances between K left-to-right HMMs of equal N: state i of a against state
@@ -204,9 +284,9 @@ def bhattacharyya_matrix(startprob: Tensor, transmat: Tensor, weights: Tensor, m
     """
     K = means.shape[0]
     a, b = torch.triu_indices(K, K, 1, device=means.device)  # each pair once: the bound at its maximum is symmetric
-    ld = _logdet(covars)                                                    # [K, N, M]
-    d = mixture_bhattacharyya(weights[a], means[a], covars[a], weights[b], means[b], covars[b],
-                              n_iter=n_iter, logdet1=ld[a], logdet2=ld[b])  # [P, N]
+    ld = _logdet(covars)                                                    # [K, N, M]: once per symbol
+    DB = component_bhattacharyya(means[a], covars[a], means[b], covars[b], ld[a], ld[b])  # [P, N, M, M]
+    d = coupling_bound(weights[a], weights[b], DB, n_iter)                 # [P, N]
     occ = state_occupancy(startprob, transmat, n_frames)                   # [K, N]
     D = torch.zeros(K, K, dtype=means.dtype, device=means.device)
     D[a, b] = (0.5 * (occ[a] + occ[b]) * d).sum(-1)
