@@ -361,3 +361,18 @@ def test_pure_pose_pieces_refuse_bad_input():
     ]:
         with pytest.raises(err, match=msg):
             call()
+
+
+def test_pose_functions_refuse_objects_that_are_not_a_humanoid_or_camera():
+    h, cam, uv, vis = _obs0()
+    T = pose_to_matrix(torch.tensor(PAPER_VIEWS[0], dtype=torch.float64))
+    with pytest.raises(TypeError, match="humanoid: expected a Humanoid"):
+        estimate_pose(uv, vis, "h", cam)
+    with pytest.raises(TypeError, match="humanoid: expected a Humanoid"):
+        reprojection_error(T, uv, vis, "h", cam)
+    with pytest.raises(TypeError, match="camera: expected a torchmimesis Camera"):
+        reprojection_error(T, uv, vis, h, "cam")
+    with pytest.raises(TypeError, match="visible must be a bool"):
+        reprojection_error(T, uv, vis.long(), h, cam)
+    with pytest.raises(TypeError, match="uv must be real"):
+        reprojection_error(T, uv.to(torch.complex128), vis, h, cam)

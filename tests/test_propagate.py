@@ -243,3 +243,16 @@ def test_propagation_helpers_refuse_bad_input(call, err, msg):
     m, C, _ = _gauss_entries()
     with pytest.raises(err, match=msg):
         call(m, C)
+
+
+@pytest.mark.parametrize("entry", ["propagate_linearized", "propagate_monte_carlo", "propagate_unscented", "propagate"])
+@pytest.mark.parametrize("kind", ["negative_definite", "indefinite", "asymmetric"])
+def test_every_propagator_refuses_covariances_that_are_not_psd(entry, kind):
+    """A negative variance would propagate into a negative-definite output covariance."""
+    m, C, entries = _gauss_entries()
+    C = {"negative_definite": -C, "indefinite": torch.diag(torch.tensor([1.0, -0.5], dtype=F64)).expand(2, 2, 2),
+         "asymmetric": torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=F64).expand(2, 2, 2)}[kind]
+    with pytest.raises(ValueError, match="covars must be (positive semi-definite|symmetric)"):
+        entries[entry](m, C)
+    # singular PSD covariances (zero-variance directions) are fine
+    entries[entry](m, torch.zeros(2, 2, 2, dtype=F64))

@@ -280,3 +280,9 @@ def test_check_rigid_messages_name_the_argument_and_what_was_found():
     T = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
     with pytest.raises(ValueError, match=r"T_CD: not a rigid transform: det R = -1"):
         check_rigid(T, "T_CD")
+
+
+@pytest.mark.parametrize("atol", [-1.0, float("nan"), float("inf"), True, "1e-6"])
+def test_check_rigid_refuses_a_bad_tolerance(atol):
+    with pytest.raises(ValueError, match="atol"):
+        check_rigid(torch.eye(4, dtype=torch.float64), atol=atol)

@@ -412,6 +412,13 @@ def _spread_rank2(points, mask):
     return torch.linalg.svdvals(X)[..., 1]
 
 
+def _check_static_model(humanoid) -> None:
+    lacks = [a for a in ("static_marker_names", "static_marker_indices", "static_marker_positions")
+             if not hasattr(humanoid, a)]
+    if lacks:
+        raise TypeError(f"humanoid: expected a Humanoid (lacks {', '.join(lacks)}), got {type(humanoid).__name__}")
+
+
 # ---------------------------------------------------------------------------------- public
 def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Camera,
                   method: str = "refined", reduce: str = "frame", return_info: bool = False,
@@ -459,6 +466,7 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         raise TypeError(f"return_info must be True or False, got {return_info!r}")
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a torchmimesis Camera, got {type(camera).__name__}")
+    _check_static_model(humanoid)
     if not isinstance(uv, torch.Tensor) or not uv.is_floating_point():
         raise TypeError(f"uv: expected a floating-point tensor, got "
                         f"{getattr(uv, 'dtype', type(uv).__name__)}")
@@ -696,8 +704,13 @@ def reprojection_error(T_CD: torch.Tensor, uv: torch.Tensor, visible: torch.Tens
         [..., S] distances in pixels, NaN where not visible.
     """
     check_rigid(T_CD, "T_CD")
-    if not isinstance(uv, torch.Tensor) or uv.ndim < 2 or uv.shape[-1] != 2:
-        raise ValueError(f"uv: expected shape [..., K, 2], got {list(getattr(uv, 'shape', []))}")
+    _check_static_model(humanoid)
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a torchmimesis Camera, got {type(camera).__name__}")
+    check_float_tensor(uv, "uv", shape="[..., K, 2]")
+    if uv.ndim < 2 or uv.shape[-1] != 2:
+        raise ValueError(f"uv: expected shape [..., K, 2], got {list(uv.shape)}")
+    check_bool_tensor(visible, "visible", shape=uv.shape[:-1], like="uv's [..., K]")
     S = len(humanoid.static_marker_names)
     if uv.shape[-2] != S:
         sidx = torch.as_tensor(humanoid.static_marker_indices, device=uv.device).long()

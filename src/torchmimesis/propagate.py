@@ -75,6 +75,25 @@ def _check_gaussians(means: Tensor, covars: Tensor, name: str = "means") -> None
         raise ValueError(f"{name} and covars must be finite (found NaN or inf)")
 
 
+def _check_psd(covars: Tensor, name: str = "covars") -> None:
+    """Every ``covars [G, J, J]`` is symmetric positive semi-definite (to a relative 1e-8 of its
+    largest eigenvalue); a propagated negative variance would be a silent wrong result."""
+    if covars.numel() == 0:
+        return
+    scale = covars.abs().amax(dim=(-1, -2)).clamp_min(torch.finfo(covars.dtype).tiny)
+    asym = (covars - covars.mT).abs().amax(dim=(-1, -2)) / scale
+    tol = 1e-6 if covars.dtype == torch.float32 else 1e-8
+    if bool((asym > tol).any()):
+        g = int(torch.nonzero(asym > tol)[0, 0])
+        raise ValueError(f"{name} must be symmetric covariance matrices; matrix {g} is not "
+                         f"(relative asymmetry {float(asym[g]):.3g})")
+    low = torch.linalg.eigvalsh(0.5 * (covars + covars.mT))[..., 0] / scale
+    if bool((low < -tol).any()):
+        g = int(torch.nonzero(low < -tol)[0, 0])
+        raise ValueError(f"{name} must be positive semi-definite; matrix {g} has an eigenvalue of "
+                         f"{float(low[g] * scale[g]):.3g}")
+
+
 def _check_output(y: Tensor, rows: int, what: str = "f") -> Tensor:
     if not isinstance(y, Tensor) or y.dim() != 2 or y.shape[0] != rows:
         shape = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
@@ -254,6 +273,7 @@ def propagate_linearized(f: Callable[[Tensor], Tensor], means: Tensor, covars: T
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and ``J`` if asked).
     """
     _check_gaussians(means, covars)
+    _check_psd(covars)
     if not callable(f):
         raise TypeError(f"f must be a callable [B, J] -> [B, D], got {type(f).__name__}")
     check_int(chunk_size, "chunk_size", low=1)
@@ -336,6 +356,7 @@ def propagate_monte_carlo(f: Callable[[Tensor], Tensor], means: Tensor, covars: 
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the particles if asked).
     """
     _check_gaussians(means, covars)
+    _check_psd(covars)
     check_int(n_samples, "n_samples", low=2)
     check_int(chunk_size, "chunk_size", low=1)
     G, J = means.shape
@@ -417,6 +438,7 @@ def propagate_unscented(f: Callable[[Tensor], Tensor], means: Tensor, covars: Te
         ``mu [G, D]``, ``Sigma [G, D, D]``, ``cross [G, J, D]`` (and the points if asked).
     """
     _check_gaussians(means, covars)
+    _check_psd(covars)
     check_int(chunk_size, "chunk_size", low=1)
     G, J = means.shape
     if G == 0:

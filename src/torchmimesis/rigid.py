@@ -193,6 +193,8 @@ def check_rigid(T: torch.Tensor, name: str = "T", *, dtype: torch.dtype | None =
         raise ValueError(f"{name}: expected a finite rigid transform, found NaN or inf")
     if atol is None:
         atol = 1e-6 if T.dtype == torch.float64 else 1e-4
+    elif isinstance(atol, bool) or not isinstance(atol, (int, float)) or not atol >= 0 or atol == float("inf"):
+        raise ValueError(f"atol: expected a finite tolerance >= 0, got {atol!r}")
     R = T[..., :3, :3]
     eye = torch.eye(3, dtype=T.dtype, device=T.device)
     orth = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
