@@ -388,3 +388,60 @@ def test_bad_kernel():
                      (viterbi, (log_b, log_pi, log_A))):
         with pytest.raises(ValueError, match="kernel"):
             fn(*args, kernel="banded")
+
+
+# ----------------------------------------------------------------------------- tensor-only kernels
+def _brute_step(a, log_A):
+    """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` term by term (float64)."""
+    K, B, N = a.shape
+    out = torch.full((K, B, N), NINF, dtype=torch.float64)
+    for k in range(K):
+        for b in range(B):
+            for j in range(N):
+                terms = [float(a[k, b, i] + log_A[k, i, j]) for i in range(N)]
+                m = max(terms)
+                if m > NINF:
+                    out[k, b, j] = m + math.log(sum(math.exp(t - m) for t in terms))
+    return out
+
+
+@pytest.mark.parametrize("left_to_right", [True, False])
+def test_transition_kernels_equal_brute_force(left_to_right):
+    from torchmimesis.inference import band_offsets, band_weights, transition_band, transition_dense
+
+    _, log_A = _random_model(2, 6, seed=4, left_to_right=left_to_right)
+    g = torch.Generator().manual_seed(5)
+    a = torch.randn(2, 3, 6, generator=g, dtype=torch.float64) * 30.0
+    a[0, 0, :] = NINF  # a row with no mass stays -inf
+    a[1, 2, 2] = NINF
+    want = _brute_step(a, log_A)
+    assert torch.allclose(transition_dense(a, log_A), want, atol=1e-12, equal_nan=False)
+    band = band_offsets(log_A)
+    if left_to_right:
+        assert band == (0, 1)
+        got = transition_band(a, band_weights(log_A, *band), *band)
+        assert torch.equal(torch.isinf(got), torch.isinf(want))
+        ok = torch.isfinite(want)
+        assert torch.allclose(got[ok], want[ok], atol=1e-12)
+    else:
+        assert band is None
+
+
+def test_normalize_step_keeps_the_row_max_at_zero():
+    from torchmimesis.inference import normalize_step
+
+    a = torch.tensor([[[1e4, 1e4 - 3.0, NINF], [NINF, NINF, NINF]]], dtype=torch.float32)
+    hat, m = normalize_step(a)
+    assert hat[0, 0].tolist() == [0.0, -3.0, NINF] and float(m[0, 0]) == 1e4
+    assert float(m[0, 1]) == 0.0 and torch.isinf(hat[0, 1]).all()
+
+
+def test_band_kernels_reject_bad_log_A():
+    from torchmimesis.inference import band_offsets, band_weights
+
+    with pytest.raises(TypeError, match="log_A must be a torch.Tensor"):
+        band_offsets([[0.0]])
+    with pytest.raises(ValueError, match="log_A must have 3 dimensions"):
+        band_weights(torch.zeros(3, 3), 0, 1)
+    with pytest.raises(TypeError, match="floating-point"):
+        band_offsets(torch.zeros(1, 3, 3, dtype=torch.long))

@@ -51,6 +51,14 @@ _EXPORTS = {
     "Mimesis": "mimesis",
     "MimesisConfig": "mimesis",
     "Imitation": "mimesis",
+    # deployment: recognizers exported with torch.export / TorchScript (saved by torchmimesis.export)
+    "JointRecognizer": "recognizers",
+    "ViewRecognizer": "recognizers",
+    "CameraRecognizer": "recognizers",
+    "StreamingRecognizer": "recognizers",
+    "StreamingViewRecognizer": "recognizers",
+    "StreamingCameraRecognizer": "recognizers",
+    "ViewDecoder": "recognizers",
     # data
     "load_beh": "data",
     "load_motion_dir": "data",

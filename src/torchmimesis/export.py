@@ -158,10 +158,10 @@ def _check_example(module, kind: str, example) -> None:
                          f"1 would be fixed into the exported graph), got shape {list(first.shape)}")
     if kind in ("CameraRecognizer", "StreamingCameraRecognizer"):
         T_CD = example[3] if kind == "CameraRecognizer" else example[2]
+        module.check_views(T_CD)
         mu, _, _ = module.view_gaussians(T_CD)
         if not bool(torch.isfinite(mu).all()):
-            raise ValueError("example T_CD: a view puts markers of the symbols behind the camera or outside its "
-                             "domain (the demonstrator must stand in front of the camera, z > 0)")
+            raise ValueError("example T_CD: a view puts markers of the symbols outside the camera's domain")
 
 
 def _outputs_close(a, b, rtol: float) -> bool:
@@ -251,6 +251,9 @@ def save(module, path, format: str = "export", example: Optional[tuple] = None) 
             raise ValueError(f"a {kind} needs an example (its inputs include a view T_CD)")
         example = example_inputs(module)
     _check_example(module, kind, example)
+    # own contiguous copies: a view's strides would be fixed into the exported graph
+    example = tuple(tuple(t.contiguous().clone() for t in e) if isinstance(e, tuple) else
+                    (e.contiguous().clone() if isinstance(e, Tensor) else e) for e in example)
     module = module.eval()
     with torch.no_grad():
         want = module(*example)

@@ -78,8 +78,8 @@ def partial_embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor
     of Gaussians per row) -> ``[R, G]``."""
     # one fully observed stand-in row, dropped at the end, so the graph never factorizes an
     # empty batch (its size is data-dependent and may be zero)
-    x = torch.cat([x, torch.zeros_like(x[:1].expand(1, x.shape[1]))], 0)
-    m = torch.cat([m, torch.ones_like(m[:1].expand(1, m.shape[1]))], 0)
+    x = torch.cat([x, torch.zeros(1, x.shape[1], dtype=x.dtype, device=x.device)], 0)
+    m = torch.cat([m, torch.ones(1, m.shape[1], dtype=m.dtype, device=m.device)], 0)
     if per_row:
         G, D = P.shape[1], P.shape[2]
         eye = torch.eye(D, dtype=P.dtype, device=P.device).expand(1, G, D, D)

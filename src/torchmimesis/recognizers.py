@@ -363,6 +363,17 @@ class _CameraScoring(_Scoring):
         self.space = "image" if strategy == "I" else "ray"
         return mim
 
+    @torch.jit.unused
+    def check_views(self, T_CD: Tensor) -> None:
+        """Raise ValueError when a view ``T_CD [B, 4, 4]`` puts a sigma point's marker on or behind
+        the camera plane (the graph itself would give NaN scores there)."""
+        T = T_CD.to(torch.float64)
+        z = torch.einsum("bj,gsnj->bgsn", T[:, 2, :3], self.x_D) + T[:, 2, 3][:, None, None, None]
+        if not bool((z > 0).all()):
+            raise ValueError(f"T_CD: {int((z <= 0).sum())} marker position(s) of the symbols' sigma points lie "
+                             f"on or behind the camera plane (z <= 0); the view must put the demonstrator in "
+                             f"front of the camera")
+
     def view_gaussians(self, T_CD: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         """``T_CD [B, 4, 4]`` -> ``(mu [B, G, D], P [B, G, D, D], logdet [B, G])`` in the strategy's
         space (float64), noise included."""
