@@ -12,6 +12,7 @@ File format (:meth:`ProtoSymbols.save`, :mod:`torchmimesis.symbol_file`): one sa
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -19,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
+from .chunking import rows_per_chunk, score_in_chunks, scoring_bytes_per_frame
 from .convert import SPACES
 from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
@@ -282,7 +284,7 @@ class ProtoSymbols(nn.Module):
         return gmm_log_prob(x, w, mu, cov, mask=mask, missing=missing)
 
     def log_likelihood(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
-                       missing: str = "marginal") -> Tensor:
+                       missing: str = "marginal", max_memory=None) -> Tensor:
         """Masked forward algorithm against every symbol.
 
         Args:
@@ -291,26 +293,49 @@ class ProtoSymbols(nn.Module):
                 (``missing="paper"``: the paper's x - mu = 0 rule). A frame with every dimension
                 masked contributes log-probability 0.
             lengths: ``[B]`` in ``[1, T]``; frames beyond are padding and ignored.
+            max_memory: working-memory budget (bytes, or a string such as ``"512MB"``; default
+                512 MiB, see :mod:`torchmimesis.chunking`): a larger batch is scored in chunks of
+                sequences, with the results of one batch.
 
         Returns:
             ``[B, K]`` log p(x | lambda_k); exactly 0 for every symbol on a sequence with no
             observed value (the probability of observing nothing is 1).
+
+        Raises:
+            ValueError: also a ``max_memory`` too small for one sequence (errors found in a chunk
+                name it, ``x[i:j]: ...``).
         """
+        rows = self._chunk_rows(x, max_memory)
+        if rows is not None:
+            return score_in_chunks(lambda a, b, c: self.log_likelihood(a, b, c, missing, math.inf),
+                                   x, mask, lengths, rows)
         x, mask, lengths = self._check_obs(x, mask, lengths)
         return score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
                      self.scoring_covars(), missing=missing)
 
+    def _chunk_rows(self, x, max_memory) -> int | None:
+        """Sequences per chunk when ``x [B, T, D]`` exceeds ``max_memory``, else None."""
+        batch = isinstance(x, Tensor) and x.dim() == 3
+        per_frame = scoring_bytes_per_frame(self.n_symbols, self.n_states, self.n_mix, self.dim)
+        rows = rows_per_chunk(per_frame * (x.shape[1] if batch else 1), max_memory)
+        return rows if batch and x.shape[0] > rows else None
+
     def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
-                  missing: str = "marginal") -> tuple[Tensor, Tensor]:
+                  missing: str = "marginal", max_memory=None) -> tuple[Tensor, Tensor]:
         """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods.
 
-        Args: as :meth:`log_likelihood`.
+        Args: as :meth:`log_likelihood` (``max_memory`` included).
 
         Raises:
             ValueError: a sequence with no observed value inside its length (mask False
                 everywhere): every symbol explains it equally, so no symbol can be recognized;
                 the message lists those sequences.
         """
+        rows = self._chunk_rows(x, max_memory)
+        if rows is not None:
+            scores = score_in_chunks(lambda a, b, c: self.recognize(a, b, c, missing, math.inf)[1],
+                                     x, mask, lengths, rows)
+            return scores.argmax(-1), scores
         x, mask, lengths = self._check_obs(x, mask, lengths)
         none = unobserved(mask, lengths, x.shape[0], x.shape[1])
         if none is not None:
