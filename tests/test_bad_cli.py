@@ -287,3 +287,24 @@ def test_cli_interrupt_leaves_nothing(c, tmp_path, capsys, monkeypatch, command)
     assert rc == 130, err
     assert "Traceback" not in err and len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
     assert _tree(tmp_path) == before, _tree(tmp_path) ^ before
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("boom"), AssertionError("boom"), MemoryError()])
+def test_cli_internal_error_is_one_line(c, tmp_path, capsys, monkeypatch, exc):
+    """An internal error (a bug) is still one line, exit 3 (2 for memory), pointing at --debug;
+    nothing is left behind."""
+    from torchmimesis.symbols import ProtoSymbols
+
+    _cli_files(c, tmp_path)
+    before = _tree(tmp_path)
+
+    def broken(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(ProtoSymbols, "load", classmethod(lambda cls, *a, **k: broken()))
+    rc, out, err = _cli(["export", "good.safetensors", "x.json"], capsys, tmp_path, monkeypatch)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert rc == (2 if isinstance(exc, MemoryError) else 3), (rc, err)
+    assert isinstance(exc, MemoryError) or "--debug" in lines[0]
+    assert _tree(tmp_path) == before
