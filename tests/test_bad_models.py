@@ -436,6 +436,28 @@ reject("sequence_poses-dtype-int", lambda c: sequence_poses([c.uv], [c.vis], c.h
 reject("estimate_pose-humanoid-bogus", lambda c: estimate_pose(c.uv, c.vis, "h", c.cam), "humanoid")
 
 
+# --- parameters that enter after construction: load_state_dict, set_params
+def _state(c, **kw):
+    sd = {k: v.clone() for k, v in c.syms.state_dict().items()}
+    sd.update(kw)
+    s = with_params(c)
+    s.load_state_dict(sd)
+    return s
+
+
+for kind, mut in {"negative": lambda v: -v, "nan": with_nan, "asymmetric": lambda v: v + torch.triu(torch.ones_like(v), 1),
+                  "zero": lambda v: v * 0}.items():
+    reject(f"ProtoSymbols.load_state_dict-covars-{kind}",
+           (lambda mut: lambda c: _state(c, covars=mut(c.syms.covars.clone())))(mut), "covars")
+    reject(f"GaussianMixtureHMM.set_params-covars-{kind}",
+           (lambda mut: lambda c: _H(c).set_params(_H(c).startprob, _H(c).transmat, _H(c).weights, _H(c).means,
+                                                   mut(_H(c).covars.clone())))(mut), "covars")
+reject("ProtoSymbols.load_state_dict-transmat-not-stochastic", lambda c: _state(c, transmat=c.syms.transmat * 3),
+       "transmat")
+reject("GaussianMixtureHMM.set_params-weights-negative",
+       lambda c: _H(c).set_params(_H(c).startprob, _H(c).transmat, -_H(c).weights, _H(c).means, _H(c).covars), "weights")
+
+
 @pytest.mark.parametrize("call, match, check", CAT.cases)
 def test_rejects(c, call, match, check):
     """The call raises ValueError or TypeError and the message names the argument (or, for a
