@@ -194,6 +194,7 @@ def test_camera_recognizer_equals_view_recognizer_at_three_views(view_setup):
         want = view_r(uv, vis, L)
         _close(want, _library_view_scores(mim, T, "I", uv, vis, L), F64)
         _close(cam_r(uv, vis, L, T_key.expand(uv.shape[0], 4, 4)), want, F64)
+    _close(torch.jit.script(cam_r)(uv, vis, L, T_key.expand(uv.shape[0], 4, 4)), want, F64)
 
 
 def test_view_decoder_equals_decoder(view_setup):
@@ -400,7 +401,12 @@ def test_save_and_load_reject_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="3 inputs"):
         ex.save(r, tmp_path / "a.pt", format="torchscript", example=ex.example_inputs(r)[:2])
     with pytest.raises(ValueError, match="at least 2"):
-        ex.save(r, tmp_path / "a.pt", format="torchscript", example=ex.example_inputs(r, B=1))
+        ex.save(r, tmp_path / "a.pt", format="torchscript", example=tuple(t[:1] for t in ex.example_inputs(r)))
+    for bad in (1, 0, True, 2.5):
+        with pytest.raises((TypeError, ValueError), match="B"):
+            ex.example_inputs(r, B=bad)
+    with pytest.raises(ValueError, match="T"):
+        ex.example_inputs(r, T=1)
     with pytest.raises(TypeError, match="tuple"):
         ex.save(r, tmp_path / "a.pt", format="torchscript", example=[1, 2, 3])
     assert list(tmp_path.iterdir()) == []  # nothing written, no temporary file left

@@ -93,7 +93,11 @@ def example_inputs(module, B: int = 2, T: int = 3, T_CD: Optional[Tensor] = None
         B, T: batch size and frames (>= 2 each, so the exported graph stays general).
         T_CD: ``[4, 4]`` view for the camera recognizers (required there).
     """
+    from .checks import check_int
     kind = _kind(module)
+    check_int(B, "B", low=2)
+    check_int(T, "T", low=2)
+    check_int(seed, "seed", low=0)
     g = torch.Generator().manual_seed(seed)
     dt = module.log_w.dtype
     dev = module.log_w.device

@@ -30,8 +30,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from .export_kernels import (HMMForward, MaskedGaussians, features, partial_embedded, pixels_to_features,
-                             project, quad_weights)
+from .export_kernels import (HMMForward, MaskedGaussians, features, partial_embedded, partial_grouped,
+                             pixels_to_features, project, quad_weights)
 from .inference import band_offsets, normalize_step
 
 __all__ = ["symbols_fingerprint", "JointRecognizer", "ViewRecognizer", "CameraRecognizer", "StreamingRecognizer",
@@ -407,6 +407,17 @@ class _CameraScoring(_Scoring):
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
         return mu, P, logdet
 
+    def _partial_per_view(self, xp: Tensor, mp: Tensor, b_of: Tensor, mu: Tensor, P: Tensor,
+                          logdet: Tensor) -> Tensor:
+        """Partly observed rows, grouped by sequence (its view) and then by mask."""
+        out = torch.zeros(xp.shape[0], mu.shape[1], dtype=torch.float64, device=xp.device)
+        for b in range(mu.shape[0]):
+            sel = (b_of == b).nonzero().squeeze(1)
+            if sel.numel() > 0:
+                out[sel] = partial_grouped(xp[sel], mp[sel], mu[b:b + 1], P[b:b + 1], logdet[b:b + 1], None,
+                                           self.gauss.log2pi)
+        return out
+
     def view_components(self, x: Tensor, m: Tensor, T_CD: Tensor) -> Tensor:
         """``x, m [B, T, D]`` under the views ``T_CD [B, 4, 4]`` -> ``[B, T, K, N, M]``."""
         B, T, D = x.shape
@@ -422,8 +433,13 @@ class _CameraScoring(_Scoring):
         b_of = torch.div(rows, T, rounding_mode="floor")
         mp = mf.index_select(0, rows)
         xp = torch.where(mp, x.flatten(0, 1).index_select(0, rows), torch.zeros_like(mp, dtype=x.dtype)).to(torch.float64)
-        part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
-                                logdet.index_select(0, b_of), None, g.log2pi, True)
+        if torch.jit.is_scripting():
+            part = self._partial_per_view(xp, mp, b_of, mu, P, logdet)
+        elif torch.compiler.is_compiling():  # no loops in a torch.export graph: per-row factors
+            part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
+                                    logdet.index_select(0, b_of), None, g.log2pi, True)
+        else:
+            part = self._partial_per_view(xp, mp, b_of, mu, P, logdet)
         out = out.index_put((rows,), part.to(out.dtype))
         return out.reshape(B, T, self.K, self.N, self.M)
 
