@@ -507,7 +507,8 @@ def _nonfinite_cause(X: Tensor, lengths: Tensor, params, it: int, reg_covar: flo
 
 def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
            tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
-           update: str = "stmcw", desc: str = "EM", reduce=None):
+           update: str = "stmcw", desc: str = "EM", reduce=None, callback=None,
+           resume: dict | None = None):
     """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
 
     Each iteration evaluates the current parameters (E-step) and, unless it stops, re-estimates
@@ -532,6 +533,13 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
             iteration's statistics over the ranks of a process group (``sequences`` are then
             this rank's shard and every decision uses the reduced log-likelihood, so every rank
             takes the same steps).
+        callback: None, or ``callback(state)`` called after every M-step with the loop's state,
+            a dict: ``iteration`` (M-steps done), ``params`` (the new parameters, to be evaluated
+            next), ``history``, ``per_symbol`` (list of ``[K]``), ``best`` and
+            ``best_iteration`` (e.g. to write a checkpoint).
+        resume: such a state: the loop continues from it exactly as it would have gone on
+            (``params`` is then ignored), so a run resumed from a checkpoint ends with the same
+            bits as an uninterrupted one.
 
     Returns:
         ``(params, history, per_symbol_history, info)``: ``history[i]`` is the total
@@ -560,12 +568,15 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
     history: list[float] = []
     per_symbol: list[Tensor] = []
     best, best_it, stop = params, 0, "n_iter"
+    if resume is not None:
+        history, per_symbol = list(resume["history"]), list(resume["per_symbol"])
+        best, best_it, params = resume["best"], int(resume["best_iteration"]), resume["params"]
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=n_iter + 1, desc=desc, leave=False)
+        bar = tqdm(total=n_iter + 1, initial=len(history), desc=desc, leave=False)
     try:
-        for it in range(n_iter + 1):
+        for it in range(len(history), n_iter + 1):
             try:
                 stats = e_step(X, lengths, *params)
             except Exception as e:
@@ -603,6 +614,10 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
             if it == n_iter:
                 break
             params = m_step(stats, *params, reg_covar=reg_covar, update=update)
+            if callback is not None:
+                callback({"iteration": it + 1, "params": params, "history": list(history),
+                          "per_symbol": list(per_symbol), "best": best,
+                          "best_iteration": best_it})
     finally:
         if bar is not None:
             bar.close()

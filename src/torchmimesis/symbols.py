@@ -180,7 +180,7 @@ class ProtoSymbols(nn.Module):
             topology: str = "left-to-right", max_jump: int = 1, n_iter: int = 20,
             tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-3, progress: bool = True,
             space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None,
-            process_group=None) -> "ProtoSymbols":
+            process_group=None, callback=None, resume: dict | None = None) -> "ProtoSymbols":
         """Train one HMM per class, all K together in one batched EM pass per iteration.
 
         Args:
@@ -204,6 +204,8 @@ class ProtoSymbols(nn.Module):
                 same parameters: those of the single-process fit on the union taken in rank
                 order (see :mod:`torchmimesis.distributed`). ``meta["distributed"]`` then
                 records ``world_size`` and ``allreduce_bytes_per_iteration``.
+            callback, resume: per-iteration state out and a state to continue from (checkpoints;
+                see :func:`torchmimesis.em.fit_em`).
 
         Returns:
             ProtoSymbols holding the best iterate of EM (never worse than any evaluated
@@ -260,7 +262,8 @@ class ProtoSymbols(nn.Module):
             extra = {"distributed": comm}
         params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                             reg_covar=reg_covar, progress=progress,
-                                            desc=f"EM {K} symbols", reduce=reduce)
+                                            desc=f"EM {K} symbols", reduce=reduce,
+                                            callback=callback, resume=resume)
         m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
              "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts, **extra}
         m.update(meta or {})

@@ -1,0 +1,80 @@
+"""train/train.py: configuration, logs, checkpoints, a resume that ends with the same bytes as the
+uninterrupted run, refusals of another run's checkpoint, and the model-card section."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def script():
+    spec = importlib.util.spec_from_file_location("train_script", REPO / "train" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def argv(tmp, name="m", run="run", *extra):
+    return ["--out", str(tmp / "models" / f"{name}.safetensors"), "--run-dir", str(tmp / run),
+            "--max-patterns", "2", "--n-states", "3", "--n-mix", "1", "--n-iter", "4",
+            "--tol=-inf", "--checkpoint-every", "1", "--quiet", *extra]
+
+
+def test_resume_after_an_interruption_ends_with_the_same_bytes(script, tmp_path, monkeypatch):
+    assert script.main(argv(tmp_path, "full", "run_full")) == 0
+    full = (tmp_path / "models" / "full.safetensors").read_bytes()
+    lines = (tmp_path / "run_full" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(s)["iteration"] for s in lines] == [0, 1, 2, 3, 4]
+    assert (tmp_path / "run_full" / "em_curve.png").read_bytes()[:4] == b"\x89PNG"
+
+    real = script.write_checkpoint
+
+    def interrupt(path, state, config, log):
+        real(path, state, config, log)
+        if state["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(script, "write_checkpoint", interrupt)
+    args = argv(tmp_path, "full", "run_cut")
+    out = tmp_path / "models" / "full.safetensors"
+    out.unlink()
+    with pytest.raises(KeyboardInterrupt):
+        script.main(args)
+    assert not out.exists()                       # nothing written after the interruption
+    monkeypatch.undo()
+    assert script.main(args + ["--resume"]) == 0
+    assert out.read_bytes() == full               # bit for bit the uninterrupted run
+    lines = (tmp_path / "run_cut" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(s)["iteration"] for s in lines] == [0, 1, 2, 3, 4]
+
+
+def test_resume_refuses_other_data_or_configuration(script, tmp_path):
+    base = argv(tmp_path, "m", "run", "--n-iter", "1")
+    assert script.main(base) == 0
+    with pytest.raises(ValueError, match=r"n_states: checkpoint 3, this run 4"):
+        script.main(base + ["--n-states", "4", "--resume"])
+    other = [a if a != "2" else "3" for a in base]            # --max-patterns 3: other data
+    with pytest.raises(ValueError, match=r"train_fingerprint.*max_patterns"):
+        script.main(other + ["--resume"])
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        script.main(argv(tmp_path, "m", "elsewhere") + ["--resume"])
+
+
+def test_config_file_and_model_card(script, tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"n_states": 3, "n_mix": 1, "n_iter": 1, "max_patterns": 2}))
+    common = ["--config", str(cfg), "--out", str(tmp_path / "models" / "c.safetensors"),
+              "--run-dir", str(tmp_path / "r"), "--quiet"]
+    assert script.main(common) == 0
+    assert script.main(common + ["--n-iter", "2"]) == 0       # flags override the file
+    readme = (tmp_path / "models" / "README.md").read_text()
+    assert readme.count("## c.safetensors") == 1              # the section is replaced
+    assert "2 iterations" in readme and "SHA-256 of the file" in readme
+    cfg.write_text(json.dumps({"n_stats": 3}))
+    with pytest.raises(SystemExit):
+        script.main(common)
+    with pytest.raises(SystemExit):
+        script.main(["--n-mix", "0", "--quiet"])
