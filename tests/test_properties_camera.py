@@ -109,19 +109,35 @@ def recognizer(body):
     ds = synthetic_motions(seed=0, n_patterns=2, motions=["squat", "punch"])
     ds = {k: [v[:20] for v in vs] for k, vs in ds.items()}
     syms = ProtoSymbols.fit(ds, n_states=3, n_mix=1, n_iter=3, progress=False)
-    return Mimesis(syms, h, cam), ds
+    return Mimesis(syms, h, cam), ds, syms
+
+
+@pytest.fixture(scope="module")
+def recognizers(body, recognizer):
+    """The recognizer of each conversion and option set the property draws from."""
+    h, cam = body
+    mim, _, syms = recognizer
+    return {"jacobian": mim,
+            "unscented": Mimesis(syms, h, cam, conversion="unscented"),
+            "monte_carlo": Mimesis(syms, h, cam, conversion="monte_carlo", n_particles=64),
+            "paper": Mimesis(syms, h, cam, missing="paper", pose_method="paper", visibility_evidence=False,
+                             smoothing=2.0)}
 
 
 @pytest.mark.slow
-@settings(max_examples=30, **SETTINGS)
+@settings(max_examples=40, **SETTINGS)
 @given(pose=poses, seed=st.integers(0, 2 ** 31 - 1), T=st.integers(1, 12), p_hide=st.floats(0, 1),
        noise=st.sampled_from([0.0, 1.0, 5.0]), strategy=st.sampled_from(["I", "II", "ray"]),
-       garbage=st.sampled_from([np.nan, np.inf, 1e9, 0.0]))
-def test_imitate_is_finite_or_refuses(body, recognizer, pose, seed, T, p_hide, noise, strategy, garbage):
-    """Any observation (random pose, visibility, noise; anything where hidden) gives a finite
-    imitation of one of the symbols, or a ValueError/TypeError, never another exception."""
+       garbage=st.sampled_from([np.nan, np.inf, 1e9, 0.0]),
+       which=st.sampled_from(["jacobian", "unscented", "monte_carlo", "paper"]))
+def test_imitate_is_finite_or_refuses(body, recognizer, recognizers, pose, seed, T, p_hide, noise, strategy, garbage,
+                                      which):
+    """Any observation (random pose, visibility, noise; anything where hidden), under any
+    conversion and the paper's options, gives a finite imitation of one of the symbols, or a
+    ValueError/TypeError, never another exception."""
     h, cam = body
-    mim, ds = recognizer
+    ds = recognizer[1]
+    mim = recognizers[which]
     g = torch.Generator().manual_seed(seed)
     theta = ds["squat"][0][:T]
     uv, vis = observe(h, theta, pose_to_matrix(torch.tensor(pose, dtype=F64)), cam, noise_px=noise, generator=g)
@@ -132,7 +148,7 @@ def test_imitate_is_finite_or_refuses(body, recognizer, pose, seed, T, p_hide, n
         r = mim.imitate(uv, vis, strategy=strategy)
     except (ValueError, TypeError) as e:
         assert str(e)
-        event("refused")
+        event(f"refused ({which})")
         return
     event("imitated")
     assert r.label in mim.names
@@ -148,7 +164,7 @@ def test_imitate_batch_padded_equals_one_by_one(body, recognizer, seed, lengths,
     """A padded batch with lengths gives, sequence by sequence, what imitate gives on each
     sequence alone (padding is never read)."""
     h, cam = body
-    mim, ds = recognizer
+    mim, ds, _ = recognizer
     T_CD = pose_to_matrix(torch.tensor(pose, dtype=F64))
     seqs = [observe(h, ds["punch"][i % 2][: L], T_CD, cam) for i, L in enumerate(lengths)]
     Tm = max(lengths)
