@@ -35,14 +35,17 @@ from torchmimesis.space_math import bhattacharyya_matrix  # noqa: E402
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
 
 def timed(fn, repeats):
-    out, times = None, []
+    """``(output, median wall seconds, median process CPU seconds)`` over ``repeats`` runs; the CPU time
+    (all threads of this process) is the figure other jobs on a shared machine disturb least."""
+    out, times, cpu = None, [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         if torch.cuda.is_available():
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
-    return out, statistics.median(times)
+        cpu.append(time.process_time() - c)
+    return out, statistics.median(times), statistics.median(cpu)
 
 
 def share(space, points, labels):
@@ -52,7 +55,8 @@ def share(space, points, labels):
 
 def blends(space, n_samples=8):
     """Per pair: the blend's located expected motion and the mean of its located samples, each as
-    (|p - mid|, |p - a|, |p - b|) against the symbol points."""
+    (|p - mid|, |p - a|, |p - b|, t) against the symbol points, t the position of p along the segment
+    from a (0) to b (1): nearer the midpoint than either end exactly when 1/4 < t < 3/4."""
     Y, names = space.coordinates, space.names
     rows = []
     for a in range(len(names)):
@@ -64,8 +68,11 @@ def blends(space, n_samples=8):
             g = torch.Generator().manual_seed(a * 100 + b)
             xs = torch.stack([h.sample(60, generator=g)[0] for _ in range(n_samples)])
             q = space.locate_motion(xs).mean(0)
-            r = [float((p - m).norm()), float((p - Y[a]).norm()), float((p - Y[b]).norm())]
-            s = [float((q - m).norm()), float((q - Y[a]).norm()), float((q - Y[b]).norm())]
+            ab = Y[b] - Y[a]
+            r = [float((p - m).norm()), float((p - Y[a]).norm()), float((p - Y[b]).norm()),
+                 float((p - Y[a]) @ ab / (ab @ ab))]
+            s = [float((q - m).norm()), float((q - Y[a]).norm()), float((q - Y[b]).norm()),
+                 float((q - Y[a]) @ ab / (ab @ ab))]
             rows.append((names[a], names[b], r, s))
     return rows
 
@@ -100,17 +107,20 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
-    reps = args.repeats or (2 if args.quick else 5)
+    reps = args.repeats or (3 if args.quick else 9)
     rows = []
     syms = ProtoSymbols.load(bundled_symbols_path(), device=dev)
     cov = syms.scoring_covars()
     kl_distances(syms, 8, 10, 0)  # warm-up
-    (_, se), t_kl = timed(lambda: kl_distances(syms, 64, 60, 0), reps)
-    _, t_bh = timed(lambda: bhattacharyya_matrix(syms.startprob, syms.transmat, syms.weights, syms.means, cov, 60),
-                    reps)
+    (_, se), t_kl, c_kl = timed(lambda: kl_distances(syms, 64, 60, 0), reps)
+    bhattacharyya_matrix(syms.startprob, syms.transmat, syms.weights, syms.means, cov, 60)  # warm-up
+    _, t_bh, c_bh = timed(lambda: bhattacharyya_matrix(syms.startprob, syms.transmat, syms.weights, syms.means, cov,
+                                                       60), reps)
     rows.append(("KL matrix 9x20x3, 64 x 60 frames per symbol (s)", f"{t_kl:.3f}", "< 2"))
+    rows.append(("  its process CPU time (s)", f"{c_kl:.3f}", ""))
     rows.append(("  its largest Monte Carlo standard error (nats/frame)", f"{float(se.max()):.2f}", ""))
     rows.append(("Bhattacharyya matrix 9x20x3 (s)", f"{t_bh:.3f}", "< 0.1"))
+    rows.append(("  its process CPU time (s)", f"{c_bh:.3f}", ""))
     space = SymbolSpace.fit(syms)
     space_bh = SymbolSpace.fit(syms, distance="bhattacharyya")
     neg = sum(1 for v in space.eigenvalues.tolist() if v < -1e-9 * float(space.eigenvalues.abs().max()))
@@ -153,10 +163,12 @@ def main(argv=None) -> int:
     print("-" * (w + 30))
     for name, value, target in rows:
         print(f"{name:<{w}}{value:>12}  {target}")
-    print("\n50/50 blends (distances in the KL map): expected motion |p-mid| |p-a| |p-b|; sampled likewise")
+    print("\n50/50 blends (distances in the KL map): expected motion |p-mid| |p-a| |p-b| t; sampled likewise"
+          "\n(t: position along a -> b, nearer the midpoint exactly when 0.25 < t < 0.75)")
     for a, b, r, s in table:
         flag = "" if r[0] < min(r[1], r[2]) else "  <- nearer an end"
-        print(f"{a:>13} + {b:<13} {r[0]:7.2f} {r[1]:7.2f} {r[2]:7.2f}   {s[0]:7.2f} {s[1]:7.2f} {s[2]:7.2f}{flag}")
+        print(f"{a:>13} + {b:<13} {r[0]:6.2f} {r[1]:6.2f} {r[2]:6.2f} {r[3]:5.2f}   "
+              f"{s[0]:6.2f} {s[1]:6.2f} {s[2]:6.2f} {s[3]:5.2f}{flag}")
     return 0
 
 

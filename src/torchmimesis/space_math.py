@@ -128,8 +128,10 @@ def gaussian_bhattacharyya(mu1: Tensor, cov1: Tensor, mu2: Tensor, cov2: Tensor,
 def _bhattacharyya_from_sum(S: Tensor, diff: Tensor, ld1: Tensor, ld2: Tensor) -> Tensor:
     """The Gaussian Bhattacharyya distance from ``S = (S1 + S2) / 2 [..., D, D]``, ``diff = mu1 - mu2``
     (broadcast to ``S``'s batch) and the two log-determinants: one batched Cholesky factor ``S = U^T U``
-    gives both the quadratic form ``|diff^T U^-1|^2`` and ``log det S``."""
-    U, info = torch.linalg.cholesky_ex(S, upper=True)
+    gives both the quadratic form ``|diff^T U^-1|^2`` and ``log det S``. ``S``, a temporary of the
+    caller, is overwritten by ``U`` (no second buffer of the pairs' size)."""
+    info = torch.empty(S.shape[:-2], dtype=torch.int32, device=S.device)
+    U, info = torch.linalg.cholesky_ex(S, upper=True, out=(S, info))
     if bool((info != 0).any()):
         raise ValueError("covariances: (S1 + S2) / 2 is not positive definite")
     diff = diff.expand(U.shape[:-1])[..., None, :]
@@ -165,19 +167,22 @@ def component_bhattacharyya(mu1: Tensor, cov1: Tensor, mu2: Tensor, cov2: Tensor
 def coupling_bound(w1: Tensor, w2: Tensor, DB: Tensor, n_iter: int = 30) -> Tensor:
     """The Bhattacharyya distance bound of :func:`mixture_bhattacharyya` from the component distances
     ``DB [..., M1, M2]`` and the weights ``w1 [..., M1]``, ``w2 [..., M2]`` -> ``[...]``."""
-    lp = torch.log(w1)[..., :, None]
-    lo = torch.log(w2)[..., None, :]
-    lphi = lp + lo
-    lpsi = lphi
-    two = -2.0 * DB
-    # a row (column) of -inf, a zero-weight component, stays -inf: its normaliser is clamped, never inf - inf
-    big = -torch.finfo(DB.dtype).max
+    # The updates in probabilities: BC^2 scaled by its largest entry per row (G, for the row updates)
+    # and per column (H, for the column updates), factors each normalisation cancels. An entry that
+    # underflows to 0 is below exp(-372) of its row's or column's largest, so the couplings keep a
+    # valid (sub-)coupling, whose bound differs by terms far below double precision.
+    tiny = torch.finfo(DB.dtype).tiny
+    G = torch.exp(-2.0 * (DB - DB.amin(-1, keepdim=True)))
+    H = torch.exp(-2.0 * (DB - DB.amin(-2, keepdim=True)))
+    pi, om = w1[..., :, None], w2[..., None, :]
+    phi = pi * om
+    psi = phi
     for _ in range(n_iter):
-        a = lpsi + two
-        lphi = (lp + a) - torch.logsumexp(a, -1, keepdim=True).clamp_min(big)
-        a = lphi + two
-        lpsi = (lo + a) - torch.logsumexp(a, -2, keepdim=True).clamp_min(big)
-    best = torch.logsumexp(0.5 * (lphi + lpsi) - DB, dim=(-2, -1))
+        r = psi * G
+        phi = pi * r / r.sum(-1, keepdim=True).clamp_min(tiny)
+        c = phi * H
+        psi = om * c / c.sum(-2, keepdim=True).clamp_min(tiny)
+    best = torch.logsumexp(0.5 * (torch.log(phi) + torch.log(psi)) - DB, dim=(-2, -1))
     if w1.shape[-1] == w2.shape[-1]:
         diag = DB.diagonal(dim1=-2, dim2=-1)
         matched = torch.logsumexp(0.5 * (torch.log(w1) + torch.log(w2)) - diag, -1)
