@@ -156,3 +156,78 @@ def test_stream_bad_items(symbols):
     blind = (torch.zeros(5, 3, dtype=torch.float64), torch.zeros(5, 3, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"sequences\[0:2\].*no observed value"):
         list(stream_recognize(symbols, [torch.zeros(5, 3, dtype=torch.float64), blind]))
+
+
+# ----------------------------------------------------------------------------- recognize many
+
+@pytest.fixture(scope="module")
+def observed(tmp_path_factory):
+    """A symbol file of three motions and three observed sequences (paper view 1)."""
+    from torchmimesis.camera import Camera
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.occlusion import observe
+    from torchmimesis.simulate import paper_views
+    from torchmimesis.synthetic import synthetic_motions
+
+    root = tmp_path_factory.mktemp("many")
+    ds = synthetic_motions(seed=0, n_patterns=3, motions=["walk", "squat", "punch"])
+    sym = ProtoSymbols.fit(ds, n_states=4, n_mix=1, n_iter=3, reg_covar=1e-2, progress=False)
+    path = sym.save(root / "sym.safetensors")
+    obs = [observe(Humanoid.default(), ds[m][0], paper_views()[0], Camera.default())
+           for m in ("walk", "squat", "punch")]
+    return root, path, obs
+
+
+def _lines(text):
+    import json
+    return [json.loads(s) for s in text.splitlines() if s.strip()]
+
+
+def test_recognize_a_folder_and_a_batch_file(observed, tmp_path, capsys):
+    from safetensors.torch import save_file
+
+    from torchmimesis.cli import main
+
+    root, sym, obs = observed
+    singles = []
+    for i, (uv, vis) in enumerate(obs):
+        f = tmp_path / f"s{i}.npz"
+        np.savez(f, uv=uv.numpy(), visible=vis.numpy())
+        assert main(["recognize", str(sym), str(f), "--json"]) == 0
+        singles.append(_lines(capsys.readouterr().out)[0])
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    np.savez(folder / "a10.npz", uv=obs[2][0].numpy(), visible=obs[2][1].numpy())
+    save_file({"uv": obs[0][0], "visible": obs[0][1]}, str(folder / "a2.safetensors"))
+    torch.save({"uv": obs[1][0], "visible": obs[1][1]}, folder / "a3.pt")
+    np.savez(folder / "bad.npz", nothing=np.zeros(3))
+    assert main(["recognize", str(sym), str(folder), "--json"]) == 1      # one file failed
+    got = _lines(capsys.readouterr().out)
+    assert [g["sequence"] for g in got] == ["a2.safetensors", "a3.pt", "a10.npz", "bad.npz"]
+    assert "no 'uv'" in got[3]["error"]
+    for g, s in zip(got[:3], singles):
+        assert g["label"] == s["label"]
+        assert g["scores"] == pytest.approx(s["scores"], rel=1e-9)
+    # one file of many sequences, padded, with lengths
+    T = max(uv.shape[0] for uv, _ in obs)
+    uv = torch.full((3, T, 16, 2), float("nan"), dtype=torch.float64)
+    vis = torch.zeros(3, T, 16, dtype=torch.bool)
+    for b, (u, v) in enumerate(obs):
+        uv[b, :u.shape[0]], vis[b, :u.shape[0]] = u, v
+    lengths = torch.tensor([u.shape[0] for u, _ in obs])
+    save_file({"uv": uv, "visible": vis, "lengths": lengths}, str(tmp_path / "many.safetensors"))
+    np.savez(tmp_path / "many.npz", uv=uv.numpy(), visible=vis.numpy(), lengths=lengths.numpy())
+    for f in ("many.safetensors", "many.npz"):
+        out = tmp_path / f"{f}.jsonl"
+        assert main(["recognize", str(sym), str(tmp_path / f), "--jsonl", str(out),
+                     "--batch-size", "2"]) == 0
+        assert "recognized 3 sequence(s), 0 failed" in capsys.readouterr().err
+        got = _lines(out.read_text())
+        assert [g["sequence"] for g in got] == [f"{f}[{b}]" for b in range(3)]
+        for g, s in zip(got, singles):
+            assert g["label"] == s["label"] and g["n_frames"] == s["n_frames"]
+            assert g["scores"] == pytest.approx(s["scores"], rel=1e-9)
+    assert main(["recognize", str(sym), str(folder), "--out", str(tmp_path / "x.npz")]) == 2
+    assert "--out writes one imitation" in capsys.readouterr().err
+    assert main(["recognize", str(sym), str(tmp_path / "s0.npz"), "--jsonl", str(tmp_path / "y")]) == 2
+    assert "--jsonl is for many sequences" in capsys.readouterr().err
