@@ -180,12 +180,15 @@ def _batch_shape(path):
 
 
 def is_many(observation) -> bool:
-    """True for a folder, or a file whose ``uv`` is ``[B, T, K, 2]``."""
+    """True for a folder (whose name is not that of an observation file, such as ``x.npz``: that
+    is taken for a mistake), or a file whose ``uv`` is ``[B, T, K, 2]``."""
     from pathlib import Path
+
+    from ..data import OBSERVATION_SUFFIXES
 
     p = Path(observation)
     if p.is_dir():
-        return True
+        return p.suffix.lower() not in OBSERVATION_SUFFIXES
     shape = _batch_shape(p) if p.is_file() else None
     return shape is not None and len(shape) == 4
 
