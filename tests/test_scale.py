@@ -231,3 +231,97 @@ def test_recognize_a_folder_and_a_batch_file(observed, tmp_path, capsys):
     assert "--out writes one imitation" in capsys.readouterr().err
     assert main(["recognize", str(sym), str(tmp_path / "s0.npz"), "--jsonl", str(tmp_path / "y")]) == 2
     assert "--jsonl is for many sequences" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- host syncs
+
+class _CountSyncs:
+    """Counts ``aten._local_scalar_dense`` (every ``.item()``, ``bool(tensor)``, ``.tolist()``
+    element read back to the host) inside the block."""
+
+    def __enter__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        counter = self
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                if func is torch.ops.aten._local_scalar_dense.default:
+                    counter.n += 1
+                return func(*args, **(kwargs or {}))
+
+        self.n = 0
+        self.mode = Mode()
+        self.mode.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.mode.__exit__(*exc)
+
+
+def _em_problem(T, topology, device):
+    from torchmimesis.em import init_params, pad_by_symbol
+
+    g = torch.Generator().manual_seed(0)
+    seqs = [torch.randn(T, 3, generator=g, dtype=torch.float64).cumsum(0).to(device)
+            for _ in range(4)]
+    syms = [0, 0, 1, 1]
+    params = init_params(seqs, syms, 2, 4, 2, topology=topology, device=device)
+    return seqs, syms, params, pad_by_symbol(seqs, syms, 2)
+
+
+def _sync_counts(T, topology, device):
+    from torchmimesis.em import e_step, fit_em
+    from torchmimesis.hmm import score
+
+    seqs, syms, params, (X, L) = _em_problem(T, topology, device)
+    x = torch.stack(seqs)
+    with _CountSyncs() as a:
+        e_step(X, L, *params)
+    with _CountSyncs() as b:
+        score(x, None, torch.full((4,), T, device=device), *params)
+    fits = []
+    for n_iter in (1, 2):
+        with _CountSyncs() as c:
+            fit_em(seqs, syms, params, n_iter=n_iter, tol=float("-inf"), progress=False)
+        fits.append(c.n)
+    return a.n, b.n, fits[1] - fits[0]
+
+
+def test_no_host_sync_per_frame_in_forward_and_e_step(device):
+    """The left-to-right (banded) kernels read nothing back to the host inside the time loop:
+    the syncs of one E-step, one scoring pass and one EM iteration do not grow with T."""
+    short, long = _sync_counts(10, "left-to-right", device), _sync_counts(40, "left-to-right", device)
+    assert short == long, (short, long)
+    assert long[0] <= 20 and long[1] <= 20          # a few per call: checks, band detection
+
+
+@pytest.mark.xfail(strict=True, reason="the dense (ergodic) transition kernel checks for "
+                   "underflow with bool(tensor.any()) at every frame")
+def test_no_host_sync_per_frame_with_the_dense_kernel():
+    assert _sync_counts(10, "ergodic", "cpu") == _sync_counts(40, "ergodic", "cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_synchronizations_do_not_grow_with_the_frames():
+    import warnings
+
+    from torchmimesis.em import e_step
+    from torchmimesis.hmm import score
+
+    counts = []
+    for T in (10, 40):
+        seqs, syms, params, (X, L) = _em_problem(T, "left-to-right", "cuda")
+        x = torch.stack(seqs)
+        lengths = torch.full((4,), T, device="cuda")
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            with warnings.catch_warnings(record=True) as w:
+                warnings.simplefilter("always")
+                e_step(X, L, *params)
+                score(x, None, lengths, *params)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+        counts.append(sum("synchroniz" in str(m.message) for m in w))
+    assert counts[0] == counts[1], counts
