@@ -325,3 +325,23 @@ def test_cuda_synchronizations_do_not_grow_with_the_frames():
             torch.cuda.set_sync_debug_mode("default")
         counts.append(sum("synchroniz" in str(m.message) for m in w))
     assert counts[0] == counts[1], counts
+
+
+def test_imitate_batch_in_chunks_equals_one_batch(observed):
+    from torchmimesis.camera import Camera
+    from torchmimesis.chunking import scoring_bytes_per_frame
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.mimesis import Mimesis
+
+    _, path, obs = observed
+    mim = Mimesis(ProtoSymbols.load(path), Humanoid.default(), Camera.default(), noise_px=1.0)
+    uv, vis = [u for u, _ in obs], [v for _, v in obs]
+    whole = mim.imitate_batch(uv, vis, max_memory=math.inf)
+    one = 2 * scoring_bytes_per_frame(3, 4, 1, 32) * max(u.shape[0] for u in uv)
+    parts = mim.imitate_batch(uv, vis, max_memory=one)        # one sequence per chunk
+    for a, b in zip(whole, parts):
+        assert a.label == b.label and torch.equal(a.states, b.states)
+        torch.testing.assert_close(a.scores, b.scores, rtol=1e-12, atol=1e-9)
+        torch.testing.assert_close(a.joint_angles, b.joint_angles, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="max_memory"):
+        mim.imitate_batch(uv, vis, max_memory="1KB")

@@ -21,12 +21,14 @@ spherical coordinates of eq 8, the paper's Strategy II) and ``"ray"`` (the well-
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
+from .chunking import rows_per_chunk, scoring_bytes_per_frame
 from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_number
 from .decode import MAX_SMOOTHING, Decoder, state_means
 from .inference import log_likelihood
@@ -451,9 +453,17 @@ class Mimesis:
         """
         return self.imitate_batch([uv], [visible], strategy=strategy)[0]
 
+    def _chunk_rows(self, seqs, max_memory) -> int:
+        """Sequences per chunk of :meth:`imitate_batch` within ``max_memory``: the scoring memory of
+        each sequence's frames in the observation space, for it and a mirrored-pose candidate."""
+        s = self.cartesian
+        per_frame = scoring_bytes_per_frame(s.n_symbols, s.n_states, s.n_mix, 2 * len(self.humanoid.marker_names))
+        longest = max(u.shape[0] for u, _ in seqs)
+        return rows_per_chunk(2 * per_frame * longest, max_memory)
+
     def imitate_batch(self, uv, visible, lengths: Tensor | None = None, strategy: str | None = None,
-                      T_CD: Sequence[Tensor] | Tensor | None = None, T_CD_estimated: bool = False
-                      ) -> list[Imitation]:
+                      T_CD: Sequence[Tensor] | Tensor | None = None, T_CD_estimated: bool = False,
+                      max_memory=None) -> list[Imitation]:
         """Recognize and imitate many sequences; sequences that share a view are scored together.
 
         Args:
@@ -466,6 +476,9 @@ class Mimesis:
             T_CD: optional poses, a ``[B, 4, 4]`` tensor or a list of B ``[4, 4]`` rigid transforms
                 (skips the pose estimation): known ones, or estimates from :meth:`estimate_poses`
                 with ``T_CD_estimated=True`` (then the mirrored-pose hypotheses still apply).
+            max_memory: working-memory budget (bytes or a string such as ``"512MB"``; default
+                512 MiB, see :mod:`torchmimesis.chunking`): a larger batch is imitated in chunks
+                of sequences, each with the results it has in one batch.
 
         Returns:
             list of B :class:`Imitation`.
@@ -481,9 +494,19 @@ class Mimesis:
         strategy = check_strategy(self.config.strategy if strategy is None else strategy)
         seqs = check_batch(uv, visible, lengths, self._check_obs)
         B = len(seqs)
+        given = None if T_CD is None else check_poses(T_CD, B, self.dtype, self.device)
+        rows = self._chunk_rows(seqs, max_memory)
+        if rows < B:
+            out: list = []
+            for i in range(0, B, rows):
+                part = seqs[i:i + rows]
+                out += self.imitate_batch([u for u, _ in part], [v for _, v in part], strategy=strategy,
+                                          T_CD=None if given is None else given[i:i + rows],
+                                          T_CD_estimated=T_CD_estimated, max_memory=math.inf)
+            return out
         t0 = time.perf_counter()
         if T_CD is not None:
-            poses = check_poses(T_CD, B, self.dtype, self.device)
+            poses = given
             diags = [{"pose": "given"} for _ in seqs]
         else:
             poses, diags = self.estimate_poses([u for u, _ in seqs], [v for _, v in seqs])
