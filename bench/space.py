@@ -3,6 +3,7 @@
     python bench/space.py --data path/to/mdb    # full run, with the real-data rows
     python bench/space.py --quick               # fewer repeats (and 5 EM iterations on --data)
     python bench/space.py --device cuda
+    python bench/space.py --timings --threads 2   # the two timing rows only
 
 One table: the time of the K x K KL matrix (9 symbols x 20 states x 3 mixtures, 64 sampled sequences
 of 60 frames per symbol, one batched scoring pass) and of the Bhattacharyya matrix (medians of
@@ -16,6 +17,7 @@ table.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -97,12 +99,26 @@ def one_hot_error(space, n=4):
     return err
 
 
+def print_table(rows, args, dev, reps) -> int:
+    load = ""
+    if hasattr(os, "getloadavg"):
+        load = f", load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    print(f"device {dev}, {args.threads} thread(s), median of {reps}{load}")
+    w = max(len(r[0]) for r in rows) + 2
+    print(f"{'':<{w}}{'value':>12}  target")
+    print("-" * (w + 30))
+    for name, value, target in rows:
+        print(f"{name:<{w}}{value:>12}  {target}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--timings", action="store_true", help="only the KL and Bhattacharyya timing rows")
     ap.add_argument("--data", default=None, help="a real .beh motion folder: adds its rows (trained on 2/3)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -121,6 +137,8 @@ def main(argv=None) -> int:
     rows.append(("  its largest Monte Carlo standard error (nats/frame)", f"{float(se.max()):.2f}", ""))
     rows.append(("Bhattacharyya matrix 9x20x3 (s)", f"{t_bh:.3f}", "< 0.1"))
     rows.append(("  its process CPU time (s)", f"{c_bh:.3f}", ""))
+    if args.timings:
+        return print_table(rows, args, dev, reps)
     space = SymbolSpace.fit(syms)
     space_bh = SymbolSpace.fit(syms, distance="bhattacharyya")
     neg = sum(1 for v in space.eigenvalues.tolist() if v < -1e-9 * float(space.eigenvalues.abs().max()))
@@ -157,12 +175,7 @@ def main(argv=None) -> int:
         rows.append((f"real data: located, joint space ({len(l_r)})", f"{100 * share(rsp, p_r, l_r):.1f} %", ""))
         p_ri, l_ri = locate_split(rsp, te, "camera", h, cam)
         rows.append((f"real data: located, image space, 3 views ({len(l_ri)})", f"{100 * share(rsp, p_ri, l_ri):.1f} %", ""))
-    print(f"device {dev}, {args.threads} thread(s), median of {reps}")
-    w = max(len(r[0]) for r in rows) + 2
-    print(f"{'':<{w}}{'value':>12}  target")
-    print("-" * (w + 30))
-    for name, value, target in rows:
-        print(f"{name:<{w}}{value:>12}  {target}")
+    print_table(rows, args, dev, reps)
     print("\n50/50 blends (distances in the KL map): expected motion |p-mid| |p-a| |p-b| t; sampled likewise"
           "\n(t: position along a -> b, nearer the midpoint exactly when 0.25 < t < 0.75)")
     for a, b, r, s in table:
