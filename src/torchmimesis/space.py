@@ -23,7 +23,8 @@ Each proto-symbol (one HMM) becomes a point (Inamura, Tanie and Nakamura, 2003):
    (:func:`~torchmimesis.space_math.locate_points`);
 4. synthesis: weights over the symbols (summing to 1; negative ones extrapolate) give one HMM,
    interpolated state by state (:func:`~torchmimesis.space_math.blend_symbols`), and its expected
-   motion.
+   motion along the median state of its state distribution
+   (:func:`~torchmimesis.space_math.median_state_path`).
 
 File format (:meth:`SymbolSpace.save`): one safetensors file whose ``__metadata__`` holds
 ``format = "torchmimesis.SymbolSpace"``, the names, the options and the fingerprint of the symbols

@@ -9,12 +9,14 @@ Distances between HMMs (nats per frame):
   ``D(a||b) = E_{O ~ a}[log p(O | a) - log p(O | b)] / T``, symmetrised, with its standard error,
   from the scores of :func:`sample_symbols`' sequences against every symbol;
 - :func:`bhattacharyya_matrix`: the closed form between aligned states of left-to-right HMMs of
-  equal N, weighted by the expected state occupancy.
+  equal N, weighted by the expected state occupancy (:func:`component_bhattacharyya` for every
+  component pair at once, :func:`coupling_bound` for the mixtures).
 
 The map: :func:`classical_mds` of the squared dissimilarities, :func:`mds_stress`, and
 :func:`locate_points` (Gower's out-of-sample placement). Synthesis: :func:`blend_symbols` (the
-state-wise interpolation of K symbols) and :func:`barycentric_weights` (a point of the map back to
-weights over its nearest symbols).
+state-wise interpolation of K symbols), :func:`median_state_path` (the state path of a blend's
+expected motion) and :func:`barycentric_weights` (a point of the map back to weights over its
+nearest symbols).
 """
 from __future__ import annotations
 
