@@ -571,3 +571,20 @@ def test_real_data_located(mdb_dir):
     near = sp.nearest(pts).tolist()
     share = sum(sp.names[j] == lab for (lab, _), j in zip(seqs, near)) / len(seqs)
     assert share >= 0.85
+
+
+def test_bundled_blends_are_located_between_their_parents():
+    """On the bundled symbols, every 50/50 blend's expected motion is located nearer the midpoint of its two
+    symbol points than either end (distances in NumPy)."""
+    from torchmimesis.simulate import bundled_symbols_path
+
+    sp = SymbolSpace.fit(ProtoSymbols.load(bundled_symbols_path()))
+    Y, names = sp.coordinates.numpy(), sp.names
+    far = []
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            p = sp.locate_motion(sp.generate({names[a]: 0.5, names[b]: 0.5}, 60)[None])[0].numpy()
+            d_mid = np.linalg.norm(p - 0.5 * (Y[a] + Y[b]))
+            if not d_mid < min(np.linalg.norm(p - Y[a]), np.linalg.norm(p - Y[b])):
+                far.append((names[a], names[b]))
+    assert far == []
