@@ -345,3 +345,24 @@ def test_imitate_batch_in_chunks_equals_one_batch(observed):
         torch.testing.assert_close(a.joint_angles, b.joint_angles, rtol=1e-10, atol=1e-10)
     with pytest.raises(ValueError, match="max_memory"):
         mim.imitate_batch(uv, vis, max_memory="1KB")
+
+
+def test_e_step_in_chunks_gives_the_one_batch_fit():
+    from torchmimesis.chunking import em_bytes_per_frame
+
+    g = torch.Generator().manual_seed(5)
+    ds = {name: [torch.randn(int(torch.randint(20, 40, (1,), generator=g)), 20, generator=g,
+                             dtype=torch.float64).cumsum(0) * 0.1 for _ in range(5)]
+          for name in ("walk", "squat")}
+    opts = dict(n_states=4, n_mix=2, n_iter=3, tol=float("-inf"), progress=False)
+    whole = ProtoSymbols.fit(ds, **opts)
+    T = max(s.shape[0] for v in ds.values() for s in v)
+    per_slot = em_bytes_per_frame(2, 4, 2, 20) * T * 2
+    parts = ProtoSymbols.fit(ds, max_memory=2 * per_slot, **opts)      # slots in chunks of 2
+    for p in ("startprob", "transmat", "weights", "means", "covars"):
+        torch.testing.assert_close(getattr(parts, p), getattr(whole, p), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(parts.fit_history, whole.fit_history, rtol=1e-12)
+    with pytest.raises(ValueError, match="max_memory"):
+        ProtoSymbols.fit(ds, max_memory="10KB", **opts)
+    with pytest.raises(ValueError, match="max_memory must be a number and a unit"):
+        ProtoSymbols.fit(ds, max_memory="much", **opts)

@@ -75,6 +75,16 @@ def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int)
     return 8 * (2 * features + 3 * K * N * M + 4 * K * N + 2 * D)
 
 
+def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> int:
+    """Working memory of the E-step per padded frame slot of one symbol (an upper estimate, in
+    bytes): the quadratic features of the centred frame and the moments' operands
+    (``D(D+1)/2 + D + 1``), the component densities and responsibilities (``N M``, a few
+    copies) and the forward, backward and posterior rows (``N``, several), in float64."""
+    N, M, D = n_states, n_mix, dim
+    features = D * (D + 1) // 2 + D + 1
+    return 8 * (features + 4 * N * M + 10 * N + D)
+
+
 def rows_per_chunk(bytes_per_row: int, max_memory, name: str = "max_memory") -> int:
     """How many sequences of ``bytes_per_row`` fit in the budget.
 

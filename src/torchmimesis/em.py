@@ -267,6 +267,18 @@ def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weig
     }
 
 
+def _e_step_chunks(X: Tensor, lengths: Tensor, params, rows: int) -> dict[str, Tensor]:
+    """:func:`e_step` over chunks of ``rows`` sequence slots (each cut to its longest sequence),
+    summed; one call when ``rows`` covers every slot."""
+    if rows >= X.shape[0]:
+        return e_step(X, lengths, *params)
+    parts = []
+    for i in range(0, X.shape[0], rows):
+        lc = lengths[i:i + rows]
+        parts.append(e_step(X[i:i + rows, :int(lc.max())], lc, *params))
+    return sum_stats(*parts)
+
+
 def sum_stats(*stats: dict[str, Tensor]) -> dict[str, Tensor]:
     """Add statistics dicts (minibatches; ``torch.distributed.all_reduce`` does the same per key,
     except ``shift``, which every part computed from the same parameters shares).
@@ -508,7 +520,7 @@ def _nonfinite_cause(X: Tensor, lengths: Tensor, params, it: int, reg_covar: flo
 def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: int = 20,
            tol: float = 1e-4, reg_covar: float = 1e-3, progress: bool = True,
            update: str = "stmcw", desc: str = "EM", reduce=None, callback=None,
-           resume: dict | None = None):
+           resume: dict | None = None, max_memory=None):
     """Baum-Welch for K symbols at once (one padded batch, one batched E-step per iteration).
 
     Each iteration evaluates the current parameters (E-step) and, unless it stops, re-estimates
@@ -540,6 +552,10 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
         resume: such a state: the loop continues from it exactly as it would have gone on
             (``params`` is then ignored), so a run resumed from a checkpoint ends with the same
             bits as an uninterrupted one.
+        max_memory: None (one E-step over the whole padded batch), or a budget (bytes or a
+            string such as ``"512MB"``): the E-step then runs over chunks of sequence slots whose
+            working memory fits it (:func:`torchmimesis.chunking.em_bytes_per_frame`) and sums
+            their additive statistics, equal to the one-batch statistics up to rounding.
 
     Returns:
         ``(params, history, per_symbol_history, info)``: ``history[i]`` is the total
@@ -564,6 +580,11 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
     K = params[0].shape[0]
     X, lengths = pad_by_symbol(sequences, symbols, K, dtype=params[3].dtype,
                                device=params[3].device)
+    rows = X.shape[0]
+    if max_memory is not None:
+        from .chunking import em_bytes_per_frame, rows_per_chunk
+        per_row = em_bytes_per_frame(K, params[0].shape[1], params[2].shape[2], X.shape[3]) * X.shape[1] * K
+        rows = rows_per_chunk(per_row, max_memory)
     noise = 64.0 * torch.finfo(X.dtype).eps
     history: list[float] = []
     per_symbol: list[Tensor] = []
@@ -578,7 +599,7 @@ def fit_em(sequences: Sequence[Tensor], symbols: Sequence[int], params, n_iter: 
     try:
         for it in range(len(history), n_iter + 1):
             try:
-                stats = e_step(X, lengths, *params)
+                stats = _e_step_chunks(X, lengths, params, rows)
             except Exception as e:
                 if reduce is not None:        # the other ranks stop at this iteration too
                     reduce.fail(it)

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
-from .chunking import rows_per_chunk, score_in_chunks, scoring_bytes_per_frame
+from .chunking import parse_memory, rows_per_chunk, score_in_chunks, scoring_bytes_per_frame
 from .convert import SPACES
 from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
@@ -180,7 +180,8 @@ class ProtoSymbols(nn.Module):
             topology: str = "left-to-right", max_jump: int = 1, n_iter: int = 20,
             tol: float = 1e-4, seed: int = 0, reg_covar: float = 1e-3, progress: bool = True,
             space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None,
-            process_group=None, callback=None, resume: dict | None = None) -> "ProtoSymbols":
+            process_group=None, callback=None, resume: dict | None = None,
+            max_memory=None) -> "ProtoSymbols":
         """Train one HMM per class, all K together in one batched EM pass per iteration.
 
         Args:
@@ -206,6 +207,8 @@ class ProtoSymbols(nn.Module):
                 records ``world_size`` and ``allreduce_bytes_per_iteration``.
             callback, resume: per-iteration state out and a state to continue from (checkpoints;
                 see :func:`torchmimesis.em.fit_em`).
+            max_memory: None (one E-step over every sequence) or a budget such as ``"512MB"``:
+                the E-step of each iteration runs in chunks of sequences within it.
 
         Returns:
             ProtoSymbols holding the best iterate of EM (never worse than any evaluated
@@ -237,6 +240,8 @@ class ProtoSymbols(nn.Module):
             check_choice(space, "space", SPACES)
             if device is not None:
                 device = check_device(device)
+            if max_memory is not None:
+                parse_memory(max_memory)
             names, seqs, syms, counts = _training_data(dataset, n_states, topology, max_jump, dtype,
                                                        allow_empty=group is not None)
             error = None
@@ -263,7 +268,8 @@ class ProtoSymbols(nn.Module):
         params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
                                             reg_covar=reg_covar, progress=progress,
                                             desc=f"EM {K} symbols", reduce=reduce,
-                                            callback=callback, resume=resume)
+                                            callback=callback, resume=resume,
+                                            max_memory=max_memory)
         m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
              "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts, **extra}
         m.update(meta or {})
