@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--train-fraction", type=float, default=1.0, help="seeded fraction of each motion's patterns (default 1)")
     a("--split-seed", type=int, default=0, help="seed of the --train-fraction split (default 0)")
     a("--max-patterns", type=int, default=None, help="at most this many patterns per motion")
+    a("--max-memory", default=None, help="E-step memory budget, e.g. 512MB (default: one batch)")
     a("--checkpoint-every", type=int, default=5, help="checkpoint every k iterations (0: never; default 5)")
     a("--resume", action="store_true", help="continue from the run folder's checkpoint")
     a("--device", default="cpu", help="cpu (default) or cuda")
@@ -295,7 +296,8 @@ def run(args, argv) -> dict:
         {k: [s.to(device=device, dtype=torch.float64) for s in v] for k, v in shard.items()},
         n_states=n_states, n_mix=args.n_mix, n_iter=args.n_iter, tol=args.tol, seed=args.seed,
         reg_covar=args.reg_covar, max_jump=args.max_jump, progress=not args.quiet and rank == 0,
-        device=device, meta={"train_config": config}, callback=callback, resume=resume)
+        device=device, meta={"train_config": config}, callback=callback, resume=resume,
+        max_memory=args.max_memory)
     res = {"rank": rank, "world_size": world, "symbols": symbols}
     comm = symbols.meta.get("distributed")
     if comm and rank == 0:
