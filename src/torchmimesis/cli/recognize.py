@@ -193,11 +193,12 @@ def is_many(observation) -> bool:
     return shape is not None and len(shape) == 4
 
 
-def iter_observations(observation, n_markers: int):
+def iter_observations(observation, n_markers: int, rank: int = 0, world_size: int = 1):
     """``(name, uv [T, K, 2], visible [T, K], error)`` for every sequence of a folder (its
     observation files in natural order, each read when its turn comes) or of a file of many
     sequences (a ``.safetensors`` file is read one sequence at a time); ``error`` is the
-    exception that made a sequence unreadable (then ``uv`` is None)."""
+    exception that made a sequence unreadable (then ``uv`` is None). With ``world_size`` > 1 only
+    the sequences ``i`` with ``i % world_size == rank`` (the others are not read)."""
     from pathlib import Path
 
     import torch
@@ -212,7 +213,7 @@ def iter_observations(observation, n_markers: int):
         files = sorted((f for f in p.iterdir() if f.suffix.lower() in OBSERVATION_SUFFIXES), key=key)
         if not files:
             raise ValueError(f"{p}: no observation file ({', '.join(OBSERVATION_SUFFIXES)}) in the folder")
-        for f in files:
+        for f in files[rank::world_size]:
             try:
                 uv, vis = load_observation(f, n_markers=n_markers)
                 yield f.name, uv, vis, None
@@ -237,7 +238,7 @@ def iter_observations(observation, n_markers: int):
         else:
             d = torch.load(p, map_location="cpu", weights_only=True)
         get = lambda k, b: d[k][b] if k in d else None  # noqa: E731
-    for b in range(B):
+    for b in range(rank, B, world_size):
         name = f"{p.name}[{b}]"
         try:
             uv = get("uv", b).to(torch.float64)
@@ -277,10 +278,27 @@ def _imitate_chunk(mim, chunk, strategy, names):
         return out
 
 
+def _ranks():
+    """``(rank, world_size)``: under ``torchrun`` (``WORLD_SIZE`` > 1) the default process group
+    (gloo) is initialised here when it is not yet."""
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
 def run_many(args, mim, device) -> int:
     """Recognize every sequence of a folder or a many-sequence file: one JSON line each (stdout, or
     ``--jsonl`` written atomically at the end), ``--batch-size`` at a time, with a progress bar.
-    Exit status 1 when a sequence failed (its line holds ``"error"``)."""
+    Under ``torchrun`` each rank imitates every ``world_size``-th sequence and rank 0 writes all
+    the lines, in the input's order. Exit status 1 when a sequence failed (its line holds
+    ``"error"``)."""
     import sys
 
     from tqdm.auto import tqdm
@@ -292,14 +310,15 @@ def run_many(args, mim, device) -> int:
 
     n_markers = len(mim.humanoid.marker_names)
     shape = _batch_shape(Path(args.observation))
+    rank, world = _ranks()
     total = shape[0] if shape else None
     counts = {"ok": 0, "failed": 0}
 
     def lines():
-        bar = tqdm(total=total, unit="seq", desc="recognize", leave=False, disable=None)
+        bar = tqdm(total=total, unit="seq", desc="recognize", leave=False, disable=True if rank else None)
         chunk = []
         try:
-            for name, uv, vis, err in iter_observations(args.observation, n_markers):
+            for name, uv, vis, err in iter_observations(args.observation, n_markers, rank, world):
                 bar.update(1)
                 chunk.append((name, None, None, err) if err is not None
                              else (name, uv.to(device), vis.to(device), None))
@@ -318,14 +337,25 @@ def run_many(args, mim, device) -> int:
             counts["failed" if "error" in res else "ok"] += 1
             yield dumps_json(res)
 
+    out = lines()
+    if world > 1:                 # every rank's lines, interleaved back into the input's order
+        import torch.distributed as dist
+
+        parts: list = [None] * world
+        dist.all_gather_object(parts, (list(out), counts))
+        counts = {k: sum(c[k] for _, c in parts) for k in counts}
+        n = sum(len(ls) for ls, _ in parts)
+        out = [parts[i % world][0][i // world] for i in range(n)]
+        if rank != 0:
+            return EXIT_TARGET_FAILED if counts["failed"] else EXIT_OK
     if args.jsonl:
         def write(tmp):
             with open(tmp, "w") as f:
-                for line in lines():
+                for line in out:
                     f.write(line + "\n")
         atomic_write(args.jsonl, write)
     else:
-        for line in lines():
+        for line in out:
             print(line, flush=True)
     if not args.json:
         where = f" -> {args.jsonl}" if args.jsonl else ""
