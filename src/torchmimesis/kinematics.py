@@ -186,7 +186,7 @@ class Humanoid:
         self._bones_arg = bones
         if bones is None:
             p0 = self._fast.marker_positions_fm(torch.zeros(self.n_joints, 1, dtype=torch.float64, device=device)
-                                                .to(dtype))[:, 0].double().cpu()
+                                                .to(dtype))[:, :, 0].double().cpu()   # [K, 3]
             bones = _bones(urdf, markers, p0)
         else:
             bones = [tuple(b) for b in bones]
@@ -241,6 +241,32 @@ class Humanoid:
         return Humanoid(self._urdf.data, self.marker_names, self.static_marker_names, bones=self.bones,
                         head=self._head, dtype=self.dtype if dtype is None else dtype,
                         device=self.device if device is None else device)
+
+    def scaled(self, factor: float) -> "Humanoid":
+        """A similar body: every joint origin offset times ``factor`` (> 0), so every marker
+        distance, at every pose, is ``factor`` times this body's; joints, limits, markers, bones
+        and head link are kept (the same joint angles mean the same motion).
+
+        Raises:
+            ValueError: ``factor`` not a positive finite number.
+        """
+        from .body import scaled_urdf
+
+        return Humanoid(scaled_urdf(self._urdf.data, factor), self.marker_names, self.static_marker_names,
+                        bones=self.bones, head=self._head, dtype=self.dtype, device=self.device)
+
+    def with_segment_lengths(self, **lengths: float) -> "Humanoid":
+        """A body with other proportions: the named segments (``upper_arm``, ``forearm``,
+        ``thigh``, ``shank``, ``trunk_width``, ``trunk_height``; both sides together) set to the
+        given lengths in metres, the others kept (`torchmimesis.body.segment_lengths` reads them).
+
+        Raises:
+            ValueError: an unknown segment name, a length that is not a positive finite number.
+        """
+        from .body import segment_urdf
+
+        return Humanoid(segment_urdf(self, lengths), self.marker_names, self.static_marker_names,
+                        bones=self.bones, head=self._head, dtype=self.dtype, device=self.device)
 
     def __repr__(self):
         return (f"Humanoid(n_joints={self.n_joints}, n_markers={self.n_markers}, dtype={self.dtype}, "

@@ -6,7 +6,9 @@ self-occlusion (body parts as capsules), behind the camera or outside the image,
 Gaussian pixel noise. Hidden markers get NaN pixels. :func:`visibility` is the same test on
 marker positions in {D}, used by the recognizer's visibility evidence.
 
-Occlusion model (:func:`body_capsules`): each bone of ``humanoid.bones`` whose end markers are
+Occlusion model (:func:`body_capsules`), sized by the body (every length below times
+:func:`~torchmimesis.body.body_scale`, 1 for the bundled humanoid, so a scaled demonstrator is
+seen exactly as the model from proportionally farther away): each bone of ``humanoid.bones`` whose end markers are
 not both static is a capsule along the segment between its two markers, with a radius from
 :data:`CAPSULE_RADII` by limb part; the trunk is three capsules (left hip to left shoulder,
 right hip to right shoulder, waist to above the chest) of radius :data:`TRUNK_RADIUS` and the
@@ -46,6 +48,7 @@ __all__ = [
     "HEAD_ABOVE_SHOULDERS",
     "SIGHT_MARGIN",
     "OCCLUSION_TOL",
+    "ATTACH_SLACK",
 ]
 
 #: Capsule radius (m) of a limb bone, chosen by the name of its distal marker.
@@ -70,6 +73,13 @@ HEAD_ABOVE_SHOULDERS = 0.22
 #: The sight segment stops this far (m) before the marker, so the body part a marker sits on
 #: (or touches) does not hide it.
 SIGHT_MARGIN = 0.02
+#: A static marker lies on (is attached to) a trunk capsule, or a limb capsule that starts on the
+#: trunk, when its distance to the capsule's axis is below ``(radius + SIGHT_MARGIN) * (1 +
+#: ATTACH_SLACK)``: a person's proportions differ from the model's by several per cent (a wider
+#: pelvis puts the waist farther from the hip joints), and a marker on a body part stays attached
+#: to it. The nearest marker not attached to a capsule is over 0.05 m beyond that bound on the
+#: bundled humanoid, so its attachments are those of the plain bound.
+ATTACH_SLACK = 0.25
 #: A sight line must pass this much (m) inside a capsule to count as blocked.
 OCCLUSION_TOL = 1e-3
 
@@ -223,10 +233,15 @@ def body_capsules(humanoid):
           ``attached``: bool ``[K, C]``, True where capsule c cannot hide marker k (a limb
             capsule's two end markers; a static marker and the trunk capsules it lies inside);
           ``names``: list of C capsule names;
-          ``extra_D``: ``[E, 3]`` those extra points in {D}.
+          ``extra_D``: ``[E, 3]`` those extra points in {D};
+          ``scale``: the body's :func:`~torchmimesis.body.body_scale` (every length above is the
+            bundled humanoid's times it).
     """
+    from .body import body_scale
+
     names = list(humanoid.marker_names)
     K = len(names)
+    scale = body_scale(humanoid)      # 1.0 for the bundled humanoid: its capsules as tabulated
     static = set(int(i) for i in humanoid.static_marker_indices.tolist())
     dev, dt = humanoid.device, humanoid.dtype
 
@@ -247,7 +262,7 @@ def body_capsules(humanoid):
                 break
         caps_a.append(ia)
         caps_b.append(ib)
-        radii.append(r)
+        radii.append(r * scale)
         cap_names.append(f"{names[ia]}-{names[ib]}")
         attach.append({ia, ib})
     # trunk: left side, right side, centre (waist to the head's base)
@@ -261,13 +276,13 @@ def body_capsules(humanoid):
     if head_D is None:
         top = static_pts[:, 2].max()
         head_D = torch.tensor([0.0, 0.0, 0.0], dtype=dt, device=dev)
-        head_D[2] = top + HEAD_ABOVE_SHOULDERS
+        head_D[2] = top + HEAD_ABOVE_SHOULDERS * scale
     # the trunk: three capsules whose axes lie TRUNK_BACK behind the static markers, so the
     # markers sit on the front of the trunk (not buried in its middle): left side, right side,
     # centre (waist to neck); endpoints are extra points K + 1, ... (K is the head centre)
-    back = torch.tensor([-TRUNK_BACK, 0.0, 0.0], dtype=dt, device=dev)
+    back = torch.tensor([-TRUNK_BACK * scale, 0.0, 0.0], dtype=dt, device=dev)
     neck_D = head_D.clone()
-    neck_D[2] = head_D[2] - HEAD_RADIUS
+    neck_D[2] = head_D[2] - HEAD_RADIUS * scale
     extra = [head_D]
 
     def add_extra(p):
@@ -279,18 +294,18 @@ def body_capsules(humanoid):
         if na in sp and nb in sp:
             caps_a.append(add_extra(sp[na] + back))
             caps_b.append(add_extra(sp[nb] + back))
-            radii.append(TRUNK_RADIUS)
+            radii.append(TRUNK_RADIUS * scale)
             cap_names.append(f"trunk:{na}-{nb}")
             attach.append(set())
     bottom = sp["waist"] if "waist" in sp else static_pts[static_pts[:, 2].argmin()]
     caps_a.append(add_extra(bottom + back))
     caps_b.append(add_extra(neck_D + back))
-    radii.append(TRUNK_RADIUS)
+    radii.append(TRUNK_RADIUS * scale)
     cap_names.append("trunk:centre")
     attach.append(set())
     caps_a.append(K)
     caps_b.append(K)
-    radii.append(HEAD_RADIUS)
+    radii.append(HEAD_RADIUS * scale)
     cap_names.append("head")
     attach.append(set())
     C = len(caps_a)
@@ -310,7 +325,7 @@ def body_capsules(humanoid):
     trunk = torch.tensor([n.startswith("trunk") or n == "head" for n in cap_names], dtype=torch.bool, device=dev)
     sp_ = static_pts.unsqueeze(1)  # [S, 1, 3]
     d_rest = point_segment_distance(sp_, pts[a_t].unsqueeze(0), pts[b_t].unsqueeze(0))  # [S, C]
-    inside = d_rest < r_t + SIGHT_MARGIN
+    inside = d_rest < (r_t + SIGHT_MARGIN * scale) * (1.0 + ATTACH_SLACK)
     for j, k in enumerate(sidx):
         attached[k, trunk] = inside[j, trunk]
         for c in range(C):
@@ -326,6 +341,7 @@ def body_capsules(humanoid):
         "attached": attached,
         "names": cap_names,
         "extra_D": extra_D,  # [E, 3]: head centre (K), then the trunk capsules' ends
+        "scale": scale,
     }
 
 
@@ -344,6 +360,9 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
         p_C: ``[T, K, 3]`` markers in the camera frame.
         extra_C: ``[T, E, 3]`` the extra capsule points (``capsules["extra_D"]``) in the camera frame.
         capsules: the output of :func:`body_capsules`.
+        margin, tol: :data:`SIGHT_MARGIN` and :data:`OCCLUSION_TOL` (m) for the bundled humanoid;
+            both are multiplied by the capsules' ``scale`` (the body's size), so a scaled body
+            seen from proportionally farther away is seen exactly as the model.
 
     Returns:
         bool ``[T, K]``: True where some capsule not attached to the marker blocks the segment
@@ -357,6 +376,8 @@ def occluded(p_C: Tensor, extra_C: Tensor, capsules: dict, margin: float = SIGHT
     _check_capsules(capsules)
     check_number(margin, "margin", low=0.0)
     check_number(tol, "tol")
+    scale = float(capsules.get("scale", 1.0))   # lengths are the bundled body's: sized like the capsules
+    margin, tol = margin * scale, tol * scale
     pts = torch.cat([p_C, extra_C], dim=-2)  # [T, K+2, 3]
     qa = pts[:, capsules["a"]]  # [T, C, 3]
     qb = pts[:, capsules["b"]]
