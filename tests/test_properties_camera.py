@@ -183,3 +183,32 @@ def test_imitate_batch_padded_equals_one_by_one(body, recognizer, seed, lengths,
         assert r.label == ref.label
         torch.testing.assert_close(r.scores, ref.scores, rtol=1e-9, atol=1e-6)
         torch.testing.assert_close(r.joint_angles, ref.joint_angles, rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.slow
+@settings(max_examples=20, **SETTINGS)
+@given(seed=st.integers(0, 2 ** 31 - 1), T=st.integers(1, 4), p_vis=st.floats(0, 1),
+       method=st.sampled_from(["refined", "paper"]), reduce=st.sampled_from(["frame", "sequence"]),
+       spread=st.sampled_from([0.0, 1.0, 50.0, 300.0]))
+def test_estimate_pose_any_pixels(body, seed, T, p_vis, method, reduce, spread):
+    """Any pixels and visibility: with on_invalid="nan" a rigid pose where it is valid and NaN
+    where it is not (never an exception but ValueError for pixels no ray can explain); with the
+    default, a rigid pose or a ValueError naming uv / visible."""
+    from torchmimesis import check_rigid
+
+    h, cam = body
+    g = torch.Generator().manual_seed(seed)
+    uv = cam.center + spread * torch.randn(T, h.n_markers, 2, generator=g, dtype=F64)
+    vis = torch.rand(T, h.n_markers, generator=g, dtype=F64) < p_vis
+    try:
+        Tn, info = estimate_pose(uv, vis, h, cam, method=method, reduce=reduce, on_invalid="nan", return_info=True,
+                                 max_sweeps=60, lm_iterations=20)
+    except ValueError as e:
+        assert "uv" in str(e) or "visible" in str(e), e
+        return
+    valid = info.valid
+    assert Tn.shape == ((T, 4, 4) if reduce == "frame" else (4, 4))
+    Tv = Tn.reshape(-1, 4, 4)[valid.reshape(-1)]
+    if Tv.numel():
+        check_rigid(Tv, "T")
+    assert torch.isnan(Tn.reshape(-1, 4, 4)[~valid.reshape(-1)]).all()
