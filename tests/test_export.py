@@ -328,8 +328,11 @@ def test_exported_files_run_without_torchmimesis(tmp_path, view_setup):
 
 def test_libtorch_loads_the_torchscript_file(tmp_path):
     """A C++ program linked against the libtorch inside the torch wheel loads the scripted joint
-    recognizer and prints its scores (skipped where no C++ toolchain is installed)."""
+    recognizer and prints its scores (opt-in, TORCHMIMESIS_TEST_LIBTORCH=1: the build takes about
+    a minute; skipped where no C++ toolchain is installed)."""
     import shutil
+    if os.environ.get("TORCHMIMESIS_TEST_LIBTORCH") != "1":
+        pytest.skip("building a libtorch program takes about a minute: set TORCHMIMESIS_TEST_LIBTORCH=1 to run it")
     if not (shutil.which("g++") and (Path(torch.__file__).parent / "include" / "torch").is_dir()):
         pytest.skip("no g++ or no libtorch headers in the torch wheel")
     s = _symbols()
