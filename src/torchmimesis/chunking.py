@@ -63,16 +63,19 @@ def parse_memory(value, name: str = "max_memory") -> int:
     return 2 ** 62 if math.isinf(number) else int(number)
 
 
-def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> int:
+def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int,
+                            itemsize: int = 8) -> int:
     """Working memory of scoring one frame against K symbols (an upper estimate, in bytes).
 
     The mixture scorer holds the quadratic features of the frame (``D(D+1)/2 + D + 1`` values)
     and the component log-densities (``K N M``), the forward pass the state log-densities
-    (``K N``), a few copies each, in float64 at worst.
+    (``K N``, a few copies), in the scoring dtype (``itemsize`` bytes a value). Measured peaks
+    are about a third of it (2.3 KB a frame at K, N, M, D = 9, 20, 3, 32 in float32, against
+    6.8 KB estimated).
     """
     K, N, M, D = n_symbols, n_states, n_mix, dim
     features = D * (D + 1) // 2 + D + 1
-    return 8 * (2 * features + 3 * K * N * M + 4 * K * N + 2 * D)
+    return int(itemsize) * (features + K * N * M + 3 * K * N + 2 * D)
 
 
 def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> int:
@@ -185,7 +188,7 @@ def stream_log_likelihood(symbols, sequences: Iterable, max_memory=None,
 def _stream(symbols, sequences, max_memory, missing, recognize):
     budget = parse_memory(max_memory)
     per_frame = scoring_bytes_per_frame(symbols.n_symbols, symbols.n_states, symbols.n_mix,
-                                        symbols.dim)
+                                        symbols.dim, symbols.means.element_size())
     dtype, device = symbols.means.dtype, symbols.means.device
     batch: list = []
     longest = start = 0

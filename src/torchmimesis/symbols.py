@@ -325,7 +325,8 @@ class ProtoSymbols(nn.Module):
     def _chunk_rows(self, x, max_memory) -> int | None:
         """Sequences per chunk when ``x [B, T, D]`` exceeds ``max_memory``, else None."""
         batch = isinstance(x, Tensor) and x.dim() == 3
-        per_frame = scoring_bytes_per_frame(self.n_symbols, self.n_states, self.n_mix, self.dim)
+        per_frame = scoring_bytes_per_frame(self.n_symbols, self.n_states, self.n_mix, self.dim,
+                                            self.means.element_size())
         rows = rows_per_chunk(per_frame * (x.shape[1] if batch else 1), max_memory)
         return rows if batch and x.shape[0] > rows else None
 
