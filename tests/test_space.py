@@ -393,7 +393,7 @@ def test_median_state_path_follows_the_state_distribution():
 
 
 def test_located_blend_position_along_its_pair(space, syms):
-    """In a map of every positive eigenvalue, a point's position along the segment from symbol a to b is
+    """In a map of K - 1 axes and no negative eigenvalue, a point's position along the segment from a to b is
     ``1/2 + (ell_b - ell_a) / (2 D_ab)`` (ell: per-frame log-likelihoods): the projection computed in NumPy."""
     assert space.dim == space.n_symbols - 1
     Y = space.coordinates.numpy()
