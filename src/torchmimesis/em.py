@@ -11,7 +11,8 @@ used by both :class:`torchmimesis.hmm.GaussianMixtureHMM` (K = 1) and
   scored only under its own symbol (:func:`own_component_log_prob`).
 - :func:`e_step` returns ADDITIVE sufficient statistics (a dict of tensors, see
   :func:`sum_stats`): statistics of two halves of a data set summed equal those of the whole,
-  so minibatches and ``torch.distributed.all_reduce`` work unchanged. The moments are taken
+  so the E-step runs in chunks of sequences (``max_memory``) and over the ranks of a process
+  group (one all-reduce per iteration, :mod:`torchmimesis.distributed`). The moments are taken
   about a per-symbol shift (the mean of its component means), so the covariances stay
   accurate under any constant offset of the data.
 - :func:`m_step` maps statistics to parameters (exact maximum likelihood, plus ``reg_covar`` on
@@ -20,7 +21,7 @@ used by both :class:`torchmimesis.hmm.GaussianMixtureHMM` (K = 1) and
 - :func:`init_params` is the initialization: a uniform segmentation of each sequence into the N
   states, then a seeded k-means per state for the M components.
 - :func:`fit_em` runs the loop (relative-tolerance convergence, a stop on any decrease, the
-  best iterate returned, tqdm progress bar).
+  best iterate returned, tqdm progress bar, a per-iteration callback and a resumable state).
 
 The topology helpers shared by both classes live here too; the checks of data and options in
 :mod:`torchmimesis.validate`.
