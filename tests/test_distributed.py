@@ -120,6 +120,24 @@ def _worker(rank, world, store, out_dir, with_bad):
                     res["errors"][name] = None
                 except (ValueError, TypeError) as e:
                     res["errors"][name] = f"{type(e).__name__}: {e}"
+            # an E-step that fails on rank 1 at iteration 2 stops both ranks there
+            import torchmimesis.em as em
+            real, calls = em.e_step, []
+
+            def failing(*a, **k):
+                calls.append(1)
+                if rank == 1 and len(calls) == 3:
+                    raise ValueError("injected failure")
+                return real(*a, **k)
+
+            em.e_step = failing
+            try:
+                ProtoSymbols.fit(shard_dataset(toy_dataset(), rank, world), **OPTS)
+                res["errors"]["E-step fails on rank 1"] = None
+            except ValueError as e:
+                res["errors"]["E-step fails on rank 1"] = f"ValueError: {e}"
+            finally:
+                em.e_step = real
             # a fit that works after the errors: the group is still usable
             sym = ProtoSymbols.fit(shard_dataset(toy_dataset(), rank, world), **OPTS)
             res["after errors"] = {p: getattr(sym, p).clone() for p in PARAMS}
@@ -188,6 +206,10 @@ def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(tmp_path
         for r in range(2):
             msg = results[r]["errors"][name]
             assert msg is not None and text in msg, (name, r, msg)
+    assert "stopped at iteration 2: the E-step failed on rank(s) [1]" in \
+        results[0]["errors"]["E-step fails on rank 1"]
+    assert "not finite at iteration 2" in results[1]["errors"]["E-step fails on rank 1"]
+    assert "injected failure" in results[1]["errors"]["E-step fails on rank 1"]
     # the rank whose own input is bad keeps its error type and says which rank it is
     assert results[0]["errors"]["NaN on rank 0"].startswith("ValueError: rank 0 of 2:")
     assert "rank 0 of 2 refused its input" in results[1]["errors"]["NaN on rank 0"]
