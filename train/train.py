@@ -3,7 +3,7 @@
     python train/train.py --bundled                      # regenerate the bundled file
         (models/synthetic_symbols.safetensors, the same as `torchmimesis train --bundled`)
     python train/train.py --data path/to/mdb --out models/mdb.safetensors
-    python train/train.py --config train/example_config.json
+    python train/train.py --config my_run.json           # {"data": "path/to/mdb", "n_states": 20, ...}
     torchrun --nproc-per-node 2 train/train.py --data path/to/mdb --out models/mdb.safetensors
     python train/train.py --data path/to/mdb --out models/mdb.safetensors --resume
 
