@@ -35,7 +35,7 @@ from .checks import check_number
 from .urdf import _read_urdf
 
 __all__ = ["SEGMENTS", "body_scale", "body_height", "scaled_urdf", "segment_lengths", "segment_urdf",
-           "check_scale_range", "random_body"]
+           "check_scale_range", "random_body", "camera_height", "estimate_height"]
 
 #: Limb segments: name -> ((proximal marker, distal marker) per side).
 _LIMBS = {
@@ -254,3 +254,40 @@ def random_body(humanoid, scale_range=(1.0, 1.0), jitter: float = 0.0, generator
         new = {k: now[k] * (1.0 + jitter * (2.0 * float(u[i + 1]) - 1.0)) for i, k in enumerate(SEGMENTS)}
         body = body.with_segment_lengths(**new)
     return body, s
+
+
+def camera_height(T_CD, humanoid) -> float:
+    """Height (m) of the camera above the floor under ``humanoid``'s feet (the lowest marker of
+    its zero pose) for the pose ``T_CD [4, 4]`` ({D} z is up)."""
+    from .rigid import check_rigid
+
+    check_rigid(T_CD, "T_CD", batched=False, atol=1e-5)
+    T = T_CD.detach().to("cpu", torch.float64)
+    c_D = -T[:3, :3].T @ T[:3, 3]
+    p = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=humanoid.dtype, device=humanoid.device))
+    return float(c_D[2]) - float(p[:, 2].min())
+
+
+def estimate_height(T_CD, humanoid, known_camera_height: float) -> tuple:
+    """The demonstrator's scale and height from a pose estimated with the model ``humanoid``
+    when the camera's height above the floor is known.
+
+    One camera cannot tell a demonstrator s times the model at s times the distance from the
+    model itself: the pose found with the model body is the true pose with its translation
+    divided by s. The camera's known height fixes s: the model-body pose puts the camera
+    ``camera_height(T_CD, humanoid)`` above the model's floor, s times less than the truth.
+
+    Returns:
+        ``(scale, height_m)``: s and s times the model's :func:`body_height`.
+
+    Raises:
+        ValueError: ``known_camera_height`` not positive and finite; a pose that puts the camera
+        at or below the floor (nothing to scale).
+    """
+    known_camera_height = check_number(known_camera_height, "known_camera_height", low=0.0, low_open=True)
+    h = camera_height(T_CD, humanoid)
+    if not h > 1e-6:
+        raise ValueError(f"T_CD: the pose puts the camera {h:.3f} m above the floor; a known camera height "
+                         f"cannot scale it")
+    s = known_camera_height / h
+    return s, s * body_height(humanoid)

@@ -248,8 +248,11 @@ def paper_views(dtype=torch.float64, device="cpu") -> Tensor:
 
 
 def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), min_visible: int = 14,
-                 dtype=torch.float64, device="cpu") -> Tensor:
+                 dtype=torch.float64, device="cpu", side: bool = False) -> Tensor:
     """``[n, 4, 4]`` random upright views: any yaw, the waist 2-6 m in front of the camera.
+
+    With ``side=True`` the yaw is within 20 degrees of the demonstrator's left or right side
+    (the trunk plane seen nearly edge-on); the other draws are as without it.
 
     The demonstrator stands upright ({D} z = up = -y of the camera, up to a camera tilt of
     +-10 deg), turned by a uniform yaw, at a uniform distance in ``distance``, shifted across
@@ -262,6 +265,8 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
     """
     check_int(n, "n", low=1)
     check_int(min_visible, "min_visible", low=0)
+    if not isinstance(side, bool):
+        raise TypeError(f"side must be True or False, got {side!r}")
     try:
         lo, hi = (check_number(v, "distance", low=0.0, low_open=True) for v in distance)
     except (TypeError, ValueError) as exc:
@@ -283,8 +288,12 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
         u = torch.rand(5, generator=g, dtype=dtype)
         d = distance[0] + (distance[1] - distance[0]) * float(u[2])
         # rigid.py's convention: alpha = the demonstrator's yaw, beta = the camera's pitch (+-10 deg)
+        # alpha = 0 shows the demonstrator's right side, 180 his left, -90 his front
+        yaw = 360.0 * u[0] - 180.0
+        if side:
+            yaw = torch.where(u[0] < 0.5, 80.0 * u[0] - 20.0, 80.0 * u[0] + 120.0)   # 0 +- 20 or 180 +- 20
         pose = torch.stack([(u[3] - 0.5) * 0.3 * d, 0.1 + 0.2 * u[4], torch.tensor(d, dtype=dtype),
-                            360.0 * u[0] - 180.0, 20.0 * (u[1] - 0.5), torch.zeros((), dtype=dtype)])
+                            yaw, 20.0 * (u[1] - 0.5), torch.zeros((), dtype=dtype)])
         T = pose_to_matrix(pose)
         pC = p0 @ T[:3, :3].T + T[:3, 3]
         cam_pts = pC.to(dtype=camera.dtype, device=camera.device)
@@ -294,9 +303,15 @@ def random_views(n: int, humanoid, camera, seed: int = 0, distance=(2.0, 6.0), m
 
 
 def parse_views(spec: str, humanoid, camera, seed: int) -> tuple[Tensor, str]:
-    """``(T_CD [V, 4, 4], name)`` of ``"paper"`` (the paper's three views) or ``"random:N"``."""
+    """``(T_CD [V, 4, 4], name)`` of ``"paper"`` (the paper's three views), ``"random:N"`` or
+    ``"side:N"`` (N random views within 20 degrees of the demonstrator's side)."""
     if spec == "paper":
         return paper_views(), "paper"
+    if isinstance(spec, str) and spec.startswith("side:"):
+        n = spec.split(":", 1)[1]
+        if not (n.isdigit() and int(n) >= 1):
+            raise ValueError(f"views: expected 'paper', 'random:N' or 'side:N' with N >= 1, got {spec!r}")
+        return random_views(int(n), humanoid, camera, seed=seed, side=True), f"side:{int(n)}"
     if isinstance(spec, str) and spec.startswith("random:"):
         try:
             n = int(spec.split(":", 1)[1])
@@ -310,24 +325,46 @@ def parse_views(spec: str, humanoid, camera, seed: int) -> tuple[Tensor, str]:
 
 # ------------------------------------------------------------------------------ simulation
 
-def observe_dataset(test: dict, views: Tensor, humanoid, camera, noise_px: float = 0.0, seed: int = 0):
+def observe_dataset(test: dict, views: Tensor, humanoid, camera, noise_px: float = 0.0, seed: int = 0,
+                    body_scale=None, body_jitter: float = 0.0):
     """Observe every test pattern from every view.
+
+    Args:
+        body_scale: None (every pattern performed by ``humanoid``) or ``(low, high)`` within
+            (0.5, 2): each (view, pattern) performed by a demonstrator drawn around ``humanoid``
+            (:func:`torchmimesis.body.random_body`: uniform scale, then each named segment varied by
+            up to ``body_jitter``; seeded by ``seed``).
 
     Returns:
         list of dicts ``{label, pattern, view, theta [T, J], T_CD [4, 4], uv [T, K, 2],
-        visible [T, K]}``.
+        visible [T, K]}``; with drawn bodies also ``body_scale`` (the body's
+        :func:`~torchmimesis.body.body_scale`), ``body_height`` (m) and ``camera_height`` (m above
+        the floor under the demonstrator's feet).
     """
+    from .body import body_height, body_scale as _scale_of, camera_height, check_scale_range, random_body
     from .occlusion import observe
 
+    if body_scale is not None:
+        body_scale = check_scale_range(*body_scale)
+    body_jitter = check_number(body_jitter, "body_jitter", low=0.0, high=0.5, high_open=True)
     g = torch.Generator().manual_seed(seed + 7919)
+    gb = torch.Generator().manual_seed(seed + 104729)
     items = []
     for v in range(views.shape[0]):
         for label, seqs in test.items():
             for i, th in enumerate(seqs):
-                uv, vis = observe(humanoid, th.to(dtype=humanoid.dtype, device=humanoid.device), views[v].to(
-                    dtype=humanoid.dtype, device=humanoid.device), camera, noise_px=noise_px, generator=g)
-                items.append({"label": label, "pattern": i, "view": v, "theta": th, "T_CD": views[v],
-                              "uv": uv, "visible": vis})
+                body = humanoid
+                if body_scale is not None:
+                    body, _ = random_body(humanoid, body_scale, body_jitter, generator=gb)
+                T = views[v].to(dtype=humanoid.dtype, device=humanoid.device)
+                uv, vis = observe(body, th.to(dtype=humanoid.dtype, device=humanoid.device), T, camera,
+                                  noise_px=noise_px, generator=g)
+                item = {"label": label, "pattern": i, "view": v, "theta": th, "T_CD": views[v], "uv": uv,
+                        "visible": vis}
+                if body_scale is not None:
+                    item.update(body_scale=_scale_of(body), body_height=body_height(body),
+                                camera_height=camera_height(T, body))
+                items.append(item)
     return items
 
 
@@ -340,11 +377,16 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         ``joint_angle_error_deg`` (conditioned generation), ``joint_angle_error_paper_deg``
         (the paper's state means), ``recognition_rate``, ``confusion`` (rows true, columns
         recognized, in ``mim.names`` order), ``n_sequences``, ``n_failed`` (no pose) and
-        ``seconds_per_sequence``. ``true_pose=True`` gives the pipeline the true T_CD (a study of
+        ``seconds_per_sequence``; for items with a drawn body (:func:`observe_dataset`) also
+        ``position_error_scaled_mm`` (the estimate against the true pose with its translation
+        divided by the body's scale: what one camera can tell) and ``height_error_mm`` (the
+        height :func:`~torchmimesis.body.estimate_height` gives from the known camera height).
+        ``true_pose=True`` gives the pipeline the true T_CD (a study of
         recognition and generation alone).
     """
     from tqdm.auto import tqdm
 
+    from .body import estimate_height
     from .rigid import position_error_mm, yaw_error_deg
 
     names = list(mim.names)
@@ -367,7 +409,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
     else:
         seconds_pose = 0.0
     for strat in strategies:
-        pos, yaw, ja, jap, correct, vidx = [], [], [], [], [], []
+        pos, yaw, ja, jap, correct, vidx, pos_s, h_err = [], [], [], [], [], [], [], []
         conf = torch.zeros(len(names), len(names), dtype=torch.long)
         failed = 0
         t0 = time.perf_counter()
@@ -381,12 +423,33 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
                 else:
                     ok.append(it)
             if ok:
-                res = mim.imitate_batch([it["uv"] for it in ok], [it["visible"] for it in ok], strategy=strat,
-                                        T_CD=[it["T_CD"] if true_pose else it["T_est"] for it in ok],
-                                        T_CD_estimated=not true_pose)
+                def run(its):
+                    return mim.imitate_batch([it["uv"] for it in its], [it["visible"] for it in its], strategy=strat,
+                                             T_CD=[it["T_CD"] if true_pose else it["T_est"] for it in its],
+                                             T_CD_estimated=not true_pose)
+                try:
+                    res = run(ok)
+                except ValueError:       # one at a time: a sequence that raises counts as failed
+                    res, kept = [], []
+                    for it in ok:
+                        try:
+                            res += run([it])
+                            kept.append(it)
+                        except ValueError:
+                            failed += 1
+                    ok = kept
                 for it, r in zip(ok, res):
                     T_true = it["T_CD"].to(r.T_CD)
                     pos.append(float(position_error_mm(r.T_CD, T_true)))
+                    if "body_scale" in it:
+                        T_s = T_true.clone()
+                        T_s[:3, 3] /= it["body_scale"]
+                        pos_s.append(float(position_error_mm(r.T_CD, T_s)))
+                        try:
+                            h_err.append(1000.0 * abs(estimate_height(r.T_CD, mim.humanoid, it["camera_height"])[1]
+                                                      - it["body_height"]))
+                        except ValueError:
+                            h_err.append(float("nan"))
                     yaw.append(float(yaw_error_deg(r.T_CD, T_true)))
                     th = it["theta"].to(r.joint_angles)
                     ja.append(float(torch.rad2deg((r.joint_angles - th).abs()).mean()))
@@ -422,6 +485,10 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
             "seconds_per_sequence": (time.perf_counter() - t0) / max(1, n + failed) + seconds_pose,
             "seconds_pose_per_sequence": seconds_pose,
         }
+        if pos_s:
+            out[strat]["position_error_scaled_mm"] = mean(pos_s)
+            out[strat]["height_error_mm"] = mean(h_err)
+            out[strat]["height_error_mm_median"] = _median(h_err)
     return out
 
 
@@ -455,6 +522,9 @@ def format_table(metrics: dict, names: list[str]) -> str:
     row("joint angle error, state means (deg)", "joint_angle_error_paper_deg", PAPER_TABLE["joint_angle_error_deg"],
         "{:.2f}")
     row("joint angle error, conditioned (deg)", "joint_angle_error_deg", None, "{:.2f}")
+    if all("position_error_scaled_mm" in metrics[s] for s in strats):
+        row("position error, scale-normalised (mm)", "position_error_scaled_mm", None, "{:.2f}")
+        row("height error, camera height known (mm)", "height_error_mm", None, "{:.1f}")
     row("motion recognition success (%)", "recognition_rate", PAPER_TABLE["recognition_rate"], "{:.1f}", 100.0)
     rows.append(f"{'sequences (no pose: failed)':<38}{'':>10}" + "".join(
         f"{str(metrics[s]['n_sequences']) + ' (' + str(metrics[s]['n_failed']) + ')':>14}" for s in strats))
@@ -505,7 +575,7 @@ def save_figures(items: list, out_dir, strategy: str, humanoid, camera) -> list[
 def run_simulation(data: str | None = None, views: str = "paper", noise_px: float = 0.0,
                    strategies=("I", "II"), conversion: str = "unscented", visibility_evidence: bool = True,
                    smoothing: float = 0.0, symbols=None, retrain: bool = False, out=None, seed: int = 0,
-                   device="cpu", progress: bool = True) -> dict:
+                   device="cpu", progress: bool = True, body_scale=None, body_jitter: float = 0.0) -> dict:
     """Table I: train (or load) the proto-symbols, observe the test split, recognize and imitate.
 
     Args:
@@ -522,6 +592,10 @@ def run_simulation(data: str | None = None, views: str = "paper", noise_px: floa
         seed: the split, the random views, the pixel noise and Mimesis' own draws.
         device: torch device.
         progress: tqdm progress bars.
+        body_scale: None (the demonstrator is the model body) or ``(low, high)`` within (0.5, 2):
+            each test sequence performed by a body of a uniform scale in that range, with its
+            named segments varied by up to ``body_jitter`` (:func:`observe_dataset`); the
+            result then also holds ``body_scale`` and ``body_jitter``.
 
     Returns:
         ``{"strategies": {s: evaluate()'s metrics}, "n_test_sequences", "views", "view_poses",
@@ -562,7 +636,8 @@ def run_simulation(data: str | None = None, views: str = "paper", noise_px: floa
         syms, source = load_or_train(config, train, device=device, progress=progress, retrain=retrain)
     t_train = time.perf_counter() - t0
     view_poses, views_name = parse_views(views, humanoid, camera, seed=seed)
-    items = observe_dataset(test, view_poses, humanoid, camera, noise_px=noise_px, seed=seed)
+    items = observe_dataset(test, view_poses, humanoid, camera, noise_px=noise_px, seed=seed,
+                            body_scale=body_scale, body_jitter=body_jitter)
     t1 = time.perf_counter()
     mim = Mimesis(syms, humanoid, camera, noise_px=noise_px, conversion=conversion, smoothing=smoothing,
                   seed=seed, visibility_evidence=visibility_evidence)
@@ -591,4 +666,4 @@ def run_simulation(data: str | None = None, views: str = "paper", noise_px: floa
         "seed": seed,
         "paper": PAPER_TABLE,
         "figures": figures,
-    }
+    } | ({} if body_scale is None else {"body_scale": list(body_scale), "body_jitter": body_jitter})
