@@ -431,13 +431,3 @@ def test_bad_arguments(tiny, capsys, tmp_path):
     assert "--bundled" in capsys.readouterr().err
     assert _status(["train", "--data", str(data), "--train-fraction", "0"]) == 2
     assert "--train-fraction" in capsys.readouterr().err
-
-
-def test_train_script_is_the_subcommand():
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "train" / "train.py"
-    out = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.startswith("usage: torchmimesis train")
-    assert "--bundled" in out.stdout
-

@@ -78,3 +78,17 @@ def test_config_file_and_model_card(script, tmp_path):
         script.main(common)
     with pytest.raises(SystemExit):
         script.main(["--n-mix", "0", "--quiet"])
+
+
+def test_bundled_regeneration_is_the_subcommand(script):
+    """``train.py --bundled`` runs ``torchmimesis train --bundled``, so the bundled file cannot
+    drift from what the subcommand makes; the script's own options are listed by --help."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(REPO / "train" / "train.py"), "--bundled", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("usage: torchmimesis train")
+    assert "--bundled" in out.stdout
+    text = script.build_parser().format_help()
+    assert "--resume" in text and "--bundled" in text and "--config" in text
