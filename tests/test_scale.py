@@ -366,3 +366,23 @@ def test_e_step_in_chunks_gives_the_one_batch_fit():
         ProtoSymbols.fit(ds, max_memory="10KB", **opts)
     with pytest.raises(ValueError, match="max_memory must be a number and a unit"):
         ProtoSymbols.fit(ds, max_memory="much", **opts)
+
+
+def test_size_helpers_refuse_bad_sizes():
+    from torchmimesis.chunking import em_bytes_per_frame
+    from torchmimesis.distributed import shard, shard_dataset, stats_nbytes
+
+    with pytest.raises(ValueError, match="n_states"):
+        scoring_bytes_per_frame(3, 0, 2, 3)
+    with pytest.raises(TypeError, match="dim"):
+        em_bytes_per_frame(3, 3, 2, 2.5)
+    with pytest.raises(ValueError, match="itemsize"):
+        scoring_bytes_per_frame(3, 3, 2, 3, itemsize=0)
+    with pytest.raises(ValueError, match="rank"):
+        shard([1, 2], 2, 2)
+    with pytest.raises(ValueError, match="world_size"):
+        shard([1, 2], 0, 0)
+    with pytest.raises(TypeError, match="dataset"):
+        shard_dataset([torch.zeros(3, 2)], 0, 1)
+    with pytest.raises(TypeError, match="K"):
+        stats_nbytes(True, 2, 2, 2)

@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Iterator
 import torch
 from torch import Tensor
 
-from .checks import check_lengths
+from .checks import check_int, check_lengths
 
 #: The default budget of working memory for scoring (bytes).
 DEFAULT_MAX_MEMORY = 512 * 2 ** 20
@@ -63,6 +63,10 @@ def parse_memory(value, name: str = "max_memory") -> int:
     return 2 ** 62 if math.isinf(number) else int(number)
 
 
+def _sizes(*sizes) -> tuple:
+    return tuple(check_int(v, n, low=1) for v, n in zip(sizes, ("n_symbols", "n_states", "n_mix", "dim")))
+
+
 def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int,
                             itemsize: int = 8) -> int:
     """Working memory of scoring one frame against K symbols (an upper estimate, in bytes).
@@ -73,9 +77,9 @@ def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int,
     are about a third of it (2.3 KB a frame at K, N, M, D = 9, 20, 3, 32 in float32, against
     6.8 KB estimated).
     """
-    K, N, M, D = n_symbols, n_states, n_mix, dim
+    K, N, M, D = _sizes(n_symbols, n_states, n_mix, dim)
     features = D * (D + 1) // 2 + D + 1
-    return int(itemsize) * (features + K * N * M + 3 * K * N + 2 * D)
+    return check_int(itemsize, "itemsize", low=1) * (features + K * N * M + 3 * K * N + 2 * D)
 
 
 def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> int:
@@ -83,7 +87,7 @@ def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> i
     bytes): the quadratic features of the centred frame and the moments' operands
     (``D(D+1)/2 + D + 1``), the component densities and responsibilities (``N M``, a few
     copies) and the forward, backward and posterior rows (``N``, several), in float64."""
-    N, M, D = n_states, n_mix, dim
+    _, N, M, D = _sizes(n_symbols, n_states, n_mix, dim)
     features = D * (D + 1) // 2 + D + 1
     return 8 * (features + 4 * N * M + 10 * N + D)
 

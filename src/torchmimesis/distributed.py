@@ -36,6 +36,8 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
+from .checks import check_int
+
 #: The statistics that are summed over ranks (``shift`` is a function of the parameters only,
 #: the same on every rank).
 REDUCED_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames")
@@ -223,7 +225,9 @@ def initial_params(sequences: Sequence[Tensor], symbols: Sequence[int], shape: t
 # ----------------------------------------------------------------------------- statistics
 
 def stats_numel(K: int, N: int, M: int, D: int) -> int:
-    """Number of values in the reduced statistics of a ``(K, N, M, D)`` model."""
+    """Number of values in the reduced statistics of a ``(K, N, M, D)`` model (integers >= 1)."""
+    for name, v in (("K", K), ("N", N), ("M", M), ("D", D)):
+        check_int(v, name, low=1)
     return K * N + K * N * N + K * N * M + K * N * M * D + K * N * M * D * D + 3 * K
 
 
@@ -339,7 +343,14 @@ def prepare_fit(group, error: BaseException | None, names: list | None, sequence
 def shard(items: Sequence, rank: int, world_size: int) -> list:
     """Rank ``rank``'s consecutive slice of ``items`` (sizes differ by at most one; the first
     ``len(items) % world_size`` ranks get one more). Concatenating the shards in rank order
-    gives ``items`` back, so a fit over these shards equals the single-process fit."""
+    gives ``items`` back, so a fit over these shards equals the single-process fit.
+
+    Raises:
+        TypeError / ValueError: ``world_size`` not an integer >= 1, ``rank`` not in
+            ``[0, world_size)``.
+    """
+    world_size = check_int(world_size, "world_size", low=1)
+    rank = check_int(rank, "rank", low=0, high=world_size - 1)
     n = len(items)
     base, extra = divmod(n, world_size)
     start = rank * base + min(rank, extra)
@@ -348,5 +359,11 @@ def shard(items: Sequence, rank: int, world_size: int) -> list:
 
 def shard_dataset(dataset: dict, rank: int, world_size: int) -> dict:
     """``{name: shard(sequences, rank, world_size)}`` for every symbol (a rank may get an empty
-    list for a symbol with fewer sequences than ranks)."""
+    list for a symbol with fewer sequences than ranks).
+
+    Raises:
+        TypeError: ``dataset`` is not a dict; see :func:`shard` for ``rank`` and ``world_size``.
+    """
+    if not isinstance(dataset, dict):
+        raise TypeError(f"dataset must be a dict {{name: [sequences]}}, got {type(dataset).__name__}")
     return {k: shard(list(v), rank, world_size) for k, v in dataset.items()}
