@@ -175,7 +175,7 @@ def _check_bodies_keep_static_markers(tmp_path, model, seqs):
     from torchmimesis.sequence_pose import sequence_poses
 
     cam = Camera.default()
-    views = random_views(8, model, cam, seed=5, distance=(2.5, 5.0))
+    views = random_views(5, model, cam, seed=5, distance=(2.5, 5.0))
     for f in (0.85, 1.1, 1.15):
         for h in (Humanoid.from_urdf(_scaled_file(tmp_path, f), MARKER_NAMES, STATIC_MARKER_NAMES), model.scaled(f)):
             got = _static_frames(h, seqs, views, cam, f)

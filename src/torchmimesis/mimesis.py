@@ -28,6 +28,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from .body_pose import poses_or_whole_body
 from .chunking import rows_per_chunk, scoring_bytes_per_frame
 from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_number
 from .decode import MAX_SMOOTHING, Decoder, state_means
@@ -325,10 +326,18 @@ class Mimesis:
         return observation_features(uv, visible, check_strategy(strategy), self.camera, self.dtype)
 
     def estimate_poses(self, uv: list, visible: list) -> tuple[list, list]:
-        """One pose per sequence (:func:`torchmimesis.sequence_pose.sequence_poses`):
-        ``(list of T_CD [4, 4], list of diagnostics dicts)``."""
-        return sequence_poses(uv, visible, self.humanoid, self.camera, self.config.pose_method, self.dtype,
-                              self.device)
+        """One pose per sequence: ``(list of T_CD [4, 4], list of diagnostics dicts)``. From the
+        static markers (:func:`torchmimesis.sequence_pose.sequence_poses`); where they do not give
+        one (a view that hides or flattens the trunk), from the whole body under the imitation
+        (:func:`torchmimesis.body_pose.poses_or_whole_body`; diagnostics ``pose_method``)."""
+        def static(u, v):
+            return sequence_poses(u, v, self.humanoid, self.camera, self.config.pose_method, self.dtype, self.device)
+
+        def imitate(u, v, T):
+            return self.imitate_batch([u], [v], T_CD=[T], T_CD_estimated=True)[0].joint_angles
+
+        return poses_or_whole_body(uv, visible, static, imitate, self.joint_state_means.mean((0, 1)), self.humanoid,
+                                   self.camera, noise_px=self.config.noise_px)
 
     def _emissions(self, view: ViewModel, x: Tensor, mask: Tensor, lengths: Tensor):
         x, mask = view.select(x, mask)
