@@ -17,8 +17,8 @@ Rows, each measured in a fresh process (so its peak RSS is its own):
   written out for R = 1, 2, 4, 8.
 - Scoring 100,000 sequences x 60 frames in image space (9 symbols x 20 states x 3 mixtures,
   D = 32 = 16 markers x 2, float32, about 20 % of the markers hidden per frame from 32 distinct
-  masks) with the default memory budget, beside the 900-sequence batch: sequences per second
-  of each and the peak RSS of the large run.
+  masks) with the default memory budget, beside the 900-sequence batch (timed before and after
+  the large run, the mean): sequences per second of each and the peak RSS of the large run.
 
 The machine may be shared with other jobs: figures from a busy machine are marked so by the
 reader, not corrected here.
@@ -167,6 +167,9 @@ def score_worker(cfg) -> dict:
     out = sym.log_likelihood(x, mask, max_memory=cfg["score_memory"])
     t_big = time.perf_counter() - t0
     assert out.shape == (B, K) and bool(torch.isfinite(out).all())
+    t0 = time.perf_counter()                     # again after it: a shared machine's load drifts
+    sym.log_likelihood(x[:small], mask[:small])
+    t_small = 0.5 * (t_small + time.perf_counter() - t0)
     return {"n": B, "seq_per_s_900": small / t_small, "seq_per_s_big": B / t_big,
             "seconds_big": t_big, "peak_rss_mb": peak_rss_mb(),
             "input_mb": (x.numel() * 4 + mask.numel()) / 2 ** 20}
