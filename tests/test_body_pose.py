@@ -86,7 +86,7 @@ def test_imitate_poses_a_hidden_trunk_from_the_whole_body(small_setup):
     the motion is recognized, and the diagnostics say which way the pose was found."""
     from scenes import observed
 
-    h, cam, mim = small_setup["humanoid"], small_setup["camera"], small_setup["mim"]
+    h, mim = small_setup["humanoid"], small_setup["mim"]
     T = pose_to_matrix(torch.tensor([0.1, 0.2, 3.0, -60.0, 3.0, 0.0], dtype=torch.float64))
     ok = 0
     items = observed(small_setup, T, noise_px=1.0)[::2]       # one pattern of each motion

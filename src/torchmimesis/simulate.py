@@ -487,8 +487,10 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         }
         if pos_s:
             out[strat]["position_error_scaled_mm"] = mean(pos_s)
-            out[strat]["height_error_mm"] = mean(h_err)
-            out[strat]["height_error_mm_median"] = _median(h_err)
+            h_ok = [e for e in h_err if e == e]   # a pose that puts the camera below the floor gives none
+            out[strat]["height_error_mm"] = mean(h_ok)
+            out[strat]["height_error_mm_median"] = _median(h_ok)
+            out[strat]["n_height_unavailable"] = len(h_err) - len(h_ok)
     return out
 
 
