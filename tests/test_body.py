@@ -201,3 +201,31 @@ def test_scaled_bodies_keep_their_static_markers_mdb(tmp_path, model, mdb_dir):
 
     ds = load_motion_dir(mdb_dir)
     _check_bodies_keep_static_markers(tmp_path, model, [v[0] for v in ds.values()])
+
+
+def test_scale_imitation_from_a_known_height(model):
+    """The model-body pose of a body s times the model is the true pose with translation / s; a
+    known camera height (or demonstrator height) gives back s, the height and the metric pose."""
+    from torchmimesis.body import camera_height, scale_imitation
+    from torchmimesis.mimesis import Imitation
+
+    T = random_views(1, model, Camera.default(), seed=4)[0]
+    s = 1.12
+    body = model.scaled(s)
+    T_model = T.clone()
+    T_model[:3, 3] /= s
+    im = Imitation(label="a", index=0, scores=torch.zeros(1), states=torch.zeros(2, dtype=torch.long),
+                   joint_angles=torch.zeros(2, 20), joint_angles_paper=torch.zeros(2, 20), T_CD=T_model)
+    assert im.body is None
+    got = scale_imitation(im, model, camera_height=camera_height(T, body))
+    torch.testing.assert_close(got.T_CD, T)
+    assert got.body["scale"] == pytest.approx(s) and got.body["height_m"] == pytest.approx(body_height(body))
+    assert torch.equal(got.joint_angles, im.joint_angles) and "warning" not in got.body
+    by_height = scale_imitation(im, model, height=body_height(body))
+    torch.testing.assert_close(by_height.T_CD, T)
+    odd = scale_imitation(im, model, camera_height=camera_height(T, body), height=1.5)
+    assert "differs" in odd.body["warning"]
+    with pytest.raises(ValueError, match="camera_height, height"):
+        scale_imitation(im, model)
+    with pytest.raises(ValueError, match="height"):
+        scale_imitation(im, model, height=-1.0)

@@ -35,7 +35,8 @@ from .checks import check_number
 from .urdf import _read_urdf
 
 __all__ = ["SEGMENTS", "body_scale", "body_height", "scaled_urdf", "segment_lengths", "segment_urdf",
-           "check_scale_range", "random_body", "camera_height", "estimate_height"]
+           "check_scale_range", "random_body", "camera_height", "estimate_height",
+           "scale_imitation"]
 
 #: Limb segments: name -> ((proximal marker, distal marker) per side).
 _LIMBS = {
@@ -291,3 +292,42 @@ def estimate_height(T_CD, humanoid, known_camera_height: float) -> tuple:
                          f"cannot scale it")
     s = known_camera_height / h
     return s, s * body_height(humanoid)
+
+
+def scale_imitation(imitation, humanoid, camera_height: float | None = None, height: float | None = None,
+                    noise: float = 0.05):
+    """An :class:`~torchmimesis.mimesis.Imitation` with the demonstrator's body estimated from a
+    known height: ``body = {"scale", "height_m", "from"}`` and ``T_CD``'s translation in metres
+    (times the scale). The joint angles are the same for every body and are kept.
+
+    Args:
+        imitation: the result of ``Mimesis.imitate`` with the model ``humanoid``.
+        camera_height: the camera's height (m) above the floor, or None.
+        height: the demonstrator's height (m), or None. With both, the scale comes from the
+            camera height and a demonstrator height that differs from the estimate by more than
+            ``noise`` (relative) is reported in ``body["warning"]``.
+
+    Raises:
+        ValueError: neither height given, or one that is not positive and finite.
+    """
+    import dataclasses
+
+    if camera_height is None and height is None:
+        raise ValueError("camera_height, height: give the camera's or the demonstrator's height (m); one camera "
+                         "cannot tell the demonstrator's scale from his distance")
+    noise = check_number(noise, "noise", low=0.0)
+    if camera_height is not None:
+        s, h_est = estimate_height(imitation.T_CD, humanoid, camera_height)
+        body = {"scale": s, "height_m": h_est, "from": "camera_height"}
+        if height is not None:
+            height = check_number(height, "height", low=0.0, low_open=True)
+            if abs(h_est - height) > noise * height:
+                body["warning"] = (f"height: the known {height:.3f} m differs from the {h_est:.3f} m the camera "
+                                   f"height gives by more than {100 * noise:g} %")
+    else:
+        height = check_number(height, "height", low=0.0, low_open=True)
+        s = height / body_height(humanoid)
+        body = {"scale": s, "height_m": height, "from": "height"}
+    T = imitation.T_CD.clone()
+    T[:3, 3] = T[:3, 3] * s
+    return dataclasses.replace(imitation, T_CD=T, body=body)

@@ -157,6 +157,10 @@ class Imitation:
         T_CD: ``[4, 4]`` the demonstrator pose estimated from the static markers.
         diagnostics: dict (strategy, frames used by the pose, reprojection RMS, cache hit,
             what became of the mirrored pose, timings).
+        body: the demonstrator's estimated body, ``{"scale", "height_m", "from"}``, when his
+            height or the camera's height is known (:func:`torchmimesis.body.scale_imitation`;
+            one camera cannot tell scale from distance, so otherwise None: the model body, and
+            ``T_CD`` in its units).
     """
 
     label: str
@@ -167,6 +171,7 @@ class Imitation:
     joint_angles_paper: Tensor
     T_CD: Tensor
     diagnostics: dict = dataclasses.field(default_factory=dict)
+    body: dict | None = None
 
 
 @dataclasses.dataclass
