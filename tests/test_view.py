@@ -291,3 +291,163 @@ def test_view_model_methods_refuse_bad_input(small_setup):
         ViewModel(mim.cartesian)
     with pytest.raises(TypeError, match="visibility must be"):
         ViewModel(view.symbols, visibility=torch.zeros(3))
+
+
+# ------------------------------------------------------------------ a new view in one step
+
+def _views_for_visibility(h, cam):
+    from torchmimesis.simulate import paper_views, random_views
+
+    near = random_views(4, h, cam, seed=3, distance=(0.4, 1.2), min_visible=4)   # the camera inside some capsules' reach
+    return torch.cat([paper_views(), random_views(6, h, cam, seed=11), near])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
+    """The visibility model's test, which skips the (marker, capsule) pairs that cannot block, gives
+    the booleans of occlusion.visibility (every pair tested): exactly in float64; in float32 up to
+    a pair whose distance to the capsule's surface is below the float32 round-off of the
+    marker-to-axis distance (at most 1 in 10^5 booleans)."""
+    from torchmimesis.occlusion import body_capsules, visibility
+    from torchmimesis.view import _sight_culled_visibility
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    g = torch.Generator().manual_seed(0)
+    theta = 0.6 * torch.randn(600, h.n_joints, generator=g, dtype=F64)
+    p = h.marker_positions(theta).to(dtype)
+    caps = {k: (v.to(dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
+            for k, v in body_capsules(h).items()}
+    camd = cam.to(dtype=dtype)
+    n_hidden = n_diff = n_all = 0
+    for T in _views_for_visibility(h, cam):
+        T = T.to(dtype)
+        ref = visibility(p, T, camd, capsules=caps)
+        got = _sight_culled_visibility(p, T, camd, caps, chunk=256)
+        n_diff += int((got != ref).sum())
+        n_all += ref.numel()
+        n_hidden += int((camd.in_view(p @ T[:3, :3].T + T[:3, 3]) & ~ref).sum())
+    assert n_diff == 0 if dtype == F64 else n_diff <= 1e-5 * n_all
+    assert n_hidden > 100  # the views do hide markers
+
+
+def _dense_reference(cart, T, cam, space, g_idx):
+    """Mean, covariance and cross-covariance of the linearized map x_D -> obs(R x_D + t) for a few
+    Gaussians, with the dense Jacobian of the whole 48-D map (torch.autograd.functional)."""
+    from torchmimesis.convert import markers_to_ray, markers_to_spherical
+
+    D = cart.means.shape[-1]
+    mu = cart.means.reshape(-1, D)
+    S = cart.covars.reshape(-1, D, D)
+    cr = cart.cross_covars.reshape(-1, cart.cross_covars.shape[-2], D)
+    R, t = T[:3, :3], T[:3, 3]
+
+    def to_cam(x):
+        return (x.reshape(-1, 3) @ R.T + t).reshape(-1)
+
+    out = []
+    for gi in g_idx:
+        if space == "image":
+            def f(x):
+                return cam.project(to_cam(x).reshape(-1, 3)).reshape(-1)
+        elif space == "ray":
+            def f(x):
+                return markers_to_ray(to_cam(x))
+        else:
+            ref = markers_to_spherical(to_cam(mu[gi])).reshape(-1, 3)[:, 1]
+
+            def f(x):
+                return markers_to_spherical(to_cam(x), ref)
+        Jf = torch.autograd.functional.jacobian(f, mu[gi])
+        Jf = torch.nan_to_num(Jf)
+        out.append((f(mu[gi]), Jf @ S[gi] @ Jf.T, cr[gi] @ Jf.T))
+    return out
+
+
+@pytest.mark.parametrize("space", ["image", "spherical", "ray"])
+def test_view_emissions_equal_the_dense_linearization(small_setup, space):
+    """convert.view_emissions (jacobian): the per-marker blocks of the rotation and the map's
+    Jacobian give the dense chain rule J Sigma_D J^T, cross_D J^T of the whole 48-D map."""
+    from torchmimesis import convert
+
+    mim = small_setup["mim"]
+    cart, cam = mim.cartesian, small_setup["camera"]
+    T = paper_view(2)
+    ve = convert.view_emissions(cart, T, cam, space, method="jacobian", noise=1.0)
+    D = ve.means.shape[-1]
+    J = ve.cross_covars.shape[-2]
+    mu, S, cr = ve.means.reshape(-1, D), ve.covars.reshape(-1, D, D), ve.cross_covars.reshape(-1, J, D)
+    G = mu.shape[0]
+    for gi, (m_ref, S_ref, c_ref) in zip([0, G // 2, G - 1], _dense_reference(cart, T, cam, space, [0, G // 2, G - 1])):
+        if space == "spherical":   # the set's longitudes lie in one window per marker: compare modulo 2 pi
+            dm = torch.remainder(mu[gi] - m_ref + torch.pi, 2 * torch.pi) - torch.pi
+            assert float(dm.abs().max()) < 1e-9
+        else:
+            torch.testing.assert_close(mu[gi], m_ref, rtol=1e-12, atol=1e-9)
+        torch.testing.assert_close(S[gi], S_ref, rtol=1e-9, atol=1e-12 * float(S_ref.abs().max()))
+        torch.testing.assert_close(cr[gi], c_ref, rtol=1e-9, atol=1e-12 * float(c_ref.abs().max()))
+
+
+def test_view_emissions_of_cached_sigma_points_equal_their_explicit_moments(small_setup):
+    """With an unscented {D} set, a view's image moments are the weighted moments of the cached
+    sigma points moved by T and projected (computed here by hand)."""
+    from torchmimesis import convert
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    cart = convert.symbols_to_cartesian(small_setup["symbols"], h, method="unscented")
+    cache = convert.get_cache(cart)
+    T = paper_view(0)
+    ve = convert.view_emissions(cart, T, cam, "image", noise=2.0)
+    G, S_, D = cache.x_D.shape
+    y = cam.project((cache.x_D.reshape(G, S_, D // 3, 3) @ T[:3, :3].T + T[:3, 3])).reshape(G, S_, -1)
+    wm, wc = cache.wm, cache.wc
+    mu = (wm[None, :, None] * y).sum(1)
+    yc = y - mu[:, None, :]
+    Sig = torch.einsum("s,gsi,gsj->gij", wc, yc, yc)
+    cross = torch.einsum("s,gsi,gsj->gij", wc, cache.theta - cache.theta_mean[:, None, :], yc)
+    torch.testing.assert_close(ve.means.reshape(G, -1), mu, rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(ve.covars.reshape(G, D // 3 * 2, -1), Sig, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(ve.cross_covars.reshape(G, cross.shape[1], -1), cross, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(ve.noise_covar, 4.0 * torch.eye(D // 3 * 2, dtype=F64))
+
+
+def test_a_views_symbol_set_is_built_on_demand_and_records_both_steps(small_setup):
+    """ViewModel.symbols of a view made in one step is the validated ProtoSymbols of transform then
+    to_image: the same moments, the same HMM parameters, both steps in meta."""
+    from torchmimesis import convert
+    from torchmimesis.symbols import ProtoSymbols
+
+    mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
+    T = paper_view(1)
+    view, _, _ = mim.view(T, "I")
+    assert "symbols" not in view._modules           # nothing built until asked for
+    syms = view.symbols
+    assert isinstance(syms, ProtoSymbols) and syms.space == "image"
+    assert [s["to"] for s in syms.meta["conversions"][-2:]] == ["camera", "image"]
+    T_key = mim.views.key_matrix(mim.views.key(T))
+    two = convert.symbols_to_image(convert.symbols_transform(mim.cartesian, T_key), small_setup["camera"], noise_px=1.0)
+    torch.testing.assert_close(syms.means, two.means, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(syms.covars, two.covars, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(syms.transmat, mim.cartesian.transmat)
+    assert view.symbols is syms                      # built once
+
+
+def test_view_emissions_refuse_bad_input(small_setup):
+    from torchmimesis import convert
+    from torchmimesis.view import ViewModel
+
+    mim, cam = small_setup["mim"], small_setup["camera"]
+    T = paper_view(0)
+    with pytest.raises(ValueError, match="space 'cartesian'"):
+        convert.view_emissions(small_setup["symbols"], T, cam)
+    with pytest.raises(ValueError, match="space"):
+        convert.view_emissions(mim.cartesian, T, cam, space="camera")
+    with pytest.raises(ValueError, match="T_CD"):
+        convert.view_emissions(mim.cartesian, 2.0 * T, cam)
+    with pytest.raises(TypeError, match="T_CD"):
+        convert.view_emissions(mim.cartesian, T.to(torch.int64), cam)
+    with pytest.raises(ValueError, match="method"):
+        convert.view_emissions(mim.cartesian, T, cam, method="exact")
+    with pytest.raises(TypeError, match="camera"):
+        convert.view_emissions(mim.cartesian, T, "camera")
+    with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
+        ViewModel({"space": "image"})

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from .propagate import (DEFAULT_CHUNK, METHODS, _check_method, _psd_project, _symmetrize,
-                        batched_jacobian, propagate_linearized, propagate_monte_carlo,
+                        propagate_linearized, propagate_monte_carlo,
                         propagate_unscented, sample_gaussians, sigma_points, weighted_moments)
 from .checks import check_choice, check_float_tensor, check_int, check_number
 from .rigid import check_rigid
@@ -59,6 +59,8 @@ __all__ = [
     "symbols_to_image",
     "symbols_to_spherical",
     "convert_for_view",
+    "view_emissions",
+    "ViewEmissions",
     "wrap_spherical",
     "longitude_center",
     "get_cache",
@@ -494,15 +496,58 @@ def _particle_moments(theta: Tensor, x: Tensor, g: Callable, wm, wc, theta_mean,
     return weighted_moments(theta, ok, w, w, theta_mean=None), n_bad
 
 
+def _marker_jacobians(g: Callable, x0: Tensor, d_out: int) -> Tensor:
+    """Per-marker Jacobians of a marker-wise map: ``g [G, 1, 3K] -> [G, 1, d_out K]`` whose marker
+    k output depends on marker k's input only (a projection, eq 8, the ray slopes) ->
+    ``[G, K, d_out, 3]``. One backward pass per output coordinate (all markers at once: the
+    cross-marker derivatives are zero), instead of one per output dimension; undefined
+    derivatives (the longitude of a marker exactly on the optical axis, e.g. a static trunk
+    marker in a centred view) count as zero."""
+    G, D = x0.shape
+    K = D // 3
+    xs = x0.detach().clone().requires_grad_(True)
+    rows = []
+    with torch.enable_grad():
+        y = g(xs[:, None, :])[:, 0].unflatten(-1, (K, d_out))            # [G, K, d_out]
+        for a in range(d_out):
+            (ga,) = torch.autograd.grad(y[..., a].sum(), xs, retain_graph=a < d_out - 1, allow_unused=True)
+            rows.append(torch.zeros_like(xs) if ga is None else ga)
+    P = torch.stack(rows, -2).unflatten(-1, (K, 3)).detach()               # [G, d_out, K, 3]
+    return torch.nan_to_num(P.transpose(1, 2), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _block_sandwich(A: Tensor, Sigma: Tensor, cross: Tensor) -> tuple[Tensor, Tensor]:
+    """``A Sigma A^T`` and ``cross A^T`` for a block-diagonal ``A = blockdiag(A_1, ..., A_K)``
+    (``A [G, K, d, 3]``, ``Sigma [G, 3K, 3K]``, ``cross [G, J, 3K]``): a marker-wise map's
+    linearization, with no dense ``[dK, 3K]`` product."""
+    G, K, d, _ = A.shape
+    J = cross.shape[1]
+    S5 = Sigma.reshape(G, K, 3, K, 1, 3)
+    Ar = A.reshape(G, 1, 1, K, d, 3)
+    # three-term contractions as broadcast products (a batched matmul of 3-wide blocks is slow)
+    right = S5[..., 0] * Ar[..., 0] + S5[..., 1] * Ar[..., 1] + S5[..., 2] * Ar[..., 2]   # [G, K, 3, K, d]
+    Al = A.reshape(G, K, d, 3, 1, 1)
+    right = right.unsqueeze(2)                                                           # [G, K, 1, 3, K, d]
+    out = (Al[:, :, :, 0] * right[:, :, :, 0] + Al[:, :, :, 1] * right[:, :, :, 1]
+           + Al[:, :, :, 2] * right[:, :, :, 2]).reshape(G, K * d, K * d)               # [G, K, d, K, d]
+    c4 = cross.reshape(G, J, K, 1, 3)
+    Ac = A.reshape(G, 1, K, d, 3)
+    cr = c4[..., 0] * Ac[..., 0] + c4[..., 1] * Ac[..., 1] + c4[..., 2] * Ac[..., 2]      # [G, J, K, d]
+    return _symmetrize(out), cr.reshape(G, cross.shape[1], K * d)
+
+
 def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samples: int,
                   generator, chunk_size: int, progress: bool, what: str, needs_front: bool,
                   max_dropped: float = 0.05, moment_match: bool = True,
-                  alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None):
+                  alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None,
+                  d_out: int, T: Optional[Tensor] = None):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
     ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
     positions (the spherical form unwraps longitudes around them); ``g`` maps ``[g, S, D] ->
-    [g, S, D']``.
+    [g, S, D']`` marker by marker (``d_out`` outputs per marker). With ``T [4, 4]`` the symbols
+    are in {D} ("cartesian") and ``x_C = R x_D + t`` per marker: the camera-space set is never
+    built (a view's conversion in one step).
 
     * With a matching particle cache: ``g`` on the cached particles, moved by the recorded rigid
       map; no forward kinematics.
@@ -510,22 +555,28 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
       covariance ``[[joint_covars, cross], [cross^T, covars]]``) is propagated through
       ``z -> g(x)`` with ``method`` (default: the method of the set's ``to_cartesian``); the
       first J rows of the resulting cross-covariance are ``Cov(theta, y)``. ``"jacobian"``
-      linearizes ``g`` at ``mu_C``: ``P Sigma_C P^T`` and ``cross P^T``.
+      linearizes ``g`` at ``mu_C``: ``P Sigma_C P^T`` and ``cross P^T`` with ``P`` (and the
+      rotation) block-diagonal per marker.
 
     Returns:
         ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
         was used, the number of dropped particles.
     """
     cache = get_cache(symbols)
+    if cache is not None and T is not None:
+        cache = replace(cache, T=T if cache.T is None else T @ cache.T)
     (jm, jc, cr), lead = _joint_params(symbols)
     D = symbols.means.shape[-1]
     G = math.prod(lead)
     mu_C = symbols.means.reshape(G, D)
-    Sig_C = symbols.covars.reshape(G, D, D)
+    Sig_C = symbols.covars.reshape(G, D, D)     # in {D} when T is given (moved where it is needed)
+    if T is not None:
+        mu_C = _rigid_points(T, mu_C)
     has_joint = cr is not None
     if not has_joint:                      # no joint-space moments: propagate x_C alone, no cross
         jm, jc, cr = mu_C[:, :0], Sig_C[:, :0, :0], Sig_C[:, :0, :]
     J = jm.shape[-1]
+    R = None if T is None else T[:3, :3]
     if method is not None:
         _check_method(method)
     if not (0 <= max_dropped < 1):
@@ -548,6 +599,9 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
         from tqdm.auto import tqdm
         starts = tqdm(starts, desc=what, unit="group", leave=False)
     mm = moment_match and n_samples > J + D
+    if T is not None and not use_cache and method != "jacobian":   # sampling needs Sigma_C, cross_C
+        Sig_C, cr = rigid_transform_moments(T, symbols.means.reshape(G, D), Sig_C, cr)[1:]
+        R = None
     mus, Sigmas, crosses = [], [], []
     dropped = 0
     with torch.no_grad():
@@ -567,11 +621,10 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
             elif method == "jacobian":
                 x0 = mu_C[sl]
                 y = g(x0[:, None, :])[:, 0]
-                P = batched_jacobian(lambda x: g(x[:, None, :])[:, 0], x0, chunk_size=x0.shape[0])
-                # undefined derivatives (the longitude of a marker exactly on the optical axis,
-                # e.g. a static trunk marker in a centred view) count as zero
-                P = torch.nan_to_num(P, nan=0.0, posinf=0.0, neginf=0.0)
-                res = (y, _symmetrize(P @ Sig_C[sl] @ P.mT), cr[sl] @ P.mT)
+                A = _marker_jacobians(g, x0, d_out)                      # [g, K, d_out, 3]
+                if R is not None:                                         # the chain rule through x_C = R x_D + t
+                    A = A @ R
+                res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
             else:
                 z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
                 z_cov = torch.cat([torch.cat([jc[sl], cr[sl]], -1),
@@ -635,6 +688,13 @@ def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=
     """
     _check_symbols(symbols, ("camera",), "to_image",
                    "to_image projects camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
+    return _emit(symbols, *_image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_size,
+                                        progress, max_dropped))
+
+
+def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_size, progress, max_dropped,
+                 T: Optional[Tensor] = None):
+    """What :func:`symbols_to_image` emits, for camera-space symbols or (with ``T``) {D} ones."""
     if not hasattr(camera, "project"):
         raise TypeError(f"camera must be a Camera (with project), got {type(camera).__name__}")
     if method is not None:
@@ -655,12 +715,12 @@ def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
         chunk_size=chunk_size, progress=progress, what="to_image", needs_front=True,
-        max_dropped=max_dropped)
+        max_dropped=max_dropped, d_out=2, T=T)
     (jm, jc, _), lead = _joint_params(symbols)
     noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
     step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px),
             "dropped_particles": dropped}
-    return _emit(symbols, lead, mu, Sigma, cross, jm, jc, "image", noise, step)
+    return lead, mu, Sigma, cross, jm, jc, "image", noise, step
 
 
 def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str] = None, *,
@@ -692,6 +752,13 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
     """
     _check_symbols(symbols, ("camera",), "to_spherical",
                    "to_spherical needs camera-frame symbols; use to_cartesian(humanoid).transform(T_CD) first")
+    return _emit(symbols, *_spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, generator,
+                                            chunk_size, progress, max_dropped))
+
+
+def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, generator, chunk_size, progress,
+                     max_dropped, T: Optional[Tensor] = None):
+    """What :func:`symbols_to_spherical` emits, for camera-space symbols or (with ``T``) {D} ones."""
     check_choice(param, "param", ("spherical", "ray"))
     if method is not None:
         _check_method(method)
@@ -723,7 +790,7 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
         progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
-        max_dropped=max_dropped)
+        max_dropped=max_dropped, d_out=2 if param == "ray" else 3, T=T)
     center = None
     if param == "spherical":
         # one longitude window per marker for the whole set: centred on the circular mean of the
@@ -740,7 +807,7 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
     if param == "spherical":
         step["noise_rho_m"] = float(noise_rho_m)
         step["longitude_center"] = [float(c) for c in center]
-    return _emit(symbols, lead, mu, Sigma, cross, jm, jc, param, noise, step)
+    return lead, mu, Sigma, cross, jm, jc, param, noise, step
 
 
 def _wrap_to(lon: Tensor, center: Tensor) -> Tensor:
@@ -785,6 +852,99 @@ def wrap_spherical(x: Tensor, symbols) -> Tensor:
         raise ValueError(f"x must be [..., {3 * K}] spherical coordinates, got {tuple(x.shape)}")
     s = x.unflatten(-1, (K, 3))
     return torch.stack([s[..., 0], _wrap_to(s[..., 1], c.to(x.dtype)), s[..., 2]], -1).flatten(-2)
+
+
+@dataclass
+class ViewEmissions:
+    """The output distributions of {D} symbols converted for one view (:func:`view_emissions`),
+    as tensors: what a view's scorer and decoder read, without building (and validating) the
+    intermediate camera-space and final symbol sets. :meth:`to_symbols` builds the
+    ``ProtoSymbols`` that ``transform(T_CD)`` then ``to_image`` / ``to_spherical`` return.
+
+    Attributes:
+        space: ``"image"``, ``"spherical"`` or ``"ray"``.
+        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]`` (noise-free), noise_covar ``[D, D]``,
+        cross_covars ``[K, N, M, J, D]``, joint_means ``[K, N, M, J]``, joint_covars
+        ``[K, N, M, J, J]`` (None where the {D} set has no joint moments), weights ``[K, N, M]``.
+        source: the {D} symbols; steps: the two ``meta["conversions"]`` records.
+    """
+    space: str
+    means: Tensor
+    covars: Tensor
+    noise_covar: Tensor
+    cross_covars: Optional[Tensor]
+    joint_means: Optional[Tensor]
+    joint_covars: Optional[Tensor]
+    weights: Tensor
+    source: object = field(repr=False)
+    steps: list = field(default_factory=list, repr=False)
+
+    def scoring_covars(self) -> Tensor:
+        """``covars + noise_covar`` ``[K, N, M, D, D]``."""
+        return self.covars + self.noise_covar
+
+    def to_symbols(self):
+        """The ``ProtoSymbols`` in :attr:`space` (validated; meta records both steps)."""
+        joint = dict(joint_means=self.joint_means, joint_covars=self.joint_covars, cross_covars=self.cross_covars)
+        meta = dict(getattr(self.source, "meta", None) or {})
+        meta["conversions"] = list(meta.get("conversions", [])) + list(self.steps)
+        return self.source.with_emissions(means=self.means, covars=self.covars, space=self.space,
+                                          noise_covar=self.noise_covar, meta=meta, **joint)
+
+
+def view_emissions(cartesian_symbols, T_CD, camera, space: str = "image", method: Optional[str] = None, *,
+                   noise=None, noise_rho_m=DEFAULT_NOISE_M, n_samples: int = 1000,
+                   generator: Optional[torch.Generator] = None, chunk_size: int = DEFAULT_CHUNK,
+                   max_dropped: float = 0.05) -> ViewEmissions:
+    """{D} symbols converted for the view ``T_CD`` in one step: the moments of
+    ``transform(T_CD)`` then ``to_image(camera)`` (``space="image"``) or
+    ``to_spherical(space)`` (``"spherical"``, ``"ray"``), without the camera-space set.
+
+    The same math as the two steps: the particle cache (if any) is moved and mapped; the
+    linearization composes the rotation with the per-marker Jacobian of the map, block by block
+    (``(P_k R) Sigma_D[k, l] (P_l R)^T``), never forming ``blockdiag(R) Sigma_D blockdiag(R)^T``.
+
+    Args:
+        cartesian_symbols: ``ProtoSymbols`` in space ``"cartesian"``.
+        T_CD: ``[4, 4]`` rigid transform {D} -> {C}, the symbols' dtype and device.
+        camera: the ``Camera`` (projection of ``"image"``).
+        space: ``"image"``, ``"spherical"`` or ``"ray"``.
+        method, n_samples, generator, chunk_size, max_dropped: as :func:`symbols_to_image`.
+        noise: pixel noise for ``"image"`` (default ``DEFAULT_NOISE_PX``), angle / slope noise
+            otherwise (default ``DEFAULT_NOISE_RAD``): a std, ``[D]`` stds or a ``[D, D]``
+            covariance; noise_rho_m: the std of rho (metres) in the spherical form.
+
+    Returns:
+        :class:`ViewEmissions`.
+    """
+    _check_symbols(cartesian_symbols, ("cartesian",), "view_emissions",
+                   "view_emissions converts {D} marker-space symbols; convert joint-space symbols with "
+                   "to_cartesian(humanoid) first")
+    check_choice(space, "space", ("image", "spherical", "ray"))
+    means = cartesian_symbols.means
+    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
+    T = check_rigid(T_CD, "T_CD", dtype=means.dtype, device=means.device, batched=False,
+                    atol=1e-5 if means.dtype == torch.float64 else 1e-3)
+    if means.shape[-1] % 3:
+        raise ValueError(f"cartesian symbols must have 3K dimensions, got D = {means.shape[-1]}")
+    if method is not None:
+        _check_method(method)
+    if space == "image":
+        parts = _image_parts(cartesian_symbols, camera, method, DEFAULT_NOISE_PX if noise is None else noise,
+                             n_samples, generator, chunk_size, False, max_dropped, T=T)
+    else:
+        parts = _spherical_parts(cartesian_symbols, space, method, DEFAULT_NOISE_RAD if noise is None else noise,
+                                 noise_rho_m, n_samples, generator, chunk_size, False, max_dropped, T=T)
+    lead, mu, Sigma, cross, jm, jc, sp, noise_covar, step = parts
+    D = mu.shape[-1]
+    if jm is None or cross is None:
+        jm_, jc_, cr_ = None, None, None
+    else:
+        J = jm.shape[-1]
+        jm_, jc_, cr_ = jm.reshape(*lead, J), jc.reshape(*lead, J, J), cross.reshape(*lead, J, D)
+    steps = [{"to": "camera", "T_CD": T.tolist()}, step]
+    return ViewEmissions(sp, mu.reshape(*lead, D), Sigma.reshape(*lead, D, D), noise_covar, cr_, jm_, jc_,
+                         cartesian_symbols.weights.to(dtype=mu.dtype, device=mu.device), cartesian_symbols, steps)
 
 
 def convert_for_view(cartesian_symbols, T_CD, camera=None, space: str = "image", **kwargs):

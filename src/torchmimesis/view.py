@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from .gaussian import GaussianScorer, cholesky_safe
-from .occlusion import body_capsules, visibility, visibility_log_probs
+from .occlusion import body_capsules, visibility_log_probs
 from .checks import (check_bool_tensor, check_choice, check_float_dtype, check_float_tensor, check_int,
                      check_lengths, check_number)
 from .observations import check_pose_matrix
@@ -123,6 +123,93 @@ def observation_features(uv: Tensor, visible: Tensor, strategy: str, camera, dty
     return x.reshape(*x.shape[:-2], -1), m.reshape(*m.shape[:-2], -1)
 
 
+def _sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chunk: int = 2048) -> Tensor:
+    """:func:`~torchmimesis.occlusion.visibility` of many configurations for one view, with the
+    same result, testing only the (marker, capsule) pairs that can block.
+
+    The exact test (:func:`~torchmimesis.occlusion.occluded`: the sight segment from the camera
+    to the marker, shortened by ``SIGHT_MARGIN``, passes within ``radius - OCCLUSION_TOL`` of
+    the capsule's axis, the capsule is not attached to the marker and does not contain it) runs
+    only where a cheap bound allows it: the pair is not attached, the marker is in view, and the
+    sight segment passes within ``radius + half axis length`` (plus 1 mm for float32 round-off)
+    of the axis' midpoint. A few per cent of the pairs pass, so most of the elementwise work of
+    the exact test is skipped; the products are formed exactly as there, so the booleans are
+    the same.
+
+    Args:
+        p_D: ``[P, n, 3]`` marker positions in {D}; T: ``[4, 4]`` view; camera: the camera (of
+            ``p_D``'s dtype); capsules: :func:`~torchmimesis.occlusion.body_capsules` (that dtype).
+
+    Returns:
+        bool ``[P, n]``.
+    """
+    from .occlusion import OCCLUSION_TOL, SIGHT_MARGIN, _closest_parameters
+    from .rigid import transform_points
+
+    T = T.to(p_D)
+    ia, ib, radius = capsules["a"], capsules["b"], capsules["radius"].to(p_D)
+    free = ~capsules["attached"]                                             # [n, C]
+    extra = transform_points(T, capsules["extra_D"].to(p_D))                 # [E, 3]
+    out = []
+    for s0 in range(0, p_D.shape[0], chunk):
+        p = transform_points(T, p_D[s0: s0 + chunk])                         # [t, n, 3]
+        vis = camera.in_view(p)
+        t_, n = vis.shape
+        pts = torch.cat([p, extra.unsqueeze(0).expand(t_, -1, 3)], dim=-2)
+        qa, qb = pts.index_select(1, ia), pts.index_select(1, ib)            # [t, C, 3]
+        dist = p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        end = p * (1.0 - SIGHT_MARGIN / dist).clamp_min(0.0)
+        d2 = qb - qa
+        e = (d2 * d2).sum(-1).unsqueeze(1)                                   # [t, 1, C]
+        qq = (qa * qa).sum(-1).unsqueeze(1)
+        f = -(d2 * qa).sum(-1).unsqueeze(1)
+        a = (end * end).sum(-1).unsqueeze(-1)                                # [t, n, 1]
+        # bound: a point within `radius` of the axis lies within R = |d2| / 2 + radius of the
+        # axis midpoint m, so the sight ray must pass within R of m (the angle test) and the
+        # segment must reach |m| - R (the depth test)
+        m = qa + 0.5 * d2
+        mm = (m * m).sum(-1).unsqueeze(1)                                    # [t, 1, C]
+        R = 0.5 * e.sqrt() + radius + (1e-3 + 3e-5 * mm)                     # + the bound's round-off
+        inside = mm <= R * R                                                 # the camera within reach
+        thr = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max), (mm - R * R).clamp_min(0.0).sqrt())
+        len_end = a.sqrt()
+        C = qa.shape[1]
+        # the sight ends' dot products with the capsules, formed as the exact test forms them
+        prod = torch.bmm(end, torch.cat([d2, qa, m], 1).transpose(1, 2))    # [t, n, 3C]
+        em = prod[..., 2 * C:]                                               # end . m
+        cand = (em >= len_end * thr) & (len_end >= mm.sqrt() - R) & free & vis.unsqueeze(-1)
+        lin = cand.reshape(-1).nonzero().squeeze(-1)                         # pairs that may block
+        if lin.numel():
+            ci = lin % C
+            tk = lin // C                                                    # t * n + k
+            tc = (tk // n) * C + ci                                          # t * C + c
+            a_ = a.reshape(-1).take(tk)
+            e_, qq_, f_ = e.reshape(-1).take(tc), qq.reshape(-1).take(tc), f.reshape(-1).take(tc)
+            row = tk * (3 * C) + ci                                          # (t, k, c) in [t, n, 3C]
+            pf = prod.reshape(-1)
+            b_, c_ = pf.take(row), -pf.take(row + C)
+            s, t = _closest_parameters(a_, b_, c_, e_, f_, qq_, 1e-12)
+            dd = s * s * a_ + qq_ + t * t * e_ + 2.0 * s * c_ - 2.0 * s * t * b_ - 2.0 * t * f_
+            r_ = radius.take(ci)
+            blocked = dd.clamp_min(0.0).sqrt() < (r_ - OCCLUSION_TOL)
+            # of those, the capsules that do not contain the marker hide it
+            keep = blocked.nonzero().squeeze(-1)
+            tk, tc, e_, qq_, f_, r_ = tk[keep], tc[keep], e_[keep], qq_[keep], f_[keep], r_[keep]
+            pm = p.reshape(-1, 3).index_select(0, tk)
+            pq = (pm * qa.reshape(-1, 3).index_select(0, tc)).sum(-1)
+            rr = ((pm * pm).sum(-1) - 2.0 * pq + qq_).clamp_min(0.0)
+            rd = (pm * d2.reshape(-1, 3).index_select(0, tc)).sum(-1) + f_
+            tiny = torch.finfo(a_.dtype).tiny
+            seg = e_ > torch.clamp(1e-12 * torch.maximum(e_, rr), min=tiny)
+            tt = (rd / torch.where(seg, e_, torch.ones_like(e_))).clamp(0, 1) * seg
+            d_marker = (rr - 2.0 * tt * rd + tt * tt * e_).clamp_min(0.0).sqrt()
+            hidden = torch.zeros(t_ * n, dtype=torch.bool, device=p.device)
+            hidden[tk[d_marker >= r_]] = True
+            vis = vis & ~hidden.reshape(t_, n)
+        out.append(vis)
+    return torch.cat(out) if out else torch.zeros(p_D.shape[:2], dtype=torch.bool, device=p_D.device)
+
+
 def _resolution(v, name: str) -> tuple[float, float]:
     """``(metres, degrees)``, each in :data:`RESOLUTION_RANGE` (degrees at most 360), as floats."""
     if isinstance(v, (str, bytes)) or not isinstance(v, (tuple, list)) or len(v) != 2:
@@ -152,6 +239,11 @@ class ViewModel(nn.Module):
     def __init__(self, symbols, visibility: tuple[Tensor, Tensor] | None = None, missing: str = "marginal"):
         super().__init__()
         check_choice(missing, "missing", ("marginal", "paper"))
+        from .convert import ViewEmissions
+
+        if not isinstance(symbols, ViewEmissions) and not hasattr(symbols, "with_emissions"):
+            raise TypeError(f"symbols must be ProtoSymbols (or the ViewEmissions of convert.view_emissions), got "
+                            f"{type(symbols).__name__}")
         if getattr(symbols, "space", None) not in ("image", "spherical", "ray"):
             raise ValueError(f"symbols must be ProtoSymbols in an observation space ('image', 'spherical' or 'ray'), got "
                              f"space {getattr(symbols, 'space', type(symbols).__name__)!r}")
@@ -160,7 +252,10 @@ class ViewModel(nn.Module):
                 raise ValueError(f"symbols: the converted symbols lack {attr} (the decoder conditions on it)")
         if visibility is not None and (not isinstance(visibility, (tuple, list)) or len(visibility) != 2):
             raise TypeError("visibility must be (log p_seen, log p_hidden) or None")
-        self.symbols = symbols
+        if isinstance(symbols, ViewEmissions):
+            self._emissions = symbols       # the symbol set is built on first use of .symbols
+        else:
+            self.symbols = symbols
         self.space = symbols.space
         self.missing = missing
         dt = symbols.means.dtype
@@ -189,6 +284,15 @@ class ViewModel(nn.Module):
         else:
             self.log_seen = self.log_hidden = None
         self.scorer = GaussianScorer(means, S, circular=circular)
+
+    @property
+    def symbols(self):
+        """The converted ``ProtoSymbols`` of this view (space :attr:`space`)."""
+        sym = self._modules.get("symbols")
+        if sym is None:
+            sym = self._emissions.to_symbols().to(device=self.means.device, dtype=self.means.dtype)
+            self._modules["symbols"] = sym
+        return sym
 
     @property
     def has_visibility(self) -> bool:
@@ -360,16 +464,11 @@ class ViewCache:
     def _build(self, T_view: Tensor, strategy: str) -> ViewModel:
         from . import convert
 
-        cam_syms = convert.symbols_transform(self.cartesian, T_view)
         noise = noise_for_strategy(strategy, self.noise_px, self.camera)
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 1)
-        if strategy == "I":
-            out = convert.symbols_to_image(cam_syms, self.camera, method=self.method, noise_px=noise,
-                                           n_samples=self.n_particles, generator=gen)
-        else:
-            out = convert.symbols_to_spherical(cam_syms, param="spherical" if strategy == "II" else "ray",
-                                               method=self.method, noise_rad=noise, n_samples=self.n_particles,
-                                               generator=gen)
+        space = {"I": "image", "II": "spherical"}.get(strategy, "ray")
+        out = convert.view_emissions(self.cartesian, T_view, self.camera, space, method=self.method, noise=noise,
+                                     n_samples=self.n_particles, generator=gen)
         vis = self.visibility_model(T_view) if self.visibility_evidence else None
         return self.model_class(out, vis, missing=self.missing)
 
@@ -417,7 +516,6 @@ class ViewCache:
                               for k, v in body_capsules(h).items()}
         K, N, M = cart.joint_means.shape[:3]
         cam = self.camera if self.camera.dtype == vdt else self.camera.to(dtype=vdt)
-        vis = visibility(self._vis_points, T_view.to(device=h.device, dtype=vdt), cam,
-                         capsules=self._capsules, chunk=512)
+        vis = _sight_culled_visibility(self._vis_points, T_view.to(device=h.device, dtype=vdt), cam, self._capsules)
         lp, lq = visibility_log_probs(vis.reshape(K, N, M, self.visibility_samples, -1))
         return lp.to(device=self.device, dtype=self.dtype), lq.to(device=self.device, dtype=self.dtype)
