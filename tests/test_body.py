@@ -176,7 +176,7 @@ def _check_bodies_keep_static_markers(tmp_path, model, seqs):
 
     cam = Camera.default()
     views = random_views(5, model, cam, seed=5, distance=(2.5, 5.0))
-    for f in (0.85, 1.1, 1.15):
+    for f in (1.1, 1.15):         # larger bodies are the ones fixed-size capsules hid
         for h in (Humanoid.from_urdf(_scaled_file(tmp_path, f), MARKER_NAMES, STATIC_MARKER_NAMES), model.scaled(f)):
             got = _static_frames(h, seqs, views, cam, f)
             assert min(got) >= 3, (f, got)

@@ -109,9 +109,11 @@ def test_bad_inputs(small_setup):
         mim.imitate(uv, vis.float())
     with pytest.raises(ValueError, match="every marker is hidden"):
         mim.imitate(uv, torch.zeros_like(vis))
-    # too few static markers in every frame: the message names the frames
+    # too few static markers and too few markers in all for the whole-body pose, in every frame:
+    # the message names the frames
     v2 = vis.clone()
     v2[:, 1:6] = False
+    v2[:, 9:] = False
     with pytest.raises(ValueError, match=r"no frame has the 3 visible, non-collinear static markers.*0:1, 1:1"):
         mim.imitate(uv, v2)
     # a camera that does not match the observation's range (pixels of a 4x larger image)
