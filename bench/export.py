@@ -104,8 +104,13 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
     rows = []
 
+    print(f"# bench/export.py on {card}, torch {torch.__version__} (busy machine: ratios matter, not times)")
+    print(f"{'what':<66} {'seconds':>10} {'ratio':>8}  note", flush=True)
+
     def row(what, sec, ref=None, note=""):
         rows.append((what, sec, None if ref is None else ref / sec, note))
+        r = "" if ref is None else f"{ref / sec:8.2f}"
+        print(f"{what:<66} {sec:10.4f} {r:>8}  {note}", flush=True)
 
     syms64 = ProtoSymbols.load(bundled_symbols_path())
     syms = ProtoSymbols.load(bundled_symbols_path(), dtype=torch.float32).to(dev)
@@ -152,7 +157,7 @@ def main(argv=None):
     row("ViewRecognizer module (eager)", timed(lambda: vr.to(dev)(uvf, visd, L), reps, dev), t_vref)
     vpt = save_load(vr.cpu(), tmp / "view.pt", "torchscript").to(dev)
     row("ViewRecognizer .pt", timed(lambda: vpt(uvf, visd, L), reps, dev), t_vref)
-    sub = 8 if a.quick else 32
+    sub = 4 if a.quick else 32
     vpt2 = save_load(vr.cpu(), tmp / "view.pt2", "export")
     if dev.type == "cpu":
         t_sub = timed(lambda: [vpt2(uvf[i:i + 2], visd[i:i + 2], L[i:i + 2]) for i in range(0, sub, 2)], 1, dev)
@@ -193,6 +198,8 @@ def main(argv=None):
                 ts.append(time.perf_counter() - t0)
         ts = sorted(ts[20:])
         lat[fmt] = (ts[len(ts) // 2], ts[int(0.99 * (len(ts) - 1))])
+        print(f"StreamingRecognizer {ex.FORMATS[fmt]:<4} one frame, B=1, 1 thread: p50 {1e3 * lat[fmt][0]:.3f} ms, "
+              f"p99 {1e3 * lat[fmt][1]:.3f} ms ({n_frames} frames)", flush=True)
     torch.set_num_threads(threads)
 
     # -- online recognition at the paper's views (Strategy I, StreamingViewRecognizer eager)
@@ -201,7 +208,7 @@ def main(argv=None):
         sv = ex.StreamingViewRecognizer(syms64, h, cam, views[vi], "I", dtype=torch.float32)
         names = sv.names
         for label in test:
-            for p in test[label]:
+            for p in (test[label][:2] if a.quick else test[label]):
                 u, v = observe(h, p, views[vi], cam)
                 state = sv.init_state(1)
                 tops = []
@@ -215,15 +222,7 @@ def main(argv=None):
                     first -= 1
                 online.setdefault(label, []).append((first + 1, (first + 1) / len(tops), names[final] == label))
 
-    print(f"# bench/export.py on {card}, torch {torch.__version__} (busy machine: ratios matter, not times)")
-    print(f"{'what':<66} {'seconds':>10} {'ratio':>8}  note")
-    for what, sec, ratio, note in rows:
-        r = "" if ratio is None else f"{ratio:8.2f}"
-        print(f"{what:<66} {sec:10.4f} {r:>8}  {note}")
     print("ratio: reference time / this row's time (> 1: faster than the reference, the first row of each block)")
-    for fmt, (p50, p99) in lat.items():
-        print(f"StreamingRecognizer {ex.FORMATS[fmt]:<4} one frame, B=1, 1 thread: p50 {1e3 * p50:.3f} ms, "
-              f"p99 {1e3 * p99:.3f} ms ({n_frames} frames)")
     print("\nonline recognition, paper views, Strategy I: frames until the final label is top and stays")
     print(f"{'motion':<14} {'n':>3} {'median frames':>14} {'median fraction':>16} {'final correct':>14}")
     for label, items in online.items():
