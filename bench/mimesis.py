@@ -12,7 +12,14 @@ and the visibility models, which the strategies share, so I pays them first). Th
 says what became of the mirrored pose: '-' (it does not reproject the static markers about as
 well), 'screened' (dropped by the screen), 'scored' (scored in full, lost) or 'chosen'.
 
-Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1]
+A second table gives the first call on views never seen before (``--new-views`` random views
+per strategy, one sequence each): the median time of that first ``imitate`` beside the same
+sequence's second (cached-view) call, and where the first call's time goes: the pose (with the
+mirrored pose's refinement), the view conversions (every view the call needs: the kept pose's,
+the mirror's where plausible, Strategy II's ray-space screen), their visibility models, and the
+rest (scoring, the mirror screen, decoding); 'views' is the median number of views converted.
+
+Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1] [--new-views 9]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
 """
 from __future__ import annotations
@@ -44,6 +51,8 @@ def main(argv=None):
                     help="skip the mirrored-pose hypotheses (pose_hypotheses=False)")
     ap.add_argument("--conversion", default="unscented", choices=["jacobian", "unscented", "monte_carlo"],
                     help="joint -> Cartesian conversion (default unscented, as simulate)")
+    ap.add_argument("--new-views", type=int, default=9,
+                    help="fresh random views per strategy for the first-call table (default 9; 0: skip)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -107,6 +116,43 @@ def main(argv=None):
     for v, s, a, b, c, o, d, e, hit, lab, mir in rows:
         print(f"{v:<9}{s:<9}{a:>11.1f}{b:>9.1f}{c:>13.1f}{o:>12.1f}{d:>9.1f}{e:>12.1f}{str(hit):>8}"
               f"{mir:>10}  {lab}")
+    if args.new_views > 0:
+        _new_views(mim, h, cam, th, args)
+
+
+def _new_views(mim, h, cam, th, args):
+    """The first call on never-seen views, beside the cached-view call of the same sequence."""
+    from torchmimesis.occlusion import observe
+    from torchmimesis.simulate import random_views
+
+    med = statistics.median
+    g = torch.Generator().manual_seed(1)
+    views = random_views(3 * args.new_views, h, cam, seed=101)
+    print(f"\nfirst call on a new view: {args.new_views} fresh random views per strategy, median ms")
+    head = (f"{'strategy':<9}{'1st call ms':>12}{'cached ms':>10}{'pose':>8}{'conversion':>11}{'visibility':>11}"
+            f"{'rest':>8}{'views':>7}")
+    print(head)
+    print("-" * len(head))
+    for j, strat in enumerate(("I", "II", "ray")):
+        cols = [[] for _ in range(7)]
+        for T in views[j * args.new_views:(j + 1) * args.new_views]:
+            uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
+            vc = mim.views
+            c0, v0, m0 = vc.seconds_converting, vc.seconds_visibility, vc.misses
+            t1 = time.perf_counter()
+            r = mim.imitate(uv, vis, strategy=strat)
+            first = time.perf_counter() - t1
+            conv, visib = vc.seconds_converting - c0, vc.seconds_visibility - v0
+            t1 = time.perf_counter()
+            mim.imitate(uv, vis, strategy=strat)
+            cached = time.perf_counter() - t1
+            pose = r.diagnostics["seconds_pose"]
+            for col, val in zip(cols, (first, cached, pose, conv - visib, visib, first - pose - conv,
+                                       vc.misses - m0)):
+                col.append(val)
+        f, c, p, cv, vi, rest, nv = (med(col) for col in cols)
+        print(f"{strat:<9}{1e3 * f:>12.1f}{1e3 * c:>10.1f}{1e3 * p:>8.1f}{1e3 * cv:>11.1f}{1e3 * vi:>11.1f}"
+              f"{1e3 * rest:>8.1f}{nv:>7.0f}")
 
 
 if __name__ == "__main__":

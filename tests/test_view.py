@@ -305,9 +305,8 @@ def _views_for_visibility(h, cam):
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
     """The visibility model's test, which skips the (marker, capsule) pairs that cannot block, gives
-    the booleans of occlusion.visibility (every pair tested): exactly in float64; in float32 up to
-    a pair whose distance to the capsule's surface is below the float32 round-off of the
-    marker-to-axis distance (at most 1 in 10^5 booleans)."""
+    the booleans of occlusion.visibility (every pair tested), in float32 and float64; the float32
+    bound allows for a round-off of at most 1 in 10^5 booleans."""
     from torchmimesis.occlusion import body_capsules, visibility
     from torchmimesis.view import _sight_culled_visibility
 

@@ -133,8 +133,8 @@ def _sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chu
     only where a cheap bound allows it: the pair is not attached, the marker is in view, and the
     sight segment passes within ``radius + half axis length`` (plus 1 mm for float32 round-off)
     of the axis' midpoint. A few per cent of the pairs pass, so most of the elementwise work of
-    the exact test is skipped; the products are formed exactly as there, so the booleans are
-    the same.
+    the exact test is skipped; its dot products come from the same batched products as there,
+    so the booleans are the same.
 
     Args:
         p_D: ``[P, n, 3]`` marker positions in {D}; T: ``[4, 4]`` view; camera: the camera (of
@@ -174,9 +174,9 @@ def _sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chu
         thr = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max), (mm - R * R).clamp_min(0.0).sqrt())
         len_end = a.sqrt()
         C = qa.shape[1]
-        # the sight ends' dot products with the capsules, formed as the exact test forms them
-        prod = torch.bmm(end, torch.cat([d2, qa, m], 1).transpose(1, 2))    # [t, n, 3C]
-        em = prod[..., 2 * C:]                                               # end . m
+        # every dot product of a sight end or marker with a capsule, as the exact test forms them
+        prod = torch.bmm(torch.cat([end, p], 1), torch.cat([d2, qa, m], 1).transpose(1, 2))   # [t, 2n, 3C]
+        em = prod[:, :n, 2 * C:]                                             # end . m
         cand = (em >= len_end * thr) & (len_end >= mm.sqrt() - R) & free & vis.unsqueeze(-1)
         lin = cand.reshape(-1).nonzero().squeeze(-1)                         # pairs that may block
         if lin.numel():
@@ -185,7 +185,7 @@ def _sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chu
             tc = (tk // n) * C + ci                                          # t * C + c
             a_ = a.reshape(-1).take(tk)
             e_, qq_, f_ = e.reshape(-1).take(tc), qq.reshape(-1).take(tc), f.reshape(-1).take(tc)
-            row = tk * (3 * C) + ci                                          # (t, k, c) in [t, n, 3C]
+            row = (tk // n) * (6 * n * C) + (tk % n) * (3 * C) + ci           # (t, k, c) in [t, 2n, 3C]
             pf = prod.reshape(-1)
             b_, c_ = pf.take(row), -pf.take(row + C)
             s, t = _closest_parameters(a_, b_, c_, e_, f_, qq_, 1e-12)
@@ -194,11 +194,11 @@ def _sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chu
             blocked = dd.clamp_min(0.0).sqrt() < (r_ - OCCLUSION_TOL)
             # of those, the capsules that do not contain the marker hide it
             keep = blocked.nonzero().squeeze(-1)
-            tk, tc, e_, qq_, f_, r_ = tk[keep], tc[keep], e_[keep], qq_[keep], f_[keep], r_[keep]
+            tk, e_, qq_, f_, r_, row = tk[keep], e_[keep], qq_[keep], f_[keep], r_[keep], row[keep]
             pm = p.reshape(-1, 3).index_select(0, tk)
-            pq = (pm * qa.reshape(-1, 3).index_select(0, tc)).sum(-1)
+            pq = pf.take(row + 3 * n * C + C)                                # p . qa
             rr = ((pm * pm).sum(-1) - 2.0 * pq + qq_).clamp_min(0.0)
-            rd = (pm * d2.reshape(-1, 3).index_select(0, tc)).sum(-1) + f_
+            rd = pf.take(row + 3 * n * C) + f_                               # p . d2 + f
             tiny = torch.finfo(a_.dtype).tiny
             seg = e_ > torch.clamp(1e-12 * torch.maximum(e_, rr), min=tiny)
             tt = (rd / torch.where(seg, e_, torch.ones_like(e_))).clamp(0, 1) * seg
@@ -368,7 +368,9 @@ class ViewCache:
         visibility_resolution, seed: as :class:`~torchmimesis.mimesis.MimesisConfig`.
 
     ``model_class`` is the :class:`ViewModel` class built per view (a subclass can change how a
-    view scores, e.g. in a study).
+    view scores, e.g. in a study). Statistics: ``hits`` and ``misses`` of :meth:`get`,
+    ``seconds_converting`` (the view models built, their visibility models included) and
+    ``seconds_visibility`` (the visibility models alone).
     """
 
     model_class = ViewModel
@@ -407,6 +409,7 @@ class ViewCache:
         self.hits = 0
         self.misses = 0
         self.seconds_converting = 0.0
+        self.seconds_visibility = 0.0
 
     def drop_views(self) -> None:
         """Drop the cached view models only (the visibility models and statistics stay): the next
@@ -492,7 +495,9 @@ class ViewCache:
             if bool((pose[:3] - p0[:3]).abs().max() <= tm) and bool(d_ang.abs().max() <= td):
                 self._vis.append(self._vis.pop(j))  # least recently used first
                 return model
+        t_start = time.perf_counter()
         model = self.compute_visibility_model(T_CD)
+        self.seconds_visibility += time.perf_counter() - t_start
         self._vis.append((pose, model))
         while len(self._vis) > self.cache_size:
             self._vis.pop(0)
