@@ -580,6 +580,7 @@ def test_pose_failure_names_how_many_static_markers_were_visible(small_setup):
     label, th, uv, vis = observed(small_setup, paper_view(0))[0]
     v2 = vis.clone()
     v2[:, 2:6] = False    # at most two static markers in any frame
+    v2[:, 8:] = False     # and four markers in all: too few for the whole-body pose too
     with pytest.raises(ValueError, match=r"at most 2 visible in a frame\); frames \(frame:visible static markers\)"):
         mim.imitate(uv, v2)
     with pytest.raises(TypeError, match="T_CD_estimated"):
