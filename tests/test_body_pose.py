@@ -53,7 +53,7 @@ def test_poses_or_whole_body_alternates_and_reports(scene):
     uv2, _ = observe(h, th, T, cam)
     p2, d2 = poses_or_whole_body([uv2], [full], static, imitate, th.mean(0), h, cam)
     torch.testing.assert_close(p2[0], static([uv2], [full])[0][0])
-    assert "pose_method" not in d2[0] or d2[0]["pose_method"] != "whole_body"
+    assert d2[0]["pose_method"] in ("planar", "static_markers") and d2[0]["pose_trunk_edge_on"] is True   # 10 deg from the profile
 
 
 def test_whole_body_pose_raises_below_the_bound(scene):

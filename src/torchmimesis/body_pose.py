@@ -148,15 +148,21 @@ def poses_or_whole_body(uv: list, visible: list, estimate, imitate, theta0: Tens
             three usable static markers in every frame and fewer than ``MIN_BODY_MARKERS``
             visible markers in every frame.
     """
+    def flagged(poses, diags):
+        for T, d in zip(poses, diags):
+            d.setdefault("pose_method", "static_markers")
+            d["pose_trunk_edge_on"] = trunk_edge_on(T, humanoid)
+        return poses, diags
+
     try:
-        return estimate(uv, visible)
+        return flagged(*estimate(uv, visible))
     except ValueError:
         pass
     B = len(uv)
     poses, diags = [], []
     for b, (u, v) in enumerate(zip(uv, visible)):
         try:
-            p, d = estimate([u], [v])
+            p, d = flagged(*estimate([u], [v]))
             poses.append(p[0])
             diags.append(d[0])
             continue
