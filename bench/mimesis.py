@@ -14,10 +14,11 @@ well), 'screened' (dropped by the screen), 'scored' (scored in full, lost) or 'c
 
 A second table gives the first call on views never seen before (``--new-views`` random views
 per strategy, one sequence each): the median time of that first ``imitate`` beside the same
-sequence's second (cached-view) call, and where the first call's time goes: the pose (with the
-mirrored pose's refinement), the view conversions (every view the call needs: the kept pose's,
+sequence's second (cached-view) call, and where the median first call's time goes: the pose, the
+view conversions (every view the call needs: the kept pose's,
 the mirror's where plausible, Strategy II's ray-space screen), their visibility models, and the
-rest (scoring, the mirror screen, decoding); 'views' is the median number of views converted.
+rest (the mirrored pose's refinement, scoring, the screen, decoding); 'views': the views it
+converted.
 
 Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1] [--new-views 9]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
@@ -128,7 +129,8 @@ def _new_views(mim, h, cam, th, args):
     med = statistics.median
     g = torch.Generator().manual_seed(1)
     views = random_views(3 * args.new_views, h, cam, seed=101)
-    print(f"\nfirst call on a new view: {args.new_views} fresh random views per strategy, median ms")
+    print(f"\nfirst call on a new view: {args.new_views} fresh random views per strategy: the median first call "
+          f"(and its parts), the median cached-view call, ms")
     head = (f"{'strategy':<9}{'1st call ms':>12}{'cached ms':>10}{'pose':>8}{'conversion':>11}{'visibility':>11}"
             f"{'rest':>8}{'views':>7}")
     print(head)
@@ -150,7 +152,10 @@ def _new_views(mim, h, cam, th, args):
             for col, val in zip(cols, (first, cached, pose, conv - visib, visib, first - pose - conv,
                                        vc.misses - m0)):
                 col.append(val)
-        f, c, p, cv, vi, rest, nv = (med(col) for col in cols)
+        # the breakdown of the call with the median first-call time (so its parts add up)
+        i = sorted(range(len(cols[0])), key=cols[0].__getitem__)[len(cols[0]) // 2]
+        c = med(cols[1])
+        f, _, p, cv, vi, rest, nv = (col[i] for col in cols)
         print(f"{strat:<9}{1e3 * f:>12.1f}{1e3 * c:>10.1f}{1e3 * p:>8.1f}{1e3 * cv:>11.1f}{1e3 * vi:>11.1f}"
               f"{1e3 * rest:>8.1f}{nv:>7.0f}")
 

@@ -23,7 +23,15 @@ samples are put through the occlusion test of :func:`~torchmimesis.occlusion.obs
 (:func:`~torchmimesis.occlusion.visibility`), giving each component a Bernoulli probability of
 seeing each marker; the log-probability of the observed visible/hidden pattern is added to the
 emissions (markers independent given the component). One model serves every view within
-``visibility_resolution`` of the view it was computed for.
+``visibility_resolution`` of the view it was computed for. The samples' marker positions are
+computed once per symbol set; per view only the sight lines are tested, and only against the
+capsules a cheap bound lets block (the booleans of the full test).
+
+A new view costs one pass over the converted moments (:func:`~torchmimesis.convert.view_emissions`:
+the {D} moments, or the cached sigma points / particles, moved and mapped in one step, with no
+intermediate camera-space symbol set), one factorization of the view's covariances, and its
+visibility model; the cartesian symbols, their particle cache and the visibility samples are
+shared by every view.
 
 :class:`ViewCache` owns every cache of the views of one recognizer: view models keyed by the
 rounded pose (least recently used dropped beyond ``cache_size``), the visibility models and
@@ -480,12 +488,12 @@ class ViewCache:
         """Per-marker visibility log-probabilities of every Gaussian for the view ``T_CD``:
         ``(log p_seen, log p_hidden)``, each ``[K, N, M, n_markers]``.
 
-        Computed (:func:`~torchmimesis.occlusion.visibility` on the Gaussians' joint-space
-        samples, in float32) at most once per neighbourhood of views and shared by the
-        strategies: a model is reused for a view whose position and angles all lie within
-        ``visibility_resolution`` (metres, degrees) of the view it was computed for
-        (seen-probabilities change slowly with the view, and one view costs about 0.1 s of
-        occlusion tests on a CPU core).
+        Computed (the test of :func:`~torchmimesis.occlusion.visibility` on the Gaussians'
+        joint-space samples, in float32, skipping the marker-capsule pairs that cannot block) at
+        most once per neighbourhood of views and shared by the strategies: a model is reused for
+        a view whose position and angles all lie within ``visibility_resolution`` (metres,
+        degrees) of the view it was computed for (seen-probabilities change slowly with the
+        view).
         """
         check_view(T_CD)
         pose = matrix_to_pose(T_CD.detach().to(torch.float64).cpu(), check=False)
