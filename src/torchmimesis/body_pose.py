@@ -154,6 +154,9 @@ def poses_or_whole_body(uv: list, visible: list, estimate, imitate, theta0: Tens
             d["pose_trunk_edge_on"] = trunk_edge_on(T, humanoid)
         return poses, diags
 
+    if hasattr(uv, "__len__") and hasattr(visible, "__len__") and len(uv) != len(visible):
+        raise ValueError(f"uv and visible must hold one entry per sequence, got {len(uv)} uv and "
+                         f"{len(visible)} visible")
     try:
         return flagged(*estimate(uv, visible))
     except ValueError:
