@@ -425,7 +425,7 @@ def test_bad_arguments(tiny, capsys, tmp_path):
     assert "nowhere" in capsys.readouterr().err
     assert main(["recognize", str(tmp_path / "no.safetensors"), str(tmp_path / "no.npz")]) == 2
     assert main(["export", str(sym), str(tmp_path / "s.txt")]) == 2
-    assert "json or .npz" in capsys.readouterr().err
+    assert ".json, .npz, .pt2 or .pt" in capsys.readouterr().err
     assert not (tmp_path / "s.txt").exists()
     assert main(["train", "--data", str(data), "--bundled"]) == 2
     assert "--bundled" in capsys.readouterr().err

@@ -34,7 +34,7 @@ import torch
 from .checks import check_number
 from .urdf import _read_urdf
 
-__all__ = ["SEGMENTS", "body_scale", "body_height", "scaled_urdf", "segment_lengths", "segment_urdf",
+__all__ = ["SEGMENTS", "HEAD_RADIUS", "body_scale", "body_height", "scaled_urdf", "segment_lengths", "segment_urdf",
            "check_scale_range", "random_body", "camera_height", "estimate_height",
            "scale_imitation"]
 
@@ -47,6 +47,9 @@ _LIMBS = {
 }
 #: The segment names :func:`segment_urdf` and ``Humanoid.with_segment_lengths`` accept.
 SEGMENTS = tuple(_LIMBS) + ("trunk_width", "trunk_height")
+#: Radius (m) of the bundled humanoid's head (a sphere about the head point), times the body's
+#: :func:`body_scale` for other bodies; the occlusion model's head sphere has this radius.
+HEAD_RADIUS = 0.10
 
 _REFERENCE = {}
 
@@ -68,10 +71,8 @@ def body_scale(humanoid) -> float:
     from .observations import check_humanoid
 
     check_humanoid(humanoid)
-    if "ref" not in _REFERENCE:
-        from .kinematics import Humanoid
-
-        _REFERENCE["ref"] = _spread(Humanoid.default())
+    if "ref" not in _REFERENCE:  # the bundled humanoid, through the model's own class
+        _REFERENCE["ref"] = _spread(type(humanoid).default())
     s = _spread(humanoid) / _REFERENCE["ref"]
     return 1.0 if abs(s - 1.0) < 1e-12 else s
 
@@ -80,8 +81,6 @@ def body_height(humanoid) -> float:
     """Standing height (m) of ``humanoid``: from the lowest marker of the zero pose (the floor,
     under the toes) to the top of the head (the head point plus the head's radius, scaled by
     :func:`body_scale`), or to the highest marker when it has no head point."""
-    from .occlusion import HEAD_RADIUS
-
     p = humanoid.marker_positions(torch.zeros(humanoid.n_joints, dtype=humanoid.dtype, device=humanoid.device))
     z = p[:, 2].detach().double().cpu()
     head = humanoid.head_position() if hasattr(humanoid, "head_position") else None

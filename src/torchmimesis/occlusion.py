@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .body import HEAD_RADIUS, body_scale
 from .checks import check_bool_tensor, check_finite, check_float_tensor, check_int, check_number
 from .observations import check_camera, check_humanoid
 from .rigid import check_rigid, transform_points
@@ -66,8 +67,6 @@ TRUNK_RADIUS = 0.10
 #: The trunk capsules' axes lie this far (m) behind the static markers ({D} -x): the markers
 #: sit near the front surface of a trunk about 0.2 m deep.
 TRUNK_BACK = 0.07
-#: Radius (m) of the head sphere.
-HEAD_RADIUS = 0.10
 #: Height (m) of the head centre above the shoulder markers when the humanoid has no head point.
 HEAD_ABOVE_SHOULDERS = 0.22
 #: The sight segment stops this far (m) before the marker, so the body part a marker sits on
@@ -237,8 +236,6 @@ def body_capsules(humanoid):
           ``scale``: the body's :func:`~torchmimesis.body.body_scale` (every length above is the
             bundled humanoid's times it).
     """
-    from .body import body_scale
-
     names = list(humanoid.marker_names)
     K = len(names)
     scale = body_scale(humanoid)      # 1.0 for the bundled humanoid: its capsules as tabulated
