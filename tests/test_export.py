@@ -222,6 +222,19 @@ def test_view_decoder_equals_decoder(view_setup):
 _RUNNER = r'''
 import json, sys
 sys.path[:0] = [sys.argv[1]]
+
+
+class _NoTorchmimesis:
+    """Refuses torchmimesis wherever it is installed (an ordinary install sits in torch's own
+    site-packages), so neither the runner nor the loaded files can use it."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "torchmimesis" or name.startswith("torchmimesis."):
+            raise ImportError(f"{name} is hidden from this deployment check")
+        return None
+
+
+sys.meta_path.insert(0, _NoTorchmimesis())
 try:
     import torchmimesis  # noqa: F401
 except ImportError:
