@@ -104,7 +104,7 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
     rows = []
 
-    print(f"# bench/export.py on {card}, torch {torch.__version__} (busy machine: ratios matter, not times)")
+    print(f"# bench/export.py on {card}, torch {torch.__version__} (on a shared machine the ratios matter, not the times)")
     print(f"{'what':<66} {'seconds':>10} {'ratio':>8}  note", flush=True)
 
     def row(what, sec, ref=None, note=""):
