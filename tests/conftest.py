@@ -33,7 +33,8 @@ def mdb_dir():
     return MDB_DIR
 
 
-@pytest.fixture(scope="session")
+# "package" scope: every test module sits in this one folder, so each of these is built once per run
+@pytest.fixture(scope="package")
 def camera():
     """The bundled camera, float64."""
     from torchmimesis.camera import Camera
@@ -41,7 +42,7 @@ def camera():
     return Camera.default()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def small_setup():
     """Small proto-symbols (three synthetic motions, 6 states, 2 mixtures) trained once, with the
     held-out patterns, the bundled humanoid and camera, and a default recognizer."""
