@@ -183,6 +183,13 @@ def _joint_gaussians(symbols, dtype) -> MaskedGaussians:
     return MaskedGaussians(symbols.means.to(torch.float64).reshape(-1, D), P, logdet, dtype=dtype)
 
 
+def _describe(module, symbols) -> None:
+    """What a joint-space recognizer records of its symbols (written to the sidecar)."""
+    module.names = list(symbols.names)
+    module.space = symbols.space
+    module.fingerprint = symbols_fingerprint(symbols)
+
+
 class JointRecognizer(_Scoring):
     """The masked forward algorithm over all symbols of a set, in its own space.
 
@@ -198,9 +205,7 @@ class JointRecognizer(_Scoring):
         _check_symbols(symbols, "JointRecognizer")
         dt = _dtype(dtype, symbols)
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
-        self.names = list(symbols.names)
-        self.space = symbols.space
-        self.fingerprint = symbols_fingerprint(symbols)
+        _describe(self, symbols)
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
         return self.scores(x, mask, lengths)
@@ -214,9 +219,7 @@ class StreamingRecognizer(_Scoring):
         _check_symbols(symbols, "StreamingRecognizer")
         dt = _dtype(dtype, symbols)
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
-        self.names = list(symbols.names)
-        self.space = symbols.space
-        self.fingerprint = symbols_fingerprint(symbols)
+        _describe(self, symbols)
 
     @torch.jit.export
     def init_state(self, B: int) -> State:
