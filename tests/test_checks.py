@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchmimesis.checks import (check_bool_tensor, check_choice, check_finite, check_float_dtype,
-                                 check_float_tensor, check_int, check_lengths, check_number, check_tensor)
+from torchmimesis.checks import (check_bool_tensor, check_choice, check_device, check_finite, check_float_dtype,
+                                 check_float_tensor, check_int, check_lengths, check_number, check_path,
+                                 check_tensor)
 
 
 def test_check_tensor_rejects_non_tensors_complex_and_wrong_rank():
@@ -105,3 +106,22 @@ def test_check_int_and_choice_accept():
 def test_check_float_dtype_rejects(bad):
     with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):
         check_float_dtype(bad)
+
+
+@pytest.mark.parametrize("bad", [3, b"file.beh", None, ["a"]])
+def test_check_path_rejects_what_is_not_a_path(bad):
+    with pytest.raises(TypeError, match="directory must be a file path"):
+        check_path(bad, "directory")
+
+
+def test_check_path_and_device_accept():
+    from pathlib import Path
+    assert check_path("a.beh") == "a.beh" and check_path(Path("a")) == Path("a")
+    assert check_device("cpu") == torch.device("cpu") and check_device(torch.device("meta")).type == "meta"
+
+
+@pytest.mark.parametrize("bad, err", [("bogus", ValueError), ("cuda:x", ValueError), (True, TypeError),
+                                      (None, TypeError), (1.5, TypeError)])
+def test_check_device_rejects(bad, err):
+    with pytest.raises(err, match="device must"):
+        check_device(bad)

@@ -22,13 +22,15 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from typing import Iterable, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
 
 __all__ = ["check_tensor", "check_float_tensor", "check_bool_tensor", "check_finite", "check_lengths",
-           "check_number", "check_int", "check_choice", "check_float_dtype", "FLOAT_DTYPES"]
+           "check_number", "check_int", "check_choice", "check_float_dtype", "check_path", "check_device",
+           "FLOAT_DTYPES"]
 
 #: The floating-point dtypes the library computes in.
 FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -250,3 +252,29 @@ def check_float_dtype(dtype, name: str = "dtype") -> torch.dtype:
     if dtype not in FLOAT_DTYPES:
         raise TypeError(f"{name} must be torch.float32 or torch.float64, got {dtype!r}")
     return dtype
+
+
+def check_path(path, name: str = "path"):
+    """``path`` is a ``str`` or ``os.PathLike`` (TypeError naming ``name`` otherwise)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"{name} must be a file path (str or os.PathLike), got {path!r} "
+                        f"({type(path).__name__})")
+    return path
+
+
+def check_device(device, name: str = "device") -> torch.device:
+    """``device`` names a torch device (``"cpu"``, ``"cuda:0"``, a ``torch.device``).
+
+    Raises:
+        ValueError: an unknown device string.  TypeError: something else.
+    """
+    if isinstance(device, torch.device):
+        return device
+    if not isinstance(device, (str, int)) or isinstance(device, bool):
+        raise TypeError(f"{name} must be a torch.device or a device string such as 'cpu', got "
+                        f"{device!r} ({type(device).__name__})")
+    try:
+        return torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        raise ValueError(f"{name} must name a torch device such as 'cpu' or 'cuda:0', got "
+                         f"{device!r} ({e})") from None

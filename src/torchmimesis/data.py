@@ -39,27 +39,12 @@ from pathlib import Path
 
 import torch
 
-from .checks import check_choice, check_float_dtype, check_int
+from .checks import check_choice, check_device, check_float_dtype, check_int, check_path
 
 __all__ = ["load_beh", "load_motion_dir", "load_observation", "N_JOINTS", "OBSERVATION_SUFFIXES"]
 
 #: Number of joint columns of the bundled humanoid and of the real data.
 N_JOINTS = 20
-
-
-def _check_path(path, name: str) -> Path:
-    """``path`` (a str or os.PathLike) as a Path; a TypeError naming ``name`` otherwise."""
-    if isinstance(path, bytes) or not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"{name} must be a str or os.PathLike path, got {type(path).__name__}")
-    return Path(path)
-
-
-def _check_device(device) -> torch.device:
-    """``device`` as a torch.device; a ValueError naming ``device`` when torch does not know it."""
-    try:
-        return torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {device!r}") from None
 
 
 def _int_field(value: str, key: str, where: str) -> int:
@@ -100,10 +85,10 @@ def load_beh(path, dof: int = N_JOINTS, dtype: torch.dtype = torch.float64,
             bad row (not ``1 + dof`` comma-separated numbers, NaN or inf), or no rows at all:
             the message names the file and the line number.
     """
-    path = _check_path(path, "path")
+    path = Path(check_path(path, "path"))
     check_int(dof, "dof", low=1)
     check_float_dtype(dtype, "dtype")
-    device = _check_device(device)
+    device = check_device(device)
     if not isinstance(strict, bool):
         raise TypeError(f"strict must be a bool, got {strict!r}")
     if path.is_dir():
@@ -251,10 +236,10 @@ def load_motion_dir(directory, dof: int = N_JOINTS, dtype: torch.dtype = torch.f
         ValueError: an unknown ``device``, no file matches, ``unreadable`` is not ``"raise"``
             or ``"skip"``, or a file is malformed (see :func:`load_beh`).
     """
-    directory = _check_path(directory, "directory")
+    directory = Path(check_path(directory, "directory"))
     check_choice(unreadable, "unreadable", ("raise", "skip"))
     check_float_dtype(dtype, "dtype")
-    device = _check_device(device)
+    device = check_device(device)
     check_int(dof, "dof", low=1)
     if not isinstance(pattern, str) or not pattern:
         raise TypeError(f"pattern must be a non-empty str (a file-name glob), got {pattern!r}")
@@ -409,7 +394,7 @@ def load_observation(path, n_markers: int | None = None) -> tuple[torch.Tensor, 
             ``uv`` or ``visible`` of the wrong dtype or shape, no frame (T = 0), or a ``uv`` that
             is NaN or infinite where ``visible`` is True.
     """
-    path = _check_path(path, "path")
+    path = Path(check_path(path, "path"))
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, "is a folder, expected an observation file "
                                 "(.npz, .pt or .safetensors)", str(path))

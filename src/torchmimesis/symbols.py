@@ -29,8 +29,9 @@ from .files import atomic_write
 from .gaussian import gmm_log_prob
 from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
                   expected_state_path, generate_along_path, sample_hmm, score, unobserved)
-from .validate import (check_covars, check_device, check_sequences, check_n_iter, check_names, check_path,
-                       check_reg_covar, check_seed, check_tol, validate_symbol_params)
+from .checks import check_device, check_path
+from .validate import (check_covars, check_sequences, check_n_iter, check_names, check_reg_covar, check_seed,
+                       check_tol, validate_symbol_params)
 
 FORMAT, FORMAT_VERSION = symbol_file.FORMAT, symbol_file.FORMAT_VERSION
 _OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")

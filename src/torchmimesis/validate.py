@@ -25,7 +25,7 @@ from .checks import check_finite, check_float_tensor, check_int, check_number, c
 
 __all__ = ["UPDATE_LETTERS", "check_stochastic", "check_covars", "check_psd", "check_names",
            "check_update", "check_reg_covar", "check_n_iter", "check_tol", "data_limit",
-           "check_data_scale", "as_param_tensor", "check_seed", "check_path", "check_device",
+           "check_data_scale", "as_param_tensor", "check_seed",
            "validate_symbol_params", "check_sequences"]
 
 #: The parameters EM can re-estimate: startprob, transmat, means, covars, weights.
@@ -240,33 +240,6 @@ def as_param_tensor(v, name: str, shape: tuple, dtype, device) -> Tensor:
 def check_seed(seed) -> int:
     """``seed`` is an integer in ``[0, 2**63 - 1]`` (a ``torch.Generator`` seed)."""
     return check_int(seed, "seed", low=0, high=2 ** 63 - 1)
-
-
-def check_path(path, name: str = "path"):
-    """``path`` is a ``str`` or ``os.PathLike`` (TypeError naming ``name`` otherwise)."""
-    import os
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"{name} must be a file path (str or os.PathLike), got {path!r} "
-                        f"({type(path).__name__})")
-    return path
-
-
-def check_device(device, name: str = "device") -> torch.device:
-    """``device`` names a torch device (``"cpu"``, ``"cuda:0"``, a ``torch.device``).
-
-    Raises:
-        ValueError: an unknown device string.  TypeError: something else.
-    """
-    if isinstance(device, torch.device):
-        return device
-    if not isinstance(device, (str, int)) or isinstance(device, bool):
-        raise TypeError(f"{name} must be a torch.device or a device string such as 'cpu', got "
-                        f"{device!r} ({type(device).__name__})")
-    try:
-        return torch.device(device)
-    except (RuntimeError, ValueError) as e:
-        raise ValueError(f"{name} must name a torch device such as 'cpu' or 'cuda:0', got "
-                         f"{device!r} ({e})") from None
 
 
 def _check_tensor(v, name: str, shape: tuple, ref: Tensor) -> None:
