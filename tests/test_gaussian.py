@@ -280,6 +280,24 @@ def test_zero_weight_component():
                                    atol=1e-4 if dt == torch.float32 else 1e-10)
 
 
+def test_state_with_every_weight_zero_is_impossible_not_an_overflow():
+    """A state whose weights are all 0 has log-density -inf on every frame (not NaN, not an
+    error); the other states keep their scipy values."""
+    w, mu, cov = _params(2, 2, 3, 4, 9)
+    w = w.clone()
+    w[1, 0] = 0.0
+    x = torch.randn(2, 3, 4, dtype=torch.float64)
+    ref = torch.logsumexp(_scipy_component(x, mu, cov, None) + w.log(), -1)
+    for dt in (torch.float64, torch.float32):
+        out = gmm_log_prob(x.to(dt), w.to(dt), mu.to(dt), cov.to(dt)).double()
+        assert torch.all(out[:, :, 1, 0] == -math.inf)
+        live = torch.ones(2, 2, dtype=torch.bool)
+        live[1, 0] = False
+        torch.testing.assert_close(out[:, :, live], ref[:, :, live],
+                                   rtol=1e-5 if dt == torch.float32 else 1e-10,
+                                   atol=1e-4 if dt == torch.float32 else 1e-10)
+
+
 @settings(max_examples=15, deadline=None)
 @given(D=st.integers(1, 6), M=st.integers(1, 2), seed=st.integers(0, 10_000), p_obs=st.floats(0.0, 1.0),
        method=st.sampled_from(["quadratic", "whitened"]))

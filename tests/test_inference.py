@@ -153,6 +153,11 @@ def test_impossible_sequence_left_to_right(mode):
     ll_ref = _brute(log_b, log_pi, log_A, lengths)[0]
     torch.testing.assert_close(ll, ll_ref)
     assert ll[1, 0] == NINF and torch.isfinite(ll[0, 0])
+    for dt in (torch.float64, torch.float32):  # the scoring-only pass, with and without autograd
+        args = (log_b.to(dt), log_pi.to(dt), log_A.to(dt), lengths)
+        torch.testing.assert_close(log_likelihood(*args, kernel=mode).double(), ll_ref)
+        lb = args[0].clone().requires_grad_(True)
+        torch.testing.assert_close(log_likelihood(lb, *args[1:], kernel=mode).double(), ll_ref)
     lg, xi, _ = posteriors(log_b, log_pi, log_A, lengths, kernel=mode)
     assert torch.isfinite(xi).all() and torch.all(xi[1] == 0)
     assert not torch.isnan(lg).any()

@@ -287,19 +287,31 @@ def stacked_component_log_prob(X: Tensor, means: Tensor, covars: Tensor
     return torch.bmm(phi, W), phi, centre.to(dtype)
 
 
-def _lse_slabs(Z: Tensor) -> Tensor:
+def _lse_slabs(Z: Tensor, out: Optional[Tensor] = None) -> Tensor:
     """logsumexp over the middle axis of ``Z [r, M, KN]`` (M contiguous slabs) -> ``[r, KN]``.
 
-    Overwrites ``Z`` when it needs no gradient (it is a scratch block of the feature matmul).
+    With ``out [r, KN]`` (no autograd) it works in place on ``Z`` (a scratch block of the feature
+    matmul) and writes into ``out``: the caller guarantees that every slab has a finite
+    entry in exact arithmetic (a state with a non-zero weight); a block that overflowed to -inf
+    then comes out NaN, which the overflow check names.
     """
     M = Z.shape[1]
-    if M == 1:
-        return Z[:, 0]
     # the max term contributes 1; flooring the other exponents at -cut changes nothing in the
     # float result and keeps exp off the CPU's denormal/underflow path (~40x slower)
+    cut = 700.0 if Z.dtype == torch.float64 else 80.0
+    if out is not None:
+        if M == 1:
+            return out.copy_(Z[:, 0])
+        m = Z.amax(1)                                                      # [r, KN]
+        e = Z.sub_(m[:, None]).clamp_(min=-cut).exp_()
+        torch.add(e[:, 0], e[:, 1], out=out)  # slab by slab: a reduction into out would fill it
+        for j in range(2, M):
+            out.add_(e[:, j])
+        return out.log_().add_(m)
+    if M == 1:
+        return Z[:, 0]
     m_raw = Z.detach().amax(1)                                             # [r, KN]
     m = m_raw.clamp(min=torch.finfo(Z.dtype).min)  # finite shift for all -inf rows
-    cut = 700.0 if Z.dtype == torch.float64 else 80.0
     if Z.requires_grad:
         e = torch.exp((Z - m[:, None]).clamp(min=-cut))
     else:
@@ -322,6 +334,7 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
     mu = means.reshape(C, D).to(pdtype)
     cov = covars.reshape(C, D, D).to(pdtype)
     lw = None if log_w is None else log_w.reshape(C).to(pdtype)
+    live = lw is not None and bool((lw.view(KN, M) > -math.inf).any(-1).all())
     center = mu.mean(0)  # [D]: centring keeps the float32 quadratic form accurate
     mu_c = mu - center
     R = B * T
@@ -388,7 +401,12 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
         W = W.to(dtype)
         for s in range(0, r, chunk_rows):
             Z = _features(rows_x[s:s + chunk_rows]) @ W
-            out[s:s + chunk_rows] = Z if lw is None else _lse_slabs(Z.view(-1, M, KN))
+            if lw is None:
+                out[s:s + chunk_rows] = Z
+            elif live and not Z.requires_grad:  # a component of non-zero weight in every state
+                _lse_slabs(Z.view(-1, M, KN), out[s:s + chunk_rows])
+            else:
+                out[s:s + chunk_rows] = _lse_slabs(Z.view(-1, M, KN))
         return out
 
     if mask is None or bool(mask.all()):

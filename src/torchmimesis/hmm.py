@@ -116,7 +116,9 @@ def unobserved(mask: Tensor | None, lengths: Tensor | None, B: int, T: int) -> T
 def _finite_log_b(log_b: Tensor, x: Tensor, covars: Tensor) -> Tensor:
     """``log_b`` unchanged, or a ValueError naming the cause when a density overflowed (NaN or
     +inf: observations far beyond the scale that the covariances can square)."""
-    if bool(torch.isnan(log_b).any() | (log_b == math.inf).any()):
+    total = log_b.detach().sum()  # one pass: NaN or +inf anywhere shows up here
+    if bool(torch.isnan(total) | (total == math.inf)) and \
+            bool(torch.isnan(log_b).any() | (log_b == math.inf).any()):
         ev = torch.linalg.eigvalsh(covars.double())
         raise ValueError(f"the Gaussian log-densities of x overflow: x reaches "
                          f"{float(x.abs().max()):.3g} while the covariances' smallest eigenvalue "

@@ -92,20 +92,29 @@ def _check_model(log_b: Tensor, log_pi: Optional[Tensor], log_A: Tensor) -> Tupl
     return B, T, K, N
 
 
-def _prepare(log_b: Tensor, lengths: LengthsLike):
-    """Checks ``log_b`` on valid frames, zeroes padding; returns (lb [T, K, B, N], lengths, valid [B, T])."""
+def _check_values(log_b: Tensor, lengths: LengthsLike) -> Tuple[Tensor, Tensor, bool]:
+    """``(lengths [B], valid [B, T], padding_bad)``: a ValueError for NaN or +inf in ``log_b``
+    on a frame inside lengths; ``padding_bad`` when padding holds such values."""
     B, T, K, N = log_b.shape
     lengths = check_lengths(lengths, B, T, log_b.device)
     valid = torch.arange(T, device=log_b.device)[None, :] < lengths[:, None]  # [B, T]
     total = log_b.detach().sum()  # one pass: NaN or +inf anywhere shows up here
-    if bool(torch.isnan(total) | (total == math.inf)):
+    bad_anywhere = bool(torch.isnan(total) | (total == math.inf))
+    if bad_anywhere:
         bad = torch.isnan(log_b) | (log_b == math.inf)
         if bool((bad & valid[:, :, None, None]).any()):
             raise ValueError("log_b contains NaN or +inf on a frame inside lengths")
-        log_b = torch.where(bad, torch.zeros((), dtype=log_b.dtype, device=log_b.device), log_b)
+    return lengths, valid, bad_anywhere
+
+
+def _prepare(log_b: Tensor, lengths: LengthsLike):
+    """Checks ``log_b`` on valid frames, zeroes padding; returns (lb [T, K, B, N], lengths, valid [B, T])."""
+    lengths, valid, bad = _check_values(log_b, lengths)
+    zero = torch.zeros((), dtype=log_b.dtype, device=log_b.device)
+    if bad:
+        log_b = torch.where(torch.isnan(log_b) | (log_b == math.inf), zero, log_b)
     if not bool(valid.all()):
-        log_b = torch.where(valid[:, :, None, None], log_b, torch.zeros((), dtype=log_b.dtype,
-                                                                      device=log_b.device))
+        log_b = torch.where(valid[:, :, None, None], log_b, zero)
     lb = log_b.permute(1, 2, 0, 3).contiguous()  # [T, K, B, N]
     return lb, lengths, valid
 
@@ -421,8 +430,8 @@ def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
 # ----------------------------------------------------------------------------- public API
 def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor,
                     op: _Trans) -> Tensor:
-    """Scoring-only forward pass: keeps one ``[K, B, N]`` row, reads each sequence's loglik at
-    its last frame. Returns ``[B, K]``."""
+    """Scoring-only forward pass on ``lb [T, K, B, N]``: keeps one ``[K, B, N]`` row, reads each
+    sequence's loglik at its last frame. Returns ``[B, K]``. Differentiable (the general path)."""
     T = lb.shape[0]
     last = (lengths - 1)[None, :]  # [1, B]
     ends = set((lengths - 1).tolist())  # frames where some sequence ends
@@ -441,6 +450,67 @@ def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor,
         if t in ends:
             ll = torch.where(last == t, _lse(a) + C.to(a.dtype), ll)
     return ll.transpose(0, 1)
+
+
+def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Tensor:
+    """The scoring-only forward pass of the band kernel without autograd, on ``lbt [T, B, K, N]``
+    (any strides; time-major, so ``lbt[t]`` is one frame of every sequence). Returns ``[B, K]``.
+
+    The same recursion as :func:`_forward_loglik`, in place and with -inf carried as the most
+    negative finite float ``lo``: a slab whose terms are all -inf then needs no mask (its shift is
+    ``lo``, its sum ``W exp(-cut)``, its log ``lo`` again), and a sentinel term next to a finite
+    one is floored at ``exp(-cut)`` like every other negligible term. A log-likelihood at or below
+    ``lo / 2`` (a sequence that no path explains) is returned as -inf.
+    """
+    T, B, K, N = lbt.shape
+    dtype = lbt.dtype
+    lo = torch.finfo(dtype).min
+    cut = _cut(dtype)
+    band = op.Dfw.transpose(1, 2)  # [W, 1, K, N]: broadcasts over [B, K, N]
+    last = (lengths - 1)[:, None]  # [B, 1]
+    ends = set((lengths - 1).tolist())
+    a = log_pi + lbt[0]                                                    # [B, K, N]
+    m = a.amax(-1, keepdim=True).clamp_(min=lo)
+    a = a - m
+    C = m.squeeze(-1).to(_acc_dtype(dtype))                                # [B, K]
+    ll = torch.zeros((B, K), dtype=dtype, device=lbt.device)
+
+    def read(ll, t):
+        return torch.where(last == t, torch.logsumexp(a, -1) + C.to(dtype), ll)
+
+    if 0 in ends:
+        ll = read(ll, 0)
+    for t in range(1, T):
+        ap = F.pad(a, (op.dmax, -op.dmin), value=lo)
+        ys = [ap[..., q:q + N] + band[q] for q in range(op.W)]
+        mx = ys[0]
+        for y in ys[1:]:
+            mx = torch.maximum(mx, y)
+        mx = mx.clamp_(min=lo)
+        s = ys[0].sub_(mx).clamp_(min=-cut).exp_()
+        for y in ys[1:]:
+            s = s.add_(y.sub_(mx).clamp_(min=-cut).exp_())
+        a = s.log_().add_(mx).add_(lbt[t])
+        m = a.amax(-1, keepdim=True).clamp_(min=lo)
+        a = a.sub_(m)
+        C = C + m.squeeze(-1)
+        if t in ends:
+            ll = read(ll, t)
+    return ll.masked_fill(ll <= 0.5 * lo, -math.inf)
+
+
+def _loglik(log_b: Tensor, log_pi: Tensor, log_A: Tensor, lengths: LengthsLike,
+            kernel: Optional[str]) -> Tensor:
+    """``[B, K]`` log-likelihoods of ``log_b [B, T, K, N]`` (checked here): the in-place band
+    pass when no gradient is needed (it reads ``log_b`` time-major as it lies, padding never
+    enters a result), else the general differentiable pass."""
+    op = _Trans(log_A, kernel)
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (log_b, log_pi, log_A))
+    if op.mode == "band" and not grad:
+        lengths, _, _ = _check_values(log_b, lengths)
+        return _band_loglik(log_b.transpose(0, 1), log_pi, op, lengths)
+    lb, lengths, _ = _prepare(log_b, lengths)
+    return _forward_loglik(lb, log_pi, log_A, lengths, op).to(log_b.dtype)
 
 
 def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
@@ -470,10 +540,10 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     """
     B, T, K, N = _check_model(log_b, log_pi, log_A)
     _check_kernel(kernel)
+    if not return_alpha:
+        return None, _loglik(log_b, log_pi, log_A, lengths, kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
     op = _Trans(log_A, kernel)
-    if not return_alpha:
-        return None, _forward_loglik(lb, log_pi, log_A, lengths, op).to(log_b.dtype)
     hat, m = _forward_hat(lb, log_pi, log_A, op)
     C = _cumsum(m, 0)  # [T, K, B]
     ar = torch.arange(B, device=log_b.device)
