@@ -226,6 +226,106 @@ def test_three_ranks_equal_single_process(tmp_path):
     check_parity(run_ranks(tmp_path, 3), 3)
 
 
+# ----------------------------------------------------------------------------- continuing a fit
+
+#: Uneven splits of the 5 sequences of symbol a for an HMM continued from given parameters.
+HMM_SPLITS = {2: ([1, 4], [4, 1]), 3: ([1, 1, 3], [3, 1, 1])}
+#: Options of the symbol sets continued from a mid-run state (:func:`gapped_splits`).
+CONT_OPTS = dict(n_states=3, n_mix=2, n_iter=5, tol=float("-inf"), seed=0, progress=False,
+                 dtype=torch.float64)
+
+
+def start_hmm(seed):
+    """Given starting parameters: a 1-iteration fit of symbol a (``seed`` picks other ones)."""
+    return GaussianMixtureHMM(3, 2, 3).fit(toy_dataset()["a"], n_iter=1, seed=seed,
+                                           progress=False, process_group=False)
+
+
+def mid_run_state(dataset):
+    """The single-process EM state of ``dataset`` after 2 M-steps (what a checkpoint holds)."""
+    states = []
+    ProtoSymbols.fit(dataset, process_group=False, callback=states.append,
+                     **{**CONT_OPTS, "n_iter": 2})
+    return states[-1]
+
+
+def gapped_splits(world):
+    """The splits of :func:`splits` in which some rank holds no sequence of some symbol."""
+    return {name: shards for name, shards in splits(world).items()
+            if any(len(sh[n]) == 0 for sh in shards for n in NAMES)}
+
+
+def hmm_parts(world, counts):
+    a = toy_dataset()["a"]
+    pos = [sum(counts[:r]) for r in range(world + 1)]
+    return [a[pos[r]:pos[r + 1]] for r in range(world)]
+
+
+def _continue_worker(rank, world, store, out_dir):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world,
+                            timeout=TIMEOUT)
+    res = {"hmm": {}, "symbols": {}}
+    try:
+        for counts in HMM_SPLITS[world]:
+            for update in ("stmcw", "mc"):
+                # only rank 0's starting parameters count: the others start elsewhere on purpose
+                h = start_hmm(seed=0 if rank == 0 else 1 + rank)
+                h.fit(hmm_parts(world, counts)[rank], n_iter=4, tol=float("-inf"), init=False,
+                      update=update, progress=False)
+                res["hmm"][(tuple(counts), update)] = {p: getattr(h, p).clone() for p in PARAMS}
+        for name, shards in gapped_splits(world).items():
+            state = mid_run_state(union(shards))
+            sym = ProtoSymbols.fit(shards[rank], resume=state, **CONT_OPTS)
+            res["symbols"][name] = ({p: getattr(sym, p).clone() for p in PARAMS},
+                                    list(sym.fit_history))
+    finally:
+        dist.destroy_process_group()
+    with open(os.path.join(out_dir, f"rank{rank}.pkl"), "wb") as f:
+        pickle.dump(res, f)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", [2, 3])
+def test_continuing_from_given_parameters_equals_single_process(tmp_path, world):
+    """``GaussianMixtureHMM.fit(init=False)`` on uneven shards and ``ProtoSymbols.fit(resume=)``
+    on shards where a rank holds no sequence of some symbol equal the single-process fit of the
+    union from the same parameters (rank 0's, broadcast) to 1e-10, with the same bits on every
+    rank."""
+    mp.start_processes(_continue_worker, args=(world, str(tmp_path / "store"), str(tmp_path)),
+                       nprocs=world, join=True, start_method="spawn")
+    results = []
+    for r in range(world):
+        with open(tmp_path / f"rank{r}.pkl", "rb") as f:
+            results.append(pickle.load(f))
+    a = toy_dataset()["a"]
+    for counts in HMM_SPLITS[world]:
+        for update in ("stmcw", "mc"):
+            ref = start_hmm(seed=0).fit(a, n_iter=4, tol=float("-inf"), init=False, update=update,
+                                        progress=False)
+            key = (tuple(counts), update)
+            p0 = results[0]["hmm"][key]
+            assert max_diff(p0, ref) < 1e-10, key
+            for r in range(1, world):
+                for p in PARAMS:
+                    assert torch.equal(results[r]["hmm"][key][p], p0[p]), (key, r, p)
+            if update == "mc":       # the parameters EM does not update stay rank 0's start
+                start = start_hmm(seed=0)
+                for p in ("startprob", "transmat", "weights"):
+                    assert torch.equal(p0[p], getattr(start, p)), (key, p)
+    assert gapped_splits(world)
+    for name, shards in gapped_splits(world).items():
+        ref = ProtoSymbols.fit(union(shards), **CONT_OPTS)          # the uninterrupted fit
+        p0, hist0 = results[0]["symbols"][name]
+        assert max_diff(p0, ref) < 1e-10, name
+        assert len(hist0) == len(ref.fit_history)
+        assert max(abs(a - b) for a, b in zip(hist0, ref.fit_history)) < 1e-8 * abs(ref.fit_history[-1])
+        for r in range(1, world):
+            for p in PARAMS:
+                assert torch.equal(results[r]["symbols"][name][0][p], p0[p]), (name, r, p)
+
+
 # ----------------------------------------------------------------------------- without processes
 
 def test_shards_are_consecutive_slices():

@@ -13,8 +13,8 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from torchmimesis.chunking import (DEFAULT_MAX_MEMORY, parse_memory, rows_per_chunk,
-                                   scoring_bytes_per_frame, stream_log_likelihood,
-                                   stream_recognize)
+                                   scoring_bytes_per_frame, scoring_fixed_bytes,
+                                   stream_log_likelihood, stream_recognize)
 from torchmimesis.symbols import ProtoSymbols
 
 
@@ -85,6 +85,9 @@ def test_parse_memory_units_and_bad_values():
 def test_budget_smaller_than_one_sequence(symbols):
     with pytest.raises(ValueError, match="smaller than the working memory of one sequence"):
         rows_per_chunk(10_000, 100)
+    assert rows_per_chunk(10, 1000, fixed_bytes=900) == 10
+    with pytest.raises(ValueError, match=r"\(1010 bytes, of which 1000 do not grow with the batch\)"):
+        rows_per_chunk(10, 1000, fixed_bytes=1000)
     x, mask, lengths = batch()
     with pytest.raises(ValueError, match="max_memory"):
         symbols.log_likelihood(x, mask, lengths, max_memory="1KB")
@@ -97,11 +100,12 @@ def test_budget_smaller_than_one_sequence(symbols):
 def test_chunks_equal_one_batch_and_numpy(symbols):
     x, mask, lengths = batch()
     per_row = scoring_bytes_per_frame(3, 3, 2, 3) * x.shape[1]
+    fixed = scoring_fixed_bytes(3, 3, 2, 3)
     whole = symbols.log_likelihood(x, mask, lengths, max_memory=math.inf)
     for rows in (1, 5, 22):
-        chunked = symbols.log_likelihood(x, mask, lengths, max_memory=per_row * rows)
+        chunked = symbols.log_likelihood(x, mask, lengths, max_memory=fixed + per_row * rows)
         torch.testing.assert_close(chunked, whole, rtol=1e-13, atol=1e-12)
-        idx, sc = symbols.recognize(x, mask, lengths, max_memory=per_row * rows)
+        idx, sc = symbols.recognize(x, mask, lengths, max_memory=fixed + per_row * rows)
         torch.testing.assert_close(sc, whole, rtol=1e-13, atol=1e-12)
         assert torch.equal(idx, whole.argmax(-1))
     for b in (0, 7, 22):
@@ -113,8 +117,9 @@ def test_chunk_errors_name_the_chunk(symbols):
     x, mask, lengths = batch()
     x[9, 0, 0], mask[9, 0, 0] = float("nan"), True
     per_row = scoring_bytes_per_frame(3, 3, 2, 3) * x.shape[1]
+    budget = scoring_fixed_bytes(3, 3, 2, 3) + per_row * 5
     with pytest.raises(ValueError, match=r"x\[5:10\]: x contains NaN"):
-        symbols.log_likelihood(x, mask, lengths, max_memory=per_row * 5)
+        symbols.log_likelihood(x, mask, lengths, max_memory=budget)
 
 
 def test_stream_yields_every_sequence_in_order_within_the_budget(symbols, monkeypatch):
@@ -125,7 +130,8 @@ def test_stream_yields_every_sequence_in_order_within_the_budget(symbols, monkey
         x = torch.randn(T, 3, generator=g, dtype=torch.float64)
         seqs.append(x if i % 2 else (x, torch.rand(T, 3, generator=g) > 0.3))
     per_frame = scoring_bytes_per_frame(3, 3, 2, 3)
-    budget = per_frame * 60                 # a few sequences per chunk
+    fixed = scoring_fixed_bytes(3, 3, 2, 3)
+    budget = fixed + per_frame * 60         # a few sequences per chunk
     seen = []
     real = ProtoSymbols.log_likelihood
 
@@ -136,7 +142,7 @@ def test_stream_yields_every_sequence_in_order_within_the_budget(symbols, monkey
     monkeypatch.setattr(ProtoSymbols, "log_likelihood", spy)
     out = list(stream_log_likelihood(symbols, iter(seqs), max_memory=budget))
     monkeypatch.undo()
-    assert len(out) == 17 and len(seen) > 3 and max(seen) <= budget
+    assert len(out) == 17 and len(seen) > 3 and max(seen) <= budget - fixed
     for i in (0, 5, 16):
         x, m = (seqs[i], torch.ones_like(seqs[i], dtype=torch.bool)) if i % 2 else seqs[i]
         ref = numpy_loglik(symbols, x.numpy(), m.numpy(), x.shape[0])
@@ -378,6 +384,14 @@ def test_size_helpers_refuse_bad_sizes():
         em_bytes_per_frame(3, 3, 2, 2.5)
     with pytest.raises(ValueError, match="itemsize"):
         scoring_bytes_per_frame(3, 3, 2, 3, itemsize=0)
+    with pytest.raises(ValueError, match="n_mix"):
+        scoring_fixed_bytes(3, 3, 0, 3)
+    with pytest.raises(ValueError, match="itemsize"):
+        scoring_fixed_bytes(3, 3, 2, 3, itemsize=-1)
+    with pytest.raises(ValueError, match="device must name a torch device"):
+        scoring_fixed_bytes(3, 3, 2, 3, device="abacus")
+    # the block of frames is larger on an accelerator
+    assert scoring_fixed_bytes(3, 3, 2, 3, device="cuda") > scoring_fixed_bytes(3, 3, 2, 3)
     with pytest.raises(ValueError, match="rank"):
         shard([1, 2], 2, 2)
     with pytest.raises(ValueError, match="world_size"):

@@ -92,3 +92,66 @@ def test_bundled_regeneration_is_the_subcommand(script):
     assert "--bundled" in out.stdout
     text = script.build_parser().format_help()
     assert "--resume" in text and "--bundled" in text and "--config" in text
+
+
+def _torchrun():
+    """The torchrun launcher: on PATH, else beside this interpreter (a venv not activated)."""
+    import shutil
+    import sys
+
+    found = shutil.which("torchrun")
+    if found:
+        return found
+    beside = Path(sys.executable).parent / "torchrun"
+    return str(beside) if beside.is_file() else None
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_equal_one_process(tmp_path):
+    """``torchrun --nproc-per-node 2 train/train.py`` (gloo, each rank a consecutive slice of every
+    motion's patterns, 3 patterns: 2 on rank 0, 1 on rank 1) trains the symbols of the
+    one-process run of the same script to 1e-10, prints the all-reduce size, and only rank 0
+    writes the files."""
+    import os
+    import subprocess
+    import sys
+
+    import torch
+
+    from torchmimesis.distributed import stats_nbytes
+    from torchmimesis.symbols import ProtoSymbols
+
+    launcher = _torchrun()
+    if launcher is None:
+        pytest.skip("torchrun is not on PATH")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    common = ["--max-patterns", "3", "--n-states", "3", "--n-mix", "2", "--n-iter", "3",
+              "--tol=-inf", "--checkpoint-every", "0", "--quiet"]
+
+    def launch(cmd, name):
+        out = subprocess.run(cmd + ["--out", str(tmp_path / name / "m.safetensors"),
+                                    "--run-dir", str(tmp_path / name / "run")] + common,
+                             capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+        return out.stdout
+
+    script = str(REPO / "train" / "train.py")
+    one = launch([sys.executable, script], "one")
+    two = launch([launcher, "--standalone", "--nproc-per-node", "2", script], "two")
+    a = ProtoSymbols.load(tmp_path / "one" / "m.safetensors")
+    b = ProtoSymbols.load(tmp_path / "two" / "m.safetensors")
+    assert a.names == b.names
+    for p in ("startprob", "transmat", "weights", "means", "covars"):
+        assert float((getattr(a, p) - getattr(b, p)).abs().max()) < 1e-10, p
+    assert b.meta["n_sequences"] == a.meta["n_sequences"] == {n: 3 for n in a.names}
+    K, N, M, D = a.means.shape
+    assert f"all-reduce per EM iteration: {stats_nbytes(K, N, M, D, torch.float64, 2)} bytes" in two
+    assert "all-reduce" not in one
+    assert two.count("trained ") == 1                          # rank 0 reports, once
+    for run in ("one", "two"):
+        lines = [json.loads(s) for s in (tmp_path / run / "run" / "log.jsonl").read_text().splitlines()]
+        assert [ln["iteration"] for ln in lines] == [0, 1, 2, 3]
+    h1 = [json.loads(s)["log_likelihood"] for s in (tmp_path / "one" / "run" / "log.jsonl").read_text().splitlines()]
+    h2 = [json.loads(s)["log_likelihood"] for s in (tmp_path / "two" / "run" / "log.jsonl").read_text().splitlines()]
+    assert max(abs(x - y) for x, y in zip(h1, h2)) < 1e-8 * abs(h1[-1])
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["README.md", "m.safetensors", "run"]

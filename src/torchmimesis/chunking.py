@@ -3,7 +3,8 @@
 The forward algorithm scores every sequence independently, so a batch ``x [B, T, D]`` can be
 scored in chunks of rows whose results, concatenated, are those of the whole batch. The chunk
 size comes from a memory budget (``max_memory``: bytes, or a string such as ``"512MB"``,
-``"2 GiB"``) divided by an estimate of the working memory per sequence
+``"2 GiB"``), less the working memory of a call that does not grow with the batch
+(:func:`scoring_fixed_bytes`), divided by an estimate of the working memory per sequence
 (:func:`scoring_bytes_per_frame` times the frames). :func:`stream_log_likelihood` does the same
 for an iterable of sequences of different lengths (a generator, a folder read file by file):
 it holds one chunk at a time and yields one result per sequence, in order.
@@ -17,7 +18,7 @@ from typing import Callable, Iterable, Iterator
 import torch
 from torch import Tensor
 
-from .checks import check_int, check_lengths
+from .checks import check_device, check_int, check_lengths
 
 #: The default budget of working memory for scoring (bytes).
 DEFAULT_MAX_MEMORY = 512 * 2 ** 20
@@ -69,17 +70,50 @@ def _sizes(*sizes) -> tuple:
 
 def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int,
                             itemsize: int = 8) -> int:
-    """Working memory of scoring one frame against K symbols (an upper estimate, in bytes).
+    """Working memory of scoring one frame against K symbols that grows with the batch (an upper
+    estimate, in bytes).
 
-    The mixture scorer holds the quadratic features of the frame (``D(D+1)/2 + D + 1`` values)
-    and the component log-densities (``K N M``), the forward pass the state log-densities
-    (``K N``, a few copies), in the scoring dtype (``itemsize`` bytes a value). Measured peaks
-    are about a third of it (2.3 KB a frame at K, N, M, D = 9, 20, 3, 32 in float32, against
-    6.8 KB estimated).
+    Per frame the scorer holds the centred, masked and mask-sorted copies of the frame (``D``
+    values each) and the state log-densities with their scattered copy and the forward pass's
+    rows (``K N`` values, a few copies), in the scoring dtype (``itemsize`` bytes a value):
+    ``itemsize (4 D + 4 K N)``. The quadratic features and the component log-densities
+    (``D(D+1)/2 + D + 1`` and ``K N M`` values a frame) only ever exist for one block of frames
+    at a time: see :func:`scoring_fixed_bytes`. Measured peaks grow by 2.7 KB a frame at
+    K, N, M, D = 9, 20, 3, 32 in float32 (3.4 KB estimated) and stay below the estimate for
+    other shapes, masked or not, in float32 and float64.
     """
     K, N, M, D = _sizes(n_symbols, n_states, n_mix, dim)
+    return check_int(itemsize, "itemsize", low=1) * (4 * D + 4 * K * N)
+
+
+#: Frames the mixture scorer turns into quadratic features at a time, per device type.
+SCORING_BLOCK_FRAMES = {"cpu": 1024}
+#: The block on other devices (CUDA).
+SCORING_BLOCK_FRAMES_ACCELERATOR = 65536
+
+
+def scoring_fixed_bytes(n_symbols: int, n_states: int, n_mix: int, dim: int,
+                        itemsize: int = 8, device="cpu") -> int:
+    """Working memory of one scoring call that does not grow with the batch (an upper estimate,
+    in bytes).
+
+    The quadratic features and the component log-densities of one block of frames
+    (``D(D+1)/2 + D + 1 + K N M`` values a frame; 1,024 frames on the CPU, 65,536 on CUDA) in
+    the scoring dtype, and the float64 parameter work of one mask pattern: the precisions, their
+    factors and Schur complements and the quadratic weights (``K N M (3 D^2 + D(D+1)/2 + D + 1)``
+    values).
+
+    Raises:
+        TypeError / ValueError: sizes or ``itemsize`` not integers >= 1, ``device`` not a
+            device.
+    """
+    K, N, M, D = _sizes(n_symbols, n_states, n_mix, dim)
+    itemsize = check_int(itemsize, "itemsize", low=1)
+    kind = check_device(device).type
+    block = SCORING_BLOCK_FRAMES.get(kind, SCORING_BLOCK_FRAMES_ACCELERATOR)
     features = D * (D + 1) // 2 + D + 1
-    return check_int(itemsize, "itemsize", low=1) * (features + K * N * M + 3 * K * N + 2 * D)
+    C = K * N * M
+    return itemsize * block * (features + C) + 8 * C * (3 * D * D + features)
 
 
 def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> int:
@@ -92,17 +126,22 @@ def em_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int) -> i
     return 8 * (features + 4 * N * M + 10 * N + D)
 
 
-def rows_per_chunk(bytes_per_row: int, max_memory, name: str = "max_memory") -> int:
-    """How many sequences of ``bytes_per_row`` fit in the budget.
+def rows_per_chunk(bytes_per_row: int, max_memory, name: str = "max_memory",
+                   fixed_bytes: int = 0) -> int:
+    """How many sequences of ``bytes_per_row`` fit in the budget beside ``fixed_bytes`` (the
+    working memory of a call that does not grow with the batch).
 
     Raises:
         ValueError: the budget is smaller than one sequence (the message gives both).
     """
     budget = parse_memory(max_memory, name)
-    rows = budget // max(1, int(bytes_per_row))
+    fixed = max(0, int(fixed_bytes))
+    rows = max(0, budget - fixed) // max(1, int(bytes_per_row))
     if rows < 1:
+        need = int(bytes_per_row) + fixed
+        part = f", of which {fixed} do not grow with the batch" if fixed else ""
         raise ValueError(f"{name} = {max_memory!r} ({budget} bytes) is smaller than the working "
-                         f"memory of one sequence ({int(bytes_per_row)} bytes); raise it")
+                         f"memory of one sequence ({need} bytes{part}); raise it")
     return int(rows)
 
 
@@ -176,7 +215,7 @@ def stream_log_likelihood(symbols, sequences: Iterable, max_memory=None,
         sequences: any iterable (a generator, a folder read lazily) of ``x [T_i, D]`` tensors
             or ``(x [T_i, D], mask [T_i, D])`` pairs.
         max_memory: budget of one chunk (see :func:`parse_memory`); the chunk grows until the
-            next sequence would not fit.
+            next sequence would not fit beside :func:`scoring_fixed_bytes`.
 
     Yields:
         ``[K]`` log-likelihoods, one per sequence, in the input's order (equal to
@@ -190,19 +229,21 @@ def stream_log_likelihood(symbols, sequences: Iterable, max_memory=None,
 
 
 def _stream(symbols, sequences, max_memory, missing, recognize):
-    budget = parse_memory(max_memory)
-    per_frame = scoring_bytes_per_frame(symbols.n_symbols, symbols.n_states, symbols.n_mix,
-                                        symbols.dim, symbols.means.element_size())
+    shape = (symbols.n_symbols, symbols.n_states, symbols.n_mix, symbols.dim)
+    itemsize = symbols.means.element_size()
     dtype, device = symbols.means.dtype, symbols.means.device
+    per_frame = scoring_bytes_per_frame(*shape, itemsize)
+    budget = parse_memory(max_memory) - scoring_fixed_bytes(*shape, itemsize, device)
     batch: list = []
     longest = start = 0
     for i, item in enumerate(sequences):
         x, mask = _item(item, i)
         need = per_frame * x.shape[0]
         if need > budget:
-            raise ValueError(f"max_memory = {max_memory!r} ({budget} bytes) is smaller than the "
-                             f"working memory of sequences[{i}] ({need} bytes, {x.shape[0]} "
-                             f"frames); raise it")
+            total = parse_memory(max_memory)
+            raise ValueError(f"max_memory = {max_memory!r} ({total} bytes) is smaller than the "
+                             f"working memory of sequences[{i}] ({need + total - budget} bytes, "
+                             f"{x.shape[0]} frames); raise it")
         new_longest = max(longest, x.shape[0])
         if batch and per_frame * new_longest * (len(batch) + 1) > budget:
             yield from _score_batch(symbols, batch, start, dtype, device, missing, recognize)

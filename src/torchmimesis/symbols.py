@@ -20,7 +20,8 @@ import torch
 from torch import Tensor, nn
 
 from .checks import check_choice, check_float_dtype, check_int
-from .chunking import parse_memory, rows_per_chunk, score_in_chunks, scoring_bytes_per_frame
+from .chunking import (parse_memory, rows_per_chunk, score_in_chunks, scoring_bytes_per_frame,
+                       scoring_fixed_bytes)
 from .convert import SPACES
 from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
@@ -326,9 +327,10 @@ class ProtoSymbols(nn.Module):
     def _chunk_rows(self, x, max_memory) -> int | None:
         """Sequences per chunk when ``x [B, T, D]`` exceeds ``max_memory``, else None."""
         batch = isinstance(x, Tensor) and x.dim() == 3
-        per_frame = scoring_bytes_per_frame(self.n_symbols, self.n_states, self.n_mix, self.dim,
-                                            self.means.element_size())
-        rows = rows_per_chunk(per_frame * (x.shape[1] if batch else 1), max_memory)
+        shape = (self.n_symbols, self.n_states, self.n_mix, self.dim)
+        itemsize = self.means.element_size()
+        rows = rows_per_chunk(scoring_bytes_per_frame(*shape, itemsize) * (x.shape[1] if batch else 1),
+                              max_memory, fixed_bytes=scoring_fixed_bytes(*shape, itemsize, self.means.device))
         return rows if batch and x.shape[0] > rows else None
 
     def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
