@@ -446,7 +446,112 @@ def test_band_kernels_reject_bad_log_A():
 
     with pytest.raises(TypeError, match="log_A must be a torch.Tensor"):
         band_offsets([[0.0]])
-    with pytest.raises(ValueError, match="log_A must have 3 dimensions"):
+    with pytest.raises(ValueError, match=r"log_A must have shape \[K, N, N\] \(3 dimensions\)"):
         band_weights(torch.zeros(3, 3), 0, 1)
-    with pytest.raises(TypeError, match="floating-point"):
+    with pytest.raises(TypeError, match="log_A must be a float32 or float64 tensor"):
         band_offsets(torch.zeros(1, 3, 3, dtype=torch.long))
+
+
+# ----------------------------------------------------------------------------- dense kernel, exact rerun
+def _mixed_batch(dtype):
+    """Two ergodic 3-state models whose only ways into state 2 from states 0 and 1 are exp(-750)
+    (model 0: every transition finite; model 1: 0 -> 2 impossible) and a padded batch in which
+    only some (model, sequence) pairs drive the max-shifted product below its bound (beyond the
+    exponent floor of float64 too): sequence 1 (both models) and sequence 2 (model 0 only) need
+    state 2 late after making it 1000 nats unlikely early; sequences 0 and 3, and sequence 2
+    under model 1, never do."""
+    g = torch.Generator().manual_seed(21)
+    A = torch.tensor([[0.9, 0.1, 0.0], [0.2, 0.8, 0.0], [0.3, 0.2, 0.5]], dtype=torch.float64)
+    log_A = A.log()[None].repeat(2, 1, 1)
+    log_A[0, 0, 2] = log_A[0, 1, 2] = log_A[1, 1, 2] = -750.0
+    log_pi = torch.tensor([[0.5, 0.3, 0.2]] * 2, dtype=torch.float64).log()
+    B, T = 4, 6
+    log_b = torch.randn(B, T, 2, 3, generator=g, dtype=torch.float64) * 0.5
+    for b, ks in ((1, [0, 1]), (2, [0])):
+        for k in ks:
+            log_b[b, :3, k, 2] = -1000.0
+            log_b[b, 3:, k, :2] = -2000.0
+    lengths = torch.tensor([6, 6, 5, 3])
+    for b in range(B):
+        log_b[b, int(lengths[b]):] = float("nan")
+    return log_b.to(dtype), log_pi.to(dtype), log_A.to(dtype), lengths
+
+
+def _reference_recursions(log_b, log_pi, log_A, lengths):
+    """log_alpha and log_beta ``[B, T, K, N]`` by the plain logsumexp recursion (float64, one
+    sequence and model at a time), -inf on padding."""
+    lb, lp, lA = log_b.double(), log_pi.double(), log_A.double()
+    B, T, K, N = lb.shape
+    la = torch.full((B, T, K, N), NINF, dtype=torch.float64)
+    lbeta = la.clone()
+    for b in range(B):
+        L = int(lengths[b])
+        for k in range(K):
+            a = lp[k] + lb[b, 0, k]
+            la[b, 0, k] = a
+            for t in range(1, L):
+                a = torch.logsumexp(a[:, None] + lA[k], 0) + lb[b, t, k]
+                la[b, t, k] = a
+            v = torch.zeros(N, dtype=torch.float64)
+            lbeta[b, L - 1, k] = v
+            for t in range(L - 2, -1, -1):
+                v = torch.logsumexp(lA[k] + (lb[b, t + 1, k] + v)[None, :], 1)
+                lbeta[b, t, k] = v
+    return la, lbeta
+
+
+@pytest.fixture
+def reruns(monkeypatch):
+    """The sets of (model, sequence) pairs each recursion reran with the exact kernel."""
+    seen = []
+    real = inference._exact_rows
+
+    def spy(flag, outs, run):
+        if flag is not None:
+            seen.append({tuple(p) for p in flag.nonzero().tolist()})
+        return real(flag, outs, run)
+
+    monkeypatch.setattr(inference, "_exact_rows", spy)
+    return seen
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+def test_dense_kernel_reruns_only_the_pairs_that_need_it(dtype, reruns):
+    log_b, log_pi, log_A, lengths = _mixed_batch(dtype)
+    op = inference._Trans(log_A)
+    assert op.mode == "dense" and op.checks
+    ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(log_b, log_pi, log_A, lengths)
+    la_ref, lbeta_ref = _reference_recursions(log_b, log_pi, log_A, lengths)
+    tol = dict(rtol=1e-10, atol=1e-9) if dtype == torch.float64 else dict(rtol=1e-5, atol=2e-3)
+    ptol = dict(rtol=1e-9, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-5)
+    assert torch.isfinite(ll_ref).all()
+
+    pairs = {(0, 1), (1, 1), (0, 2)}                   # (model, sequence): some, not all
+    la, ll = forward(log_b, log_pi, log_A, lengths)
+    assert reruns == [pairs]
+    torch.testing.assert_close(ll.double(), ll_ref, **tol)
+    ok = torch.isfinite(la_ref)
+    assert torch.equal(torch.isfinite(la), ok)
+    torch.testing.assert_close(la.double()[ok], la_ref[ok], **tol)
+    lbeta = backward(log_b, log_A, lengths)
+    assert reruns == [pairs] * 2
+    ok = torch.isfinite(lbeta_ref)
+    assert torch.equal(torch.isfinite(lbeta), ok)
+    torch.testing.assert_close(lbeta.double()[ok], lbeta_ref[ok], **tol)
+    torch.testing.assert_close(log_likelihood(log_b, log_pi, log_A, lengths).double(), ll_ref, **tol)
+    lg, xi, ll2 = posteriors(log_b, log_pi, log_A, lengths)
+    assert reruns == [pairs] * 5                       # scoring pass; forward and backward
+    torch.testing.assert_close(ll2.double(), ll_ref, **tol)
+    torch.testing.assert_close(lg.exp().double(), gamma_ref, **ptol)
+    torch.testing.assert_close(xi.double(), xi_ref, **ptol)
+    path, best = viterbi(log_b, log_pi, log_A, lengths)   # a max needs no rerun
+    assert len(reruns) == 5
+    torch.testing.assert_close(best.double(), best_ref, **tol)
+    assert torch.equal(path, path_ref)
+    # autograd through the rerun rows: d loglik / d log_b = gamma
+    x = log_b.clone().requires_grad_(True)
+    log_likelihood(x, log_pi, log_A, lengths).sum().backward()
+    torch.testing.assert_close(x.grad.double(), gamma_ref, **ptol)
+    x.grad = None
+    forward(x, log_pi, log_A, lengths)[1].sum().backward()
+    torch.testing.assert_close(x.grad.double(), gamma_ref, **ptol)

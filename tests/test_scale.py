@@ -265,7 +265,7 @@ class _CountSyncs:
         self.mode.__exit__(*exc)
 
 
-def _em_problem(T, topology, device):
+def _em_problem(T, topology, device, tiny=False):
     from torchmimesis.em import init_params, pad_by_symbol
 
     g = torch.Generator().manual_seed(0)
@@ -273,14 +273,18 @@ def _em_problem(T, topology, device):
             for _ in range(4)]
     syms = [0, 0, 1, 1]
     params = init_params(seqs, syms, 2, 4, 2, topology=topology, device=device)
+    if tiny:    # every way into the last state is 1e-300: the dense products underflow there
+        A = params[1].clone()
+        A[..., -1] = 1e-300
+        params = (params[0], A / A.sum(-1, keepdim=True)) + tuple(params[2:])
     return seqs, syms, params, pad_by_symbol(seqs, syms, 2)
 
 
-def _sync_counts(T, topology, device):
+def _sync_counts(T, topology, device, tiny=False):
     from torchmimesis.em import e_step, fit_em
     from torchmimesis.hmm import score
 
-    seqs, syms, params, (X, L) = _em_problem(T, topology, device)
+    seqs, syms, params, (X, L) = _em_problem(T, topology, device, tiny)
     x = torch.stack(seqs)
     with _CountSyncs() as a:
         e_step(X, L, *params)
@@ -302,14 +306,88 @@ def test_no_host_sync_per_frame_in_forward_and_e_step(device):
     assert long[0] <= 20 and long[1] <= 20          # a few per call: checks, band detection
 
 
-@pytest.mark.xfail(strict=True, reason="the dense (ergodic) transition kernel checks for "
-                   "underflow with bool(tensor.any()) at every frame")
-def test_no_host_sync_per_frame_with_the_dense_kernel():
-    assert _sync_counts(10, "ergodic", "cpu") == _sync_counts(40, "ergodic", "cpu")
+class _Reruns:
+    """Records the flags of the pairs the dense kernel's recursions rerun exactly (read after
+    the block, so the recording itself reads nothing back inside it)."""
+
+    def __enter__(self):
+        import torchmimesis.inference as inference
+
+        self.flags, self.module, self.real = [], inference, inference._exact_rows
+
+        def spy(flag, outs, run):
+            self.flags.append(flag)
+            return self.real(flag, outs, run)
+
+        inference._exact_rows = spy
+        return self
+
+    def __exit__(self, *exc):
+        self.module._exact_rows = self.real
+
+    def any(self):
+        return any(f is not None and bool(f.any()) for f in self.flags)
+
+
+@pytest.mark.parametrize("tiny", [False, True], ids=["plain", "underflowing"])
+def test_no_host_sync_per_frame_with_the_dense_kernel(device, tiny):
+    """The dense (ergodic) kernel neither: it marks the (model, sequence) pairs whose product
+    underflowed in a flag on the device, read once after the time loop (and the marked pairs
+    rerun exactly), so the count is the same at T = 10 and T = 40, reruns included."""
+    with _Reruns() as reruns:
+        short, long = _sync_counts(10, "ergodic", device, tiny), _sync_counts(40, "ergodic", device, tiny)
+    assert short == long, (short, long)
+    assert long[0] <= 24 and long[1] <= 24          # checks, kernel detection, the flag reads
+    assert reruns.any() == tiny                     # the underflowing model takes the rerun path
+
+
+def _dense_rerun_syncs(T, device):
+    """Host reads of the inference calls on a padded batch in which some (model, sequence) pairs
+    need the exact rerun: 3-state models whose ways into state 2 from states 0 and 1 are
+    exp(-750), and data that makes state 2 1000 nats unlikely early and needed late."""
+    from torchmimesis.inference import backward, forward, log_likelihood, posteriors, viterbi
+
+    A = torch.tensor([[0.9, 0.1, 0.0], [0.2, 0.8, 0.0], [0.3, 0.2, 0.5]], dtype=torch.float64)
+    log_A = A.log()[None].repeat(2, 1, 1)
+    log_A[0, 0, 2] = log_A[0, 1, 2] = log_A[1, 1, 2] = -750.0
+    log_pi = torch.tensor([[0.5, 0.3, 0.2]] * 2, dtype=torch.float64).log()
+    g = torch.Generator().manual_seed(0)
+    log_b = torch.randn(3, T, 2, 3, generator=g, dtype=torch.float64) * 0.5
+    h = T // 2
+    log_b[1, :h, :, 2] = -1000.0
+    log_b[1, h:, :, :2] = -2000.0
+    log_b[2, :h, 0, 2] = -1000.0
+    log_b[2, h:, 0, :2] = -2000.0
+    lengths = torch.tensor([T, T, T - 3], device=device)
+    log_b, log_pi, log_A = log_b.to(device), log_pi.to(device), log_A.to(device)
+    calls = [lambda: forward(log_b, log_pi, log_A, lengths),
+             lambda: backward(log_b, log_A, lengths),
+             lambda: posteriors(log_b, log_pi, log_A, lengths),
+             lambda: log_likelihood(log_b, log_pi, log_A, lengths),
+             lambda: log_likelihood(log_b.clone().requires_grad_(True), log_pi, log_A, lengths),
+             lambda: viterbi(log_b, log_pi, log_A, lengths)]
+    counts = []
+    for call in calls:
+        with _CountSyncs() as c:
+            out = call()
+        counts.append(c.n)
+    assert torch.isfinite(out[1]).all()
+    return counts
+
+
+def test_no_host_sync_per_frame_when_some_pairs_rerun_exactly(device):
+    """forward, backward, posteriors, log_likelihood (with and without autograd) and viterbi on a
+    batch where the dense kernel reruns some pairs: as many host reads at T = 40 as at T = 10."""
+    with _Reruns() as reruns:
+        short, long = _dense_rerun_syncs(10, device), _dense_rerun_syncs(40, device)
+    assert reruns.any()
+    assert short == long, (short, long)
+    assert max(long) <= 16, long                    # checks, kernel detection, the flag reads
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_synchronizations_do_not_grow_with_the_frames():
+@pytest.mark.parametrize("topology", ["left-to-right", "ergodic"])
+def test_cuda_synchronizations_do_not_grow_with_the_frames(topology):
     import warnings
 
     from torchmimesis.em import e_step
@@ -317,7 +395,7 @@ def test_cuda_synchronizations_do_not_grow_with_the_frames():
 
     counts = []
     for T in (10, 40):
-        seqs, syms, params, (X, L) = _em_problem(T, "left-to-right", "cuda")
+        seqs, syms, params, (X, L) = _em_problem(T, topology, "cuda")
         x = torch.stack(seqs)
         lengths = torch.full((4,), T, device="cuda")
         torch.cuda.synchronize()

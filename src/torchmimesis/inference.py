@@ -19,27 +19,26 @@ running shift, summed in float64), so float32 posteriors stay exact at T = 10,00
 absolute log-alpha values reach 1e5 and float32 resolves only ~0.01.
 
 Speed: the time loop is sequential, but each step is one batched op over ``B, K, N``, with one
-of two exact kernels picked from the finite pattern of ``log_A``:
+of two exact kernels (:mod:`torchmimesis.transitions`) picked from the finite pattern of ``log_A``:
   * banded (left-to-right models: ``log_A`` is -inf outside ``dmin <= j - i <= dmax`` with band
     width ``W <= N / 2``): a logsumexp over ``W`` shifted copies, O(K B N W) per step;
   * dense (ergodic models): the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) +
     max a``, one ``bmm`` per step. Where that product underflows for a reachable state (the likely
-    states cannot reach a state the data will need) the entry is recomputed with the exact
-    logsumexp, so the result always equals the logsumexp recursion.
+    states cannot reach a state the data will need) the step only marks the pair ``(k, b)`` in a
+    flag kept on the device; after the time loop the flag is read once and the marked pairs alone
+    are rerun with the exact logsumexp kernel, so the result always equals the logsumexp
+    recursion and the loop reads nothing back to the host (no GPU synchronisation per frame).
 The kernel can also be chosen explicitly (``kernel="band"`` / ``"dense"``; both are exact).
+Tensor-only kernels for exported modules live in :mod:`torchmimesis.transitions` and are
+importable from here too.
 
-Tensor-only kernels (for modules that are exported with ``torch.export`` or TorchScript, where
-no Python branch may depend on a tensor's values): :func:`band_offsets` / :func:`band_weights`
-(computed once, from the model), :func:`transition_band` and :func:`transition_dense` (one
-exact transition step each, the dense one a plain logsumexp over ``[K, B, N, N]``) and
-:func:`normalize_step` (the max-normalization that keeps carried forward variables O(1)).
 :func:`log_likelihood` is the scoring-only forward pass: it keeps one ``[K, B, N]`` row instead
-of the whole alpha tensor. Viterbi is the max-plus recursion on the same kernels. Expected
-transition counts need no time loop: each
+of the whole alpha tensor. Viterbi is the max-plus recursion on the same kernels (it needs no
+fallback: a max cannot underflow). Expected transition counts need no time loop: each
 ``exp(alpha_t(i) + log_A(i, j) + log_b_{t+1}(j) + beta_{t+1}(j) - loglik)`` is a probability,
 summed over time in chunks (banded) or as one ``bmm`` over time (dense, with an exact per-row
-fallback). Exponents that cannot matter are floored before ``exp``: float32 ``exp`` of
-arguments below about -87 (denormal results) is ~40x slower on CPU.
+fallback decided by one read-back per call). Exponents that cannot matter are floored before
+``exp``: float32 ``exp`` of arguments below about -87 (denormal results) is ~40x slower on CPU.
 """
 from __future__ import annotations
 
@@ -50,34 +49,27 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .checks import LengthsLike, check_lengths
+from .checks import LengthsLike, check_float_tensor, check_lengths
+from .transitions import (KERNELS, _check_kernel, _cut, _exp0, _lse, _shift, _Trans, band_offsets,
+                          band_weights, normalize_step, transition_band, transition_dense)
 
 __all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS",
            "band_offsets", "band_weights", "transition_band", "transition_dense", "normalize_step"]
 
 
 # ----------------------------------------------------------------------------- checks
-def _check_float(name: str, t, ndim: int) -> None:
-    if not isinstance(t, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
-    if t.dim() != ndim:
-        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
-
-
 def _check_model(log_b: Tensor, log_pi: Optional[Tensor], log_A: Tensor) -> Tuple[int, int, int, int]:
-    _check_float("log_b", log_b, 4)
+    check_float_tensor(log_b, "log_b", ndim=4, shape="[B, T, K, N]")
     B, T, K, N = log_b.shape
     if T < 1:
         raise ValueError(f"log_b must have at least one frame, got shape {tuple(log_b.shape)}")
-    _check_float("log_A", log_A, 3)
+    check_float_tensor(log_A, "log_A", ndim=3, shape="[K, N, N]")
     if tuple(log_A.shape) != (K, N, N):
         raise ValueError(f"log_A must have shape [K, N, N] = [{K}, {N}, {N}] to match log_b, "
                          f"got {tuple(log_A.shape)}")
     params = [("log_A", log_A)]
     if log_pi is not None:
-        _check_float("log_pi", log_pi, 2)
+        check_float_tensor(log_pi, "log_pi", ndim=2, shape="[K, N]")
         if tuple(log_pi.shape) != (K, N):
             raise ValueError(f"log_pi must have shape [K, N] = [{K}, {N}] to match log_b, "
                              f"got {tuple(log_pi.shape)}")
@@ -119,303 +111,97 @@ def _prepare(log_b: Tensor, lengths: LengthsLike):
     return lb, lengths, valid
 
 
-# ----------------------------------------------------------------------------- kernels
-def _safe_log(s: Tensor) -> Tensor:
-    """log(s) with log(0) = -inf and, under autograd, a zero (not NaN) gradient there."""
-    if not s.requires_grad:
-        return torch.log(s)
-    pos = s > 0
-    return torch.where(pos, torch.log(torch.where(pos, s, torch.ones_like(s))),
-                       torch.full_like(s, -math.inf))
-
-
-def _shift(a: Tensor, dim: int = -1) -> Tensor:
-    """Max of ``a`` over ``dim`` (kept, detached), 0 where the slice is all -inf."""
-    return a.detach().amax(dim, keepdim=True).nan_to_num(nan=0.0, neginf=0.0)
-
-
-def _cut(dtype: torch.dtype) -> float:
-    """Most negative exponent worth evaluating: below it ``exp`` is negligible next to 1 and
-    hits the very slow denormal/underflow path of the CPU (about 40x slower on a typical x86 CPU)."""
-    return 700.0 if dtype == torch.float64 else 80.0
-
-
-def _expc(z: Tensor) -> Tensor:
-    """``exp(max(z, -cut))``: exact to ``exp(-cut)`` absolute, never denormal."""
-    return torch.exp(z.clamp(min=-_cut(z.dtype)))
-
-
-def _exp0(z: Tensor) -> Tensor:
-    """``exp(z)`` with every ``z < -cut`` (and -inf) giving exactly 0, on the fast path."""
-    c = _cut(z.dtype)
-    return torch.exp(z.clamp(min=-c)).masked_fill(z < -c, 0.0)
-
-
-def _lse(x: Tensor, dim: int = -1) -> Tensor:
-    """logsumexp with -inf for all -inf slices and finite (zero) gradients there.
-
-    The max term contributes exactly 1 to the shifted sum, so flooring the other exponents at
-    ``-cut`` changes the result by less than the float epsilon.
-    """
-    m_raw = x.detach().amax(dim)
-    m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
-    out = torch.log(_expc(x - m.unsqueeze(dim)).sum(dim)) + m
-    return out.masked_fill(m_raw == -math.inf, -math.inf)
-
-
-KERNELS = ("band", "dense")
-
-
-def _check_kernel(kernel: Optional[str]) -> None:
-    if kernel is not None and kernel not in KERNELS:
-        raise ValueError(f"kernel must be None (automatic), 'band' or 'dense', got {kernel!r}")
-
-
-class _Trans:
-    """The transition step ``log_A`` as an operator on ``[K, B, N]`` log-vectors.
-
-    Two exact kernels:
-      * "band": log_A is -inf outside a band of diagonals ``dmin <= j - i <= dmax`` of width
-        ``W <= N / 2`` (left-to-right models with a maximum jump): each step is a logsumexp over
-        ``W`` shifted views, ``O(K B N W)`` work, exact at any dynamic range.
-      * "dense": the max-shifted matrix product ``log(exp(a - max a) @ exp(log_A)) + max a``
-        (one bmm), with an exact logsumexp recomputation of the step wherever the product
-        underflowed for a reachable state.
-    """
-
-    def __init__(self, log_A: Tensor, kernel: Optional[str] = None):
-        K, N, _ = log_A.shape
-        self.log_A = log_A
-        self.N = N
-        fin = torch.isfinite(log_A).any(0)  # [N, N]
-        ii, jj = fin.nonzero(as_tuple=True)
-        offs = sorted(set((jj - ii).tolist())) or [0]
-        width = max(max(offs), 0) - min(min(offs), 0) + 1
-        mode = kernel or ("band" if width * 2 <= N else "dense")
-        self.mode = mode
-        dev = log_A.device
-        ninf = torch.full((), -math.inf, dtype=log_A.dtype, device=dev)
-        if mode == "band":
-            # offsets d = j - i in [dmin, dmax] (0 included); W = band width
-            self.dmin, self.dmax = min(min(offs), 0), max(max(offs), 0)
-            W = self.W = self.dmax - self.dmin + 1
-            q = torch.arange(W, device=dev)
-            ar = torch.arange(N, device=dev)
-            # forward window q of destination j holds source i = j - dmax + q
-            i_f = ar[:, None] - self.dmax + q[None, :]
-            ok_f = (i_f >= 0) & (i_f < N)
-            self.Dfw = torch.where(ok_f, log_A[:, i_f.clamp(0, N - 1), ar[:, None].expand(N, W)], ninf)
-            # backward window q of source i holds destination j = i + dmin + q
-            j_b = ar[:, None] + self.dmin + q[None, :]
-            ok_b = (j_b >= 0) & (j_b < N)
-            self.Dbw = torch.where(ok_b, log_A[:, ar[:, None].expand(N, W), j_b.clamp(0, N - 1)], ninf)
-            self.Dfw = self.Dfw.permute(2, 0, 1).unsqueeze(2).contiguous()  # [W, K, 1, N]
-            self.Dbw = self.Dbw.permute(2, 0, 1).unsqueeze(2).contiguous()
-            self.i_f = i_f.clamp(0, N - 1)  # [N, W] source of each (j, q)
-            self.j_b = j_b.clamp(0, N - 1)  # [N, W] destination of each (i, q)
-        else:
-            self.A = torch.exp(log_A)
-            self.reach = torch.isfinite(log_A).to(log_A.dtype)
-
-    # -- band helpers: W slabs [..., N] (a loop over the band, each slab a contiguous op)
-    def _slabs_fw(self, a: Tensor):
-        """Slab q: ``a[..., j - dmax + q] + log_A[j - dmax + q, j]`` (-inf outside)."""
-        ap = F.pad(a, (self.dmax, -self.dmin), value=-math.inf)
-        N = self.N
-        return [ap[..., q:q + N] + self.Dfw[q] for q in range(self.W)]
-
-    def _slabs_bw(self, v: Tensor):
-        """Slab q: ``log_A[i, i + dmin + q] + v[..., i + dmin + q]`` (-inf outside)."""
-        vp = F.pad(v, (-self.dmin, self.dmax), value=-math.inf)
-        N = self.N
-        return [vp[..., q:q + N] + self.Dbw[q] for q in range(self.W)]
-
-    @staticmethod
-    def _lse_slabs(ys) -> Tensor:
-        m_raw = ys[0].detach()
-        for y in ys[1:]:
-            m_raw = torch.maximum(m_raw, y.detach())
-        m = m_raw.nan_to_num(nan=0.0, neginf=0.0)
-        s = _expc(ys[0] - m)
-        for y in ys[1:]:
-            s = s + _expc(y - m)
-        return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
-
-    # -- operators
-    def fw(self, a: Tensor) -> Tensor:
-        """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` -> ``[K, B, N]``."""
-        if self.mode == "band":
-            return self._lse_slabs(self._slabs_fw(a))
-        return self._dense(a, transpose=False)
-
-    def bw(self, v: Tensor) -> Tensor:
-        """``logsumexp_j(log_A[k, i, j] + v[k, b, j])`` -> ``[K, B, N]``."""
-        if self.mode == "band":
-            return self._lse_slabs(self._slabs_bw(v))
-        return self._dense(v, transpose=True)
-
-    def vit(self, delta: Tensor) -> Tuple[Tensor, Tensor]:
-        """``max_i(delta_i + log_A[i, j])`` and the argmax ``i`` (lowest index on ties)."""
-        if self.mode == "band":
-            ys = self._slabs_fw(delta)  # q ascending = source ascending
-            best = ys[0]
-            q = torch.zeros(best.shape, dtype=torch.long, device=delta.device)
-            for k, y in enumerate(ys[1:], 1):
-                better = y > best
-                best = torch.where(better, y, best)
-                q = torch.where(better, torch.full_like(q, k), q)
-            src = torch.arange(self.N, device=delta.device) - self.dmax + q
-            return best, src
-        scores = delta.unsqueeze(-1) + self.log_A.unsqueeze(1)  # [K, B, N(from), N(to)]
-        return scores.max(dim=-2)
-
-    def xi_terms(self, a: Tensor, v: Tensor) -> Tensor:
-        """``exp(a_i + log_A_ij + v_j)`` summed over the leading (time) axis of ``a, v [c, K, B, N]``,
-        returned as ``[K, B, N, N]``."""
-        if self.mode == "band":
-            e = torch.stack([_exp0(a + y).sum(0) for y in self._slabs_bw(v)], -1)  # [K, B, N, W]
-            K, B, N, W = e.shape
-            out = torch.zeros((K, B, N, N), dtype=e.dtype, device=e.device)
-            return out.scatter_add(-1, self.j_b.expand(K, B, N, W), e)
-        lx = a.unsqueeze(-1) + self.log_A[None, :, None] + v.unsqueeze(-2)  # [c, K, B, N, N]
-        return _exp0(lx).sum(0)
-
-    def xi_chunk_cost(self) -> int:
-        return self.W if self.mode == "band" else self.N
-
-    def _dense(self, a: Tensor, transpose: bool) -> Tensor:
-        M = self.A.transpose(1, 2) if transpose else self.A
-        m = _shift(a)
-        # exponents floored at -cut (fast path): each adds at most exp(-cut) * A_ij to a sum
-        s = torch.bmm(_expc(a - m), M)
-        out = _safe_log(s) + m
-        # below thresh the floor (or true underflow) may matter: redo those entries exactly
-        thresh = self.N * math.exp(-_cut(s.dtype)) / torch.finfo(s.dtype).eps
-        low = s.detach() < thresh
-        if bool(low.any()):
-            # reachable: some finite a_i with a finite transition (a 0/1 matmul)
-            reach = self.reach.transpose(1, 2) if transpose else self.reach
-            reachable = torch.bmm(torch.isfinite(a.detach()).to(s.dtype), reach) > 0
-            out = out.masked_fill(low & ~reachable, -math.inf)
-            redo = low & reachable
-            if bool(redo.any()):
-                lm = self.log_A.transpose(1, 2) if transpose else self.log_A
-                exact = _lse(a.unsqueeze(-1) + lm.unsqueeze(1), dim=-2)  # [K, B, N]
-                out = torch.where(redo, exact, out)
-        return out
-
-
-# ----------------------------------------------------------------------------- tensor-only kernels
-def band_offsets(log_A: Tensor) -> Optional[Tuple[int, int]]:
-    """``(dmin, dmax)``: the diagonals ``dmin <= j - i <= dmax`` (0 included) that hold every
-    finite entry of ``log_A [K, N, N]``, when that band is at most ``N / 2`` wide; else ``None``
-    (the dense kernel is the faster one)."""
-    _check_float("log_A", log_A, 3)
-    N = log_A.shape[-1]
-    ii, jj = torch.isfinite(log_A).any(0).nonzero(as_tuple=True)
-    offs = (jj - ii).tolist() or [0]
-    dmin, dmax = min(min(offs), 0), max(max(offs), 0)
-    return (dmin, dmax) if (dmax - dmin + 1) * 2 <= N else None
-
-
-def band_weights(log_A: Tensor, dmin: int, dmax: int) -> Tensor:
-    """``[W, K, 1, N]`` with slab ``q`` holding ``log_A[k, j - dmax + q, j]`` (-inf outside the
-    matrix), ``W = dmax - dmin + 1``: the operand of :func:`transition_band`."""
-    _check_float("log_A", log_A, 3)
-    N = log_A.shape[-1]
-    W = dmax - dmin + 1
-    ar = torch.arange(N, device=log_A.device)
-    i_f = ar[:, None] - dmax + torch.arange(W, device=log_A.device)[None, :]  # [N(j), W]
-    ok = (i_f >= 0) & (i_f < N)
-    ninf = torch.full((), -math.inf, dtype=log_A.dtype, device=log_A.device)
-    D = torch.where(ok, log_A[:, i_f.clamp(0, N - 1), ar[:, None].expand(N, W)], ninf)  # [K, N, W]
-    return D.permute(2, 0, 1).unsqueeze(2).contiguous()
-
-
-def transition_band(a: Tensor, band: Tensor, dmin: int, dmax: int) -> Tensor:
-    """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` for a banded ``log_A`` given as
-    ``band = band_weights(log_A, dmin, dmax) [W, K, 1, N]``; ``a [K, B, N] -> [K, B, N]``.
-    Exact, tensor-only (the band is a static property of the model)."""
-    N = a.shape[-1]
-    ap = F.pad(a, (dmax, -dmin), value=-math.inf)
-    y = ap[..., 0:N] + band[0]
-    m_raw = y
-    ys = [y]
-    for q in range(1, dmax - dmin + 1):
-        y = ap[..., q:q + N] + band[q]
-        ys.append(y)
-        m_raw = torch.maximum(m_raw, y)
-    m = torch.where(m_raw == -math.inf, torch.zeros_like(m_raw), m_raw).detach()
-    c = _cut(a.dtype)
-    s = torch.exp((ys[0] - m).clamp(min=-c))
-    for y in ys[1:]:
-        s = s + torch.exp((y - m).clamp(min=-c))
-    return (torch.log(s) + m).masked_fill(m_raw == -math.inf, -math.inf)
-
-
-def transition_dense(a: Tensor, log_A: Tensor) -> Tensor:
-    """``logsumexp_i(a[k, b, i] + log_A[k, i, j])``: ``a [K, B, N]``, ``log_A [K, N, N]`` ->
-    ``[K, B, N]``; exact at any dynamic range, tensor-only (``O(K B N^2)`` memory)."""
-    return _lse(a.unsqueeze(-1) + log_A.unsqueeze(1), dim=-2)
-
-
-def normalize_step(a: Tensor) -> Tuple[Tensor, Tensor]:
-    """``(a - m, m)`` with ``m [K, B]`` the max of ``a [K, B, N]`` over states (0 where every
-    state is -inf): the carried forward variable stays O(1) and ``m`` is added to the running
-    log-normalizer."""
-    m = _shift(a)
-    return a - m, m.squeeze(-1)
-
-
 # ----------------------------------------------------------------------------- recursions
 def _acc_dtype(dtype):
     return torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
 
 
-def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor, op: Optional[_Trans] = None):
+def _last(lengths: Tensor) -> Tensor:
+    """Each row's last frame: ``[1, B]`` from ``lengths [B]``, or ``[K, B]`` from per-model
+    lengths ``[K, B]`` (the exact rerun of some rows, one model per row)."""
+    return lengths - 1 if lengths.dim() == 2 else (lengths - 1)[None, :]
+
+
+def _mark(flag: Optional[Tensor], need: Optional[Tensor], keep: Optional[Tensor]) -> Optional[Tensor]:
+    """``flag | (need & keep)``: the rows ``(k, b)`` ``[K, B]`` with a possibly inexact step on
+    a frame that counts, accumulated on the device (nothing is read back here)."""
+    if need is None:
+        return flag
+    if keep is not None:
+        need = need & keep
+    return need if flag is None else flag | need
+
+
+def _exact_rows(flag: Optional[Tensor], outs: Tuple[Tensor, ...], run) -> Tuple[Tensor, ...]:
+    """``outs`` (each ``[T, K, B, ...]``) with the rows ``(k, b)`` flagged in ``flag [K, B]``
+    replaced by ``run(kk, bb)``: the same tensors for those rows alone, rerun with the exact
+    kernel and laid out as ``R`` models of one sequence each (``[T, R, 1, ...]``).
+
+    A row never flagged had only exact steps, so after the rerun every row equals the exact
+    recursion. The one read-back of ``flag`` here replaces one per frame."""
+    if flag is None or not bool(flag.any()):
+        return outs
+    kk, bb = flag.nonzero(as_tuple=True)
+    return tuple(o.movedim(0, 2).index_put((kk, bb), n.movedim(0, 2)[:, 0]).movedim(2, 0)
+                 for o, n in zip(outs, run(kk, bb)))
+
+
+def _forward_hat(lb: Tensor, log_pi: Tensor, log_A: Tensor, op: Optional[_Trans] = None,
+                 lengths: Optional[Tensor] = None):
     """Max-normalized forward pass on ``lb [T, K, B, N]``.
 
     Returns ``alpha_hat [T, K, B, N]`` (each row's max is 0, or all -inf) and the per-step
     shifts ``m [T, K, B]`` so that ``log_alpha_t = alpha_hat_t + sum_{s <= t} m_s``. Keeping
     alpha_hat O(1) is what keeps float32 posteriors exact at T = 10,000 (absolute log-alpha
-    values reach 1e5 there, where float32 resolves only ~0.01).
+    values reach 1e5 there, where float32 resolves only ~0.01). ``lengths [B]`` (optional)
+    only spares the exact rerun of rows whose inexact steps all lie on padding.
     """
     op = op or _Trans(log_A)
+    T = lb.shape[0]
+    live = None
+    if op.checks and lengths is not None:
+        live = torch.arange(T, device=lb.device)[:, None, None] <= _last(lengths)[None]  # [T, 1, B]
     a = log_pi.unsqueeze(1) + lb[0]
     m = _shift(a)
     a = a - m
-    hats, shifts = [a], [m.squeeze(-1)]
-    for t in range(1, lb.shape[0]):
-        a = op.fw(a) + lb[t]
+    hats, shifts, flag = [a], [m.squeeze(-1)], None
+    for t in range(1, T):
+        y, need = op.fw(a)
+        flag = _mark(flag, need, None if live is None else live[t])
+        a = y + lb[t]
         m = _shift(a)
         a = a - m
         hats.append(a)
         shifts.append(m.squeeze(-1))
-    return torch.stack(hats, 0), torch.stack(shifts, 0)
+    return _exact_rows(flag, (torch.stack(hats, 0), torch.stack(shifts, 0)), lambda kk, bb: _forward_hat(
+        lb[:, kk, bb].unsqueeze(2), log_pi[kk], log_A[kk], op.exact(kk)))
 
 
 def _backward_hat(lb: Tensor, log_A: Tensor, lengths: Tensor, op: Optional[_Trans] = None):
     """Max-normalized backward pass: ``log_beta_t = beta_hat_t + sum_{s >= t} S_s``.
 
     Returns ``beta_hat [T, K, B, N]`` (0 at and after each sequence's last frame) and ``S [T, K, B]``
-    (0 at and after the last frame).
+    (0 at and after the last frame). ``lengths``: ``[B]``, or ``[K, B]`` per model and row.
     """
     T, K, B, N = lb.shape
     op = op or _Trans(log_A)
     zero = torch.zeros((), dtype=lb.dtype, device=lb.device)
-    at_end = (torch.arange(T, device=lb.device)[:, None] >= (lengths - 1)[None, :])  # [T, B]
+    at_end = torch.arange(T, device=lb.device)[:, None, None] >= _last(lengths)[None]  # [T, 1|K, B]
+    inside = ~at_end if op.checks else None
     bt = torch.zeros((K, B, N), dtype=lb.dtype, device=lb.device)
-    hats, shifts = [bt], [torch.zeros((K, B), dtype=lb.dtype, device=lb.device)]
+    hats, shifts, flag = [bt], [torch.zeros((K, B), dtype=lb.dtype, device=lb.device)], None
     for t in range(T - 2, -1, -1):
-        raw = op.bw(lb[t + 1] + bt)
+        raw, need = op.bw(lb[t + 1] + bt)
+        flag = _mark(flag, need, None if inside is None else inside[t])
         S = _shift(raw)
-        end = at_end[t][None, :, None]
+        end = at_end[t][..., None]
         bt = torch.where(end, zero, raw - S)
         hats.append(bt)
         shifts.append(torch.where(end, zero, S).squeeze(-1))
     hats.reverse()
     shifts.reverse()
-    return torch.stack(hats, 0), torch.stack(shifts, 0)
+    return _exact_rows(flag, (torch.stack(hats, 0), torch.stack(shifts, 0)), lambda kk, bb: _backward_hat(
+        lb[:, kk, bb].unsqueeze(2), log_A[kk], lengths[bb][:, None], op.exact(kk)))
 
 
 def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
@@ -431,25 +217,31 @@ def _cumsum(x: Tensor, dim: int, reverse: bool = False) -> Tensor:
 def _forward_loglik(lb: Tensor, log_pi: Tensor, log_A: Tensor, lengths: Tensor,
                     op: _Trans) -> Tensor:
     """Scoring-only forward pass on ``lb [T, K, B, N]``: keeps one ``[K, B, N]`` row, reads each
-    sequence's loglik at its last frame. Returns ``[B, K]``. Differentiable (the general path)."""
+    sequence's loglik at its last frame (``lengths [B]``, or ``[K, B]`` per model and row).
+    Returns ``[K, B]``. Differentiable (the general path)."""
     T = lb.shape[0]
-    last = (lengths - 1)[None, :]  # [1, B]
-    ends = set((lengths - 1).tolist())  # frames where some sequence ends
+    last = _last(lengths)  # [1|K, B]
+    ends = set(last.flatten().tolist())  # frames where some sequence ends
+    live = torch.arange(T, device=lb.device)[:, None, None] <= last[None] if op.checks else None
     a = log_pi.unsqueeze(1) + lb[0]
     m = _shift(a)
     a = a - m
     C = m.squeeze(-1).to(_acc_dtype(a.dtype))  # [K, B] running sum of shifts
     ll = torch.zeros(C.shape, dtype=a.dtype, device=a.device)
+    flag = None
     if 0 in ends:
         ll = torch.where(last == 0, _lse(a) + C.to(a.dtype), ll)
     for t in range(1, T):
-        a = op.fw(a) + lb[t]
+        y, need = op.fw(a)
+        flag = _mark(flag, need, None if live is None else live[t])
+        a = y + lb[t]
         m = _shift(a)
         a = a - m
         C = C + m.squeeze(-1)
         if t in ends:
             ll = torch.where(last == t, _lse(a) + C.to(a.dtype), ll)
-    return ll.transpose(0, 1)
+    return _exact_rows(flag, (ll[None],), lambda kk, bb: (_forward_loglik(
+        lb[:, kk, bb].unsqueeze(2), log_pi[kk], log_A[kk], lengths[bb][:, None], op.exact(kk))[None],))[0][0]
 
 
 def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Tensor:
@@ -510,7 +302,7 @@ def _loglik(log_b: Tensor, log_pi: Tensor, log_A: Tensor, lengths: LengthsLike,
         lengths, _, _ = _check_values(log_b, lengths)
         return _band_loglik(log_b.transpose(0, 1), log_pi, op, lengths)
     lb, lengths, _ = _prepare(log_b, lengths)
-    return _forward_loglik(lb, log_pi, log_A, lengths, op).to(log_b.dtype)
+    return _forward_loglik(lb, log_pi, log_A, lengths, op).transpose(0, 1).to(log_b.dtype)
 
 
 def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
@@ -544,7 +336,7 @@ def forward(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         return None, _loglik(log_b, log_pi, log_A, lengths, kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
     op = _Trans(log_A, kernel)
-    hat, m = _forward_hat(lb, log_pi, log_A, op)
+    hat, m = _forward_hat(lb, log_pi, log_A, op, lengths)
     C = _cumsum(m, 0)  # [T, K, B]
     ar = torch.arange(B, device=log_b.device)
     last = lengths - 1
@@ -629,7 +421,7 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     lb, lengths, valid = _prepare(log_b, lengths)
     dtype, device = log_b.dtype, log_b.device
     op = _Trans(log_A, kernel)
-    ahat, m = _forward_hat(lb, log_pi, log_A, op)
+    ahat, m = _forward_hat(lb, log_pi, log_A, op, lengths)
     bhat, S = _backward_hat(lb, log_A, lengths, op)
     ar = torch.arange(B, device=device)
     last = lengths - 1
@@ -657,7 +449,7 @@ def posteriors(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
         if op.mode == "dense":
             acc = _xi_dense(a, v, log_A, op.A, chunk_elems)
         else:
-            per_t = B * K * N * op.xi_chunk_cost()
+            per_t = B * K * N * op.W
             step = max(1, int(chunk_elems // max(per_t, 1)))
             acc = torch.zeros((K, B, N, N), dtype=dtype, device=device)
             for s in range(0, T - 1, step):
