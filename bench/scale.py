@@ -1,7 +1,7 @@
 """Benchmark: EM and scoring at scale (one table).
 
     python bench/scale.py --data path/to/mdb          # full run (several minutes)
-    python bench/scale.py --data path/to/mdb --quick  # a short run: fewer iterations, 10,000 scored
+    python bench/scale.py --data path/to/mdb --quick  # a short run (a few minutes): 3 iterations, 10,000 scored
     python bench/scale.py                             # the synthetic nine motions instead of mdb
 
 Rows, each measured in a fresh process (so its peak RSS is its own):
@@ -9,7 +9,9 @@ Rows, each measured in a fresh process (so its peak RSS is its own):
 - EM time per iteration at 1x, 4x and 16x the training set (the set replicated, every copy
   perturbed by Gaussian noise of 1e-3 of each joint's spread), 1 thread, the E-step chunked
   within ``--em-memory`` (default 256MB); the slope of time against frames (least squares
-  through the three points, with the 16x/1x ratio) and the peak RSS of each.
+  through the three points, with the 16x/1x ratio) and the peak RSS of each. An iteration is
+  an E-step, the all-reduce (distributed) and an M-step, timed between the ends of the first
+  and the last M-step (5 iterations, 3 with ``--quick``): the initialization is not counted.
 - 4x on this machine: 2 processes x 1 thread (torch.distributed, gloo) against 1 process x 2
   threads, and the measured all-reduce of the statistics (bytes per iteration, seconds).
 - The extrapolation model: per-iteration time on R ranks = compute / R + all-reduce(bytes), with
@@ -18,7 +20,9 @@ Rows, each measured in a fresh process (so its peak RSS is its own):
 - Scoring 100,000 sequences x 60 frames in image space (9 symbols x 20 states x 3 mixtures,
   D = 32 = 16 markers x 2, float32, about 20 % of the markers hidden per frame from 32 distinct
   masks) with the default memory budget, beside the 900-sequence batch (timed before and after
-  the large run, the mean): sequences per second of each and the peak RSS of the large run.
+  the large run, the mean): sequences per second of each, in wall-clock and in CPU time
+  (one thread, so CPU time is what the work cost, whatever else the machine runs), the chunks
+  and the peak RSS of the large run. Generating the input is not timed.
 
 The machine may be shared with other jobs: figures from a busy machine are marked so by the
 reader, not corrected here.
@@ -76,13 +80,17 @@ def em_worker(cfg) -> dict:
     seqs = [s for n in names for s in ds[n]]
     syms = [k for k, n in enumerate(names) for _ in ds[n]]
     params = init_params(seqs, syms, len(names), 20, 3, max_jump=2, reg_covar=1e-2)
-    n = cfg["iters"]
-    t0 = time.perf_counter()
-    fit_em(seqs, syms, params, n_iter=n - 1, tol=float("-inf"), reg_covar=1e-2, progress=False,
-           max_memory=cfg["em_memory"])
-    dt = (time.perf_counter() - t0) / n              # n E-steps, n - 1 M-steps
-    return {"seconds_per_iteration": dt, "frames": sum(s.shape[0] for s in seqs),
+    stamps = []
+    fit_em(seqs, syms, params, n_iter=cfg["iters"], tol=float("-inf"), reg_covar=1e-2,
+           progress=False, max_memory=cfg["em_memory"], callback=lambda _: stamps.append(time.perf_counter()))
+    return {"seconds_per_iteration": per_iteration(stamps), "frames": sum(s.shape[0] for s in seqs),
             "sequences": len(seqs), "peak_rss_mb": peak_rss_mb()}
+
+
+def per_iteration(stamps) -> float:
+    """Seconds of one EM iteration (E-step, all-reduce, M-step) from the times of the M-steps'
+    ends: the initialization and the first E-step are not counted."""
+    return (stamps[-1] - stamps[0]) / (len(stamps) - 1)
 
 
 def _dist_rank(rank, world, store, cfg, out):
@@ -95,13 +103,11 @@ def _dist_rank(rank, world, store, cfg, out):
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
     ds = shard_dataset(training_set(cfg["data"], cfg["scale"]), rank, world)
-    n = cfg["iters"]
-    dist.barrier()
-    t0 = time.perf_counter()
-    sym = ProtoSymbols.fit(ds, n_states=20, n_mix=3, max_jump=2, reg_covar=1e-2, n_iter=n - 1,
-                           tol=float("-inf"), progress=False, max_memory=cfg["em_memory"])
-    dist.barrier()
-    dt = (time.perf_counter() - t0) / n
+    stamps = []
+    sym = ProtoSymbols.fit(ds, n_states=20, n_mix=3, max_jump=2, reg_covar=1e-2,
+                           n_iter=cfg["iters"], tol=float("-inf"), progress=False,
+                           max_memory=cfg["em_memory"], callback=lambda _: stamps.append(time.perf_counter()))
+    dt = per_iteration(stamps)
     K, N, M, D = sym.means.shape
     buf = torch.zeros(stats_numel(K, N, M, D) + world, dtype=torch.float64)
     for _ in range(3):
@@ -160,19 +166,21 @@ def score_worker(cfg) -> dict:
         mask[i:j] = masks[torch.randint(0, 32, (j - i, T), generator=g)]
     small = 900
     sym.log_likelihood(x[:small], mask[:small])                             # warm-up
-    t0 = time.perf_counter()
-    sym.log_likelihood(x[:small], mask[:small])
-    t_small = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = sym.log_likelihood(x, mask, max_memory=cfg["score_memory"])
-    t_big = time.perf_counter() - t0
+
+    def timed(n, **kw):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = sym.log_likelihood(x[:n], mask[:n], **kw)
+        return out, time.perf_counter() - w0, time.process_time() - c0
+
+    _, w_a, c_a = timed(small)
+    out, w_big, c_big = timed(B, max_memory=cfg["score_memory"])
     assert out.shape == (B, K) and bool(torch.isfinite(out).all())
-    t0 = time.perf_counter()                     # again after it: a shared machine's load drifts
-    sym.log_likelihood(x[:small], mask[:small])
-    t_small = 0.5 * (t_small + time.perf_counter() - t0)
-    return {"n": B, "seq_per_s_900": small / t_small, "seq_per_s_big": B / t_big,
-            "seconds_big": t_big, "peak_rss_mb": peak_rss_mb(),
-            "input_mb": (x.numel() * 4 + mask.numel()) / 2 ** 20}
+    _, w_b, c_b = timed(small)                   # again after it: a shared machine's load drifts
+    rows = sym._chunk_rows(x, cfg["score_memory"]) or B
+    return {"n": B, "seq_per_s_900": 2 * small / (w_a + w_b), "seq_per_s_big": B / w_big,
+            "cpu_seq_per_s_900": 2 * small / (c_a + c_b), "cpu_seq_per_s_big": B / c_big,
+            "seconds_big": w_big, "peak_rss_mb": peak_rss_mb(), "rows_per_chunk": rows,
+            "chunks": -(-B // rows), "input_mb": (x.numel() * 4 + mask.numel()) / 2 ** 20}
 
 
 WORKERS = {"em": em_worker, "dist": dist_worker, "score": score_worker}
@@ -201,14 +209,15 @@ def main(argv=None) -> int:
     if a.worker:
         print(json.dumps(WORKERS[a.worker](json.loads(a.cfg))))
         return 0
-    iters = 2 if a.quick else 4
+    iters = 3 if a.quick else 5
     base = {"data": a.data, "iters": iters, "em_memory": a.em_memory, "threads": 1}
     rows = []
     em = {}
     for s in (1, 4, 16):
         em[s] = run_worker("em", {**base, "scale": s})
         rows.append((f"EM {s}x, 1 process x 1 thread", f"{em[s]['seconds_per_iteration']:.3f} s/iter",
-                     f"{em[s]['frames']} frames, {em[s]['sequences']} seqs", f"{em[s]['peak_rss_mb']:.0f} MB"))
+                     f"{em[s]['frames']} frames, {em[s]['sequences']} seqs"
+                     + ("; target: peak RSS < 2048 MB" if s == 16 else ""), f"{em[s]['peak_rss_mb']:.0f} MB"))
     xs = [em[s]["frames"] for s in (1, 4, 16)]
     ys = [em[s]["seconds_per_iteration"] for s in (1, 4, 16)]
     mx, my = sum(xs) / 3, sum(ys) / 3
@@ -221,20 +230,28 @@ def main(argv=None) -> int:
                  f"{two_threads['peak_rss_mb']:.0f} MB"))
     ratio = two_procs["seconds_per_iteration"] / two_threads["seconds_per_iteration"]
     rows.append(("EM 4x, 2 processes x 1 thread", f"{two_procs['seconds_per_iteration']:.3f} s/iter",
-                 f"{ratio:.2f}x the 2-thread time (target <= 1.3)", f"{two_procs['peak_rss_mb']:.0f} MB (rank 0)"))
+                 f"{ratio:.2f}x the 1 process x 2 threads time (target <= 1.3); "
+                 f"{two_procs['seconds_per_iteration'] / em[4]['seconds_per_iteration']:.2f}x 1 x 1",
+                 f"{two_procs['peak_rss_mb']:.0f} MB (rank 0)"))
     rows.append(("all-reduce of the statistics", f"{two_procs['allreduce_seconds'] * 1e3:.2f} ms",
                  f"{two_procs['allreduce_bytes']} bytes per iteration, any data size", ""))
     compute = em[4]["seconds_per_iteration"]
     for R in (1, 2, 4, 8):
         t = compute / R + (two_procs["allreduce_seconds"] if R > 1 else 0.0)
         rows.append((f"model, {R} rank(s), 4x", f"{t:.3f} s/iter",
-                     f"= {compute:.3f} / {R} + all-reduce; speed-up {compute / t:.2f}", ""))
+                     f"time = compute / R + all-reduce(bytes) = {compute:.3f} / {R}"
+                     + (f" + {two_procs['allreduce_seconds'] * 1e3:.2f} ms" if R > 1 else "")
+                     + f"; speed-up {compute / t:.2f}", ""))
     n = 10_000 if a.quick else 100_000
     sc = run_worker("score", {"n": n, "threads": 1, "score_memory": a.score_memory})
-    rows.append(("scoring 900 x 60, image space", f"{sc['seq_per_s_900']:.0f} seq/s", "float32, masks", ""))
+    rows.append(("scoring 900 x 60, image space", f"{sc['seq_per_s_900']:.0f} seq/s",
+                 f"float32, masks; {sc['cpu_seq_per_s_900']:.0f} seq/s of CPU time", ""))
     rows.append((f"scoring {n} x 60, image space", f"{sc['seq_per_s_big']:.0f} seq/s",
-                 f"{sc['seq_per_s_big'] / sc['seq_per_s_900'] * 100:.0f} % of the 900 batch; input "
-                 f"{sc['input_mb']:.0f} MB; {sc['seconds_big']:.1f} s", f"{sc['peak_rss_mb']:.0f} MB"))
+                 f"{sc['seq_per_s_big'] / sc['seq_per_s_900'] * 100:.0f} % of the 900 batch (target >= 90); "
+                 f"CPU time: {sc['cpu_seq_per_s_big']:.0f} seq/s, "
+                 f"{sc['cpu_seq_per_s_big'] / sc['cpu_seq_per_s_900'] * 100:.0f} %; {sc['chunks']} chunks of "
+                 f"{sc['rows_per_chunk']}; input {sc['input_mb']:.0f} MB; {sc['seconds_big']:.1f} s",
+                 f"{sc['peak_rss_mb']:.0f} MB (target < 2048)"))
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     head = ("row", "time", "notes", "peak RSS")
     w = [max(wi, len(h)) for wi, h in zip(w, head)]
