@@ -555,3 +555,40 @@ def test_dense_kernel_reruns_only_the_pairs_that_need_it(dtype, reruns):
     x.grad = None
     forward(x, log_pi, log_A, lengths)[1].sum().backward()
     torch.testing.assert_close(x.grad.double(), gamma_ref, **ptol)
+
+
+@settings(max_examples=20, deadline=None)
+@given(B=st.integers(1, 3), T=st.integers(2, 5), K=st.integers(1, 2), N=st.integers(2, 3),
+       seed=st.integers(0, 10_000), f32=st.booleans())
+def test_dense_kernel_with_underflowing_products_against_brute_force(B, T, K, N, seed, f32):
+    """Random ergodic models with some transitions exp(-750) or impossible, and emissions that
+    put some states 1000 nats down at random frames (padded, NaN on padding): whichever pairs
+    the dense kernel reruns, every output equals path enumeration."""
+    g = torch.Generator().manual_seed(seed)
+    log_pi, log_A = _random_model(K, N, seed)
+    r = torch.rand(K, N, N, generator=g)
+    log_A = torch.where(r < 0.25, torch.full_like(log_A, -750.0), log_A)
+    log_A = torch.where(r > 0.9, torch.full_like(log_A, NINF), log_A)
+    log_A[:, :, 0] = torch.where(torch.isfinite(log_A[:, :, 0]), log_A[:, :, 0], -750.0)  # state 0 reachable
+    log_b = torch.randn(B, T, K, N, generator=g, dtype=torch.float64)
+    log_b = torch.where(torch.rand(B, T, K, N, generator=g) < 0.3, log_b - 1000.0, log_b)
+    lengths = torch.randint(1, T + 1, (B,), generator=g)
+    for b in range(B):
+        log_b[b, int(lengths[b]):] = float("nan")
+    dt = torch.float32 if f32 else torch.float64
+    args = (log_b.to(dt), log_pi.to(dt), log_A.to(dt), lengths)
+    ll_ref, gamma_ref, xi_ref, best_ref, path_ref = _brute(*args)
+    tol = dict(rtol=1e-5, atol=1e-2) if f32 else dict(rtol=1e-10, atol=1e-8)
+    ptol = dict(rtol=1e-4, atol=1e-5) if f32 else dict(rtol=1e-9, atol=1e-10)
+    fin = torch.isfinite(ll_ref)
+    la, ll = forward(*args, kernel="dense")
+    assert torch.equal(torch.isfinite(ll), fin)
+    torch.testing.assert_close(ll.double()[fin], ll_ref[fin], **tol)
+    torch.testing.assert_close(log_likelihood(*args, kernel="dense").double()[fin], ll_ref[fin], **tol)
+    lg, xi, _ = posteriors(*args, kernel="dense")
+    w = fin[:, None, :, None].double()
+    torch.testing.assert_close(lg.exp().double() * w, gamma_ref * w, **ptol)
+    torch.testing.assert_close(xi.double() * fin[..., None, None], xi_ref * fin[..., None, None], **ptol)
+    path, best = viterbi(*args, kernel="dense")
+    torch.testing.assert_close(best.double()[fin], best_ref[fin], **tol)
+    assert torch.equal(path[fin], path_ref[fin])

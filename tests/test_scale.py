@@ -337,7 +337,8 @@ def test_no_host_sync_per_frame_with_the_dense_kernel(device, tiny):
     with _Reruns() as reruns:
         short, long = _sync_counts(10, "ergodic", device, tiny), _sync_counts(40, "ergodic", device, tiny)
     assert short == long, (short, long)
-    assert long[0] <= 24 and long[1] <= 24          # checks, kernel detection, the flag reads
+    bound = 24 if tiny else 20                      # checks, kernel detection (+ the flag reads)
+    assert long[0] <= bound and long[1] <= bound, long
     assert reruns.any() == tiny                     # the underflowing model takes the rerun path
 
 

@@ -148,8 +148,8 @@ class _Trans:
             # A[i, j] >= thresh no sum of a live row falls below the bound
             self.checks = not bool((self.A >= self.thresh).all())
             finite = torch.isfinite(log_A)
-            # 0/1 reachability, needed only when some transition is impossible
-            self.reach = None if bool(finite.all()) else finite.to(log_A.dtype)
+            # 0/1 reachability, needed only by the check and only when some transition is impossible
+            self.reach = None if not self.checks or bool(finite.all()) else finite.to(log_A.dtype)
 
     def exact(self, kk: Tensor) -> "_Trans":
         """The exact (logsumexp) operator on the models ``kk [R]``: ``log_A[kk] [R, N, N]``."""
