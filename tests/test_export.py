@@ -79,18 +79,18 @@ def test_streaming_equals_whole_sequence_after_every_frame(dtype):
 
 
 class _Replay(torch.nn.Module):
-    """Feeds a stream's per-frame component log-densities through the recognizer's carried state
+    """Feeds a stream's per-frame state log-emissions through the recognizer's carried state
     in a TorchScript loop (the Python call per frame would dominate a 100,000-frame test)."""
 
     def __init__(self, inner):
         super().__init__()
         self.inner = inner
 
-    def forward(self, comp: torch.Tensor, state: Tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    def forward(self, lb: torch.Tensor, state: Tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                 stops: List[int]) -> List[torch.Tensor]:
         out: List[torch.Tensor] = []
-        for t in range(comp.shape[0]):
-            scores, state = self.inner.advance(comp[t], state)
+        for t in range(lb.shape[0]):
+            scores, state = self.inner.advance(lb[t], state)
             if t in stops:
                 out.append(scores)
         out.append(state[0])
@@ -105,13 +105,13 @@ def test_streaming_stays_finite_over_100000_frames_float32():
     x = torch.randn(T, 2, generator=g)
     mask = torch.ones(T, 2, dtype=torch.bool)
     module = ex.StreamingRecognizer(s)
-    # the frames' component log-densities in one call (the same ones forward computes per frame)
-    comp = module.components(x, mask).unsqueeze(1)  # [T, 1, K, N, M]
+    # the frames' state log-emissions in one call (the same ones forward computes per frame)
+    lb = module.log_emissions(x, mask).unsqueeze(1)  # [T, 1, K, N]
     one, _ = module(x[:1], mask[:1], module.init_state(1))
-    _close(one, module.advance(comp[0], module.init_state(1))[0], torch.float32)
+    _close(one, module.advance(lb[0], module.init_state(1))[0], torch.float32)
     stops = [999, 49_999, T - 1]
     with torch.no_grad():
-        *got, alpha, log_norm = torch.jit.script(_Replay(module))(comp, module.init_state(1), stops)
+        *got, alpha, log_norm = torch.jit.script(_Replay(module))(lb, module.init_state(1), stops)
     assert torch.isfinite(log_norm).all() and not torch.isnan(alpha).any() and (alpha <= 0).all()
     from hmmlearn.hmm import GaussianHMM  # independent reference (one mixture component)
     X = x.double().numpy()

@@ -27,12 +27,16 @@ from typing import List, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from .inference import _lse, normalize_step, transition_band, transition_dense
+from .inference import _lse, normalize_step, transition_band
 
-__all__ = ["MaskedGaussians", "HMMForward", "pixels_to_features", "project", "wrap_angle", "quad_weights",
-           "features", "residuals", "partial_embedded", "partial_grouped", "partial_rows"]
+__all__ = ["MaskedGaussians", "MixtureEmissions", "HMMForward", "pixels_to_features", "project", "wrap_angle",
+           "quad_weights", "fold_mixture", "mixture_block", "features", "residuals", "partial_embedded",
+           "partial_grouped", "partial_rows"]
 
 _LOG2PI = math.log(2.0 * math.pi)
+#: a zero mixture weight in the folded weight matrix: its component then contributes below the
+#: resolution of any float (exp floors at -80 in float32, -700 in float64), as a weight of 0 does
+LOG_ZERO = -1e30
 
 
 def wrap_angle(a: Tensor) -> Tensor:
@@ -205,6 +209,221 @@ class MaskedGaussians(nn.Module):
         return out.index_put((rows,), part.to(out.dtype))
 
 
+def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
+                 vis_c: Optional[Tensor] = None) -> Tensor:
+    """The weight matrix of :func:`mixture_block`, float64: ``Wq [F, G]`` (the quadratic-form
+    weights of :func:`quad_weights`, ``G = K N M`` columns in (K, N, M) order) with the log
+    mixture weights ``log_w [K, N, M]`` (a zero weight as :data:`LOG_ZERO`) and the constant of
+    the visibility evidence ``vis_c [G]`` folded into its constant row (the last), the
+    evidence's per-marker weights ``vis_w [n, G]`` appended as rows, and the columns reordered
+    to (M, K N): ``[F (+ n), M K N]``. One product of a frame's features with it gives every
+    weighted component log-density (visibility evidence included), each mixture slot one
+    contiguous block of ``K N`` columns."""
+    G = Wq.shape[1]
+    K, N, M = log_w.shape
+    W = Wq.to(torch.float64).clone()
+    W[-1] = W[-1] + log_w.to(torch.float64).reshape(G).clamp(min=LOG_ZERO)
+    if vis_w is not None and vis_c is not None:
+        W[-1] = W[-1] + vis_c.to(torch.float64)
+        W = torch.cat([W, vis_w.to(torch.float64)], 0)
+    return W.reshape(-1, K * N, M).transpose(1, 2).reshape(-1, M * K * N).contiguous()
+
+
+def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, iu1: Tensor, M: int,
+                  cut: float) -> Tensor:
+    """State log-emissions of fully observed rows: ``xc [r, D]`` (centred frames), ``extra
+    [r, n]`` or None (the visibility indicators), ``W`` of :func:`fold_mixture` ``[F (+ n),
+    M K N]`` -> ``[r, K N]``.
+
+    The features are built feature-major (each product one contiguous row of ``[F, r]``) and
+    given to the matrix product as a transposed view; the mixture logsumexp runs on the product
+    in place, one ``[r, K N]`` slab per mixture slot (the max slab contributes exactly 1, the
+    others are floored at ``exp(-cut)``, which keeps ``exp`` off the CPU's slow denormal path
+    and changes nothing at the float's resolution)."""
+    r = xc.shape[0]
+    xt = xc.t().contiguous()  # [D, r]
+    parts = [xt.index_select(0, iu0) * xt.index_select(0, iu1), xt, torch.ones_like(xt[:1])]
+    if extra is not None:
+        parts.append(extra.t())
+    Z = torch.mm(torch.cat(parts, 0).t(), W)  # [r, M K N]
+    if M == 1:
+        return Z
+    KN = Z.shape[1] // M
+    Z3 = Z.view(r, M, KN)
+    m = Z3.amax(1, keepdim=True)  # [r, 1, K N]
+    e = Z3.sub_(m).clamp_(min=-cut).exp_()
+    s = e[:, 0] + e[:, 1]
+    for j in range(2, M):
+        s.add_(e[:, j])
+    return s.log_().add_(m.squeeze(1))
+
+
+class MixtureEmissions(nn.Module):
+    """State log-emissions of ``K N`` Gaussian mixtures of ``M`` components, tensor-only: the
+    components of a :class:`MaskedGaussians`, their log weights, and optionally the visibility
+    evidence of the view forms (per marker, a log-probability of being seen or hidden, summed).
+
+    Args:
+        gauss: the ``G = K N M`` Gaussians (in (K, N, M) order).
+        log_w: ``[K, N, M]`` log mixture weights (-inf for a zero weight).
+        vis: ``(log_seen, log_hidden)``, each ``[K, N, M, n]``, or None; marker ``i`` is seen
+            when ``mask[:, 2 i]`` is True.
+        dtype: of the scores.
+
+    ``forward(x [R, D], mask [R, D]) -> [R, K N]``. A fully observed row costs one row of the
+    product with :func:`fold_mixture`'s matrix (the log weights and the visibility evidence
+    folded in) and a logsumexp over the mixture slots on it, in blocks of 1024 rows eagerly and
+    in TorchScript; a ``torch.export`` graph (whose row count is dynamic) takes all rows as one
+    block. A partly observed row is scored by the Gaussians' exact marginal and mixed apart.
+    """
+
+    def __init__(self, gauss: MaskedGaussians, log_w: Tensor, vis: Optional[Tuple[Tensor, Tensor]],
+                 dtype: torch.dtype):
+        super().__init__()
+        self.gauss = gauss
+        K, N, M = log_w.shape
+        self.K, self.N, self.M = K, N, M
+        G = K * N * M
+        self.cut = 80.0 if dtype == torch.float32 else 700.0
+        self.register_buffer("log_w", log_w.to(torch.float64).reshape(G).clamp(min=LOG_ZERO).to(dtype))
+        self.has_visibility = vis is not None
+        vis_w: Optional[Tensor] = None
+        vis_c: Optional[Tensor] = None
+        if vis is not None:
+            lp, lq = vis[0].to(torch.float64), vis[1].to(torch.float64)
+            n = lp.shape[-1]
+            vis_w = (lp - lq).reshape(G, n).transpose(0, 1).contiguous()  # [n, G]
+            vis_c = lq.sum(-1).reshape(G)
+            self.register_buffer("vis_w", vis_w.to(dtype))
+            self.register_buffer("vis_c", vis_c.to(dtype))
+        else:
+            self.register_buffer("vis_w", torch.zeros(1, 1, dtype=dtype))
+            self.register_buffer("vis_c", torch.zeros(1, dtype=dtype))
+        Wq, _ = quad_weights(gauss.mu[0], gauss.P[0], gauss.logdet[0], gauss.iu0, gauss.iu1, gauss.log2pi)
+        self.register_buffer("W", fold_mixture(Wq, log_w, vis_w, vis_c).to(dtype))
+
+    def mix(self, comp: Tensor, mask: Tensor) -> Tensor:
+        """Component log-densities ``comp [r, G]`` of rows with ``mask [r, D]`` -> ``[r, K N]``
+        (visibility evidence and weights added, logsumexp over the components)."""
+        if self.has_visibility:
+            comp = comp + mask[:, 0::2].to(self.vis_w.dtype) @ self.vis_w + self.vis_c
+        z = (comp + self.log_w).view(comp.shape[0], self.K * self.N, self.M)
+        m = z.amax(-1, keepdim=True)  # finite: the log weights are floored at LOG_ZERO
+        return torch.log(torch.exp((z - m).clamp(min=-self.cut)).sum(-1)) + m.squeeze(-1)
+
+    def full_rows(self, xc: Tensor, vis: Optional[Tensor]) -> Tensor:
+        """``xc [R, D]`` or ``[T, B, D]`` centred frames (``vis [..., n]`` or None) -> ``[R, K N]``
+        (``R = T B``), every row taken as fully observed."""
+        if torch.jit.is_scripting():
+            return self._blocks(xc, vis)
+        if torch.compiler.is_compiling():
+            return self._scan_frames(xc, vis)
+        return self._blocks(xc, vis)
+
+    @torch.jit.unused
+    def _scan_frames(self, xc: Tensor, vis: Optional[Tensor]) -> Tensor:
+        """The ``torch.export`` form: one block per frame of ``[T, B, D]`` (a ``scan`` over T, so
+        each block stays cache-sized whatever T), or one block of ``[R, D]``."""
+        g = self.gauss
+        if xc.dim() == 2:
+            return mixture_block(xc, vis, self.W, g.iu0, g.iu1, self.M, self.cut)
+        from torch._higher_order_ops.scan import scan
+
+        T, B = xc.shape[0], xc.shape[1]
+        # two padding frames: the scan then runs at least twice for every T >= 1 (a scan of
+        # length 0 or 1 specializes the exported graph)
+        pad = torch.zeros_like(xc[:1])
+        xs = torch.cat([xc, pad, pad], 0)
+        vs = torch.zeros_like(xs[..., :1]) if vis is None else torch.cat([vis, vis[:1], vis[:1]], 0)
+        has_vis = vis is not None
+        W, iu0, iu1, M, cut = self.W, g.iu0, g.iu1, self.M, self.cut
+
+        def body(carry: Tensor, inp: List[Tensor]):
+            x_t, v_t = inp
+            return carry.clone(), mixture_block(x_t, v_t if has_vis else None, W, iu0, iu1, M, cut)
+
+        _, ys = scan(body, torch.zeros((), dtype=xc.dtype, device=xc.device), (xs, vs))
+        return ys[:T].reshape(T * B, -1)
+
+    def _blocks(self, xc: Tensor, vis: Optional[Tensor]) -> Tensor:
+        g = self.gauss
+        xc = xc.reshape(-1, xc.shape[-1])
+        if vis is not None:
+            vis = vis.reshape(-1, vis.shape[-1])
+        R = xc.shape[0]
+        step = 65536 if xc.is_cuda else 1024
+        if R <= step:
+            return mixture_block(xc, vis, self.W, g.iu0, g.iu1, self.M, self.cut)
+        out = torch.empty(R, self.K * self.N, dtype=xc.dtype, device=xc.device)
+        for s in range(0, R, step):
+            e = min(s + step, R)
+            v: Optional[Tensor] = None
+            if vis is not None:
+                v = vis[s:e]
+            out[s:e] = mixture_block(xc[s:e], v, self.W, g.iu0, g.iu1, self.M, self.cut)
+        return out
+
+    def prepare(self, x: Tensor, mask: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
+        """``x, mask [..., D]`` -> ``(xc [..., D], vis [..., n] or None)``: the frames with hidden
+        entries zeroed and centred, in the scores' dtype, and the visibility indicators."""
+        dt = self.W.dtype
+        xc = torch.where(mask, x, torch.zeros_like(x)).to(dt) - self.gauss.centre
+        vis: Optional[Tensor] = None
+        if self.has_visibility:
+            vis = mask[..., 0::2].to(dt)
+        return xc, vis
+
+    def partial(self, x: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor]:
+        """``x, mask [R, D]`` -> ``(rows [r], lb [r, K N])``: the partly observed rows and their
+        exact state log-emissions (the hidden dimensions marginalized)."""
+        g = self.gauss
+        rows = (~mask).any(-1).nonzero().squeeze(1)
+        mp = mask.index_select(0, rows)
+        xp = g._prep(x.index_select(0, rows), mp)
+        part = partial_rows(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+        return rows, self.mix(part.to(self.W.dtype), mp)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        """``x [R, D]`` (or ``[T, B, D]``: frames time-major), ``mask`` of x's shape, bool ->
+        state log-emissions ``[R, K N]`` (``R = T B``)."""
+        g = self.gauss
+        D = x.shape[-1]
+        if g.has_circular:  # wrapped residuals: no quadratic-feature form
+            x, mask = x.reshape(-1, D), mask.reshape(-1, D)
+            return self.mix(g(x, mask), mask)
+        xc, vis = self.prepare(x, mask)
+        out = self.full_rows(xc, vis)
+        rows, part = self.partial(x.reshape(-1, D), mask.reshape(-1, D))
+        return out.index_put((rows,), part)
+
+    @torch.jit.unused
+    def scan_scores(self, hmm: "HMMForward", x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
+        """The ``torch.export`` form of the whole scorer: ``x, mask [T, B, D]`` (time-major),
+        ``lengths [B]`` -> ``[B, K]``, one ``scan`` over the frames whose step scores one frame
+        of every sequence (one cache-sized block, the partly observed rows' exact values
+        substituted from a table) and advances the forward recursion. No ``[T, B, K N]``
+        tensor is materialized."""
+        T, B, D = x.shape
+        K, N, KN = self.K, self.N, self.K * self.N
+        dt = self.W.dtype
+        if self.gauss.has_circular:
+            return hmm.forward_tb(self(x, mask).view(T, B, K, N), lengths)
+        xc, vis = self.prepare(x, mask)
+        rows, part = self.partial(x.reshape(-1, D), mask.reshape(-1, D))
+        table = torch.cat([torch.zeros(1, KN, dtype=dt, device=x.device), part], 0)  # row 0: unused
+        slot = torch.zeros(T * B, dtype=torch.long, device=x.device)
+        slot = slot.index_put((rows,), torch.arange(1, rows.shape[0] + 1, device=x.device)).view(T, B)
+        vs = torch.zeros_like(xc[..., :1]) if vis is None else vis
+        has_vis = vis is not None
+        g, W, M, cut = self.gauss, self.W, self.M, self.cut
+
+        def frame(x_t: Tensor, v_t: Tensor, s_t: Tensor) -> Tensor:
+            full = mixture_block(x_t, v_t if has_vis else None, W, g.iu0, g.iu1, M, cut)
+            return torch.where((s_t > 0).unsqueeze(-1), table.index_select(0, s_t), full).view(-1, K, N)
+
+        return hmm.scan_frames(frame, [xc, vs, slot], (lengths - 1).unsqueeze(1)).to(dt)
+
+
 class HMMForward(nn.Module):
     """The scoring-only forward recursion of ``K`` HMMs on state log-emissions, tensor-only.
 
@@ -212,9 +431,12 @@ class HMMForward(nn.Module):
         log_pi: ``[K, N]``; log_A: ``[K, N, N]``.
         band: ``(dmin, dmax)`` of a banded ``log_A`` (left-to-right models) or None (dense).
 
-    ``forward(log_b [B, T, K, N], lengths [B]) -> [B, K]``, each sequence's log-likelihood read
-    at its last frame (frames beyond ``lengths`` are ignored). The forward variables are carried
-    max-normalized and the log-normalizer summed in float64.
+    ``forward(log_b [B, T, K, N], lengths [B]) -> [B, K]`` (and :meth:`forward_tb` on time-major
+    ``[T, B, K, N]``), each sequence's log-likelihood read at its last frame (frames beyond
+    ``lengths`` are ignored). The forward variables ``[B, K, N]`` are carried max-normalized and
+    the log-normalizer summed in float64. Eagerly and in TorchScript the recursion runs in
+    place, -inf carried as the most negative finite float (a band slab of -inf terms then
+    needs no mask); a ``torch.export`` graph runs it as a ``scan`` of the out-of-place step.
     """
 
     def __init__(self, log_pi: Tensor, log_A: Tensor, band: Optional[Tuple[int, int]]):
@@ -226,17 +448,19 @@ class HMMForward(nn.Module):
         self.dmin = 0 if band is None else int(band[0])
         self.dmax = 0 if band is None else int(band[1])
         bw = band_weights(log_A, self.dmin, self.dmax) if band is not None else log_A[None, :, None, :1]
-        self.register_buffer("band", bw)
+        self.register_buffer("band", bw.transpose(1, 2).contiguous())  # [W, 1, K, N]
+        self.lo = float(torch.finfo(log_A.dtype).min)
+        self.cut = 80.0 if log_A.dtype == torch.float32 else 700.0
 
     def transition(self, a: Tensor) -> Tensor:
-        """``[K, B, N] -> [K, B, N]``: one step of the transition (log space)."""
+        """``[B, K, N] -> [B, K, N]``: one step of the transition (log space, exact at -inf)."""
         if self.dense:
-            return transition_dense(a, self.log_A)
+            return _lse(a.unsqueeze(-1) + self.log_A, dim=-2)
         return transition_band(a, self.band, self.dmin, self.dmax)
 
     def start(self, lb0: Tensor) -> Tuple[Tensor, Tensor]:
-        """First frame ``lb0 [K, B, N]``: ``(alpha_hat, log-normalizer [K, B] float64)``."""
-        a, m = normalize_step(self.log_pi.unsqueeze(1) + lb0)
+        """First frame ``lb0 [B, K, N]``: ``(alpha_hat, log-normalizer [B, K] float64)``."""
+        a, m = normalize_step(self.log_pi + lb0)
         return a, m.to(torch.float64)
 
     def step(self, a: Tensor, c: Tensor, lb_t: Tensor) -> Tuple[Tensor, Tensor]:
@@ -244,45 +468,100 @@ class HMMForward(nn.Module):
         return a2, c + m.to(torch.float64)
 
     def score(self, a: Tensor, c: Tensor) -> Tensor:
-        """``log p(frames so far)`` ``[K, B]`` from a carried ``(alpha_hat, log-normalizer)``."""
+        """``log p(frames so far)`` ``[B, K]`` from a carried ``(alpha_hat, log-normalizer)``."""
         return _lse(a).to(torch.float64) + c
 
     def forward(self, log_b: Tensor, lengths: Tensor) -> Tensor:
-        lb = log_b.permute(1, 2, 0, 3).contiguous()  # [T, K, B, N]
-        a, c = self.start(lb[0])
-        last = (lengths - 1).unsqueeze(0)  # [1, B]
-        ll = torch.where(last == 0, self.score(a, c), torch.zeros_like(c))
-        if torch.jit.is_scripting():
-            ll = self._loop(lb, a, c, ll, last)
-        else:
-            ll = self._scan(lb, a, c, ll, last) if torch.compiler.is_compiling() else self._loop(lb, a, c, ll, last)
-        return ll.transpose(0, 1).to(log_b.dtype)
+        return self.forward_tb(log_b.transpose(0, 1), lengths)
 
-    def _loop(self, lb: Tensor, a: Tensor, c: Tensor, ll: Tensor, last: Tensor) -> Tensor:
-        for t in range(1, lb.shape[0]):
-            a, c = self.step(a, c, lb[t])
-            ll = torch.where(last == t, self.score(a, c), ll)
+    def forward_tb(self, lbt: Tensor, lengths: Tensor) -> Tensor:
+        """``lbt [T, B, K, N]`` (any strides), ``lengths [B]`` -> ``[B, K]``."""
+        last = (lengths - 1).unsqueeze(1)  # [B, 1]
+        if torch.jit.is_scripting():
+            ll = self._loop(lbt, last)
+        elif torch.compiler.is_compiling():
+            ll = self._scan(lbt, last)
+        else:
+            ll = self._loop(lbt, last)
+        return ll.to(lbt.dtype)
+
+    def _band_inplace(self, a: Tensor, lb_t: Tensor) -> Tensor:
+        """One banded step ``logsumexp_i(a_i + log_A_ij) + lb_t`` on ``a [B, K, N]`` (entries
+        >= ``lo``; ``a`` itself is not written), in place on its slabs."""
+        N = a.shape[-1]
+        ap = torch.nn.functional.pad(a, [self.dmax, -self.dmin], value=self.lo)
+        ys = [ap[..., q:q + N] + self.band[q] for q in range(self.dmax - self.dmin + 1)]
+        mx = ys[0]
+        for y in ys[1:]:
+            mx = torch.maximum(mx, y)
+        mx = mx.clamp(min=self.lo)
+        s = ys[0].sub_(mx).clamp_(min=-self.cut).exp_()
+        for y in ys[1:]:
+            s.add_(y.sub_(mx).clamp_(min=-self.cut).exp_())
+        return s.log_().add_(mx).add_(lb_t)
+
+    def start_lo(self, lb0: Tensor) -> Tuple[Tensor, Tensor]:
+        """As :meth:`start`, -inf carried as ``lo``."""
+        a = (self.log_pi + lb0).clamp(min=self.lo)
+        m = a.amax(-1, keepdim=True)
+        return a - m, m.squeeze(-1).to(torch.float64)
+
+    def step_lo(self, a: Tensor, c: Tensor, lb_t: Tensor) -> Tuple[Tensor, Tensor]:
+        """As :meth:`step`, -inf carried as ``lo`` (``a`` is not written)."""
+        if self.dense:
+            a = (_lse(a.unsqueeze(-1) + self.log_A, dim=-2) + lb_t).clamp(min=self.lo)
+        else:
+            a = self._band_inplace(a, lb_t)
+        m = a.amax(-1, keepdim=True).clamp(min=self.lo)
+        return a - m, c + m.squeeze(-1).to(torch.float64)
+
+    def finish(self, a: Tensor, c: Tensor) -> Tensor:
+        """The log-likelihood ``[B, K]`` (float64) of a carried state; -inf where no path explains
+        the frames (the carried ``lo``)."""
+        ll = torch.logsumexp(a, -1).to(torch.float64) + c
+        return ll.masked_fill(ll <= 0.5 * self.lo, -math.inf)
+
+    def _loop(self, lbt: Tensor, last: Tensor) -> Tensor:
+        a, c = self.start_lo(lbt[0])
+        ll = torch.where(last == 0, self.finish(a, c), torch.zeros_like(c))
+        for t in range(1, lbt.shape[0]):
+            a, c = self.step_lo(a, c, lbt[t])
+            end = last == t
+            if bool(end.any()):
+                ll = torch.where(end, self.finish(a, c), ll)
         return ll
 
     @torch.jit.unused
-    def _scan(self, lb: Tensor, a: Tensor, c: Tensor, ll: Tensor, last: Tensor) -> Tensor:
+    def scan_frames(self, frame, xs: List[Tensor], last: Tensor) -> Tensor:
+        """The forward recursion as one ``scan`` (the ``torch.export`` form): ``frame(*inputs)``
+        gives a frame's state log-emissions ``[B, K, N]`` from its slices of ``xs`` (each
+        ``[T, ...]``); ``last [B, 1]`` the last frame of each sequence -> ``[B, K]`` float64.
+
+        Each sequence's state stops changing after its last frame (so the likelihood is read
+        once, at the end, instead of at every frame)."""
         from torch._higher_order_ops.scan import scan
 
+        a, c = self.start_lo(frame(*[x[0] for x in xs]))
         # two padding frames: the scan then runs at least twice for every T >= 1 (a scan of
-        # length 0 or 1 specializes the exported graph); frames past the end are never read
-        pad = torch.zeros_like(lb[:1])
-        xs = torch.cat([lb, pad, pad], 0)[1:]
-        ts = torch.arange(1, xs.shape[0] + 1, device=lb.device)
+        # length 0 or 1 specializes the exported graph); frames past the end are never used
+        xs1 = [torch.cat([x, x[:1], x[:1]], 0)[1:] for x in xs]
+        ts = torch.arange(1, xs1[0].shape[0] + 1, device=a.device)
 
         def body(carry: List[Tensor], inp: List[Tensor]):
-            a_, c_, ll_ = carry
-            lb_t, t = inp
-            a_, c_ = self.step(a_, c_, lb_t)
-            ll_ = torch.where(last == t, self.score(a_, c_), ll_)
-            return (a_.contiguous(), c_.contiguous(), ll_.contiguous()), t.new_zeros(())
+            a_, c_ = carry
+            t = inp[-1]
+            a2, c2 = self.step_lo(a_, c_, frame(*inp[:-1]))
+            live = last >= t  # [B, 1]
+            a2 = torch.where(live.unsqueeze(-1), a2, a_)
+            c2 = torch.where(live, c2, c_)
+            return (a2.contiguous(), c2.contiguous()), t.new_zeros(())
 
-        (_, _, ll), _ = scan(body, (a.contiguous(), c.contiguous(), ll.contiguous()), (xs, ts))
-        return ll
+        (a, c), _ = scan(body, (a.contiguous(), c.contiguous()), xs1 + [ts])
+        return self.finish(a, c)
+
+    @torch.jit.unused
+    def _scan(self, lbt: Tensor, last: Tensor) -> Tensor:
+        return self.scan_frames(lambda lb_t: lb_t, [lbt], last)
 
 
 # ----------------------------------------------------------------------------- camera

@@ -30,7 +30,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from .export_kernels import (HMMForward, MaskedGaussians, features, partial_embedded, partial_grouped,
+from .export_kernels import (HMMForward, MaskedGaussians, MixtureEmissions, features, partial_embedded, partial_grouped,
                              pixels_to_features, project, quad_weights)
 from .inference import band_offsets, normalize_step
 
@@ -100,33 +100,30 @@ def _dtype(dtype, symbols) -> torch.dtype:
 
 class _Scoring(nn.Module):
     """Shared part: the Gaussians (a :class:`MaskedGaussians`), mixture weights, the optional
-    visibility model and the forward recursion."""
+    visibility model (all three in a :class:`MixtureEmissions`) and the forward recursion."""
 
     def __init__(self, gauss: MaskedGaussians, log_w: Tensor, hmm: HMMForward,
-                 vis: Optional[Tuple[Tensor, Tensor]], dtype: torch.dtype):
+                 vis: Optional[Tuple[Tensor, Tensor]], dtype: torch.dtype, mixture: bool = True):
         super().__init__()
         self.gauss = gauss
         K, N, M = log_w.shape
         self.K, self.N, self.M = K, N, M
         self.register_buffer("log_w", log_w.to(dtype).clone())
+        if mixture:  # the camera forms build their Gaussians per call instead
+            self.emit = MixtureEmissions(gauss, log_w, vis, dtype)
         self.hmm = hmm
-        self.has_visibility = vis is not None
-        if vis is not None:
-            lp, lq = vis[0].to(dtype), vis[1].to(dtype)
-            n = lp.shape[-1]
-            self.register_buffer("vis_w", (lp - lq).reshape(-1, n).transpose(0, 1).contiguous())  # [n, G]
-            self.register_buffer("vis_c", lq.sum(-1).reshape(-1).clone())  # [G]
-        else:
-            self.register_buffer("vis_w", torch.zeros(1, 1, dtype=dtype))
-            self.register_buffer("vis_c", torch.zeros(1, dtype=dtype))
 
     def components(self, x: Tensor, mask: Tensor) -> Tensor:
         """``x, mask [R, D] -> [R, K, N, M]`` component log-densities (visibility included)."""
         comp = self.gauss(x, mask)
-        if self.has_visibility:
-            vis = mask[:, 0::2].to(self.vis_w.dtype)
-            comp = comp + vis @ self.vis_w + self.vis_c
+        e = self.emit
+        if e.has_visibility:
+            comp = comp + mask[:, 0::2].to(e.vis_w.dtype) @ e.vis_w + e.vis_c
         return comp.reshape(x.shape[0], self.K, self.N, self.M)
+
+    def log_emissions(self, x: Tensor, mask: Tensor) -> Tensor:
+        """``x, mask [R, D] -> [R, K, N]`` state log-emissions (weights and visibility included)."""
+        return self.emit(x, mask).view(x.shape[0], self.K, self.N)
 
     def emissions(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tuple[Tensor, Tensor]:
         """``x, mask [B, T, D]`` -> ``(comp [B, T, K, N, M], log_b [B, T, K, N])``, 0 on padding."""
@@ -139,8 +136,21 @@ class _Scoring(nn.Module):
         return comp, log_b
 
     def scores(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
-        _, log_b = self.emissions(x, mask, lengths)
-        return self.hmm(log_b, lengths)
+        """``x, mask [B, T, D]``, ``lengths [B]`` -> ``[B, K]``: the frames scored time-major
+        (``[T B, K N]`` rows, one frame of every sequence after another), so the recursion reads
+        each frame's emissions as one contiguous block; padding frames are scored as zeros
+        (never read)."""
+        _check_frames(x, mask, lengths, self.gauss.D)
+        B, T, D = x.shape
+        pad = (torch.arange(T, device=x.device).unsqueeze(1) >= lengths.unsqueeze(0)).unsqueeze(-1)  # [T, B, 1]
+        m = mask.transpose(0, 1)
+        xt = torch.where(m & ~pad, x.transpose(0, 1), torch.zeros((), dtype=x.dtype, device=x.device))
+        mt = m | pad
+        if torch.jit.is_scripting():
+            return self.hmm.forward_tb(self.emit(xt, mt).view(T, B, self.K, self.N), lengths)
+        if torch.compiler.is_compiling():
+            return self.emit.scan_scores(self.hmm, xt, mt, lengths)
+        return self.hmm.forward_tb(self.emit(xt, mt).view(T, B, self.K, self.N), lengths)
 
     def zero_state(self, B: int) -> State:
         """The state before the first frame: ``(alpha_hat [B, K, N], log_norm [B, K] float64,
@@ -158,19 +168,17 @@ class _Scoring(nn.Module):
                  "mask_t must have the shape of x_t [B, D]")
         _require(a.shape[0] == x_t.shape[0] and c.shape[0] == x_t.shape[0] and t.shape[0] == x_t.shape[0],
                  "state must be (alpha_hat [B, K, N], log_norm [B, K], t [B]) for the frame's B")
-        return self.advance(self.components(x_t, mask_t), state)
+        return self.advance(self.log_emissions(x_t, mask_t), state)
 
-    def advance(self, comp: Tensor, state: State) -> Tuple[Tensor, State]:
-        """One frame's component log-densities ``comp [B, K, N, M]`` into the carried state."""
+    def advance(self, lb: Tensor, state: State) -> Tuple[Tensor, State]:
+        """One frame's state log-emissions ``lb [B, K, N]`` into the carried state."""
         a, c, t = state
-        lb = torch.logsumexp(comp + self.log_w, dim=-1).transpose(0, 1)  # [K, B, N]
-        ak = a.transpose(0, 1)
-        first = (t == 0).view(1, -1, 1)
-        pred = torch.where(first, self.hmm.log_pi.unsqueeze(1).expand(ak.shape), self.hmm.transition(ak))
+        first = (t == 0).view(-1, 1, 1)
+        pred = torch.where(first, self.hmm.log_pi.expand(a.shape), self.hmm.transition(a))
         a2, m = normalize_step(pred + lb)
-        c2 = torch.where(first.squeeze(-1), m.to(torch.float64), c.transpose(0, 1) + m.to(torch.float64))
-        scores = self.hmm.score(a2, c2).transpose(0, 1)
-        return scores.to(self.log_w.dtype), (a2.transpose(0, 1).contiguous(), c2.transpose(0, 1).contiguous(), t + 1)
+        c2 = torch.where(first.squeeze(-1), m.to(torch.float64), c + m.to(torch.float64))
+        scores = self.hmm.score(a2, c2)
+        return scores.to(self.log_w.dtype), (a2, c2, t + 1)
 
 
 def _joint_gaussians(symbols, dtype) -> MaskedGaussians:
@@ -346,7 +354,7 @@ class _CameraScoring(_Scoring):
         hmm = HMMForward(mim.log_pi.to(dt), mim.log_A.to(dt), band_offsets(mim.log_A.to(dt)))
         placeholder = MaskedGaussians(torch.zeros(1, Dv, dtype=torch.float64), torch.eye(Dv, dtype=torch.float64)[None],
                                       torch.zeros(1, dtype=torch.float64), dtype=dt)
-        _Scoring.__init__(self, placeholder, torch.log(mim.cartesian.weights), hmm, None, dt)
+        _Scoring.__init__(self, placeholder, torch.log(mim.cartesian.weights), hmm, None, dt, mixture=False)
         f64 = dict(dtype=torch.float64, device=cache.x_D.device)
         self.register_buffer("x_D", cache.x_D.to(**f64).reshape(G, S, n, 3).clone())  # [G, S, n, 3]
         wm = cache.wm.to(**f64).clone()
@@ -498,7 +506,7 @@ class StreamingCameraRecognizer(_CameraScoring):
         x, m = self.features(uv_t, visible_t)
         _require(T_CD.dim() == 3 and T_CD.shape[0] == x.shape[0], "T_CD must have shape [B, 4, 4]")
         comp = self.view_components(x.unsqueeze(1), m.unsqueeze(1), T_CD)[:, 0]
-        return self.advance(comp, state)
+        return self.advance(torch.logsumexp(comp + self.log_w, dim=-1), state)
 
 
 # ----------------------------------------------------------------------------- decoder
