@@ -605,3 +605,102 @@ def test_get_cache_and_longitude_center_refuse_other_objects():
         get_cache(3)
     with pytest.raises(ValueError, match="longitude_center needs symbols in space 'spherical'"):
         longitude_center(make_symbols(torch.zeros(1, 1, 1, 3, dtype=F64), torch.eye(3, dtype=F64).expand(1, 1, 1, 3, 3)))
+
+
+# --------------------------------------------------------------------------------------------
+# a view from the particle cache: moving and static markers apart
+# --------------------------------------------------------------------------------------------
+
+def _np_psd(S):
+    """Reference PSD projection: numpy's eigendecomposition, negative eigenvalues beyond 1e3 eps
+    of the largest set to zero."""
+    import numpy as np
+    out = S.numpy().copy()
+    for i, m in enumerate(out.reshape(-1, *out.shape[-2:])):
+        w, V = np.linalg.eigh(m)
+        if w.min() < -1e3 * np.finfo(m.dtype).eps * np.abs(w).max():
+            out.reshape(-1, *out.shape[-2:])[i] = (V * np.clip(w, 0, None)) @ V.T
+    return torch.from_numpy(out)
+
+
+@pytest.mark.parametrize("space", ["image", "spherical", "ray"])
+def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space):
+    # unscented: the central weight is negative, so the covariances are PSD-projected where needed
+    sym = joint_symbols(humanoid, K=2, N=2, var=0.05, seed=11)
+    cart = symbols_to_cartesian(sym, humanoid, "unscented")
+    cache = cv.get_cache(cart)
+    assert float(cache.wc[0]) < 0
+    T = view(yaw=0.5, dist=3.0)
+    out = cv.view_emissions(cart, T, camera, space)
+    # reference: every marker of every sigma point moved and mapped, moments by the formulas
+    x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
+    if space == "image":
+        y = camera.project(x).flatten(-2)
+    elif space == "ray":
+        y = (x[..., :2] / x[..., 2:3]).flatten(-2)
+    else:
+        from torchmimesis.camera import cartesian_to_spherical
+        s = cartesian_to_spherical(x)
+        ref = cartesian_to_spherical(cart.means.reshape(-1, 16, 3) @ T[:3, :3].T + T[:3, 3])[..., 1]
+        lon = ref[:, None] + torch.remainder(s[..., 1] - ref[:, None] + math.pi, 2 * math.pi) - math.pi
+        y = torch.stack([s[..., 0], lon, s[..., 2]], -1).flatten(-2)
+    wm, wc = cache.wm, cache.wc
+    mu = (wm[None, :, None] * y).sum(1)
+    r = y - mu[:, None]
+    Sig = torch.einsum("s,gsd,gse->gde", wc, r, r)
+    cr = torch.einsum("s,gsj,gsd->gjd", wc, cache.theta - cache.theta_mean[:, None], r)
+    D = y.shape[-1]
+    got_mu = out.means.reshape(-1, D)
+    if space == "spherical":  # one longitude window per marker for the set (wrap_spherical's)
+        mu = cv.wrap_spherical(mu, out.to_symbols())
+    torch.testing.assert_close(got_mu, mu, rtol=1e-12, atol=1e-12)
+    tol = 1e-10 * float(Sig.abs().max())                                  # the reference's round-off
+    torch.testing.assert_close(out.covars.reshape(-1, D, D), _np_psd(0.5 * (Sig + Sig.mT)), rtol=1e-9, atol=tol)
+    torch.testing.assert_close(out.cross_covars.reshape(-1, 20, D), cr, rtol=1e-9, atol=1e-10 * float(cr.abs().max()))
+    # the static markers' rows and columns are exact zeros
+    d = D // 16
+    static = torch.cat([torch.arange(k * d, (k + 1) * d) for k in humanoid.static_marker_indices.tolist()])
+    assert bool((out.covars.reshape(-1, D, D)[:, static] == 0).all())
+    assert bool((out.cross_covars.reshape(-1, 20, D)[..., static] == 0).all())
+
+
+def test_marker_split_finds_the_static_markers(humanoid):
+    from torchmimesis.cached_moments import marker_split
+    sym = joint_symbols(humanoid, K=1, N=2, var=0.05, seed=3)
+    cache = cv.get_cache(symbols_to_cartesian(sym, humanoid, "unscented"))
+    moving, static = marker_split(cache.x_D)
+    assert static.tolist() == sorted(humanoid.static_marker_indices.tolist())
+    assert sorted(moving.tolist() + static.tolist()) == list(range(16))
+
+
+def test_psd_projection_checked_by_cholesky_equals_the_eigenvalue_projection():
+    from torchmimesis.cached_moments import psd_project_checked
+    g = gen(5)
+    A = torch.randn(40, 6, 6, generator=g, dtype=F64)
+    S = A @ A.mT                                                          # positive definite
+    S[::3] -= 2.0 * torch.eye(6, dtype=F64)                               # some indefinite
+    B = torch.randn(5, 6, 2, generator=g, dtype=F64)
+    S[:5] = B @ B.mT                                                      # singular PSD
+    got = psd_project_checked(S)
+    torch.testing.assert_close(got, _np_psd(S), rtol=1e-10, atol=1e-12)
+    pd = torch.linalg.cholesky_ex(S)[1] == 0
+    assert bool((got[pd] == S[pd]).all())                                 # accepted ones untouched
+    assert float(torch.linalg.eigvalsh(got).min()) > -1e-10
+
+
+@pytest.mark.parametrize("bad, err", [
+    ("S", TypeError), (torch.zeros(3, 3, dtype=torch.int64), TypeError), (torch.zeros(2, 3, 4, dtype=F64), ValueError),
+    (torch.full((2, 2), float("nan"), dtype=F64), ValueError), (torch.zeros(3, dtype=F64), ValueError)])
+def test_psd_projection_refuses_bad_input(bad, err):
+    from torchmimesis.cached_moments import psd_project_checked
+    with pytest.raises(err, match="S"):
+        psd_project_checked(bad)
+
+
+@pytest.mark.parametrize("bad, err", [
+    ([1.0], TypeError), (torch.zeros(2, 3, 48, dtype=torch.int32), TypeError), (torch.zeros(2, 48, dtype=F64), ValueError),
+    (torch.zeros(2, 3, 47, dtype=F64), ValueError), (torch.zeros(0, 3, 48, dtype=F64), ValueError)])
+def test_marker_split_refuses_bad_input(bad, err):
+    from torchmimesis.cached_moments import marker_split
+    with pytest.raises(err, match="x_D"):
+        marker_split(bad)

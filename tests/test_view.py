@@ -450,3 +450,52 @@ def test_view_emissions_refuse_bad_input(small_setup):
         convert.view_emissions(mim.cartesian, T, "camera")
     with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
         ViewModel({"space": "image"})
+
+
+def test_a_view_built_without_its_visibility_model_gets_it_on_full_use(small_setup):
+    """get(visibility=False) builds the conversion alone (its scores an upper bound of the full
+    ones); the next full get adds the visibility model, and the emissions then equal those of a
+    view built with it at once (the explicit sum of the Gaussian and Bernoulli terms)."""
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    T = paper_view(1)
+    label, th, uv, vis = observed(small_setup, T)[2]
+    assert (~vis).any()
+    lazy = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0)
+    full = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0)
+    x, m = lazy.observation_features(uv, vis, "I")
+    L = torch.tensor([uv.shape[0]])
+    bare, key, hit = lazy.views.get(T, "I", visibility=False)
+    assert not hit and not bare.has_visibility and len(lazy.views._vis) == 0
+    comp0, _ = bare(*bare.select(x[None], m[None]), L)
+    model, key2, hit = lazy.views.get(T, "I")
+    assert hit and model is bare and key2 == key and model.has_visibility
+    ref, _, _ = full.views.get(T, "I")
+    comp, log_b = model(*model.select(x[None], m[None]), L)
+    comp_ref, log_b_ref = ref(*ref.select(x[None], m[None]), L)
+    torch.testing.assert_close(comp, comp_ref, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(log_b, log_b_ref, rtol=1e-12, atol=1e-9)
+    lp, lq = full.visibility_model(T)
+    v = vis.to(F64)[..., None, None, None, :]
+    torch.testing.assert_close(comp - comp0, (v * lp + (1 - v) * lq).sum(-1)[None], rtol=1e-9, atol=1e-9)
+    assert bool((comp <= comp0 + 1e-9).all())                       # the bare scores bound the full ones
+    s_full = lazy.bag_score(x, m, T, "I")
+    s_bare = full.bag_score(x, m, paper_view(2), "I", visibility=False)
+    s_ref = full.bag_score(x, m, paper_view(2), "I")
+    assert s_bare >= s_ref - 1e-9 and s_full <= float(log_b_ref[0].flatten(1).max(-1).values.sum()) + 1e-9
+
+
+def test_visibility_on_demand_refuses_bad_input(small_setup):
+    mim = small_setup["mim"]
+    with pytest.raises(TypeError, match="visibility must be True or False"):
+        mim.views.get(paper_view(0), "I", visibility="no")
+    with pytest.raises(TypeError, match="visibility must be True or False"):
+        mim.bag_score(torch.zeros(2, 32, dtype=F64), torch.ones(2, 32, dtype=torch.bool), paper_view(0), "I",
+                      visibility=1)
+    view, _, _ = mim.view(paper_view(0), "I")
+    with pytest.raises(TypeError, match="visibility must be"):
+        view.attach_visibility(torch.zeros(3))
+    lp = view.log_weights
+    with pytest.raises(ValueError, match="log p_seen must have shape"):
+        view.attach_visibility((torch.zeros(*lp.shape[:2], 16, dtype=F64), torch.zeros(*lp.shape, 16, dtype=F64)))
+    with pytest.raises(TypeError, match="log p_seen"):
+        view.attach_visibility((torch.zeros(*lp.shape, 16, dtype=torch.int64), torch.zeros(*lp.shape, 16, dtype=F64)))

@@ -211,6 +211,7 @@ class ConversionCache:
     theta_mean: Tensor
     T: Optional[Tensor] = None
     owner: tuple = field(default=(), compare=False, repr=False)
+    split: Optional[tuple] = field(default=None, compare=False, repr=False)
 
     def points(self, chunk: slice) -> Tensor:
         x = self.x_D[chunk]
@@ -562,7 +563,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
         ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
         was used, the number of dropped particles.
     """
-    cache = get_cache(symbols)
+    stored = cache = get_cache(symbols)
     if cache is not None and T is not None:
         cache = replace(cache, T=T if cache.T is None else T @ cache.T)
     (jm, jc, cr), lead = _joint_params(symbols)
@@ -602,11 +603,24 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
     if T is not None and not use_cache and method != "jacobian":   # sampling needs Sigma_C, cross_C
         Sig_C, cr = rigid_transform_moments(T, symbols.means.reshape(G, D), Sig_C, cr)[1:]
         R = None
+    lin_moving = lin_out = None
+    if method == "jacobian" and not use_cache:
+        from .cached_moments import _moving_dims
+
+        lin_moving, lin_out = _moving_dims(Sig_C, cr, d_out)
     mus, Sigmas, crosses = [], [], []
     dropped = 0
     with torch.no_grad():
         if needs_front:
             _check_in_front(mu_C, what)
+        if use_cache and not progress:
+            # the static markers mapped once, the moving ones' particles only (the same moments)
+            from .cached_moments import _cached_view_moments
+
+            res = _cached_view_moments(stored, cache.T, g_factory, mu_C, d_out, needs_front=needs_front,
+                                      group=group, psd=cache.wc is not None and float(cache.wc[0]) < 0)
+            if res is not None and all(bool(torch.isfinite(r).all()) for r in res if r.numel()):
+                return (res[0], res[1], res[2] if has_joint else None), method, True, 0
         for s in starts:
             sl = slice(s, s + group)
             g = g_factory(mu_C[sl])
@@ -621,10 +635,25 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
             elif method == "jacobian":
                 x0 = mu_C[sl]
                 y = g(x0[:, None, :])[:, 0]
-                A = _marker_jacobians(g, x0, d_out)                      # [g, K, d_out, 3]
-                if R is not None:                                         # the chain rule through x_C = R x_D + t
-                    A = A @ R
-                res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
+                if lin_moving is None:
+                    A = _marker_jacobians(g, x0, d_out)                  # [g, K, d_out, 3]
+                    if R is not None:                                     # the chain rule through x_C = R x_D + t
+                        A = A @ R
+                    res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
+                else:
+                    # markers that do not move (zero covariance and cross-covariance) keep zero
+                    # blocks: the Jacobians and the sandwich of the moving markers alone
+                    x0m = x0.index_select(1, lin_moving)
+                    A = _marker_jacobians(g_factory(x0m), x0m, d_out)
+                    if R is not None:
+                        A = A @ R
+                    Sm, cm = _block_sandwich(A, Sig_C[sl].index_select(1, lin_moving).index_select(2, lin_moving),
+                                             cr[sl].index_select(2, lin_moving))
+                    Sg = torch.zeros(x0.shape[0], y.shape[-1], y.shape[-1], dtype=y.dtype, device=y.device)
+                    Sg[:, lin_out[:, None], lin_out[None, :]] = Sm
+                    cg = torch.zeros(x0.shape[0], J, y.shape[-1], dtype=y.dtype, device=y.device)
+                    cg[:, :, lin_out] = cm
+                    res = (y, Sg, cg)
             else:
                 z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
                 z_cov = torch.cat([torch.cat([jc[sl], cr[sl]], -1),
@@ -772,7 +801,7 @@ def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, 
         noise = _noise(noise_rad, 2 * K, dtype, device, "noise_rad")
     else:
         def factory(mu_C):
-            ref = markers_to_spherical(mu_C).unflatten(-1, (K, 3))[..., 1]   # [g, K] mean longitudes
+            ref = markers_to_spherical(mu_C).unflatten(-1, (mu_C.shape[-1] // 3, 3))[..., 1]   # [g, K] mean longitudes
             return lambda x: markers_to_spherical(x, ref[:, None, :])
         if isinstance(noise_rad, Tensor) and noise_rad.dim() == 2:
             noise = _noise(noise_rad, D, dtype, device, "noise_rad")

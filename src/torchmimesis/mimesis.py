@@ -349,14 +349,19 @@ class Mimesis:
         comp, log_b = view(x, mask, lengths)
         return x, mask, comp, log_b
 
-    def bag_score(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str) -> float:
+    def bag_score(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str, visibility: bool = True) -> float:
         """``sum_t max_{k, n} log b_{k,n}(x_t)`` of features ``x`` / ``mask [T, D]`` in ``space``
-        under the view ``T_CD`` (the mirror screen's score, nats)."""
+        under the view ``T_CD`` (the mirror screen's score, nats). ``visibility=False`` leaves
+        out the visibility evidence where the view has no visibility model yet (it is built
+        then without one): every visibility log-probability is negative, so that score is an
+        upper bound of the full one."""
         check_float_tensor(x, "x", ndim=2, shape="[T, D]")
         check_bool_tensor(mask, "mask", shape=x.shape, like="x")
         if x.shape[0] == 0:
             raise ValueError("x must have at least one frame (T >= 1)")
-        view, _, _ = self.view(T_CD, space)
+        if not isinstance(visibility, bool):
+            raise TypeError(f"visibility must be True or False, got {visibility!r}")
+        view, _, _ = self.views.get(T_CD, check_strategy(space), visibility)
         L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
         _, _, _, log_b = self._emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
         return float(log_b[0].flatten(1).max(-1).values.sum())
@@ -424,10 +429,14 @@ class Mimesis:
                 u, v = seqs[i]
                 xs, ms = self.observation_features(u[::st].to(self.device), v[::st].to(self.device), space)
                 s0 = self.bag_score(xs, ms, poses[i], space)
-            if self.bag_score(xs, ms, T1, space) >= s0:
-                keep.append(c)
-            else:
+            # first the score without the mirror's visibility model, an upper bound (by more than
+            # the round-off of the visibility term): below the kept pose's, the mirror is out
+            # without building that model
+            bound = self.bag_score(xs, ms, T1, space, visibility=False)
+            if bound + 1e-6 * (1.0 + abs(s0)) < s0 or self.bag_score(xs, ms, T1, space) < s0:
                 screened_out.add(i)
+            else:
+                keep.append(c)
         return keep, screened_out
 
     def _forward_all(self, scored: list) -> float:

@@ -174,11 +174,13 @@ def sor_scales(rays, model_dist, mask, k0, omega=1.2, tol=1e-13, max_sweeps=1000
     eyeS = torch.eye(S, dtype=rays.dtype, device=rays.device)
     wjs = [w * (1 - eyeS[i]) for i in range(S)]
     ns = [x.sum(-1) for x in wjs]
+    # a marker visible in no frame never moves (h* = 1 there): its updates are skipped
+    seen = [i for i, v in enumerate(mask.any(0).tolist()) if v]
     sweeps = 0
     for sweeps in range(1, max_sweeps + 1):
         step = torch.zeros(N, dtype=rays.dtype, device=rays.device)
         exact = sweeps <= exact_sweeps
-        for i in range(S):
+        for i in seen:
             wj, n = wjs[i], ns[i]
             ki = k[:, i]
             a = ki * ki * Gd[:, i]                                    # |p_i|^2

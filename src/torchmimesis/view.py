@@ -306,6 +306,23 @@ class ViewModel(nn.Module):
     def has_visibility(self) -> bool:
         return self.log_seen is not None
 
+    def attach_visibility(self, visibility: tuple[Tensor, Tensor]) -> None:
+        """Add the view's visibility model ``(log p_seen, log p_hidden)``, each ``[K, N, M,
+        n_markers]``, to a model built without one (:meth:`ViewCache.get` with
+        ``visibility=False``)."""
+        if not isinstance(visibility, (tuple, list)) or len(visibility) != 2:
+            raise TypeError("visibility must be (log p_seen, log p_hidden)")
+        lead = tuple(self.log_weights.shape)
+        for name, v in zip(("log p_seen", "log p_hidden"), visibility):
+            check_float_tensor(v, f"visibility {name}", shape="[K, N, M, n_markers]")
+            if tuple(v.shape[:-1]) != lead or v.dim() != 4:
+                raise ValueError(f"visibility {name} must have shape {list(lead) + ['n_markers']}, got {list(v.shape)}")
+        dt = self.means.dtype
+        for name in ("log_seen", "log_hidden"):
+            self.__dict__.pop(name, None)    # the plain None of a model built without one
+        self.register_buffer("log_seen", visibility[0].to(device=self.means.device, dtype=dt))
+        self.register_buffer("log_hidden", visibility[1].to(device=self.means.device, dtype=dt))
+
     def select(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """The scored dims of features in the symbols' space ``[..., D0] -> [..., D]``."""
         check_float_tensor(x, "x", shape="[..., D]")
@@ -454,25 +471,35 @@ class ViewCache:
         return pose_to_matrix(pose).to(dtype=self.dtype, device=self.device)
 
     # ------------------------------------------------------------------------ views
-    def get(self, T_CD: Tensor, strategy: str) -> tuple[ViewModel, tuple, bool]:
-        """The view model of ``T_CD`` for ``strategy``: ``(model, key, cache hit)``."""
+    def get(self, T_CD: Tensor, strategy: str, visibility: bool = True) -> tuple[ViewModel, tuple, bool]:
+        """The view model of ``T_CD`` for ``strategy``: ``(model, key, cache hit)``.
+
+        ``visibility=False`` allows a model without its visibility model where it has to be built
+        (an upper bound of every emission, the visibility log-probabilities being negative); a
+        later call with ``visibility=True`` adds it to the cached model."""
         check_strategy(strategy)
+        if not isinstance(visibility, bool):
+            raise TypeError(f"visibility must be True or False, got {visibility!r}")
         key = self.key(T_CD)
         ck = (strategy,) + key
         if ck in self._views:
             self.hits += 1
-            self._views[ck] = self._views.pop(ck)  # least recently used last
-            return self._views[ck], key, True
+            self._views[ck] = model = self._views.pop(ck)  # least recently used last
+            if visibility and self.visibility_evidence and not model.has_visibility:
+                t_start = time.perf_counter()
+                model.attach_visibility(self.visibility_model(self.key_matrix(key)))
+                self.seconds_converting += time.perf_counter() - t_start
+            return model, key, True
         self.misses += 1
         t_start = time.perf_counter()
-        model = self._build(self.key_matrix(key), strategy)
+        model = self._build(self.key_matrix(key), strategy, visibility)
         self._views[ck] = model
         while len(self._views) > self.cache_size:
             self._views.pop(next(iter(self._views)))
         self.seconds_converting += time.perf_counter() - t_start
         return model, key, False
 
-    def _build(self, T_view: Tensor, strategy: str) -> ViewModel:
+    def _build(self, T_view: Tensor, strategy: str, visibility: bool = True) -> ViewModel:
         from . import convert
 
         noise = noise_for_strategy(strategy, self.noise_px, self.camera)
@@ -480,7 +507,7 @@ class ViewCache:
         space = {"I": "image", "II": "spherical"}.get(strategy, "ray")
         out = convert.view_emissions(self.cartesian, T_view, self.camera, space, method=self.method, noise=noise,
                                      n_samples=self.n_particles, generator=gen)
-        vis = self.visibility_model(T_view) if self.visibility_evidence else None
+        vis = self.visibility_model(T_view) if self.visibility_evidence and visibility else None
         return self.model_class(out, vis, missing=self.missing)
 
     # ------------------------------------------------------------------- visibility

@@ -1,0 +1,166 @@
+"""A view's moments from the cached particles / sigma points, moving and static markers apart.
+
+A joint-space symbol set converted to {D} by Monte Carlo or the unscented transform keeps its
+particles and their marker positions (:class:`~torchmimesis.convert.ConversionCache`). The
+static markers (waist, hips, chest, shoulders: fixed to the trunk, whose frame is {D}) sit at
+the same point in every particle of every Gaussian, so for any view and any marker-wise map
+``g`` (projection, eq 8, ray slopes) their images are one constant: their means are that
+constant and their rows and columns of the covariance and of ``Cov(theta, y)`` are exactly zero.
+:func:`_cached_view_moments` therefore maps only the moving markers' particles (10 of 16 for the
+bundled humanoid), forms their moments, and puts the static markers' images and the zero blocks
+in place: the moments of mapping every marker, with the work of the moving ones alone.
+
+Where the sigma points' central weight is negative (the unscented transform's default) the
+covariance is projected onto the positive semi-definite cone where it has a negative eigenvalue
+beyond round-off; a Cholesky factorization proves most blocks positive definite first, so the
+eigenvalues are computed only for those it refuses (:func:`psd_project_checked`).
+
+Shapes: ``G`` Gaussians, ``S`` particles per Gaussian, ``J`` joints, ``K`` markers (``Km``
+moving), ``d`` outputs per marker of the map.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor
+
+from .checks import check_float_tensor
+from .propagate import _psd_project, weighted_moments
+
+__all__ = ["marker_split", "psd_project_checked"]
+
+
+def marker_split(x_D: Tensor) -> tuple[Tensor, Tensor]:
+    """``(moving, static)`` marker indices of particle positions ``x_D [G, S, 3K]``: a marker is
+    static where its position is the same in every particle of every Gaussian.
+
+    Raises:
+        TypeError: ``x_D`` not a float32/float64 tensor.
+        ValueError: not ``[G, S, 3K]`` with G, S >= 1.
+    """
+    check_float_tensor(x_D, "x_D", ndim=3, shape="[G, S, 3K]")
+    if x_D.shape[-1] % 3 or x_D.shape[0] == 0 or x_D.shape[1] == 0:
+        raise ValueError(f"x_D must be [G, S, 3K] marker positions with G, S >= 1, got shape {list(x_D.shape)}")
+    x = x_D.unflatten(-1, (x_D.shape[-1] // 3, 3))
+    same = (x == x[:1, :1]).all(-1).flatten(0, 1).all(0)           # [K]
+    return (~same).nonzero().squeeze(-1), same.nonzero().squeeze(-1)
+
+
+def _moving_dims(Sigma: Tensor, cross: Tensor, d_out: int) -> tuple[Optional[Tensor], Optional[Tensor]]:
+    """The input dims of the markers that move and their output dims under a marker-wise map of
+    ``d_out`` outputs per marker: ``(dims [3 Km], out [d_out Km])``, or ``(None, None)`` where
+    every marker moves (or none does).
+
+    A marker does not move where its rows of ``Sigma [G, 3K, 3K]`` and its columns of ``cross
+    [G, J, 3K]`` are exactly zero in every Gaussian (a static marker of a linearized {D} set):
+    its blocks of a linearized map stay exactly zero.
+    """
+    K = Sigma.shape[-1] // 3
+    still = (Sigma == 0).all(-1).all(0).reshape(K, 3).all(-1) & (cross == 0).all(1).all(0).reshape(K, 3).all(-1)
+    if not bool(still.any()) or bool(still.all()):
+        return None, None
+    moving = (~still).nonzero().squeeze(-1)
+    dims = (moving[:, None] * 3 + torch.arange(3, device=moving.device)).flatten()
+    out = (moving[:, None] * d_out + torch.arange(d_out, device=moving.device)).flatten()
+    return dims, out
+
+
+def psd_project_checked(S: Tensor) -> Tensor:
+    """``S [..., D, D]`` (symmetric) with its negative eigenvalues beyond round-off set to zero,
+    as :func:`~torchmimesis.propagate._psd_project`; the matrices a Cholesky factorization
+    accepts (positive definite, so without negative eigenvalues) are returned as they are and
+    only the others are decomposed.
+
+    Raises:
+        TypeError: ``S`` not a float32/float64 tensor.
+        ValueError: not ``[..., D, D]``, or NaN / inf.
+    """
+    check_float_tensor(S, "S", shape="[..., D, D]", finite=True)
+    if S.dim() < 2 or S.shape[-1] != S.shape[-2]:
+        raise ValueError(f"S must be square matrices [..., D, D], got shape {list(S.shape)}")
+    if S.shape[-1] == 0 or S.numel() == 0:
+        return S
+    _, info = torch.linalg.cholesky_ex(S)
+    refused = info != 0
+    if not bool(refused.any()):
+        return S
+    S = S.clone()
+    S[refused] = _psd_project(S[refused])
+    return S
+
+
+def _split_of(cache):
+    """The cache's moving / static marker split, with the moving markers' particles ``[G, S,
+    Km, 3]`` and the static markers' one position each ``[Ks, 3]`` (computed once per cache)."""
+    split = getattr(cache, "split", None)
+    if split is None:
+        moving, static = marker_split(cache.x_D)
+        x = cache.x_D.unflatten(-1, (cache.x_D.shape[-1] // 3, 3))
+        split = (moving, static, x.index_select(2, moving).contiguous(), x[0, 0].index_select(0, static))
+        cache.split = split
+    return split
+
+
+def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
+                        needs_front: bool, group: int, psd: bool):
+    """Moments of ``y = g(R x + t)`` over the cached particles, the static markers mapped once.
+
+    Args:
+        cache: a :class:`~torchmimesis.convert.ConversionCache` (its ``x_D [G, S, 3K]``, ``theta
+            [G, S, J]``, weights and ``theta_mean``); its ``split`` is filled on first use.
+        T: ``[4, 4]`` rigid map {D} -> {C} (None: the identity).
+        g_factory: ``mu [g, 3k] -> g`` as in :func:`~torchmimesis.convert._view_moments` (``g``
+            maps ``[g, S, 3k] -> [g, S, d_out k]`` marker by marker; ``mu`` the Gaussians' mean
+            marker positions in {C}).
+        mu_C: ``[G, 3K]`` the Gaussians' mean marker positions in {C}.
+        needs_front: every particle's markers must lie in front of the camera (z > 0).
+        group: Gaussians per block.
+        psd: project the covariances onto the PSD cone (a negative central weight).
+
+    Returns:
+        ``(mu [G, d K], Sigma [G, d K, d K], cross [G, J, d K])``, or None where a particle
+        falls outside the map's domain (behind the camera, a non-finite image): the caller then
+        takes the general path, which drops or refuses such particles.
+    """
+    moving, static, xm, xs = _split_of(cache)
+    if moving.numel() == 0:
+        return None
+    G, K = cache.x_D.shape[0], cache.x_D.shape[-1] // 3
+    Km, d = moving.numel(), d_out
+    dt, dev = cache.x_D.dtype, cache.x_D.device
+    if T is not None:
+        R, t = T[:3, :3].to(dt), T[:3, 3].to(dt)
+        xs = xs @ R.mT + t
+    mu3 = mu_C.unflatten(-1, (K, 3))
+    ys = None
+    if static.numel():
+        if needs_front and not bool((xs[:, 2] > 0).all()):
+            return None
+        ys = g_factory(xs.reshape(1, -1))(xs.reshape(1, 1, -1))[0, 0]             # [d Ks]
+        if not bool(torch.isfinite(ys).all()):
+            return None
+    mov_dims = (moving[:, None] * d + torch.arange(d, device=dev)).flatten()   # [d Km]
+    J = cache.theta.shape[-1]
+    mu = torch.empty(G, K, d, dtype=dt, device=dev)
+    Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
+    cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
+    if ys is not None:
+        mu[:, static] = ys.reshape(-1, d)
+    for s in range(0, G, group):
+        sl = slice(s, s + group)
+        p = xm[sl]
+        if T is not None:
+            p = p @ R.mT + t                                                  # [g, S, Km, 3]
+        if needs_front and not bool((p[..., 2] > 0).all()):
+            return None
+        y = g_factory(mu3[sl].index_select(1, moving).flatten(-2))(p.flatten(-2))  # [g, S, d Km]
+        if not bool(torch.isfinite(y).all()):
+            return None
+        m_, S_, c_ = weighted_moments(cache.theta[sl], y, cache.wm, cache.wc, theta_mean=cache.theta_mean[sl])
+        if psd:
+            S_ = psd_project_checked(S_)
+        mu[sl, moving] = m_.unflatten(-1, (Km, d))
+        Sigma[sl, mov_dims[:, None], mov_dims[None, :]] = S_
+        cross[sl, :, mov_dims] = c_
+    return mu.flatten(1), Sigma, cross
