@@ -1,6 +1,6 @@
 """view: the symbols converted for one view, their scorer, the visibility model and the view cache.
 
-(The scorer itself, GaussianScorer, is tested in test_gaussian.py.) References: explicit sub-block
+(The scorer itself, GaussianScorer, is tested in test_gaussian_scorer.py.) References: explicit sub-block
 Gaussian algebra in NumPy (with wrapped longitudes), an independent
 Monte Carlo draw through observe() for the visibility model, and a NumPy forward recursion over
 Gaussian-mixture plus Bernoulli emissions.

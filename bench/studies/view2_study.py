@@ -50,7 +50,7 @@ def broad_recognition(recognition_noise_px: float):
     """A ``Mimesis`` whose recognition scores (the symbols' forward log-likelihoods) use emissions
     with pixel noise ``recognition_noise_px``, broader than the measurement noise, while the Viterbi
     path and the conditioned generation keep the measurement noise."""
-    from torchmimesis.gaussian import GaussianScorer
+    from torchmimesis.gaussian_scorer import GaussianScorer
     from torchmimesis.inference import forward
     from torchmimesis.mimesis import Mimesis
     from torchmimesis.view import ViewModel, noise_for_strategy

@@ -28,7 +28,7 @@ _EXPORTS = {
     "gmm_log_prob": "gaussian",
     "cholesky_safe": "gaussian",
     "condition_gaussian": "gaussian",
-    "GaussianScorer": "gaussian",
+    "GaussianScorer": "gaussian_scorer",
     "GaussianMixtureHMM": "hmm",
     "ProtoSymbols": "symbols",
     "SymbolSpace": "space",

@@ -3,7 +3,7 @@ recursion over a whole sequence, the camera model and the in-graph view conversi
 
 Everything here runs under ``torch.export`` (no Python branch on a tensor's values; the time loop
 is a ``scan``) and under TorchScript (the time loop is a plain loop), and gives the same numbers
-as the library's eager stages (:class:`~torchmimesis.gaussian.GaussianScorer`,
+as the library's eager stages (:class:`~torchmimesis.gaussian_scorer.GaussianScorer`,
 :func:`~torchmimesis.inference.log_likelihood`, :func:`~torchmimesis.camera.project_points`,
 the unscented view conversion of :mod:`torchmimesis.convert`).
 
@@ -391,10 +391,45 @@ class MixtureEmissions(nn.Module):
         if g.has_circular:  # wrapped residuals: no quadratic-feature form
             x, mask = x.reshape(-1, D), mask.reshape(-1, D)
             return self.mix(g(x, mask), mask)
+        if x.dim() == 2 and not torch.jit.is_scripting() and torch.compiler.is_compiling():
+            return self._frame_cond(x, mask)
         xc, vis = self.prepare(x, mask)
         out = self.full_rows(xc, vis)
         rows, part = self.partial(x.reshape(-1, D), mask.reshape(-1, D))
         return out.index_put((rows,), part)
+
+    @torch.jit.unused
+    def _frame_cond(self, x: Tensor, mask: Tensor) -> Tensor:
+        """The ``torch.export`` form for one frame of each stream, ``x, mask [B, D]``: a
+        ``cond`` on whether any entry is hidden, so a fully observed frame costs one product
+        and a partly observed one the exact marginal of every row (``B`` is small when
+        streaming). Written for few graph nodes (a small frame costs the interpreter's per-node
+        overhead more than arithmetic): the features as one outer product, the constant row as
+        the bias of one ``addmm``, the mixture as one ``logsumexp``."""
+        g = self.gauss
+        dt = self.W.dtype
+        xz = torch.where(mask, x, 0.0)
+        xc = (xz if xz.dtype == dt else xz.to(dt)) - g.centre
+        B, D = xc.shape
+        F0 = g.iu0.shape[0] + D
+        quad = xc.index_select(1, g.iu0) * xc.index_select(1, g.iu1)
+        W = self.W
+        if self.has_visibility:
+            phi = torch.cat([quad, xc, mask[:, 0::2].to(dt)], 1)
+            Wr = torch.cat([W[:F0], W[F0 + 1:]], 0)
+        else:
+            phi = torch.cat([quad, xc], 1)
+            Wr = W[:F0]
+        full = torch.logsumexp(torch.addmm(W[F0], phi, Wr).view(B, self.M, self.K * self.N), 1)
+
+        def with_hidden(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:
+            part = partial_embedded(g._prep(x_, m_), m_, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            return torch.where((~m_).any(-1, keepdim=True), self.mix(part.to(dt), m_), full_)
+
+        def observed(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:
+            return full_.clone()
+
+        return torch.cond((~mask).any(), with_hidden, observed, (x, mask, full))
 
     @torch.jit.unused
     def scan_scores(self, hmm: "HMMForward", x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
@@ -514,6 +549,12 @@ class HMMForward(nn.Module):
             a = self._band_inplace(a, lb_t)
         m = a.amax(-1, keepdim=True).clamp(min=self.lo)
         return a - m, c + m.squeeze(-1).to(torch.float64)
+
+    def stream_step(self, a: Tensor, first: Tensor) -> Tensor:
+        """The prediction ``logsumexp_i(a_i + log_A_ij)`` of ``a [B, K, N]`` (``log_pi`` where
+        ``first [B, 1, 1]``) as one dense reduction over ``[B, K, N, N]`` (few graph nodes:
+        the form for one frame of a few streams)."""
+        return torch.where(first, self.log_pi, torch.logsumexp(a.unsqueeze(-1) + self.log_A, -2))
 
     def finish(self, a: Tensor, c: Tensor) -> Tensor:
         """The log-likelihood ``[B, K]`` (float64) of a carried state; -inf where no path explains

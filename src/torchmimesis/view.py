@@ -12,7 +12,7 @@ to the strategy's observation space (paper sections IV, V-B):
   well-conditioned alternative to eq 8 (its longitude is ill-conditioned near the optical axis).
 
 :class:`ViewModel` holds one view: the converted Gaussians (plus the measurement noise) in a
-:class:`~torchmimesis.gaussian.GaussianScorer` (precision factors computed once, a small
+:class:`~torchmimesis.gaussian_scorer.GaussianScorer` (precision factors computed once, a small
 Cholesky per distinct visibility mask, cached), the cross-covariances and joint-space moments the
 decoder conditions on, and the view's visibility model. Its :meth:`ViewModel.forward` maps an
 observation ``(x [B, T, D], mask [B, T, D], lengths [B])`` to the component and state log
@@ -45,7 +45,8 @@ import time
 import torch
 from torch import Tensor, nn
 
-from .gaussian import GaussianScorer, cholesky_safe
+from .gaussian import cholesky_safe
+from .gaussian_scorer import GaussianScorer
 from .occlusion import body_capsules, visibility_log_probs
 from .checks import (check_bool_tensor, check_choice, check_float_dtype, check_float_tensor, check_int,
                      check_lengths, check_number)

@@ -1,0 +1,287 @@
+"""The masked scorer of fixed full-covariance Gaussians: an ``nn.Module`` that holds their
+factors (precision, ``log det``) as buffers and caches the small per-mask factorizations.
+
+Scoring one view of the converted symbols many times on short sequences is the job: the
+precision of every component is factorized once, and a frame with hidden dimensions ``m`` costs
+only the Schur complement of the small block ``P_mm`` (one batched Cholesky per distinct mask,
+cached). The math (:func:`torchmimesis.gaussian.gmm_component_log_prob` computes the same
+densities for large batches) lives in :mod:`torchmimesis.gaussian`.
+
+Shapes: ``means [..., D]`` (any leading shape, e.g. ``[K, N, M]``), ``covars [..., D, D]``;
+``forward(x [B, T, D], mask [B, T, D]) -> [B, T, ...]``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from .checks import check_int
+from .gaussian import (_LOG2PI, _check_float, _check_mask, _check_same, cholesky_safe, group_masks,
+                       wrap_angle)
+
+__all__ = ["GaussianScorer"]
+
+
+def _entry_numel(entry) -> int:
+    """Cached factor entries of one mask of :class:`GaussianScorer` (its W, P mu_o and W mu_o)."""
+    return sum(0 if t is None else t.numel() for t in (entry[1], entry[2], entry[5]))
+
+
+class GaussianScorer(nn.Module):
+    """Masked log-densities of G fixed full-covariance Gaussians, fast for short sequences.
+
+    The covariances ``S`` of all G components (``means [..., D]``, any leading shape, e.g.
+    ``[K, N, M]``) are factorized once: precision ``P = S^-1`` and ``log det S``, kept as buffers
+    (``.to()`` moves them). A frame whose missing dimensions are ``m`` then needs only the small
+    block ``P_mm``: with the missing residual set to zero (``r_m = 0``),
+
+        r_o^T S_oo^-1 r_o = r^T P r - (P_m. r)^T P_mm^-1 (P_m. r),
+        log det S_oo     = log det S + log det P_mm,
+
+    (Schur complements), so each distinct mask costs one batched Cholesky of ``[G, |m|, |m|]``
+    with ``|m|`` the few hidden dimensions; its factor is folded into the hidden rows of P,
+    ``W = L_mm^-1 P_m.``, so the correction is ``|W r|^2``. These per-mask factors are cached
+    (LRU, at most ``mask_cache_numel`` entries; occlusion patterns repeat within a view, so most
+    masks are factorized once) and the cache is cleared whenever the module is moved or cast.
+    The result equals :func:`gmm_component_log_prob` (``missing="marginal"``; with
+    ``missing="paper"`` the correction is dropped and the full ``log det S`` and D are used).
+
+    ``circular [D]`` (bool) marks angle dimensions (longitudes) whose residuals are wrapped into
+    ``[-pi, pi)``, so a longitude observed at -pi + e is near a mean of pi - e (the cut of atan2).
+
+    Args:
+        means: ``[..., D]`` component means.
+        covars: ``[..., D, D]`` symmetric positive definite covariances (near-singular ones get
+            jitter, see :func:`cholesky_safe`).
+        circular: ``[D]`` bool or None.
+        mask_cache_numel: bound on the cached per-mask factor entries (2^21: 16 MB in float64).
+
+    Example:
+        >>> s = GaussianScorer(torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3))
+        >>> s(torch.zeros(1, 4, 3), torch.ones(1, 4, 3, dtype=torch.bool)).shape
+        torch.Size([1, 4, 2])
+    """
+
+    def __init__(self, means: Tensor, covars: Tensor, circular: Optional[Tensor] = None, *,
+                 mask_cache_numel: int = 1 << 21):
+        super().__init__()
+        _check_float("means", means)
+        if means.dim() < 1 or means.shape[-1] < 1:
+            raise ValueError(f"means must be [..., D] with D >= 1, got shape {tuple(means.shape)}")
+        _check_float("covars", covars)
+        D = means.shape[-1]
+        if tuple(covars.shape) != tuple(means.shape) + (D,):
+            raise ValueError(f"covars must have shape {list(means.shape) + [D]} (means' shape "
+                             f"+ [D]), got {list(covars.shape)}")
+        _check_same("covars", covars, means, "means")
+        if not bool(torch.isfinite(means).all()):
+            raise ValueError("means contains NaN or inf")
+        if circular is not None:
+            if not isinstance(circular, Tensor) or circular.dtype != torch.bool:
+                raise TypeError(f"circular must be a bool tensor [D] or None, got "
+                                f"{getattr(circular, 'dtype', type(circular).__name__)}")
+            if tuple(circular.shape) != (D,):
+                raise ValueError(f"circular must have shape [{D}], got {list(circular.shape)}")
+        mask_cache_numel = check_int(mask_cache_numel, "mask_cache_numel", low=0)
+        self.lead = tuple(means.shape[:-1])
+        self.D = D
+        mu = means.reshape(-1, D)
+        ref = None
+        if circular is not None:
+            # wrapped residuals do not see a common rotation of a longitude: measure each longitude
+            # from the circular mean of its means (so the cut of [-pi, pi) lies opposite them and
+            # few residuals need wrapping), and keep the means in [-pi, pi)
+            circular = circular.to(mu.device)
+            c = torch.atan2(torch.sin(mu).mean(0), torch.cos(mu).mean(0))
+            ref = torch.where(circular, c, torch.zeros_like(c))  # [D]
+            mu = torch.where(circular, wrap_angle(mu - ref), mu)
+        L = cholesky_safe(covars.reshape(-1, D, D))
+        P = torch.cholesky_inverse(L)
+        self.register_buffer("mu", mu)                                     # [G, D]
+        self.register_buffer("P", 0.5 * (P + P.transpose(-1, -2)))        # [G, D, D]
+        self.register_buffer("logdet", 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1))
+        self.register_buffer("circular", circular)                         # [D] bool or None
+        self.register_buffer("ref", ref)                                   # [D] or None
+        self.mask_cache_numel = mask_cache_numel
+        self._mask_cache: dict = {}
+        self._mask_cache_numel = 0
+
+    def clear_cache(self) -> None:
+        """Forget the per-mask factors (they are rebuilt on the next call)."""
+        self._mask_cache = {}
+        self._mask_cache_numel = 0
+
+    def _apply(self, fn, *args, **kwargs):
+        # the cached per-mask factors live on the old device / dtype
+        self.clear_cache()
+        return super()._apply(fn, *args, **kwargs)
+
+    def extra_repr(self) -> str:
+        return (f"components={list(self.lead)}, D={self.D}, "
+                f"circular={None if self.circular is None else int(self.circular.sum())}")
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        """:meth:`component_log_prob` with ``missing="marginal"``: ``[B, T, D]`` -> ``[B, T, ...]``."""
+        return self.component_log_prob(x, mask)
+
+    def _mask_factors(self, m_g: Tensor, missing: str):
+        """(missing dims, W, P mu_o, mu_o^T P mu_o, constant, W mu_o) of one mask ``m_g [D]``."""
+        mkey = (missing, tuple(m_g.tolist()))
+        hit = self._mask_cache.get(mkey)
+        if hit is not None:  # scored this mask before: reuse its factors
+            self._mask_cache[mkey] = self._mask_cache.pop(mkey)  # LRU
+            return hit
+        D = self.D
+        n_obs = int(m_g.sum())
+        miss = (~m_g).nonzero().squeeze(-1)
+        W = Pmu = c_mu = Wmu = None
+        if n_obs == 0:
+            const = None
+        else:
+            zero = torch.zeros((), dtype=self.mu.dtype, device=self.mu.device)
+            mu_o = torch.where(m_g, self.mu, zero)  # [G, D]
+            Pmu = torch.einsum("gde,ge->gd", self.P, mu_o)  # [G, D]
+            c_mu = (Pmu * mu_o).sum(-1)  # [G]
+            if miss.numel() and missing == "marginal":
+                P_m = self.P[:, miss, :]  # [G, dm, D]
+                Pmm_L = torch.linalg.cholesky(P_m[:, :, miss])  # [G, dm, dm]
+                # W = L_mm^-1 P_m. (r_m = 0 drops the hidden columns): the correction is |W r|^2
+                W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dm, D]
+                Wmu = torch.einsum("gad,gd->ga", W, mu_o)  # [G, dm]
+                logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
+                const = logdet_oo + n_obs * _LOG2PI
+            else:
+                const = self.logdet + (D if missing == "paper" else n_obs) * _LOG2PI
+        entry = (miss, W, Pmu, c_mu, const, Wmu)
+        self._mask_cache[mkey] = entry
+        self._mask_cache_numel += _entry_numel(entry)
+        while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
+            self._mask_cache_numel -= _entry_numel(self._mask_cache.pop(next(iter(self._mask_cache))))
+        return entry
+
+    def component_log_prob(self, x: Tensor, mask: Optional[Tensor] = None,
+                           missing: str = "marginal", chunk_frames: int = 256) -> Tensor:
+        """Log-density of every frame under every component.
+
+        With ``x_o = m * x`` and ``mu_o = m * mu`` (the frame's mask m), the quadratic form is
+        ``x_o^T P x_o - 2 x_o^T (P mu_o) + mu_o^T P mu_o``: the first term of every frame and
+        component is one GEMM (``[F, D^2] @ [D^2, G]``), the other two one GEMM per distinct mask
+        with factors cached per mask, so no ``[F, G, D]`` residual is formed (float64 only: below
+        it the expanded form cancels, and every component takes the residual path). Longitude
+        residuals need wrapping only for the components with an observed longitude at least pi
+        from their mean; those take the residual path.
+
+        Args:
+            x: ``[B, T, D]`` (masked entries may hold anything, NaN included); cast to the
+                scorer's dtype.
+            mask: ``[B, T, D]`` bool, True = observed, or None (all observed).
+            missing: ``"marginal"`` or ``"paper"`` (see the module docstring).
+            chunk_frames: frames per block.
+
+        Returns:
+            ``[B, T, *lead]`` (``lead`` = the leading shape of ``means``); 0 where every
+            dimension of a frame is masked.
+
+        Raises:
+            ValueError / TypeError: wrong shape, dtype or device, NaN where observed, bad ``missing``.
+        """
+        _check_float("x", x, 3)
+        D = self.D
+        if x.shape[-1] != D:
+            raise ValueError(f"x has D = {x.shape[-1]} dimensions but the scorer has D = {D}")
+        if x.device != self.mu.device:
+            raise ValueError(f"x is on {x.device} but the scorer is on {self.mu.device}")
+        if missing not in ("marginal", "paper"):
+            raise ValueError(f"missing must be 'marginal' or 'paper', got {missing!r}")
+        chunk_frames = check_int(chunk_frames, "chunk_frames", low=1)
+        if mask is None:
+            mask = torch.ones(x.shape, dtype=torch.bool, device=x.device)
+        _check_mask(mask, x)
+        if not bool((torch.isfinite(x) | ~mask).all()):
+            raise ValueError("x contains NaN or inf where the mask says observed "
+                             "(mask those entries, mask=False)")
+        x = x.to(self.mu.dtype)
+        B, T, _ = x.shape
+        F = B * T
+        xr = x.reshape(F, D)
+        if self.ref is not None:  # longitudes measured from the same reference as the means
+            xr = torch.where(self.circular, wrap_angle(xr - self.ref), xr)
+        mr = mask.reshape(F, D)
+        G = self.mu.shape[0]
+        out = torch.empty(F, G, dtype=self.mu.dtype, device=self.mu.device)
+        unique, order, counts = group_masks(mr)
+        zero = torch.zeros((), dtype=xr.dtype, device=xr.device)
+        groups = []  # (first row, end row) of each mask group in `order`, then its factors
+        start = 0
+        for g, n in enumerate(counts.tolist()):
+            groups.append((start, start + n) + self._mask_factors(unique[g], missing))
+            start += n
+        if self.circular is not None:
+            mu_c = self.mu[:, self.circular]  # [G, Dc]
+        Pflat = self.P.reshape(G, D * D)  # x^T P_g x of every g in one GEMM
+        every = torch.arange(G, device=xr.device)
+        for s in range(0, F, chunk_frames):
+            e = min(s + chunk_frames, F)
+            sel = order[s:e]
+            ms = mr[sel]
+            xm = torch.where(ms, xr[sel], zero)  # [f, D]
+            if xm.dtype != torch.float64:
+                # below float64 the expanded form x^T P x - 2 x^T P mu + mu^T P mu cancels
+                # catastrophically on pixel-scale data: residuals first, per component
+                self._chunk_residual(xm, ms, sel, s, e, groups, out, every)
+                continue
+            wrap = None
+            if self.circular is not None:  # components with |x - mu| >= pi on an observed longitude
+                xc, mc = xm[:, self.circular], ms[:, self.circular]
+                big = torch.finfo(xm.dtype).max
+                x_hi = torch.where(mc, xc, torch.full_like(xc, -big)).max(0).values  # [Dc]
+                x_lo = torch.where(mc, xc, torch.full_like(xc, big)).min(0).values
+                far = torch.maximum(x_hi - mu_c, mu_c - x_lo) >= math.pi  # [G, Dc] (unseen: False)
+                wrap = far.any(-1).nonzero().squeeze(-1)
+            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ Pflat.T  # [f, G]
+            for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
+                a, b = max(g0, s), min(g1, e)
+                if a >= b:
+                    continue
+                rows = sel[a - s:b - s]
+                if const is None:
+                    out[rows] = 0.0
+                    continue
+                xg = xm[a - s:b - s]  # [f, D]
+                qg = q_all[a - s:b - s] - 2.0 * (xg @ Pmu.T) + c_mu  # [f, G]
+                if W is not None:
+                    dm = miss.numel()
+                    z = (xg @ W.reshape(G * dm, D).T).reshape(b - a, G, dm) - Wmu  # L_mm^-1 P_mo r_o
+                    qg = qg - z.square().sum(-1)
+                out[rows] = -0.5 * (qg + const)
+            if wrap is not None and wrap.numel():
+                self._chunk_residual(xm, ms, sel, s, e, groups, out, wrap)
+        return out.reshape(B, T, *self.lead)
+
+    def _chunk_residual(self, xm, ms, sel, s, e, groups, out, comps):
+        """The per-component residual path for the components ``comps`` of a chunk of frames (those
+        with an observed longitude at least pi from their mean; all of them below float64), with
+        wrapped longitude residuals. Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
+        zero = torch.zeros((), dtype=xm.dtype, device=xm.device)
+        mu, P = self.mu[comps], self.P[comps]
+        r = torch.where(ms.unsqueeze(0), xm.unsqueeze(0) - mu.unsqueeze(1), zero)  # [Gw, f, D]
+        if self.circular is not None:
+            r = torch.where(self.circular, wrap_angle(r), r)
+        Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
+        q = (Pr * r).sum(-1)  # [Gw, f]
+        for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
+            a, b = max(g0, s), min(g1, e)
+            if a >= b:
+                continue
+            rows = sel[a - s:b - s]
+            if const is None:  # every dimension masked: log-probability 0
+                out[rows[:, None], comps[None, :]] = 0.0
+                continue
+            qg = q[:, a - s:b - s]  # [Gw, fg]
+            if W is not None:
+                z = torch.bmm(r[:, a - s:b - s], W[comps].transpose(-1, -2))  # [Gw, fg, dm]
+                qg = qg - z.square().sum(-1)
+            out[rows[:, None], comps[None, :]] = -0.5 * (qg.transpose(0, 1) + const[comps])

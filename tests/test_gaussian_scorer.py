@@ -1,0 +1,208 @@
+"""gaussian_scorer.py (the module holding fixed Gaussians' factors) against NumPy on the observed
+sub-vectors (explicit sub-block solves) and against gaussian.gmm_component_log_prob."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from torchmimesis.gaussian import gmm_component_log_prob, wrap_angle
+from torchmimesis.gaussian_scorer import GaussianScorer
+
+
+def _params(K, N, M, D, seed, dtype=torch.float64, offset=0.0, scale=1.0):
+    g = torch.Generator().manual_seed(seed)
+    mu = (torch.randn(K, N, M, D, generator=g, dtype=torch.float64) + offset) * scale
+    Aq = torch.randn(K, N, M, D, D, generator=g, dtype=torch.float64)
+    cov = (Aq @ Aq.transpose(-1, -2) / D + 0.3 * torch.eye(D, dtype=torch.float64)) * scale ** 2
+    w = torch.rand(K, N, M, generator=g, dtype=torch.float64) + 0.1
+    w = w / w.sum(-1, keepdim=True)
+    return w.to(dtype), mu.to(dtype), cov.to(dtype)
+
+
+def _np_marginal(r, S, m):
+    """log N(r_o; 0, S_oo) for the observed set m (0 when nothing is observed)."""
+    o = np.flatnonzero(m)
+    if o.size == 0:
+        return 0.0
+    Soo = S[np.ix_(o, o)]
+    return -0.5 * (r[o] @ np.linalg.solve(Soo, r[o]) + np.linalg.slogdet(Soo)[1]
+                   + o.size * math.log(2 * math.pi))
+
+
+def _np_paper(r, S, m):
+    if not m.any():
+        return 0.0
+    rz = np.where(m, r, 0.0)
+    D = r.size
+    return -0.5 * (rz @ np.linalg.solve(S, rz) + np.linalg.slogdet(S)[1] + D * math.log(2 * math.pi))
+
+
+def _np_scorer_reference(x, mu, S, mask, missing, circ=None):
+    B, T, D = x.shape
+    lead = mu.shape[:-1]
+    out = np.zeros((B, T) + lead)
+    for b in range(B):
+        for t in range(T):
+            for idx in np.ndindex(*lead):
+                r = x[b, t] - mu[idx]
+                if circ is not None:
+                    r = np.where(circ, np.remainder(r + np.pi, 2 * np.pi) - np.pi, r)
+                f = _np_marginal if missing == "marginal" else _np_paper
+                out[(b, t) + idx] = f(r, S[idx], mask[b, t])
+    return out
+
+
+@pytest.mark.parametrize("missing", ["marginal", "paper"])
+def test_scorer_equals_numpy_and_gmm_component_log_prob(missing):
+    w, mu, cov = _params(2, 3, 2, 6, 5, offset=1.0)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(3, 6, 6, generator=g, dtype=torch.float64) + 1.0
+    mask = torch.rand(3, 6, 6, generator=g) > 0.35
+    mask[0, 0] = False
+    mask[0, 1] = True
+    x = torch.where(mask, x, torch.full_like(x, float("nan")))  # masked values are never read
+    scorer = GaussianScorer(mu, cov)
+    got = scorer.component_log_prob(x, mask, missing=missing)
+    assert got.shape == (3, 6, 2, 3, 2)
+    ref = _np_scorer_reference(x.numpy(), mu.numpy(), cov.numpy(), mask.numpy(), missing)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(got, gmm_component_log_prob(x, mu, cov, mask, missing),
+                               rtol=1e-9, atol=1e-9)
+    if missing == "marginal":  # forward is the marginal rule, tensors in and out
+        torch.testing.assert_close(scorer(x, mask), got, rtol=0, atol=0)
+    assert torch.all(got[0, 0] == 0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.05, 2.0), st.sampled_from(["marginal", "paper"]),
+       st.sampled_from([torch.float64, torch.float32]))
+def test_scorer_circular_dims_equal_wrapped_numpy(seed, spread, missing, dtype):
+    """Longitudes (every other dim) near the atan2 cut, means off their branch: the reference
+    wraps each residual explicitly; float32 stays close to the float64 reference."""
+    g = torch.Generator().manual_seed(seed)
+    K, N, M, D = 2, 2, 2, 6
+    circ = torch.zeros(D, dtype=torch.bool)
+    circ[0::2] = True
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=torch.float64) * 0.3
+    S = A @ A.transpose(-1, -2) + 0.05 * torch.eye(D, dtype=torch.float64)
+    mu = torch.randn(K, N, M, D, generator=g, dtype=torch.float64)
+    mu[..., 0::2] = math.pi + spread * torch.randn(K, N, M, 3, generator=g, dtype=torch.float64)
+    mu[0, 0, 0, 0] += 2 * math.pi
+    x = torch.randn(2, 7, D, generator=g, dtype=torch.float64)
+    x[..., 0::2] = wrap_angle(2 * math.pi + spread * torch.randn(2, 7, 3, generator=g, dtype=torch.float64))
+    x[1, :, 0::2] = 0.1 * torch.randn(7, 3, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 7, D, generator=g) > 0.3
+    mask[0, 0] = False
+    got = GaussianScorer(mu.to(dtype), S.to(dtype), circular=circ).component_log_prob(
+        x.to(dtype), mask, missing=missing)
+    assert got.dtype == dtype
+    ref = _np_scorer_reference(x.numpy(), mu.numpy(), S.numpy(), mask.numpy(), missing, circ.numpy())
+    tol = 1e-7 if dtype == torch.float64 else 2e-3
+    np.testing.assert_allclose(got.double().numpy(), ref, rtol=tol, atol=tol)
+
+
+def test_scorer_float32_on_pixel_scale_data():
+    """Pixel coordinates ~300 with 0.5-2 px spreads: float32 must not cancel."""
+    g = torch.Generator().manual_seed(1)
+    K, N, M, D = 2, 3, 2, 32
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=torch.float64)
+    S = 0.05 * A @ A.transpose(-1, -2) + 0.25 * torch.eye(D, dtype=torch.float64)
+    mu = 320.0 + 100.0 * torch.randn(K, N, M, D, generator=g, dtype=torch.float64)
+    x = mu[0, 1, 0] + torch.randn(2, 9, D, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 9, D, generator=g) > 0.3
+    ref = torch.from_numpy(_np_scorer_reference(x.numpy(), mu.numpy(), S.numpy(), mask.numpy(),
+                                                "marginal"))
+    got = GaussianScorer(mu.float(), S.float()).component_log_prob(x.float(), mask)
+    near = ref > -1e4
+    assert near.any()
+    assert float((got.double() - ref)[near].abs().max()) < 0.05
+
+
+def test_scorer_mask_cache_reused_bounded_and_cleared_on_to():
+    w, mu, cov = _params(1, 2, 2, 5, 3)
+    x = torch.randn(2, 8, 5, dtype=torch.float64)
+    mask = torch.ones(2, 8, 5, dtype=torch.bool)
+    mask[:, ::2, 1] = False
+    mask[1, 1:3, 3:] = False
+    n_masks = len(torch.unique(mask.reshape(-1, 5), dim=0))
+    scorer = GaussianScorer(mu, cov)
+    first = scorer(x, mask)
+    assert len(scorer._mask_cache) == n_masks
+    cached = {k: v[1] for k, v in scorer._mask_cache.items()}
+    again = scorer(x, mask)
+    assert len(scorer._mask_cache) == n_masks
+    assert all(scorer._mask_cache[k][1] is v for k, v in cached.items())  # reused, not rebuilt
+    torch.testing.assert_close(again, first, rtol=0, atol=0)
+    scorer.component_log_prob(x, mask, missing="paper")  # another rule, other entries
+    assert len(scorer._mask_cache) == 2 * n_masks
+    # moved or cast: the cache is cleared and the buffers follow
+    scorer.to(torch.float32)
+    assert len(scorer._mask_cache) == 0 and scorer.P.dtype == torch.float32
+    out32 = scorer(x.float(), mask)
+    assert out32.dtype == torch.float32
+    torch.testing.assert_close(out32.double(), first, rtol=1e-4, atol=1e-3)
+    assert all(v[1] is None or v[1].dtype == torch.float32 for v in scorer._mask_cache.values())
+    scorer.double()
+    assert len(scorer._mask_cache) == 0
+    assert {n for n, _ in scorer.named_buffers()} == {"mu", "P", "logdet"}  # None buffers skipped
+    # a bound on the cached entries keeps at least the newest mask
+    small = GaussianScorer(mu, cov, mask_cache_numel=0)
+    torch.testing.assert_close(small(x, mask), first, rtol=1e-12, atol=1e-12)
+    assert len(small._mask_cache) == 1
+    scorer.clear_cache()
+    assert len(scorer._mask_cache) == 0
+
+
+def test_scorer_state_dict_holds_the_factors():
+    w, mu, cov = _params(1, 1, 2, 3, 4)
+    circ = torch.tensor([True, False, False])
+    s = GaussianScorer(mu, cov, circular=circ)
+    sd = s.state_dict()
+    assert set(sd) == {"mu", "P", "logdet", "circular", "ref"}
+    torch.testing.assert_close(sd["P"], torch.linalg.inv(cov.reshape(-1, 3, 3)))
+
+
+def test_scorer_bad_input():
+    w, mu, cov = _params(1, 2, 1, 3, 0)
+    with pytest.raises(TypeError, match="means"):
+        GaussianScorer(mu.numpy(), cov)
+    with pytest.raises(ValueError, match="covars"):
+        GaussianScorer(mu, cov[..., :2])
+    with pytest.raises(TypeError, match="covars"):
+        GaussianScorer(mu, cov.float())
+    with pytest.raises(ValueError, match="means"):
+        GaussianScorer(mu.clone().fill_(float("nan")), cov)
+    with pytest.raises(ValueError, match="covars"):
+        GaussianScorer(mu, cov.clone().fill_(float("inf")))
+    with pytest.raises(ValueError, match="not positive definite"):
+        GaussianScorer(mu, -cov)
+    with pytest.raises(TypeError, match="circular"):
+        GaussianScorer(mu, cov, circular=torch.zeros(3))
+    with pytest.raises(ValueError, match="circular"):
+        GaussianScorer(mu, cov, circular=torch.zeros(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask_cache_numel"):
+        GaussianScorer(mu, cov, mask_cache_numel=-1)
+    s = GaussianScorer(mu, cov)
+    x = torch.randn(1, 4, 3, dtype=torch.float64)
+    m = torch.ones(1, 4, 3, dtype=torch.bool)
+    with pytest.raises(ValueError, match="x"):
+        s(x[0], m[0])
+    with pytest.raises(ValueError, match="D = 2"):
+        s(x[..., :2], m[..., :2])
+    with pytest.raises(ValueError, match="mask"):
+        s(x, m.float())
+    with pytest.raises(ValueError, match="mask"):
+        s(x, m[:, :2])
+    with pytest.raises(ValueError, match="missing"):
+        s.component_log_prob(x, m, missing="zero")
+    with pytest.raises(ValueError, match="chunk_frames"):
+        s.component_log_prob(x, m, chunk_frames=0)
+    x_bad = x.clone()
+    x_bad[0, 1, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        s(x_bad, m)
+    m2 = m.clone()
+    m2[0, 1, 2] = False
+    assert torch.isfinite(s(x_bad, m2)).all()  # masked NaN is never read
