@@ -832,3 +832,18 @@ def test_joint_angles_of_the_wrong_kind(hum, fn, bad):
     th = torch.zeros(2, hum.n_joints, dtype=bad)
     with pytest.raises(TypeError, match="theta: expected a real floating-point tensor"):
         getattr(hum, fn)(th)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int64, "float32"])
+def test_a_humanoid_in_a_dtype_the_kinematics_cannot_keep_is_refused(dtype):
+    """float16 / bfloat16 round the joint frames to ~1e-3 and break the Jacobian tests' tolerances;
+    integer dtypes and strings are not dtypes of geometry at all."""
+    with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):
+        Humanoid.default(dtype=dtype)
+
+
+def test_a_float32_humanoid_agrees_with_float64():
+    th = torch.linspace(-0.5, 0.5, 20, dtype=torch.float64)[None]
+    p64 = Humanoid.default().marker_positions(th)
+    p32 = Humanoid.default(dtype=torch.float32).marker_positions(th.float())
+    torch.testing.assert_close(p32.double(), p64, rtol=0, atol=1e-5)

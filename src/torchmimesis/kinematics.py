@@ -38,6 +38,7 @@ from typing import Sequence
 
 import torch
 
+from .checks import check_float_dtype
 from .urdf import (_CPU_CHUNK, _CUDA_CHUNK, _MOVABLE, MAX_URDF_BYTES, MAX_URDF_JOINTS, MAX_URDF_LINKS, _FastTree,
                    _Model, _read_urdf, _rpy_matrix)
 
@@ -134,8 +135,7 @@ class Humanoid:
     def __init__(self, urdf_text: str | bytes, markers: Sequence[str], static_markers: Sequence[str], *,
                  bones=None, head: str | None = None, dtype=torch.float64, device="cpu",
                  _argname: str = "urdf"):
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
+        check_float_dtype(dtype)  # float16 / bfloat16 lose what the FK and the Jacobians need
         try:
             device = torch.empty(0, device=device).device
         except (RuntimeError, TypeError) as exc:
