@@ -442,6 +442,26 @@ def test_save_load_round_trip_and_other_symbols_refused(tmp_path, syms, space):
         SymbolSpace.load(tmp_path / "junk.safetensors", syms)
 
 
+def test_a_saved_space_has_the_same_bytes_every_time_and_a_checksum(tmp_path, syms, space):
+    """Two saves give identical bytes (sorted tensors and metadata); a flipped data byte is found
+    by the SHA-256 the file carries (hashlib recomputes it here)."""
+    import hashlib
+    import json
+    import struct
+
+    a = space.save(tmp_path / "a.safetensors").read_bytes()
+    b = space.save(tmp_path / "b.safetensors").read_bytes()
+    assert a == b
+    (n,) = struct.unpack("<Q", a[:8])
+    md = json.loads(a[8:8 + n])["__metadata__"]
+    assert md["data_sha256"] == hashlib.sha256(a[8 + n:]).hexdigest()
+    flipped = bytearray(a)
+    flipped[-3] ^= 0xFF
+    (tmp_path / "c.safetensors").write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match="checksum"):
+        SymbolSpace.load(tmp_path / "c.safetensors", syms)
+
+
 def test_plots_write_pngs(tmp_path, space):
     pts = space.coordinates[[0, 1]] + 0.01
     p = space.plot(tmp_path / "map.png", observations=(pts, ["s0", "s1"]))

@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from . import space_math as sm
+from . import symbol_file
 from .checks import check_choice, check_finite, check_float_tensor, check_int, check_lengths, check_number
 from .files import atomic_write
 from .hmm import GaussianMixtureHMM, score
@@ -378,9 +379,9 @@ class SymbolSpace(nn.Module):
 
     # ------------------------------------------------------------------ save / load
     def save(self, path) -> Path:
-        """Write one safetensors file atomically (the map; the symbols stay in their own file)."""
-        from safetensors.torch import save as st_save
-
+        """Write one safetensors file atomically (the map; the symbols stay in their own file), in
+        the canonical byte layout of :mod:`torchmimesis.symbol_file` (sorted tensors and metadata,
+        a SHA-256 of the tensor bytes): the same space always gives the same bytes."""
         t = {"distances": self.distances, "coordinates": self.coordinates, "eigenvalues": self.eigenvalues,
              "b": self.b}
         if self.standard_errors is not None:
@@ -388,7 +389,7 @@ class SymbolSpace(nn.Module):
         t = {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
         md = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "names": json.dumps(self.names),
               "options": json.dumps(self.options), "fingerprint": self.fingerprint}
-        return atomic_write(path, st_save(t, metadata=md))
+        return atomic_write(path, symbol_file.encode(t, md))
 
     @classmethod
     def load(cls, path, symbols) -> "SymbolSpace":
@@ -398,18 +399,21 @@ class SymbolSpace(nn.Module):
             ValueError: not a SymbolSpace file, corrupt, or built from other symbols (names or
                 parameters differ: the fingerprints do not match).
         """
-        from safetensors import safe_open
+        from safetensors.torch import load as st_load
 
         stacked, n_states, n_mix = stack_symbols(symbols)
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"space file {str(path)!r} not found")
+        blob = path.read_bytes()
         try:
-            with safe_open(str(path), framework="pt") as f:
-                md = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = st_load(blob)
+            md = json.loads(blob[8:8 + int.from_bytes(blob[:8], "little")]).get("__metadata__") or {}
         except Exception as e:  # safetensors raises its own error types
             raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {e})") from None
+        digest = md.get("data_sha256")
+        if digest is not None and hashlib.sha256(symbol_file.data_section(blob)).hexdigest() != digest:
+            raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
         if md.get("format") != FORMAT:
             raise ValueError(f"{path}: not a torchmimesis SymbolSpace file (metadata format = {md.get('format')!r})")
         if int(md.get("format_version", "0")) > FORMAT_VERSION:

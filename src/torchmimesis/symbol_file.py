@@ -19,7 +19,7 @@ import struct
 import torch
 from torch import Tensor
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "encode", "decode"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "encode", "decode", "data_section"]
 
 FORMAT = "torchmimesis.ProtoSymbols"
 FORMAT_VERSION = 1
@@ -73,7 +73,7 @@ def decode(blob: bytes, path) -> tuple[dict[str, Tensor], dict]:
         raise ValueError(f"{path}: format version {version} is newer than this torchmimesis "
                          f"reads ({FORMAT_VERSION}); upgrade torchmimesis")
     digest = md.get("data_sha256")
-    if digest is not None and hashlib.sha256(_data_section(blob)).hexdigest() != digest:
+    if digest is not None and hashlib.sha256(data_section(blob)).hexdigest() != digest:
         raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
     try:
         tensors = st_load(blob)
@@ -118,6 +118,7 @@ def _parse_header(blob: bytes, path) -> dict:
     return header
 
 
-def _data_section(blob: bytes) -> bytes:
+def data_section(blob: bytes) -> bytes:
+    """The tensor bytes of a safetensors file ``blob`` (after the 8-byte length and the header)."""
     (n,) = struct.unpack("<Q", blob[:8])
     return blob[8 + n:]
