@@ -10,15 +10,7 @@ from hypothesis import given, settings, strategies as st
 from torchmimesis.gaussian import gmm_component_log_prob, wrap_angle
 from torchmimesis.gaussian_scorer import GaussianScorer
 
-
-def _params(K, N, M, D, seed, dtype=torch.float64, offset=0.0, scale=1.0):
-    g = torch.Generator().manual_seed(seed)
-    mu = (torch.randn(K, N, M, D, generator=g, dtype=torch.float64) + offset) * scale
-    Aq = torch.randn(K, N, M, D, D, generator=g, dtype=torch.float64)
-    cov = (Aq @ Aq.transpose(-1, -2) / D + 0.3 * torch.eye(D, dtype=torch.float64)) * scale ** 2
-    w = torch.rand(K, N, M, generator=g, dtype=torch.float64) + 0.1
-    w = w / w.sum(-1, keepdim=True)
-    return w.to(dtype), mu.to(dtype), cov.to(dtype)
+from test_gaussian import _params  # the random mixtures both files score
 
 
 def _np_marginal(r, S, m):
