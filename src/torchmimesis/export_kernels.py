@@ -75,13 +75,16 @@ def residuals(x: Tensor, m: Tensor, mu: Tensor, circular: Optional[Tensor]) -> T
 
 
 def partial_embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
-                     circular: Optional[Tensor], log2pi: float, per_row: bool = False) -> Tensor:
+                     circular: Optional[Tensor], log2pi: float, per_row: bool = False,
+                     stand_in: bool = True) -> Tensor:
     """Log-densities of partly observed rows, one factorization of the embedded hidden block
     ``H P H + (I - H)`` per row and Gaussian (graph-friendly): ``x, m [R, D]`` with
     ``mu [R or 1, G, D]``, ``P [R or 1, G, D, D]``, ``logdet [R or 1, G]`` (``per_row``: one set
-    of Gaussians per row) -> ``[R, G]``."""
-    # one fully observed stand-in row, dropped at the end, so the graph never factorizes an
-    # empty batch (its size is data-dependent and may be zero)
+    of Gaussians per row) -> ``[R, G]``. ``stand_in`` (for a data-dependent ``R`` that may be
+    zero): one fully observed row is factorized with them and dropped, so the graph never
+    factorizes an empty batch."""
+    if not stand_in:
+        return _embedded(x, m, mu, P, logdet, circular, log2pi)
     x = torch.cat([x, torch.zeros(1, x.shape[1], dtype=x.dtype, device=x.device)], 0)
     m = torch.cat([m, torch.ones(1, m.shape[1], dtype=m.dtype, device=m.device)], 0)
     if per_row:
@@ -90,6 +93,11 @@ def partial_embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor
         mu = torch.cat([mu, torch.zeros(1, G, D, dtype=mu.dtype, device=mu.device)], 0)
         P = torch.cat([P, eye], 0)
         logdet = torch.cat([logdet, torch.zeros(1, G, dtype=logdet.dtype, device=logdet.device)], 0)
+    return _embedded(x, m, mu, P, logdet, circular, log2pi)[:-1]
+
+
+def _embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor, circular: Optional[Tensor],
+              log2pi: float) -> Tensor:
     r = residuals(x, m, mu, circular)
     Pr = (P * r.unsqueeze(-2)).sum(-1)
     q = (Pr * r).sum(-1)
@@ -102,7 +110,7 @@ def partial_embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor
     logdet_oo = logdet + 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     n_obs = m.sum(-1, keepdim=True).to(P.dtype)
     val = -0.5 * (quad + logdet_oo + n_obs * log2pi)
-    return torch.where(n_obs > 0, val, torch.zeros_like(val))[:-1]
+    return torch.where(n_obs > 0, val, torch.zeros_like(val))
 
 
 def partial_grouped(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
@@ -423,7 +431,7 @@ class MixtureEmissions(nn.Module):
         full = torch.logsumexp(torch.addmm(W[F0], phi, Wr).view(B, self.M, self.K * self.N), 1)
 
         def with_hidden(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:
-            part = partial_embedded(g._prep(x_, m_), m_, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            part = partial_embedded(g._prep(x_, m_), m_, g.mu, g.P, g.logdet, g._circ(), g.log2pi, stand_in=False)
             return torch.where((~m_).any(-1, keepdim=True), self.mix(part.to(dt), m_), full_)
 
         def observed(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from .export_kernels import (HMMForward, MaskedGaussians, MixtureEmissions, features, partial_embedded, partial_grouped,
                              pixels_to_features, project, quad_weights)
-from .inference import band_offsets, normalize_step
+from .inference import band_offsets
 
 __all__ = ["symbols_fingerprint", "JointRecognizer", "ViewRecognizer", "CameraRecognizer", "StreamingRecognizer",
            "StreamingViewRecognizer", "StreamingCameraRecognizer", "ViewDecoder"]
@@ -173,12 +173,14 @@ class _Scoring(nn.Module):
     def advance(self, lb: Tensor, state: State) -> Tuple[Tensor, State]:
         """One frame's state log-emissions ``lb [B, K, N]`` into the carried state."""
         a, c, t = state
+        h = self.hmm
         first = (t == 0).view(-1, 1, 1)
-        pred = torch.where(first, self.hmm.log_pi.expand(a.shape), self.hmm.transition(a))
-        a2, m = normalize_step(pred + lb)
-        c2 = torch.where(first.squeeze(-1), m.to(torch.float64), c + m.to(torch.float64))
-        scores = self.hmm.score(a2, c2)
-        return scores.to(self.log_w.dtype), (a2, c2, t + 1)
+        a2 = (h.stream_step(a, first) + lb).clamp(min=h.lo)
+        m = a2.amax(-1, keepdim=True)
+        a2 = a2 - m
+        m = m.squeeze(-1).to(torch.float64)
+        c2 = torch.where(first.squeeze(-1), m, c + m)
+        return h.finish(a2, c2).to(self.log_w.dtype), (a2, c2, t + 1)
 
 
 def _joint_gaussians(symbols, dtype) -> MaskedGaussians:
