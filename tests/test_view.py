@@ -499,3 +499,42 @@ def test_visibility_on_demand_refuses_bad_input(small_setup):
         view.attach_visibility((torch.zeros(*lp.shape[:2], 16, dtype=F64), torch.zeros(*lp.shape, 16, dtype=F64)))
     with pytest.raises(TypeError, match="log p_seen"):
         view.attach_visibility((torch.zeros(*lp.shape, 16, dtype=torch.int64), torch.zeros(*lp.shape, 16, dtype=F64)))
+
+
+@pytest.mark.parametrize("strategy", ["I", "ray"])
+def test_a_view_of_some_states_scores_them_as_the_full_view(small_setup, strategy):
+    """state_model: the chosen states' Gaussians converted alone score every frame as the full
+    view model does (visibility evidence included), so a bag score over them bounds the full one
+    from below."""
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, conversion="unscented")
+    T = paper_view(2)
+    label, th, uv, vis = observed(small_setup, T)[1]
+    x, m = mim.observation_features(uv, vis, strategy)
+    L = torch.tensor([x.shape[0]])
+    full, _, _ = mim.views.get(T, strategy)
+    _, log_b = full(*full.select(x[None], m[None]), L)                    # [1, T, K, N]
+    K, N = log_b.shape[-2:]
+    states = [N + 2, 0, K * N - 1]
+    part = mim.views.state_model(T, strategy, states)
+    assert part.means.shape[:3] == (1, 3, full.means.shape[2])
+    _, lb = part(*part.select(x[None], m[None]), L)                       # [1, T, 1, 3]
+    ref = log_b.flatten(2)[..., states]
+    torch.testing.assert_close(lb[:, :, 0], ref, rtol=1e-10, atol=1e-8)
+    bag = mim.bag_score(x, m, T, strategy)
+    assert float(lb[0, :, 0].max(-1).values.sum()) <= bag + 1e-8
+    assert mim._bag_lower_bound(x, m, T, strategy, log_b[0]) <= bag + 1e-8
+
+
+def test_a_view_of_some_states_needs_a_particle_cache(small_setup):
+    mim = small_setup["mim"]                                              # linearized conversion
+    assert mim.views.state_model(paper_view(0), "I", [0]) is None
+    mu = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0,
+                 conversion="unscented")
+    assert mu.views.state_model(paper_view(0), "II", [0]) is None
+    K, N = mu.views.cartesian.weights.shape[:2]
+    for bad, err in (([], TypeError), ([0.5], TypeError), ([True], TypeError), ([K * N], ValueError), ([-1], ValueError)):
+        with pytest.raises(err, match="states must be"):
+            mu.views.state_model(paper_view(0), "I", bad)
+    with pytest.raises(ValueError, match="strategy"):
+        mu.views.state_model(paper_view(0), "IV", [0])

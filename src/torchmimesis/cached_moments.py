@@ -79,6 +79,11 @@ def psd_project_checked(S: Tensor) -> Tensor:
     check_float_tensor(S, "S", shape="[..., D, D]", finite=True)
     if S.dim() < 2 or S.shape[-1] != S.shape[-2]:
         raise ValueError(f"S must be square matrices [..., D, D], got shape {list(S.shape)}")
+    return _psd_project_checked(S)
+
+
+def _psd_project_checked(S: Tensor) -> Tensor:
+    """:func:`psd_project_checked` without the argument checks."""
     if S.shape[-1] == 0 or S.numel() == 0:
         return S
     _, info = torch.linalg.cholesky_ex(S)
@@ -103,7 +108,7 @@ def _split_of(cache):
 
 
 def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
-                        needs_front: bool, group: int, psd: bool):
+                         needs_front: bool, group: int, psd: bool, rows: Optional[Tensor] = None):
     """Moments of ``y = g(R x + t)`` over the cached particles, the static markers mapped once.
 
     Args:
@@ -114,19 +119,24 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             maps ``[g, S, 3k] -> [g, S, d_out k]`` marker by marker; ``mu`` the Gaussians' mean
             marker positions in {C}).
         mu_C: ``[G, 3K]`` the Gaussians' mean marker positions in {C}.
+        rows: ``[G']`` the Gaussians to convert (default: all); ``mu_C`` then holds theirs.
         needs_front: every particle's markers must lie in front of the camera (z > 0).
         group: Gaussians per block.
         psd: project the covariances onto the PSD cone (a negative central weight).
 
     Returns:
-        ``(mu [G, d K], Sigma [G, d K, d K], cross [G, J, d K])``, or None where a particle
-        falls outside the map's domain (behind the camera, a non-finite image): the caller then
-        takes the general path, which drops or refuses such particles.
+        ``(mu [G, d K], Sigma [G, d K, d K], cross [G, J, d K])`` (finite), or None where a
+        particle falls outside the map's domain (behind the camera, a non-finite image) or the
+        moments overflow: the caller then takes the general path, which drops or refuses such
+        particles.
     """
     moving, static, xm, xs = _split_of(cache)
     if moving.numel() == 0:
         return None
-    G, K = cache.x_D.shape[0], cache.x_D.shape[-1] // 3
+    theta, theta_mean = cache.theta, cache.theta_mean
+    if rows is not None:
+        xm, theta, theta_mean = xm.index_select(0, rows), theta.index_select(0, rows), theta_mean.index_select(0, rows)
+    G, K = xm.shape[0], cache.x_D.shape[-1] // 3
     Km, d = moving.numel(), d_out
     dt, dev = cache.x_D.dtype, cache.x_D.device
     if T is not None:
@@ -141,7 +151,7 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         if not bool(torch.isfinite(ys).all()):
             return None
     mov_dims = (moving[:, None] * d + torch.arange(d, device=dev)).flatten()   # [d Km]
-    J = cache.theta.shape[-1]
+    J = theta.shape[-1]
     mu = torch.empty(G, K, d, dtype=dt, device=dev)
     Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
     cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
@@ -157,9 +167,11 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         y = g_factory(mu3[sl].index_select(1, moving).flatten(-2))(p.flatten(-2))  # [g, S, d Km]
         if not bool(torch.isfinite(y).all()):
             return None
-        m_, S_, c_ = weighted_moments(cache.theta[sl], y, cache.wm, cache.wc, theta_mean=cache.theta_mean[sl])
+        m_, S_, c_ = weighted_moments(theta[sl], y, cache.wm, cache.wc, theta_mean=theta_mean[sl])
+        if not bool(torch.isfinite(S_.diagonal(dim1=-2, dim2=-1)).all()):   # overflow (|S_ij| <= sqrt(S_ii S_jj))
+            return None
         if psd:
-            S_ = psd_project_checked(S_)
+            S_ = _psd_project_checked(S_)
         mu[sl, moving] = m_.unflatten(-1, (Km, d))
         Sigma[sl, mov_dims[:, None], mov_dims[None, :]] = S_
         cross[sl, :, mov_dims] = c_

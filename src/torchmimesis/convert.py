@@ -619,7 +619,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
 
             res = _cached_view_moments(stored, cache.T, g_factory, mu_C, d_out, needs_front=needs_front,
                                       group=group, psd=cache.wc is not None and float(cache.wc[0]) < 0)
-            if res is not None and all(bool(torch.isfinite(r).all()) for r in res if r.numel()):
+            if res is not None:   # moments of finite images (checked there)
                 return (res[0], res[1], res[2] if has_joint else None), method, True, 0
         for s in starts:
             sl = slice(s, s + group)

@@ -428,16 +428,38 @@ class Mimesis:
             else:
                 u, v = seqs[i]
                 xs, ms = self.observation_features(u[::st].to(self.device), v[::st].to(self.device), space)
-                s0 = self.bag_score(xs, ms, poses[i], space)
+                s0 = None
             # first the score without the mirror's visibility model, an upper bound (by more than
             # the round-off of the visibility term): below the kept pose's, the mirror is out
             # without building that model
             bound = self.bag_score(xs, ms, T1, space, visibility=False)
+            if s0 is None:
+                # the kept pose in the screen's space: first a lower bound from the states that
+                # explain its frames best in the strategy's own scoring, converted alone
+                e, j = where[i]
+                lb = self._bag_lower_bound(xs, ms, poses[i], space, scored[e].log_b[j, : int(scored[e].lengths[j]): st])
+                if lb is not None and bound + 1e-6 * (1.0 + abs(lb)) < lb - 1e-6 * (1.0 + abs(lb)):
+                    screened_out.add(i)
+                    continue
+                s0 = self.bag_score(xs, ms, poses[i], space)
             if bound + 1e-6 * (1.0 + abs(s0)) < s0 or self.bag_score(xs, ms, T1, space) < s0:
                 screened_out.add(i)
             else:
                 keep.append(c)
         return keep, screened_out
+
+    def _bag_lower_bound(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str, log_b: Tensor) -> float | None:
+        """A lower bound of :meth:`bag_score` ``(x, mask [T, D], T_CD, space)``: each frame's best
+        state among the states that are best on some frame of ``log_b [T, K, N]`` (the same
+        frames scored in another space), those states' Gaussians converted alone (None where
+        they cannot be: :meth:`~torchmimesis.view.ViewCache.state_model`)."""
+        states = torch.unique(log_b.flatten(1).argmax(-1))
+        view = self.views.state_model(T_CD, space, states)
+        if view is None:
+            return None
+        L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
+        _, _, _, lb = self._emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
+        return float(lb[0].flatten(1).max(-1).values.sum())
 
     def _forward_all(self, scored: list) -> float:
         """One forward pass (log-likelihoods only) over every scored view's candidates; returns

@@ -511,6 +511,70 @@ class ViewCache:
         vis = self.visibility_model(T_view) if self.visibility_evidence and visibility else None
         return self.model_class(out, vis, missing=self.missing)
 
+    def state_model(self, T_CD: Tensor, strategy: str, states) -> ViewModel | None:
+        """The view model of ``T_CD`` for ``strategy`` restricted to some states: their Gaussians
+        converted alone (leading shape ``[1, S, M]``, the states in the order given) with their
+        visibility model, each state's emissions those of the full view model (:meth:`get`) to
+        round-off. A bag-of-frames score over these states is a lower bound of the full one.
+
+        Args:
+            T_CD: ``[4, 4]`` view; strategy: "I" or "ray" ("II" gives None).
+            states: flat state indices ``k * N + n`` (a non-empty list of ints or a LongTensor).
+
+        Returns:
+            The :class:`ViewModel`, or None where the symbols carry no particle cache (a
+            linearized conversion, or particles the view puts outside the camera's domain).
+        """
+        from . import convert
+        from .cached_moments import _cached_view_moments
+
+        check_strategy(strategy)
+        K, N, M = self.cartesian.weights.shape
+        st = torch.as_tensor(states, device=self.device)
+        if st.dim() != 1 or st.numel() == 0 or st.is_floating_point() or st.dtype == torch.bool:
+            raise TypeError(f"states must be a non-empty list of flat state indices (ints), got {states!r}")
+        if bool(((st < 0) | (st >= K * N)).any()):
+            raise ValueError(f"states must be flat state indices in [0, {K * N}), got {st.tolist()}")
+        cache = convert.get_cache(self.cartesian)
+        if strategy == "II" or cache is None or self.method is not None:
+            return None
+        st = st.long()
+        rows = (st[:, None] * M + torch.arange(M, device=self.device)).flatten()
+        T = self.key_matrix(self.key(T_CD))
+        cart = self.cartesian
+        D = cart.means.shape[-1]
+        mu_C = convert._rigid_points(T, cart.means.reshape(-1, D).index_select(0, rows))
+        if strategy == "ray":
+            def factory(mu):
+                return convert.markers_to_ray
+        else:
+            def proj(x):
+                return self.camera.project(x.unflatten(-1, (x.shape[-1] // 3, 3)), check=False).flatten(-2)
+
+            def factory(mu):
+                return proj
+        res = _cached_view_moments(cache, T if cache.T is None else T @ cache.T, factory, mu_C, 2, needs_front=True,
+                                   group=rows.numel(), psd=cache.wc is not None and float(cache.wc[0]) < 0, rows=rows)
+        if res is None:
+            return None
+        mu, S, cr = res
+        d, J, n_s = mu.shape[-1], cr.shape[1], st.numel()
+        noise = noise_for_strategy(strategy, self.noise_px, self.camera)
+        lead = (1, n_s, M)
+        ve = convert.ViewEmissions(
+            "ray" if strategy == "ray" else "image", mu.reshape(*lead, d), S.reshape(*lead, d, d),
+            torch.eye(d, dtype=mu.dtype, device=mu.device) * noise ** 2, cr.reshape(*lead, J, d),
+            cart.joint_means.reshape(-1, J).index_select(0, rows).reshape(*lead, J),
+            cart.joint_covars.reshape(-1, J, J).index_select(0, rows).reshape(*lead, J, J),
+            cart.weights.reshape(-1).index_select(0, rows).reshape(lead).to(mu.dtype), cart, [])
+        vis = None
+        if self.visibility_evidence:
+            lp, lq = self.visibility_model(T)
+            nm = lp.shape[-1]
+            vis = (lp.reshape(-1, nm).index_select(0, rows).reshape(*lead, nm),
+                   lq.reshape(-1, nm).index_select(0, rows).reshape(*lead, nm))
+        return self.model_class(ve, vis, missing=self.missing)
+
     # ------------------------------------------------------------------- visibility
     def visibility_model(self, T_CD: Tensor) -> tuple[Tensor, Tensor]:
         """Per-marker visibility log-probabilities of every Gaussian for the view ``T_CD``:
