@@ -110,8 +110,8 @@ def _torchrun():
 def test_torchrun_two_processes_equal_one_process(tmp_path):
     """``torchrun --nproc-per-node 2 train/train.py`` (gloo, each rank a consecutive slice of every
     motion's patterns, 3 patterns: 2 on rank 0, 1 on rank 1) trains the symbols of the
-    one-process run of the same script to 1e-10, prints the all-reduce size, and only rank 0
-    writes the files."""
+    one-process run of the same script to 1e-10 with the same EM curve, prints the all-reduce
+    size, and reports once (rank 0), writing the same files as one process."""
     import os
     import subprocess
     import sys
