@@ -5,6 +5,7 @@ dimensions with ``scipy.stats.multivariate_normal`` on the observed block, ``log
 recursions) on a few sequences, and the unchunked batch.
 """
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,6 +150,59 @@ def test_stream_yields_every_sequence_in_order_within_the_budget(symbols, monkey
         np.testing.assert_allclose(out[i].numpy(), ref, rtol=1e-10)
     rec = list(stream_recognize(symbols, seqs, max_memory=budget))
     assert [r[0] for r in rec] == [int(s.argmax()) for s in out]
+
+
+_PEAK_SCRIPT = r"""
+import json, resource, sys
+import torch
+from torchmimesis.symbols import ProtoSymbols
+K, N, M, D, T, B, masked, bits = json.loads(sys.argv[1])
+torch.set_num_threads(1)
+g = torch.Generator().manual_seed(0)
+f = dict(dtype=torch.float64)
+A = torch.diag_embed(torch.full((K, N), 0.8, **f)) + torch.diag_embed(torch.full((K, N - 1), 0.2, **f), 1)
+A[:, -1, -1] = 1.0
+pi = torch.zeros(K, N, **f)
+pi[:, 0] = 1.0
+L = 0.3 * torch.randn(K, N, M, D, D, generator=g, **f)
+sym = ProtoSymbols(pi, A, torch.full((K, N, M), 1.0 / M, **f), torch.randn(K, N, M, D, generator=g, **f),
+                   L @ L.transpose(-1, -2) + torch.eye(D, **f), [str(k) for k in range(K)], space="image")
+sym = sym.to(torch.float32 if bits == 32 else torch.float64)
+x = torch.randn(B, T, D, generator=g).to(sym.means.dtype)
+mask = (torch.rand(8, D, generator=g) > 0.2)[torch.randint(0, 8, (B, T), generator=g)] if masked else None
+sym.log_likelihood(x[:2], None if mask is None else mask[:2], max_memory=float("inf"))
+with open("/proc/self/statm") as fh:                    # resident now, in pages
+    base = int(fh.read().split()[1]) * resource.getpagesize()
+sym.log_likelihood(x, mask, max_memory=float("inf"))
+print(max(0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", [(9, 20, 3, 32, 60, 300, True, 32), (3, 5, 4, 10, 50, 2000, True, 64),
+                                   (2, 4, 8, 40, 50, 2000, False, 32)],
+                         ids=["image-space-f32-masked", "f64-masked", "f32-complete"])
+def test_scoring_memory_estimate_bounds_the_measured_peak(shape):
+    """The peak RSS while scoring one batch (a fresh process) exceeds the memory resident before
+    it by less than ``scoring_bytes_per_frame * frames + scoring_fixed_bytes``, the estimate
+    the chunks are cut by."""
+    import json
+    import subprocess
+    import sys
+
+    pytest.importorskip("resource")
+    if not Path("/proc/self/statm").is_file():
+        pytest.skip("needs /proc/self/statm (Linux) for the resident memory")
+    K, N, M, D, T, B, _, bits = shape
+    out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT, json.dumps(list(shape))],
+                         capture_output=True, text=True, timeout=300,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    grown = int(out.stdout.split()[-1])
+    item = bits // 8
+    estimate = scoring_bytes_per_frame(K, N, M, D, item) * B * T + scoring_fixed_bytes(K, N, M, D, item)
+    assert 0 <= grown <= estimate, (grown, estimate)
+    assert grown > estimate / 10        # the batch did grow the peak: the check measures something
 
 
 def test_stream_bad_items(symbols):
