@@ -198,6 +198,35 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
     assert mim.seconds_converting > 0 and mim.views.misses > 0
 
 
+
+@pytest.mark.parametrize("strategy", ["I", "II"])
+def test_the_screens_bounds_take_the_exact_screens_decisions(small_setup, strategy):
+    """The screen rules a mirror out from an upper bound of its score (no visibility model) and,
+    for Strategy II, a lower bound of the kept pose's ray-space score (its best states converted
+    alone) before the exact scores: its decisions are those of the exact scores."""
+    from torchmimesis.sequence_pose import mirror_pose, refine_pose_with_motion
+    from torchmimesis.simulate import random_views
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, conversion="unscented")
+    n_tried = 0
+    for seed in (4, 9):
+        T = random_views(1, h, cam, seed=seed)[0]
+        obs = observed(small_setup, T, noise_px=1.0, seed=3)
+        uvs, viss = [o[2] for o in obs], [o[3] for o in obs]
+        poses, _ = mim.estimate_poses(uvs, viss)
+        res = mim.imitate_batch(uvs, viss, strategy=strategy)
+        for uv, vis, T0, r in zip(uvs, viss, poses, res):
+            if not r.diagnostics.get("pose_mirror_tried"):
+                continue
+            n_tried += 1
+            T1 = refine_pose_with_motion(mirror_pose(T0), uv, vis, None, h, cam, noise_px=mim.noise_px,
+                                         iterations=6)
+            out = _np_bag_score(mim, uv, vis, T1, strategy, 4) < _np_bag_score(mim, uv, vis, T0, strategy, 4)
+            assert bool(r.diagnostics.get("pose_mirror_screened_out", False)) == out
+    assert n_tried > 0
+
+
 def _np_bag_score(mim, uv, vis, T_CD, strategy, stride):
     """Reference bag-of-frames score: every stride-th frame's best log emission over all symbols and
     states, by the independent ``gaussian.gmm_component_log_prob`` plus the Bernoulli visibility
