@@ -265,6 +265,7 @@ def main(argv=None):
         rows.append(("emission", "bench/emissions.py emission_gflops()", float("nan"),
                      f"not available ({type(e).__name__})"))
 
+    t_pg = float("nan")
     if not args.skip_peers:
         # pomegranate scoring (full batch, float32: it cannot mask)
         try:
@@ -274,6 +275,7 @@ def main(argv=None):
             def pg_score():
                 return torch.stack([pm.log_probability(xf) for pm in pms], 1)
             tp, llp = timed(pg_score, R)
+            t_pg = tp
             ninf = int(torch.isinf(llp).sum())
             rows.append(("scoring", "pomegranate DenseHMM (unmasked only)", tp,
                          f"-inf scores {ninf}/{llp.numel()} ({ninf / llp.numel():.0%}); "
@@ -376,6 +378,9 @@ def main(argv=None):
     print()
     print(f"scoring throughput: {B / t64:.0f} sequences/s (f64), {B / t32:.0f} (f32), masked "
           f"{B / tm64:.0f} (f64) = {tm64 / t64:.2f}x the unmasked time")
+    if math.isfinite(t_pg):
+        print(f"unmasked scoring, pomegranate's time over ours: {t_pg / t32:.2f}x (float32), "
+              f"{t_pg / t64:.2f}x (float64)")
 
 
 if __name__ == "__main__":
