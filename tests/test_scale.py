@@ -153,7 +153,7 @@ def test_stream_yields_every_sequence_in_order_within_the_budget(symbols, monkey
 
 
 _PEAK_SCRIPT = r"""
-import json, resource, sys
+import json, sys
 import torch
 from torchmimesis.symbols import ProtoSymbols
 K, N, M, D, T, B, masked, bits = json.loads(sys.argv[1])
@@ -171,10 +171,18 @@ sym = sym.to(torch.float32 if bits == 32 else torch.float64)
 x = torch.randn(B, T, D, generator=g).to(sym.means.dtype)
 mask = (torch.rand(8, D, generator=g) > 0.2)[torch.randint(0, 8, (B, T), generator=g)] if masked else None
 sym.log_likelihood(x[:2], None if mask is None else mask[:2], max_memory=float("inf"))
-with open("/proc/self/statm") as fh:                    # resident now, in pages
-    base = int(fh.read().split()[1]) * resource.getpagesize()
+
+
+def status(key):                 # this process's own memory (kB): ru_maxrss may hold the parent's
+    with open("/proc/self/status") as fh:
+        return next(int(ln.split()[1]) for ln in fh if ln.startswith(key + ":")) * 1024
+
+
+with open("/proc/self/clear_refs", "w") as fh:          # the peak restarts from the resident memory
+    fh.write("5")
+base = status("VmRSS")
 sym.log_likelihood(x, mask, max_memory=float("inf"))
-print(max(0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base))
+print(max(0, status("VmHWM") - base))
 """
 
 
@@ -190,9 +198,8 @@ def test_scoring_memory_estimate_bounds_the_measured_peak(shape):
     import subprocess
     import sys
 
-    pytest.importorskip("resource")
-    if not Path("/proc/self/statm").is_file():
-        pytest.skip("needs /proc/self/statm (Linux) for the resident memory")
+    if not Path("/proc/self/clear_refs").is_file():
+        pytest.skip("needs /proc/self/status and clear_refs (Linux) for the peak resident memory")
     K, N, M, D, T, B, _, bits = shape
     out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT, json.dumps(list(shape))],
                          capture_output=True, text=True, timeout=300,

@@ -73,17 +73,18 @@ def scoring_bytes_per_frame(n_symbols: int, n_states: int, n_mix: int, dim: int,
     """Working memory of scoring one frame against K symbols that grows with the batch (an upper
     estimate, in bytes).
 
-    Per frame the scorer holds the centred, masked and mask-sorted copies of the frame (``D``
-    values each) and the state log-densities with their scattered copy and the forward pass's
-    rows (``K N`` values, a few copies), in the scoring dtype (``itemsize`` bytes a value):
-    ``itemsize (4 D + 4 K N)``. The quadratic features and the component log-densities
+    Per frame the scorer holds the masked, centred and mask-sorted copies of the frame, its
+    observed entries and the integer key of its mask pattern (``D`` values each, about six in
+    all) and the state log-densities with their scattered copy and the forward pass's rows
+    (``K N`` values, a few copies), in the scoring dtype (``itemsize`` bytes a value):
+    ``itemsize (6 D + 4 K N)``. The quadratic features and the component log-densities
     (``D(D+1)/2 + D + 1`` and ``K N M`` values a frame) only ever exist for one block of frames
     at a time: see :func:`scoring_fixed_bytes`. Measured peaks grow by 2.7 KB a frame at
-    K, N, M, D = 9, 20, 3, 32 in float32 (3.4 KB estimated) and stay below the estimate for
+    K, N, M, D = 9, 20, 3, 32 in float32 (3.6 KB estimated) and stay below the estimate for
     other shapes, masked or not, in float32 and float64.
     """
     K, N, M, D = _sizes(n_symbols, n_states, n_mix, dim)
-    return check_int(itemsize, "itemsize", low=1) * (4 * D + 4 * K * N)
+    return check_int(itemsize, "itemsize", low=1) * (6 * D + 4 * K * N)
 
 
 #: Frames the mixture scorer turns into quadratic features at a time, per device type.
