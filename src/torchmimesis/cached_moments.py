@@ -47,25 +47,6 @@ def marker_split(x_D: Tensor) -> tuple[Tensor, Tensor]:
     return (~same).nonzero().squeeze(-1), same.nonzero().squeeze(-1)
 
 
-def _moving_dims(Sigma: Tensor, cross: Tensor, d_out: int) -> tuple[Optional[Tensor], Optional[Tensor]]:
-    """The input dims of the markers that move and their output dims under a marker-wise map of
-    ``d_out`` outputs per marker: ``(dims [3 Km], out [d_out Km])``, or ``(None, None)`` where
-    every marker moves (or none does).
-
-    A marker does not move where its rows of ``Sigma [G, 3K, 3K]`` and its columns of ``cross
-    [G, J, 3K]`` are exactly zero in every Gaussian (a static marker of a linearized {D} set):
-    its blocks of a linearized map stay exactly zero.
-    """
-    K = Sigma.shape[-1] // 3
-    still = (Sigma == 0).all(-1).all(0).reshape(K, 3).all(-1) & (cross == 0).all(1).all(0).reshape(K, 3).all(-1)
-    if not bool(still.any()) or bool(still.all()):
-        return None, None
-    moving = (~still).nonzero().squeeze(-1)
-    dims = (moving[:, None] * 3 + torch.arange(3, device=moving.device)).flatten()
-    out = (moving[:, None] * d_out + torch.arange(d_out, device=moving.device)).flatten()
-    return dims, out
-
-
 def psd_project_checked(S: Tensor) -> Tensor:
     """``S [..., D, D]`` (symmetric) with its negative eigenvalues beyond round-off set to zero,
     as :func:`~torchmimesis.propagate._psd_project`; the matrices a Cholesky factorization

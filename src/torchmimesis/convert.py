@@ -603,11 +603,6 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
     if T is not None and not use_cache and method != "jacobian":   # sampling needs Sigma_C, cross_C
         Sig_C, cr = rigid_transform_moments(T, symbols.means.reshape(G, D), Sig_C, cr)[1:]
         R = None
-    lin_moving = lin_out = None
-    if method == "jacobian" and not use_cache:
-        from .cached_moments import _moving_dims
-
-        lin_moving, lin_out = _moving_dims(Sig_C, cr, d_out)
     mus, Sigmas, crosses = [], [], []
     dropped = 0
     with torch.no_grad():
@@ -635,25 +630,10 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
             elif method == "jacobian":
                 x0 = mu_C[sl]
                 y = g(x0[:, None, :])[:, 0]
-                if lin_moving is None:
-                    A = _marker_jacobians(g, x0, d_out)                  # [g, K, d_out, 3]
-                    if R is not None:                                     # the chain rule through x_C = R x_D + t
-                        A = A @ R
-                    res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
-                else:
-                    # markers that do not move (zero covariance and cross-covariance) keep zero
-                    # blocks: the Jacobians and the sandwich of the moving markers alone
-                    x0m = x0.index_select(1, lin_moving)
-                    A = _marker_jacobians(g_factory(x0m), x0m, d_out)
-                    if R is not None:
-                        A = A @ R
-                    Sm, cm = _block_sandwich(A, Sig_C[sl].index_select(1, lin_moving).index_select(2, lin_moving),
-                                             cr[sl].index_select(2, lin_moving))
-                    Sg = torch.zeros(x0.shape[0], y.shape[-1], y.shape[-1], dtype=y.dtype, device=y.device)
-                    Sg[:, lin_out[:, None], lin_out[None, :]] = Sm
-                    cg = torch.zeros(x0.shape[0], J, y.shape[-1], dtype=y.dtype, device=y.device)
-                    cg[:, :, lin_out] = cm
-                    res = (y, Sg, cg)
+                A = _marker_jacobians(g, x0, d_out)                      # [g, K, d_out, 3]
+                if R is not None:                                         # the chain rule through x_C = R x_D + t
+                    A = A @ R
+                res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
             else:
                 z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
                 z_cov = torch.cat([torch.cat([jc[sl], cr[sl]], -1),
