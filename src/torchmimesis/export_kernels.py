@@ -139,6 +139,87 @@ def partial_grouped(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
     return out
 
 
+def partial_schur(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor, log_w: Tensor,
+                  vis_w: Optional[Tensor], vis_c: Optional[Tensor], log2pi: float, dtype: torch.dtype,
+                  cut: float) -> Tensor:
+    """State log-emissions of partly observed rows, grouped by mask (loops, so eager and
+    TorchScript only): ``x, m [r, D]`` (``x`` float64, 0 where hidden), the Gaussians
+    ``mu [G, D]``, ``P [G, D, D]``, ``logdet [G]``, the log weights ``log_w [K, N, M]`` (all
+    float64) and the visibility evidence ``vis_w [n, G]``, ``vis_c [G]`` or None ->
+    ``[r, K N]`` in ``dtype``.
+
+    Per distinct mask, only the hidden block (a few dims) is factorized: with
+    ``L L^T = P_HH`` and ``Y = L^-1 P_HO``, the observed block's precision is the Schur
+    complement ``P_OO - Y^T Y`` and ``log|S_OO| = log|S| + log|P_HH|``; its quadratic-form weights
+    are built straight from ``P``'s entries and ``Y`` (upper triangle only), in the (M, K N)
+    column order of :func:`fold_mixture`, with the log weights and the mask's (constant)
+    visibility evidence in the constant row; then one :func:`mixture_block` scores the group's
+    rows, the same work per row as a fully observed one."""
+    K, N, M = log_w.shape
+    G, D = mu.shape
+    KN = K * N
+    r = x.shape[0]
+    f64 = torch.float64
+    perm = torch.arange(G, device=x.device).view(KN, M).t().reshape(G)  # column (j, kn) <- Gaussian (kn, j)
+    # Gaussian-minor layouts: every gather below copies whole contiguous rows of length G
+    muT = mu.index_select(0, perm).t().contiguous()  # [D, G]
+    PT = P.reshape(G, D * D).index_select(0, perm).t().contiguous()  # [D D, G]
+    ld_p = logdet.index_select(0, perm)
+    lw_p = log_w.reshape(G).index_select(0, perm)
+    # every group is centred at the observed part of one centre (the Gaussians' mean, as
+    # quad_weights would take), so P_OO mc = (P mc)_O - P_OH mc_H needs only small gathers
+    mcT = muT - muT.mean(1, keepdim=True)  # [D, G]
+    PmcT = (PT.view(D, D, G) * mcT.unsqueeze(0)).sum(1)  # [D, G]
+    if D <= 62:  # masks as integer keys: a 1-D unique instead of a row-wise one
+        bit = torch.pow(2, torch.arange(D, device=x.device, dtype=torch.long))
+        ukey, inv, counts = torch.unique((m.long() * bit).sum(-1), return_inverse=True, return_counts=True)
+        uniq = (torch.div(ukey.unsqueeze(1), bit.unsqueeze(0), rounding_mode="floor") % 2) == 1
+    else:
+        uniq, inv, counts = torch.unique(m, dim=0, return_inverse=True, return_counts=True)
+    order = torch.argsort(inv, stable=True)  # the rows of each mask one contiguous run
+    xo = x.index_select(0, order)
+    res = torch.zeros(r, KN, dtype=dtype, device=x.device)
+    ends = torch.cumsum(counts, 0)
+    for u in range(uniq.shape[0]):
+        e = int(ends[u])
+        b = e - int(counts[u])
+        mk = uniq[u]
+        const = lw_p
+        if vis_w is not None and vis_c is not None:
+            const = const + (mk[0::2].to(f64) @ vis_w + vis_c).index_select(0, perm)
+        const = const.clamp(min=-1e30)  # LOG_ZERO (TorchScript takes no globals)
+        obs = mk.nonzero().squeeze(1)
+        hid = (~mk).nonzero().squeeze(1)
+        d, h = obs.shape[0], hid.shape[0]
+        if d == 0:  # nothing observed: density 1, only the weights and the evidence remain
+            z = const.view(M, KN)
+            zm = z.amax(0)
+            lb = (torch.log(torch.exp(z - zm).sum(0)) + zm).to(dtype)
+            res[b:e] = lb.unsqueeze(0).expand(e - b, KN)
+            continue
+        hh = (hid.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1)
+        ho = (hid.unsqueeze(1) * D + obs.unsqueeze(0)).reshape(-1)
+        L_H = torch.linalg.cholesky(PT.index_select(0, hh).t().reshape(G, h, h))
+        Y = torch.linalg.solve_triangular(L_H, PT.index_select(0, ho).t().reshape(G, h, d), upper=False)
+        Yt = Y.permute(1, 2, 0).contiguous()  # [h, d, G]
+        iu = torch.triu_indices(d, d, device=x.device)
+        i0, i1 = iu[0], iu[1]
+        mo = mcT.index_select(0, obs)  # [d, G]
+        centre = muT.index_select(0, obs).mean(1)
+        PuT = PT.index_select(0, obs.index_select(0, i0) * D + obs.index_select(0, i1)) \
+            - (Yt.index_select(1, i0) * Yt.index_select(1, i1)).sum(0)  # upper triangle of P_OO - Y^T Y
+        P_OH = PT.index_select(0, (obs.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1)).view(d, h, G)
+        PmuT = PmcT.index_select(0, obs) - (P_OH * mcT.index_select(0, hid).unsqueeze(0)).sum(1) \
+            - (Yt * (Yt * mo.unsqueeze(0)).sum(1, keepdim=True)).sum(0)  # (P_OO - Y^T Y) mc
+        ld = ld_p + 2.0 * torch.log(torch.diagonal(L_H, dim1=-2, dim2=-1)).sum(-1)
+        w_c = -0.5 * ((mo * PmuT).sum(0) + ld + d * log2pi) + const
+        off = (i0 != i1).to(f64).unsqueeze(1)
+        W = torch.cat([-0.5 * PuT * (1.0 + off), PmuT, w_c.unsqueeze(0)], 0).to(dtype)  # [F, M K N]
+        xs = (xo[b:e].index_select(1, obs) - centre).to(dtype)
+        res[b:e] = mixture_block(xs, None, W, i0, i1, M, cut)
+    return torch.empty_like(res).index_copy_(0, order, res)
+
+
 def partial_rows(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
                  circular: Optional[Tensor], log2pi: float) -> Tensor:
     """:func:`partial_grouped` eagerly and in TorchScript, :func:`partial_embedded` in a
@@ -230,7 +311,7 @@ def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
     G = Wq.shape[1]
     K, N, M = log_w.shape
     W = Wq.to(torch.float64).clone()
-    W[-1] = W[-1] + log_w.to(torch.float64).reshape(G).clamp(min=LOG_ZERO)
+    W[-1] = W[-1] + log_w.to(torch.float64).reshape(G).clamp(min=-1e30)  # LOG_ZERO (TorchScript takes no globals)
     if vis_w is not None and vis_c is not None:
         W[-1] = W[-1] + vis_c.to(torch.float64)
         W = torch.cat([W, vis_w.to(torch.float64)], 0)
@@ -304,9 +385,14 @@ class MixtureEmissions(nn.Module):
             vis_c = lq.sum(-1).reshape(G)
             self.register_buffer("vis_w", vis_w.to(dtype))
             self.register_buffer("vis_c", vis_c.to(dtype))
+            self.register_buffer("vis_w64", vis_w.clone())
+            self.register_buffer("vis_c64", vis_c.clone())
         else:
             self.register_buffer("vis_w", torch.zeros(1, 1, dtype=dtype))
             self.register_buffer("vis_c", torch.zeros(1, dtype=dtype))
+            self.register_buffer("vis_w64", torch.zeros(1, 1, dtype=torch.float64))
+            self.register_buffer("vis_c64", torch.zeros(1, dtype=torch.float64))
+        self.register_buffer("log_w64", log_w.to(torch.float64).clamp(min=LOG_ZERO).clone())  # [K, N, M]
         Wq, _ = quad_weights(gauss.mu[0], gauss.P[0], gauss.logdet[0], gauss.iu0, gauss.iu1, gauss.log2pi)
         self.register_buffer("W", fold_mixture(Wq, log_w, vis_w, vis_c).to(dtype))
 
@@ -383,13 +469,28 @@ class MixtureEmissions(nn.Module):
 
     def partial(self, x: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor]:
         """``x, mask [R, D]`` -> ``(rows [r], lb [r, K N])``: the partly observed rows and their
-        exact state log-emissions (the hidden dimensions marginalized)."""
+        exact state log-emissions (the hidden dimensions marginalized): grouped by mask
+        (:func:`partial_schur`) eagerly and in TorchScript, one factorization per row in a
+        ``torch.export`` graph (:func:`partial_embedded`)."""
         g = self.gauss
         rows = (~mask).any(-1).nonzero().squeeze(1)
         mp = mask.index_select(0, rows)
         xp = g._prep(x.index_select(0, rows), mp)
-        part = partial_rows(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
-        return rows, self.mix(part.to(self.W.dtype), mp)
+        if torch.jit.is_scripting():
+            return rows, self._grouped(xp, mp)
+        if torch.compiler.is_compiling():
+            part = partial_embedded(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            return rows, self.mix(part.to(self.W.dtype), mp)
+        return rows, self._grouped(xp, mp)
+
+    def _grouped(self, xp: Tensor, mp: Tensor) -> Tensor:
+        g = self.gauss
+        vw: Optional[Tensor] = None
+        vc: Optional[Tensor] = None
+        if self.has_visibility:
+            vw, vc = self.vis_w64, self.vis_c64
+        return partial_schur(xp, mp, g.mu[0], g.P[0], g.logdet[0], self.log_w64, vw, vc, g.log2pi, self.W.dtype,
+                             self.cut)
 
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         """``x [R, D]`` (or ``[T, B, D]``: frames time-major), ``mask`` of x's shape, bool ->
