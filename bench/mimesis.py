@@ -14,11 +14,12 @@ well), 'screened' (dropped by the screen), 'scored' (scored in full, lost) or 'c
 
 A second table gives the first call on views never seen before (``--new-views`` random views
 per strategy, one sequence each): the median time of that first ``imitate`` beside the same
-sequence's second (cached-view) call, and where the median first call's time goes: the pose, the
-view conversions (every view the call needs: the kept pose's,
-the mirror's where plausible, Strategy II's ray-space screen), their visibility models, and the
-rest (the mirrored pose's refinement, scoring, the screen, decoding); 'views': the views it
-converted.
+sequence's second (cached-view) call, wall clock and process time, and where the median first
+call's time goes: the pose, the view conversions (every view the call needs: the kept pose's,
+the mirror's where plausible, Strategy II's ray-space screen), their visibility models (the
+mirror's only where its screen needs them), and the rest (the mirrored pose's refinement,
+scoring with the new views' per-mask factors, the screen, decoding); 'views': the views it
+converted. A last list splits the process times by the way the pose was found.
 
 Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1] [--new-views 9]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
@@ -130,34 +131,41 @@ def _new_views(mim, h, cam, th, args):
     g = torch.Generator().manual_seed(1)
     views = random_views(3 * args.new_views, h, cam, seed=101)
     print(f"\nfirst call on a new view: {args.new_views} fresh random views per strategy: the median first call "
-          f"(and its parts), the median cached-view call, ms")
-    head = (f"{'strategy':<9}{'1st call ms':>12}{'cached ms':>10}{'pose':>8}{'conversion':>11}{'visibility':>11}"
-            f"{'rest':>8}{'views':>7}")
+          f"(and its parts), the median cached-view call, ms; 'cpu': the same calls' process time (what one "
+          f"core spends on them, which a shared machine does not inflate as much as the wall clock)")
+    head = (f"{'strategy':<9}{'1st call ms':>12}{'cached ms':>10}{'1st cpu':>9}{'cached cpu':>11}{'pose':>8}"
+            f"{'conversion':>11}{'visibility':>11}{'rest':>8}{'views':>7}")
     print(head)
     print("-" * len(head))
+    by_pose = {}
     for j, strat in enumerate(("I", "II", "ray")):
-        cols = [[] for _ in range(7)]
+        cols = [[] for _ in range(9)]
         for T in views[j * args.new_views:(j + 1) * args.new_views]:
             uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
             vc = mim.views
             c0, v0, m0 = vc.seconds_converting, vc.seconds_visibility, vc.misses
-            t1 = time.perf_counter()
+            t1, p1 = time.perf_counter(), time.process_time()
             r = mim.imitate(uv, vis, strategy=strat)
-            first = time.perf_counter() - t1
+            first, first_cpu = time.perf_counter() - t1, time.process_time() - p1
             conv, visib = vc.seconds_converting - c0, vc.seconds_visibility - v0
-            t1 = time.perf_counter()
+            t1, p1 = time.perf_counter(), time.process_time()
             mim.imitate(uv, vis, strategy=strat)
-            cached = time.perf_counter() - t1
+            cached, cached_cpu = time.perf_counter() - t1, time.process_time() - p1
             pose = r.diagnostics["seconds_pose"]
-            for col, val in zip(cols, (first, cached, pose, conv - visib, visib, first - pose - conv,
-                                       vc.misses - m0)):
+            for col, val in zip(cols, (first, cached, first_cpu, cached_cpu, pose, conv - visib, visib,
+                                       first - pose - conv, vc.misses - m0)):
                 col.append(val)
+            by_pose.setdefault((strat, r.diagnostics.get("pose_method", "?")), []).append((first_cpu, cached_cpu))
         # the breakdown of the call with the median first-call time (so its parts add up)
         i = sorted(range(len(cols[0])), key=cols[0].__getitem__)[len(cols[0]) // 2]
-        c = med(cols[1])
-        f, _, p, cv, vi, rest, nv = (col[i] for col in cols)
-        print(f"{strat:<9}{1e3 * f:>12.1f}{1e3 * c:>10.1f}{1e3 * p:>8.1f}{1e3 * cv:>11.1f}{1e3 * vi:>11.1f}"
-              f"{1e3 * rest:>8.1f}{nv:>7.0f}")
+        c, fc, cc = med(cols[1]), med(cols[2]), med(cols[3])
+        f, _, _, _, p, cv, vi, rest, nv = (col[i] for col in cols)
+        print(f"{strat:<9}{1e3 * f:>12.1f}{1e3 * c:>10.1f}{1e3 * fc:>9.1f}{1e3 * cc:>11.1f}{1e3 * p:>8.1f}"
+              f"{1e3 * cv:>11.1f}{1e3 * vi:>11.1f}{1e3 * rest:>8.1f}{nv:>7.0f}")
+    print("\nby the way the pose was found (planar: four or more static markers seen; static_markers: the "
+          "per-frame relaxation and Levenberg-Marquardt of estimate_pose): median cpu ms, first / cached call")
+    for (strat, how), v in sorted(by_pose.items()):
+        print(f"  {strat:<4}{how:<15}{len(v):>3} views  {1e3 * med(a for a, _ in v):7.1f} / {1e3 * med(b for _, b in v):6.1f}")
 
 
 if __name__ == "__main__":

@@ -308,7 +308,7 @@ def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
     the booleans of occlusion.visibility (every pair tested), in float32 and float64; the float32
     bound allows for a round-off of at most 1 in 10^5 booleans."""
     from torchmimesis.occlusion import body_capsules, visibility
-    from torchmimesis.view import _sight_culled_visibility
+    from torchmimesis.sight_culling import sight_culled_visibility
 
     h, cam = small_setup["humanoid"], small_setup["camera"]
     g = torch.Generator().manual_seed(0)
@@ -321,7 +321,7 @@ def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
     for T in _views_for_visibility(h, cam):
         T = T.to(dtype)
         ref = visibility(p, T, camd, capsules=caps)
-        got = _sight_culled_visibility(p, T, camd, caps, chunk=256)
+        got = sight_culled_visibility(p, T, camd, caps, chunk=256)
         n_diff += int((got != ref).sum())
         n_all += ref.numel()
         n_hidden += int((camd.in_view(p @ T[:3, :3].T + T[:3, 3]) & ~ref).sum())
@@ -538,3 +538,21 @@ def test_a_view_of_some_states_needs_a_particle_cache(small_setup):
             mu.views.state_model(paper_view(0), "I", bad)
     with pytest.raises(ValueError, match="strategy"):
         mu.views.state_model(paper_view(0), "IV", [0])
+
+
+def test_culled_visibility_refuses_bad_input(small_setup):
+    from torchmimesis.occlusion import body_capsules
+    from torchmimesis.sight_culling import sight_culled_visibility
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    caps = body_capsules(h)
+    p = h.marker_positions(torch.zeros(2, h.n_joints, dtype=F64))
+    T = paper_view(0)
+    assert sight_culled_visibility(p, T, cam, caps).shape == (2, 16)
+    for args, err, msg in (((p[..., :2], T, cam, caps), ValueError, "p_D"), ((p[0], T, cam, caps), ValueError, "p_D"),
+                           ((p.long(), T, cam, caps), TypeError, "p_D"), ((p, T[:3], cam, caps), ValueError, "T"),
+                           ((p, "T", cam, caps), TypeError, "T"), ((p, T, cam, {"a": 1}), TypeError, "capsules")):
+        with pytest.raises(err, match=msg):
+            sight_culled_visibility(*args)
+    with pytest.raises(ValueError, match="chunk"):
+        sight_culled_visibility(p, T, cam, caps, chunk=0)

@@ -10,7 +10,9 @@
    cached by view (:mod:`torchmimesis.view`);
 4. recognition: the masked forward algorithm over every symbol (:mod:`torchmimesis.inference`);
    a mirrored pose is first screened by a bag-of-frames score and, if it passes, the pose whose
-   best symbol explains the observation better is kept;
+   best symbol explains the observation better is kept (the screen first compares bounds: the
+   mirror scored without its visibility model, above its score, and for Strategy II the kept
+   pose's best states alone, below its score, so a mirror they rule out costs neither);
 5. decoding: the Viterbi path under the recognized symbol and the generated joint angles
    (:mod:`torchmimesis.decode`).
 
