@@ -85,15 +85,18 @@ def sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chun
         # every dot product of a sight end or marker with a capsule, as the exact test forms them
         prod = torch.bmm(torch.cat([end, p], 1), torch.cat([d2, qa, m], 1).transpose(1, 2))   # [t, 2n, 3C]
         em = prod[:, :n, 2 * C:]                                             # end . m
-        cand = (em >= len_end * thr) & (len_end >= mm.sqrt() - R) & free & vis.unsqueeze(-1)
-        lin = cand.reshape(-1).nonzero().squeeze(-1)                         # pairs that may block
-        if lin.numel():
-            ci = lin % C
-            tk = lin // C                                                    # t * n + k
-            tc = (tk // n) * C + ci                                          # t * C + c
+        cand = em >= len_end * thr
+        cand &= len_end >= mm.sqrt() - R
+        cand &= free
+        cand &= vis.unsqueeze(-1)
+        idx = cand.nonzero()                                                 # [P, 3]: pairs that may block
+        if idx.shape[0]:
+            ti, ki, ci = idx.unbind(1)
+            tk = ti * n + ki                                                 # t * n + k
+            tc = ti * C + ci                                                 # t * C + c
             a_ = a.reshape(-1).take(tk)
             e_, qq_, f_ = e.reshape(-1).take(tc), qq.reshape(-1).take(tc), f.reshape(-1).take(tc)
-            row = (tk // n) * (6 * n * C) + (tk % n) * (3 * C) + ci           # (t, k, c) in [t, 2n, 3C]
+            row = ti * (6 * n * C) + ki * (3 * C) + ci                       # (t, k, c) in [t, 2n, 3C]
             pf = prod.reshape(-1)
             b_, c_ = pf.take(row), -pf.take(row + C)
             s, t = _closest_parameters(a_, b_, c_, e_, f_, qq_, 1e-12)
