@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from .inference import _lse, normalize_step, transition_band
 
 __all__ = ["MaskedGaussians", "MixtureEmissions", "HMMForward", "pixels_to_features", "project", "wrap_angle",
-           "quad_weights", "fold_mixture", "mixture_block", "features", "residuals", "partial_embedded",
+           "quad_weights", "fold_mixture", "mixture_block", "mixture_blocks", "partial_schur", "features", "residuals", "partial_embedded",
            "partial_grouped", "partial_rows"]
 
 _LOG2PI = math.log(2.0 * math.pi)
@@ -347,6 +347,24 @@ def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, i
     return s.log_().add_(m.squeeze(1))
 
 
+def mixture_blocks(xc: Tensor, vis: Optional[Tensor], W: Tensor, iu0: Tensor, iu1: Tensor, M: int,
+                   cut: float) -> Tensor:
+    """:func:`mixture_block` over ``xc [R, D]`` (``vis [R, n]`` or None) in blocks of 1024 rows
+    (65536 on a GPU), so each block's product and logsumexp stay in cache -> ``[R, K N]``."""
+    R = xc.shape[0]
+    step = 65536 if xc.is_cuda else 1024
+    if R <= step:
+        return mixture_block(xc, vis, W, iu0, iu1, M, cut)
+    out = torch.empty(R, W.shape[1] // M, dtype=xc.dtype, device=xc.device)
+    for s in range(0, R, step):
+        e = min(s + step, R)
+        v: Optional[Tensor] = None
+        if vis is not None:
+            v = vis[s:e]
+        out[s:e] = mixture_block(xc[s:e], v, W, iu0, iu1, M, cut)
+    return out
+
+
 class MixtureEmissions(nn.Module):
     """State log-emissions of ``K N`` Gaussian mixtures of ``M`` components, tensor-only: the
     components of a :class:`MaskedGaussians`, their log weights, and optionally the visibility
@@ -444,18 +462,7 @@ class MixtureEmissions(nn.Module):
         xc = xc.reshape(-1, xc.shape[-1])
         if vis is not None:
             vis = vis.reshape(-1, vis.shape[-1])
-        R = xc.shape[0]
-        step = 65536 if xc.is_cuda else 1024
-        if R <= step:
-            return mixture_block(xc, vis, self.W, g.iu0, g.iu1, self.M, self.cut)
-        out = torch.empty(R, self.K * self.N, dtype=xc.dtype, device=xc.device)
-        for s in range(0, R, step):
-            e = min(s + step, R)
-            v: Optional[Tensor] = None
-            if vis is not None:
-                v = vis[s:e]
-            out[s:e] = mixture_block(xc[s:e], v, self.W, g.iu0, g.iu1, self.M, self.cut)
-        return out
+        return mixture_blocks(xc, vis, self.W, g.iu0, g.iu1, self.M, self.cut)
 
     def prepare(self, x: Tensor, mask: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
         """``x, mask [..., D]`` -> ``(xc [..., D], vis [..., n] or None)``: the frames with hidden

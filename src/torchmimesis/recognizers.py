@@ -30,7 +30,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from .export_kernels import (HMMForward, MaskedGaussians, MixtureEmissions, features, partial_embedded, partial_grouped,
+from .export_kernels import (LOG_ZERO, HMMForward, MaskedGaussians, MixtureEmissions, features, fold_mixture,
+                             mixture_blocks, partial_schur, partial_embedded, partial_grouped,
                              pixels_to_features, project, quad_weights)
 from .inference import band_offsets
 
@@ -372,6 +373,11 @@ class _CameraScoring(_Scoring):
         self.names = list(mim.names)
         self.marker_names = list(humanoid.marker_names)
         self.eps = float(torch.finfo(torch.float64).eps)
+        self.cut = 80.0 if dt == torch.float32 else 700.0
+        self.register_buffer("log_w64", torch.log(mim.cartesian.weights.to(torch.float64)).clamp(min=LOG_ZERO))
+        iu = torch.triu_indices(Dv, Dv)
+        self.register_buffer("iu0", iu[0].clone())
+        self.register_buffer("iu1", iu[1].clone())
         self.fingerprint = symbols_fingerprint(symbols)
         self.space = "image" if strategy == "I" else "ray"
         return mim
@@ -456,6 +462,38 @@ class _CameraScoring(_Scoring):
         out = out.index_put((rows,), part.to(out.dtype))
         return out.reshape(B, T, self.K, self.N, self.M)
 
+    def scores_by_view(self, x: Tensor, m: Tensor, lengths: Tensor, T_CD: Tensor) -> Tensor:
+        """Eagerly and in TorchScript: ``x, m [B, T, D]``, ``lengths [B]``, ``T_CD [B, 4, 4]`` ->
+        ``[B, K]``, the symbols converted once per distinct view, then each view's sequences
+        scored as a :class:`ViewRecognizer` scores them (frames time-major in cache-sized
+        blocks of one product, the weights folded in; partly observed frames by mask group,
+        :func:`partial_schur`)."""
+        B, T, D = x.shape
+        K, N, M = self.K, self.N, self.M
+        dt = self.log_w.dtype
+        g = self.gauss
+        uniq, inv = torch.unique(T_CD.reshape(B, 16).to(torch.float64), dim=0, return_inverse=True)
+        mu, P, logdet = self.view_gaussians(uniq.view(-1, 4, 4))
+        pad = (torch.arange(T, device=x.device).unsqueeze(1) >= lengths.unsqueeze(0)).unsqueeze(-1)  # [T, B, 1]
+        mt = m.transpose(0, 1)
+        xt = torch.where(mt & ~pad, x.transpose(0, 1), torch.zeros((), dtype=x.dtype, device=x.device))
+        mt = mt | pad
+        lb = torch.zeros(T, B, K * N, dtype=dt, device=x.device)
+        for u in range(uniq.shape[0]):
+            seqs = (inv == u).nonzero().squeeze(1)
+            xu = xt.index_select(1, seqs).reshape(-1, D)
+            mu_ = mt.index_select(1, seqs).reshape(-1, D)
+            Wq, centre = quad_weights(mu[u], P[u], logdet[u], self.iu0, self.iu1, g.log2pi)
+            W = fold_mixture(Wq, self.log_w64).to(dt)
+            out = mixture_blocks(xu.to(dt) - centre.to(dt), None, W, self.iu0, self.iu1, M, self.cut)
+            rows = (~mu_).any(-1).nonzero().squeeze(1)
+            mp = mu_.index_select(0, rows)
+            xp = torch.where(mp, xu.index_select(0, rows), torch.zeros((), dtype=xu.dtype, device=x.device))
+            part = partial_schur(xp.to(torch.float64), mp, mu[u], P[u], logdet[u], self.log_w64, None, None,
+                                 g.log2pi, dt, self.cut)
+            lb.index_copy_(1, seqs, out.index_put((rows,), part).view(T, -1, K * N))
+        return self.hmm.forward_tb(lb.view(T, B, K, N), lengths)
+
     def features(self, uv: Tensor, visible: Tensor) -> Tuple[Tensor, Tensor]:
         return pixels_to_features(uv, visible, self.strategy, self.focal, self.pixel_size, self.center, self.kappa)
 
@@ -485,11 +523,15 @@ class CameraRecognizer(_CameraScoring):
         _check_frames(x, m, lengths, 2 * self.n_markers)
         _require(T_CD.dim() == 3 and T_CD.shape[0] == x.shape[0] and T_CD.shape[1] == 4 and T_CD.shape[2] == 4,
                  "T_CD must have shape [B, 4, 4]")
-        comp = self.view_components(x, m, T_CD)
-        pad = torch.arange(x.shape[1], device=x.device).unsqueeze(0) >= lengths.unsqueeze(1)
-        comp = comp.masked_fill(pad[:, :, None, None, None], 0.0)
-        log_b = torch.logsumexp(comp + self.log_w, dim=-1)
-        return self.hmm(log_b, lengths)
+        if torch.jit.is_scripting():
+            return self.scores_by_view(x, m, lengths, T_CD)
+        if torch.compiler.is_compiling():
+            comp = self.view_components(x, m, T_CD)
+            pad = torch.arange(x.shape[1], device=x.device).unsqueeze(0) >= lengths.unsqueeze(1)
+            comp = comp.masked_fill(pad[:, :, None, None, None], 0.0)
+            log_b = torch.logsumexp(comp + self.log_w, dim=-1)
+            return self.hmm(log_b, lengths)
+        return self.scores_by_view(x, m, lengths, T_CD)
 
 
 class StreamingCameraRecognizer(_CameraScoring):
