@@ -195,6 +195,18 @@ def test_camera_recognizer_equals_view_recognizer_at_three_views(view_setup):
         _close(want, _library_view_scores(mim, T, "I", uv, vis, L), F64)
         _close(cam_r(uv, vis, L, T_key.expand(uv.shape[0], 4, 4)), want, F64)
     _close(torch.jit.script(cam_r)(uv, vis, L, T_key.expand(uv.shape[0], 4, 4)), want, F64)
+    # one batch holding two views, interleaved: each sequence scored under its own view
+    uv0, vis0, L0 = v["batch"](v["views"][0])
+    keys = [mim.views.key_matrix(mim.views.key(v["views"][i])) for i in (0, 2)]
+    B = uv0.shape[0]
+    which = torch.arange(B) % 2
+    uvm = torch.where((which == 0)[:, None, None, None], uv0, uv)
+    vism = torch.where((which == 0)[:, None, None], vis0, vis)
+    Lm = torch.where(which == 0, L0, L)
+    Tm = torch.stack([keys[int(w)] for w in which])
+    got = cam_r(uvm, vism, Lm, Tm)
+    _close(got[0::2], cam_r(uv0, vis0, L0, keys[0].expand(B, 4, 4))[0::2], F64)
+    _close(got[1::2], want[1::2], F64)
 
 
 def test_view_decoder_equals_decoder(view_setup):
