@@ -17,7 +17,7 @@ One table, every row measured in the same run (median of --repeats), the bundled
 - The CameraRecognizer (the view an input, converted inside the graph) beside a ViewRecognizer
   whose conversion is cached, on 64 of the sequences.
 - Streaming: one frame (B = 1) through the StreamingRecognizer (.pt2 and .pt) on one thread,
-  p50 / p99 per frame.
+  p50 / p99 per frame, fully observed and with 3 joint angles hidden.
 - Online recognition at the paper's views: for each held-out test sequence, the first frame
   from which the final label is the top score and stays so; the median per motion (frames, and
   the fraction of the sequence).
@@ -188,18 +188,22 @@ def main(argv=None):
     n_frames = 200 if a.quick else 1000
     for fmt in ("export", "torchscript"):
         m = save_load(st.cpu(), tmp / f"stream{ex.FORMATS[fmt]}", fmt)
-        state = st.init_state(1)
-        xt, mt = x[:1].cpu(), mask[:1].cpu()
-        ts = []
-        with torch.no_grad():
-            for i in range(n_frames + 20):
-                t0 = time.perf_counter()
-                _, state = m(xt[:, i % 60], mt[:, i % 60], state)
-                ts.append(time.perf_counter() - t0)
-        ts = sorted(ts[20:])
-        lat[fmt] = (ts[len(ts) // 2], ts[int(0.99 * (len(ts) - 1))])
-        print(f"StreamingRecognizer {ex.FORMATS[fmt]:<4} one frame, B=1, 1 thread: p50 {1e3 * lat[fmt][0]:.3f} ms, "
-              f"p99 {1e3 * lat[fmt][1]:.3f} ms ({n_frames} frames)", flush=True)
+        for hidden in (0, 3):  # a fully observed frame, and one with 3 of the 20 joint angles hidden
+            state = st.init_state(1)
+            xt, mt = x[:1].cpu(), mask[:1].cpu().clone()
+            mt[..., :hidden] = False
+            ts = []
+            with torch.no_grad():
+                for i in range(n_frames + 20):
+                    t0 = time.perf_counter()
+                    _, state = m(xt[:, i % 60], mt[:, i % 60], state)
+                    ts.append(time.perf_counter() - t0)
+            ts = sorted(ts[20:])
+            lat[fmt, hidden] = (ts[len(ts) // 2], ts[int(0.99 * (len(ts) - 1))])
+            what = "one frame" if hidden == 0 else f"one frame, {hidden} dims hidden"
+            print(f"StreamingRecognizer {ex.FORMATS[fmt]:<4} {what}, B=1, 1 thread: p50 "
+                  f"{1e3 * lat[fmt, hidden][0]:.3f} ms, p99 {1e3 * lat[fmt, hidden][1]:.3f} ms ({n_frames} frames)",
+                  flush=True)
     torch.set_num_threads(threads)
 
     # -- online recognition at the paper's views (Strategy I, StreamingViewRecognizer eager)
