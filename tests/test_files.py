@@ -247,3 +247,22 @@ def test_a_name_near_the_length_limit(tmp_path):
     name = "n" * 246 + ".npz"
     atomic_write(tmp_path / name, _np_savez)
     assert _listing(tmp_path) == [name]
+
+
+def test_data_section_reads_after_the_header_and_refuses_short_blobs():
+    """The tensor bytes of a safetensors blob: everything after ``8 + header length`` (built here
+    by hand: an 8-byte little-endian length, a header, the data)."""
+    import struct
+
+    from torchmimesis.symbol_file import data_section
+
+    header = b'{"a":1}'
+    blob = struct.pack("<Q", len(header)) + header + b"\x01\x02\x03"
+    assert data_section(blob) == b"\x01\x02\x03"
+    assert data_section(bytearray(blob)) == b"\x01\x02\x03"
+    with pytest.raises(TypeError, match="blob must be the bytes"):
+        data_section("not bytes")
+    with pytest.raises(ValueError, match="at least the 8-byte"):
+        data_section(b"\x00" * 7)
+    with pytest.raises(ValueError, match="shorter"):
+        data_section(struct.pack("<Q", 100) + b"{}")

@@ -119,6 +119,16 @@ def _parse_header(blob: bytes, path) -> dict:
 
 
 def data_section(blob: bytes) -> bytes:
-    """The tensor bytes of a safetensors file ``blob`` (after the 8-byte length and the header)."""
+    """The tensor bytes of a safetensors file ``blob`` (after the 8-byte length and the header).
+
+    Raises:
+        TypeError: ``blob`` is not bytes.  ValueError: too short for its own header length.
+    """
+    if not isinstance(blob, (bytes, bytearray, memoryview)):
+        raise TypeError(f"blob must be the bytes of a file, got {type(blob).__name__}")
+    if len(blob) < 8:
+        raise ValueError(f"blob must hold at least the 8-byte header length, got {len(blob)} bytes")
     (n,) = struct.unpack("<Q", blob[:8])
-    return blob[8 + n:]
+    if 8 + n > len(blob):
+        raise ValueError(f"blob is shorter ({len(blob)} bytes) than its header length says ({8 + n})")
+    return bytes(blob[8 + n:])
