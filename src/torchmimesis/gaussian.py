@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from .checks import check_float_tensor, check_int, check_number
+from .chunking import SCORING_BLOCK_FRAMES, SCORING_BLOCK_FRAMES_ACCELERATOR
 
 __all__ = [
     "cholesky_safe",
@@ -327,7 +328,7 @@ def _evaluate(x: Tensor, means: Tensor, covars: Tensor, mask: Optional[Tensor], 
     C, KN = K * N * M, K * N
     floor = check_number(floor, "floor", low=0.0)
     if chunk_rows is None:
-        chunk_rows = 1024 if x.device.type == "cpu" else 65536
+        chunk_rows = SCORING_BLOCK_FRAMES.get(x.device.type, SCORING_BLOCK_FRAMES_ACCELERATOR)
     chunk_rows = check_int(chunk_rows, "chunk_rows", low=1)
     dtype, device = x.dtype, x.device
     pdtype = _param_dtype(dtype)
