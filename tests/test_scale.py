@@ -475,7 +475,6 @@ def test_cuda_synchronizations_do_not_grow_with_the_frames(topology):
 
 def test_imitate_batch_in_chunks_equals_one_batch(observed):
     from torchmimesis.camera import Camera
-    from torchmimesis.chunking import scoring_bytes_per_frame
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
 
@@ -483,7 +482,8 @@ def test_imitate_batch_in_chunks_equals_one_batch(observed):
     mim = Mimesis(ProtoSymbols.load(path), Humanoid.default(), Camera.default(), noise_px=1.0)
     uv, vis = [u for u, _ in obs], [v for _, v in obs]
     whole = mim.imitate_batch(uv, vis, max_memory=math.inf)
-    one = 2 * scoring_bytes_per_frame(3, 4, 1, 32) * max(u.shape[0] for u in uv)
+    one = (2 * scoring_bytes_per_frame(3, 4, 1, 32) * max(u.shape[0] for u in uv)
+           + scoring_fixed_bytes(3, 4, 1, 32))  # the per-call work counted once, as in the budget
     parts = mim.imitate_batch(uv, vis, max_memory=one)        # one sequence per chunk
     for a, b in zip(whole, parts):
         assert a.label == b.label and torch.equal(a.states, b.states)

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from .body_pose import poses_or_whole_body
-from .chunking import rows_per_chunk, scoring_bytes_per_frame
+from .chunking import rows_per_chunk, scoring_bytes_per_frame, scoring_fixed_bytes
 from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_number
 from .decode import MAX_SMOOTHING, Decoder, state_means
 from .inference import log_likelihood
@@ -504,9 +504,11 @@ class Mimesis:
         """Sequences per chunk of :meth:`imitate_batch` within ``max_memory``: the scoring memory of
         each sequence's frames in the observation space, for it and a mirrored-pose candidate."""
         s = self.cartesian
-        per_frame = scoring_bytes_per_frame(s.n_symbols, s.n_states, s.n_mix, 2 * len(self.humanoid.marker_names))
+        shape = (s.n_symbols, s.n_states, s.n_mix, 2 * len(self.humanoid.marker_names))
+        itemsize = s.means.element_size()
         longest = max(u.shape[0] for u, _ in seqs)
-        return rows_per_chunk(2 * per_frame * longest, max_memory)
+        return rows_per_chunk(2 * scoring_bytes_per_frame(*shape, itemsize) * longest, max_memory,
+                              fixed_bytes=scoring_fixed_bytes(*shape, itemsize, s.means.device))
 
     def imitate_batch(self, uv, visible, lengths: Tensor | None = None, strategy: str | None = None,
                       T_CD: Sequence[Tensor] | Tensor | None = None, T_CD_estimated: bool = False,
