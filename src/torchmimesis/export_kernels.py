@@ -319,7 +319,7 @@ def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
 
 
 def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, iu1: Tensor, M: int,
-                  cut: float) -> Tensor:
+                  cut: float, out: Optional[Tensor] = None) -> Tensor:
     """State log-emissions of fully observed rows: ``xc [r, D]`` (centred frames), ``extra
     [r, n]`` or None (the visibility indicators), ``W`` of :func:`fold_mixture` ``[F (+ n),
     M K N]`` -> ``[r, K N]``.
@@ -328,20 +328,39 @@ def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, i
     given to the matrix product as a transposed view; the mixture logsumexp runs on the product
     in place, one ``[r, K N]`` slab per mixture slot (the max slab contributes exactly 1, the
     others are floored at ``exp(-cut)``, which keeps ``exp`` off the CPU's slow denormal path
-    and changes nothing at the float's resolution)."""
-    r = xc.shape[0]
+    and changes nothing at the float's resolution). With ``out [r, K N]`` (eagerly and in
+    TorchScript, not in an exported graph) the features and the result are written in place.
+    The feature rows are ordered ``[x_i x_j (i <= j, row-major), x_i, 1, extra]`` (the order of
+    ``iu0, iu1``, :func:`torch.triu_indices`)."""
+    r, D = xc.shape
     xt = xc.t().contiguous()  # [D, r]
-    parts = [xt.index_select(0, iu0) * xt.index_select(0, iu1), xt, torch.ones_like(xt[:1])]
-    if extra is not None:
-        parts.append(extra.t())
-    Z = torch.mm(torch.cat(parts, 0).t(), W)  # [r, M K N]
+    if out is None:
+        parts = [xt.index_select(0, iu0) * xt.index_select(0, iu1), xt, torch.ones_like(xt[:1])]
+        if extra is not None:
+            parts.append(extra.t())
+        phi = torch.cat(parts, 0)
+    else:  # eagerly and in TorchScript: each product block written in place
+        n = 0 if extra is None else extra.shape[1]
+        phi = torch.empty(W.shape[0], r, dtype=xc.dtype, device=xc.device)
+        off = 0
+        for i in range(D):
+            torch.mul(xt[i:i + 1], xt[i:], out=phi[off:off + D - i])
+            off += D - i
+        phi[off:off + D] = xt
+        phi[off + D] = 1.0
+        if extra is not None:
+            phi[off + D + 1:off + D + 1 + n] = extra.t()
+    Z = torch.mm(phi.t(), W)  # [r, M K N]
     if M == 1:
-        return Z
+        return Z if out is None else out.copy_(Z)
     KN = Z.shape[1] // M
     Z3 = Z.view(r, M, KN)
     m = Z3.amax(1, keepdim=True)  # [r, 1, K N]
     e = Z3.sub_(m).clamp_(min=-cut).exp_()
-    s = e[:, 0] + e[:, 1]
+    if out is None:
+        s = e[:, 0] + e[:, 1]
+    else:  # eagerly and in TorchScript: straight into the caller's rows
+        s = torch.add(e[:, 0], e[:, 1], out=out)
     for j in range(2, M):
         s.add_(e[:, j])
     return s.log_().add_(m.squeeze(1))
@@ -361,7 +380,7 @@ def mixture_blocks(xc: Tensor, vis: Optional[Tensor], W: Tensor, iu0: Tensor, iu
         v: Optional[Tensor] = None
         if vis is not None:
             v = vis[s:e]
-        out[s:e] = mixture_block(xc[s:e], v, W, iu0, iu1, M, cut)
+        mixture_block(xc[s:e], v, W, iu0, iu1, M, cut, out[s:e])
     return out
 
 
