@@ -159,6 +159,8 @@ def partial_schur(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor, l
     G, D = mu.shape
     KN = K * N
     r = x.shape[0]
+    if r == 0:
+        return torch.zeros(0, KN, dtype=dtype, device=x.device)
     f64 = torch.float64
     perm = torch.arange(G, device=x.device).view(KN, M).t().reshape(G)  # column (j, kn) <- Gaussian (kn, j)
     # Gaussian-minor layouts: every gather below copies whole contiguous rows of length G
@@ -511,6 +513,9 @@ class MixtureEmissions(nn.Module):
 
     def _grouped(self, xp: Tensor, mp: Tensor) -> Tensor:
         g = self.gauss
+        if xp.shape[0] <= 16:  # a few rows (a stream's frame): direct residuals beat building weights
+            part = partial_grouped(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            return self.mix(part.to(self.W.dtype), mp)
         vw: Optional[Tensor] = None
         vc: Optional[Tensor] = None
         if self.has_visibility:
