@@ -155,15 +155,18 @@ def _new_views(mim, h, cam, th, args):
             for col, val in zip(cols, (first, cached, first_cpu, cached_cpu, pose, conv - visib, visib,
                                        first - pose - conv, vc.misses - m0)):
                 col.append(val)
-            by_pose.setdefault((strat, r.diagnostics.get("pose_method", "?")), []).append((first_cpu, cached_cpu))
+            how = r.diagnostics.get("pose_solver", r.diagnostics.get("pose_method", "?"))
+            by_pose.setdefault((strat, how), []).append((first_cpu, cached_cpu))
         # the breakdown of the call with the median first-call time (so its parts add up)
         i = sorted(range(len(cols[0])), key=cols[0].__getitem__)[len(cols[0]) // 2]
         c, fc, cc = med(cols[1]), med(cols[2]), med(cols[3])
         f, _, _, _, p, cv, vi, rest, nv = (col[i] for col in cols)
         print(f"{strat:<9}{1e3 * f:>12.1f}{1e3 * c:>10.1f}{1e3 * fc:>9.1f}{1e3 * cc:>11.1f}{1e3 * p:>8.1f}"
               f"{1e3 * cv:>11.1f}{1e3 * vi:>11.1f}{1e3 * rest:>8.1f}{nv:>7.0f}")
-    print("\nby the way the pose was found (planar: four or more static markers seen; static_markers: the "
-          "per-frame relaxation and Levenberg-Marquardt of estimate_pose): median cpu ms, first / cached call")
+    print("\nby the way the pose was found (planar: four or more static markers seen; three_marker: the same three "
+          "in every usable frame, solved once on their averaged pixels; static_markers: the per-frame relaxation "
+          "and Levenberg-Marquardt of estimate_pose; whole_body: the visible limb markers under the symbols): "
+          "median cpu ms, first / cached call")
     for (strat, how), v in sorted(by_pose.items()):
         print(f"  {strat:<4}{how:<15}{len(v):>3} views  {1e3 * med(a for a, _ in v):7.1f} / {1e3 * med(b for _, b in v):6.1f}")
 

@@ -101,6 +101,67 @@ def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera)
     assert planar_pose(torch.where(vis[..., None], uv, torch.zeros_like(uv)), vis, h, camera) is None
 
 
+def test_three_marker_pose_is_a_p3p_solution_and_matches_estimate_pose(camera):
+    """Three static markers in every frame: the pose reprojects them exactly, is one of OpenCV's
+    P3P solutions on the undistorted rays (noise-free), equals the iterative per-sequence
+    estimate on noisy frames (to its tolerance), and sequence_poses uses it."""
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.pose import estimate_pose
+    from torchmimesis.rigid import make_transform
+    from torchmimesis.sequence_pose import sequence_poses, three_marker_pose
+    from torchmimesis.simulate import random_views
+
+    h = Humanoid.default()
+    th = torch.zeros(8, 20, dtype=F64)
+    sidx = h.static_marker_indices
+    model = h.static_marker_positions()
+    keep = [0, 2, 4]  # of the six static markers: three non-collinear ones
+    hide = [int(sidx[j]) for j in range(6) if j not in keep]
+    cv2 = pytest.importorskip("cv2")
+    for T in random_views(4, h, camera, seed=5):
+        uv, vis = observe(h, th, T, camera, occlusion=False)
+        vis[:, hide] = False
+        uv0 = torch.where(vis[..., None], uv, torch.zeros_like(uv))
+        Tp, rms = three_marker_pose(uv0, vis, h, camera)
+        assert rms < 1e-6
+        P = model[keep]
+        pr = camera.project(P @ Tp[:3, :3].T + Tp[:3, 3])
+        assert float((pr - uv[0, sidx[keep]]).norm(dim=-1).max()) < 1e-6
+        rays = camera.backproject(uv[0, sidx[keep]])
+        xy = (rays[:, :2] / rays[:, 2:3]).numpy()
+        n, rvecs, tvecs = cv2.solveP3P(P.numpy(), xy, np.eye(3), None, flags=cv2.SOLVEPNP_P3P)
+        sols = [make_transform(torch.from_numpy(cv2.Rodrigues(r)[0]), torch.from_numpy(t.ravel()))
+                for r, t in zip(rvecs, tvecs)]
+        assert n >= 1 and min(float((S - Tp).abs().max()) for S in sols) < 1e-6
+        g = torch.Generator().manual_seed(1)
+        uvn, visn = observe(h, th.repeat(8, 1), T, camera, noise_px=0.5, occlusion=False, generator=g)
+        visn[:, hide] = False
+        uvn0 = torch.where(visn[..., None], uvn, torch.zeros_like(uvn))
+        Tn, rms_n = three_marker_pose(uvn0, visn, h, camera)
+        Te, info = estimate_pose(uvn0, visn, h, camera, reduce="sequence", return_info=True)
+        # both fit the averaged pixels exactly (the least squares' floor), so the same RMS; three
+        # points may have several such poses, and the pose is one of P3P's on the averaged rays
+        assert abs(rms_n - float(info.reprojection_rms_px)) < 1e-9
+        mean_px = uvn[:, sidx[keep]].mean(0)
+        rays = camera.backproject(mean_px)
+        xy = (rays[:, :2] / rays[:, 2:3]).numpy()
+        n, rvecs, tvecs = cv2.solveP3P(P.numpy(), xy, np.eye(3), None, flags=cv2.SOLVEPNP_P3P)
+        sols = [make_transform(torch.from_numpy(cv2.Rodrigues(r)[0]), torch.from_numpy(t.ravel()))
+                for r, t in zip(rvecs, tvecs)]
+        assert min(float((S - Tn).abs().max()) for S in sols) < 1e-6
+        assert min(float((S - Te).abs().max()) for S in sols) < 1e-6
+        Ts, d = sequence_poses([uvn0], [visn], h, camera)
+        assert d[0]["pose_solver"] == "three_marker"
+        torch.testing.assert_close(Ts[0], three_marker_pose(uvn0, visn, h, camera)[0], rtol=0, atol=1e-12)
+    # different static markers in different frames, or none usable: no three-marker estimate
+    vis2 = vis.clone()
+    vis2[0, sidx[1]] = True
+    vis2[0, sidx[0]] = False
+    assert three_marker_pose(uv0, vis2, h, camera) is None
+    assert three_marker_pose(uv0, torch.zeros_like(vis), h, camera) is None
+    with pytest.raises(ValueError, match="iterations"):
+        three_marker_pose(uv0, vis, h, camera, iterations=-1)
+
 
 def test_sequence_poses_and_the_pose_stage(camera):
     """sequence_poses on a batch equals each sequence alone, the stage's forward equals it, and the
@@ -169,19 +230,21 @@ def test_pose_helpers_bad_input(camera):
 # ----------------------------------------------------------------------------- classes of bad input
 def _seq_entries(h, camera):
     from torchmimesis.sequence_pose import (PoseEstimator, mirror_hypotheses, planar_pose, refine_pose_with_motion,
-                                            sequence_poses)
+                                            sequence_poses, three_marker_pose)
 
     T0 = view()
     return {
         "sequence_poses": lambda u, v: sequence_poses([u], [v], h, camera),
         "planar_pose": lambda u, v: planar_pose(u, v, h, camera),
+        "three_marker_pose": lambda u, v: three_marker_pose(u, v, h, camera),
         "refine_pose_with_motion": lambda u, v: refine_pose_with_motion(T0, u, v, None, h, camera),
         "mirror_hypotheses": lambda u, v: mirror_hypotheses([T0], [u], [v], h, camera),
         "PoseEstimator": lambda u, v: PoseEstimator(h, camera)(u, v),
     }
 
 
-@pytest.mark.parametrize("entry", ["sequence_poses", "planar_pose", "refine_pose_with_motion", "mirror_hypotheses",
+@pytest.mark.parametrize("entry", ["sequence_poses", "planar_pose", "three_marker_pose", "refine_pose_with_motion",
+                                   "mirror_hypotheses",
                                    "PoseEstimator"])
 @pytest.mark.parametrize("kind,err,msg", [
     ("complex", TypeError, "uv.*real"), ("int", TypeError, "uv.*float32 or float64"),

@@ -24,9 +24,10 @@ from torch import Tensor
 
 from .checks import check_choice, check_float_dtype, check_float_tensor, check_int, check_number
 from .observations import check_pose_matrix, check_sequence
+from .p3p import p3p_poses
 from .rigid import check_rigid, make_transform, nearest_rotation, skew, yaw_error_deg
 
-__all__ = ["sequence_poses", "mirror_hypotheses", "planar_pose", "mirror_pose", "refine_pose_with_motion",
+__all__ = ["sequence_poses", "mirror_hypotheses", "planar_pose", "three_marker_pose", "mirror_pose", "refine_pose_with_motion",
            "robust_mean_pose", "PoseEstimator"]
 
 
@@ -285,6 +286,69 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     return T1 if bool(torch.isfinite(T1).all()) else None
 
 
+def three_marker_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int = 30):
+    """Per-sequence pose from the same three static markers seen in every usable frame.
+
+    Where fewer than four static markers were ever seen, the usable frames (three visible,
+    non-collinear static markers) all show the same three, fixed in {D} and seen by a camera that
+    does not move. Their pixels are averaged over the sequence (noise / sqrt(T)), the poses that
+    put the three on the averaged pixels' rays come in closed form (:func:`~torchmimesis.p3p.p3p_poses`,
+    usually two), the one whose markers lie at the most nearly equal distances from the camera is
+    kept (a trunk seen from metres away spans a few per cent of its distance), and it is refined
+    by Gauss-Newton on every frame's static pixels (:func:`refine_pose_with_motion` without a
+    motion, whose count-weighted mean form has the same minimizer as the sum over all frames).
+    The mirrored solution is left to :func:`mirror_hypotheses`.
+
+    Args:
+        uv: ``[T, K, 2]``; visible: ``[T, K]`` (frames without three usable static markers may be
+            present: they are skipped).
+
+    Returns:
+        ``(T_CD [4, 4], rms_px)`` (the static markers' reprojection RMS over every used
+        observation), or None when no frame has three visible, non-collinear static markers, the
+        usable frames do not all show the same static markers, or no pose is found.
+
+    Raises:
+        TypeError / ValueError: uv, visible as for :func:`sequence_poses`; iterations not an int >= 0.
+    """
+    from .pose import estimate_pose
+
+    check_sequence(uv, visible, humanoid.n_markers)
+    check_int(iterations, "iterations", low=0)
+    sidx = humanoid.static_marker_indices.to(visible.device)
+    model = humanoid.static_marker_positions().to(uv.dtype)
+    good = _usable_frames(visible, humanoid, model)
+    if not bool(good.any()):
+        return None
+    vs = visible[:, sidx] & good.unsqueeze(-1)  # [T, S]
+    first = vs[good][0]
+    if not bool((vs[good] == first).all()):
+        return None
+    uv_g = uv[good].to(camera.dtype)
+    vis_g = visible[good] & torch.zeros_like(visible[good]).index_fill_(-1, sidx, True)
+    cnt, mean_uv, _ = _static_mean_pixels(uv_g, vis_g, humanoid, camera.dtype)
+    rays = camera.backproject(mean_uv[first], check=False)
+    P = model[first].to(rays.dtype)
+    cand = p3p_poses(rays, P) if bool(torch.isfinite(rays).all() & (rays[:, 2] > 0).all()) else rays.new_zeros(0, 4, 4)
+    if cand.shape[0] > 0:
+        # of P3P's solutions (usually two, all fitting the averaged pixels exactly), the one whose
+        # three markers lie at the most nearly equal distances, as the relaxation's equal-scale
+        # start prefers: a trunk seen from metres away spans a few per cent of its distance
+        d = (P @ cand[:, :3, :3].transpose(-1, -2) + cand[:, None, :3, 3]).norm(dim=-1)  # [N, 3]
+        T0 = cand[int((d.std(-1) / d.mean(-1)).argmin())].to(uv.dtype)
+    else:
+        uv1 = torch.where(first.unsqueeze(-1), mean_uv, camera.center.reshape(-1)[:2].to(mean_uv))
+        T0 = estimate_pose(uv1.unsqueeze(0), first.unsqueeze(0), humanoid, camera, method="refined",
+                           reduce="frame", on_invalid="nan")[0].to(uv.dtype)
+        if not bool(torch.isfinite(T0).all()):
+            return None
+    T1, rms = refine_pose_with_motion(T0, uv_g.to(uv.dtype), vis_g, None, humanoid, camera, noise_px=1.0,
+                                      iterations=iterations, return_rms=True)
+    if not (bool(torch.isfinite(T1).all()) and math.isfinite(rms)):
+        return None
+    return T1, rms
+
+
 # ----------------------------------------------------------------------------------------
 # Sequences: one pose each, and the mirrored hypotheses
 # ----------------------------------------------------------------------------------------
@@ -414,6 +478,14 @@ def sequence_poses(uv: list, visible: list, humanoid, camera, method: str = "pla
                 poses[b] = Tp.to(dtype)
                 diags[b] = {"pose_frames": n_good[b], "pose_frames_skipped": int(uv[b].shape[0]) - n_good[b],
                             "pose_method": "planar"}
+        for b in range(B):
+            if n_good[b] == 0 or poses[b] is not None:
+                continue
+            res = three_marker_pose(U[b], V[b], h, camera)
+            if res is not None:
+                poses[b] = res[0].to(dtype)
+                diags[b] = {"pose_frames": n_good[b], "pose_frames_skipped": int(uv[b].shape[0]) - n_good[b],
+                            "pose_solver": "three_marker", "pose_reprojection_rms_px": float(res[1])}
     todo = [b for b in range(B) if n_good[b] > 0 and poses[b] is None]
     if todo and (B > 1 or method == "planar"):
         try:
