@@ -57,7 +57,10 @@ class GaussianScorer(nn.Module):
         covars: ``[..., D, D]`` symmetric positive definite covariances (near-singular ones get
             jitter, see :func:`cholesky_safe`).
         circular: ``[D]`` bool or None.
-        mask_cache_numel: bound on the cached per-mask factor entries (2^21: 16 MB in float64).
+        mask_cache_numel: bound on the cached per-mask factor entries (2^22: 32 MB in float64). A
+            view that hides much of the body shows a dozen or more distinct masks per sequence,
+            each up to ``G * |m| * D`` entries (about 2.6 M in all for the bundled 540 Gaussians
+            of 32 dimensions); a bound below that evicts masks the same sequence needs again.
 
     Example:
         >>> s = GaussianScorer(torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3))
@@ -66,7 +69,7 @@ class GaussianScorer(nn.Module):
     """
 
     def __init__(self, means: Tensor, covars: Tensor, circular: Optional[Tensor] = None, *,
-                 mask_cache_numel: int = 1 << 21):
+                 mask_cache_numel: int = 1 << 22):
         super().__init__()
         _check_float("means", means)
         if means.dim() < 1 or means.shape[-1] < 1:
