@@ -198,3 +198,34 @@ def test_scorer_bad_input():
     m2 = m.clone()
     m2[0, 1, 2] = False
     assert torch.isfinite(s(x_bad, m2)).all()  # masked NaN is never read
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_scorer_with_decoupled_dimensions_equals_numpy(dtype):
+    """Covariances whose some dimensions carry only their own variance (as a view's static marker
+    images do): hiding those leaves them out of the per-mask factorization; the densities must
+    still equal the explicit sub-block solves, whichever dimensions are hidden."""
+    g = torch.Generator().manual_seed(5)
+    G, D = 4, 7
+    dec = torch.tensor([False, True, False, False, True, True, False])
+    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
+    S = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
+    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+    S = torch.where(keep, S, torch.zeros_like(S))
+    mu = torch.randn(G, D, generator=g, dtype=torch.float64)
+    x = torch.randn(2, 40, D, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 40, D, generator=g) > 0.4
+    mask[0, 0] = ~dec  # only decoupled dims hidden
+    mask[0, 1] = dec  # only coupled dims hidden
+    mask[0, 2] = False
+    scorer = GaussianScorer(mu.to(dtype), S.to(dtype))
+    assert scorer._decoupled_dims().tolist() == dec.tolist()
+    got = scorer(x.to(dtype), mask)
+    ref = _np_scorer_reference(x.numpy(), mu.numpy(), S.numpy(), mask.numpy(), "marginal")
+    tol = 1e-9 if dtype == torch.float64 else 1e-3
+    np.testing.assert_allclose(got.double().numpy(), ref, rtol=tol, atol=tol)
+    # the cached factors of a mask hiding decoupled dims factorize only the coupled hidden ones
+    m = torch.ones(D, dtype=torch.bool)
+    m[[0, 1, 4]] = False
+    entry = scorer._mask_factors(m, "marginal")
+    assert entry[0].tolist() == [0] and entry[1].shape == (G, 1, D)

@@ -111,11 +111,26 @@ class GaussianScorer(nn.Module):
         self.mask_cache_numel = mask_cache_numel
         self._mask_cache: dict = {}
         self._mask_cache_numel = 0
+        self._decoupled = None
 
     def clear_cache(self) -> None:
         """Forget the per-mask factors (they are rebuilt on the next call)."""
         self._mask_cache = {}
         self._mask_cache_numel = 0
+        self._decoupled = None
+
+    def _decoupled_dims(self) -> Tensor:
+        """bool ``[D]``: the dimensions whose precision row is zero off the diagonal in every
+        component (exact zeros: a view's static marker images carry only their own noise).
+
+        Hiding such a dimension leaves the other residuals' correction unchanged (its row of
+        ``P_m.`` meets only its own, zeroed, residual), so it is left out of the per-mask
+        Cholesky; only its ``log P_ii`` enters ``log det S_oo``."""
+        if getattr(self, "_decoupled", None) is None:
+            D = self.D
+            off = self.P.masked_fill(torch.eye(D, dtype=torch.bool, device=self.P.device), 0.0)
+            self._decoupled = (off == 0).all(-1).all(0)
+        return self._decoupled
 
     def _apply(self, fn, *args, **kwargs):
         # the cached per-mask factors live on the old device / dtype
@@ -131,7 +146,7 @@ class GaussianScorer(nn.Module):
         return self.component_log_prob(x, mask)
 
     def _mask_factors(self, m_g: Tensor, missing: str):
-        """(missing dims, W, P mu_o, mu_o^T P mu_o, constant, W mu_o) of one mask ``m_g [D]``."""
+        """(hidden coupled dims, W, P mu_o, mu_o^T P mu_o, constant, W mu_o) of one mask ``m_g [D]``."""
         mkey = (missing, tuple(m_g.tolist()))
         hit = self._mask_cache.get(mkey)
         if hit is not None:  # scored this mask before: reuse its factors
@@ -149,12 +164,24 @@ class GaussianScorer(nn.Module):
             Pmu = torch.einsum("gde,ge->gd", self.P, mu_o)  # [G, D]
             c_mu = (Pmu * mu_o).sum(-1)  # [G]
             if miss.numel() and missing == "marginal":
-                P_m = self.P[:, miss, :]  # [G, dm, D]
-                Pmm_L = torch.linalg.cholesky(P_m[:, :, miss])  # [G, dm, dm]
-                # W = L_mm^-1 P_m. (r_m = 0 drops the hidden columns): the correction is |W r|^2
-                W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dm, D]
-                Wmu = torch.einsum("gad,gd->ga", W, mu_o)  # [G, dm]
-                logdet_oo = self.logdet + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
+                # P_mm is block diagonal: the hidden dimensions coupled to others, and the
+                # decoupled ones (their own 1x1 blocks, whose factor is sqrt(P_ii) and whose rows
+                # of W meet only zeroed residuals); only the coupled block is factorized
+                dec = self._decoupled_dims().index_select(0, miss)
+                cm = miss[~dec]
+                diag = torch.empty(self.P.shape[0], miss.numel(), dtype=self.P.dtype, device=self.P.device)
+                if bool(dec.any()):
+                    dm_ = miss[dec]
+                    diag[:, dec] = torch.sqrt(self.P[:, dm_, dm_])
+                if cm.numel():
+                    P_m = self.P[:, cm, :]  # [G, dc, D]
+                    Pmm_L = torch.linalg.cholesky(P_m[:, :, cm])  # [G, dc, dc]
+                    # W = L_mm^-1 P_m. (r_m = 0 drops the hidden columns): the correction is |W r|^2
+                    W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dc, D]
+                    Wmu = torch.einsum("gad,gd->ga", W, mu_o)  # [G, dc]
+                    diag[:, ~dec] = torch.diagonal(Pmm_L, dim1=-2, dim2=-1)
+                miss = cm
+                logdet_oo = self.logdet + 2.0 * torch.log(diag).sum(-1)
                 const = logdet_oo + n_obs * _LOG2PI
             else:
                 const = self.logdet + (D if missing == "paper" else n_obs) * _LOG2PI
