@@ -117,7 +117,6 @@ class GaussianScorer(nn.Module):
         """Forget the per-mask factors (they are rebuilt on the next call)."""
         self._mask_cache = {}
         self._mask_cache_numel = 0
-        self._decoupled = None
 
     def _decoupled_dims(self) -> Tensor:
         """bool ``[D]``: the dimensions whose precision row is zero off the diagonal in every
@@ -127,14 +126,15 @@ class GaussianScorer(nn.Module):
         ``P_m.`` meets only its own, zeroed, residual), so it is left out of the per-mask
         Cholesky; only its ``log P_ii`` enters ``log det S_oo``."""
         if getattr(self, "_decoupled", None) is None:
-            D = self.D
-            off = self.P.masked_fill(torch.eye(D, dtype=torch.bool, device=self.P.device), 0.0)
-            self._decoupled = (off == 0).all(-1).all(0)
+            nz = (self.P != 0).any(0)  # [D, D]: coupled in some component
+            nz.fill_diagonal_(False)
+            self._decoupled = ~nz.any(-1)
         return self._decoupled
 
     def _apply(self, fn, *args, **kwargs):
         # the cached per-mask factors live on the old device / dtype
         self.clear_cache()
+        self._decoupled = None
         return super()._apply(fn, *args, **kwargs)
 
     def extra_repr(self) -> str:
