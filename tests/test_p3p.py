@@ -65,5 +65,9 @@ def test_p3p_bad_input():
         p3p_poses(torch.full((3, 3), float("nan"), dtype=F64), P)
     with pytest.raises(ValueError, match="front of the camera"):
         p3p_poses(-f, P)
+    with pytest.raises(ValueError, match="newton_steps"):
+        p3p_poses(f, P, newton_steps=-1)
+    with pytest.raises(TypeError, match="newton_steps"):
+        p3p_poses(f, P, newton_steps=1.5)
     with pytest.raises(ValueError, match="non-collinear"):
         p3p_poses(f, torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], dtype=F64))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .checks import check_float_tensor
+from .checks import check_float_tensor, check_int
 
 __all__ = ["p3p_poses"]
 
@@ -51,8 +51,9 @@ def p3p_poses(rays: Tensor, model: Tensor, newton_steps: int = 3) -> Tensor:
 
     Raises:
         TypeError / ValueError: rays or model not finite float ``[3, 3]`` tensors; collinear or
-            coincident model points; rays not in front of the camera.
+            coincident model points; rays not in front of the camera; newton_steps not an int >= 0.
     """
+    check_int(newton_steps, "newton_steps", low=0)
     check_float_tensor(rays, "rays", ndim=2, shape="[3, 3]", finite=True)
     check_float_tensor(model, "model", ndim=2, shape="[3, 3]", finite=True)
     if tuple(rays.shape) != (3, 3) or tuple(model.shape) != (3, 3):
