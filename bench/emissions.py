@@ -34,19 +34,20 @@ from torchmimesis.gaussian import gmm_log_prob, group_masks  # noqa: E402
 from torchmimesis.inference import forward, posteriors, viterbi  # noqa: E402
 
 
-def _sync(device):
+def sync(device):
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()
 
 
-def _median_time(fn, device, repeats):
+def median_time(fn, device, repeats):
+    """Median seconds of ``fn()`` over ``repeats`` runs after one warm-up (CUDA synchronized)."""
     fn()
-    _sync(device)
+    sync(device)
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        _sync(device)
+        sync(device)
         ts.append(time.perf_counter() - t0)
     return statistics.median(ts)
 
@@ -57,7 +58,7 @@ def matmul_peak(device="cpu", dtype=torch.float32, n=None, repeats=5):
     g = torch.Generator(device="cpu").manual_seed(0)
     a = torch.randn(n, n, generator=g, dtype=dtype).to(device)
     b = torch.randn(n, n, generator=g, dtype=dtype).to(device)
-    t = _median_time(lambda: a @ b, device, repeats)
+    t = median_time(lambda: a @ b, device, repeats)
     return 2 * n ** 3 / t / 1e9
 
 
@@ -113,8 +114,8 @@ def emission_gflops(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20, M
     eq_masked = float((2 * counts * C * d * d).sum())
     peak = matmul_peak(device, torch.float32, repeats=repeats)
     with torch.no_grad():
-        t_full = _median_time(lambda: gmm_log_prob(x, weights, means, covars), device, repeats)
-        t_mask = _median_time(lambda: gmm_log_prob(x, weights, means, covars, mask), device, repeats)
+        t_full = median_time(lambda: gmm_log_prob(x, weights, means, covars), device, repeats)
+        t_mask = median_time(lambda: gmm_log_prob(x, weights, means, covars, mask), device, repeats)
         peak2 = matmul_peak(device, torch.float32, repeats=repeats)  # again: the machine is shared
         lp = gmm_log_prob(x, weights, means, covars, mask)
     peak = max(peak, peak2)
@@ -155,11 +156,11 @@ def inference_timings(device="cpu", dtype=torch.float32, B=900, T=60, K=9, N=20,
         lA, lp = A.log().to(device=device, dtype=dtype), pi.log().to(device=device, dtype=dtype)
         with torch.no_grad():
             out[topo] = {
-                "forward_loglik_only_s": _median_time(
+                "forward_loglik_only_s": median_time(
                     lambda: forward(log_b, lp, lA, return_alpha=False), device, repeats),
-                "forward_s": _median_time(lambda: forward(log_b, lp, lA), device, repeats),
-                "viterbi_s": _median_time(lambda: viterbi(log_b, lp, lA), device, repeats),
-                "posteriors_s": _median_time(lambda: posteriors(log_b, lp, lA), device, repeats),
+                "forward_s": median_time(lambda: forward(log_b, lp, lA), device, repeats),
+                "viterbi_s": median_time(lambda: viterbi(log_b, lp, lA), device, repeats),
+                "posteriors_s": median_time(lambda: posteriors(log_b, lp, lA), device, repeats),
             }
     return out
 

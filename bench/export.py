@@ -34,6 +34,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from emissions import median_time  # noqa: E402  (bench/emissions.py, beside this file)
 
 from torchmimesis import export as ex  # noqa: E402
 from torchmimesis.camera import Camera  # noqa: E402
@@ -45,23 +48,10 @@ from torchmimesis.simulate import bundled_symbols_path, load_dataset, paper_view
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def timed(fn, repeats, device):
-    """Median seconds of ``fn()`` over ``repeats`` runs (after one warm-up)."""
+    """Median seconds of ``fn()`` over ``repeats`` runs (after one warm-up), without autograd."""
     with torch.no_grad():
-        fn()
-        _sync(device)
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            _sync(device)
-            ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        return median_time(fn, device, repeats)
 
 
 def batch_900x60(test: dict, train: dict, B=900, T=60, seed=0):
