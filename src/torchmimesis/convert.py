@@ -279,6 +279,18 @@ def _check_symbols(symbols, allowed: tuple, op: str, hint: str) -> None:
                          f"these are in space {space!r}; {hint}")
 
 
+def _view_transform(means: Tensor, T_CD) -> Tensor:
+    """``T_CD [4, 4]`` checked as a rigid transform in the dtype and device of {D} symbols whose
+    ``means [..., 3K]`` are marker positions (a ValueError when D is not a multiple of 3)."""
+    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
+    # a view's T_CD may come from a float32 pose or a file: 1e-5 (float64) / 1e-3 tolerance
+    T = check_rigid(T_CD, "T_CD", dtype=means.dtype, device=means.device, batched=False,
+                    atol=1e-5 if means.dtype == torch.float64 else 1e-3)
+    if means.shape[-1] % 3:
+        raise ValueError(f"cartesian symbols must have 3K dimensions, got D = {means.shape[-1]}")
+    return T
+
+
 def _noise(noise, D: int, dtype, device, name: str) -> Tensor:
     """float std | Tensor [D] stds | Tensor [D, D] covariance -> [D, D] covariance."""
     if isinstance(noise, Tensor):
@@ -430,12 +442,7 @@ def symbols_transform(symbols, T_CD):
                    "transform maps {D} marker-space symbols; convert joint-space symbols with "
                    "to_cartesian(humanoid) first")
     means = symbols.means
-    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
-    # a view's T_CD may come from a float32 pose or a file: 1e-5 (float64) / 1e-3 tolerance
-    T = check_rigid(T_CD, "T_CD", dtype=means.dtype, device=means.device, batched=False,
-                    atol=1e-5 if means.dtype == torch.float64 else 1e-3)
-    if means.shape[-1] % 3:
-        raise ValueError(f"cartesian symbols must have 3K dimensions, got D = {means.shape[-1]}")
+    T = _view_transform(means, T_CD)
     (jm, jc, cr), lead = _joint_params(symbols)
     D = means.shape[-1]
     G = math.prod(lead)
@@ -931,11 +938,7 @@ def view_emissions(cartesian_symbols, T_CD, camera, space: str = "image", method
                    "to_cartesian(humanoid) first")
     check_choice(space, "space", ("image", "spherical", "ray"))
     means = cartesian_symbols.means
-    check_float_tensor(T_CD, "T_CD", ndim=2, shape="[4, 4]")
-    T = check_rigid(T_CD, "T_CD", dtype=means.dtype, device=means.device, batched=False,
-                    atol=1e-5 if means.dtype == torch.float64 else 1e-3)
-    if means.shape[-1] % 3:
-        raise ValueError(f"cartesian symbols must have 3K dimensions, got D = {means.shape[-1]}")
+    T = _view_transform(means, T_CD)
     if method is not None:
         _check_method(method)
     if space == "image":
