@@ -267,11 +267,11 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
     C = m.squeeze(-1).to(_acc_dtype(dtype))                                # [B, K]
     ll = torch.zeros((B, K), dtype=dtype, device=lbt.device)
 
-    def read(ll, t):
+    def read(ll, t, a, C):  # the log-likelihoods of the sequences whose last frame is t
         return torch.where(last == t, torch.logsumexp(a, -1) + C.to(dtype), ll)
 
     if 0 in ends:
-        ll = read(ll, 0)
+        ll = read(ll, 0, a, C)
     for t in range(1, T):
         ap = F.pad(a, (op.dmax, -op.dmin), value=lo)
         ys = [ap[..., q:q + N] + band[q] for q in range(op.W)]
@@ -287,7 +287,7 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
         a = a.sub_(m)
         C = C + m.squeeze(-1)
         if t in ends:
-            ll = read(ll, t)
+            ll = read(ll, t, a, C)
     return ll.masked_fill(ll <= 0.5 * lo, -math.inf)
 
 
