@@ -1,4 +1,4 @@
-"""Accuracy and cost of the proto-symbol conversions (convert.py): a table.
+"""Accuracy and cost of the proto-symbol conversions (convert.py, projection.py): a table.
 
 For the Gaussians of a few small trained symbols (``torchmimesis.synthetic.synthetic_motions()`` when
 present, else the real 20-DOF motions of the mdb folder, else random SPD covariances of the
@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 
 from torchmimesis import convert as cv
+from torchmimesis import marker_maps
 from torchmimesis import propagate as pg
 from torchmimesis.camera import Camera
 from torchmimesis.kinematics import Humanoid
@@ -93,11 +94,11 @@ def spaces_of(x_D, views, camera, lon_refs):
     dropped: it is missing in Strategy II) / ray."""
     out = {"D": x_D}
     for (vname, T), lon_ref in zip(views, lon_refs):
-        x_C = cv._rigid_points(T, x_D)
+        x_C = marker_maps._rigid_points(T, x_D)
         out[f"{vname} image"] = camera.project(x_C.unflatten(-1, (16, 3))).flatten(-2)
-        sph = cv.markers_to_spherical(x_C, lon_ref[:, None, :]).unflatten(-1, (16, 3))
+        sph = marker_maps.markers_to_spherical(x_C, lon_ref[:, None, :]).unflatten(-1, (16, 3))
         out[f"{vname} spherical"] = sph[..., 1:].flatten(-2)
-        out[f"{vname} ray"] = cv.markers_to_ray(x_C)
+        out[f"{vname} ray"] = marker_maps.markers_to_ray(x_C)
     return out
 
 
@@ -112,7 +113,7 @@ def reference(sym, humanoid, views, camera, n, seed, chunk=1 << 15):
         theta = pg.sample_gaussians(m[g:g + 1], C[g:g + 1], n, gen, moment_match=False)
         x = pg._map_chunked(fk, theta[0], chunk)[None]
         x0 = fk(m[g:g + 1])
-        lon_refs = [cv.markers_to_spherical(cv._rigid_points(T, x0)).unflatten(-1, (16, 3))[..., 1]
+        lon_refs = [marker_maps.markers_to_spherical(marker_maps._rigid_points(T, x0)).unflatten(-1, (16, 3))[..., 1]
                     for _, T in views]
         ys = spaces_of(x, views, camera, lon_refs)
         for part, sl in (("full", slice(None)), ("h1", slice(0, n // 2)), ("h2", slice(n // 2, None))):

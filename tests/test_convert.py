@@ -1,4 +1,4 @@
-"""Proto-symbol conversions between spaces (convert.py).
+"""Proto-symbol conversions between spaces (convert.py, projection.py, view_conversion.py).
 
 References are independent of the code under test: closed forms for affine and rigid maps, big
 plain Monte Carlo runs (propagate.py, tested on its own in test_propagate.py), finite
@@ -11,9 +11,10 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from torchmimesis import convert as cv
-from torchmimesis.convert import (
-    symbols_to_cartesian, symbols_to_image, symbols_to_spherical, symbols_transform, convert_for_view,
-)
+from torchmimesis.conversion_cache import get_cache
+from torchmimesis.convert import symbols_to_cartesian, symbols_transform, convert_for_view
+from torchmimesis.projection import longitude_center, symbols_to_image, symbols_to_spherical, wrap_spherical
+from torchmimesis.view_conversion import view_emissions
 from torchmimesis.propagate import propagate_monte_carlo
 
 F64 = torch.float64
@@ -299,21 +300,21 @@ def test_the_particle_cache_is_never_used_stale(humanoid, camera):
     moments and says so (``cached`` False). The same dtype and device keep it."""
     sym = joint_symbols(humanoid, K=1, N=1, var=1e-3, seed=9)
     cart = symbols_to_cartesian(sym, humanoid, "monte_carlo", n_samples=200, generator=gen(0))
-    assert cv.get_cache(cart) is not None
-    assert cv.get_cache(cart.to(dtype=F64)) is not None                 # no-op move keeps it
+    assert get_cache(cart) is not None
+    assert get_cache(cart.to(dtype=F64)) is not None                 # no-op move keeps it
     cart.to(dtype=torch.float32)
-    assert cv.get_cache(cart) is None
+    assert get_cache(cart) is None
     cart.to(dtype=F64)                                                   # back: still stale
-    assert cv.get_cache(cart) is None
+    assert get_cache(cart) is None
     cam = symbols_transform(cart, view())
-    assert cv.get_cache(cam) is None
+    assert get_cache(cam) is None
     assert symbols_to_image(cam, camera, n_samples=300, generator=gen(1)).meta["conversions"][-1]["cached"] is False
     cart2 = symbols_to_cartesian(sym, humanoid, "unscented")
     cam2 = symbols_transform(cart2, view())
-    assert cv.get_cache(cam2) is not None
+    assert get_cache(cam2) is not None
     with torch.no_grad():
         cam2.means.add_(0.01)                                            # in place: stale too
-    assert cv.get_cache(cam2) is None
+    assert get_cache(cam2) is None
     assert symbols_to_image(cam2, camera).meta["conversions"][-1]["cached"] is False
 
 
@@ -428,16 +429,16 @@ def test_T_CD_of_the_wrong_kind_is_refused(humanoid, camera, fn, kind, err):
 @pytest.mark.parametrize("kind,err", [("complex", TypeError), ("int", TypeError), ("list", TypeError),
                                       ("not_3K", ValueError)])
 def test_marker_maps_refuse_the_wrong_kind(fn, kind, err):
-    from torchmimesis import convert as cv
+    from torchmimesis import marker_maps
 
     x = torch.ones(2, 48, dtype=F64)
     bad = {"complex": x.to(torch.complex128), "int": x.long(), "list": x.tolist(), "not_3K": x[:, :47]}[kind]
     with pytest.raises(err, match="^x "):
-        getattr(cv, fn)(bad)
+        getattr(marker_maps, fn)(bad)
 
 
 def test_rigid_transform_moments_and_wrap_spherical_refuse_bad_input():
-    from torchmimesis.convert import rigid_transform_moments, wrap_spherical
+    from torchmimesis.marker_maps import rigid_transform_moments
 
     mu, S = torch.zeros(2, 6, dtype=F64), torch.eye(6, dtype=F64).expand(2, 6, 6)
     T = view()
@@ -584,27 +585,36 @@ def test_spherical_means_and_observations_share_one_longitude_window_per_marker(
     sph = symbols_to_spherical(cam, "spherical", "jacobian")
     lon = sph.means[0, :, 0, 16]
     assert abs(float(lon[0] - lon[1])) < 0.05                   # same side of the window, not 2 pi apart
-    assert abs(abs(float(cv.longitude_center(sph)[5])) - math.pi) < 1e-6
+    assert abs(abs(float(longitude_center(sph)[5])) - math.pi) < 1e-6
     obs = torch.tensor([[-0.5, -0.011, 3.0]] * 16, dtype=F64)
     raw = torch.stack([obs.norm(dim=-1), torch.atan2(obs[:, 1], obs[:, 0]),
                        torch.atan2(obs[:, :2].norm(dim=-1), obs[:, 2])], -1).flatten()
-    w = cv.wrap_spherical(raw, sph)
+    w = wrap_spherical(raw, sph)
     assert raw[16] < 0 and abs(float(w[16] - lon[1])) < 5e-3     # observation wrapped next to the means
     torch.testing.assert_close(torch.remainder(w - raw, 2 * math.pi).reshape(16, 3)[:, 1].cos(),
                                torch.ones(16, dtype=F64))
     with pytest.raises(ValueError, match=r"x must be \[..., 48\]"):
-        cv.wrap_spherical(raw[:32], sph)
+        wrap_spherical(raw[:32], sph)
     with pytest.raises(ValueError, match="needs symbols in space 'spherical'"):
-        cv.longitude_center(cam)
+        longitude_center(cam)
 
 
 def test_get_cache_and_longitude_center_refuse_other_objects():
-    from torchmimesis.convert import get_cache, longitude_center
-
     with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
         get_cache(3)
     with pytest.raises(ValueError, match="longitude_center needs symbols in space 'spherical'"):
         longitude_center(make_symbols(torch.zeros(1, 1, 1, 3, dtype=F64), torch.eye(3, dtype=F64).expand(1, 1, 1, 3, 3)))
+
+
+def test_the_documented_paths_reach_the_projection():
+    """``torchmimesis.convert`` and the package give the projection's public steps themselves."""
+    import torchmimesis
+    from torchmimesis import projection
+
+    for name in ("symbols_to_image", "symbols_to_spherical", "wrap_spherical"):
+        assert getattr(cv, name) is getattr(projection, name), name
+    for name in ("symbols_to_image", "symbols_to_spherical", "convert_for_view", "symbols_transform"):
+        assert getattr(torchmimesis, name) is getattr(cv, name), name
 
 
 # --------------------------------------------------------------------------------------------
@@ -628,10 +638,10 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
     # unscented: the central weight is negative, so the covariances are PSD-projected where needed
     sym = joint_symbols(humanoid, K=2, N=2, var=0.05, seed=11)
     cart = symbols_to_cartesian(sym, humanoid, "unscented")
-    cache = cv.get_cache(cart)
+    cache = get_cache(cart)
     assert float(cache.wc[0]) < 0
     T = view(yaw=0.5, dist=3.0)
-    out = cv.view_emissions(cart, T, camera, space)
+    out = view_emissions(cart, T, camera, space)
     # reference: every marker of every sigma point moved and mapped, moments by the formulas
     x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
     if space == "image":
@@ -652,7 +662,7 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
     D = y.shape[-1]
     got_mu = out.means.reshape(-1, D)
     if space == "spherical":  # one longitude window per marker for the set (wrap_spherical's)
-        mu = cv.wrap_spherical(mu, out.to_symbols())
+        mu = wrap_spherical(mu, out.to_symbols())
     torch.testing.assert_close(got_mu, mu, rtol=1e-12, atol=1e-12)
     tol = 1e-10 * float(Sig.abs().max())                                  # the reference's round-off
     torch.testing.assert_close(out.covars.reshape(-1, D, D), _np_psd(0.5 * (Sig + Sig.mT)), rtol=1e-9, atol=tol)
@@ -667,7 +677,7 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
 def test_marker_split_finds_the_static_markers(humanoid):
     from torchmimesis.cached_moments import marker_split
     sym = joint_symbols(humanoid, K=1, N=2, var=0.05, seed=3)
-    cache = cv.get_cache(symbols_to_cartesian(sym, humanoid, "unscented"))
+    cache = get_cache(symbols_to_cartesian(sym, humanoid, "unscented"))
     moving, static = marker_split(cache.x_D)
     assert static.tolist() == sorted(humanoid.static_marker_indices.tolist())
     assert sorted(moving.tolist() + static.tolist()) == list(range(16))

@@ -123,10 +123,11 @@ def test_with_emissions_keeps_A_pi_c():
 
 def test_conversions_only_delegate(monkeypatch):
     import torchmimesis.convert as convert
+    import torchmimesis.projection as projection
     calls = []
-    for fn in ("symbols_to_cartesian", "symbols_transform", "symbols_to_image",
-               "symbols_to_spherical"):
-        monkeypatch.setattr(convert, fn, lambda *a, _fn=fn, **kw: calls.append((_fn, a, kw)) or _fn)
+    for mod, fn in ((convert, "symbols_to_cartesian"), (convert, "symbols_transform"),
+                    (projection, "symbols_to_image"), (projection, "symbols_to_spherical")):
+        monkeypatch.setattr(mod, fn, lambda *a, _fn=fn, **kw: calls.append((_fn, a, kw)) or _fn)
     ps = random_symbols()
     assert ps.to_cartesian("H", method="monte_carlo", n_samples=5) == "symbols_to_cartesian"
     assert ps.transform("T", x=1) == "symbols_transform"

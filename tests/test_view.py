@@ -332,7 +332,7 @@ def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
 def _dense_reference(cart, T, cam, space, g_idx):
     """Mean, covariance and cross-covariance of the linearized map x_D -> obs(R x_D + t) for a few
     Gaussians, with the dense Jacobian of the whole 48-D map (torch.autograd.functional)."""
-    from torchmimesis.convert import markers_to_ray, markers_to_spherical
+    from torchmimesis.marker_maps import markers_to_ray, markers_to_spherical
 
     D = cart.means.shape[-1]
     mu = cart.means.reshape(-1, D)
@@ -364,14 +364,14 @@ def _dense_reference(cart, T, cam, space, g_idx):
 
 @pytest.mark.parametrize("space", ["image", "spherical", "ray"])
 def test_view_emissions_equal_the_dense_linearization(small_setup, space):
-    """convert.view_emissions (jacobian): the per-marker blocks of the rotation and the map's
+    """view_conversion.view_emissions (jacobian): the per-marker blocks of the rotation and the map's
     Jacobian give the dense chain rule J Sigma_D J^T, cross_D J^T of the whole 48-D map."""
-    from torchmimesis import convert
+    from torchmimesis import view_conversion
 
     mim = small_setup["mim"]
     cart, cam = mim.cartesian, small_setup["camera"]
     T = paper_view(2)
-    ve = convert.view_emissions(cart, T, cam, space, method="jacobian", noise=1.0)
+    ve = view_conversion.view_emissions(cart, T, cam, space, method="jacobian", noise=1.0)
     D = ve.means.shape[-1]
     J = ve.cross_covars.shape[-2]
     mu, S, cr = ve.means.reshape(-1, D), ve.covars.reshape(-1, D, D), ve.cross_covars.reshape(-1, J, D)
@@ -389,13 +389,13 @@ def test_view_emissions_equal_the_dense_linearization(small_setup, space):
 def test_view_emissions_of_cached_sigma_points_equal_their_explicit_moments(small_setup):
     """With an unscented {D} set, a view's image moments are the weighted moments of the cached
     sigma points moved by T and projected (computed here by hand)."""
-    from torchmimesis import convert
+    from torchmimesis import conversion_cache, convert, view_conversion
 
     h, cam = small_setup["humanoid"], small_setup["camera"]
     cart = convert.symbols_to_cartesian(small_setup["symbols"], h, method="unscented")
-    cache = convert.get_cache(cart)
+    cache = conversion_cache.get_cache(cart)
     T = paper_view(0)
-    ve = convert.view_emissions(cart, T, cam, "image", noise=2.0)
+    ve = view_conversion.view_emissions(cart, T, cam, "image", noise=2.0)
     G, S_, D = cache.x_D.shape
     y = cam.project((cache.x_D.reshape(G, S_, D // 3, 3) @ T[:3, :3].T + T[:3, 3])).reshape(G, S_, -1)
     wm, wc = cache.wm, cache.wc
@@ -412,7 +412,7 @@ def test_view_emissions_of_cached_sigma_points_equal_their_explicit_moments(smal
 def test_a_views_symbol_set_is_built_on_demand_and_records_both_steps(small_setup):
     """ViewModel.symbols of a view made in one step is the validated ProtoSymbols of transform then
     to_image: the same moments, the same HMM parameters, both steps in meta."""
-    from torchmimesis import convert
+    from torchmimesis import convert, projection
     from torchmimesis.symbols import ProtoSymbols
 
     mim = Mimesis(small_setup["symbols"], small_setup["humanoid"], small_setup["camera"], noise_px=1.0)
@@ -423,7 +423,7 @@ def test_a_views_symbol_set_is_built_on_demand_and_records_both_steps(small_setu
     assert isinstance(syms, ProtoSymbols) and syms.space == "image"
     assert [s["to"] for s in syms.meta["conversions"][-2:]] == ["camera", "image"]
     T_key = mim.views.key_matrix(mim.views.key(T))
-    two = convert.symbols_to_image(convert.symbols_transform(mim.cartesian, T_key), small_setup["camera"], noise_px=1.0)
+    two = projection.symbols_to_image(convert.symbols_transform(mim.cartesian, T_key), small_setup["camera"], noise_px=1.0)
     torch.testing.assert_close(syms.means, two.means, rtol=1e-12, atol=1e-9)
     torch.testing.assert_close(syms.covars, two.covars, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(syms.transmat, mim.cartesian.transmat)
@@ -431,23 +431,23 @@ def test_a_views_symbol_set_is_built_on_demand_and_records_both_steps(small_setu
 
 
 def test_view_emissions_refuse_bad_input(small_setup):
-    from torchmimesis import convert
+    from torchmimesis import view_conversion
     from torchmimesis.view import ViewModel
 
     mim, cam = small_setup["mim"], small_setup["camera"]
     T = paper_view(0)
     with pytest.raises(ValueError, match="space 'cartesian'"):
-        convert.view_emissions(small_setup["symbols"], T, cam)
+        view_conversion.view_emissions(small_setup["symbols"], T, cam)
     with pytest.raises(ValueError, match="space"):
-        convert.view_emissions(mim.cartesian, T, cam, space="camera")
+        view_conversion.view_emissions(mim.cartesian, T, cam, space="camera")
     with pytest.raises(ValueError, match="T_CD"):
-        convert.view_emissions(mim.cartesian, 2.0 * T, cam)
+        view_conversion.view_emissions(mim.cartesian, 2.0 * T, cam)
     with pytest.raises(TypeError, match="T_CD"):
-        convert.view_emissions(mim.cartesian, T.to(torch.int64), cam)
+        view_conversion.view_emissions(mim.cartesian, T.to(torch.int64), cam)
     with pytest.raises(ValueError, match="method"):
-        convert.view_emissions(mim.cartesian, T, cam, method="exact")
+        view_conversion.view_emissions(mim.cartesian, T, cam, method="exact")
     with pytest.raises(TypeError, match="camera"):
-        convert.view_emissions(mim.cartesian, T, "camera")
+        view_conversion.view_emissions(mim.cartesian, T, "camera")
     with pytest.raises(TypeError, match="symbols must be ProtoSymbols"):
         ViewModel({"space": "image"})
 

@@ -35,8 +35,8 @@ _EXPORTS = {
     # moving symbols between spaces
     "symbols_to_cartesian": "convert",
     "symbols_transform": "convert",
-    "symbols_to_image": "convert",
-    "symbols_to_spherical": "convert",
+    "symbols_to_image": "projection",
+    "symbols_to_spherical": "projection",
     "convert_for_view": "convert",
     "propagate_linearized": "propagate",
     "propagate_monte_carlo": "propagate",

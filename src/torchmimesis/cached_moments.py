@@ -1,7 +1,7 @@
 """A view's moments from the cached particles / sigma points, moving and static markers apart.
 
 A joint-space symbol set converted to {D} by Monte Carlo or the unscented transform keeps its
-particles and their marker positions (:class:`~torchmimesis.convert.ConversionCache`). The
+particles and their marker positions (:class:`~torchmimesis.conversion_cache.ConversionCache`). The
 static markers (waist, hips, chest, shoulders: fixed to the trunk, whose frame is {D}) sit at
 the same point in every particle of every Gaussian, so for any view and any marker-wise map
 ``g`` (projection, eq 8, ray slopes) their images are one constant: their means are that
@@ -93,10 +93,10 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     """Moments of ``y = g(R x + t)`` over the cached particles, the static markers mapped once.
 
     Args:
-        cache: a :class:`~torchmimesis.convert.ConversionCache` (its ``x_D [G, S, 3K]``, ``theta
+        cache: a :class:`~torchmimesis.conversion_cache.ConversionCache` (its ``x_D [G, S, 3K]``, ``theta
             [G, S, J]``, weights and ``theta_mean``); its ``split`` is filled on first use.
         T: ``[4, 4]`` rigid map {D} -> {C} (None: the identity).
-        g_factory: ``mu [g, 3k] -> g`` as in :func:`~torchmimesis.convert._view_moments` (``g``
+        g_factory: ``mu [g, 3k] -> g`` as in :func:`~torchmimesis.projection._view_moments` (``g``
             maps ``[g, S, 3k] -> [g, S, d_out k]`` marker by marker; ``mu`` the Gaussians' mean
             marker positions in {C}).
         mu_C: ``[G, 3K]`` the Gaussians' mean marker positions in {C}.

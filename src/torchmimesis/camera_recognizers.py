@@ -28,7 +28,7 @@ class _CameraScoring(_Scoring):
     projection of the unscented covariance, measurement noise, factorization)."""
 
     def _init_camera(self, symbols, humanoid, camera, strategy, dtype, options):
-        from .convert import get_cache
+        from .conversion_cache import get_cache
         from .mimesis import Mimesis
         from .view import noise_for_strategy
         if strategy not in ("I", "ray"):

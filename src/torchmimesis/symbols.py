@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from .checks import check_choice, check_float_dtype, check_int
 from .chunking import (parse_memory, rows_per_chunk, score_in_chunks, scoring_bytes_per_frame,
                        scoring_fixed_bytes)
-from .convert import SPACES
+from .conversion_steps import SPACES
 from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import check_topology, fit_em, init_params, min_frames
 from . import symbol_file
@@ -508,13 +508,13 @@ class ProtoSymbols(nn.Module):
         return symbols_transform(self, T_CD, **kw)
 
     def to_image(self, camera, **kw) -> "ProtoSymbols":
-        """{C} -> image pixels; see ``convert.symbols_to_image``."""
-        from .convert import symbols_to_image
+        """{C} -> image pixels; see ``projection.symbols_to_image``."""
+        from .projection import symbols_to_image
         return symbols_to_image(self, camera, **kw)
 
     def to_spherical(self, **kw) -> "ProtoSymbols":
-        """{C} -> spherical; see ``convert.symbols_to_spherical``."""
-        from .convert import symbols_to_spherical
+        """{C} -> spherical; see ``projection.symbols_to_spherical``."""
+        from .projection import symbols_to_spherical
         return symbols_to_spherical(self, **kw)
 
     # ------------------------------------------------------------------ save / load

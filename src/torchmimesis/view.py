@@ -27,7 +27,7 @@ emissions (markers independent given the component). One model serves every view
 computed once per symbol set; per view only the sight lines are tested, and only against the
 capsules a cheap bound lets block (the booleans of the full test).
 
-A new view costs one pass over the converted moments (:func:`~torchmimesis.convert.view_emissions`:
+A new view costs one pass over the converted moments (:func:`~torchmimesis.view_conversion.view_emissions`:
 the {D} moments, or the cached sigma points / particles of the moving markers, moved and mapped
 in one step, the static markers' constant images put in once, with no intermediate camera-space
 symbol set), one factorization of the view's covariances, and its visibility model; the
@@ -165,10 +165,10 @@ class ViewModel(nn.Module):
     def __init__(self, symbols, visibility: tuple[Tensor, Tensor] | None = None, missing: str = "marginal"):
         super().__init__()
         check_choice(missing, "missing", ("marginal", "paper"))
-        from .convert import ViewEmissions
+        from .view_conversion import ViewEmissions
 
         if not isinstance(symbols, ViewEmissions) and not hasattr(symbols, "with_emissions"):
-            raise TypeError(f"symbols must be ProtoSymbols (or the ViewEmissions of convert.view_emissions), got "
+            raise TypeError(f"symbols must be ProtoSymbols (or the ViewEmissions of view_conversion.view_emissions), got "
                             f"{type(symbols).__name__}")
         if getattr(symbols, "space", None) not in ("image", "spherical", "ray"):
             raise ValueError(f"symbols must be ProtoSymbols in an observation space ('image', 'spherical' or 'ray'), got "
@@ -418,13 +418,13 @@ class ViewCache:
         return model, key, False
 
     def _build(self, T_view: Tensor, strategy: str, visibility: bool = True) -> ViewModel:
-        from . import convert
+        from .view_conversion import view_emissions
 
         noise = noise_for_strategy(strategy, self.noise_px, self.camera)
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 1)
         space = {"I": "image", "II": "spherical"}.get(strategy, "ray")
-        out = convert.view_emissions(self.cartesian, T_view, self.camera, space, method=self.method, noise=noise,
-                                     n_samples=self.n_particles, generator=gen)
+        out = view_emissions(self.cartesian, T_view, self.camera, space, method=self.method, noise=noise,
+                             n_samples=self.n_particles, generator=gen)
         vis = self.visibility_model(T_view) if self.visibility_evidence and visibility else None
         return self.model_class(out, vis, missing=self.missing)
 
@@ -442,8 +442,10 @@ class ViewCache:
             The :class:`ViewModel`, or None where the symbols carry no particle cache (a
             linearized conversion, or particles the view puts outside the camera's domain).
         """
-        from . import convert
         from .cached_moments import _cached_view_moments
+        from .conversion_cache import get_cache
+        from .marker_maps import _rigid_points, markers_to_ray
+        from .view_conversion import ViewEmissions
 
         check_strategy(strategy)
         K, N, M = self.cartesian.weights.shape
@@ -452,7 +454,7 @@ class ViewCache:
             raise TypeError(f"states must be a non-empty list of flat state indices (ints), got {states!r}")
         if bool(((st < 0) | (st >= K * N)).any()):
             raise ValueError(f"states must be flat state indices in [0, {K * N}), got {st.tolist()}")
-        cache = convert.get_cache(self.cartesian)
+        cache = get_cache(self.cartesian)
         if strategy == "II" or cache is None or self.method is not None:
             return None
         st = st.long()
@@ -460,10 +462,10 @@ class ViewCache:
         T = self.key_matrix(self.key(T_CD))
         cart = self.cartesian
         D = cart.means.shape[-1]
-        mu_C = convert._rigid_points(T, cart.means.reshape(-1, D).index_select(0, rows))
+        mu_C = _rigid_points(T, cart.means.reshape(-1, D).index_select(0, rows))
         if strategy == "ray":
             def factory(mu):
-                return convert.markers_to_ray
+                return markers_to_ray
         else:
             def proj(x):
                 return self.camera.project(x.unflatten(-1, (x.shape[-1] // 3, 3)), check=False).flatten(-2)
@@ -478,7 +480,7 @@ class ViewCache:
         d, J, n_s = mu.shape[-1], cr.shape[1], st.numel()
         noise = noise_for_strategy(strategy, self.noise_px, self.camera)
         lead = (1, n_s, M)
-        ve = convert.ViewEmissions(
+        ve = ViewEmissions(
             "ray" if strategy == "ray" else "image", mu.reshape(*lead, d), S.reshape(*lead, d, d),
             torch.eye(d, dtype=mu.dtype, device=mu.device) * noise ** 2, cr.reshape(*lead, J, d),
             cart.joint_means.reshape(-1, J).index_select(0, rows).reshape(*lead, J),
