@@ -44,8 +44,9 @@ from torchmimesis.inference import log_likelihood  # noqa: E402
 from torchmimesis.kinematics import Humanoid  # noqa: E402
 from torchmimesis.mimesis import Mimesis  # noqa: E402
 from torchmimesis.occlusion import observe  # noqa: E402
-from torchmimesis.simulate import bundled_symbols_path, load_dataset, paper_views, split_dataset  # noqa: E402
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
+from torchmimesis.training import bundled_symbols_path, load_dataset, split_dataset  # noqa: E402
+from torchmimesis.viewpoints import paper_views  # noqa: E402
 
 
 def timed(fn, repeats, device):

@@ -62,8 +62,8 @@ def main(argv=None):
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train, paper_views,
-                                       random_views, split_dataset)
+    from torchmimesis.training import BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train, split_dataset
+    from torchmimesis.viewpoints import paper_views, random_views
 
     h = Humanoid.default()
     cam = Camera.default()
@@ -125,7 +125,7 @@ def main(argv=None):
 def _new_views(mim, h, cam, th, args):
     """The first call on never-seen views, beside the cached-view call of the same sequence."""
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     med = statistics.median
     g = torch.Generator().manual_seed(1)

@@ -52,7 +52,7 @@ def training_set(data, scale: int):
     """The set (mdb folder or synthetic) replicated ``scale`` times with small perturbations."""
     import torch
 
-    from torchmimesis.simulate import load_dataset
+    from torchmimesis.training import load_dataset
 
     base = load_dataset(data)
     g = torch.Generator().manual_seed(0)

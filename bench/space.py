@@ -30,11 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from torchmimesis.camera import Camera  # noqa: E402
 from torchmimesis.cli.space import locate_split  # noqa: E402
 from torchmimesis.kinematics import Humanoid  # noqa: E402
-from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_symbols_path, load_dataset, split_dataset,  # noqa: E402
-                                   train_symbols)
 from torchmimesis.space import SymbolSpace, kl_distances  # noqa: E402
 from torchmimesis.space_math import bhattacharyya_matrix  # noqa: E402
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
+from torchmimesis.training import (BUNDLED_CONFIG, bundled_symbols_path, load_dataset, split_dataset,  # noqa: E402
+                                   train_symbols)
 
 def timed(fn, repeats):
     """``(output, median wall seconds, median process CPU seconds)`` over ``repeats`` runs; the CPU time

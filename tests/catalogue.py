@@ -39,7 +39,7 @@ def context(d: Path) -> SimpleNamespace:
     (3 states, 1 mixture, fitted on 20 frames of two synthetic motions) and their Mimesis, the
     bundled humanoid and camera, one observation of 12 frames from the paper's first view, a
     small D = 3 mixture model, a saved symbol file and a ``.beh`` file."""
-    from torchmimesis.simulate import paper_views
+    from torchmimesis.viewpoints import paper_views
 
     torch.manual_seed(0)
     h = Humanoid.default()

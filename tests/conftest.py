@@ -50,7 +50,7 @@ def small_setup():
     from torchmimesis.synthetic import synthetic_motions
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
-    from torchmimesis.simulate import split_dataset, train_symbols
+    from torchmimesis.training import split_dataset, train_symbols
 
     ds = synthetic_motions(seed=1, n_patterns=6, motions=["raise_arms", "squat", "punch"])
     train, test = split_dataset(ds, 2.0 / 3.0, seed=0)

@@ -13,7 +13,7 @@ from torchmimesis.body import (SEGMENTS, body_height, body_scale, check_scale_ra
 from torchmimesis.camera import Camera
 from torchmimesis.kinematics import MARKER_NAMES, STATIC_MARKER_NAMES, Humanoid
 from torchmimesis.occlusion import body_capsules, observe, visibility
-from torchmimesis.simulate import random_views
+from torchmimesis.viewpoints import random_views
 
 BUNDLED = None
 

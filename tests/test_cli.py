@@ -192,7 +192,7 @@ def test_simulate_text_table(tiny, capsys):
 
 def test_bundled_symbols_match_simulate():
     """simulate's default run loads the bundled file from models/ (it matches the split it draws)."""
-    from torchmimesis.simulate import (BUNDLED_CONFIG, _config_matches, bundled_config, bundled_symbols_path,
+    from torchmimesis.training import (BUNDLED_CONFIG, _config_matches, bundled_config, bundled_symbols_path,
                                        load_dataset, split_dataset, train_config)
     from torchmimesis.symbols import ProtoSymbols
 
@@ -206,7 +206,8 @@ def test_bundled_symbols_match_simulate():
 
 
 def test_load_dataset_bad_input(tmp_path):
-    from torchmimesis.simulate import load_dataset, parse_views
+    from torchmimesis.training import load_dataset
+    from torchmimesis.viewpoints import parse_views
 
     with pytest.raises(FileNotFoundError, match="data"):
         load_dataset(str(tmp_path / "nowhere"))
@@ -229,7 +230,7 @@ def test_load_dataset_bad_input(tmp_path):
 def test_random_views_bad_input():
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     h, cam = Humanoid.default(), Camera.default()
     assert random_views(2, h, cam, seed=1).shape == (2, 4, 4)
@@ -248,7 +249,7 @@ def test_random_views_bad_input():
 def test_split_dataset_bad_input(kwargs, exc, match):
     import torch
 
-    from torchmimesis.simulate import split_dataset
+    from torchmimesis.training import split_dataset
 
     with pytest.raises(exc, match=match):
         split_dataset({"a": [torch.zeros(3, 20)] * 3}, **kwargs)
@@ -261,7 +262,7 @@ def test_split_dataset_bad_input(kwargs, exc, match):
 def test_train_symbols_bad_input(kwargs, exc, match):
     import torch
 
-    from torchmimesis.simulate import train_symbols
+    from torchmimesis.training import train_symbols
 
     train = kwargs.pop("train", {"a": [torch.zeros(5, 20)]})
     with pytest.raises(exc, match=match):
@@ -285,7 +286,7 @@ def _observation(tmp_path):
     from torchmimesis.synthetic import synthetic_motions
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import paper_views
+    from torchmimesis.viewpoints import paper_views
 
     th = synthetic_motions(seed=0, n_patterns=4, motions=["squat"])["squat"][0]  # a training pattern
     uv, vis = observe(Humanoid.default(), th, paper_views()[0], Camera.default())

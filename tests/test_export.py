@@ -130,7 +130,7 @@ def test_streaming_stays_finite_over_100000_frames_float32():
 @pytest.fixture(scope="module")
 def view_setup(small_setup):
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import paper_views
+    from torchmimesis.viewpoints import paper_views
 
     h, cam, syms = small_setup["humanoid"], small_setup["camera"], small_setup["symbols"]
     seqs = [s for k in small_setup["test"] for s in small_setup["test"][k]][:5]

@@ -38,7 +38,7 @@ def test_end_to_end_recognizes_and_imitates(small_setup):
 
 
 def test_noisy_random_view_still_recognized(small_setup):
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     T = random_views(1, small_setup["humanoid"], small_setup["camera"], seed=4)[0]
     obs = observed(small_setup, T, noise_px=1.0, seed=2)
@@ -155,7 +155,7 @@ def test_mirrored_pose_hypothesis_equals_imitating_both_poses_explicitly(small_s
     with the screen (stride > 0) a mirror whose bag-of-frames score is below the kept pose's is
     not a candidate."""
     from torchmimesis.sequence_pose import mirror_pose, refine_pose_with_motion
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     s0 = small_setup["mim"]
     h, cam = small_setup["humanoid"], small_setup["camera"]
@@ -205,7 +205,7 @@ def test_the_screens_bounds_take_the_exact_screens_decisions(small_setup, strate
     for Strategy II, a lower bound of the kept pose's ray-space score (its best states converted
     alone) before the exact scores: its decisions are those of the exact scores."""
     from torchmimesis.sequence_pose import mirror_pose, refine_pose_with_motion
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     h, cam = small_setup["humanoid"], small_setup["camera"]
     mim = Mimesis(small_setup["symbols"], h, cam, noise_px=1.0, conversion="unscented")
@@ -251,7 +251,7 @@ def test_mirror_screen_scores_match_reference_and_bound_the_forward_loglik(small
     written out), for I and ray (and II, screened in ray space); the score is an upper bound on
     every symbol's forward log-likelihood of the subsampled sequence."""
     from torchmimesis.sequence_pose import mirror_pose
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     mim = small_setup["mim"]
     h, cam = small_setup["humanoid"], small_setup["camera"]

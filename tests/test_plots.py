@@ -54,7 +54,7 @@ def test_pngs_are_readable_by_others(tmp_path, humanoid):
 def test_render_imitation(tmp_path, humanoid):
     from torchmimesis.camera import Camera
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import paper_views
+    from torchmimesis.viewpoints import paper_views
 
     theta = _tiny()["squat"][0]
     uv, vis = observe(humanoid, theta, paper_views()[0], Camera.default())

@@ -233,7 +233,7 @@ def observed(tmp_path_factory):
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.occlusion import observe
-    from torchmimesis.simulate import paper_views
+    from torchmimesis.viewpoints import paper_views
     from torchmimesis.synthetic import synthetic_motions
 
     root = tmp_path_factory.mktemp("many")

@@ -76,7 +76,7 @@ def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera)
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.sequence_pose import mirror_pose, planar_pose
     from torchmimesis.pose import estimate_pose
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     h = Humanoid.default()
     th = torch.zeros(8, 20, dtype=F64)
@@ -109,7 +109,7 @@ def test_three_marker_pose_is_a_p3p_solution_and_matches_estimate_pose(camera):
     from torchmimesis.pose import estimate_pose
     from torchmimesis.rigid import make_transform
     from torchmimesis.sequence_pose import sequence_poses, three_marker_pose
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     h = Humanoid.default()
     th = torch.zeros(8, 20, dtype=F64)
@@ -168,7 +168,7 @@ def test_sequence_poses_and_the_pose_stage(camera):
     pose of a noise-free view is exact (up to the planar mirror)."""
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.sequence_pose import PoseEstimator, mirror_pose, sequence_poses
-    from torchmimesis.simulate import random_views
+    from torchmimesis.viewpoints import random_views
 
     h = Humanoid.default()
     th = torch.zeros(6, 20, dtype=F64)

@@ -14,7 +14,8 @@ from torchmimesis.camera import Camera
 from torchmimesis.cli import main
 from torchmimesis.cli.simulate import scale_range, views_spec
 from torchmimesis.kinematics import Humanoid
-from torchmimesis.simulate import observe_dataset, parse_views, random_views
+from torchmimesis.simulate import observe_dataset
+from torchmimesis.viewpoints import parse_views, random_views
 from torchmimesis.synthetic import synthetic_motions
 
 

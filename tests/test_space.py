@@ -576,7 +576,7 @@ def test_cli_space_json(tmp_path, capsys, small_setup):
 
 
 def test_real_data_located(mdb_dir):
-    from torchmimesis.simulate import load_dataset, split_dataset, train_symbols
+    from torchmimesis.training import load_dataset, split_dataset, train_symbols
 
     ds = load_dataset(str(mdb_dir))
     train, test = split_dataset(ds, 2.0 / 3.0, seed=0)
@@ -596,7 +596,7 @@ def test_real_data_located(mdb_dir):
 def test_bundled_blends_are_located_between_their_parents():
     """On the bundled symbols, every 50/50 blend's expected motion is located nearer the midpoint of its two
     symbol points than either end (distances in NumPy)."""
-    from torchmimesis.simulate import bundled_symbols_path
+    from torchmimesis.training import bundled_symbols_path
 
     sp = SymbolSpace.fit(ProtoSymbols.load(bundled_symbols_path()))
     Y, names = sp.coordinates.numpy(), sp.names

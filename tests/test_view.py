@@ -296,7 +296,7 @@ def test_view_model_methods_refuse_bad_input(small_setup):
 # ------------------------------------------------------------------ a new view in one step
 
 def _views_for_visibility(h, cam):
-    from torchmimesis.simulate import paper_views, random_views
+    from torchmimesis.viewpoints import paper_views, random_views
 
     near = random_views(4, h, cam, seed=3, distance=(0.4, 1.2), min_visible=4)   # the camera inside some capsules' reach
     return torch.cat([paper_views(), random_views(6, h, cam, seed=11), near])

@@ -25,7 +25,7 @@ MODELS = {"joint": ("joint", (".pt2", ".pt")), "streaming": ("streaming", (".pt2
 
 
 def run(only=None, out_dir=ROOT / "models") -> int:
-    from torchmimesis.simulate import bundled_symbols_path
+    from torchmimesis.training import bundled_symbols_path
 
     symbols = str(bundled_symbols_path())
     for name, (kind, suffixes) in MODELS.items():

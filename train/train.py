@@ -54,7 +54,7 @@ RESUME_KEYS = ("data", "train_fingerprint", "n_states", "n_mix", "seed", "reg_co
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from torchmimesis.simulate import MAX_JUMP, REG_COVAR
+    from torchmimesis.training import MAX_JUMP, REG_COVAR
 
     p = argparse.ArgumentParser(prog="train/train.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -256,7 +256,7 @@ def write_card(readme: Path, section: str) -> None:
 
 def run(args, argv) -> dict:
     from torchmimesis.distributed import shard_dataset
-    from torchmimesis.simulate import dataset_fingerprint, load_dataset, split_dataset
+    from torchmimesis.training import dataset_fingerprint, load_dataset, split_dataset
     from torchmimesis.symbols import ProtoSymbols
 
     t0 = time.perf_counter()

@@ -20,8 +20,9 @@ def main():
     from torchmimesis.mimesis import Mimesis
     from torchmimesis.rigid import yaw_error_deg
     from torchmimesis.sequence_pose import mirror_hypotheses
-    from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train,
-                                       observe_dataset, parse_views, split_dataset)
+    from torchmimesis.simulate import observe_dataset
+    from torchmimesis.training import BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train, split_dataset
+    from torchmimesis.viewpoints import parse_views
 
     h, cam = Humanoid.default(), Camera.default()
     train, _test = split_dataset(load_dataset(None), BUNDLED_CONFIG["train_fraction"], seed=0)

@@ -5,7 +5,7 @@ is split again (seed 1) into a fitting part (two-thirds) and a validation part; 
 trained on the fitting part for each ``reg_covar`` and the validation patterns are observed and
 imitated (Strategy I, unscented conversion) from the chosen views. Prints one table:
 recognition rate and conditioned joint-angle error per ``reg_covar``. The test split of
-``simulate`` is never touched, so the value chosen here (``simulate.REG_COVAR``) is not fitted to
+``simulate`` is never touched, so the value chosen here (``training.REG_COVAR``) is not fitted to
 the figures ``simulate`` reports.
 
 Run:  python bench/studies/reg_covar.py                              # synthetic, paper views, no noise
@@ -29,7 +29,9 @@ def main(argv=None):
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
-    from torchmimesis.simulate import evaluate, load_dataset, observe_dataset, parse_views, split_dataset, train_symbols
+    from torchmimesis.simulate import evaluate, observe_dataset
+    from torchmimesis.training import load_dataset, split_dataset, train_symbols
+    from torchmimesis.viewpoints import parse_views
 
     torch.manual_seed(0)
     h, cam = Humanoid.default(), Camera.default()

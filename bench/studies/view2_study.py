@@ -121,8 +121,10 @@ def main():
     from torchmimesis.camera import Camera
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.mimesis import Mimesis
-    from torchmimesis.simulate import (BUNDLED_CONFIG, bundled_config, evaluate, load_dataset,
-                                       load_or_train, observe_dataset, parse_views, split_dataset, train_symbols)
+    from torchmimesis.simulate import evaluate, observe_dataset
+    from torchmimesis.training import (BUNDLED_CONFIG, bundled_config, load_dataset, load_or_train,
+                                       split_dataset, train_symbols)
+    from torchmimesis.viewpoints import parse_views
 
     torch.manual_seed(0)
     h, cam = Humanoid.default(), Camera.default()

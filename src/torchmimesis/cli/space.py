@@ -67,7 +67,8 @@ def locate_split(space, test: dict, observe: str, humanoid=None, camera=None, se
         L = torch.tensor([x.shape[0] for _, x in seqs], device=dev)
         return space.locate_motion(X, lengths=L), [lab for lab, _ in seqs]
     from ..mimesis import Mimesis
-    from ..simulate import observe_dataset, paper_views
+    from ..simulate import observe_dataset
+    from ..viewpoints import paper_views
 
     items = observe_dataset(test, paper_views(device=humanoid.device), humanoid, camera, noise_px=0.0, seed=seed)
     mim = Mimesis(space.symbols, humanoid, camera, noise_px=0.0, conversion="unscented", seed=seed)
@@ -80,7 +81,7 @@ def locate_split(space, test: dict, observe: str, humanoid=None, camera=None, se
 def run(args) -> int:
     import time
 
-    from ..simulate import bundled_symbols_path, load_dataset, split_dataset
+    from ..training import bundled_symbols_path, load_dataset, split_dataset
     from ..space import SymbolSpace, check_weights
     from ..symbols import ProtoSymbols
     from .common import print_json, setup

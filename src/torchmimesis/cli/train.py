@@ -38,7 +38,7 @@ def run(args) -> int:
     import time
 
     from ..files import check_writable
-    from ..simulate import (BUNDLED_CONFIG, bundled_symbols_path, load_dataset, split_dataset, train_config,
+    from ..training import (BUNDLED_CONFIG, bundled_symbols_path, load_dataset, split_dataset, train_config,
                             train_symbols)
     from .common import check_device, print_json
 
