@@ -184,7 +184,7 @@ def test_camera_recognizer_equals_view_recognizer_at_three_views(view_setup):
 
     v = view_setup
     mim = Mimesis(v["symbols"], v["h"], v["cam"], conversion="unscented", visibility_evidence=False)
-    cam_r = ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "I")
+    cam_r = ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "I", visibility_evidence=False)
     for i in range(3):
         T = v["views"][i]
         uv, vis, L = v["batch"](T)
@@ -328,7 +328,7 @@ def test_exported_files_run_without_torchmimesis(tmp_path, view_setup):
     p, _ = ex.save(view_r, tmp_path / "view.pt2", format="export", example=(uv[:2, :3], vis[:2, :3], L[:2].clamp(max=3)))
     cases["view-export"] = {"path": str(p), "streaming": False, "inputs": v_in, "expected": v_want}
     mim_u = Mimesis(v["symbols"], v["h"], v["cam"], conversion="unscented", visibility_evidence=False)
-    cam_r = ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "I")
+    cam_r = ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "I", visibility_evidence=False)
     c_in, c_want = [], []
     for i in range(3):
         T = mim_u.views.key_matrix(mim_u.views.key(v["views"][i]))
@@ -402,8 +402,8 @@ def test_recognizers_reject_bad_symbols(view_setup):
     v = view_setup
     with pytest.raises(ValueError, match="strategy"):
         ex.ViewRecognizer(v["symbols"], v["h"], v["cam"], v["views"][0], "III")
-    with pytest.raises(ValueError, match="'I' or 'ray'"):
-        ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "II")
+    with pytest.raises(ValueError, match="strategy"):
+        ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "III")
     behind = v["views"][0].clone()
     behind[2, 3] = -behind[2, 3]  # the demonstrator behind the camera
     with pytest.raises(ValueError, match="behind the camera"):

@@ -1,12 +1,20 @@
 """Recognizers whose view is an input: :class:`CameraRecognizer` (``forward(uv, visible,
 lengths, T_CD [B, 4, 4]) -> [B, K]``) and :class:`StreamingCameraRecognizer` (one frame per
 call). The unscented sigma points of the {D}-space symbols are baked in; each call converts them
-for its views (rigid map, distorted projection or ray slopes, weighted moments, the PSD
-projection of the unscented covariance, measurement noise, factorization). Re-exported by
-:mod:`torchmimesis.recognizers`.
+for its distinct views (rigid map, distorted projection, ray slopes or eq 8's angles, weighted
+moments, the PSD projection of the unscented covariance, measurement noise, factorization) and
+computes each view's visibility model from the baked-in joint-space samples' markers
+(:mod:`torchmimesis.export_visibility`). Re-exported by :mod:`torchmimesis.recognizers`.
+
+Strategy II's longitudes: each sigma point's longitude is unwrapped around the longitude of its
+Gaussian's mean marker position, and the scored longitudes are measured from the circular mean
+of the view's mean longitudes, as the library's conversion and scorer do, all computed in the
+graph from the converted means; its residuals wrap, so it has no quadratic-feature form and every
+row is scored by its residuals (as the view recognizer scores Strategy II).
 """
 from __future__ import annotations
 
+import math
 from typing import Optional, Tuple
 
 import torch
@@ -14,32 +22,69 @@ from torch import Tensor
 
 from .export_kernels import (LOG_ZERO, HMMForward, MaskedGaussians, features, fold_mixture, mixture_blocks,
                              partial_embedded, partial_grouped, partial_schur, pixels_to_features, project,
-                             quad_weights)
+                             quad_weights, residuals, wrap_angle)
+from .export_visibility import sight_visibility, visibility_weights
 from .inference import band_offsets
 from .recognizer_base import State, _camera_buffers, _check_frames, _check_symbols, _dtype, _require, _Scoring, \
     symbols_fingerprint
 
-__all__ = ["CameraRecognizer", "StreamingCameraRecognizer"]
+__all__ = ["CameraRecognizer", "StreamingCameraRecognizer", "distinct_views"]
+
+
+def distinct_views(T_CD: Tensor) -> Tuple[Tensor, Tensor]:
+    """``T_CD [B, 4, 4]`` -> ``(first [U], slot [B])``: the first sequence of each distinct view
+    (in order of first appearance) and each sequence's view among them. Graph-friendly (one
+    ``[B, B]`` comparison and one ``nonzero``, ``U`` an unbacked size in an exported graph); a view
+    with a NaN entry equals no other and is its own view."""
+    B = T_CD.shape[0]
+    Tf = T_CD.reshape(B, 16)
+    eq = (Tf.unsqueeze(1) == Tf.unsqueeze(0)).all(-1)  # [B, B]
+    ar = torch.arange(B, device=T_CD.device)
+    first = torch.where(eq.diagonal(), eq.to(torch.long).argmax(1), ar)  # argmax: the first True
+    is_first = first == ar
+    uidx = is_first.nonzero().squeeze(1)
+    slot = (torch.cumsum(is_first.to(torch.long), 0) - 1).index_select(0, first)
+    return uidx, slot
+
+
+def _visibility_samples(mim, humanoid) -> Tuple[Tensor, dict]:
+    """The joint-space samples' marker positions ``[G S, n, 3]`` (float32) and the capsules of the
+    library's visibility model, drawn as :meth:`~torchmimesis.view.ViewCache.compute_visibility_model`
+    draws them (the same seed, so the same samples)."""
+    from .gaussian import cholesky_safe
+    from .occlusion import body_capsules
+    h, cart, cfg = humanoid, mim.cartesian, mim.config
+    jm = cart.joint_means.to(device=h.device, dtype=h.dtype)  # [K, N, M, J]
+    L = cholesky_safe(cart.joint_covars.to(device=h.device, dtype=h.dtype))
+    gen = torch.Generator(device=h.device).manual_seed(cfg.seed + 2)
+    z = torch.randn(*jm.shape[:-1], cfg.visibility_samples, jm.shape[-1], generator=gen, dtype=h.dtype,
+                    device=h.device)
+    theta = jm.unsqueeze(-2) + torch.einsum("knmij,knmsj->knmsi", L, z)
+    pts = h.marker_positions(theta.reshape(-1, theta.shape[-1])).to(torch.float32)
+    return pts, body_capsules(h)
 
 
 class _CameraScoring(_Scoring):
     """The {D}-space unscented sigma points of every Gaussian baked in; each call converts them for
-    the given views (rigid map, distorted projection or ray slopes, weighted moments, the PSD
-    projection of the unscented covariance, measurement noise, factorization)."""
+    the given views (rigid map, the strategy's map, weighted moments, the PSD projection of the
+    unscented covariance, measurement noise, factorization) and, with visibility evidence, tests
+    the baked-in visibility samples against the view."""
 
     def _init_camera(self, symbols, humanoid, camera, strategy, dtype, options):
         from .conversion_cache import get_cache
         from .mimesis import Mimesis
-        from .view import noise_for_strategy
-        if strategy not in ("I", "ray"):
-            raise ValueError(f"strategy must be 'I' or 'ray' for a camera recognizer (Strategy II's "
-                             f"longitude windows depend on the view), got {strategy!r}")
+        from .occlusion import OCCLUSION_TOL, SIGHT_MARGIN
+        from .view import check_strategy, noise_for_strategy
+        check_strategy(strategy)
         _check_symbols(symbols, type(self).__name__)
-        for bad in ("conversion", "visibility_evidence"):
-            if bad in options:
-                raise ValueError(f"{bad} is fixed for a camera recognizer (unscented conversion, no "
-                                 f"visibility evidence)")
-        mim = Mimesis(symbols, humanoid, camera, conversion="unscented", visibility_evidence=False, **options)
+        options = dict(options)
+        conv = options.pop("conversion", "unscented")
+        if conv != "unscented":
+            raise ValueError(f"conversion must be 'unscented' for a camera recognizer (its graph maps the "
+                             f"unscented sigma points), got {conv!r}")
+        if options.get("missing", "marginal") != "marginal":
+            raise ValueError(f"missing must be 'marginal' for a camera recognizer, got {options['missing']!r}")
+        mim = Mimesis(symbols, humanoid, camera, conversion="unscented", **options)
         cache = get_cache(mim.cartesian)
         if cache is None or cache.method != "unscented":
             raise ValueError("symbols: a camera recognizer needs joint-space symbols (it converts them "
@@ -60,6 +105,15 @@ class _CameraScoring(_Scoring):
         self.register_buffer("wm", wm)
         self.register_buffer("wc", wc)
         self.psd = bool(float(wc[0]) < 0)
+        self.circular = strategy == "II"
+        if self.circular:  # the Gaussians' mean marker positions: each sigma point's longitude unwraps around them
+            self.register_buffer("mean_D", mim.cartesian.means.to(**f64).reshape(G, n, 3).clone())
+        else:
+            self.register_buffer("mean_D", torch.zeros(1, 1, 3, **f64))
+        circ = torch.zeros(Dv, dtype=torch.bool)
+        if self.circular:
+            circ[0::2] = True
+        self.register_buffer("circ", circ)
         std = noise_for_strategy(strategy, mim.config.scoring_noise_px, camera)
         self.noise_var = float(std) ** 2
         _camera_buffers(self, camera, torch.float64)
@@ -74,31 +128,67 @@ class _CameraScoring(_Scoring):
         self.register_buffer("iu0", iu[0].clone())
         self.register_buffer("iu1", iu[1].clone())
         self.fingerprint = symbols_fingerprint(symbols)
-        self.space = "image" if strategy == "I" else "ray"
+        self.space = {"I": "image", "II": "spherical"}.get(strategy, "ray")
+        self.visibility = bool(mim.config.visibility_evidence)
+        self.vis_dtype = mim.cartesian.means.dtype  # the library's view model keeps its log-probabilities in it
+        self.margin, self.tol = float(SIGHT_MARGIN), float(OCCLUSION_TOL)
+        f32 = torch.float32
+        if self.visibility:
+            pts, caps = _visibility_samples(mim, humanoid)
+            self.register_buffer("vis_points", pts.contiguous())  # [G S, n, 3] float32
+            self.register_buffer("cap_a", caps["a"].clone())
+            self.register_buffer("cap_b", caps["b"].clone())
+            self.register_buffer("cap_radius", caps["radius"].to(f32).clone())
+            self.register_buffer("cap_free", (~caps["attached"]).clone())
+            self.register_buffer("cap_extra", caps["extra_D"].to(f32).clone())
+        else:
+            for name in ("vis_points", "cap_a", "cap_b", "cap_radius", "cap_free", "cap_extra"):
+                self.register_buffer(name, torch.zeros(1, dtype=f32 if name in ("vis_points", "cap_radius",
+                                                                                "cap_extra") else torch.long))
+        self.register_buffer("vfocal", self.focal.to(f32).clone())
+        self.register_buffer("vpixel_size", self.pixel_size.to(f32).clone())
+        self.register_buffer("vcenter", self.center.to(f32).clone())
+        self.register_buffer("vkappa", self.kappa.to(f32).clone())
+        w_, h_ = camera.image_size
+        self.register_buffer("image_wh", torch.tensor([float(w_), float(h_)], dtype=f32))
+        self.options = dict(mim_options(mim), strategy=strategy)
         return mim
 
     @torch.jit.unused
     def check_views(self, T_CD: Tensor) -> None:
         """Raise ValueError when a view ``T_CD [B, 4, 4]`` puts a sigma point's marker on or behind
-        the camera plane (the graph itself would give NaN scores there)."""
+        the camera plane in Strategy I or the ray form (the graph itself would give NaN scores
+        there), or holds NaN or inf."""
         T = T_CD.to(torch.float64)
+        if not bool(torch.isfinite(T).all()):
+            raise ValueError("T_CD contains NaN or inf")
+        if self.circular:
+            return
         z = torch.einsum("bj,gsnj->bgsn", T[:, 2, :3], self.x_D) + T[:, 2, 3][:, None, None, None]
         if not bool((z > 0).all()):
             raise ValueError(f"T_CD: {int((z <= 0).sum())} marker position(s) of the symbols' sigma points lie "
                              f"on or behind the camera plane (z <= 0); the view must put the demonstrator in "
                              f"front of the camera")
 
-    def view_gaussians(self, T_CD: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """``T_CD [B, 4, 4]`` -> ``(mu [B, G, D], P [B, G, D, D], logdet [B, G])`` in the strategy's
-        space (float64), noise included."""
+    def view_gaussians(self, T_CD: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``T_CD [U, 4, 4]`` -> ``(mu [U, G, D], P [U, G, D, D], logdet [U, G], ref [U, D])`` in the
+        strategy's space (float64), noise included; Strategy II's longitudes measured from ``ref``
+        (the circular mean of the view's mean longitudes; 0 elsewhere)."""
         T = T_CD.to(torch.float64)
         R, t = T[:, :3, :3], T[:, :3, 3]
-        xc = torch.einsum("bij,gsnj->bgsni", R, self.x_D) + t[:, None, None, None, :]  # [B, G, S, n, 3]
+        xc = torch.einsum("bij,gsnj->bgsni", R, self.x_D) + t[:, None, None, None, :]  # [U, G, S, n, 3]
         if self.strategy == "I":
             y = project(xc, self.focal, self.pixel_size, self.center, self.kappa)
-        else:
+        elif self.strategy == "ray":
             y = xc[..., :2] / xc[..., 2:3]
-        y = y.flatten(-2)  # [B, G, S, D]
+        else:  # eq 8, each longitude unwrapped around its Gaussian's mean marker position's
+            mc = torch.einsum("bij,gnj->bgni", R, self.mean_D) + t[:, None, None, :]  # [U, G, n, 3]
+            lon0 = torch.atan2(mc[..., 1], mc[..., 0]).unsqueeze(2)  # [U, G, 1, n]
+            px, py, pz = xc[..., 0], xc[..., 1], xc[..., 2]
+            lon = torch.atan2(py, px)
+            lon = lon0 + torch.remainder(lon - lon0 + math.pi, 2 * math.pi) - math.pi
+            y = torch.stack([torch.linalg.vector_norm(xc, dim=-1), lon, torch.atan2(torch.hypot(px, py), pz)], -1)
+        y = y.flatten(-2)  # [U, G, S, d n]
         y0 = y[:, :, :1]
         ys = y - y0
         mus = torch.einsum("s,bgsd->bgd", self.wm, ys)
@@ -113,84 +203,166 @@ class _CameraScoring(_Scoring):
             rec = (V * w.clamp_min(0).unsqueeze(-2)) @ V.transpose(-1, -2)
             rec = 0.5 * (rec + rec.transpose(-1, -2))
             Sig = torch.where(bad[..., None, None], rec, Sig)
+        if self.circular:  # rho is never observed: its marginal drops its rows and columns
+            keep = torch.arange(Sig.shape[-1], device=Sig.device)
+            keep = keep[keep % 3 != 0]
+            mu = mu.index_select(-1, keep)
+            Sig = Sig.index_select(-2, keep).index_select(-1, keep)
         D = Sig.shape[-1]
         Sig = Sig + self.noise_var * torch.eye(D, dtype=Sig.dtype, device=Sig.device)
         L = torch.linalg.cholesky(0.5 * (Sig + Sig.transpose(-1, -2)))
         P = torch.cholesky_inverse(L)
         P = 0.5 * (P + P.transpose(-1, -2))
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-        return mu, P, logdet
+        ref = torch.zeros(mu.shape[0], D, dtype=mu.dtype, device=mu.device)
+        if self.circular:
+            c = torch.atan2(torch.sin(mu).mean(1), torch.cos(mu).mean(1))  # [U, D]
+            ref = torch.where(self.circ, c, ref)
+            mu = torch.where(self.circ, wrap_angle(mu - ref.unsqueeze(1)), mu)
+        return mu, P, logdet, ref
 
-    def _partial_per_view(self, xp: Tensor, mp: Tensor, b_of: Tensor, mu: Tensor, P: Tensor,
-                          logdet: Tensor) -> Tensor:
-        """Partly observed rows, grouped by sequence (its view) and then by mask."""
-        out = torch.zeros(xp.shape[0], mu.shape[1], dtype=torch.float64, device=xp.device)
-        for b in range(mu.shape[0]):
-            sel = (b_of == b).nonzero().squeeze(1)
-            if sel.numel() > 0:
-                out[sel] = partial_grouped(xp[sel], mp[sel], mu[b:b + 1], P[b:b + 1], logdet[b:b + 1], None,
-                                           self.gauss.log2pi)
-        return out
+    def views_visibility(self, T_CD: Tensor) -> Tuple[Tensor, Tensor]:
+        """``T_CD [U, 4, 4]`` -> the views' visibility evidence ``(vis_w [U, n, G], vis_c [U, G])``
+        float64 (a frame's is ``seen [n] @ vis_w + vis_c``): the samples tested in a fixed number
+        of chunks (a few thousand configurations each), all views at once."""
+        pts = self.vis_points
+        P = pts.shape[0]
+        step = -(-P // max(1, -(-P // 2048)))  # chunks of at most 2048, a fixed count
+        parts = []
+        for s0 in range(0, P, step):
+            parts.append(sight_visibility(pts[s0:s0 + step], T_CD, self.vfocal, self.vpixel_size, self.vcenter,
+                                          self.vkappa, self.image_wh, self.cap_a, self.cap_b, self.cap_radius,
+                                          self.cap_free, self.cap_extra, self.margin, self.tol))
+        return visibility_weights(torch.cat(parts, 1), self.K * self.N * self.M, 0.5, self.vis_dtype)
+
+    def _prep(self, x: Tensor, m: Tensor, ref: Tensor) -> Tensor:
+        """Frames ``x, m [..., D]`` zeroed where hidden, float64, Strategy II's longitudes measured
+        from ``ref`` (broadcast against x)."""
+        xf = torch.where(m, x, torch.zeros_like(x)).to(torch.float64)
+        if self.circular:
+            xf = torch.where(self.circ, wrap_angle(xf - ref), xf)
+        return xf
+
+    def _circular_rows(self, xf: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor) -> Tensor:
+        """Strategy II, one view: prepared rows ``xf, m [r, D]`` -> component log-densities ``[r, G]``
+        (float64): every row by its wrapped residuals, the partly observed ones by the exact marginal."""
+        r = residuals(xf, torch.ones_like(m), mu.unsqueeze(0), self.circ)
+        q = (torch.einsum("rgd,gde->rge", r, P) * r).sum(-1)
+        out = -0.5 * (q + logdet + mu.shape[-1] * self.gauss.log2pi)
+        rows = (~m).any(-1).nonzero().squeeze(1)
+        mp = m.index_select(0, rows)
+        part = partial_grouped(xf.index_select(0, rows), mp, mu.unsqueeze(0), P.unsqueeze(0), logdet.unsqueeze(0),
+                               self.circ, self.gauss.log2pi)
+        return out.index_put((rows,), part)
+
+    def _mix(self, comp: Tensor, m: Tensor, vw: Optional[Tensor], vc: Optional[Tensor]) -> Tensor:
+        """Component log-densities ``comp [r, G]`` float64 of rows with ``m [r, D]`` -> ``[r, K N]``
+        (the visibility evidence and the weights added, the mixture's logsumexp)."""
+        if vw is not None and vc is not None:
+            comp = comp + m[:, 0::2].to(torch.float64) @ vw + vc
+        z = (comp + self.log_w64.reshape(-1)).view(comp.shape[0], self.K * self.N, self.M)
+        mx = z.amax(-1, keepdim=True)
+        return (torch.log(torch.exp((z - mx).clamp(min=-self.cut)).sum(-1)) + mx.squeeze(-1)).to(self.log_w.dtype)
 
     def view_components(self, x: Tensor, m: Tensor, T_CD: Tensor) -> Tensor:
-        """``x, m [B, T, D]`` under the views ``T_CD [B, 4, 4]`` -> ``[B, T, K, N, M]``."""
+        """``x, m [B, T, D]`` under the views ``T_CD [B, 4, 4]`` -> ``[B, T, K, N, M]`` (the
+        visibility evidence included): each distinct view converted once, its Gaussians gathered
+        per sequence; partly observed rows by one factorization each (no loop over masks, so this
+        is the ``torch.export`` form, and the streaming one)."""
         B, T, D = x.shape
-        mu, P, logdet = self.view_gaussians(T_CD)
+        uidx, slot = distinct_views(T_CD)
+        Tu = T_CD.index_select(0, uidx)
+        mu_u, P_u, ld_u, ref_u = self.view_gaussians(Tu)
+        mu, P, logdet, ref = (mu_u.index_select(0, slot), P_u.index_select(0, slot), ld_u.index_select(0, slot),
+                              ref_u.index_select(0, slot))
         g = self.gauss
-        Wq, centre = quad_weights(mu, P, logdet, g.iu0, g.iu1, g.log2pi)
         dt = self.log_w.dtype
-        xz = torch.where(m, x, torch.zeros_like(x))
-        out = torch.bmm(features(xz.to(dt) - centre.to(dt).unsqueeze(1), g.iu0, g.iu1), Wq.to(dt))  # [B, T, G]
+        if self.circular:
+            xf = self._prep(x, m, ref.unsqueeze(1))  # [B, T, D]
+            r = wrap_angle(xf.unsqueeze(2) - mu.unsqueeze(1))
+            r = torch.where(self.circ, r, xf.unsqueeze(2) - mu.unsqueeze(1))  # [B, T, G, D]
+            q = (torch.einsum("btgd,bgde->btge", r, P) * r).sum(-1)
+            out = -0.5 * (q + logdet.unsqueeze(1) + D * g.log2pi)  # [B, T, G] float64
+        else:
+            Wq, centre = quad_weights(mu, P, logdet, self.iu0, self.iu1, g.log2pi)
+            xz = torch.where(m, x, torch.zeros_like(x))
+            out = torch.bmm(features(xz.to(dt) - centre.to(dt).unsqueeze(1), self.iu0, self.iu1), Wq.to(dt))
         out = out.flatten(0, 1)
         mf = m.flatten(0, 1)
         rows = (~mf).any(-1).nonzero().squeeze(1)
         b_of = torch.div(rows, T, rounding_mode="floor")
         mp = mf.index_select(0, rows)
-        xp = torch.where(mp, x.flatten(0, 1).index_select(0, rows), torch.zeros_like(mp, dtype=x.dtype)).to(torch.float64)
-        if torch.jit.is_scripting():
-            part = self._partial_per_view(xp, mp, b_of, mu, P, logdet)
-        elif torch.compiler.is_compiling():  # no loops in a torch.export graph: per-row factors
-            part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
-                                    logdet.index_select(0, b_of), None, g.log2pi, True)
-        else:
-            part = self._partial_per_view(xp, mp, b_of, mu, P, logdet)
-        out = out.index_put((rows,), part.to(out.dtype))
-        return out.reshape(B, T, self.K, self.N, self.M)
+        xp = self._prep(x.flatten(0, 1).index_select(0, rows), mp, ref.index_select(0, b_of))
+        circ: Optional[Tensor] = None
+        if self.circular:
+            circ = self.circ
+        part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
+                                logdet.index_select(0, b_of), circ, g.log2pi, True)
+        out = out.index_put((rows,), part.to(out.dtype)).view(B, T, -1)
+        if self.visibility:
+            vw, vc = self.views_visibility(Tu)
+            out = out.to(torch.float64) + torch.bmm(m[:, :, 0::2].to(torch.float64), vw.index_select(0, slot)) \
+                + vc.index_select(0, slot).unsqueeze(1)
+        return out.to(dt).reshape(B, T, self.K, self.N, self.M)
 
     def scores_by_view(self, x: Tensor, m: Tensor, lengths: Tensor, T_CD: Tensor) -> Tensor:
         """Eagerly and in TorchScript: ``x, m [B, T, D]``, ``lengths [B]``, ``T_CD [B, 4, 4]`` ->
         ``[B, K]``, the symbols converted once per distinct view, then each view's sequences
         scored as a :class:`ViewRecognizer` scores them (frames time-major in cache-sized
-        blocks of one product, the weights folded in; partly observed frames by mask group,
-        :func:`partial_schur`)."""
+        blocks of one product, the weights and the visibility evidence folded in; partly observed
+        frames by mask group, :func:`partial_schur`; Strategy II by its wrapped residuals)."""
         B, T, D = x.shape
         K, N, M = self.K, self.N, self.M
         dt = self.log_w.dtype
         g = self.gauss
-        uniq, inv = torch.unique(T_CD.reshape(B, 16).to(torch.float64), dim=0, return_inverse=True)
-        mu, P, logdet = self.view_gaussians(uniq.view(-1, 4, 4))
+        uidx, slot = distinct_views(T_CD)
+        Tu = T_CD.index_select(0, uidx)
+        mu, P, logdet, ref = self.view_gaussians(Tu)
         pad = (torch.arange(T, device=x.device).unsqueeze(1) >= lengths.unsqueeze(0)).unsqueeze(-1)  # [T, B, 1]
         mt = m.transpose(0, 1)
         xt = torch.where(mt & ~pad, x.transpose(0, 1), torch.zeros((), dtype=x.dtype, device=x.device))
         mt = mt | pad
         lb = torch.zeros(T, B, K * N, dtype=dt, device=x.device)
-        for u in range(uniq.shape[0]):
-            seqs = (inv == u).nonzero().squeeze(1)
+        for u in range(uidx.shape[0]):
+            seqs = (slot == u).nonzero().squeeze(1)
             xu = xt.index_select(1, seqs).reshape(-1, D)
             mu_ = mt.index_select(1, seqs).reshape(-1, D)
-            Wq, centre = quad_weights(mu[u], P[u], logdet[u], self.iu0, self.iu1, g.log2pi)
-            W = fold_mixture(Wq, self.log_w64).to(dt)
-            out = mixture_blocks(xu.to(dt) - centre.to(dt), None, W, self.iu0, self.iu1, M, self.cut)
-            rows = (~mu_).any(-1).nonzero().squeeze(1)
-            mp = mu_.index_select(0, rows)
-            xp = torch.where(mp, xu.index_select(0, rows), torch.zeros((), dtype=xu.dtype, device=x.device))
-            part = partial_schur(xp.to(torch.float64), mp, mu[u], P[u], logdet[u], self.log_w64, None, None,
-                                 g.log2pi, dt, self.cut)
-            lb.index_copy_(1, seqs, out.index_put((rows,), part).view(T, -1, K * N))
+            vw: Optional[Tensor] = None
+            vc: Optional[Tensor] = None
+            if self.visibility:
+                vw_u, vc_u = self.views_visibility(Tu[u:u + 1])
+                vw, vc = vw_u[0], vc_u[0]
+            if self.circular:
+                comp = self._circular_rows(self._prep(xu, mu_, ref[u]), mu_, mu[u], P[u], logdet[u])
+                out = self._mix(comp, mu_, vw, vc)
+            else:
+                Wq, centre = quad_weights(mu[u], P[u], logdet[u], self.iu0, self.iu1, g.log2pi)
+                W = fold_mixture(Wq, self.log_w64, vw, vc).to(dt)
+                vis_rows: Optional[Tensor] = None
+                if self.visibility:
+                    vis_rows = mu_[:, 0::2].to(dt)
+                out = mixture_blocks(xu.to(dt) - centre.to(dt), vis_rows, W, self.iu0, self.iu1, M, self.cut)
+                rows = (~mu_).any(-1).nonzero().squeeze(1)
+                mp = mu_.index_select(0, rows)
+                xp = torch.where(mp, xu.index_select(0, rows), torch.zeros((), dtype=xu.dtype, device=x.device))
+                part = partial_schur(xp.to(torch.float64), mp, mu[u], P[u], logdet[u], self.log_w64, vw, vc,
+                                     g.log2pi, dt, self.cut)
+                out = out.index_put((rows,), part)
+            lb.index_copy_(1, seqs, out.view(T, -1, K * N))
         return self.hmm.forward_tb(lb.view(T, B, K, N), lengths)
 
     def features(self, uv: Tensor, visible: Tensor) -> Tuple[Tensor, Tensor]:
         return pixels_to_features(uv, visible, self.strategy, self.focal, self.pixel_size, self.center, self.kappa)
+
+
+def mim_options(mim) -> dict:
+    """The options of a :class:`~torchmimesis.mimesis.Mimesis` that a camera recognizer's scores
+    depend on (recorded in its sidecar)."""
+    c = mim.config
+    return {"noise_px": float(c.noise_px), "scoring_noise_px": float(c.scoring_noise_px),
+            "min_noise_px": float(c.min_noise_px), "conversion": c.conversion,
+            "visibility_evidence": bool(c.visibility_evidence), "visibility_samples": int(c.visibility_samples),
+            "seed": int(c.seed), "missing": c.missing}
 
 
 class CameraRecognizer(_CameraScoring):
@@ -199,14 +371,16 @@ class CameraRecognizer(_CameraScoring):
     Args:
         symbols: joint-space ProtoSymbols (converted to {D} once, unscented, sigma points kept).
         humanoid, camera: the demonstrator model and the camera.
-        strategy: "I" (pixels) or "ray".
-        dtype: of the scores (the conversion runs in float64).
-        options: :class:`~torchmimesis.mimesis.MimesisConfig` fields (``noise_px``, ...); the
-            conversion is unscented and there is no visibility evidence.
+        strategy: "I" (pixels), "II" (eq 8's angles) or "ray".
+        dtype: of the scores (the conversion runs in float64, the visibility test in float32).
+        options: :class:`~torchmimesis.mimesis.MimesisConfig` fields (``noise_px``,
+            ``visibility_evidence``, ``visibility_samples``, ``seed``, ...); the conversion is
+            unscented (``conversion="unscented"`` may be given), ``missing`` is "marginal".
 
     ``forward(uv [B, T, K_m, 2], visible [B, T, K_m], lengths [B], T_CD [B, 4, 4]) -> [B, K]``,
-    equal to :class:`ViewRecognizer` with ``conversion="unscented", visibility_evidence=False``
-    at each sequence's view.
+    equal to :class:`ViewRecognizer` with ``conversion="unscented"`` (and the same options) at
+    each sequence's view, visibility evidence included. Each distinct view of a batch is
+    converted once.
     """
 
     def __init__(self, symbols, humanoid, camera, strategy: str = "I", dtype: Optional[torch.dtype] = None,

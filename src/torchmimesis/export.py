@@ -163,7 +163,7 @@ def _check_example(module, kind: str, example) -> None:
     if kind in ("CameraRecognizer", "StreamingCameraRecognizer"):
         T_CD = example[3] if kind == "CameraRecognizer" else example[2]
         module.check_views(T_CD)
-        mu, _, _ = module.view_gaussians(T_CD)
+        mu = module.view_gaussians(T_CD)[0]
         if not bool(torch.isfinite(mu).all()):
             raise ValueError("example T_CD: a view puts markers of the symbols outside the camera's domain")
 
@@ -199,6 +199,9 @@ def _sidecar(module, kind: str, fmt: str, blob: bytes, path: Path) -> dict:
         info["marker_names"] = list(module.marker_names)
         info["camera"] = {"focal": float(module.focal), "pixel_size": module.pixel_size.tolist(),
                           "center": module.center.tolist(), "kappa": float(module.kappa)}
+    options = getattr(module, "options", None)
+    if isinstance(options, dict):
+        info["options"] = dict(options)
     if hasattr(module, "T_CD") and isinstance(getattr(module, "T_CD"), Tensor):
         from .rigid import matrix_to_pose
         info["view"] = {"T_CD": module.T_CD.tolist(),
@@ -282,8 +285,9 @@ def read_sidecar(path) -> dict:
 
     Raises:
         OSError: the sidecar is missing.
-        ValueError: it is not a recognizer sidecar, names another file or format, or the file's
-            SHA-256 differs from the one it records.
+        ValueError: it is not a recognizer sidecar, names another file or format, the file's
+            SHA-256 differs from the one it records, or its recognizer, dtype, inputs or options are
+            not ones this library writes.
     """
     path = Path(path)
     side = path.with_name(path.name + ".json")
@@ -305,17 +309,74 @@ def read_sidecar(path) -> dict:
     if digest != info.get("sha256"):
         raise ValueError(f"{path}: the file does not match its sidecar (SHA-256 {digest[:12]}... but the sidecar "
                          f"records {str(info.get('sha256'))[:12]}...): a different or damaged file")
+    _check_sidecar_fields(info, side)
     return info
 
 
-def load(path):
+def _check_sidecar_fields(info: dict, side: Path) -> None:
+    """The sidecar's own consistency: its recognizer, dtype and options are ones this library
+    writes (a hand-edited or foreign sidecar is refused here, not when the file is run)."""
+    kind = info.get("recognizer")
+    if kind not in _SPECS:
+        raise ValueError(f"{side}: recognizer {kind!r} is not one of {sorted(_SPECS)}")
+    if info.get("dtype") not in ("float32", "float64"):
+        raise ValueError(f"{side}: dtype {info.get('dtype')!r} is not float32 or float64")
+    want = [i["name"] for i in info.get("inputs", []) if isinstance(i, dict)]
+    if want != [n for n, _, _ in _SPECS[kind][0]]:
+        raise ValueError(f"{side}: inputs {want} are not those of a {kind} {[n for n, _, _ in _SPECS[kind][0]]}")
+    opts = info.get("options")
+    if opts is None:
+        return
+    if not isinstance(opts, dict):
+        raise ValueError(f"{side}: options must be a JSON object, got {type(opts).__name__}")
+    for key, typ in _OPTION_TYPES.items():
+        v = opts.get(key)
+        if key in opts and (not isinstance(v, typ) or (typ is not bool and isinstance(v, bool))):
+            what = "a number" if isinstance(typ, tuple) else typ.__name__
+            raise ValueError(f"{side}: option {key} must be {what}, got {v!r}")
+    if "strategy" in opts and opts["strategy"] != info.get("strategy"):
+        raise ValueError(f"{side}: option strategy {opts['strategy']!r} differs from the sidecar's strategy "
+                         f"{info.get('strategy')!r}")
+
+
+#: the options a camera recognizer's sidecar records, and their JSON types
+_OPTION_TYPES = {"noise_px": (int, float), "scoring_noise_px": (int, float), "min_noise_px": (int, float),
+                 "conversion": str, "visibility_evidence": bool, "visibility_samples": int, "seed": int,
+                 "missing": str, "strategy": str}
+
+
+def load(path, **expect):
     """Load a recognizer written by :func:`save`: ``(callable, sidecar dict)``.
 
     A ``.pt2`` gives ``torch.export.load(path).module()``, a ``.pt`` gives ``torch.jit.load(path)``;
     the file is first checked against its sidecar (:func:`read_sidecar`).
+
+    Args:
+        path: the model file.
+        expect: what the caller relies on, checked against the sidecar before the file is loaded:
+            ``recognizer``, ``dtype``, ``strategy``, ``symbols_fingerprint`` or any recorded
+            option (``noise_px``, ``visibility_evidence``, ...); e.g. ``load(p, noise_px=1.0)``.
+
+    Raises:
+        ValueError: the sidecar does not match the file, is inconsistent, or differs from
+            ``expect`` (the message names the field and both values).
     """
     path = Path(path)
     info = read_sidecar(path)
+    side = path.with_name(path.name + ".json")
+    for key, want in expect.items():
+        if key in ("recognizer", "dtype", "strategy", "symbols_fingerprint", "space"):
+            have = info.get(key)
+        elif key in _OPTION_TYPES:
+            have = (info.get("options") or {}).get(key)
+        else:
+            raise TypeError(f"load: unknown expectation {key!r} (one of recognizer, dtype, strategy, "
+                            f"symbols_fingerprint, space, {', '.join(_OPTION_TYPES)})")
+        same = have == want if not (isinstance(want, float) and isinstance(have, (int, float))) else \
+            abs(float(have) - want) <= 1e-12 * max(1.0, abs(want))
+        if have is None or not same:
+            raise ValueError(f"{side}: {key} is {have!r} but {want!r} was expected; the file was made with "
+                             f"other settings")
     if info["file_format"] == "export":
         return torch.export.load(str(path)).module(), info
     return torch.jit.load(str(path)), info

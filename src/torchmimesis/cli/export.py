@@ -39,7 +39,7 @@ def add_parser(sub) -> None:
                         "(default: the paper's first view)")
     p.add_argument("--strategy", choices=("I", "II", "ray"), default="I",
                    help="observation space of the view forms: I (pixels), II (eq 8 angles), ray (default I; "
-                        "camera forms: I or ray)")
+                        "camera forms too)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="dtype of the recognizer's inputs and scores (default float32)")
     p.add_argument("--noise-px", type=number(0.0), default=1.0,
