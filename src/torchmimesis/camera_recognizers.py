@@ -135,6 +135,8 @@ class _CameraScoring(_Scoring):
         f32 = torch.float32
         if self.visibility:
             pts, caps = _visibility_samples(mim, humanoid)
+            scale = float(caps.get("scale", 1.0))  # the margins are sized like the body, as in the library's test
+            self.margin, self.tol = float(SIGHT_MARGIN) * scale, float(OCCLUSION_TOL) * scale
             self.register_buffer("vis_points", pts.contiguous())  # [G S, n, 3] float32
             self.register_buffer("cap_a", caps["a"].clone())
             self.register_buffer("cap_b", caps["b"].clone())

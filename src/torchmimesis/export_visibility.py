@@ -6,8 +6,9 @@ folded into the weights the scorers add (``vis_w [n, G]``, ``vis_c [G]``).
 
 Every operation is the one of :func:`~torchmimesis.sight_culling.sight_culled_visibility`, in the
 same order and dtype (float32), evaluated on every (marker, capsule) pair instead of the pairs
-its bound lets through (the bound is applied too), so the booleans are bit for bit those of the
-library's visibility model; :func:`closest_parameters` is
+its bound lets through (the bound is applied too), its dot products read from one batched matmul
+(whose bits the library's test reproduces), and the sight margin and tolerance sized by the body
+as there, so the booleans are bit for bit those of the library's visibility model; :func:`closest_parameters` is
 :func:`~torchmimesis.occlusion._closest_parameters` written so that TorchScript compiles it.
 
 Shapes: ``P`` configurations (``G`` Gaussians of ``S`` samples each), ``n`` markers, ``C``
