@@ -674,6 +674,41 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
     assert bool((out.cross_covars.reshape(-1, 20, D)[..., static] == 0).all())
 
 
+@pytest.mark.parametrize("distortion", ["barrel", "none", "pincushion"])
+def test_the_plane_maps_equal_the_marker_maps(camera, distortion):
+    """The coordinate-plane forms of the projection, eq 8 and the ray slopes (the particle
+    cache's fast path) give the marker-major maps' values; outside the projectable disc of a
+    pincushion camera the projection is NaN there too."""
+    from torchmimesis.camera import Camera
+    from torchmimesis.marker_maps import _ray_planes, _spherical_planes, markers_to_ray, markers_to_spherical
+    from torchmimesis.projection import _image_planes
+
+    g = gen(4)
+    G, S, k = 5, 7, 4
+    x = torch.randn(G, S, k, 3, generator=g, dtype=F64) * torch.tensor([1.0, 1.0, 0.3], dtype=F64)
+    x[..., 2] += 2.0                                                      # in front of the camera
+    x[0, 0, 0] = torch.tensor([-1.0, 1e-9, 2.0], dtype=F64)               # a longitude at the cut
+    r = float(camera.focal) * x[..., :2].norm(dim=-1) / x[..., 2]          # radii on the projection plane
+    r_mid = float(r.median())
+    # barrel: a strong wide angle; pincushion: the disc r <= 1 / (2 sqrt(kappa)) holds half the points
+    kappa = {"barrel": -0.5 / r_mid ** 2, "none": 0.0, "pincushion": 0.25 / r_mid ** 2}[distortion]
+    cam = Camera(camera.focal, camera.pixel_size, camera.center, kappa, camera.image_size)
+    mu = x.mean(1)                                                        # [G, k, 3]
+    P, M = x.permute(3, 0, 1, 2), mu.permute(2, 0, 1)                     # planes [3, G, S, k], [3, G, k]
+    ref_uv = cam.project(x, check=False)                                  # [G, S, k, 2]
+    got_uv = _image_planes(cam)(P, M).permute(1, 2, 3, 0)
+    assert torch.equal(torch.isnan(got_uv), torch.isnan(ref_uv))
+    if kappa > 0:
+        assert 0 < int(torch.isnan(ref_uv[..., 0]).sum()) < r.numel()       # some points outside the disc
+    ok = ~torch.isnan(ref_uv)
+    torch.testing.assert_close(got_uv[ok], ref_uv[ok], rtol=1e-13, atol=1e-10)
+    torch.testing.assert_close(_ray_planes(P, M).permute(1, 2, 3, 0).flatten(-2), markers_to_ray(x.flatten(-2)),
+                               rtol=1e-14, atol=1e-14)
+    lon_ref = markers_to_spherical(mu.flatten(-2)).unflatten(-1, (k, 3))[..., 1]     # [G, k]
+    want = markers_to_spherical(x.flatten(-2), lon_ref[:, None, :])
+    torch.testing.assert_close(_spherical_planes(P, M).permute(1, 2, 3, 0).flatten(-2), want, rtol=1e-13, atol=1e-13)
+
+
 def test_marker_split_finds_the_static_markers(humanoid):
     from torchmimesis.cached_moments import marker_split
     sym = joint_symbols(humanoid, K=1, N=2, var=0.05, seed=3)

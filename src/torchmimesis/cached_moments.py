@@ -88,8 +88,20 @@ def _split_of(cache):
     return split
 
 
+def _moving_planes(cache) -> Tensor:
+    """The moving markers' particles as coordinate planes ``[3, G, S, Km]`` (computed once per
+    cache): a view's rigid map is then one ``[3, 3] @ [3, G S Km]`` product and a plane map's
+    elementwise work runs on contiguous planes."""
+    planes = getattr(cache, "moving_planes", None)
+    if planes is None:
+        planes = _split_of(cache)[2].permute(3, 0, 1, 2).contiguous()
+        cache.moving_planes = planes
+    return planes
+
+
 def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
-                         needs_front: bool, group: int, psd: bool, rows: Optional[Tensor] = None):
+                         needs_front: bool, group: int, psd: bool, rows: Optional[Tensor] = None,
+                         planes: Optional[Callable] = None):
     """Moments of ``y = g(R x + t)`` over the cached particles, the static markers mapped once.
 
     Args:
@@ -101,6 +113,11 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             marker positions in {C}).
         mu_C: ``[G, 3K]`` the Gaussians' mean marker positions in {C}.
         rows: ``[G']`` the Gaussians to convert (default: all); ``mu_C`` then holds theirs.
+        planes: the same map on coordinate planes, ``(p [3, g, S, k], mu [3, g, k]) -> [d_out,
+            g, S, k]`` (``mu`` the Gaussians' mean marker positions; e.g.
+            :func:`~torchmimesis.marker_maps._ray_planes`), or None: the moving markers' particles
+            are then moved and mapped as planes (:func:`_moving_planes`), the same moments to
+            round-off with a third of the elementwise work.
         needs_front: every particle's markers must lie in front of the camera (z > 0).
         group: Gaussians per block.
         psd: project the covariances onto the PSD cone (a negative central weight).
@@ -116,8 +133,10 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         return None
     theta, theta_mean = cache.theta, cache.theta_mean
     if rows is not None:
-        xm, theta, theta_mean = xm.index_select(0, rows), theta.index_select(0, rows), theta_mean.index_select(0, rows)
-    G, K = xm.shape[0], cache.x_D.shape[-1] // 3
+        theta, theta_mean = theta.index_select(0, rows), theta_mean.index_select(0, rows)
+        if planes is None:
+            xm = xm.index_select(0, rows)
+    G, K = theta.shape[0], cache.x_D.shape[-1] // 3
     Km, d = moving.numel(), d_out
     dt, dev = cache.x_D.dtype, cache.x_D.device
     if T is not None:
@@ -132,20 +151,36 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         if not bool(torch.isfinite(ys).all()):
             return None
     mov_dims = (moving[:, None] * d + torch.arange(d, device=dev)).flatten()   # [d Km]
+    lo = int(mov_dims[0])
+    if bool((mov_dims == torch.arange(lo, lo + mov_dims.numel(), device=dev)).all()):
+        mov_dims = slice(lo, lo + mov_dims.numel())       # the moving markers in one run: plain slices
     J = theta.shape[-1]
     mu = torch.empty(G, K, d, dtype=dt, device=dev)
     Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
     cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
     if ys is not None:
         mu[:, static] = ys.reshape(-1, d)
+    if planes is not None:
+        X = _moving_planes(cache)
+        if rows is not None:
+            X = X.index_select(1, rows)
     for s in range(0, G, group):
         sl = slice(s, s + group)
-        p = xm[sl]
-        if T is not None:
-            p = p @ R.mT + t                                                  # [g, S, Km, 3]
-        if needs_front and not bool((p[..., 2] > 0).all()):
-            return None
-        y = g_factory(mu3[sl].index_select(1, moving).flatten(-2))(p.flatten(-2))  # [g, S, d Km]
+        mu_m = mu3[sl].index_select(1, moving)                                # [g, Km, 3]
+        if planes is not None:
+            P = X[:, sl]
+            if T is not None:
+                P = torch.addmm(t[:, None], R, P.reshape(3, -1)).reshape(P.shape)   # [3, g, S, Km]
+            if needs_front and not bool((P[2] > 0).all()):
+                return None
+            y = planes(P, mu_m.permute(2, 0, 1)).permute(1, 2, 3, 0).flatten(2)      # [g, S, Km d]
+        else:
+            p = xm[sl]
+            if T is not None:
+                p = p @ R.mT + t                                              # [g, S, Km, 3]
+            if needs_front and not bool((p[..., 2] > 0).all()):
+                return None
+            y = g_factory(mu_m.flatten(-2))(p.flatten(-2))                    # [g, S, d Km]
         if not bool(torch.isfinite(y).all()):
             return None
         m_, S_, c_ = weighted_moments(theta[sl], y, cache.wm, cache.wc, theta_mean=theta_mean[sl])
@@ -154,6 +189,9 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         if psd:
             S_ = _psd_project_checked(S_)
         mu[sl, moving] = m_.unflatten(-1, (Km, d))
-        Sigma[sl, mov_dims[:, None], mov_dims[None, :]] = S_
+        if isinstance(mov_dims, slice):
+            Sigma[sl, mov_dims, mov_dims] = S_
+        else:
+            Sigma[sl, mov_dims[:, None], mov_dims[None, :]] = S_
         cross[sl, :, mov_dims] = c_
     return mu.flatten(1), Sigma, cross

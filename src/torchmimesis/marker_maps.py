@@ -2,8 +2,9 @@
 
 A marker vector is marker-major: ``(x0, y0, z0, x1, ...)`` for ``K`` 3-D points. Here: the rigid
 map {D} -> {C} of a Gaussian's moments (exact, the map is affine) and of points, eq 8 per
-marker, the ray slopes ``(x/z, y/z)``, and the test that every marker lies in front of the
-camera. No symbol sets, no state: tensors in, tensors out.
+marker, the ray slopes ``(x/z, y/z)`` (also on coordinate planes ``[3, ...]``, the layout of the
+cached particles' fast path), and the test that every marker lies in front of the camera. No
+symbol sets, no state: tensors in, tensors out.
 """
 from __future__ import annotations
 
@@ -91,6 +92,25 @@ def markers_to_ray(x: Tensor) -> Tensor:
     K = x.shape[-1] // 3
     p = x.unflatten(-1, (K, 3))
     return (p[..., :2] / p[..., 2:3]).flatten(-2)
+
+
+def _ray_planes(p: Tensor, mu: Optional[Tensor] = None) -> Tensor:
+    """:func:`markers_to_ray` on coordinate planes: ``p [3, ...]`` camera coordinates (x, y and z
+    each one contiguous plane) -> ``[2, ...]`` ``(x/z, y/z)``; ``mu`` (unused) as for
+    :func:`_spherical_planes`."""
+    return p[:2] / p[2:3]
+
+
+def _spherical_planes(p: Tensor, mu: Tensor) -> Tensor:
+    """:func:`markers_to_spherical` on coordinate planes, the longitudes unwrapped around those of
+    the Gaussians' mean marker positions: ``p [3, G, S, k]`` (particles), ``mu [3, G, k]`` (the
+    means) -> ``[3, G, S, k]`` (rho, theta, phi)."""
+    x, y, z = p.unbind(0)
+    rho = torch.sqrt(x * x + y * y + z * z)
+    ref = torch.atan2(mu[1], mu[0]).unsqueeze(1)                     # [G, 1, k] mean longitudes
+    lon = torch.atan2(y, x)
+    lon = ref + torch.remainder(lon - ref + math.pi, 2 * math.pi) - math.pi
+    return torch.stack([rho, lon, torch.atan2(torch.hypot(x, y), z)])
 
 
 def _in_front(x: Tensor) -> Tensor:

@@ -33,8 +33,8 @@ from .checks import check_choice, check_float_tensor
 from .conversion_cache import get_cache
 from .conversion_steps import (DEFAULT_NOISE_M, DEFAULT_NOISE_PX, DEFAULT_NOISE_RAD, _check_sampling,
                                _check_symbols, _emit, _joint_params, _noise, _noise_repr)
-from .marker_maps import (_check_in_front, _in_front, _rigid_points, markers_to_ray, markers_to_spherical,
-                          rigid_transform_moments)
+from .marker_maps import (_check_in_front, _in_front, _ray_planes, _rigid_points, _spherical_planes, markers_to_ray,
+                          markers_to_spherical, rigid_transform_moments)
 from .propagate import (DEFAULT_CHUNK, METHODS, _check_method, _psd_project, _symmetrize, sample_gaussians,
                         sigma_points, weighted_moments)
 
@@ -128,7 +128,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                   generator, chunk_size: int, progress: bool, what: str, needs_front: bool,
                   max_dropped: float = 0.05, moment_match: bool = True,
                   alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None,
-                  d_out: int, T: Optional[Tensor] = None):
+                  d_out: int, T: Optional[Tensor] = None, planes: Optional[Callable] = None):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
     ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
@@ -145,6 +145,9 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
       first J rows of the resulting cross-covariance are ``Cov(theta, y)``. ``"jacobian"``
       linearizes ``g`` at ``mu_C``: ``P Sigma_C P^T`` and ``cross P^T`` with ``P`` (and the
       rotation) block-diagonal per marker.
+
+    ``planes``: the same map on coordinate planes (see
+    :func:`~torchmimesis.cached_moments._cached_view_moments`), used with the particle cache.
 
     Returns:
         ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
@@ -200,7 +203,8 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
             from .cached_moments import _cached_view_moments
 
             res = _cached_view_moments(stored, cache.T, g_factory, mu_C, d_out, needs_front=needs_front,
-                                      group=group, psd=cache.wc is not None and float(cache.wc[0]) < 0)
+                                      group=group, psd=cache.wc is not None and float(cache.wc[0]) < 0,
+                                      planes=planes)
             if res is not None:   # moments of finite images (checked there)
                 return (res[0], res[1], res[2] if has_joint else None), method, True, 0
         for s in starts:
@@ -288,6 +292,20 @@ def symbols_to_image(symbols, camera, method: Optional[str] = None, *, noise_px=
                                         progress, max_dropped))
 
 
+def _image_planes(camera) -> Callable:
+    """The camera's projection (eq 2-4, ``Camera.project``) on coordinate planes: a map ``(p [3,
+    ...], mu) -> [2, ...]`` pixels ``(u, v)`` of camera-frame points in front of the camera (z >
+    0); NaN outside the projectable disc (kappa > 0). ``mu`` is unused (the plane maps' signature,
+    :func:`~torchmimesis.cached_moments._cached_view_moments`)."""
+    def planes(p: Tensor, mu=None) -> Tensor:
+        dxy = p[:2] * (camera.focal / p[2:3])                             # eq 2, metres on the plane
+        q = torch.sqrt(1 - 4 * camera.kappa * (dxy[0] * dxy[0] + dxy[1] * dxy[1]))   # NaN outside the disc
+        scale = 2.0 / (1 + q)
+        return dxy * scale / camera.pixel_size.reshape(2, *([1] * (p.dim() - 1))) \
+            + camera.center.reshape(2, *([1] * (p.dim() - 1)))            # eq 3-4
+    return planes
+
+
 def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_size, progress, max_dropped,
                  T: Optional[Tensor] = None):
     """What :func:`symbols_to_image` emits, for camera-space symbols or (with ``T``) {D} ones."""
@@ -311,7 +329,7 @@ def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
         chunk_size=chunk_size, progress=progress, what="to_image", needs_front=True,
-        max_dropped=max_dropped, d_out=2, T=T)
+        max_dropped=max_dropped, d_out=2, T=T, planes=_image_planes(camera))
     (jm, jc, _), lead = _joint_params(symbols)
     noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
     step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px),
@@ -386,7 +404,8 @@ def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, 
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
         progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
-        max_dropped=max_dropped, d_out=2 if param == "ray" else 3, T=T)
+        max_dropped=max_dropped, d_out=2 if param == "ray" else 3, T=T,
+        planes=_ray_planes if param == "ray" else _spherical_planes)
     center = None
     if param == "spherical":
         # one longitude window per marker for the whole set: centred on the circular mean of the

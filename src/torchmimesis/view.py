@@ -443,6 +443,8 @@ class ViewCache:
             linearized conversion, or particles the view puts outside the camera's domain).
         """
         from .cached_moments import _cached_view_moments
+        from .marker_maps import _ray_planes
+        from .projection import _image_planes
         from .conversion_cache import get_cache
         from .marker_maps import _rigid_points, markers_to_ray
         from .view_conversion import ViewEmissions
@@ -473,7 +475,8 @@ class ViewCache:
             def factory(mu):
                 return proj
         res = _cached_view_moments(cache, T if cache.T is None else T @ cache.T, factory, mu_C, 2, needs_front=True,
-                                   group=rows.numel(), psd=cache.wc is not None and float(cache.wc[0]) < 0, rows=rows)
+                                   group=rows.numel(), psd=cache.wc is not None and float(cache.wc[0]) < 0, rows=rows,
+                                   planes=_ray_planes if strategy == "ray" else _image_planes(self.camera))
         if res is None:
             return None
         mu, S, cr = res
