@@ -336,7 +336,8 @@ def test_reprojection_error_refuses_a_non_rigid_T_CD():
 
 
 def test_pure_pose_pieces_refuse_bad_input():
-    from torchmimesis.pose import frame_from_three, kabsch, rough_scale, sor_scales
+    from torchmimesis.pose_frame import frame_from_three, kabsch
+    from torchmimesis.pose_scales import rough_scale, sor_scales
 
     N, S = 2, 6
     rays = torch.ones(N, S, 3, dtype=torch.float64)

@@ -34,20 +34,29 @@ paper estimates (component-wise median of the translations, nearest rotation to 
 element-wise median of the rotation matrices).
 
 The per-sequence poses and their mirrored hypotheses are in :mod:`torchmimesis.sequence_pose`.
+
+The pure pieces are in their own modules: the depths along the rays (eq 16-18,
+:mod:`torchmimesis.pose_scales`), the frame and Kabsch's fit (eq 19-22,
+:mod:`torchmimesis.pose_frame`), the Levenberg-Marquardt refinement and its multi-start
+(:mod:`torchmimesis.pose_refine`); here the checks and the steps of :func:`estimate_pose`.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
-from .camera import Camera, project_points
+from .camera import Camera
 from .checks import check_bool_tensor, check_float_tensor, check_int, check_number
-from .rigid import check_rigid, make_transform, nearest_rotation, skew
+from .pose_frame import frame_from_three, kabsch
+from .pose_refine import _lm, _lm_multi_start, _residuals
+from .pose_scales import _necker_start, _total_w, rough_scale, sor_scales
+from .rigid import check_rigid, make_transform, nearest_rotation
 
-__all__ = ["estimate_pose", "PoseInfo", "reprojection_error", "kabsch", "rough_scale",
-           "sor_scales", "frame_from_three"]
+__all__ = ["estimate_pose", "PoseInfo", "reprojection_error"]
+
 
 _PAPER_MARKERS = ("waist", "l_hip", "chest")
 
@@ -78,317 +87,6 @@ class PoseInfo:
     lm_iterations: int
     method: str
     reduce: str
-
-
-# ---------------------------------------------------------------------------------- pure pieces
-def _check_sets(points, name: str, mask, other=None, other_name: str = "", other_shape: str = "") -> None:
-    """points [N, S, 3] float32/float64, mask [N, S] bool, other (model [S, 3] or model_dist [S, S])."""
-    check_float_tensor(points, name, ndim=3, shape="[N, S, 3]")
-    if points.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape [N, S, 3], got {list(points.shape)}")
-    check_bool_tensor(mask, "mask", shape=points.shape[:2], like=f"{name}'s [N, S]")
-    if other is not None:
-        S = points.shape[1]
-        want = (S, 3) if other_shape == "[S, 3]" else (S, S)
-        check_float_tensor(other, other_name, ndim=2, shape=other_shape)
-        if tuple(other.shape) != want:
-            raise ValueError(f"{other_name} must have shape {list(want)} ({other_shape}), got {list(other.shape)}")
-
-
-def rough_scale(rays: torch.Tensor, model_dist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Eq 16: k = min over visible pairs of D_model(i, j) / |d_i - d_j|.
-
-    Args:
-        rays: [N, S, 3]; model_dist: [S, S]; mask: [N, S] bool.
-
-    Returns:
-        [N] rough scale (inf where fewer than two visible markers).
-    """
-    _check_sets(rays, "rays", mask, model_dist, "model_dist", "[S, S]")
-    dd = torch.linalg.vector_norm(rays[:, :, None] - rays[:, None], dim=-1)     # [N, S, S]
-    pair = mask[:, :, None] & mask[:, None] & ~torch.eye(mask.shape[1], dtype=torch.bool,
-                                                          device=mask.device)
-    ratio = model_dist / torch.where(pair, dd, torch.ones_like(dd))
-    ratio = torch.where(pair & (dd > 0), ratio, torch.full_like(ratio, math.inf))
-    return ratio.flatten(1).amin(1)
-
-
-def _cubic_real_roots(A, B, C, D):
-    """Real roots of A h^3 + B h^2 + C h + D (A > 0), as [..., 3] (repeated where only one)."""
-    b, c, d = B / A, C / A, D / A
-    p = c - b * b / 3
-    q = 2 * b ** 3 / 27 - b * c / 3 + d
-    disc = (q / 2) ** 2 + (p / 3) ** 3
-    # one real root (disc > 0): Cardano
-    s = torch.sqrt(torch.clamp(disc, min=0))
-    t1 = torch.sign(-q / 2 + s) * torch.abs(-q / 2 + s) ** (1 / 3) \
-        + torch.sign(-q / 2 - s) * torch.abs(-q / 2 - s) ** (1 / 3)
-    # three real roots (disc <= 0): trigonometric form
-    pm = torch.clamp(-p / 3, min=1e-300)
-    m = 2 * torch.sqrt(pm)
-    arg = torch.clamp((3 * q / (2 * p.clamp(max=-1e-300))) * torch.sqrt(1 / pm), -1, 1)
-    th = torch.acos(arg) / 3
-    trig = torch.stack([m * torch.cos(th - 2 * math.pi * k / 3) for k in range(3)], -1)
-    one = (disc > 0)[..., None]
-    roots = torch.where(one, t1[..., None].expand_as(trig), trig)
-    return roots - b[..., None] / 3
-
-
-def sor_scales(rays, model_dist, mask, k0, omega=1.2, tol=1e-13, max_sweeps=1000, rescale=True,
-               exact_sweeps=10):
-    """Per-marker scale factors by successive over-relaxation on W(h) (eq 17-18).
-
-    Args:
-        rays: [N, S, 3] rays (z = focal); model_dist: [S, S] model distances;
-        mask: [N, S] bool visible; k0: [N] starting scale (eq 16) or [N, S] per marker.
-        omega: over-relaxation factor in (0, 2); tol: stop when every |h* - 1| < tol;
-        max_sweeps: sweep limit.
-        rescale: after each sweep also take the exact common-scale step (all k_i times one s,
-            the minimiser of the total W); this accelerates the slow common depth mode of the
-            marker-wise relaxation and does not change its fixed points.
-        exact_sweeps: sweeps in which h* is the global minimiser of the quartic W(h) (roots of
-            its cubic derivative); later sweeps take three Newton steps from h = 1, which find
-            the same local minimiser once the iteration has settled.
-
-    Returns:
-        (k [N, S], sweeps run).
-    """
-    _check_sets(rays, "rays", mask, model_dist, "model_dist", "[S, S]")
-    N, S, _ = rays.shape
-    check_float_tensor(k0, "k0", shape="[N] or [N, S]")
-    if tuple(k0.shape) not in ((N,), (N, S)):
-        raise ValueError(f"k0 must have shape [{N}] or [{N}, {S}], got {list(k0.shape)}")
-    check_number(omega, "omega", low=0.0, high=2.0, low_open=True, high_open=True)
-    check_number(tol, "tol", low=0.0)
-    check_int(max_sweeps, "max_sweeps", low=1)
-    check_int(exact_sweeps, "exact_sweeps", low=0)
-    if not isinstance(rescale, bool):
-        raise TypeError(f"rescale must be True or False, got {rescale!r}")
-    k = (k0[:, None] if k0.ndim == 1 else k0).expand(N, S).clone()
-    k = torch.where(mask, k, torch.ones_like(k))
-    w = mask.to(rays.dtype)
-    G = rays @ rays.transpose(-1, -2)                                 # [N, S, S] ray Gram matrix
-    Gd = torch.diagonal(G, dim1=-2, dim2=-1)                          # [N, S]
-    D2 = model_dist ** 2
-    pair = w[:, :, None] * w[:, None]
-    eyeS = torch.eye(S, dtype=rays.dtype, device=rays.device)
-    wjs = [w * (1 - eyeS[i]) for i in range(S)]
-    ns = [x.sum(-1) for x in wjs]
-    # a marker visible in no frame never moves (h* = 1 there): its updates are skipped
-    seen = [i for i, v in enumerate(mask.any(0).tolist()) if v]
-    sweeps = 0
-    for sweeps in range(1, max_sweeps + 1):
-        step = torch.zeros(N, dtype=rays.dtype, device=rays.device)
-        exact = sweeps <= exact_sweeps
-        for i in seen:
-            wj, n = wjs[i], ns[i]
-            ki = k[:, i]
-            a = ki * ki * Gd[:, i]                                    # |p_i|^2
-            bj = ki[:, None] * k * G[:, i]                            # p_i . p_j
-            gj = k * k * Gd - D2[i]                                   # |p_j|^2 - D_ij^2
-            A = n * a * a
-            B = -3 * a * (wj * bj).sum(-1)
-            C = (wj * (2 * bj * bj + a[:, None] * gj)).sum(-1)
-            Dc = -(wj * bj * gj).sum(-1)
-            act = mask[:, i] & (n > 0) & (a > 0)
-            A1 = torch.where(act, A, torch.ones_like(A))
-            if exact:
-                roots = _cubic_real_roots(A1, B, C, Dc)               # [N, 3]
-                h = roots[..., :, None]
-                W = (wj[:, None] * (a[:, None, None] * h * h - 2 * bj[:, None] * h + gj[:, None]) ** 2).sum(-1)
-                W = torch.where(roots > 0, W, torch.full_like(W, math.inf))   # depths stay positive
-                hs = torch.gather(roots, 1, W.argmin(1, keepdim=True))[:, 0]
-                newton = 2
-            else:
-                hs = torch.ones_like(a)
-                newton = 3
-            for _ in range(newton):                                   # Newton on W'(h) = 0
-                f = ((A1 * hs + B) * hs + C) * hs + Dc
-                fp = (3 * A1 * hs + 2 * B) * hs + C
-                hs = torch.where(fp > 0, hs - f / torch.where(fp > 0, fp, torch.ones_like(fp)), hs)
-            hs = torch.where(act & torch.isfinite(hs) & (hs > 0), hs, torch.ones_like(hs))
-            fac = 1 + omega * (hs - 1)
-            k[:, i] = ki * torch.where(fac > 0.5 * hs, fac, hs)       # over-relax, keep k > 0
-            step = torch.maximum(step, (hs - 1).abs())
-        if rescale:
-            # common-mode step: the scale s minimising sum_ij (s^2 |p_i - p_j|^2 - D_ij^2)^2
-            kk = k[:, :, None] * k[:, None]
-            d2 = (k * k * Gd)[:, :, None] + (k * k * Gd)[:, None] - 2 * kk * G
-            d2 = d2 * pair
-            num, den = (d2 * D2).sum((1, 2)), (d2 * d2).sum((1, 2))
-            s = torch.sqrt(torch.where(den > 0, num / torch.where(den > 0, den, torch.ones_like(den)),
-                                       torch.ones_like(den)))
-            k = k * s[:, None]
-            step = torch.maximum(step, (s - 1).abs())
-        if sweeps % 2 == 0 or sweeps == max_sweeps:
-            if not bool((step > tol).any()):
-                break
-    return k, sweeps
-
-
-def _total_w(k, rays, Dm, mask):
-    P = k[..., None] * rays
-    D2 = ((P[:, :, None] - P[:, None]) ** 2).sum(-1)
-    pair = (mask[:, :, None] & mask[:, None]).to(P.dtype)
-    return (pair * (D2 - Dm ** 2) ** 2).sum((1, 2))
-
-
-def _necker_start(k, rays, mask):
-    """Scales of the recovered points reflected through the plane normal to the mean viewing
-    direction at their centroid (the depth-flipped configuration), projected back onto the rays."""
-    w = mask.to(rays.dtype)
-    P = k[..., None] * rays
-    c = (w[..., None] * P).sum(1) / w.sum(-1).clamp(min=1)[:, None]
-    n = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp(min=1e-300)
-    Pf = P - 2 * ((P - c[:, None]) * n[:, None]).sum(-1, keepdim=True) * n[:, None]
-    kf = (Pf * rays).sum(-1) / (rays * rays).sum(-1)
-    return torch.where(mask & (kf > 0), kf, k)
-
-
-def frame_from_three(p0, p1, p2):
-    """Eq 19-22: [..., 3] waist p0, left hip p1, chest p2 -> [..., 3, 3] [e_x e_y e_z] (columns),
-    e_y = (p1 - p0)/|.|, e_z = (p2 - p0)/|.|, e_x = e_y x e_z (not orthonormalised)."""
-    for name, p in (("p0", p0), ("p1", p1), ("p2", p2)):
-        check_float_tensor(p, name, shape="[..., 3]")
-        if p.dim() < 1 or p.shape[-1] != 3:
-            raise ValueError(f"{name} must have shape [..., 3], got {list(p.shape)}")
-    ey = (p1 - p0) / torch.linalg.vector_norm(p1 - p0, dim=-1, keepdim=True)
-    ez = (p2 - p0) / torch.linalg.vector_norm(p2 - p0, dim=-1, keepdim=True)
-    ex = torch.linalg.cross(ey, ez)
-    return torch.stack([ex, ey, ez], -1)
-
-
-def kabsch(model: torch.Tensor, points: torch.Tensor, mask: torch.Tensor):
-    """Least-squares rigid fit points ~ R model + t over the masked markers.
-
-    Args:
-        model: [S, 3]; points: [N, S, 3]; mask: [N, S] bool (>= 3 non-collinear markers per row
-            for a unique fit).
-
-    Returns:
-        (R [N, 3, 3], t [N, 3]).
-    """
-    _check_sets(points, "points", mask, model, "model", "[S, 3]")
-    w = mask.to(points.dtype)
-    n = w.sum(-1).clamp(min=1)
-    pts = torch.where(mask[..., None], points, torch.zeros_like(points))
-    mc = (w[..., None] * model).sum(1) / n[:, None]
-    pc = (w[..., None] * pts).sum(1) / n[:, None]
-    M = ((w[..., None] * (pts - pc[:, None]))[..., :, None] * (model - mc[:, None])[..., None, :]).sum(1)
-    R = nearest_rotation(M)
-    t = pc - (R @ mc[..., None])[..., 0]
-    return R, t
-
-
-def _so3_exp(w):
-    th = torch.linalg.vector_norm(w, dim=-1)
-    small = th < 1e-8
-    ths = torch.where(small, torch.ones_like(th), th)
-    A = torch.where(small, 1 - th ** 2 / 6, torch.sin(ths) / ths)
-    Bc = torch.where(small, 0.5 - th ** 2 / 24, (1 - torch.cos(ths)) / ths ** 2)
-    K = skew(w)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + A[..., None, None] * K + Bc[..., None, None] * (K @ K)
-
-
-def _residuals(R, t, model, uv, w, camera):
-    """R [G,3,3], t [G,3], model [S,3], uv [G,F,S,2], w [G,F,S] -> (p [G,F,S,3], r, cost [G])."""
-    p = torch.einsum("gij,sj->gsi", R, model)[:, None] + t[:, None, None]     # [G, 1, S, 3]
-    p = p.expand(*uv.shape[:-1], 3)
-    pr = project_points(p, camera.focal, camera.pixel_size, camera.center, camera.kappa, check=False)
-    r = torch.where(w[..., None] > 0, pr - uv, torch.zeros_like(pr))
-    cost = (w * (r * r).sum(-1)).sum((1, 2))
-    return p, r, cost
-
-
-def _lm(R, t, model, uv, w, camera, iterations):
-    """Batched Levenberg-Marquardt on the reprojection error; one pose per group G."""
-    G = R.shape[0]
-    lam = torch.full((G,), 1e-3, dtype=R.dtype, device=R.device)
-    p, r, cost = _residuals(R, t, model, uv, w, camera)
-    eye6 = torch.eye(6, dtype=R.dtype, device=R.device)
-    it = 0
-    for it in range(1, iterations + 1):
-        Jp = camera.project_jacobian(p)                                   # [G, F, S, 2, 3]
-        # dp/dxi for p = R (exp(om) m + v) + t: [-R [m]x, R]
-        Rm = -R[:, None] @ skew(model)[None]                             # [G, S, 3, 3]
-        dP = torch.cat([Rm, R[:, None].expand_as(Rm)], -1)                # [G, S, 3, 6]
-        Jr = Jp @ dP[:, None]                                             # [G, F, S, 2, 6]
-        Jr = torch.where(w[..., None, None] > 0, Jr, torch.zeros_like(Jr))
-        H = torch.einsum("gfsai,gfsaj->gij", Jr, Jr)
-        g = torch.einsum("gfsai,gfsa->gi", Jr, r)
-        dH = torch.diagonal(H, dim1=-2, dim2=-1)
-        Hd = H + (lam[:, None] * dH + 1e-12 * dH.amax(-1, keepdim=True).clamp(min=1.0))[..., None] * eye6
-        sol, info = torch.linalg.solve_ex(Hd, g[..., None])
-        step = -sol[..., 0]
-        step = torch.where(torch.isfinite(step) & (info == 0)[:, None], step, torch.zeros_like(step))
-        Rn = R @ _so3_exp(step[:, :3])
-        tn = t + (R @ step[:, 3:, None])[..., 0]
-        pn, rn, cn = _residuals(Rn, tn, model, uv, w, camera)
-        acc = torch.isfinite(cn) & (cn < cost)
-        R = torch.where(acc[:, None, None], Rn, R)
-        t = torch.where(acc[:, None], tn, t)
-        p = torch.where(acc[:, None, None, None], pn, p)
-        r = torch.where(acc[:, None, None, None], rn, r)
-        cost = torch.where(acc, cn, cost)
-        lam = torch.where(acc, (lam / 3).clamp(min=1e-12), (lam * 4).clamp(max=1e12))
-        if it % 5 == 0:
-            rel = torch.linalg.vector_norm(step, dim=-1)
-            if not bool(((rel > 1e-13) & (lam < 1e11)).any()):
-                break
-    return R, t, cost, it
-
-
-def _safe_start(R, t, model, uv, w, camera, c_obs):
-    """Replace non-finite starts, and starts that put a used marker behind the camera, by the
-    rotation R (or I) placed so the model's centroid sits at the rough 3D centroid c_obs."""
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    okR = torch.isfinite(R).all(-1).all(-1)
-    R = torch.where(okR[:, None, None], R, eye)
-    wm = w[:, 0]
-    mc = (wm[..., None] * model).sum(1) / wm.sum(-1).clamp(min=1)[:, None]
-    t_safe = c_obs - (R @ mc[..., None])[..., 0]
-    t = torch.where(torch.isfinite(t).all(-1)[:, None], t, t_safe)
-    cost = _residuals(R, t, model, uv, w, camera)[2]
-    bad = ~torch.isfinite(cost)
-    return R, torch.where(bad[:, None], t_safe, t)
-
-
-def _lm_multi_start(starts, invalid, model, uv, w, camera, iterations, c_obs):
-    """LM from several starts at once (the paper's pose, the mirror SOR solution, the rough-scale
-    fit); keep the lowest cost, then try once more from the depth-flipped (Necker) image of the
-    best pose, which holds the other local minimum of a nearly planar target's reprojection
-    error."""
-    eye = torch.eye(3, dtype=uv.dtype, device=uv.device)
-    n, m = uv.shape[0], len(starts)
-    Rs, ts = [], []
-    for R, t in starts:
-        R = torch.where(invalid[:, None, None], eye, R)
-        t = torch.where(invalid[:, None], c_obs, t)
-        R, t = _safe_start(R, t, model, uv, w, camera, c_obs)
-        Rs.append(R)
-        ts.append(t)
-    R, t, cost, its = _lm(torch.cat(Rs), torch.cat(ts), model, uv.repeat(m, 1, 1, 1),
-                          w.repeat(m, 1, 1), camera, iterations)
-    cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, math.inf)).reshape(m, n)
-    best = cost.argmin(0)
-    ar = torch.arange(n, device=uv.device)
-    R = R.reshape(m, n, 3, 3)[best, ar]
-    t = t.reshape(m, n, 3)[best, ar]
-    cost = cost[best, ar]
-    mask = w[:, 0] > 0
-    P = torch.einsum("nij,sj->nsi", R, model) + t[:, None]
-    c = (w[:, 0, :, None] * P).sum(1) / w[:, 0].sum(-1).clamp(min=1)[:, None]
-    nrm = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp(min=1e-300)
-    Pf = P - 2 * ((P - c[:, None]) * nrm[:, None]).sum(-1, keepdim=True) * nrm[:, None]
-    Rf, tf = kabsch(model, Pf, mask)
-    Rf = torch.where(invalid[:, None, None], eye, Rf)
-    tf = torch.where(invalid[:, None], c_obs, tf)
-    Rf, tf = _safe_start(Rf, tf, model, uv, w, camera, c_obs)
-    R2, t2, c2, its2 = _lm(Rf, tf, model, uv, w, camera, iterations)
-    third = torch.isfinite(c2) & (c2 < cost)
-    return (torch.where(third[:, None, None], R2, R), torch.where(third[:, None], t2, t),
-            torch.where(third, c2, cost), max(its, its2))
 
 
 # ---------------------------------------------------------------------------------- checks
@@ -453,6 +151,36 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
             not point in front of the camera, recovered points behind the camera, bad shapes.
         TypeError: non-tensor or non-float uv, non-bool visible, dtype mismatch with the camera.
     """
+    omega = _check_options(method, reduce, on_invalid, omega, sor_tol, max_sweeps, lm_iterations, return_info)
+    _check_inputs(uv, visible, humanoid, camera)
+    names, uvf, visf, batch = _static_observations(uv, visible, humanoid, reduce)
+    S = len(names)
+    dt, dev = uv.dtype, uv.device
+    uvz, rays = _static_rays(uvf, visf, batch, names, camera)
+    model = humanoid.static_marker_positions().to(device=dev, dtype=dt)
+    if tuple(model.shape) != (S, 3):
+        raise ValueError(f"humanoid: static_marker_positions() should be [{S}, 3], "
+                         f"got {list(model.shape)}")
+    Dm = _model_geometry(model)
+    scale = float(Dm.max()) if S > 1 else 1.0
+    nvis, few, collinear, coincident = _unusable_frames(model, uvf, visf, scale)
+    frame_invalid = few | collinear | coincident
+    if reduce == "frame" and on_invalid == "raise" and bool(frame_invalid.any()):
+        _raise_unusable(few, collinear, coincident, nvis, visf, names, batch)
+    use = visf & ~frame_invalid[:, None]
+    if max_sweeps is None:
+        max_sweeps = 1000 if method == "paper" else 30
+    paper = _paper_poses(rays, Dm, use, model, names, omega, sor_tol, max_sweeps)
+    if reduce == "frame":
+        return _frame_poses(paper, frame_invalid, use, uvz, model, camera, method, lm_iterations, batch,
+                            return_info)
+    return _sequence_poses(paper, frame_invalid, use, nvis, uvz, model, camera, method, on_invalid,
+                           lm_iterations, batch, return_info)
+
+
+# -------------------------------------------------------------------------- estimate_pose's steps
+def _check_options(method, reduce, on_invalid, omega, sor_tol, max_sweeps, lm_iterations, return_info) -> float:
+    """The options of :func:`estimate_pose`; returns ``omega`` as a float."""
     if method not in ("refined", "paper"):
         raise ValueError(f"method: expected 'refined' or 'paper', got {method!r}")
     if reduce not in ("frame", "sequence"):
@@ -466,6 +194,11 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     check_int(lm_iterations, "lm_iterations", low=0)
     if not isinstance(return_info, bool):
         raise TypeError(f"return_info must be True or False, got {return_info!r}")
+    return omega
+
+
+def _check_inputs(uv, visible, humanoid, camera) -> None:
+    """The kinds, devices and dtypes of :func:`estimate_pose`'s pixels, visibility, body and camera."""
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a torchmimesis Camera, got {type(camera).__name__}")
     _check_static_model(humanoid)
@@ -481,6 +214,11 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     if uv.dtype != camera.dtype:
         raise TypeError(f"uv: has dtype {uv.dtype} but the camera has {camera.dtype}; "
                         f"use camera.to(dtype=...)")
+
+
+def _static_observations(uv, visible, humanoid, reduce):
+    """The static markers' pixels and visibility, flattened over the batch: ``(names, uvf [N, S, 2],
+    visf [N, S], batch)``, ``batch`` the leading shape of ``uv`` (``N`` its product); bad shapes raise."""
     names = list(humanoid.static_marker_names)
     sidx = torch.as_tensor(humanoid.static_marker_indices, device=uv.device).long()
     S = len(names)
@@ -505,9 +243,12 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     batch = uv_s.shape[:-2]
     uvf = uv_s.reshape(-1, S, 2)
     visf = vis.reshape(-1, S)
-    N = uvf.shape[0]
-    dt, dev = uv.dtype, uv.device
+    return names, uvf, visf, batch
 
+
+def _static_rays(uvf, visf, batch, names, camera):
+    """``(uvz [N, S, 2], rays [N, S, 3])``: the pixels with the hidden ones at the principal point,
+    and their backprojected rays; NaN pixels marked visible or rays that miss raise."""
     bad = visf & ~torch.isfinite(uvf).all(-1)
     if bool(bad.any()):
         raise ValueError(f"uv: NaN or inf pixels marked visible at frames "
@@ -523,14 +264,15 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
             f"beyond the camera's backprojectable radius ({camera.backproject_limit_px():.1f} px "
             "from the principal point), so their rays would point at or behind the camera; need "
             "pixels that a point in front of the camera can produce")
-    model = humanoid.static_marker_positions().to(device=dev, dtype=dt)
-    if tuple(model.shape) != (S, 3):
-        raise ValueError(f"humanoid: static_marker_positions() should be [{S}, 3], "
-                         f"got {list(model.shape)}")
-    Dm = _model_geometry(model)
-    scale = float(Dm.max()) if S > 1 else 1.0
+    return uvz, rays
 
-    # usable frames: >= 3 visible, not collinear in the model, no two visible pixels coincident
+
+def _unusable_frames(model, uvf, visf, scale):
+    """Frames without three usable static markers, each ``[N]`` bool: ``(nvis, few, collinear,
+    coincident)``: fewer than three visible, collinear in the model, two visible pixels coincident
+    (``nvis`` the visible count)."""
+    N, S = visf.shape
+    dev = visf.device
     nvis = visf.sum(-1)
     few = nvis < 3
     spread = _spread_rank2(model.expand(N, S, 3), visf)
@@ -538,29 +280,49 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     same = ((uvf[:, :, None] - uvf[:, None]).abs().amax(-1) < 1e-9) \
         & visf[:, :, None] & visf[:, None] & ~torch.eye(S, dtype=torch.bool, device=dev)
     coincident = same.flatten(1).any(-1)
-    frame_invalid = few | collinear | coincident
-    if reduce == "frame" and on_invalid == "raise" and bool(frame_invalid.any()):
-        msg = []
-        if bool(coincident.any()):
-            msg.append(f"coincident static markers: two visible static markers share a pixel at "
-                       f"frames {_frames_str(coincident, batch)}")
-        if bool(few.any()):
-            msg.append(f"fewer than three visible static markers at frames {_frames_str(few, batch)} "
-                       f"(found {', '.join(str(n) for n in sorted(set(nvis[few].tolist())))} of the {S} static "
-                       "markers visible; 3 are needed)")
-        if bool(collinear.any()):
-            j = int(collinear.nonzero()[0, 0])
-            seen = [names[s] for s in range(S) if bool(visf[j, s])]
-            msg.append(f"only collinear (or coincident) static markers at frames "
-                       f"{_frames_str(collinear, batch)} (e.g. {seen})")
-        raise ValueError("uv/visible: " + "; ".join(msg) + "; need at least three visible, "
-                         "non-collinear static markers per frame (or reduce='sequence' / "
-                         "on_invalid='nan' to skip such frames)")
-    use = visf & ~frame_invalid[:, None]
+    return nvis, few, collinear, coincident
 
-    # ---- paper method, every usable frame at once
-    if max_sweeps is None:
-        max_sweeps = 1000 if method == "paper" else 30
+
+def _raise_unusable(few, collinear, coincident, nvis, visf, names, batch):
+    """The ValueError of ``reduce="frame"``, ``on_invalid="raise"``, naming the unusable frames."""
+    S = len(names)
+    msg = []
+    if bool(coincident.any()):
+        msg.append(f"coincident static markers: two visible static markers share a pixel at "
+                   f"frames {_frames_str(coincident, batch)}")
+    if bool(few.any()):
+        msg.append(f"fewer than three visible static markers at frames {_frames_str(few, batch)} "
+                   f"(found {', '.join(str(n) for n in sorted(set(nvis[few].tolist())))} of the {S} static "
+                   "markers visible; 3 are needed)")
+    if bool(collinear.any()):
+        j = int(collinear.nonzero()[0, 0])
+        seen = [names[s] for s in range(S) if bool(visf[j, s])]
+        msg.append(f"only collinear (or coincident) static markers at frames "
+                   f"{_frames_str(collinear, batch)} (e.g. {seen})")
+    raise ValueError("uv/visible: " + "; ".join(msg) + "; need at least three visible, "
+                     "non-collinear static markers per frame (or reduce='sequence' / "
+                     "on_invalid='nan' to skip such frames)")
+
+
+class _PaperPoses(NamedTuple):
+    """The paper method's poses of every frame, ``[N, 3, 3]`` / ``[N, 3]`` (section V-A): its estimate
+    ``(R_p, t_p)``, the mirror SOR solution's and the rough-scale fit's (the refinement's other
+    starts), the rough 3D centroid ``c_rough [N, 3]`` and the SOR sweeps run."""
+    R_p: torch.Tensor
+    t_p: torch.Tensor
+    R_alt: torch.Tensor
+    t_alt: torch.Tensor
+    R_rough: torch.Tensor
+    t_rough: torch.Tensor
+    c_rough: torch.Tensor
+    sweeps: int
+
+
+def _paper_poses(rays, Dm, use, model, names, omega, sor_tol, max_sweeps) -> _PaperPoses:
+    """Eq 16-22 on every usable frame at once: the rough scale, the SOR from it and from the mirror
+    image of its solution (the smaller W wins), then the frame of the waist, left hip and chest
+    where all three are used, else Kabsch's fit."""
+    dt = rays.dtype
     k0 = rough_scale(rays, Dm, use)
     k0 = torch.where(torch.isfinite(k0), k0, torch.ones_like(k0))
     kA, sweeps = sor_scales(rays, Dm, use, k0, omega=omega, tol=sor_tol, max_sweeps=max_sweeps)
@@ -594,40 +356,56 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
         t_p = torch.where(have3[:, None], t3, tk)
     except ValueError:
         R_p, t_p = Rk, tk
+    return _PaperPoses(R_p, t_p, R_alt, t_alt, R_rough, t_rough, c_rough, sweeps)
+
+
+def _frame_poses(paper: _PaperPoses, frame_invalid, use, uvz, model, camera, method, lm_iterations, batch,
+                 return_info):
+    """``reduce="frame"``: one pose per frame, refined (``method="refined"``) from the paper's pose
+    and the other starts; NaN where the frame is unusable."""
+    R_p, t_p, R_alt, t_alt, R_rough, t_rough, c_rough, sweeps = paper
+    dt, dev = uvz.dtype, uvz.device
+    S = use.shape[-1]
     nanR = torch.full_like(R_p, float("nan"))
+    R_p = torch.where(frame_invalid[:, None, None], nanR, R_p)
+    t_p = torch.where(frame_invalid[:, None], torch.full_like(t_p, float("nan")), t_p)
+    T_paper = make_transform(R_p, t_p)
+    w = use.to(dt)[:, None]                                              # [N, 1, S]
+    uvg = uvz[:, None]
+    if method == "refined":
+        R0 = torch.where(frame_invalid[:, None, None], torch.eye(3, dtype=dt, device=dev), R_p)
+        t0 = torch.where(frame_invalid[:, None], torch.tensor([0, 0, 1.0], dtype=dt, device=dev), t_p)
+        R, t, cost, its = _lm_multi_start([(R0, t0), (R_alt, t_alt), (R_rough, t_rough)],
+                                          frame_invalid, model, uvg, w, camera, lm_iterations,
+                                          c_rough)
+        R = torch.where(frame_invalid[:, None, None], nanR, R)
+        t = torch.where(frame_invalid[:, None], torch.full_like(t, float("nan")), t)
+        T = make_transform(R, t)
+    else:
+        T, its = T_paper, 0
+        cost = _residuals(R_p, t_p, model, uvg, w, camera)[2]
+    nused = use.sum(-1)
+    rms = torch.sqrt(cost / nused.clamp(min=1).to(dt))
+    rms = torch.where(frame_invalid, torch.full_like(rms, float("nan")), rms)
+    T = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T)
+    T_paper = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T_paper)
+    T = T.reshape(*batch, 4, 4)
+    if not return_info:
+        return T
+    info = PoseInfo(rms.reshape(batch), nused.reshape(batch), use.reshape(*batch, S),
+                    (~frame_invalid).reshape(batch), None, T_paper.reshape(*batch, 4, 4),
+                    sweeps, its, method, "frame")
+    return T, info
 
-    if reduce == "frame":
-        R_p = torch.where(frame_invalid[:, None, None], nanR, R_p)
-        t_p = torch.where(frame_invalid[:, None], torch.full_like(t_p, float("nan")), t_p)
-        T_paper = make_transform(R_p, t_p)
-        w = use.to(dt)[:, None]                                              # [N, 1, S]
-        uvg = uvz[:, None]
-        if method == "refined":
-            R0 = torch.where(frame_invalid[:, None, None], torch.eye(3, dtype=dt, device=dev), R_p)
-            t0 = torch.where(frame_invalid[:, None], torch.tensor([0, 0, 1.0], dtype=dt, device=dev), t_p)
-            R, t, cost, its = _lm_multi_start([(R0, t0), (R_alt, t_alt), (R_rough, t_rough)],
-                                              frame_invalid, model, uvg, w, camera, lm_iterations,
-                                              c_rough)
-            R = torch.where(frame_invalid[:, None, None], nanR, R)
-            t = torch.where(frame_invalid[:, None], torch.full_like(t, float("nan")), t)
-            T = make_transform(R, t)
-        else:
-            T, its = T_paper, 0
-            cost = _residuals(R_p, t_p, model, uvg, w, camera)[2]
-        nused = use.sum(-1)
-        rms = torch.sqrt(cost / nused.clamp(min=1).to(dt))
-        rms = torch.where(frame_invalid, torch.full_like(rms, float("nan")), rms)
-        T = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T)
-        T_paper = torch.where(frame_invalid[:, None, None], torch.full_like(T, float("nan")), T_paper)
-        T = T.reshape(*batch, 4, 4)
-        if not return_info:
-            return T
-        info = PoseInfo(rms.reshape(batch), nused.reshape(batch), use.reshape(*batch, S),
-                        (~frame_invalid).reshape(batch), None, T_paper.reshape(*batch, 4, 4),
-                        sweeps, its, method, reduce)
-        return T, info
 
-    # ---- reduce == "sequence": groups over the last batch dim
+def _sequence_poses(paper: _PaperPoses, frame_invalid, use, nvis, uvz, model, camera, method, on_invalid,
+                    lm_iterations, batch, return_info):
+    """``reduce="sequence"``: one pose per sequence (the last batch dim is time): "paper" the robust
+    mean of the frames' paper poses, "refined" a joint LM over every used frame started from the
+    refined frame pose that best explains the whole sequence."""
+    R_p, t_p, R_alt, t_alt, R_rough, t_rough, c_rough, sweeps = paper
+    dt, dev = uvz.dtype, uvz.device
+    N, S = use.shape
     Tn = batch[-1]
     sb = batch[:-1]
     G = N // Tn
@@ -690,7 +468,7 @@ def estimate_pose(uv: torch.Tensor, visible: torch.Tensor, humanoid, camera: Cam
     T_paper = torch.where(seq_invalid[:, None, None], torch.full_like(T_paper, float("nan")), T_paper)
     info = PoseInfo(rms.reshape(sb), nused.reshape(sb), useg.reshape(*batch, S),
                     (~seq_invalid).reshape(sb), nfr.reshape(sb), T_paper.reshape(*sb, 4, 4),
-                    sweeps, its, method, reduce)
+                    sweeps, its, method, "sequence")
     return T, info
 
 
