@@ -72,7 +72,8 @@ def training_set(data, scale: int):
 def em_worker(cfg) -> dict:
     import torch
 
-    from torchmimesis.em import fit_em, init_params
+    from torchmimesis.em import fit_em
+    from torchmimesis.em_init import init_params
 
     torch.set_num_threads(cfg["threads"])
     ds = training_set(cfg["data"], cfg["scale"])

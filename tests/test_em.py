@@ -16,7 +16,9 @@ import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from torchmimesis import em
-from torchmimesis.em import e_step, fit_em, init_params, m_step, pad_by_symbol
+from torchmimesis.em import fit_em, pad_by_symbol
+from torchmimesis.em_init import init_params
+from torchmimesis.em_steps import e_step, m_step
 from torchmimesis.hmm import GaussianMixtureHMM
 from torchmimesis.symbols import ProtoSymbols
 

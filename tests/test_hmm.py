@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchmimesis.em import (allowed_transitions, e_step, fit_em, init_params, m_step,
-                             own_component_log_prob, pad_by_symbol, sum_stats)
+from torchmimesis.em import allowed_transitions, fit_em, pad_by_symbol
+from torchmimesis.em_init import init_params
+from torchmimesis.em_steps import e_step, m_step, own_component_log_prob, sum_stats
 from torchmimesis.hmm import GaussianMixtureHMM, expected_state_path
 
 hmmlearn_hmm = pytest.importorskip("hmmlearn.hmm")

@@ -327,7 +327,8 @@ class _CountSyncs:
 
 
 def _em_problem(T, topology, device, tiny=False):
-    from torchmimesis.em import init_params, pad_by_symbol
+    from torchmimesis.em import pad_by_symbol
+    from torchmimesis.em_init import init_params
 
     g = torch.Generator().manual_seed(0)
     seqs = [torch.randn(T, 3, generator=g, dtype=torch.float64).cumsum(0).to(device)
@@ -342,7 +343,8 @@ def _em_problem(T, topology, device, tiny=False):
 
 
 def _sync_counts(T, topology, device, tiny=False):
-    from torchmimesis.em import e_step, fit_em
+    from torchmimesis.em import fit_em
+    from torchmimesis.em_steps import e_step
     from torchmimesis.hmm import score
 
     seqs, syms, params, (X, L) = _em_problem(T, topology, device, tiny)
@@ -452,7 +454,7 @@ def test_no_host_sync_per_frame_when_some_pairs_rerun_exactly(device):
 def test_cuda_synchronizations_do_not_grow_with_the_frames(topology):
     import warnings
 
-    from torchmimesis.em import e_step
+    from torchmimesis.em_steps import e_step
     from torchmimesis.hmm import score
 
     counts = []

@@ -14,7 +14,7 @@ Before the first iteration:
    (:func:`agree`): a rank whose inputs are bad, a rank with no data at all, or ranks that
    disagree raise the same clear ``ValueError`` on EVERY rank, so no rank is left waiting in a
    collective;
-2. the initialization (uniform segmentation + seeded k-means, :func:`torchmimesis.em.init_params`)
+2. the initialization (uniform segmentation + seeded k-means, :func:`torchmimesis.em_init.init_params`)
    runs on rank 0 over the union of the shards, gathered there once, and its parameters are
    broadcast (:func:`initial_params`). k-means++ seeding draws actual frames by their
    distances, so the initialization cannot be rebuilt exactly from reduced statistics; running
@@ -206,7 +206,7 @@ def initial_params(sequences: Sequence[Tensor], symbols: Sequence[int], shape: t
         sequences, symbols: this rank's ``[T_i, D]`` sequences and their symbol indices.
         shape: ``(K, N, M, D)``.
         init: ``init(all_sequences, all_symbols) -> params`` (rank 0 only), e.g. a partial of
-            :func:`torchmimesis.em.init_params`.
+            :func:`torchmimesis.em_init.init_params`.
 
     Returns:
         ``(startprob [K, N], transmat [K, N, N], weights [K, N, M], means [K, N, M, D],

@@ -8,18 +8,18 @@ used by both :class:`torchmimesis.hmm.GaussianMixtureHMM` (K = 1) and
 - :func:`pad_by_symbol` lays variable-length sequences that each belong to one symbol out as one
   padded tensor ``X [S, T, K, D]`` (slot ``s`` of symbol ``k``) with ``lengths [S, K]``
   (0 = empty slot), so the E-step of all K symbols is ONE batched pass in which every sequence is
-  scored only under its own symbol (:func:`own_component_log_prob`).
-- :func:`e_step` returns ADDITIVE sufficient statistics (a dict of tensors, see
-  :func:`sum_stats`): statistics of two halves of a data set summed equal those of the whole,
-  so the E-step runs in chunks of sequences (``max_memory``) and over the ranks of a process
-  group (one all-reduce per iteration, :mod:`torchmimesis.distributed`). The moments are taken
-  about a per-symbol shift (the mean of its component means), so the covariances stay
-  accurate under any constant offset of the data.
-- :func:`m_step` maps statistics to parameters (exact maximum likelihood, plus ``reg_covar`` on
-  the covariance diagonal, like scikit-learn's ``reg_covar`` / hmmlearn's ``min_covar``; every
-  covariance positive definite).
-- :func:`init_params` is the initialization: a uniform segmentation of each sequence into the N
-  states, then a seeded k-means per state for the M components.
+  scored only under its own symbol (:func:`torchmimesis.em_steps.own_component_log_prob`).
+- the E-step (:func:`torchmimesis.em_steps.e_step`) returns ADDITIVE sufficient statistics
+  (:func:`torchmimesis.em_steps.sum_stats`): statistics of two halves of a data set summed equal
+  those of the whole, so the E-step runs in chunks of sequences (``max_memory``) and over the
+  ranks of a process group (one all-reduce per iteration, :mod:`torchmimesis.distributed`). The
+  moments are taken about a per-symbol shift (the mean of its component means), so the
+  covariances stay accurate under any constant offset of the data.
+- the M-step (:func:`torchmimesis.em_steps.m_step`) maps statistics to parameters (exact maximum
+  likelihood, plus ``reg_covar`` on the covariance diagonal, like scikit-learn's ``reg_covar`` /
+  hmmlearn's ``min_covar``; every covariance positive definite).
+- the initialization (:func:`torchmimesis.em_init.init_params`): a uniform segmentation of each
+  sequence into the N states, then a seeded k-means per state for the M components.
 - :func:`fit_em` runs the loop (relative-tolerance convergence, a stop on any decrease, the
   best iterate returned, tqdm progress bar, a per-iteration callback and a resumable state).
 
@@ -34,13 +34,11 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .checks import check_choice, check_int, check_number
-from .gaussian import stacked_component_log_prob
-from .inference import backward, forward
+from .checks import check_choice, check_int
+from .em_steps import e_step, m_step, sum_stats
 from .validate import check_n_iter, check_reg_covar, check_tol, check_update, data_limit
 
 TOPOLOGIES = ("left-to-right", "ergodic")
-_TINY = 1e-300
 
 
 # ----------------------------------------------------------------------------- checks
@@ -115,158 +113,7 @@ def pad_by_symbol(sequences: Sequence[Tensor], symbols: Sequence[int] | Tensor, 
     return X, lengths
 
 
-# ----------------------------------------------------------------------------- emissions (own symbol)
-
-def _own_log_prob(X: Tensor, means: Tensor, covars: Tensor):
-    """:func:`own_component_log_prob` in the ``[K, F = S*T, C = N*M]`` layout.
-
-    Returns ``(log_comp [K, F, C], phi [K, F, D(D+1)/2 + D + 1], centre [K, D])``: the features
-    of ``X - centre_k`` are reused for the statistics.
-    """
-    S, T, K, D = X.shape
-    C = means.shape[1] * means.shape[2]
-    return stacked_component_log_prob(X.permute(2, 0, 1, 3).reshape(K, S * T, D),
-                                      means.reshape(K, C, D), covars.reshape(K, C, D, D))
-
-
-def own_component_log_prob(X: Tensor, means: Tensor, covars: Tensor) -> Tensor:
-    """Component log-densities of every sequence slot under ITS OWN symbol only.
-
-    Args:
-        X: ``[S, T, K, D]`` (see :func:`pad_by_symbol`).
-        means: ``[K, N, M, D]``.  covars: ``[K, N, M, D, D]``.
-
-    Returns:
-        ``[S, T, K, N, M]``: ``log N(X[s, t, k] | means[k, n, m], covars[k, n, m])``, one batched
-        matmul of quadratic features per symbol (:func:`torchmimesis.gaussian.stacked_component_log_prob`).
-    """
-    S, T, K, D = X.shape
-    N, M = means.shape[1:3]
-    lc = _own_log_prob(X, means, covars)[0]
-    return lc.view(K, S, T, N, M).permute(1, 2, 0, 3, 4)
-
-
-# ----------------------------------------------------------------------------- E-step / M-step
-
-STAT_KEYS = ("start", "trans", "post", "sum_x", "sum_xx", "loglik", "n_seq", "n_frames", "shift")
-
-
-def _band_offsets(transmat: Tensor) -> list[int] | None:
-    """Forward offsets ``j - i`` that carry probability when all are >= 0 and few (a
-    left-to-right band), else None (dense)."""
-    N = transmat.shape[-1]
-    i = torch.arange(N, device=transmat.device)
-    d = (i[None, :] - i[:, None]).expand_as(transmat)
-    nz = transmat > 0
-    if bool((d[nz] < 0).any()):
-        return None
-    offs = sorted(set(torch.unique(d[nz]).tolist()))
-    return offs if len(offs) <= max(1, N // 4) else None
-
-
-def _expected_transitions(log_alpha: Tensor, lbb: Tensor, log_A: Tensor, loglik: Tensor,
-                          valid_next: Tensor) -> Tensor:
-    """``sum_{s,t} xi_t(i, j)`` ``[K, N, N]`` in log space (exact at any dynamic range).
-
-    ``log xi_t(i,j) = log alpha_t(i) + log A_ij + log b_{t+1}(j) + log beta_{t+1}(j) - log P``;
-    ``lbb = log b + log beta`` ``[S, T, K, N]``; ``valid_next [S, T-1, K]`` marks t+1 inside
-    the sequence. Left-to-right bands only touch their few diagonals.
-    """
-    S, T, K, N = log_alpha.shape
-    ninf = torch.tensor(-math.inf, dtype=log_alpha.dtype, device=log_alpha.device)
-    la = torch.where(valid_next[..., None], log_alpha[:, :-1] - loglik[:, None, :, None], ninf)
-    lb1 = lbb[:, 1:]
-    offs = _band_offsets(torch.exp(log_A))
-    if offs is None:                       # dense: chunks of frames bound the [.., N, N] memory
-        la_f, lb_f = la.flatten(0, 1), lb1.flatten(0, 1)                   # [F, K, N]
-        step = max(1, (1 << 23) // (K * N * N))
-        parts = [torch.logsumexp(la_f[i:i + step, :, :, None] + lb_f[i:i + step, :, None, :], 0)
-                 for i in range(0, la_f.shape[0], step)]
-        return torch.exp(torch.logsumexp(torch.stack(parts), 0) + log_A)
-    out = torch.zeros(K, N, N, dtype=log_alpha.dtype, device=log_alpha.device)
-    i = torch.arange(N, device=log_alpha.device)
-    for o in offs:
-        n = N - o
-        lx = torch.logsumexp((la[..., :n] + lb1[..., o:]).flatten(0, 1), dim=0)   # [K, n]
-        out[:, i[:n], i[:n] + o] = torch.exp(lx + log_A[:, i[:n], i[:n] + o])
-    return out
-
-
-def e_step(X: Tensor, lengths: Tensor, startprob: Tensor, transmat: Tensor, weights: Tensor,
-           means: Tensor, covars: Tensor) -> dict[str, Tensor]:
-    """One batched E-step for K symbols.
-
-    Args:
-        X: ``[S, T, K, D]`` padded per symbol, ``lengths [S, K]`` (0 = empty slot).
-        startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
-        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``.
-
-    Returns:
-        Additive statistics: ``start [K, N]`` (sum of gamma at t = 0), ``trans [K, N, N]``
-        (expected transition counts), ``post [K, N, M]`` (sum of component responsibilities r),
-        ``sum_x [K, N, M, D]`` (sum r (x - shift)), ``sum_xx [K, N, M, D, D]``
-        (sum r (x - shift)(x - shift)^T), ``loglik [K]`` (total log-likelihood per symbol),
-        ``n_seq [K]``, ``n_frames [K]``, and ``shift [K, D]``, the mean of each symbol's
-        component means. The moments are taken about ``shift``, a function of the parameters
-        only (the same for every minibatch, so the sums stay additive), which keeps the
-        covariance ``sum_xx / n - (sum_x / n)(sum_x / n)^T`` accurate under any constant offset
-        of the data; uncentred moments would lose every digit once the offset's square dwarfs
-        the variance.
-    """
-    S, T, K, D = X.shape
-    N, M = weights.shape[1], weights.shape[2]
-    C = N * M
-    t_idx = torch.arange(T, device=X.device)
-    valid = t_idx[None, :, None] < lengths[:, None, :]                     # [S, T, K]
-    log_comp, phi, centre = _own_log_prob(X, means, covars)               # [K, F, C]
-    log_wc = log_comp.add_(torch.log(weights).reshape(K, 1, C)).view(K, S * T, N, M)
-    # log-sum-exp over the M components by hand: the shifted exponentials are reused for r
-    mx = log_wc.amax(-1, keepdim=True)
-    mx = torch.where(torch.isfinite(mx), mx, torch.zeros_like(mx))
-    e = log_wc.sub_(mx).exp_()                                             # [K, F, N, M]
-    esum = e.sum(-1)                                                       # [K, F, N]
-    log_bk = torch.log(esum) + mx[..., 0]                                  # [K, F, N]
-    log_b = log_bk.view(K, S, T, N).permute(1, 2, 0, 3)                    # [S, T, K, N]
-    log_b = torch.where(valid[..., None], log_b, torch.zeros((), dtype=X.dtype, device=X.device))
-    # log b = 0 on padding keeps alpha's total mass (rows of A sum to 1) and beta = 1 there, so
-    # no per-slot lengths are needed by forward/backward; padded transitions are dropped below.
-    log_pi = torch.log(startprob)
-    log_A = torch.log(transmat)
-    log_alpha, loglik = forward(log_b, log_pi, log_A, None)               # [S, T, K, N], [S, K]
-    log_beta = backward(log_b, log_A, None)
-    has = lengths > 0                                                      # [S, K]
-    loglik = torch.where(has, loglik, torch.zeros_like(loglik))
-    log_gamma = log_alpha + log_beta - loglik[:, None, :, None]
-    zero = torch.zeros((), dtype=X.dtype, device=X.device)
-    gamma = torch.where(valid[..., None], torch.exp(log_gamma), zero)     # [S, T, K, N]
-    if T > 1:
-        trans = _expected_transitions(log_alpha, log_b + log_beta, log_A, loglik, valid[:, 1:])
-    else:
-        trans = torch.zeros_like(transmat)
-    # component responsibilities r = gamma * softmax over components, layout [K, F, C]
-    gk = gamma.permute(2, 0, 1, 3).reshape(K, S * T, N)
-    Rk = e.mul_((gk / esum.clamp_min(torch.finfo(X.dtype).tiny))[..., None]).reshape(K, S * T, C)
-    post = Rk.sum(1)                                                       # [K, C]
-    # moments of the centred frames: phi = [x_i x_j (i <= j), x_i, 1], one bmm for both
-    nq = D * (D + 1) // 2
-    mom = torch.bmm(Rk.transpose(1, 2), phi)                               # [K, C, nq + D + 1]
-    tri, sxc = mom[..., :nq], mom[..., nq:nq + D]
-    iu, ju = torch.triu_indices(D, D, device=X.device)
-    sxxc = torch.zeros(K, C, D, D, dtype=X.dtype, device=X.device)
-    sxxc[..., iu, ju] = tri
-    sxxc[..., ju, iu] = tri
-    return {
-        "start": gamma[:, 0].sum(0),
-        "trans": trans,
-        "post": post.view(K, N, M),
-        "sum_x": sxc.reshape(K, N, M, D),
-        "sum_xx": sxxc.view(K, N, M, D, D),
-        "loglik": loglik.sum(0),
-        "n_seq": has.sum(0).to(X.dtype),
-        "n_frames": lengths.sum(0).to(X.dtype),
-        "shift": centre,
-    }
-
+# ----------------------------------------------------------------------------- EM loop
 
 def _e_step_chunks(X: Tensor, lengths: Tensor, params, rows: int) -> dict[str, Tensor]:
     """:func:`e_step` over chunks of ``rows`` sequence slots (each cut to its longest sequence),
@@ -279,230 +126,6 @@ def _e_step_chunks(X: Tensor, lengths: Tensor, params, rows: int) -> dict[str, T
         parts.append(e_step(X[i:i + rows, :int(lc.max())], lc, *params))
     return sum_stats(*parts)
 
-
-def sum_stats(*stats: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Add statistics dicts (minibatches; ``torch.distributed.all_reduce`` does the same per key,
-    except ``shift``, which every part computed from the same parameters shares).
-
-    Raises:
-        ValueError: no statistics, or parts whose ``shift`` differs (computed from different
-            parameters).
-    """
-    if not stats:
-        raise ValueError("sum_stats needs at least one statistics dict")
-    out = {k: v.clone() for k, v in stats[0].items()}
-    for i, s in enumerate(stats[1:], 1):
-        for k in out:
-            if k == "shift":
-                if not torch.equal(out[k], s[k]):
-                    raise ValueError(f"stats[{i}] has another shift than stats[0]: statistics "
-                                     f"can only be added when computed from the same parameters")
-                continue
-            out[k] = out[k] + s[k]
-    return out
-
-
-def _project_psd(cov: Tensor, reg_covar: float) -> Tensor:
-    """``cov + reg_covar I`` with a positive definite guarantee.
-
-    In exact arithmetic ``cov`` (a weighted sample covariance) is positive semi-definite; the
-    rare matrix that rounding leaves with an eigenvalue below ``-reg_covar / 2`` has its negative
-    eigenvalues set to 0 first, so every result has eigenvalues >= ``reg_covar / 2`` (>=
-    ``reg_covar`` for a projected one). Matrices that need no projection are returned bit for bit.
-    """
-    D = cov.shape[-1]
-    eye = torch.eye(D, dtype=cov.dtype, device=cov.device)
-    out = cov + reg_covar * eye
-    _, info = torch.linalg.cholesky_ex(cov + (0.5 * reg_covar) * eye)
-    bad = info != 0
-    if bool(bad.any()):
-        c = cov[bad]
-        ev, V = torch.linalg.eigh(c)
-        fixed = (V * ev.clamp_min(0.0)[..., None, :]) @ V.transpose(-1, -2)
-        out[bad] = 0.5 * (fixed + fixed.transpose(-1, -2)) + reg_covar * eye
-    return out
-
-
-def m_step(stats: dict[str, Tensor], startprob: Tensor, transmat: Tensor, weights: Tensor,
-           means: Tensor, covars: Tensor, reg_covar: float = 1e-3,
-           update: str = "stmcw") -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Maximum-likelihood parameters from additive statistics (pure; inputs are not modified).
-
-    The current parameters are only used where the statistics carry no information (a state
-    never visited, a component with zero responsibility): those keep their previous values, so
-    degenerate data never produces NaN. ``reg_covar`` is added to every covariance diagonal
-    and every new covariance is positive definite (see :func:`_project_psd`; with
-    ``reg_covar = 0``, the exact ML step, semi-definite). ``update`` picks what is
-    re-estimated, like hmmlearn's ``params`` (s, t, w, m, c); covariances re-estimated with
-    the means held fixed are taken about those fixed means (the ML covariance given them).
-
-    Args:
-        stats: from :func:`e_step` (or :func:`sum_stats`).
-        startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
-        means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``: the current parameters.
-        reg_covar: >= 0.  update: letters from ``"stmcw"``.
-
-    Returns:
-        ``(startprob, transmat, weights, means, covars)``.
-
-    Raises:
-        ValueError / TypeError: ``reg_covar`` negative, NaN or inf; ``update`` not letters of
-            ``"stmcw"``.
-    """
-    reg_covar = check_number(reg_covar, "reg_covar", low=0.0)
-    check_update(update)
-    dt = means.dtype
-    if "s" in update:
-        tot = stats["start"].sum(-1, keepdim=True)
-        startprob = torch.where(tot > _TINY, stats["start"] / tot.clamp_min(_TINY), startprob)
-    if "t" in update:
-        row = stats["trans"].sum(-1, keepdim=True)
-        transmat = torch.where(row > _TINY, stats["trans"] / row.clamp_min(_TINY), transmat)
-    post = stats["post"]                                                  # [K, N, M]
-    if "w" in update:
-        tot = post.sum(-1, keepdim=True)
-        weights = torch.where(tot > _TINY, post / tot.clamp_min(_TINY), weights)
-    ok = (post > 1e-10 * post.sum((-1, -2), keepdim=True).clamp_min(_TINY)) & (post > _TINY)
-    n = post.clamp_min(_TINY)[..., None]
-    shift = stats["shift"].to(dt)[:, None, None, :]                        # [K, 1, 1, D]
-    d = stats["sum_x"] / n                                                 # new mean - shift
-    if "c" in update:
-        if "m" not in update:          # about the fixed means: ML given them
-            d_fix = d - (means - shift)
-            extra = d_fix[..., :, None] * d_fix[..., None, :]
-        else:
-            extra = 0.0
-        cov = stats["sum_xx"] / n[..., None] - d[..., :, None] * d[..., None, :] + extra
-        cov = _project_psd(0.5 * (cov + cov.transpose(-1, -2)), reg_covar)
-        covars = torch.where(ok[..., None, None], cov, covars)
-    if "m" in update:
-        means = torch.where(ok[..., None], shift + d, means)
-    return startprob, transmat, weights, means, covars
-
-
-# ----------------------------------------------------------------------------- initialization
-
-def _kmeans_batched(P: Tensor, valid: Tensor, n_clusters: int, generator: torch.Generator,
-                    n_iter: int = 25) -> tuple[Tensor, Tensor]:
-    """Seeded k-means++ then Lloyd iterations, batched over G groups.
-
-    Args:
-        P: ``[G, F, D]`` points (padded), ``valid [G, F]`` bool; every group has >= 1 valid point.
-
-    Returns:
-        centers ``[G, C, D]`` and labels ``[G, F]`` (-1 on padding).
-    """
-    G, F, D = P.shape
-    vf = valid.to(P.dtype)
-    u = torch.rand(G, n_clusters, generator=generator, dtype=torch.float64).to(P.device)
-    # k-means++ seeding (first centre: uniform among valid points)
-    centers = []
-    prob = vf / vf.sum(-1, keepdim=True)
-    d2 = None
-    for c in range(n_clusters):
-        if d2 is not None:
-            w = d2 * vf
-            tot = w.sum(-1, keepdim=True)
-            prob = torch.where(tot > 0, w / tot.clamp_min(_TINY), vf / vf.sum(-1, keepdim=True))
-        cdf = prob.to(torch.float64).cumsum(-1)
-        idx = torch.searchsorted(cdf, (u[:, c:c + 1] * cdf[:, -1:]).contiguous()).clamp_max(F - 1)
-        # never pick a padded point
-        last_valid = (valid.long().sum(-1, keepdim=True) - 1)
-        idx = torch.minimum(idx, last_valid)
-        ctr = P.gather(1, idx[..., None].expand(G, 1, D))[:, 0]
-        centers.append(ctr)
-        dc = ((P - ctr[:, None]) ** 2).sum(-1)
-        d2 = dc if d2 is None else torch.minimum(d2, dc)
-    C = torch.stack(centers, 1)                                            # [G, C, D]
-    labels = torch.zeros(G, F, dtype=torch.long, device=P.device)
-    for _ in range(n_iter):
-        dist = ((P[:, :, None] - C[:, None]) ** 2).sum(-1)                # [G, F, C]
-        new = dist.argmin(-1)
-        oh = torch.nn.functional.one_hot(new, n_clusters).to(P.dtype) * vf[..., None]
-        cnt = oh.sum(1)                                                    # [G, C]
-        sums = torch.einsum("gfc,gfd->gcd", oh, P)
-        C = torch.where(cnt[..., None] > 0, sums / cnt.clamp_min(1)[..., None], C)
-        if torch.equal(new, labels):
-            break
-        labels = new
-    labels = torch.where(valid, labels, torch.full_like(labels, -1))
-    return C, labels
-
-
-def init_params(sequences: Sequence[Tensor], symbols: Sequence[int], n_symbols: int, n_states: int,
-                n_mix: int, topology: str = "left-to-right", max_jump: int = 1, seed: int = 0,
-                reg_covar: float = 1e-3, dtype=torch.float64, device="cpu"):
-    """Initial parameters: uniform segmentation of each sequence into the N states, then seeded
-    k-means (k-means++ seeding) per state for the M components.
-
-    Means are the k-means centres; each component's covariance is its state's frame covariance
-    (the symbol's covariance when a state has fewer than 2 frames) plus ``reg_covar``;
-    weights are uniform; transitions are the segmentation's counts plus one pseudo-count per
-    allowed transition; left-to-right starts in state 0, ergodic starts uniformly.
-
-    Returns:
-        ``(startprob [K, N], transmat [K, N, N], weights [K, N, M], means [K, N, M, D],
-        covars [K, N, M, D, D])``.
-    """
-    reg_covar = check_number(reg_covar, "reg_covar", low=0.0)
-    K, N, M = n_symbols, n_states, n_mix
-    D = sequences[0].shape[1]
-    gen = torch.Generator(device="cpu").manual_seed(int(seed))
-    allowed = allowed_transitions(N, topology, max_jump, device=device)
-    eye = torch.eye(D, dtype=dtype, device=device)
-    groups: list[list[Tensor]] = [[] for _ in range(K * N)]
-    per_symbol: list[list[Tensor]] = [[] for _ in range(K)]
-    counts = torch.zeros(K, N, N, dtype=dtype, device=device)
-    for seq, k in zip(sequences, symbols):
-        seq = seq.to(dtype=dtype, device=device)
-        L = seq.shape[0]
-        st = (torch.arange(L, device=device) * N) // L                      # uniform segmentation
-        for n in torch.unique(st).tolist():
-            groups[k * N + n].append(seq[st == n])
-        per_symbol[k].append(seq)
-        if L > 1:
-            counts[k].index_put_((st[:-1], st[1:]), torch.ones(L - 1, dtype=dtype, device=device),
-                                 accumulate=True)
-    sym_mean, sym_cov = [], []
-    for k in range(K):
-        allk = torch.cat(per_symbol[k])
-        mu = allk.mean(0)
-        c = (allk - mu).T @ (allk - mu) / max(allk.shape[0] - 1, 1)
-        sym_mean.append(mu)
-        sym_cov.append(c)
-    F = max([sum(g.shape[0] for g in grp) for grp in groups] + [1])
-    P = torch.zeros(K * N, F, D, dtype=dtype, device=device)
-    valid = torch.zeros(K * N, F, dtype=torch.bool, device=device)
-    covs = torch.empty(K * N, D, D, dtype=dtype, device=device)
-    for g, grp in enumerate(groups):
-        k = g // N
-        if grp:
-            pts = torch.cat(grp)
-        else:                                   # a state no frame was assigned to (T < N)
-            pts = sym_mean[k][None]
-        P[g, : pts.shape[0]] = pts
-        valid[g, : pts.shape[0]] = True
-        if pts.shape[0] >= 2:
-            c = pts - pts.mean(0)
-            covs[g] = c.T @ c / (pts.shape[0] - 1)
-        else:
-            covs[g] = sym_cov[k]
-    C, _ = _kmeans_batched(P, valid, M, gen)
-    means = C.view(K, N, M, D)
-    covars = (0.5 * (covs + covs.transpose(-1, -2)) + reg_covar * eye).view(K, N, 1, D, D)
-    covars = covars.expand(K, N, M, D, D).clone()
-    weights = torch.full((K, N, M), 1.0 / M, dtype=dtype, device=device)
-    counts = (counts + 1.0) * allowed.to(dtype)
-    transmat = counts / counts.sum(-1, keepdim=True)
-    if topology == "ergodic":
-        startprob = torch.full((K, N), 1.0 / N, dtype=dtype, device=device)
-    else:
-        startprob = torch.zeros(K, N, dtype=dtype, device=device)
-        startprob[:, 0] = 1.0
-    return startprob, transmat, weights, means, covars
-
-
-# ----------------------------------------------------------------------------- EM loop
 
 def _nonfinite_cause(X: Tensor, lengths: Tensor, params, it: int, reg_covar: float) -> str:
     """Why an E-step gave a non-finite log-likelihood, for the error message."""

@@ -26,7 +26,8 @@ from torch import Tensor, nn
 from .checks import (check_bool_tensor, check_float_dtype, check_int, check_lengths,
                      check_tensor)
 from .distributed import prepare_fit, rank_and_size, resolve_group
-from .em import allowed_transitions, check_topology, fit_em, init_params, min_frames
+from .em import allowed_transitions, check_topology, fit_em, min_frames
+from .em_init import init_params
 from .gaussian import gmm_component_log_prob, gmm_log_prob
 from .inference import log_likelihood, viterbi
 from .validate import (as_param_tensor, check_covars, check_sequences, check_data_scale, check_n_iter,

@@ -24,7 +24,8 @@ from .chunking import (parse_memory, rows_per_chunk, score_in_chunks, scoring_by
                        scoring_fixed_bytes)
 from .conversion_steps import SPACES
 from .distributed import prepare_fit, rank_and_size, resolve_group
-from .em import check_topology, fit_em, init_params, min_frames
+from .em import check_topology, fit_em, min_frames
+from .em_init import init_params
 from . import symbol_file
 from .files import atomic_write
 from .gaussian import gmm_log_prob
