@@ -19,7 +19,8 @@ call's time goes: the pose, the view conversions (every view the call needs: the
 the mirror's where plausible, Strategy II's ray-space screen), their visibility models (the
 mirror's only where its screen needs them), and the rest (the mirrored pose's refinement,
 scoring with the new views' per-mask factors, the screen, decoding); 'views': the views it
-converted. A last list splits the process times by the way the pose was found.
+converted. A list splits the process times by the way the pose was found, and a last table says
+where the same first calls' process time goes, function by function (each part's own time).
 
 Run:  python bench/mimesis.py [--repeats 7] [--noise-px 1] [--threads 1] [--new-views 9]
 The symbols are the bundled synthetic ones when present (else trained: about 20 s).
@@ -138,15 +139,19 @@ def _new_views(mim, h, cam, th, args):
     print(head)
     print("-" * len(head))
     by_pose = {}
+    split = _Split()
     for j, strat in enumerate(("I", "II", "ray")):
         cols = [[] for _ in range(9)]
         for T in views[j * args.new_views:(j + 1) * args.new_views]:
             uv, vis = observe(h, th, T, cam, noise_px=args.noise_px, generator=g)
             vc = mim.views
             c0, v0, m0 = vc.seconds_converting, vc.seconds_visibility, vc.misses
+            split.on = strat
             t1, p1 = time.perf_counter(), time.process_time()
             r = mim.imitate(uv, vis, strategy=strat)
             first, first_cpu = time.perf_counter() - t1, time.process_time() - p1
+            split.on = None
+            split.total[strat] = split.total.get(strat, 0.0) + first_cpu
             conv, visib = vc.seconds_converting - c0, vc.seconds_visibility - v0
             t1, p1 = time.perf_counter(), time.process_time()
             mim.imitate(uv, vis, strategy=strat)
@@ -169,6 +174,69 @@ def _new_views(mim, h, cam, th, args):
           "median cpu ms, first / cached call")
     for (strat, how), v in sorted(by_pose.items()):
         print(f"  {strat:<4}{how:<15}{len(v):>3} views  {1e3 * med(a for a, _ in v):7.1f} / {1e3 * med(b for _, b in v):6.1f}")
+    split.restore()
+    print("\nwhere a first call's process time goes (the same first calls, mean cpu ms per call and share; each "
+          "part without the parts it calls): pose (the static-marker pose and the mirrored pose's refinement), "
+          "conversion (the views' moments), states (Strategy II's bound from its best states, converted alone), "
+          "visibility (the visibility model), scorer (each view's GaussianScorer: Cholesky, precision), masks "
+          "(its per-mask factors), decoding, rest (scoring, the forward pass, the screen, bookkeeping)")
+    names = [part for _, _, part in _Split.PARTS] + ["rest"]
+    head = f"{'strategy':<9}{'1st cpu':>9}" + "".join(f"{n:>13}" for n in names)
+    print(head)
+    print("-" * len(head))
+    for strat in ("I", "II", "ray"):
+        tot = split.total[strat]
+        parts = [split.acc.get((strat, n), 0.0) for n in names[:-1]]
+        parts.append(tot - sum(parts))
+        k = args.new_views
+        print(f"{strat:<9}{1e3 * tot / k:>9.1f}" + "".join(f"{1e3 * v / k:>7.1f} {100 * v / tot:>3.0f}% " for v in parts))
+
+
+class _Split:
+    """Process time spent in some functions while ``on`` holds a strategy, each function's own
+    (the time of the wrapped functions it calls is theirs), keyed ``(strategy, part)``."""
+
+    PARTS = [("torchmimesis.mimesis:Mimesis", "estimate_poses", "pose"),
+             ("torchmimesis.view_conversion", "view_emissions", "conversion"),
+             ("torchmimesis.view:ViewCache", "state_model", "states"),
+             ("torchmimesis.view:ViewCache", "compute_visibility_model", "visibility"),
+             ("torchmimesis.gaussian_scorer:GaussianScorer", "__init__", "scorer"),
+             ("torchmimesis.gaussian_scorer:GaussianScorer", "_mask_factors", "masks"),
+             ("torchmimesis.decode:Decoder", "forward", "decoding")]
+
+    def __init__(self):
+        import importlib
+
+        self.on, self.acc, self.total, self._stack, self._saved = None, {}, {}, [], []
+        for where, name, part in self.PARTS:
+            mod, _, cls = where.partition(":")
+            owner = importlib.import_module(mod)
+            owner = getattr(owner, cls) if cls else owner
+            self._saved.append((owner, name, owner.__dict__[name] if cls else getattr(owner, name)))
+            setattr(owner, name, self._wrap(getattr(owner, name), part))
+
+    def _wrap(self, f, part):
+        import functools
+
+        @functools.wraps(f)
+        def timed(*a, **k):
+            if self.on is None:
+                return f(*a, **k)
+            t0 = time.process_time()
+            self._stack.append(0.0)
+            try:
+                return f(*a, **k)
+            finally:
+                dt = time.process_time() - t0
+                key = (self.on, part)
+                self.acc[key] = self.acc.get(key, 0.0) + dt - self._stack.pop()
+                if self._stack:
+                    self._stack[-1] += dt
+        return timed
+
+    def restore(self):
+        for owner, name, f in self._saved:
+            setattr(owner, name, f)
 
 
 if __name__ == "__main__":
