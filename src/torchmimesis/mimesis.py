@@ -96,6 +96,9 @@ class MimesisConfig:
         seed: seed of the Monte Carlo conversions (views: ``seed + 1``; visibility samples:
             ``seed + 2``).
         progress: tqdm bar on the joint-to-Cartesian conversion.
+        body_fit: estimate each demonstrator's segment lengths with the pose, imitate through the
+            fitted body and refine the joint angles through it (:mod:`torchmimesis.body_fit`;
+            ``Imitation.body``); needs joint-space symbols.
     """
 
     strategy: str = "I"
@@ -115,6 +118,7 @@ class MimesisConfig:
     visibility_resolution: tuple = (0.03, 3.0)
     seed: int = 0
     progress: bool = False
+    body_fit: bool = False
 
     def __post_init__(self):
         check_strategy(self.strategy)
@@ -130,7 +134,7 @@ class MimesisConfig:
             check_int(getattr(self, name), name, low=low, high=high)
         for name in ("cache_resolution", "visibility_resolution"):
             object.__setattr__(self, name, _resolution(getattr(self, name), name))
-        for name in ("pose_hypotheses", "visibility_evidence", "progress"):
+        for name in ("pose_hypotheses", "visibility_evidence", "progress", "body_fit"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
@@ -159,10 +163,12 @@ class Imitation:
         T_CD: ``[4, 4]`` the demonstrator pose estimated from the static markers.
         diagnostics: dict (strategy, frames used by the pose, reprojection RMS, cache hit,
             what became of the mirrored pose, timings).
-        body: the demonstrator's estimated body, ``{"scale", "height_m", "from"}``, when his
-            height or the camera's height is known (:func:`torchmimesis.body.scale_imitation`;
-            one camera cannot tell scale from distance, so otherwise None: the model body, and
-            ``T_CD`` in its units).
+        body: the demonstrator's estimated body (``body_fit``, or a known height:
+            :func:`torchmimesis.body_fit.estimate_bodies`): ``humanoid``, ``segments``,
+            ``ratios``, ``fitted``, ``scale``, ``height_m``, ``from``, ...; one camera cannot tell
+            scale from distance, so ``scale`` is None and ``humanoid`` and ``T_CD`` are in units
+            of the body divided by its unknown scale unless a height is known. None without
+            either (the model body, and ``T_CD`` in its units).
     """
 
     label: str
@@ -262,6 +268,9 @@ class Mimesis:
             self.joint_symbols = symbols
             self.cartesian = self._to_cartesian(symbols)
         else:
+            if config.body_fit:
+                raise ValueError("body_fit: needs joint-space symbols (they are converted through each fitted "
+                                 "body), got cartesian ones")
             self.joint_symbols = None
             self.cartesian = symbols
         for attr in ("joint_means", "joint_covars", "cross_covars"):
@@ -480,7 +489,8 @@ class Mimesis:
         return (time.perf_counter() - t2) / max(sum(len(e.members) for e in scored), 1)
 
     # ---------------------------------------------------------------------------- imitate
-    def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None) -> Imitation:
+    def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None, camera_height: float | None = None,
+                height: float | None = None) -> Imitation:
         """Recognize one observed sequence and generate its imitation.
 
         Args:
@@ -488,6 +498,9 @@ class Mimesis:
                 is True, anything (NaN included) where it is False.
             visible: bool ``[T, K]``, True = observed; at least one True.
             strategy: "I", "II" or "ray" (default: the configuration's).
+            camera_height, height: the camera's height above the floor and the demonstrator's
+                height (m), when known: ``Imitation.body`` then has his scale (one camera cannot
+                tell it from his distance) and ``T_CD`` is in metres.
 
         Returns:
             :class:`Imitation`.
@@ -498,7 +511,7 @@ class Mimesis:
                 outside the camera's image, a pose that cannot be estimated (the message says how
                 many static markers were visible and how many are needed).
         """
-        return self.imitate_batch([uv], [visible], strategy=strategy)[0]
+        return self.imitate_batch([uv], [visible], strategy=strategy, camera_height=camera_height, height=height)[0]
 
     def _chunk_rows(self, seqs, max_memory) -> int:
         """Sequences per chunk of :meth:`imitate_batch` within ``max_memory``: the scoring memory of
@@ -512,7 +525,7 @@ class Mimesis:
 
     def imitate_batch(self, uv, visible, lengths: Tensor | None = None, strategy: str | None = None,
                       T_CD: Sequence[Tensor] | Tensor | None = None, T_CD_estimated: bool = False,
-                      max_memory=None) -> list[Imitation]:
+                      max_memory=None, camera_height=None, height=None) -> list[Imitation]:
         """Recognize and imitate many sequences; sequences that share a view are scored together.
 
         Args:
@@ -528,6 +541,8 @@ class Mimesis:
             max_memory: working-memory budget (bytes or a string such as ``"512MB"``; default
                 512 MiB, see :mod:`torchmimesis.chunking`): a larger batch is imitated in chunks
                 of sequences, each with the results it has in one batch.
+            camera_height, height: as :meth:`imitate`: one number for every sequence or a list of
+                B (numbers or None).
 
         Returns:
             list of B :class:`Imitation`.
@@ -544,6 +559,11 @@ class Mimesis:
         seqs = check_batch(uv, visible, lengths, self._check_obs)
         B = len(seqs)
         given = None if T_CD is None else check_poses(T_CD, B, self.dtype, self.device)
+        if self.config.body_fit or camera_height is not None or height is not None:
+            from .body_fit import imitate_through_bodies
+
+            return imitate_through_bodies(self, seqs, strategy, given, T_CD_estimated, max_memory, camera_height,
+                                          height)
         rows = self._chunk_rows(seqs, max_memory)
         if rows < B:
             out: list = []
