@@ -29,6 +29,7 @@ from .distributed import prepare_fit, rank_and_size, resolve_group
 from .em import allowed_transitions, check_topology, fit_em, min_frames
 from .em_init import init_params
 from .gaussian import gmm_component_log_prob, gmm_log_prob
+from .fused_scoring import ScoringModel
 from .inference import log_likelihood, viterbi
 from .validate import (as_param_tensor, check_covars, check_sequences, check_data_scale, check_n_iter,
                        check_reg_covar, check_seed, check_stochastic, check_tol, check_update)
@@ -129,7 +130,7 @@ def _finite_log_b(log_b: Tensor, x: Tensor, covars: Tensor) -> Tensor:
 
 def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Tensor,
           transmat: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
-          missing: str = "marginal") -> Tensor:
+          missing: str = "marginal", model=None) -> Tensor:
     """Masked forward algorithm of every sequence against every HMM (scoring only).
 
     Args:
@@ -138,11 +139,24 @@ def score(x: Tensor, mask: Tensor | None, lengths: Tensor | None, startprob: Ten
         startprob ``[K, N]``, transmat ``[K, N, N]``, weights ``[K, N, M]``,
         means ``[K, N, M, D]``, covars ``[K, N, M, D, D]`` (the scoring covariances).
         missing: ``"marginal"`` or ``"paper"`` (see :mod:`torchmimesis.gaussian`).
+        model: None, or a callable returning the
+            :class:`~torchmimesis.fused_scoring.ScoringModel` of these parameters (a cached
+            one); complete data with a banded ``transmat`` and no gradient is scored by it
+            (:mod:`torchmimesis.fused_scoring`: the same result without the emission tensor).
 
     Returns:
         ``[B, K]`` log p(x | lambda_k); exactly 0 for a sequence with no observed value (a
         wholly masked frame contributes 0, see :mod:`torchmimesis.gaussian`).
     """
+    grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (x, startprob, transmat, weights, means, covars))
+    if mask is None and not grad and x.dtype == means.dtype:
+        sm = model() if model is not None else ScoringModel(startprob, transmat, weights, means,
+                                                            covars)
+        if sm.usable:
+            ll = sm.log_likelihood(x, lengths)
+            if ll is not None:
+                return ll
     log_b = _finite_log_b(gmm_log_prob(x, weights, means, covars, mask=mask, missing=missing),
                           x, covars)
     ll = log_likelihood(log_b, torch.log(startprob), torch.log(transmat), lengths)

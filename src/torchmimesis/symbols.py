@@ -28,6 +28,7 @@ from .em import check_topology, fit_em, min_frames
 from .em_init import init_params
 from . import symbol_file
 from .files import atomic_write
+from .fused_scoring import ScoringModel, cached_scoring_model
 from .gaussian import gmm_log_prob
 from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
                   expected_state_path, generate_along_path, sample_hmm, score, unobserved)
@@ -323,7 +324,16 @@ class ProtoSymbols(nn.Module):
                                    x, mask, lengths, rows)
         x, mask, lengths = self._check_obs(x, mask, lengths)
         return score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
-                     self.scoring_covars(), missing=missing)
+                     self.scoring_covars(), missing=missing, model=self._scoring_model)
+
+    def _scoring_model(self) -> ScoringModel:
+        """The parameter work of scoring (factorizations, quadratic weights), kept until a
+        parameter is replaced or changed in place (:func:`cached_scoring_model`)."""
+        return cached_scoring_model(
+            self, (self.startprob, self.transmat, self.weights, self.means, self.covars,
+                   self.noise_covar),
+            lambda: ScoringModel(self.startprob, self.transmat, self.weights, self.means,
+                                 self.scoring_covars()))
 
     def _chunk_rows(self, x, max_memory) -> int | None:
         """Sequences per chunk when ``x [B, T, D]`` exceeds ``max_memory``, else None."""
@@ -359,7 +369,7 @@ class ProtoSymbols(nn.Module):
                              f"every frame inside lengths): {shown}; a wholly unobserved "
                              f"sequence cannot be recognized")
         scores = score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
-                       self.scoring_covars(), missing=missing)
+                       self.scoring_covars(), missing=missing, model=self._scoring_model)
         return scores.argmax(-1), scores
 
     def _symbol_index(self, symbol, B: int, device) -> Tensor:
