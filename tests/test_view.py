@@ -329,6 +329,29 @@ def test_culled_visibility_equals_the_full_occlusion_test(small_setup, dtype):
     assert n_hidden > 100  # the views do hide markers
 
 
+def test_culled_visibility_reads_the_same_products_either_way(small_setup, monkeypatch):
+    """The exact test's dot products formed for the passing pairs only (fused multiply-adds in
+    coordinate order, the float32 batched matmul's bits on this CPU) and read from one batched
+    product of every pair (the fallback where a check finds the matmul forming them otherwise)
+    give the same booleans."""
+    from torchmimesis import sight_culling
+    from torchmimesis.occlusion import body_capsules
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    g = torch.Generator().manual_seed(1)
+    p = h.marker_positions(0.6 * torch.randn(400, h.n_joints, generator=g, dtype=F64)).float()
+    caps = {k: (v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
+            for k, v in body_capsules(h).items()}
+    cam32 = cam.to(dtype=torch.float32)
+    assert not sight_culling._fma_dots_match(F64, p.device)         # float64 reads the batched product
+    views = [T.float() for T in _views_for_visibility(h, cam)]
+    got = [sight_culling.sight_culled_visibility(p, T, cam32, caps, chunk=128) for T in views]
+    monkeypatch.setitem(sight_culling._FMA_MATCH, (torch.float32, str(p.device)), False)
+    ref = [sight_culling.sight_culled_visibility(p, T, cam32, caps, chunk=128) for T in views]
+    assert all(torch.equal(a, b) for a, b in zip(got, ref))
+    assert sum(int((~r).sum()) for r in ref) > 100
+
+
 def _dense_reference(cart, T, cam, space, g_idx):
     """Mean, covariance and cross-covariance of the linearized map x_D -> obs(R x_D + t) for a few
     Gaussians, with the dense Jacobian of the whole 48-D map (torch.autograd.functional)."""
