@@ -709,6 +709,42 @@ def test_the_plane_maps_equal_the_marker_maps(camera, distortion):
     torch.testing.assert_close(_spherical_planes(P, M).permute(1, 2, 3, 0).flatten(-2), want, rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.parametrize("space", ["image", "ray", "spherical"])
+def test_cached_moments_on_planes_equal_the_marker_major_map(humanoid, camera, space):
+    """The particle cache's moments with the map on coordinate planes equal those of the same map
+    given marker-major (every moving marker's particles moved and mapped as [G, S, 3k]), to
+    round-off, for all Gaussians and for some rows."""
+    from torchmimesis.cached_moments import _cached_view_moments
+    from torchmimesis.marker_maps import _ray_planes, _spherical_planes, markers_to_ray, markers_to_spherical
+    from torchmimesis.projection import _image_planes
+
+    cart = symbols_to_cartesian(joint_symbols(humanoid, K=2, N=2, var=0.05, seed=5), humanoid, "unscented")
+    cache = get_cache(cart)
+    T = view(yaw=-0.4, dist=3.2)
+    mu_C = cart.means.reshape(-1, 48).unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]
+    if space == "image":
+        def factory(mu):
+            return lambda x: camera.project(x.unflatten(-1, (x.shape[-1] // 3, 3)), check=False).flatten(-2)
+        planes, d = _image_planes(camera), 2
+    elif space == "ray":
+        def factory(mu):
+            return markers_to_ray
+        planes, d = _ray_planes, 2
+    else:
+        def factory(mu):
+            ref = markers_to_spherical(mu).unflatten(-1, (mu.shape[-1] // 3, 3))[..., 1]
+            return lambda x: markers_to_spherical(x, ref[:, None, :])
+        planes, d = _spherical_planes, 3
+    rows = torch.tensor([3, 0, 2])
+    for r in (None, rows):
+        mu = mu_C.flatten(-2) if r is None else mu_C.flatten(-2)[r]
+        kw = dict(needs_front=space != "spherical", group=4, psd=True, rows=r)
+        ref = _cached_view_moments(cache, T, factory, mu, d, **kw)
+        got = _cached_view_moments(cache, T, factory, mu, d, planes=planes, **kw)
+        for a, b in zip(got, ref):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
 def test_marker_split_finds_the_static_markers(humanoid):
     from torchmimesis.cached_moments import marker_split
     sym = joint_symbols(humanoid, K=1, N=2, var=0.05, seed=3)

@@ -77,15 +77,26 @@ def _psd_project_checked(S: Tensor) -> Tensor:
 
 
 def _split_of(cache):
-    """The cache's moving / static marker split, with the moving markers' particles ``[G, S,
-    Km, 3]`` and the static markers' one position each ``[Ks, 3]`` (computed once per cache)."""
+    """The cache's moving / static marker split, with the static markers' one position each
+    ``[Ks, 3]`` (computed once per cache)."""
     split = getattr(cache, "split", None)
     if split is None:
         moving, static = marker_split(cache.x_D)
         x = cache.x_D.unflatten(-1, (cache.x_D.shape[-1] // 3, 3))
-        split = (moving, static, x.index_select(2, moving).contiguous(), x[0, 0].index_select(0, static))
+        split = (moving, static, x[0, 0].index_select(0, static))
         cache.split = split
     return split
+
+
+def _moving_points(cache) -> Tensor:
+    """The moving markers' particles ``[G, S, Km, 3]`` (computed once per cache, for a map given
+    marker-major only)."""
+    points = getattr(cache, "moving_points", None)
+    if points is None:
+        x = cache.x_D.unflatten(-1, (cache.x_D.shape[-1] // 3, 3))
+        points = x.index_select(2, _split_of(cache)[0]).contiguous()
+        cache.moving_points = points
+    return points
 
 
 def _moving_planes(cache) -> Tensor:
@@ -94,7 +105,8 @@ def _moving_planes(cache) -> Tensor:
     elementwise work runs on contiguous planes."""
     planes = getattr(cache, "moving_planes", None)
     if planes is None:
-        planes = _split_of(cache)[2].permute(3, 0, 1, 2).contiguous()
+        x = cache.x_D.unflatten(-1, (cache.x_D.shape[-1] // 3, 3))
+        planes = x.index_select(2, _split_of(cache)[0]).permute(3, 0, 1, 2).contiguous()
         cache.moving_planes = planes
     return planes
 
@@ -128,10 +140,12 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         moments overflow: the caller then takes the general path, which drops or refuses such
         particles.
     """
-    moving, static, xm, xs = _split_of(cache)
+    moving, static, xs = _split_of(cache)
     if moving.numel() == 0:
         return None
     theta, theta_mean = cache.theta, cache.theta_mean
+    if planes is None:
+        xm = _moving_points(cache)
     if rows is not None:
         theta, theta_mean = theta.index_select(0, rows), theta_mean.index_select(0, rows)
         if planes is None:
