@@ -127,9 +127,10 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         rows: ``[G']`` the Gaussians to convert (default: all); ``mu_C`` then holds theirs.
         planes: the same map on coordinate planes, ``(p [3, g, S, k], mu [3, g, k]) -> [d_out,
             g, S, k]`` (``mu`` the Gaussians' mean marker positions; e.g.
-            :func:`~torchmimesis.marker_maps._ray_planes`), or None: the moving markers' particles
-            are then moved and mapped as planes (:func:`_moving_planes`), the same moments to
-            round-off with a third of the elementwise work.
+            :func:`~torchmimesis.marker_maps._ray_planes`): the moving markers' particles are
+            then moved and mapped as planes (:func:`_moving_planes`), the same moments to
+            round-off with a third of the elementwise work; None: ``g_factory``'s map on the
+            marker-major particles.
         needs_front: every particle's markers must lie in front of the camera (z > 0).
         group: Gaussians per block.
         psd: project the covariances onto the PSD cone (a negative central weight).

@@ -443,10 +443,9 @@ class ViewCache:
             linearized conversion, or particles the view puts outside the camera's domain).
         """
         from .cached_moments import _cached_view_moments
-        from .marker_maps import _ray_planes
-        from .projection import _image_planes
         from .conversion_cache import get_cache
-        from .marker_maps import _rigid_points, markers_to_ray
+        from .marker_maps import _ray_planes, _rigid_points, markers_to_ray
+        from .projection import _image_planes
         from .view_conversion import ViewEmissions
 
         check_strategy(strategy)
