@@ -221,3 +221,16 @@ def test_model_body_fits_ratios_within_their_noise_of_one(small_setup, model):
     uv, vis = observe(model, th, T, cam, noise_px=1.0, generator=torch.Generator().manual_seed(5))
     f = fit_segments(uv, vis, th, model, cam, T, noise_px=1.0)
     assert bool(((f["ratios"] - 1.0).abs() < 3 * f["ratio_std"] + 1e-3).all())
+
+
+def test_a_sequence_that_cannot_be_fitted_keeps_the_model_body(fitted):
+    """An imitation whose pose puts markers behind the camera: no fit, the model body, no raise."""
+    from torchmimesis.body_fit import estimate_bodies
+
+    f = fitted
+    r = f["mim"].imitate(f["uv"], f["vis"])
+    bad = dataclasses.replace(r, T_CD=f["T"].clone())
+    bad.T_CD[2, 3] = -1.0
+    out = estimate_bodies(f["mim"], [(f["uv"], f["vis"])], [bad], "I")[0]
+    assert out.body["fitted"] is False and "behind the camera" in out.diagnostics["body_fit_error"]
+    assert torch.equal(out.joint_angles, bad.joint_angles) and out.body["scale"] is None

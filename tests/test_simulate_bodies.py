@@ -118,3 +118,22 @@ def test_simulate_cli_bodies_adds_the_body_figures(tmp_path, capsys):
         main(["simulate", "--body-scale", "0.4:1.0"])
     with pytest.raises(SystemExit):
         main(["simulate", "--body-jitter", "0.5"])
+
+
+def test_evaluate_fits_drawn_bodies(small_setup):
+    """Drawn bodies are imitated through their fitted bodies (counted), the model body on request;
+    the fit does not raise and brings Strategy II's joint angles closer to the truth."""
+    from torchmimesis.simulate import evaluate
+
+    h, cam = small_setup["humanoid"], small_setup["camera"]
+    test = {k: v[:1] for k, v in small_setup["test"].items()}
+    V = random_views(1, h, cam, seed=3)
+    items = observe_dataset(test, V, h, cam, noise_px=1.0, seed=0, body_scale=(0.9, 1.1), body_jitter=0.05)
+    fit = evaluate(small_setup["mim"], items, ("II",), progress=False)["II"]
+    for it in items:
+        it.pop("results", None)
+    plain = evaluate(small_setup["mim"], items, ("II",), progress=False, body_fit=False)["II"]
+    assert fit["n_failed"] == 0 and fit["n_body_fitted"] >= 1 and "n_body_fitted" not in plain
+    assert all(it["results"]["II"].body is None for it in items)
+    assert fit["joint_angle_error_deg"] < plain["joint_angle_error_deg"]
+    assert math.isfinite(fit["height_error_mm"])

@@ -355,7 +355,6 @@ def estimate_bodies(mim, seqs: list, results: list, strategy: str, camera_height
     """
     import dataclasses
 
-    from .body import SEGMENTS
     from .body_refine import refine_joint_angles
     from .decode import gaussian_smooth
 
@@ -365,7 +364,11 @@ def estimate_bodies(mim, seqs: list, results: list, strategy: str, camera_height
     noise = mim.config.noise_px
     out = []
     for (u, v), r0, ch, hh in zip(seqs, results, cams, heights):
-        fit = fit_segments(u, v, r0.joint_angles.to(model.dtype), model, camera, r0.T_CD, noise_px=noise)
+        try:
+            fit = fit_segments(u, v, r0.joint_angles.to(model.dtype), model, camera, r0.T_CD, noise_px=noise)
+        except ValueError as exc:       # the imitation puts markers behind the camera: the model body
+            out.append(_model_body(r0, model, camera, ch, hh, str(exc)))
+            continue
         use_body = bool(fit["supported"].any())
         body, r1, T1 = model, r0, r0.T_CD
         if use_body:
@@ -403,6 +406,29 @@ def estimate_bodies(mim, seqs: list, results: list, strategy: str, camera_height
         out.append(dataclasses.replace(r1, joint_angles=th.to(r1.joint_angles), T_CD=T_out, diagnostics=d,
                                        body=info))
     return out
+
+
+def _model_body(r0, model, camera, camera_height_m, height, reason: str):
+    """``r0`` as it is, with the model body (where no fit could be made: ``reason``)."""
+    import dataclasses
+
+    from .body import camera_height as _camera_height
+
+    info = {"ratios": dict.fromkeys(SEGMENTS, 1.0), "ratio_std": dict.fromkeys(SEGMENTS, float("nan")),
+            "supported": [], "fitted": False, "reprojection_rms_px": float("nan"),
+            "model_reprojection_rms_px": float("nan")}
+    info.update(_scale({"camera_height": _camera_height(r0.T_CD, model), "camera_height_std": 0.0}, model,
+                       camera_height_m, height))
+    T = r0.T_CD.clone()
+    body = model
+    if info["scale"] is not None:
+        T[:3, 3] = T[:3, 3] * info["scale"]
+        body = model.scaled(info["scale"])
+    info["humanoid"], info["segments"] = body, segment_lengths(body)
+    d = dict(r0.diagnostics, body_fitted=False, body_fit_error=reason[:200])
+    if "warning" in info:
+        d["body_warning"] = info["warning"]
+    return dataclasses.replace(r0, T_CD=T, diagnostics=d, body=info)
 
 
 def _model_fit(fit: dict, uv, visible, r0, model, camera, noise) -> dict:

@@ -67,7 +67,10 @@ def refine_joint_angles(uv: Tensor, visible: Tensor, theta: Tensor, states: Tens
     S = joint_covars.to(dev, dt)[s]                                  # [T, M, J, J]
     lw = log_weights.to(dev, dt)[s]                                  # [T, M]
     M = mu.shape[1]
-    L = torch.linalg.cholesky(S)
+    S = 0.5 * (S + S.transpose(-1, -2))
+    L, info = torch.linalg.cholesky_ex(S)
+    if bool((info > 0).any()):
+        raise ValueError("joint_covars: a path state's joint covariance is not positive definite")
     P_inv = torch.cholesky_inverse(L)                                # [T, M, J, J]
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     U = uv.detach().to(dev, dt).unsqueeze(1).expand(T_, M, -1, 2)

@@ -84,7 +84,7 @@ def observe_dataset(test: dict, views: Tensor, humanoid, camera, noise_px: float
 
 
 def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, batch: int = 64,
-             true_pose: bool = False) -> dict:
+             true_pose: bool = False, body_fit: bool | None = None) -> dict:
     """Run :meth:`Mimesis.imitate_batch` on observed items and compute Table I's metrics.
 
     Returns:
@@ -97,13 +97,21 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         divided by the body's scale: what one camera can tell) and ``height_error_mm`` (the
         height :func:`~torchmimesis.body.estimate_height` gives from the known camera height).
         ``true_pose=True`` gives the pipeline the true T_CD (a study of
-        recognition and generation alone).
+        recognition and generation alone). ``body_fit``: imitate through each demonstrator's
+        fitted body (``MimesisConfig.body_fit``; the height error then from that body; counted
+        in ``n_body_fitted``); None: where the items have drawn bodies.
     """
+    import dataclasses
+
     from tqdm.auto import tqdm
 
     from .body import estimate_height
     from .rigid import position_error_mm, yaw_error_deg
 
+    if body_fit is None:
+        body_fit = any("body_scale" in it for it in items)
+    if body_fit and not mim.config.body_fit:
+        mim = type(mim)(mim.joint_symbols, mim.humanoid, mim.camera, dataclasses.replace(mim.config, body_fit=True))
     names = list(mim.names)
     out = {}
     if not true_pose:  # one batched pose estimate per sequence, shared by the strategies
@@ -125,6 +133,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         seconds_pose = 0.0
     for strat in strategies:
         pos, yaw, ja, jap, correct, vidx, pos_s, h_err = [], [], [], [], [], [], [], []
+        n_fitted = 0
         conf = torch.zeros(len(names), len(names), dtype=torch.long)
         failed = 0
         t0 = time.perf_counter()
@@ -161,11 +170,13 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
                         T_s[:3, 3] /= it["body_scale"]
                         pos_s.append(float(position_error_mm(r.T_CD, T_s)))
                         try:
-                            h_err.append(1000.0 * abs(estimate_height(r.T_CD, mim.humanoid, it["camera_height"])[1]
+                            seen_as = mim.humanoid if r.body is None else r.body["humanoid"]
+                            h_err.append(1000.0 * abs(estimate_height(r.T_CD, seen_as, it["camera_height"])[1]
                                                       - it["body_height"]))
                         except ValueError:
                             h_err.append(float("nan"))
                     yaw.append(float(yaw_error_deg(r.T_CD, T_true)))
+                    n_fitted += bool(r.body is not None and r.body.get("fitted"))
                     th = it["theta"].to(r.joint_angles)
                     ja.append(float(torch.rad2deg((r.joint_angles - th).abs()).mean()))
                     jap.append(float(torch.rad2deg((r.joint_angles_paper - th).abs()).mean()))
@@ -200,6 +211,8 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
             "seconds_per_sequence": (time.perf_counter() - t0) / max(1, n + failed) + seconds_pose,
             "seconds_pose_per_sequence": seconds_pose,
         }
+        if body_fit:
+            out[strat]["n_body_fitted"] = n_fitted
         if pos_s:
             out[strat]["position_error_scaled_mm"] = mean(pos_s)
             h_ok = [e for e in h_err if e == e]   # a pose that puts the camera below the floor gives none
