@@ -22,6 +22,7 @@ import torchmimesis as tm
 from torchmimesis import Humanoid, ProtoSymbols, load_beh, load_motion_dir
 from torchmimesis import export as tm_export
 from torchmimesis import recognizers as tm_rec
+from torchmimesis import symbol_file
 
 from catalogue import (ASSETS, BAD_URDF, ERR, F64, NAN, URDF, context, fit_small, marker_lists, run_as, space_of,
                        unprivileged, write_beh)
@@ -70,7 +71,7 @@ def _bad_symbol_files(c, d: Path) -> dict:
     put("checksum.safetensors", bytes(flipped))
     put("no-metadata.safetensors", _st_blob({"a": torch.zeros(2)}))
     put("other-format.safetensors", _st_blob({"a": torch.zeros(2)}, {"format": "something.else"}))
-    tensors = {k: v.contiguous() for k, v in c.syms._tensors().items()}
+    tensors = {k: v.contiguous() for k, v in symbol_file.model_tensors(c.syms).items()}
     md = {"format": "torchmimesis.ProtoSymbols", "format_version": "1", "names": json.dumps(c.syms.names),
           "space": "joint", "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}), "meta": "{}"}
     put("newer-version.safetensors", _st_blob(tensors, dict(md, format_version="99")))

@@ -9,7 +9,8 @@ import torch
 from torchmimesis.em import allowed_transitions, fit_em, pad_by_symbol
 from torchmimesis.em_init import init_params
 from torchmimesis.em_steps import e_step, m_step, own_component_log_prob, sum_stats
-from torchmimesis.hmm import GaussianMixtureHMM, expected_state_path
+from torchmimesis.generation import expected_state_path
+from torchmimesis.hmm import GaussianMixtureHMM
 
 hmmlearn_hmm = pytest.importorskip("hmmlearn.hmm")
 F64 = dict(dtype=torch.float64)

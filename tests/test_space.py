@@ -371,7 +371,7 @@ def test_median_state_path_follows_the_state_distribution():
     path is the median of P(s_t) (brute force over sampled chains), not the most likely successor's path."""
     A = torch.tensor([[0.8, 0.08, 0.12, 0.0], [0.0, 0.8, 0.2, 0.0], [0.0, 0.0, 0.8, 0.2], [0.0, 0.0, 0.0, 1.0]], dtype=F64)
     pi = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=F64)
-    from torchmimesis.hmm import expected_state_path
+    from torchmimesis.generation import expected_state_path
     from torchmimesis.space_math import median_state_path
 
     assert 1 not in expected_state_path(pi, A).tolist()

@@ -576,3 +576,112 @@ def test_observations_whose_squares_overflow_are_refused():
     mask = torch.ones_like(x, dtype=torch.bool)
     mask[0, 2, 1] = False                     # unobserved values may hold anything
     assert torch.isfinite(ps.log_likelihood(x, mask)).all()
+
+
+# ----------------------------------------------------------------------------- the functions behind the methods
+
+def test_expected_trajectory_is_the_durations_a_implies():
+    from torchmimesis.generation import expected_trajectory
+    A = torch.tensor([[0.75, 0.25, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]], **F64)
+    w = torch.tensor([[0.5, 0.5], [1.0, 0.0], [0.25, 0.75]], **F64)
+    mu = torch.arange(12, **F64).reshape(3, 2, 2)
+    y, s = expected_trajectory(torch.tensor([1.0, 0, 0], **F64), A, w, mu)
+    # durations 1 / (1 - a_ii) = 4 and 2; the absorbing state gets their mean, 3
+    assert s.tolist() == [0] * 4 + [1] * 2 + [2] * 3
+    by_hand = [[1.0, 2.0], [4.0, 5.0], [9.5, 10.5]]
+    assert y.tolist() == [by_hand[i] for i in s.tolist()]
+    with pytest.raises(ValueError, match="n_frames"):
+        expected_trajectory(torch.tensor([1.0, 0, 0], **F64), A, w, mu, n_frames=0)
+
+
+def test_emitted_and_sampling_moments_refuse_bad_choices():
+    from torchmimesis.generation import emitted_moments, sampling_moments
+    ps = random_symbols()
+    mu, cov, cross = emitted_moments(ps, "scored", None, None, None)
+    assert mu is ps.means and cov is ps.covars and cross is ps.covars
+    with pytest.raises(ValueError, match="emit must be"):
+        emitted_moments(ps, "bogus", None, None, None)
+    with pytest.raises(ValueError, match="emit='joint' needs joint_means"):
+        emitted_moments(random_symbols(space="image"), "joint", None, None, None)
+    with pytest.raises(ValueError, match="means must have shape"):
+        emitted_moments(ps, "scored", ps.means[:1], None, None)
+    with pytest.raises(ValueError, match="sampling needs covars"):
+        sampling_moments(ps, "scored", ps.means, None)
+    with pytest.raises(ValueError, match="covars must have shape"):
+        sampling_moments(ps, "scored", ps.means, ps.covars[..., :2, :2])
+    noisy = ps.with_emissions(ps.means, ps.covars, "joint", noise_covar=0.5 * torch.eye(3, **F64))
+    torch.testing.assert_close(sampling_moments(noisy, "scored", None, None)[1],
+                               ps.covars + 0.5 * torch.eye(3, **F64), rtol=0, atol=0)
+
+
+def test_symbol_indices_resolve_names_and_refuse_the_rest():
+    from torchmimesis.validate import name_index, symbol_indices
+    names = ["a", "b", "c"]
+    assert symbol_indices("b", names, 3, "cpu").tolist() == [1, 1, 1]
+    assert symbol_indices(["c", 0], names, 2, "cpu").tolist() == [2, 0]
+    assert symbol_indices(torch.tensor([2, 1]), names, 2, "cpu").dtype == torch.long
+    assert name_index(names, "c") == 2
+    with pytest.raises(ValueError, match="unknown symbol 'z'; known"):
+        name_index(names, "z")
+    with pytest.raises(ValueError, match="unknown symbol 'z'"):
+        symbol_indices(["a", "z"], names, 2, "cpu")
+    with pytest.raises(TypeError, match="symbol must hold integer"):
+        symbol_indices(torch.tensor([0.0, 1.0]), names, 2, "cpu")
+    with pytest.raises(ValueError, match="symbol must have shape"):
+        symbol_indices([0, 1, 2], names, 2, "cpu")
+    with pytest.raises(ValueError, match="symbol indices must lie in"):
+        symbol_indices(3, names, 2, "cpu")
+
+
+def test_fit_hmm_from_given_parameters_scores_as_hmmlearn():
+    from torchmimesis.em_fit import fit_hmm
+    ps = random_symbols(K=1, N=3, seed=4)
+    g = torch.Generator().manual_seed(5)
+    seqs = [torch.randn(n, 3, generator=g, **F64) for n in (7, 9)]
+    current = (ps.startprob, ps.transmat, ps.weights, ps.means, ps.covars)
+    params, hist, info = fit_hmm(seqs, current, "ergodic", 1, n_iter=0, init=False,
+                                 progress=False)
+    for p, c in zip(params, current):
+        torch.testing.assert_close(p, c, rtol=0, atol=0)
+    ref = sum(hmmlearn_of(ps, 0).score(s.numpy()) for s in seqs)
+    assert hist[0] == pytest.approx(ref, rel=1e-10)
+    assert info["n_iterations"] == 0
+    with pytest.raises(ValueError, match="n_iter"):
+        fit_hmm(seqs, current, "ergodic", 1, n_iter=-1, progress=False)
+    with pytest.raises(ValueError, match="n_states=3 needs sequences of at least 3 frames"):
+        fit_hmm([s[:2] for s in seqs], current, "left-to-right", 1, progress=False)
+
+
+def test_fit_symbols_refuses_bad_data_and_options():
+    from torchmimesis.em_fit import fit_symbols
+    data = {"a": [torch.randn(12, 2, **F64)], "b": [torch.randn(12, 2, **F64)]}
+    with pytest.raises(TypeError, match="dataset must be a dict"):
+        fit_symbols([torch.randn(12, 2, **F64)], n_states=2, progress=False)
+    with pytest.raises(ValueError, match="reg_covar"):
+        fit_symbols(data, n_states=2, reg_covar=0.0, progress=False)
+    with pytest.raises(ValueError, match="space"):
+        fit_symbols(data, n_states=2, space="bogus", progress=False)
+    params, names, meta, hist, hist_k = fit_symbols(data, n_states=2, n_mix=1, n_iter=2,
+                                                    progress=False, meta={"tag": 1})
+    assert names == ["a", "b"] and meta["tag"] == 1 and meta["n_sequences"] == {"a": 1, "b": 1}
+    assert hist_k.shape == (len(hist), 2) and params[3].shape == (2, 2, 1, 2)
+
+
+def test_symbol_file_functions_refuse_what_is_not_symbols(tmp_path):
+    from torchmimesis import symbol_file
+    ps = _with_extras()
+    t = symbol_file.model_tensors(ps)
+    assert sorted(t) == sorted(["startprob", "transmat", "weights", "means", "covars",
+                                "noise_covar", "joint_means", "joint_covars", "cross_covars"])
+    assert all(v.device.type == "cpu" and v.is_contiguous() for v in t.values())
+    with pytest.raises(TypeError, match="symbols must be a ProtoSymbols"):
+        symbol_file.model_tensors(object())
+    with pytest.raises(TypeError, match="symbols must be a ProtoSymbols"):
+        symbol_file.save({"means": 1}, tmp_path / "x.safetensors")
+    with pytest.raises(TypeError, match="path"):
+        symbol_file.save(ps, 3)
+    p = symbol_file.save(ps, tmp_path / "m.safetensors")
+    with pytest.raises(TypeError, match="dtype"):
+        symbol_file.load(ProtoSymbols, p, dtype=torch.int64)
+    back = symbol_file.load(ProtoSymbols, p)
+    torch.testing.assert_close(back.cross_covars, ps.cross_covars, rtol=0, atol=0)

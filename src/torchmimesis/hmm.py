@@ -1,4 +1,4 @@
-"""Gaussian-mixture HMMs with full covariances: scoring, decoding and generation, and one HMM.
+"""Gaussian-mixture HMMs with full covariances: scoring and decoding, and one HMM.
 
 The pure functions here work on *stacked* parameters of K HMMs of one shape
 (``startprob [K, N]``, ``transmat [K, N, N]``, ``weights [K, N, M]``, ``means [K, N, M, D]``,
@@ -7,12 +7,11 @@ The pure functions here work on *stacked* parameters of K HMMs of one shape
 
 - :func:`check_observations` validates ``(x, mask, lengths)``;
 - :func:`score` is the masked forward algorithm (scoring only) -> ``[B, K]``;
-- :func:`decode` the Viterbi path of each sequence under its own symbol -> ``[B, T]``;
-- :func:`generate_along_path` the observation-conditioned output along a state path;
-- :func:`sample_hmm` / :func:`expected_state_path` the classical generation of one HMM.
+- :func:`decode` the Viterbi path of each sequence under its own symbol -> ``[B, T]``.
 
 Emissions come from :mod:`torchmimesis.gaussian`, recursions from :mod:`torchmimesis.inference`,
-training from :mod:`torchmimesis.em`. :class:`GaussianMixtureHMM` is one HMM (``nn.Module``,
+generation from :mod:`torchmimesis.generation`, training from :mod:`torchmimesis.em_fit` and
+:mod:`torchmimesis.em`. :class:`GaussianMixtureHMM` is one HMM (``nn.Module``,
 parameters as buffers with hmmlearn's names without the trailing underscore) over the same
 functions as the stacked :class:`torchmimesis.symbols.ProtoSymbols`.
 """
@@ -25,16 +24,14 @@ from torch import Tensor, nn
 
 from .checks import (check_bool_tensor, check_float_dtype, check_int, check_lengths,
                      check_tensor)
-from .distributed import prepare_fit, rank_and_size, resolve_group
-from .em import allowed_transitions, check_topology, fit_em, min_frames
-from .em_init import init_params
-from .gaussian import gmm_component_log_prob, gmm_log_prob
+from .em import allowed_transitions, check_topology
+from .em_fit import fit_hmm
+from .gaussian import gmm_log_prob
 from .fused_scoring import ScoringModel
+from .generation import (GENERATION_METHODS, expected_trajectory, generate_along_path,
+                         sample_hmm)
 from .inference import log_likelihood, viterbi
-from .validate import (as_param_tensor, check_covars, check_sequences, check_data_scale, check_n_iter,
-                       check_reg_covar, check_seed, check_stochastic, check_tol, check_update)
-
-GENERATION_METHODS = ("mean", "responsibility", "conditional")
+from .validate import as_param_tensor, check_covars, check_data_scale, check_stochastic
 
 
 # ----------------------------------------------------------------------------- scoring (pure)
@@ -184,160 +181,6 @@ def decode(x: Tensor, mask: Tensor | None, lengths: Tensor | None, symbol: Tenso
     return path[torch.arange(B, device=x.device), pos]                     # [B, T]
 
 
-def generate_along_path(x: Tensor, mask: Tensor | None, lengths: Tensor | None, path: Tensor,
-                        symbol: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
-                        out_means: Tensor, cross_covars: Tensor | None,
-                        method: str = "responsibility", missing: str = "marginal") -> Tensor:
-    """Observation-conditioned output along a state path (paper eq 31).
-
-    Args:
-        x ``[B, T, D]``, mask ``[B, T, D]`` or None, lengths ``[B]`` or None.
-        path: ``[B, T]`` states (-1 on padding), symbol ``[B]`` long.
-        weights ``[K, N, M]``, means ``[K, N, M, D]``, covars ``[K, N, M, D, D]``: the scored
-            space (scoring covariances).
-        out_means: ``[K, N, M, D']`` the emitted space's means; cross_covars ``[K, N, M, D', D]``
-            (= Cov(y, x)), needed by ``method="conditional"``.
-        method: ``"mean"``: the state's mixture mean ``sum_m c_m mu'_m`` (the paper);
-            ``"responsibility"``: ``sum_m r_m mu'_m`` with r the component posteriors given the
-            observed dims of the frame (r = c when nothing is observed); ``"conditional"``:
-            ``sum_m r_m E[y | x_obs, m]`` by Gaussian conditioning,
-            ``mu'_m + C_m S_m^-1 (x_obs - mu_m)`` with ``C = cross_covars`` and ``S`` the
-            observed block of the scoring covariance.
-
-    Returns:
-        ``y [B, T, D']``; NaN on padded frames.
-    """
-    if method not in GENERATION_METHODS:
-        raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
-                         f"{method!r}")
-    mu_y = out_means.to(device=x.device, dtype=x.dtype)
-    B, T, D = x.shape
-    M = weights.shape[-1]
-    s = path.clamp_min(0)                                                  # [B, T]
-    kk = symbol[:, None].expand(B, T)
-    c = weights[kk, s]                                                     # [B, T, M]
-    if method == "mean":
-        r = c
-    else:
-        uniq, pos = torch.unique(symbol, return_inverse=True)
-        lc = gmm_component_log_prob(x, means[uniq], covars[uniq], mask=mask,
-                                    missing=missing)                       # [B, T, K', N, M]
-        lc = lc[torch.arange(B, device=x.device), :, pos]                  # [B, T, N, M]
-        lc = lc.gather(2, s[:, :, None, None].expand(B, T, 1, M))[:, :, 0]
-        r = torch.softmax(lc + torch.log(c), dim=-1)
-    comp = mu_y[kk, s]                                                     # [B, T, M, D']
-    if method == "conditional":
-        if cross_covars is None:
-            raise ValueError("method='conditional' needs cross_covars (Cov(y, x)) for the "
-                             "emitted space")
-        C = cross_covars.to(x.dtype)[kk, s]                                # [B, T, M, D', D]
-        Sg = covars[kk, s]                                                 # [B, T, M, D, D]
-        mx = means[kk, s]                                                  # [B, T, M, D]
-        m = torch.ones_like(x) if mask is None else mask.to(x.dtype)
-        mm = m[:, :, None, :, None] * m[:, :, None, None, :]
-        eye = torch.eye(D, dtype=x.dtype, device=x.device)
-        # observed block of S, identity on missing dims: the solve gives 0 there
-        S_obs = Sg * mm + eye * (1 - mm)
-        resid = (x[:, :, None] - mx) * m[:, :, None]
-        z = torch.linalg.solve(S_obs, resid[..., None])[..., 0]            # [B, T, M, D]
-        comp = comp + (C @ z[..., None])[..., 0]
-    y = (r[..., None] * comp).sum(-2)
-    if lengths is not None:
-        y = torch.where((path < 0)[..., None], torch.full_like(y, float("nan")), y)
-    return y
-
-
-# ----------------------------------------------------------------------------- generation (pure)
-
-def sample_hmm(startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor, covars: Tensor,
-               n_frames: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-    """Sample one sequence from one HMM (``startprob [N]``, ..., ``covars [N, M, D, D]``).
-
-    Returns:
-        ``x [T, D]`` and ``states [T]`` (long). Random numbers are drawn on the CPU from
-        ``generator`` (same generator state -> same sample on every device). Each output is
-        ``mu + L z`` with ``L`` the covariance's own Cholesky factor: no jitter is ever added.
-
-    Raises:
-        TypeError / ValueError: ``n_frames`` not an integer >= 1; a covariance on the sampled
-            path that is not positive definite.
-    """
-    n_frames = check_int(n_frames, "n_frames", low=1)
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-    dev, dt = means.device, means.dtype
-    D = means.shape[-1]
-    pi = startprob.detach().cpu().double()
-    A = transmat.detach().cpu().double()
-    W = weights.detach().cpu().double()
-    states = torch.empty(n_frames, dtype=torch.long)
-    comps = torch.empty(n_frames, dtype=torch.long)
-    s = int(torch.multinomial(pi, 1, generator=generator))
-    for t in range(n_frames):
-        if t > 0:
-            s = int(torch.multinomial(A[s], 1, generator=generator))
-        states[t] = s
-        comps[t] = int(torch.multinomial(W[s], 1, generator=generator))
-    z = torch.randn(n_frames, D, generator=generator, dtype=torch.float64).to(device=dev, dtype=dt)
-    states, comps = states.to(dev), comps.to(dev)
-    L, info = torch.linalg.cholesky_ex(covars[states, comps])
-    if bool((info != 0).any()):
-        raise ValueError("covars must be positive definite to sample from (Cholesky fails for a "
-                         "component on the sampled path)")
-    x = means[states, comps] + (L @ z[..., None])[..., 0]
-    return x, states
-
-
-def expected_state_path(startprob: Tensor, transmat: Tensor, n_frames: int | None = None) -> Tensor:
-    """Deterministic state path of one HMM from the durations A implies.
-
-    Starts in ``argmax(startprob)``; each state i lasts its expected duration
-    ``1 / (1 - a_ii)`` frames (at least 1), then the path moves to the most likely other state
-    ``argmax_{j != i} a_ij``; it stops at an absorbing state, a state already visited, or after
-    N states. An absorbing or final state gets the mean duration of the others. With
-    ``n_frames`` the durations are rescaled to that total (each state keeps >= 1 frame where
-    possible).
-
-    Returns:
-        ``states [T]`` long.
-    """
-    A = transmat.detach().cpu().double()
-    N = A.shape[0]
-    s = int(torch.argmax(startprob.detach().cpu()))
-    order, durs = [], []
-    seen = set()
-    while s not in seen and len(order) < N:
-        seen.add(s)
-        order.append(s)
-        stay = float(A[s, s])
-        durs.append(1.0 / (1.0 - stay) if stay < 1.0 - 1e-9 else float("nan"))
-        row = A[s].clone()
-        row[s] = -1.0
-        nxt = int(torch.argmax(row))
-        if row[nxt] <= 0:
-            break
-        s = nxt
-    finite = [d for d in durs if math.isfinite(d)]
-    fill = sum(finite) / len(finite) if finite else 1.0
-    durs = [d if math.isfinite(d) else fill for d in durs]
-    total = sum(durs)
-    target = total if n_frames is None else float(n_frames)
-    if n_frames is not None:
-        check_int(n_frames, "n_frames", low=1)
-    # integer durations by cumulative rounding (sum is exact)
-    edges = [round(target * sum(durs[: i + 1]) / total) for i in range(len(durs))]
-    edges = [max(1, e) for e in edges] if n_frames is None else edges
-    states, start = [], 0
-    for s, e in zip(order, edges):
-        states += [s] * max(0, e - start)
-        start = max(start, e)
-    if not states:
-        states = [order[0]]
-    if n_frames is not None:
-        states = (states + [states[-1]] * n_frames)[:n_frames]
-    return torch.tensor(states, dtype=torch.long, device=transmat.device)
-
-
 # ----------------------------------------------------------------------------- module
 
 class GaussianMixtureHMM(nn.Module):
@@ -472,22 +315,10 @@ class GaussianMixtureHMM(nn.Module):
     def fit(self, sequences, n_iter: int = 20, tol: float = 1e-4, seed: int = 0,
             progress: bool = True, reg_covar: float = 1e-3, init: bool = True,
             update: str = "stmcw", process_group=None) -> "GaussianMixtureHMM":
-        """Baum-Welch on a list of ``[T_i, D]`` sequences (one padded batch).
-
-        Args:
-            sequences: list of ``[T_i, D]`` float32/float64 tensors, or one ``[T, D]`` tensor
-                (one sequence), or one ``[S, T, D]`` tensor (S sequences of equal length).
-            n_iter: most M-steps (integer >= 0).  tol: relative convergence tolerance.
-            seed: seeds the k-means initialization (same seed -> same model).
-            progress: tqdm bar.  reg_covar: > 0, added to every covariance diagonal.
-            init: False starts from the current parameters (hmmlearn's ``init_params=""``).
-            update: which parameters EM re-estimates (hmmlearn's ``params``: letters of
-                ``"stmcw"``).
-            process_group: ``None`` (under an initialised ``torch.distributed`` with several
-                ranks: train on the union of every rank's ``sequences``), ``False`` (this
-                process's sequences only) or a ``ProcessGroup``; as in
-                :meth:`torchmimesis.symbols.ProtoSymbols.fit` (the starting parameters are rank
-                0's, broadcast, also with ``init=False``).
+        """Baum-Welch on a list of ``[T_i, D]`` sequences (one padded batch), from the k-means
+        initialization or (``init=False``) from the current parameters, optionally over the
+        ranks of a process group; the arguments and the errors are those of
+        :func:`torchmimesis.em_fit.fit_hmm`.
 
         Returns:
             self, holding the best iterate of EM (never worse than any evaluated one), with
@@ -495,53 +326,11 @@ class GaussianMixtureHMM(nn.Module):
             ``.converged`` (True only when the tolerance was met without a decrease) and
             ``.fit_info`` (``converged``, ``stop_reason``, ``best_iteration``,
             ``best_log_likelihood``, ``n_iterations``; see :func:`torchmimesis.em.fit_em`).
-
-        Raises:
-            TypeError / ValueError: bad sequences (see :func:`torchmimesis.em.check_sequences`:
-                complex, integer, float16, NaN, values whose squares overflow), ``n_iter``,
-                ``tol``, ``reg_covar`` <= 0, ``update``, ``seed``, or sequences too short for a
-                left-to-right model.
         """
-        group = resolve_group(process_group)
-        try:
-            n_iter, tol = check_n_iter(n_iter), check_tol(tol)
-            reg_covar = check_reg_covar(reg_covar)
-            check_update(update)
-            seed = check_seed(seed)
-            seqs = check_sequences(sequences, "sequences", self.dim, dtype=self.means.dtype)
-            need = min_frames(self.n_states, self.topology, self.max_jump)
-            shortest = min(s.shape[0] for s in seqs)
-            if init and shortest < need:
-                raise ValueError(
-                    f"n_states={self.n_states} needs sequences of at least {need} frames with a "
-                    f"left-to-right topology and max_jump={self.max_jump} (it cannot skip "
-                    f"states), but the shortest sequence has {shortest}: use fewer states, a "
-                    f"larger max_jump or topology='ergodic'")
-            error = None
-        except (TypeError, ValueError) as e:
-            if group is None:
-                raise
-            seqs, error = [], e
-        f = dict(dtype=self.means.dtype, device=self.means.device)
-        syms = [0] * len(seqs)
-        start = lambda s, k: (init_params(s, k, 1, self.n_states, self.n_mix,  # noqa: E731
-                                          self.topology, self.max_jump, seed=seed,
-                                          reg_covar=reg_covar, **f) if init else self._stacked())
-        reduce = None
-        if group is None:
-            params = start(seqs, syms)
-        else:
-            options = {"n_states": self.n_states, "n_mix": self.n_mix, "topology": self.topology,
-                       "max_jump": self.max_jump, "n_iter": n_iter, "tol": tol, "seed": seed,
-                       "reg_covar": reg_covar, "init": init, "update": update}
-            params, reduce, _, _ = prepare_fit(group, error, ["hmm"], seqs, syms,
-                                               {"hmm": len(seqs)}, options, self.n_states,
-                                               self.n_mix, f["dtype"], f["device"], start,
-                                               what="GaussianMixtureHMM.fit")
-            progress = progress and rank_and_size(group)[0] == 0
-        params, hist, _, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
-                                       reg_covar=reg_covar, progress=progress, update=update,
-                                       reduce=reduce)
+        params, hist, info = fit_hmm(sequences, self._stacked(), self.topology, self.max_jump,
+                                     n_iter=n_iter, tol=tol, seed=seed, progress=progress,
+                                     reg_covar=reg_covar, init=init, update=update,
+                                     process_group=process_group)
         for name, v in zip(("startprob", "transmat", "weights", "means", "covars"), params):
             setattr(self, name, v[0].clone())
         self.fit_history = hist
@@ -584,9 +373,8 @@ class GaussianMixtureHMM(nn.Module):
     def expected_trajectory(self, n_frames: int | None = None) -> tuple[Tensor, Tensor]:
         """Deterministic classical generation: expected durations from A, mixture means.
         Returns ``(y [T, D], states [T])``."""
-        states = expected_state_path(self.startprob, self.transmat, n_frames)
-        y = (self.weights[..., None] * self.means).sum(-2)[states]
-        return y, states
+        return expected_trajectory(self.startprob, self.transmat, self.weights, self.means,
+                                   n_frames)
 
     def generate(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                  method: str = "responsibility", means: Tensor | None = None,

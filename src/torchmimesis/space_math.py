@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from .checks import check_int
-from .hmm import expected_state_path
+from .generation import expected_state_path
 
 __all__ = ["symbol_seed", "sample_symbols", "kl_from_scores", "gaussian_bhattacharyya",
            "component_bhattacharyya", "coupling_bound", "mixture_bhattacharyya", "state_occupancy", "bhattacharyya_matrix", "classical_mds",
@@ -252,7 +252,7 @@ def median_state_path(startprob: Tensor, transmat: Tensor, n_frames: int | None 
     """The deterministic state path of one HMM that follows its state distribution ``P(s_t)``.
 
     Over the chain's own horizon H (the frames of its expected durations, as
-    :func:`torchmimesis.hmm.expected_state_path` counts them), frame t is in the median state of
+    :func:`torchmimesis.generation.expected_state_path` counts them), frame t is in the median state of
     ``P(s_t)`` when the chain is left-to-right (its states are ordered: the smallest i with
     ``P(s_t <= i) >= 1/2``), else in the most probable state. Unlike a path of expected durations
     along the most likely successors, it passes through every state the chain is likely to be in

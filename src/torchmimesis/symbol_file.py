@@ -8,21 +8,29 @@ too), padded with spaces to a multiple of 8 bytes, so the same model always give
 bytes. Any safetensors reader reads the file.
 
 :func:`encode` builds the bytes, :func:`decode` checks and reads them; every problem of a file
-is a ``ValueError`` whose message starts with the file's path.
+is a ``ValueError`` whose message starts with the file's path. :func:`save` and :func:`load`
+write and read a :class:`~torchmimesis.symbols.ProtoSymbols` (its ``save`` and ``load``).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import struct
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "encode", "decode", "data_section"]
+from .checks import check_device, check_float_dtype, check_path
+from .files import atomic_write
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "OPTIONAL", "encode", "decode", "data_section",
+           "model_tensors", "save", "load"]
 
 FORMAT = "torchmimesis.ProtoSymbols"
 FORMAT_VERSION = 1
+#: The tensors a file holds only when the symbols carry them.
+OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")
 _CODES = {torch.float64: "F64", torch.float32: "F32"}
 
 
@@ -132,3 +140,79 @@ def data_section(blob: bytes) -> bytes:
     if 8 + n > len(blob):
         raise ValueError(f"blob is shorter ({len(blob)} bytes) than its header length says ({8 + n})")
     return bytes(blob[8 + n:])
+
+
+def model_tensors(symbols) -> dict[str, Tensor]:
+    """The tensors of ``symbols`` that a file holds (the optional ones they carry), detached,
+    contiguous, on the CPU.
+
+    Raises:
+        TypeError: ``symbols`` is not a :class:`~torchmimesis.symbols.ProtoSymbols`.
+    """
+    names = ("startprob", "transmat", "weights", "means", "covars")
+    if not all(isinstance(getattr(symbols, n, None), Tensor) for n in names):
+        raise TypeError(f"symbols must be a ProtoSymbols, got {type(symbols).__name__}")
+    t = {n: getattr(symbols, n) for n in names}
+    for n in OPTIONAL:
+        if getattr(symbols, n) is not None:
+            t[n] = getattr(symbols, n)
+    return {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
+
+
+def save(symbols, path) -> Path:
+    """Write ``symbols`` to one safetensors file atomically (nothing is left behind on failure).
+
+    The bytes depend only on the model: metadata keys and tensors are written in sorted
+    order, so saving the same symbols twice (or after a load round trip) gives identical
+    files.
+
+    Returns:
+        The destination as a :class:`~pathlib.Path`.
+    """
+    check_path(path)
+    tensors = model_tensors(symbols)
+    md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+          "names": json.dumps(symbols.names), "space": symbols.space,
+          "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}, sort_keys=True),
+          "dtype": str(symbols.means.dtype).replace("torch.", ""),
+          "meta": json.dumps(symbols.meta, sort_keys=True)}
+    return atomic_write(path, encode(tensors, md))
+
+
+def load(cls, path, device=None, dtype=None):
+    """Read a file written by :func:`save` (never executes code) into a ``cls``
+    (:class:`~torchmimesis.symbols.ProtoSymbols`), whose constructor validates the parameters.
+
+    Args:
+        path: the ``.safetensors`` file.
+        device: where to put the tensors (default: CPU).
+        dtype: ``torch.float32`` or ``torch.float64`` (default: the file's).
+
+    Raises:
+        TypeError: ``dtype`` is not float32 or float64, ``path`` not a path.
+        ValueError: truncated or corrupt file, not a ProtoSymbols file, a format version
+            newer than this library reads, parameters that are not a valid model, or an
+            unknown device; each message about the file starts with its path.
+        OSError: the file cannot be read.
+    """
+    if dtype is not None:
+        check_float_dtype(dtype)
+    if device is not None:
+        device = check_device(device)
+    path = Path(check_path(path))
+    tensors, info = decode(path.read_bytes(), path)
+    f = {}
+    if device is not None:
+        f["device"] = device
+    if dtype is not None:
+        f["dtype"] = dtype
+    try:
+        tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
+    except (RuntimeError, AssertionError) as e:   # a device this build or machine lacks
+        raise ValueError(f"{path}: cannot put the parameters on device {device} ({e})") from None
+    try:
+        return cls(tensors["startprob"], tensors["transmat"], tensors["weights"],
+                   tensors["means"], tensors["covars"], info["names"], space=info["space"],
+                   **{n: tensors.get(n) for n in OPTIONAL}, meta=info["meta"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the file's parameters are not a valid model ({e})") from None

@@ -11,7 +11,6 @@ File format (:meth:`ProtoSymbols.save`, :mod:`torchmimesis.symbol_file`): one sa
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Sequence
@@ -19,25 +18,20 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from .checks import check_choice, check_float_dtype, check_int
-from .chunking import (parse_memory, rows_per_chunk, score_in_chunks, scoring_bytes_per_frame,
-                       scoring_fixed_bytes)
+from .checks import check_choice
+from .chunking import rows_per_chunk, score_in_chunks, scoring_bytes_per_frame, scoring_fixed_bytes
 from .conversion_steps import SPACES
-from .distributed import prepare_fit, rank_and_size, resolve_group
-from .em import check_topology, fit_em, min_frames
-from .em_init import init_params
+from .em_fit import fit_symbols
 from . import symbol_file
-from .files import atomic_write
 from .fused_scoring import ScoringModel, cached_scoring_model
 from .gaussian import gmm_log_prob
-from .hmm import (GENERATION_METHODS, GaussianMixtureHMM, check_observations, decode,
-                  expected_state_path, generate_along_path, sample_hmm, score, unobserved)
-from .checks import check_device, check_path
-from .validate import (check_covars, check_sequences, check_n_iter, check_names, check_reg_covar, check_seed,
-                       check_tol, validate_symbol_params)
+from .generation import (GENERATION_METHODS, emitted_moments, expected_trajectory,
+                         generate_along_path, sample_hmm, sampling_moments)
+from .hmm import GaussianMixtureHMM, check_observations, decode, score, unobserved
+from .validate import name_index, symbol_indices, validate_symbol_params
 
 FORMAT, FORMAT_VERSION = symbol_file.FORMAT, symbol_file.FORMAT_VERSION
-_OPTIONAL = ("noise_covar", "joint_means", "joint_covars", "cross_covars")
+_OPTIONAL = symbol_file.OPTIONAL
 
 
 class ProtoSymbols(nn.Module):
@@ -56,7 +50,8 @@ class ProtoSymbols(nn.Module):
         meta: JSON-serialisable dict (conversion history, marker names, ...).
 
     All parameters are buffers (``.to(device)`` moves them). Scoring, decoding and generation
-    are the pure functions of :mod:`torchmimesis.hmm`; training is :mod:`torchmimesis.em`.
+    are the pure functions of :mod:`torchmimesis.hmm` and :mod:`torchmimesis.generation`; training
+    is :mod:`torchmimesis.em_fit` over :mod:`torchmimesis.em`.
 
     Every parameter is validated here (and by :meth:`load` and ``load_state_dict``): float32 or
     float64 tensors of one dtype and device, finite, K, N, M, D >= 1, stochastic ``startprob``,
@@ -156,10 +151,7 @@ class ProtoSymbols(nn.Module):
 
     def index(self, name: str) -> int:
         """Index of a symbol name (ValueError listing the names when unknown)."""
-        try:
-            return self.names.index(name)
-        except ValueError:
-            raise ValueError(f"unknown symbol {name!r}; known: {self.names}") from None
+        return name_index(self.names, name)
 
     def hmm(self, name: str | int) -> GaussianMixtureHMM:
         """One symbol as a :class:`GaussianMixtureHMM` (a copy). Its covariances are the
@@ -186,97 +178,21 @@ class ProtoSymbols(nn.Module):
             space: str = "joint", dtype=torch.float64, device=None, meta: dict | None = None,
             process_group=None, callback=None, resume: dict | None = None,
             max_memory=None) -> "ProtoSymbols":
-        """Train one HMM per class, all K together in one batched EM pass per iteration.
-
-        Args:
-            dataset: ``{name: sequences}`` with non-empty string names; each class's
-                sequences are a list of ``[T_i, D]`` float32/float64 tensors, one ``[T, D]``
-                tensor (one sequence) or one ``[S, T, D]`` tensor (S sequences of equal
-                length); one D for every sequence.
-            n_states, n_mix: N and M (integers >= 1).  topology, max_jump: see
-                :class:`GaussianMixtureHMM`.
-            n_iter: most M-steps (integer >= 0).  tol: relative tolerance on the total
-                log-likelihood.
-            seed: k-means seed (same seed -> same model).  reg_covar: > 0, added to
-                covariance diagonals.  progress: tqdm bar (rank 0 only).  dtype/device: of
-                the model (float32 or float64, default float64; default device: the data's).
-            process_group: ``None`` (train on the union of every rank's ``dataset`` when
-                ``torch.distributed`` is initialised with several ranks, else on this
-                ``dataset``), ``False`` (this process's data only) or a ``ProcessGroup``. In a
-                distributed fit each rank passes its shard (a symbol may have an empty list on
-                a rank), the statistics are all-reduced once per iteration, the initialization
-                is computed on rank 0 from the union and broadcast, and every rank returns the
-                same parameters: those of the single-process fit on the union taken in rank
-                order (see :mod:`torchmimesis.distributed`). ``meta["distributed"]`` then
-                records ``world_size`` and ``allreduce_bytes_per_iteration``.
-            callback, resume: per-iteration state out and a state to continue from (checkpoints;
-                see :func:`torchmimesis.em.fit_em`).
-            max_memory: None (one E-step over every sequence) or a budget such as ``"512MB"``:
-                the E-step of each iteration runs in chunks of sequences within it.
+        """Train one HMM per class of ``dataset`` (``{name: [T_i, D] sequences}``), all K
+        together in one batched EM pass per iteration, optionally over the ranks of a process
+        group; the arguments, the recorded ``meta`` and the errors are those of
+        :func:`torchmimesis.em_fit.fit_symbols`.
 
         Returns:
             ProtoSymbols holding the best iterate of EM (never worse than any evaluated
             one), with ``.fit_history`` (total log-likelihood of the parameters after 0, 1,
-            ... M-steps) and ``.fit_history_per_symbol [len(fit_history), K]``. ``meta``
-            records the options and EM's outcome: ``converged`` (True only when the tolerance
-            was met without a decrease), ``stop_reason`` (``"tolerance"``, ``"decrease"`` or
-            ``"n_iter"``), ``best_iteration`` (index into ``fit_history`` of the returned
-            parameters), ``best_log_likelihood`` (the maximum of ``fit_history``),
-            ``n_iterations`` (M-steps done) and ``n_sequences`` per class.
-
-        Raises:
-            TypeError / ValueError: a dataset that is not a dict of such sequences (complex,
-                integer, float16, NaN, values whose squares overflow ``dtype``), options out
-                of range (``reg_covar <= 0``, ``n_iter < 0``, non-integer ``n_states``),
-                sequences too short for a left-to-right model, or an EM failure with its cause.
-                In a distributed fit every rank raises when any rank's input is bad, when a rank
-                holds no sequence or no rank holds one of a symbol, or when the ranks disagree
-                on the names, the dimension, the dtype or an option (checked before the first
-                iteration, so no rank waits forever).
+            ... M-steps), ``.fit_history_per_symbol [len(fit_history), K]`` and ``meta``
+            recording the options and EM's outcome (``converged``, ``stop_reason``,
+            ``best_iteration``, ``best_log_likelihood``, ``n_iterations``, ``n_sequences``).
         """
-        group = resolve_group(process_group)
-        try:
-            check_topology(topology, max_jump, n_states)
-            check_int(n_mix, "n_mix", low=1)
-            n_iter, tol, reg_covar = check_n_iter(n_iter), check_tol(tol), check_reg_covar(reg_covar)
-            seed = check_seed(seed)
-            check_float_dtype(dtype)
-            check_choice(space, "space", SPACES)
-            if device is not None:
-                device = check_device(device)
-            if max_memory is not None:
-                parse_memory(max_memory)
-            names, seqs, syms, counts = _training_data(dataset, n_states, topology, max_jump, dtype,
-                                                       allow_empty=group is not None)
-            error = None
-        except (TypeError, ValueError) as e:
-            if group is None:
-                raise
-            names, seqs, syms, counts, error = None, [], [], {}, e
-        K = len(names) if names else 0
-        init = lambda s, k: init_params(s, k, K, n_states, n_mix, topology, max_jump,  # noqa: E731
-                                        seed=seed, reg_covar=reg_covar, dtype=dtype,
-                                        device=device if device is not None else s[0].device)
-        reduce, extra = None, {}
-        if group is None:
-            params = init(seqs, syms)
-        else:
-            options = {"n_states": n_states, "n_mix": n_mix, "topology": topology,
-                       "max_jump": max_jump, "n_iter": n_iter, "tol": tol, "seed": seed,
-                       "reg_covar": reg_covar, "space": space}
-            params, reduce, counts, comm = prepare_fit(group, error, names, seqs, syms, counts,
-                                                       options, n_states, n_mix, dtype, device,
-                                                       init, what="ProtoSymbols.fit")
-            progress = progress and rank_and_size(group)[0] == 0
-            extra = {"distributed": comm}
-        params, hist, hist_k, info = fit_em(seqs, syms, params, n_iter=n_iter, tol=tol,
-                                            reg_covar=reg_covar, progress=progress,
-                                            desc=f"EM {K} symbols", reduce=reduce,
-                                            callback=callback, resume=resume,
-                                            max_memory=max_memory)
-        m = {"topology": topology, "max_jump": max_jump, "n_iter": n_iter, "tol": tol,
-             "seed": seed, "reg_covar": reg_covar, **info, "n_sequences": counts, **extra}
-        m.update(meta or {})
+        params, names, m, hist, hist_k = fit_symbols(
+            dataset, n_states, n_mix, topology, max_jump, n_iter, tol, seed, reg_covar, progress,
+            space, dtype, device, meta, process_group, callback, resume, max_memory)
         out = cls(*params, names=names, space=space, meta=m)
         out.fit_history = hist
         out.fit_history_per_symbol = hist_k
@@ -372,22 +288,6 @@ class ProtoSymbols(nn.Module):
                        self.scoring_covars(), missing=missing, model=self._scoring_model)
         return scores.argmax(-1), scores
 
-    def _symbol_index(self, symbol, B: int, device) -> Tensor:
-        if isinstance(symbol, str):
-            symbol = [self.index(symbol)] * B
-        elif isinstance(symbol, int):
-            symbol = [symbol] * B
-        elif isinstance(symbol, (list, tuple)):
-            symbol = [self.index(s) if isinstance(s, str) else int(s) for s in symbol]
-        symbol = torch.as_tensor(symbol, device=device)
-        if symbol.dtype.is_floating_point or symbol.dtype == torch.bool:
-            raise TypeError(f"symbol must hold integer indices or names, got {symbol.dtype}")
-        if tuple(symbol.shape) != (B,):
-            raise ValueError(f"symbol must have shape [B] = [{B}], got {list(symbol.shape)}")
-        if bool((symbol < 0).any()) or bool((symbol >= self.n_symbols).any()):
-            raise ValueError(f"symbol indices must lie in [0, {self.n_symbols - 1}]")
-        return symbol.long()
-
     def viterbi(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                 symbol=None, missing: str = "marginal") -> Tensor:
         """Most likely state path of each sequence under one symbol.
@@ -406,30 +306,12 @@ class ProtoSymbols(nn.Module):
         x, mask, lengths = self._check_obs(x, mask, lengths)
         if symbol is None:
             symbol = self.recognize(x, mask, lengths, missing=missing)[0]
-        symbol = self._symbol_index(symbol, x.shape[0], x.device)
+        symbol = symbol_indices(symbol, self.names, x.shape[0], x.device)
         path = decode(x, mask, lengths, symbol, self.startprob, self.transmat, self.weights,
                       self.means, self.scoring_covars(), missing=missing)
         return path, symbol, x, mask, lengths
 
     # ------------------------------------------------------------------ generation
-    def _emit_params(self, emit: str, means: Tensor | None, covars: Tensor | None,
-                     cross_covars: Tensor | None):
-        """(means', covars', cross') of the space to emit in; cross' = Cov(y, x_scored)."""
-        if means is not None:
-            if means.dim() != 4 or tuple(means.shape[:3]) != tuple(self.means.shape[:3]):
-                raise ValueError(f"means must have shape [K, N, M, D'] with [K, N, M] = "
-                                 f"{list(self.means.shape[:3])}, got {list(means.shape)}")
-            return means, covars, cross_covars
-        if emit in ("scored", "same", self.space):
-            return self.means, self.covars, self.covars
-        if emit == "joint":
-            if self.joint_means is None:
-                raise ValueError("emit='joint' needs joint_means: these symbols (space "
-                                 f"{self.space!r}) carry no joint-space moments")
-            return self.joint_means, self.joint_covars, self.cross_covars
-        raise ValueError(f"emit must be 'scored', {self.space!r} or 'joint' (or pass means=...), "
-                         f"got {emit!r}")
-
     def sample(self, symbol, n_frames: int, generator: torch.Generator | None = None,
                emit: str = "scored", means: Tensor | None = None, covars: Tensor | None = None
                ) -> tuple[Tensor, Tensor]:
@@ -446,18 +328,8 @@ class ProtoSymbols(nn.Module):
                 ``emit`` unknown, explicit ``covars`` missing, of the wrong shape or not
                 symmetric positive definite.
         """
-        k = self._symbol_index(symbol, 1, self.means.device)[0]
-        mu, cov, _ = self._emit_params(emit, means, covars, None)
-        if cov is None:
-            raise ValueError("sampling needs covars for the given means")
-        if means is None and mu is self.means:
-            cov = self.scoring_covars()
-        elif means is not None:
-            if not isinstance(cov, Tensor) or tuple(cov.shape) != tuple(mu.shape) + (mu.shape[-1],):
-                raise ValueError(f"covars must have shape {list(mu.shape) + [mu.shape[-1]]} "
-                                 f"(means' shape + [D']), got "
-                                 f"{list(getattr(cov, 'shape', [])) or type(cov).__name__}")
-            check_covars(cov, "covars")
+        k = symbol_indices(symbol, self.names, 1, self.means.device)[0]
+        mu, cov = sampling_moments(self, emit, means, covars)
         return sample_hmm(self.startprob[k], self.transmat[k], self.weights[k], mu[k], cov[k],
                           n_frames, generator)
 
@@ -469,11 +341,10 @@ class ProtoSymbols(nn.Module):
         Returns:
             ``(y [T, D'], states [T])``.
         """
-        k = self._symbol_index(symbol, 1, self.means.device)[0]
-        mu, _, _ = self._emit_params(emit, means, None, None)
-        states = expected_state_path(self.startprob[k], self.transmat[k], n_frames)
-        y = (self.weights[k][..., None] * mu[k]).sum(-2)[states]
-        return y, states
+        k = symbol_indices(symbol, self.names, 1, self.means.device)[0]
+        mu, _, _ = emitted_moments(self, emit, means, None, None)
+        return expected_trajectory(self.startprob[k], self.transmat[k], self.weights[k], mu[k],
+                                   n_frames)
 
     def generate(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                  symbol=None, emit: str = "scored", method: str = "responsibility",
@@ -487,12 +358,11 @@ class ProtoSymbols(nn.Module):
         converted set; or pass ``means [K, N, M, D']`` explicitly).
 
         Args:
-            method: ``"mean"``: the state's mixture mean ``sum_m c_m mu'_m`` (the paper);
-                ``"responsibility"``: ``sum_m r_m mu'_m`` with r the component posteriors given
-                the observed dims of the frame (r = c when nothing is observed);
-                ``"conditional"``: ``sum_m r_m E[y | x_obs, m]`` by Gaussian conditioning,
-                ``mu'_m + C_m S_m^-1 (x_obs - mu_m)`` with ``C = cross_covars`` (Cov(y, x))
-                and ``S`` the scoring covariance's observed block.
+            method: ``"mean"`` (the state's mixture mean, the paper), ``"responsibility"``
+                (the means weighted by the components' posteriors given the frame's observed
+                dims) or ``"conditional"`` (Gaussian conditioning on them with
+                ``cross_covars`` = Cov(y, x)); see
+                :func:`torchmimesis.generation.generate_along_path`.
 
         Returns:
             ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
@@ -501,7 +371,7 @@ class ProtoSymbols(nn.Module):
             raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
                              f"{method!r}")
         path, sym, x, mask, lengths = self._viterbi(x, mask, lengths, symbol, missing)
-        mu_y, _, cross = self._emit_params(emit, means, None, cross_covars)
+        mu_y, _, cross = emitted_moments(self, emit, means, None, cross_covars)
         y = generate_along_path(x, mask, lengths, path, sym, self.weights, self.means,
                                 self.scoring_covars(), mu_y, cross, method=method,
                                 missing=missing)
@@ -529,31 +399,14 @@ class ProtoSymbols(nn.Module):
         return symbols_to_spherical(self, **kw)
 
     # ------------------------------------------------------------------ save / load
-    def _tensors(self) -> dict[str, Tensor]:
-        t = {n: getattr(self, n) for n in ("startprob", "transmat", "weights", "means", "covars")}
-        for n in _OPTIONAL:
-            if getattr(self, n) is not None:
-                t[n] = getattr(self, n)
-        return {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
-
     def save(self, path) -> Path:
-        """Write one safetensors file atomically (nothing is left behind on failure).
-
-        The bytes depend only on the model: metadata keys and tensors are written in sorted
-        order, so saving the same symbols twice (or after a load round trip) gives identical
-        files.
+        """Write one safetensors file atomically (nothing is left behind on failure), the same
+        bytes for the same model (:func:`torchmimesis.symbol_file.save`).
 
         Returns:
             The destination as a :class:`~pathlib.Path`.
         """
-        check_path(path)
-        tensors = self._tensors()
-        md = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
-              "names": json.dumps(self.names), "space": self.space,
-              "shapes": json.dumps({k: list(v.shape) for k, v in tensors.items()}, sort_keys=True),
-              "dtype": str(self.means.dtype).replace("torch.", ""),
-              "meta": json.dumps(self.meta, sort_keys=True)}
-        return atomic_write(path, symbol_file.encode(tensors, md))
+        return symbol_file.save(self, path)
 
     @classmethod
     def load(cls, path, device=None, dtype=None) -> "ProtoSymbols":
@@ -566,69 +419,7 @@ class ProtoSymbols(nn.Module):
             dtype: ``torch.float32`` or ``torch.float64`` (default: the file's).
 
         Raises:
-            TypeError: ``dtype`` is not float32 or float64, ``path`` not a path.
-            ValueError: truncated or corrupt file, not a ProtoSymbols file, a format version
-                newer than this library reads, parameters that are not a valid model, or an
-                unknown device; each message about the file starts with its path.
-            OSError: the file cannot be read.
+            TypeError / ValueError / OSError: see :func:`torchmimesis.symbol_file.load` (a
+                message about the file starts with its path).
         """
-        if dtype is not None:
-            check_float_dtype(dtype)
-        if device is not None:
-            device = check_device(device)
-        path = Path(check_path(path))
-        tensors, info = symbol_file.decode(path.read_bytes(), path)
-        f = {}
-        if device is not None:
-            f["device"] = device
-        if dtype is not None:
-            f["dtype"] = dtype
-        try:
-            tensors = {k: v.to(**f) if f else v for k, v in tensors.items()}
-        except (RuntimeError, AssertionError) as e:   # a device this build or machine lacks
-            raise ValueError(f"{path}: cannot put the parameters on device {device} ({e})") from None
-        try:
-            return cls(tensors["startprob"], tensors["transmat"], tensors["weights"],
-                       tensors["means"], tensors["covars"], info["names"], space=info["space"],
-                       **{n: tensors.get(n) for n in _OPTIONAL}, meta=info["meta"])
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"{path}: the file's parameters are not a valid model ({e})") from None
-
-
-def _training_data(dataset, n_states: int, topology: str, max_jump: int, dtype,
-                   allow_empty: bool = False):
-    """Checked training data of :meth:`ProtoSymbols.fit`: ``(names, sequences, symbol indices,
-    {name: count})``; ``allow_empty`` lets a class have no sequence (a shard of a distributed fit)."""
-    if not isinstance(dataset, dict):
-        raise TypeError(f"dataset must be a dict {{name: [Tensor[T, D], ...]}}, got "
-                        f"{type(dataset).__name__}")
-    if len(dataset) == 0:
-        raise ValueError("dataset is empty: expected at least one class")
-    for key in dataset:
-        if not isinstance(key, str) or not key:
-            raise TypeError(f"dataset keys must be non-empty strings (the symbol names), "
-                            f"got {key!r} ({type(key).__name__})")
-    names = check_names(list(dataset), len(dataset), "dataset keys")
-    seqs, syms, D, counts = [], [], None, {}
-    for k, name in enumerate(names):
-        items = dataset[name]
-        if isinstance(items, (list, tuple)) and len(items) == 0:
-            if allow_empty:
-                counts[name] = 0
-                continue
-            raise ValueError(f"dataset[{name!r}] is empty: every class needs at least one "
-                             f"sequence")
-        cs = check_sequences(items, f"dataset[{name!r}]", D, dtype=dtype)
-        D = cs[0].shape[1]
-        need = min_frames(n_states, topology, max_jump)
-        short = min(s.shape[0] for s in cs)
-        if short < need:
-            raise ValueError(
-                f"n_states={n_states} needs sequences of at least {need} frames with a "
-                f"left-to-right topology and max_jump={max_jump} (it cannot skip states), "
-                f"but dataset[{name!r}] has one of {short}: use fewer states, a larger "
-                f"max_jump or topology='ergodic'")
-        seqs += cs
-        syms += [k] * len(cs)
-        counts[name] = len(cs)
-    return names, seqs, syms, counts
+        return symbol_file.load(cls, path, device=device, dtype=dtype)

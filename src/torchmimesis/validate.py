@@ -24,7 +24,8 @@ from torch import Tensor
 from .checks import check_finite, check_float_tensor, check_int, check_number, check_tensor
 
 __all__ = ["UPDATE_LETTERS", "check_stochastic", "check_covars", "check_psd", "check_names",
-           "check_update", "check_reg_covar", "check_n_iter", "check_tol", "data_limit",
+           "name_index", "symbol_indices", "check_update", "check_reg_covar", "check_n_iter",
+           "check_tol", "data_limit",
            "check_data_scale", "as_param_tensor", "check_seed",
            "validate_symbol_params", "check_sequences"]
 
@@ -142,6 +143,39 @@ def check_names(names, K: int, name: str = "names") -> list[str]:
         dup = sorted({n for n in names if names.count(n) > 1})
         raise ValueError(f"{name} must be distinct, got {names} (repeated: {dup})")
     return names
+
+
+def name_index(names: list[str], name: str) -> int:
+    """Index of a symbol name in ``names`` (ValueError listing the names when unknown)."""
+    try:
+        return names.index(name)
+    except ValueError:
+        raise ValueError(f"unknown symbol {name!r}; known: {names}") from None
+
+
+def symbol_indices(symbol, names: list[str], B: int, device) -> Tensor:
+    """``symbol`` as ``[B]`` long indices into the K ``names``: one name or index for every
+    sequence, or B of them (a list or tuple of names or indices, or an integer tensor).
+
+    Raises:
+        ValueError: an unknown name (the message lists the names), not ``[B]``, or an index
+            outside ``[0, K)``.  TypeError: float or bool indices.
+    """
+    K = len(names)
+    if isinstance(symbol, str):
+        symbol = [name_index(names, symbol)] * B
+    elif isinstance(symbol, int):
+        symbol = [symbol] * B
+    elif isinstance(symbol, (list, tuple)):
+        symbol = [name_index(names, s) if isinstance(s, str) else int(s) for s in symbol]
+    symbol = torch.as_tensor(symbol, device=device)
+    if symbol.dtype.is_floating_point or symbol.dtype == torch.bool:
+        raise TypeError(f"symbol must hold integer indices or names, got {symbol.dtype}")
+    if tuple(symbol.shape) != (B,):
+        raise ValueError(f"symbol must have shape [B] = [{B}], got {list(symbol.shape)}")
+    if bool((symbol < 0).any()) or bool((symbol >= K).any()):
+        raise ValueError(f"symbol indices must lie in [0, {K - 1}]")
+    return symbol.long()
 
 
 def check_update(update) -> str:
