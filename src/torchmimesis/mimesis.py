@@ -551,7 +551,9 @@ class Mimesis:
             TypeError / ValueError: as :meth:`imitate`, for each sequence (named ``uv[i]``); an
             empty batch; float, bool or out-of-range lengths; not one ``T_CD`` per sequence
             (the message gives the batch size); a ``T_CD`` that is not a finite proper rigid
-            transform.
+            transform; a ``camera_height`` or ``height`` that is not a positive finite number,
+            not one per sequence, or makes the demonstrator less than half or more than twice
+            the model body.
         """
         if not isinstance(T_CD_estimated, bool):
             raise TypeError(f"T_CD_estimated must be True or False, got {T_CD_estimated!r}")

@@ -99,7 +99,8 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
         ``true_pose=True`` gives the pipeline the true T_CD (a study of
         recognition and generation alone). ``body_fit``: imitate through each demonstrator's
         fitted body (``MimesisConfig.body_fit``; the height error then from that body; counted
-        in ``n_body_fitted``); None: where the items have drawn bodies.
+        in ``n_body_fitted``); None: where the items have drawn bodies and ``mim`` has joint-space
+        symbols to convert through them.
     """
     import dataclasses
 
@@ -109,7 +110,7 @@ def evaluate(mim, items: list, strategies=("I", "II"), progress: bool = True, ba
     from .rigid import position_error_mm, yaw_error_deg
 
     if body_fit is None:
-        body_fit = any("body_scale" in it for it in items)
+        body_fit = any("body_scale" in it for it in items) and getattr(mim, "joint_symbols", None) is not None
     if body_fit and not mim.config.body_fit:
         mim = type(mim)(mim.joint_symbols, mim.humanoid, mim.camera, dataclasses.replace(mim.config, body_fit=True))
     names = list(mim.names)
