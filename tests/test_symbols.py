@@ -595,8 +595,11 @@ def test_expected_trajectory_is_the_durations_a_implies():
 
 
 def test_emitted_and_sampling_moments_refuse_bad_choices():
-    from torchmimesis.generation import emitted_moments, sampling_moments
+    from torchmimesis.generation import check_method, emitted_moments, sampling_moments
     ps = random_symbols()
+    assert check_method("conditional") == "conditional"
+    with pytest.raises(ValueError, match="method must be 'mean', 'responsibility' or 'conditional'"):
+        check_method("median")
     mu, cov, cross = emitted_moments(ps, "scored", None, None, None)
     assert mu is ps.means and cov is ps.covars and cross is ps.covars
     with pytest.raises(ValueError, match="emit must be"):

@@ -6,7 +6,8 @@ Pure functions on the parameters of one HMM (``startprob [N]``, ``transmat [N, N
 
 - :func:`sample_hmm` samples one sequence; :func:`expected_state_path` and
   :func:`expected_trajectory` are the deterministic generation from the durations A implies;
-- :func:`generate_along_path` the observation-conditioned output along a state path.
+- :func:`generate_along_path` the observation-conditioned output along a state path, by one of
+  the :data:`GENERATION_METHODS` (:func:`check_method`).
 
 :func:`emitted_moments` and :func:`sampling_moments` pick the (mu, Sigma) set of a
 :class:`~torchmimesis.symbols.ProtoSymbols` that its generation emits in: the scored space, the
@@ -25,6 +26,14 @@ from .gaussian import gmm_component_log_prob
 from .validate import check_covars
 
 GENERATION_METHODS = ("mean", "responsibility", "conditional")
+
+
+def check_method(method) -> str:
+    """``method`` is one of :data:`GENERATION_METHODS` (ValueError naming it otherwise)."""
+    if method not in GENERATION_METHODS:
+        raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
+                         f"{method!r}")
+    return method
 
 
 def generate_along_path(x: Tensor, mask: Tensor | None, lengths: Tensor | None, path: Tensor,
@@ -50,9 +59,7 @@ def generate_along_path(x: Tensor, mask: Tensor | None, lengths: Tensor | None, 
     Returns:
         ``y [B, T, D']``; NaN on padded frames.
     """
-    if method not in GENERATION_METHODS:
-        raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
-                         f"{method!r}")
+    check_method(method)
     mu_y = out_means.to(device=x.device, dtype=x.dtype)
     B, T, D = x.shape
     M = weights.shape[-1]

@@ -28,8 +28,7 @@ from .em import allowed_transitions, check_topology
 from .em_fit import fit_hmm
 from .gaussian import gmm_log_prob
 from .fused_scoring import ScoringModel
-from .generation import (GENERATION_METHODS, expected_trajectory, generate_along_path,
-                         sample_hmm)
+from .generation import check_method, expected_trajectory, generate_along_path, sample_hmm
 from .inference import log_likelihood, viterbi
 from .validate import as_param_tensor, check_covars, check_data_scale, check_stochastic
 
@@ -388,9 +387,7 @@ class GaussianMixtureHMM(nn.Module):
         Returns:
             ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
         """
-        if method not in GENERATION_METHODS:
-            raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
-                             f"{method!r}")
+        check_method(method)
         if means is not None and (means.dim() != 3 or tuple(means.shape[:2]) != tuple(self.means.shape[:2])):
             raise ValueError(f"means must have shape [N, M, D'] with [N, M] = "
                              f"{list(self.means.shape[:2])}, got {list(means.shape)}")

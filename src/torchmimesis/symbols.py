@@ -25,7 +25,7 @@ from .em_fit import fit_symbols
 from . import symbol_file
 from .fused_scoring import ScoringModel, cached_scoring_model
 from .gaussian import gmm_log_prob
-from .generation import (GENERATION_METHODS, emitted_moments, expected_trajectory,
+from .generation import (check_method, emitted_moments, expected_trajectory,
                          generate_along_path, sample_hmm, sampling_moments)
 from .hmm import GaussianMixtureHMM, check_observations, decode, score, unobserved
 from .validate import name_index, symbol_indices, validate_symbol_params
@@ -367,9 +367,7 @@ class ProtoSymbols(nn.Module):
         Returns:
             ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
         """
-        if method not in GENERATION_METHODS:
-            raise ValueError(f"method must be 'mean', 'responsibility' or 'conditional', got "
-                             f"{method!r}")
+        check_method(method)
         path, sym, x, mask, lengths = self._viterbi(x, mask, lengths, symbol, missing)
         mu_y, _, cross = emitted_moments(self, emit, means, None, cross_covars)
         y = generate_along_path(x, mask, lengths, path, sym, self.weights, self.means,
