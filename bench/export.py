@@ -11,9 +11,7 @@ One table, every row measured in the same run (median of --repeats), the bundled
   the JointRecognizer as a module, as the loaded ``.pt2`` program and as the loaded TorchScript
   ``.pt``; then the 2D observations of the same motions seen from the paper's first view
   (self-occlusion hides markers): the library's view path (the cached view model's scorer and
-  the forward pass) beside the ViewRecognizer forms. A ``.pt2`` graph factorizes every partly
-  observed frame on its own (it cannot loop over the distinct masks), so its view row runs on a
-  subset and is extrapolated linearly (marked).
+  the forward pass) beside the ViewRecognizer forms.
 - The CameraRecognizer (the view an input, converted inside the graph) beside a ViewRecognizer
   whose conversion is cached, on 64 of the sequences.
 - Streaming: one frame (B = 1) through the StreamingRecognizer (.pt2 and .pt) on one thread,
@@ -148,12 +146,9 @@ def main(argv=None):
     row("ViewRecognizer module (eager)", timed(lambda: vr.to(dev)(uvf, visd, L), reps, dev), t_vref)
     vpt = save_load(vr.cpu(), tmp / "view.pt", "torchscript").to(dev)
     row("ViewRecognizer .pt", timed(lambda: vpt(uvf, visd, L), reps, dev), t_vref)
-    sub = 4 if a.quick else 32
     vpt2 = save_load(vr.cpu(), tmp / "view.pt2", "export")
     if dev.type == "cpu":
-        t_sub = timed(lambda: [vpt2(uvf[i:i + 2], visd[i:i + 2], L[i:i + 2]) for i in range(0, sub, 2)], 1, dev)
-        row(f"ViewRecognizer .pt2 (extrapolated from {sub} sequences)", t_sub * x.shape[0] / sub, t_vref,
-            "per-frame factors")
+        row("ViewRecognizer .pt2", timed(lambda: vpt2(uvf, visd, L), reps, dev), t_vref)
 
     # -- camera recognizer vs a cached view, 64 sequences
     nb = 64

@@ -2,6 +2,7 @@
 torchmimesis cannot be imported, and the bad inputs of the export path."""
 import copy
 import json
+import math
 import os
 import subprocess
 import sys
@@ -76,6 +77,58 @@ def test_streaming_equals_whole_sequence_after_every_frame(dtype):
         for t in range(12):
             scores, state = module(x[:, t], mask[:, t], state)
             _close(scores, s.log_likelihood(x[:, :t + 1], mask[:, :t + 1]), dtype)
+
+
+class _GroupedGraph(torch.nn.Module):
+    """The exported form of the grouped marginal on its own, with small windows (so runs of one
+    mask cross windows)."""
+
+    def __init__(self, mu, P, logdet, log_w, window):
+        super().__init__()
+        for name, t in (("mu", mu), ("P", P), ("logdet", logdet), ("log_w", log_w)):
+            self.register_buffer(name, t.clone())
+        self.window = window
+
+    def forward(self, x, m):
+        from torchmimesis.export_schur import partial_schur_graph
+        x = torch.where(m, x, torch.zeros_like(x))
+        return partial_schur_graph(x, m, self.mu, self.P, self.logdet, self.log_w, None, None,
+                                   math.log(2 * math.pi), F64, 700.0, window=self.window)
+
+
+def test_grouped_marginal_in_an_exported_graph_equals_the_observed_block_density():
+    """The grouped Schur-complement scoring as a torch.export program (windows of 3 rows, runs
+    of one mask across windows, a row with nothing observed, another row count than the
+    example's) against the density of the observed block of each covariance, mixed by
+    logsumexp; and it refuses masks too wide for an integer key."""
+    from torchmimesis.export_schur import partial_schur_graph
+
+    K, N, M, D = 2, 3, 2, 4
+    s = _symbols(K=K, N=N, M=M, D=D)
+    S = s.covars.reshape(-1, D, D)
+    P = torch.linalg.inv(S)
+    logdet = torch.logdet(S)
+    mod = _GroupedGraph(s.means.reshape(-1, D), P, logdet, torch.log(s.weights), window=3)
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(17, D, generator=g, dtype=F64)
+    m = torch.rand(17, D, generator=g) > 0.4
+    m[0] = False  # nothing observed
+    m[1:5] = torch.tensor([True, False, True, True])  # one mask over two windows
+    m[m.all(-1), 3] = False  # every row partly observed
+    ep = torch.export.export(mod, (x[:5], m[:5]), dynamic_shapes=({0: torch.export.Dim("R")},) * 2)
+    got = ep.module()(x, m)
+    want = torch.empty(17, K * N, dtype=F64)
+    mus, lw = s.means.reshape(-1, D), torch.log(s.weights).reshape(-1)
+    for i in range(17):
+        o = m[i].nonzero().squeeze(1)
+        comp = torch.stack([torch.distributions.MultivariateNormal(mus[j, o], S[j][o][:, o]).log_prob(x[i, o])
+                            if o.numel() else torch.zeros((), dtype=F64) for j in range(S.shape[0])])
+        want[i] = torch.logsumexp((comp + lw).view(K * N, M), -1)
+    assert torch.allclose(got, want, rtol=1e-9, atol=1e-9), (got - want).abs().max()
+    wide = torch.zeros(2, 63, dtype=F64)
+    with pytest.raises(ValueError, match="m must have at most 62 dims"):
+        partial_schur_graph(wide, wide > 0, torch.zeros(2, 63, dtype=F64), torch.eye(63, dtype=F64).expand(2, 63, 63),
+                            torch.zeros(2, dtype=F64), torch.zeros(1, 2, 1, dtype=F64), None, None, 1.0, F64, 700.0)
 
 
 class _Replay(torch.nn.Module):

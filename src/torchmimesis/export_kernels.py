@@ -2,8 +2,11 @@
 recursion over a whole sequence, the camera model and the in-graph view conversion.
 
 The forward recursion is in :mod:`torchmimesis.export_forward`, the camera model in
-:mod:`torchmimesis.export_camera` (both re-exported here). Everything here runs under ``torch.export`` (no Python branch on a tensor's values; the time loop
-is a ``scan``) and under TorchScript (the time loop is a plain loop), and gives the same numbers
+:mod:`torchmimesis.export_camera`, the one-product-per-row core in
+:mod:`torchmimesis.export_mixture` and the grouped marginal in :mod:`torchmimesis.export_schur`
+(all re-exported here). Everything here runs under ``torch.export`` (no Python branch on a
+tensor's values; the time loop is a ``scan``) and under TorchScript (the time loop is a plain
+loop), and gives the same numbers
 as the library's eager stages (:class:`~torchmimesis.gaussian_scorer.GaussianScorer`,
 :func:`~torchmimesis.inference.log_likelihood`, :func:`~torchmimesis.camera.project_points`,
 the unscented view conversion of :mod:`torchmimesis.convert`).
@@ -14,11 +17,13 @@ states, ``B`` sequences of ``T`` frames, ``S`` sigma points.
 Missing dimensions are marginalized exactly. A fully observed frame costs one row of a matrix
 product (the quadratic form as a linear map of the frame's features
 ``[x_i x_j (i <= j), x_i, 1]``). A partly observed frame needs the precision's hidden block:
-eagerly and in TorchScript the frames are grouped by their mask (one small Cholesky per distinct
-mask, as the library's scorer does); in a ``torch.export`` graph, which cannot loop over a
-data-dependent number of groups, each partly observed frame gets its own factorization of the
-embedded hidden block ``H P H + (I - H)`` (``O(G D^3)`` work and ``O(G D^2)`` memory per such
-frame).
+the frames are grouped by their mask and each group scored through the Schur complement of its
+hidden block (:mod:`torchmimesis.export_schur`): a loop over the distinct masks eagerly and in
+TorchScript, a ``scan`` over windows of the mask-sorted frames in a ``torch.export`` graph. The
+one-frame forms of a few rows and the wrapped (longitude) forms score residuals directly: one
+small Cholesky per distinct mask eagerly and in TorchScript (:func:`partial_grouped`), one
+factorization of the embedded hidden block ``H P H + (I - H)`` per row in a graph
+(:func:`partial_embedded`).
 """
 from __future__ import annotations
 
@@ -30,9 +35,12 @@ from torch import Tensor, nn
 
 from .export_camera import pixels_to_features, project
 from .export_forward import HMMForward
+from .export_mixture import fold_mixture, mixture_block, mixture_blocks
+from .export_schur import partial_schur, partial_schur_graph
 
 __all__ = ["MaskedGaussians", "MixtureEmissions", "HMMForward", "pixels_to_features", "project", "wrap_angle",
-           "quad_weights", "fold_mixture", "mixture_block", "mixture_blocks", "partial_schur", "features",
+           "quad_weights", "fold_mixture", "mixture_block", "mixture_blocks", "partial_schur", "partial_schur_graph",
+           "features",
            "residuals", "partial_embedded", "partial_grouped", "partial_rows"]
 
 _LOG2PI = math.log(2.0 * math.pi)
@@ -141,89 +149,6 @@ def partial_grouped(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
     return out
 
 
-def partial_schur(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor, log_w: Tensor,
-                  vis_w: Optional[Tensor], vis_c: Optional[Tensor], log2pi: float, dtype: torch.dtype,
-                  cut: float) -> Tensor:
-    """State log-emissions of partly observed rows, grouped by mask (loops, so eager and
-    TorchScript only): ``x, m [r, D]`` (``x`` float64, 0 where hidden), the Gaussians
-    ``mu [G, D]``, ``P [G, D, D]``, ``logdet [G]``, the log weights ``log_w [K, N, M]`` (all
-    float64) and the visibility evidence ``vis_w [n, G]``, ``vis_c [G]`` or None ->
-    ``[r, K N]`` in ``dtype``.
-
-    Per distinct mask, only the hidden block (a few dims) is factorized: with
-    ``L L^T = P_HH`` and ``Y = L^-1 P_HO``, the observed block's precision is the Schur
-    complement ``P_OO - Y^T Y`` and ``log|S_OO| = log|S| + log|P_HH|``; its quadratic-form weights
-    are built straight from ``P``'s entries and ``Y`` (upper triangle only), in the (M, K N)
-    column order of :func:`fold_mixture`, with the log weights and the mask's (constant)
-    visibility evidence in the constant row; then one :func:`mixture_block` scores the group's
-    rows, the same work per row as a fully observed one."""
-    K, N, M = log_w.shape
-    G, D = mu.shape
-    KN = K * N
-    r = x.shape[0]
-    if r == 0:
-        return torch.zeros(0, KN, dtype=dtype, device=x.device)
-    f64 = torch.float64
-    perm = torch.arange(G, device=x.device).view(KN, M).t().reshape(G)  # column (j, kn) <- Gaussian (kn, j)
-    # Gaussian-minor layouts: every gather below copies whole contiguous rows of length G
-    muT = mu.index_select(0, perm).t().contiguous()  # [D, G]
-    PT = P.reshape(G, D * D).index_select(0, perm).t().contiguous()  # [D D, G]
-    ld_p = logdet.index_select(0, perm)
-    lw_p = log_w.reshape(G).index_select(0, perm)
-    # every group is centred at the observed part of one centre (the Gaussians' mean, as
-    # quad_weights would take), so P_OO mc = (P mc)_O - P_OH mc_H needs only small gathers
-    mcT = muT - muT.mean(1, keepdim=True)  # [D, G]
-    PmcT = (PT.view(D, D, G) * mcT.unsqueeze(0)).sum(1)  # [D, G]
-    if D <= 62:  # masks as integer keys: a 1-D unique instead of a row-wise one
-        bit = torch.pow(2, torch.arange(D, device=x.device, dtype=torch.long))
-        ukey, inv, counts = torch.unique((m.long() * bit).sum(-1), return_inverse=True, return_counts=True)
-        uniq = (torch.div(ukey.unsqueeze(1), bit.unsqueeze(0), rounding_mode="floor") % 2) == 1
-    else:
-        uniq, inv, counts = torch.unique(m, dim=0, return_inverse=True, return_counts=True)
-    order = torch.argsort(inv, stable=True)  # the rows of each mask one contiguous run
-    xo = x.index_select(0, order)
-    res = torch.zeros(r, KN, dtype=dtype, device=x.device)
-    ends = torch.cumsum(counts, 0)
-    for u in range(uniq.shape[0]):
-        e = int(ends[u])
-        b = e - int(counts[u])
-        mk = uniq[u]
-        const = lw_p
-        if vis_w is not None and vis_c is not None:
-            const = const + (mk[0::2].to(f64) @ vis_w + vis_c).index_select(0, perm)
-        const = const.clamp(min=-1e30)  # LOG_ZERO (TorchScript takes no globals)
-        obs = mk.nonzero().squeeze(1)
-        hid = (~mk).nonzero().squeeze(1)
-        d, h = obs.shape[0], hid.shape[0]
-        if d == 0:  # nothing observed: density 1, only the weights and the evidence remain
-            z = const.view(M, KN)
-            zm = z.amax(0)
-            lb = (torch.log(torch.exp(z - zm).sum(0)) + zm).to(dtype)
-            res[b:e] = lb.unsqueeze(0).expand(e - b, KN)
-            continue
-        hh = (hid.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1)
-        ho = (hid.unsqueeze(1) * D + obs.unsqueeze(0)).reshape(-1)
-        L_H = torch.linalg.cholesky(PT.index_select(0, hh).t().reshape(G, h, h))
-        Y = torch.linalg.solve_triangular(L_H, PT.index_select(0, ho).t().reshape(G, h, d), upper=False)
-        Yt = Y.permute(1, 2, 0).contiguous()  # [h, d, G]
-        iu = torch.triu_indices(d, d, device=x.device)
-        i0, i1 = iu[0], iu[1]
-        mo = mcT.index_select(0, obs)  # [d, G]
-        centre = muT.index_select(0, obs).mean(1)
-        PuT = PT.index_select(0, obs.index_select(0, i0) * D + obs.index_select(0, i1)) \
-            - (Yt.index_select(1, i0) * Yt.index_select(1, i1)).sum(0)  # upper triangle of P_OO - Y^T Y
-        P_OH = PT.index_select(0, (obs.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1)).view(d, h, G)
-        PmuT = PmcT.index_select(0, obs) - (P_OH * mcT.index_select(0, hid).unsqueeze(0)).sum(1) \
-            - (Yt * (Yt * mo.unsqueeze(0)).sum(1, keepdim=True)).sum(0)  # (P_OO - Y^T Y) mc
-        ld = ld_p + 2.0 * torch.log(torch.diagonal(L_H, dim1=-2, dim2=-1)).sum(-1)
-        w_c = -0.5 * ((mo * PmuT).sum(0) + ld + d * log2pi) + const
-        off = (i0 != i1).to(f64).unsqueeze(1)
-        W = torch.cat([-0.5 * PuT * (1.0 + off), PmuT, w_c.unsqueeze(0)], 0).to(dtype)  # [F, M K N]
-        xs = (xo[b:e].index_select(1, obs) - centre).to(dtype)
-        res[b:e] = mixture_block(xs, None, W, i0, i1, M, cut)
-    return torch.empty_like(res).index_copy_(0, order, res)
-
-
 def partial_rows(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
                  circular: Optional[Tensor], log2pi: float) -> Tensor:
     """:func:`partial_grouped` eagerly and in TorchScript, :func:`partial_embedded` in a
@@ -302,92 +227,6 @@ class MaskedGaussians(nn.Module):
         return out.index_put((rows,), part.to(out.dtype))
 
 
-def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
-                 vis_c: Optional[Tensor] = None) -> Tensor:
-    """The weight matrix of :func:`mixture_block`, float64: ``Wq [F, G]`` (the quadratic-form
-    weights of :func:`quad_weights`, ``G = K N M`` columns in (K, N, M) order) with the log
-    mixture weights ``log_w [K, N, M]`` (a zero weight as :data:`LOG_ZERO`) and the constant of
-    the visibility evidence ``vis_c [G]`` folded into its constant row (the last), the
-    evidence's per-marker weights ``vis_w [n, G]`` appended as rows, and the columns reordered
-    to (M, K N): ``[F (+ n), M K N]``. One product of a frame's features with it gives every
-    weighted component log-density (visibility evidence included), each mixture slot one
-    contiguous block of ``K N`` columns."""
-    G = Wq.shape[1]
-    K, N, M = log_w.shape
-    W = Wq.to(torch.float64).clone()
-    W[-1] = W[-1] + log_w.to(torch.float64).reshape(G).clamp(min=-1e30)  # LOG_ZERO (TorchScript takes no globals)
-    if vis_w is not None and vis_c is not None:
-        W[-1] = W[-1] + vis_c.to(torch.float64)
-        W = torch.cat([W, vis_w.to(torch.float64)], 0)
-    return W.reshape(-1, K * N, M).transpose(1, 2).reshape(-1, M * K * N).contiguous()
-
-
-def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, iu1: Tensor, M: int,
-                  cut: float, out: Optional[Tensor] = None) -> Tensor:
-    """State log-emissions of fully observed rows: ``xc [r, D]`` (centred frames), ``extra
-    [r, n]`` or None (the visibility indicators), ``W`` of :func:`fold_mixture` ``[F (+ n),
-    M K N]`` -> ``[r, K N]``.
-
-    The features are built feature-major (each product one contiguous row of ``[F, r]``) and
-    given to the matrix product as a transposed view; the mixture logsumexp runs on the product
-    in place, one ``[r, K N]`` slab per mixture slot (the max slab contributes exactly 1, the
-    others are floored at ``exp(-cut)``, which keeps ``exp`` off the CPU's slow denormal path
-    and changes nothing at the float's resolution). With ``out [r, K N]`` (eagerly and in
-    TorchScript, not in an exported graph) the features and the result are written in place.
-    The feature rows are ordered ``[x_i x_j (i <= j, row-major), x_i, 1, extra]`` (the order of
-    ``iu0, iu1``, :func:`torch.triu_indices`)."""
-    r, D = xc.shape
-    xt = xc.t().contiguous()  # [D, r]
-    if out is None:
-        parts = [xt.index_select(0, iu0) * xt.index_select(0, iu1), xt, torch.ones_like(xt[:1])]
-        if extra is not None:
-            parts.append(extra.t())
-        phi = torch.cat(parts, 0)
-    else:  # eagerly and in TorchScript: each product block written in place
-        n = 0 if extra is None else extra.shape[1]
-        phi = torch.empty(W.shape[0], r, dtype=xc.dtype, device=xc.device)
-        off = 0
-        for i in range(D):
-            torch.mul(xt[i:i + 1], xt[i:], out=phi[off:off + D - i])
-            off += D - i
-        phi[off:off + D] = xt
-        phi[off + D] = 1.0
-        if extra is not None:
-            phi[off + D + 1:off + D + 1 + n] = extra.t()
-    Z = torch.mm(phi.t(), W)  # [r, M K N]
-    if M == 1:
-        return Z if out is None else out.copy_(Z)
-    KN = Z.shape[1] // M
-    Z3 = Z.view(r, M, KN)
-    m = Z3.amax(1, keepdim=True)  # [r, 1, K N]
-    e = Z3.sub_(m).clamp_(min=-cut).exp_()
-    if out is None:
-        s = e[:, 0] + e[:, 1]
-    else:  # eagerly and in TorchScript: straight into the caller's rows
-        s = torch.add(e[:, 0], e[:, 1], out=out)
-    for j in range(2, M):
-        s.add_(e[:, j])
-    return s.log_().add_(m.squeeze(1))
-
-
-def mixture_blocks(xc: Tensor, vis: Optional[Tensor], W: Tensor, iu0: Tensor, iu1: Tensor, M: int,
-                   cut: float) -> Tensor:
-    """:func:`mixture_block` over ``xc [R, D]`` (``vis [R, n]`` or None) in blocks of 1024 rows
-    (65536 on a GPU), so each block's product and logsumexp stay in cache -> ``[R, K N]``."""
-    R = xc.shape[0]
-    step = 65536 if xc.is_cuda else 1024
-    if R <= step:
-        return mixture_block(xc, vis, W, iu0, iu1, M, cut)
-    out = torch.empty(R, W.shape[1] // M, dtype=xc.dtype, device=xc.device)
-    for s in range(0, R, step):
-        e = min(s + step, R)
-        v: Optional[Tensor] = None
-        if vis is not None:
-            v = vis[s:e]
-        mixture_block(xc[s:e], v, W, iu0, iu1, M, cut, out[s:e])
-    return out
-
-
 class MixtureEmissions(nn.Module):
     """State log-emissions of ``K N`` Gaussian mixtures of ``M`` components, tensor-only: the
     components of a :class:`MaskedGaussians`, their log weights, and optionally the visibility
@@ -403,8 +242,9 @@ class MixtureEmissions(nn.Module):
     ``forward(x [R, D], mask [R, D]) -> [R, K N]``. A fully observed row costs one row of the
     product with :func:`fold_mixture`'s matrix (the log weights and the visibility evidence
     folded in) and a logsumexp over the mixture slots on it, in blocks of 1024 rows eagerly and
-    in TorchScript; a ``torch.export`` graph (whose row count is dynamic) takes all rows as one
-    block. A partly observed row is scored by the Gaussians' exact marginal and mixed apart.
+    in TorchScript, one block per frame of every sequence in a ``torch.export`` graph (a
+    ``scan``). A partly observed row is scored by the Gaussians' exact marginal, its group's
+    weights built from the Schur complement of the hidden block (:meth:`partial`).
     """
 
     def __init__(self, gauss: MaskedGaussians, log_w: Tensor, vis: Optional[Tuple[Tensor, Tensor]],
@@ -499,9 +339,10 @@ class MixtureEmissions(nn.Module):
 
     def partial(self, x: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor]:
         """``x, mask [R, D]`` -> ``(rows [r], lb [r, K N])``: the partly observed rows and their
-        exact state log-emissions (the hidden dimensions marginalized): grouped by mask
-        (:func:`partial_schur`) eagerly and in TorchScript, one factorization per row in a
-        ``torch.export`` graph (:func:`partial_embedded`)."""
+        exact state log-emissions (the hidden dimensions marginalized), grouped by mask: a loop
+        over the distinct masks (:func:`partial_schur`) eagerly and in TorchScript, a ``scan``
+        over windows of the mask-sorted rows in a ``torch.export`` graph
+        (:func:`partial_schur_graph`)."""
         g = self.gauss
         rows = (~mask).any(-1).nonzero().squeeze(1)
         mp = mask.index_select(0, rows)
@@ -509,9 +350,24 @@ class MixtureEmissions(nn.Module):
         if torch.jit.is_scripting():
             return rows, self._grouped(xp, mp)
         if torch.compiler.is_compiling():
-            part = partial_embedded(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
-            return rows, self.mix(part.to(self.W.dtype), mp)
+            return rows, self._grouped_graph(xp, mp)
         return rows, self._grouped(xp, mp)
+
+    @torch.jit.unused
+    def _grouped_graph(self, xp: Tensor, mp: Tensor) -> Tensor:
+        """The ``torch.export`` form of :meth:`_grouped`: :func:`partial_schur_graph` (one
+        factorization per distinct mask and window of sorted rows); masks of more than 62 dims
+        (no integer key) take one factorization per row (:func:`partial_embedded`)."""
+        g = self.gauss
+        if g.D > 62:
+            part = partial_embedded(xp, mp, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            return self.mix(part.to(self.W.dtype), mp)
+        vw: Optional[Tensor] = None
+        vc: Optional[Tensor] = None
+        if self.has_visibility:
+            vw, vc = self.vis_w64, self.vis_c64
+        return partial_schur_graph(xp, mp, g.mu[0], g.P[0], g.logdet[0], self.log_w64, vw, vc, g.log2pi,
+                                   self.W.dtype, self.cut)
 
     def _grouped(self, xp: Tensor, mp: Tensor) -> Tensor:
         g = self.gauss
