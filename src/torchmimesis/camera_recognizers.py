@@ -269,43 +269,93 @@ class _CameraScoring(_Scoring):
     def view_components(self, x: Tensor, m: Tensor, T_CD: Tensor) -> Tensor:
         """``x, m [B, T, D]`` under the views ``T_CD [B, 4, 4]`` -> ``[B, T, K, N, M]`` (the
         visibility evidence included): each distinct view converted once, its Gaussians gathered
-        per sequence; partly observed rows by one factorization each (no loop over masks, so this
-        is the ``torch.export`` form, and the streaming one)."""
+        per sequence, with no loop over views or masks (the ``torch.export`` form, and the
+        streaming one). Strategies I and ray: every frame by one product of its features (hidden
+        dims at the centre), a partly observed one then corrected by :meth:`_hidden_correction`;
+        Strategy II: by wrapped residuals, partly observed frames by one factorization each."""
         B, T, D = x.shape
         uidx, slot = distinct_views(T_CD)
         Tu = T_CD.index_select(0, uidx)
         mu_u, P_u, ld_u, ref_u = self.view_gaussians(Tu)
-        mu, P, logdet, ref = (mu_u.index_select(0, slot), P_u.index_select(0, slot), ld_u.index_select(0, slot),
-                              ref_u.index_select(0, slot))
         g = self.gauss
         dt = self.log_w.dtype
         if self.circular:
+            mu, logdet, ref = mu_u.index_select(0, slot), ld_u.index_select(0, slot), ref_u.index_select(0, slot)
+            P = P_u.index_select(0, slot)
             xf = self._prep(x, m, ref.unsqueeze(1))  # [B, T, D]
             r = wrap_angle(xf.unsqueeze(2) - mu.unsqueeze(1))
             r = torch.where(self.circ, r, xf.unsqueeze(2) - mu.unsqueeze(1))  # [B, T, G, D]
             q = (torch.einsum("btgd,bgde->btge", r, P) * r).sum(-1)
             out = -0.5 * (q + logdet.unsqueeze(1) + D * g.log2pi)  # [B, T, G] float64
-        else:
-            Wq, centre = quad_weights(mu, P, logdet, self.iu0, self.iu1, g.log2pi)
-            xz = torch.where(m, x, torch.zeros_like(x))
-            out = torch.bmm(features(xz.to(dt) - centre.to(dt).unsqueeze(1), self.iu0, self.iu1), Wq.to(dt))
-        out = out.flatten(0, 1)
-        mf = m.flatten(0, 1)
-        rows = (~mf).any(-1).nonzero().squeeze(1)
-        b_of = torch.div(rows, T, rounding_mode="floor")
-        mp = mf.index_select(0, rows)
-        xp = self._prep(x.flatten(0, 1).index_select(0, rows), mp, ref.index_select(0, b_of))
-        circ: Optional[Tensor] = None
-        if self.circular:
-            circ = self.circ
-        part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
-                                logdet.index_select(0, b_of), circ, g.log2pi, True)
-        out = out.index_put((rows,), part.to(out.dtype)).view(B, T, -1)
+            out = out.flatten(0, 1)
+            mf = m.flatten(0, 1)
+            rows = (~mf).any(-1).nonzero().squeeze(1)
+            b_of = torch.div(rows, T, rounding_mode="floor")
+            mp = mf.index_select(0, rows)
+            xp = self._prep(x.flatten(0, 1).index_select(0, rows), mp, ref.index_select(0, b_of))
+            part = partial_embedded(xp, mp, mu.index_select(0, b_of), P.index_select(0, b_of),
+                                    logdet.index_select(0, b_of), self.circ, g.log2pi, True)
+            out = out.index_put((rows,), part.to(out.dtype)).view(B, T, -1)
+        else:  # the weights per distinct view, gathered per sequence
+            Wq_u, centre_u = quad_weights(mu_u, P_u, ld_u, self.iu0, self.iu1, g.log2pi)
+            centre = centre_u.index_select(0, slot)
+            xc = torch.where(m, x.to(torch.float64) - centre.unsqueeze(1), torch.zeros((), dtype=torch.float64,
+                                                                                   device=x.device)).to(dt)
+            out = torch.bmm(features(xc, self.iu0, self.iu1), Wq_u.to(dt).index_select(0, slot))  # [B, T, G]
+            Pmc_u = (P_u @ (mu_u - centre_u.unsqueeze(1)).unsqueeze(-1)).squeeze(-1)  # [U, G, D]
+            out = self._hidden_correction(out, xc, m, slot, Pmc_u, P_u)
         if self.visibility:
             vw, vc = self.views_visibility(Tu)
             out = out.to(torch.float64) + torch.bmm(m[:, :, 0::2].to(torch.float64), vw.index_select(0, slot)) \
                 + vc.index_select(0, slot).unsqueeze(1)
         return out.to(dt).reshape(B, T, self.K, self.N, self.M)
+
+    def _hidden_correction(self, out: Tensor, xc: Tensor, m: Tensor, slot: Tensor, Pmc: Tensor,
+                           P_u: Tensor) -> Tensor:
+        """The exact marginal of partly observed frames from the joint density at the centre:
+        ``log N_O(x_O) = log N(x_O, c_H) - log N(c_H | x_O)``, the conditional's precision the
+        hidden block ``P_HH`` and its residual ``P_HH (c_H - m_H|O) = (P e)_H`` with ``e`` the frame
+        (hidden dims at the centre ``c``) minus the mean. ``out [B, T, G]`` the joint log-densities
+        of the centred frames ``xc [B, T, D]`` (0 where hidden), ``slot [B]`` each sequence's view,
+        ``Pmc [U, G, D]`` the views' precisions times their centred means and ``P_u [U, G, D, D]``
+        the views' precisions (float64) -> ``out`` with its partly observed rows replaced.
+
+        ``P e`` is one batched product per sequence in the scores' dtype (``O(G D^2)`` per frame;
+        ``out`` carries that dtype's error already); the rows are then
+        taken by their number ``h`` of hidden dims (a fixed loop over ``h = 2, 4, ..., D``: a marker
+        hides both its coordinates), so each row factorizes only its own ``h x h`` hidden block
+        per Gaussian, ``O(G h^3)``, with no loop over the data-dependent masks."""
+        B, T, D = xc.shape
+        G = P_u.shape[1]
+        f64 = torch.float64
+        mf = m.flatten(0, 1)
+        n_hid = (~mf).sum(-1)  # [B T]
+        flat = out.flatten(0, 1)
+        Pt = P_u.to(xc.dtype).reshape(-1, G * D, D).transpose(1, 2).index_select(0, slot)  # [B, D, G D]
+        Pe = torch.bmm(xc, Pt).view(B * T, G, D)
+        slot_t = slot.repeat_interleave(T) if torch.jit.is_scripting() else \
+            slot.unsqueeze(1).expand(B, T).reshape(-1)  # each row's view
+        ga = torch.arange(G, device=xc.device).view(1, G, 1)
+        hid_all = torch.argsort(mf.to(torch.int8), dim=1, stable=True)  # hidden dims first, in order
+        for h in range(2, D + 1, 2):
+            rows = (n_hid == h).nonzero().squeeze(1)
+            u_of = slot_t.index_select(0, rows)
+            hid = hid_all.index_select(0, rows)[:, :h]  # [R, h]
+            hi = hid.unsqueeze(1)
+            v = Pe[rows.view(-1, 1, 1), ga, hi].to(f64) - Pmc[u_of.view(-1, 1, 1), ga, hi]  # [R, G, h]
+            Q = P_u[u_of.view(-1, 1, 1), :, hid.unsqueeze(2), hid.unsqueeze(1)].permute(0, 3, 1, 2)  # [R, G, h, h]
+            # one identity block joins (the graph never factorizes an empty batch) and is dropped
+            Q = torch.cat([Q, torch.eye(h, dtype=f64, device=xc.device).expand(1, G, h, h)], 0)
+            v = torch.cat([v, torch.zeros(1, G, h, dtype=f64, device=xc.device)], 0)
+            L = torch.linalg.cholesky(Q)
+            y = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
+            logdet_hh = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+            corr = (0.5 * (y.square().sum(-1) - logdet_hh + h * self.gauss.log2pi))[:-1]
+            val = flat.index_select(0, rows).to(f64) + corr
+            if h == D:  # nothing observed: density 1
+                val = torch.zeros_like(val)
+            flat = flat.index_put((rows,), val.to(flat.dtype))
+        return flat.view(B, T, G)
 
     def scores_by_view(self, x: Tensor, m: Tensor, lengths: Tensor, T_CD: Tensor) -> Tensor:
         """Eagerly and in TorchScript: ``x, m [B, T, D]``, ``lengths [B]``, ``T_CD [B, 4, 4]`` ->
