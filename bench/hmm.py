@@ -184,6 +184,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="repeats per row (median)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     ap.add_argument("--skip-peers", action="store_true", help="torchmimesis rows only")
+    ap.add_argument("--scoring-only", action="store_true",
+                    help="the scoring rows with pomegranate's and the emission row only (no "
+                         "hmmlearn, no training): the pomegranate ratio in about a minute")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
     if args.threads:
@@ -257,12 +260,15 @@ def main(argv=None):
                  f"{flops / te / 1e9:.1f} GFLOP/s = {flops / te / 1e9 / peak:.0%} of the "
                  f"float32 matmul peak {peak:.1f} GFLOP/s"))
     try:
+        if args.scoring_only:
+            raise RuntimeError("--scoring-only")
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from emissions import emission_gflops  # bench/emissions.py, beside this file
         r = emission_gflops()
         rows.append(("emission", "bench/emissions.py emission_gflops()", float("nan"), str(r)))
     except Exception as e:  # noqa: BLE001
         rows.append(("emission", "bench/emissions.py emission_gflops()", float("nan"),
+                     f"not run ({e})" if args.scoring_only else
                      f"not available ({type(e).__name__})"))
 
     t_pg = float("nan")
@@ -282,6 +288,7 @@ def main(argv=None):
                          f"acc {acc(llp.double()):.3f}"))
         except Exception as e:  # noqa: BLE001
             rows.append(("scoring", "pomegranate DenseHMM", float("nan"), f"failed: {e}"))
+    if not args.skip_peers and not args.scoring_only:
         # hmmlearn scoring (one call per sequence and model; cannot mask)
         hms = [hmmlearn_model(ps, k) for k in range(K)]
         n_h = 90 if args.quick else B
@@ -298,7 +305,14 @@ def main(argv=None):
         rows.append(("scoring", "hmmlearn GMMHMM.score (unmasked only)", th * B / n_h, note))
         print("scoring: peers done", flush=True)
 
-    # ---------------------------------------------------------------- training
+    tt = float("nan")
+    if not args.scoring_only:
+        tt = training_rows(args, rows, dev, sync, R)
+    table(rows, R, t64, t32, tm64, te, tt, t_pg, B)
+
+
+def training_rows(args, rows, dev, sync, R):
+    """The training section's rows (appended to ``rows``); returns our float64 time."""
     D = 20
     tps = random_models(D, seed=2, scale=0.6, noise=0.08)
     g = torch.Generator().manual_seed(3)
@@ -365,7 +379,10 @@ def main(argv=None):
         except Exception as e:  # noqa: BLE001
             rows.append(("training", "pomegranate DenseHMM", float("nan"), f"failed: {e}"))
 
-    # ---------------------------------------------------------------- table
+    return tt
+
+
+def table(rows, R, t64, t32, tm64, te, tt, t_pg, B):
     ref = {"scoring": t64, "training": tt, "emission": te}
     print()
     print(f"| section | implementation | seconds (median of {R}) | vs torchmimesis f64 | notes |")

@@ -167,3 +167,18 @@ def test_bad_inputs_name_the_argument():
     nan = mu.clone()
     nan[0, 0, 0, 0] = math.nan
     assert not ScoringModel(pi, A, w, nan, cov).usable  # the unfused path names it
+
+
+def test_single_hmm_cache_follows_its_parameters():
+    from torchmimesis.hmm import GaussianMixtureHMM
+    pi, A, w, mu, cov = (p[0] for p in left_to_right(1, 6, 2, 3, seed=13))
+    h = GaussianMixtureHMM.from_params(pi, A, w, mu, cov)
+    x = data(2, 10, 3, seed=14)
+    ll = h.log_likelihood(x)
+    assert torch.allclose(ll, unfused(x, None, pi[None], A[None], w[None], mu[None],
+                                      cov[None])[:, 0], rtol=1e-12, atol=0)
+    with torch.no_grad():
+        h.means.mul_(0.5)
+    moved = h.log_likelihood(x)
+    ref = unfused(x, None, pi[None], A[None], w[None], 0.5 * mu[None], cov[None])[:, 0]
+    assert torch.allclose(moved, ref, rtol=1e-12, atol=0) and not torch.allclose(moved, ll)

@@ -23,9 +23,13 @@ no gradient runs here. The result is that of ``gmm_log_prob`` followed by
   of ``N``, so a handful of weight matrices are ever sliced).
 
 The forward pass is the in-place band recursion of :func:`torchmimesis.inference._band_loglik`
-(``-inf`` carried as the most negative finite float), laid out ``[B, N, K]``. Overflowing
-densities (NaN or +inf) are noticed through one running sum on the device, read once after the
-loop; the caller then scores the batch the unfused way, which names the cause.
+(``-inf`` carried as the most negative finite float ``lo``), laid out ``[B, N, K]``, the
+frames' features built from one time-major copy ``[D, T, B]`` of the centred batch. With two
+band terms (a left-to-right model with jumps of one state) a step is
+``max + log(1 + exp(min - max))``, the larger term contributing exactly 1, with ``-inf``
+carried as ``lo / 4`` so that no sum of two terms overflows: three passes fewer per step.
+Overflowing densities (NaN or +inf) are noticed through one running sum on the device, read
+once after the loop; the caller then scores the batch the unfused way, which names the cause.
 """
 from __future__ import annotations
 
@@ -37,7 +41,7 @@ from torch import Tensor
 
 from .checks import check_float_tensor
 from .chunking import SCORING_BLOCK_FRAMES, SCORING_BLOCK_FRAMES_ACCELERATOR
-from .gaussian import _LOG2PI, _chol_inverse, _features, _lse_slabs, _param_dtype, _quad_weights
+from .gaussian import _LOG2PI, _chol_inverse, _features_t, _lse_slabs, _param_dtype, _quad_weights
 from .transitions import _Trans, _cut
 
 __all__ = ["ScoringModel", "cached_scoring_model"]
@@ -117,6 +121,7 @@ class ScoringModel:
         self.live = bool((weights > 0).any(-1).all())  # every state has a component
         self.log_pi = torch.log(startprob).t().contiguous()                # [N, K]
         self.band = op.Dfw.permute(0, 2, 3, 1).contiguous()               # [W, 1, N, K]
+        self.band_pair = self.band.clamp(min=0.25 * torch.finfo(self.dtype).min)
         self.dmin, self.dmax = op.dmin, op.dmax
         q = -(-N // 4)
         self.widths = [min(N, -(-w // q) * q) for w in _reach_widths(startprob, transmat)]
@@ -151,11 +156,16 @@ class ScoringModel:
         last = (lengths - 1)[:, None]                                      # [B, 1]
         ends = set((lengths - 1).tolist())
         f = max(1, chunk_rows // B)                    # frames per block
-        xc = x - self.centre                                               # [B, T, D]
+        xt = (x - self.centre).permute(2, 1, 0).contiguous()             # [D, T, B]
         buf = torch.empty(B * min(f, T) * N * K, dtype=dtype, device=device)
         total = torch.zeros((), dtype=dtype, device=device)  # NaN / +inf anywhere shows here
-        # the forward variable [B, N, K] lives inside a padded buffer whose pad rows stay lo
-        ap = torch.full((B, N + Wd - 1, K), lo, dtype=dtype, device=device)
+        # two band terms (a left-to-right model with jumps of one state) take the two-term
+        # step below, which carries -inf as S = lo / 4: any two such terms add up to a finite
+        # float. The forward variable [B, N, K] lives in a padded buffer whose pad rows stay -inf.
+        pair = Wd == 2 and self.live
+        S = 0.25 * lo
+        band = self.band_pair if pair else self.band
+        ap = torch.full((B, N + Wd - 1, K), S if pair else lo, dtype=dtype, device=device)
         a = ap[:, dmax:dmax + N]
         ll = torch.zeros((B, K), dtype=dtype, device=device)
         C = None
@@ -163,23 +173,33 @@ class ScoringModel:
             t1 = min(T, t0 + f)
             n = max(self.width(t) for t in range(t0, t1))
             Wn = self._weights(n)
-            rows = xc[:, t0:t1].reshape(-1, D)                             # [B (t1 - t0), D]
-            R = rows.shape[0]
+            cols = xt[:, t0:t1].reshape(D, -1)                 # [D, (t1 - t0) B], time-major
+            R = cols.shape[1]
             lb = buf[:R * n * K].view(R, n * K)
             for s in range(0, R, chunk_rows):
-                Z = _features(rows[s:s + chunk_rows]) @ Wn                 # [r, M n K]
+                Z = _features_t(cols[:, s:s + chunk_rows]) @ Wn            # [r, M n K]
                 if self.live:
                     _lse_slabs(Z.view(-1, M, n * K), lb[s:s + chunk_rows])
                 else:
                     lb[s:s + chunk_rows] = _lse_slabs(Z.view(-1, M, n * K))
             total = total + lb.sum()
-            lbv = lb.view(B, t1 - t0, n, K)
+            lbv = lb.view(t1 - t0, B, n, K)
             for i, t in enumerate(range(t0, t1)):
                 if t == 0:
                     a.copy_(self.log_pi)
-                    a[:, :n].add_(lbv[:, i])
+                    a[:, :n].add_(lbv[i])
+                    if pair:
+                        a.clamp_(min=S)
+                elif pair:
+                    # logsumexp(y0, y1) = max + log(1 + exp(min - max)); every term >= lo / 2
+                    y0 = ap[:, :N] + band[0]
+                    y1 = ap[:, 1:] + band[1]
+                    mx = torch.maximum(y0, y1)
+                    d = torch.minimum(y0, y1, out=y0).sub_(mx).clamp_(min=-cut).exp_()
+                    torch.add(d.add_(1.0).log_(), mx, out=a)
+                    a[:, :n].add_(lbv[i])
                 else:
-                    ys = [ap[:, q:q + N] + self.band[q] for q in range(Wd)]
+                    ys = [ap[:, q:q + N] + band[q] for q in range(Wd)]
                     mx = ys[0]
                     for y in ys[1:]:
                         mx = torch.maximum(mx, y)
@@ -188,7 +208,7 @@ class ScoringModel:
                     for y in ys[1:]:
                         s_ = s_.add_(y.sub_(mx).clamp_(min=-cut).exp_())
                     torch.add(s_.log_(), mx, out=a)
-                    a[:, :n].add_(lbv[:, i])
+                    a[:, :n].add_(lbv[i])
                 m = a.amax(1, keepdim=True).clamp_(min=lo)                 # [B, 1, K]
                 a.sub_(m)
                 C = m[:, 0].to(torch.float64) if C is None else C + m[:, 0]
@@ -197,7 +217,7 @@ class ScoringModel:
         tot = float(total)
         if math.isnan(tot) or tot == math.inf:
             return None
-        return ll.masked_fill(ll <= 0.5 * lo, -math.inf)
+        return ll.masked_fill(ll <= 0.125 * lo, -math.inf)  # no path: the sentinel
 
 
 def _key(sources: Sequence[Optional[Tensor]]):

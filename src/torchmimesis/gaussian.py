@@ -209,10 +209,16 @@ def _features(xc: Tensor) -> Tensor:
     if xc.requires_grad:  # out= has no autograd: the same layout by concatenation
         ones = torch.ones(*lead, R, 1, dtype=xc.dtype, device=xc.device)
         return torch.cat([xc[..., i:i + 1] * xc[..., i:] for i in range(d)] + [xc, ones], dim=-1)
+    return _features_t(xc.transpose(-1, -2).contiguous())
+
+
+def _features_t(xt: Tensor) -> Tensor:
+    """:func:`_features` of frames given feature-major, ``xt [..., d, R]`` (rows of ``R``
+    contiguous values) -> ``[..., R, d(d+1)/2 + d + 1]`` (no autograd)."""
     # built feature-major (each product block is one contiguous write) and returned as a
     # transposed view: the matmul takes it as is, and runs faster on it than on the row-major copy
-    xt = xc.transpose(-1, -2).contiguous()                                 # [..., d, R]
-    F_ = torch.empty(*lead, _n_features(d), R, dtype=xc.dtype, device=xc.device)
+    *lead, d, R = xt.shape
+    F_ = torch.empty(*lead, _n_features(d), R, dtype=xt.dtype, device=xt.device)
     off = 0
     for i in range(d):
         torch.mul(xt[..., i:i + 1, :], xt[..., i:, :], out=F_[..., off:off + d - i, :])

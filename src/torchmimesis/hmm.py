@@ -27,7 +27,7 @@ from .checks import (check_bool_tensor, check_float_dtype, check_int, check_leng
 from .em import allowed_transitions, check_topology
 from .em_fit import fit_hmm
 from .gaussian import gmm_log_prob
-from .fused_scoring import ScoringModel
+from .fused_scoring import ScoringModel, cached_scoring_model
 from .generation import check_method, expected_trajectory, generate_along_path, sample_hmm
 from .inference import log_likelihood, viterbi
 from .validate import as_param_tensor, check_covars, check_data_scale, check_stochastic
@@ -350,7 +350,10 @@ class GaussianMixtureHMM(nn.Module):
         exactly 0. ``lengths`` may be a tensor or a list of ints (floats and bools are refused);
         see :func:`check_observations` for the errors."""
         x, mask, lengths = self._check(x, mask, lengths)
-        return score(x, mask, lengths, *self._stacked(), missing=missing)[:, 0]
+        model = lambda: cached_scoring_model(  # noqa: E731
+            self, (self.startprob, self.transmat, self.weights, self.means, self.covars),
+            lambda: ScoringModel(*self._stacked()))
+        return score(x, mask, lengths, *self._stacked(), missing=missing, model=model)[:, 0]
 
     def score(self, x, mask=None, lengths=None) -> Tensor:
         """Alias of :meth:`log_likelihood`."""
