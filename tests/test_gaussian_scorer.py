@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from torchmimesis.gaussian import gmm_component_log_prob, wrap_angle
+from torchmimesis.gaussian import cholesky_safe, gmm_component_log_prob, wrap_angle
 from torchmimesis.gaussian_scorer import GaussianScorer
 
 from test_gaussian import _params  # the random mixtures both files score
@@ -229,3 +229,31 @@ def test_scorer_with_decoupled_dimensions_equals_numpy(dtype):
     m[[0, 1, 4]] = False
     entry = scorer._mask_factors(m, "marginal")
     assert entry[0].tolist() == [0] and entry[1].shape == (G, 1, D)
+
+
+@pytest.mark.parametrize("missing", ["marginal", "paper"])
+def test_scorer_of_unsymmetric_or_singular_covariances_equals_numpy_of_the_factored_ones(missing):
+    """Covariances that are not exactly symmetric are scored as their symmetric part, and a
+    singular one with the jitter of cholesky_safe, whether or not the others are symmetric (only
+    exactly symmetric, finite, positive definite batches skip the symmetrizing copy)."""
+    w, mu, cov = _params(1, 3, 2, 5, 6, offset=1.0)
+    mu, cov = mu.reshape(6, 5), cov.reshape(6, 5, 5)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(2, 8, 5, generator=g, dtype=torch.float64) + 1.0
+    mask = torch.rand(2, 8, 5, generator=g) > 0.4
+    E = 1e-3 * torch.randn(6, 5, 5, generator=g, dtype=torch.float64)
+    for S in (cov + E - E.mT, cov):
+        S = S.clone()
+        v = torch.randn(5, generator=g, dtype=torch.float64)
+        S[2] = torch.outer(v, v)  # rank 1: jittered
+        Sf = cholesky_safe(S)
+        Sf = Sf @ Sf.mT
+        got = GaussianScorer(mu, S).component_log_prob(x, mask, missing=missing)
+        ref = _np_scorer_reference(x.numpy(), mu.numpy(), Sf.numpy(), mask.numpy(), missing)
+        # the jittered one is conditioned about 1e10: its reference agrees to about 1e-6
+        np.testing.assert_allclose(got[..., 2].numpy(), ref[..., 2], rtol=1e-4)
+        np.testing.assert_allclose(np.delete(got.numpy(), 2, -1), np.delete(ref, 2, -1), rtol=1e-8, atol=1e-8)
+    sym = 0.5 * (cov + E + (cov + E).mT)
+    got = GaussianScorer(mu, cov + E).component_log_prob(x, mask, missing=missing)
+    ref = _np_scorer_reference(x.numpy(), mu.numpy(), sym.numpy(), mask.numpy(), missing)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-9, atol=1e-9)

@@ -30,6 +30,17 @@ def _entry_numel(entry) -> int:
     return sum(0 if t is None else t.numel() for t in (entry[1], entry[2], entry[5]))
 
 
+def _cholesky(S: Tensor) -> Tensor:
+    """:func:`cholesky_safe` of ``S [G, D, D]`` without its symmetrizing copy and full finiteness
+    test where they change nothing: finite entries (one sum tells), exactly symmetric (a view's
+    conversion forms its covariances so) and positive definite as they are."""
+    if bool(torch.isfinite(S.sum())) and torch.equal(S, S.transpose(-1, -2)):
+        L, info = torch.linalg.cholesky_ex(S)
+        if not bool((info != 0).any()):
+            return L
+    return cholesky_safe(S)
+
+
 class GaussianScorer(nn.Module):
     """Masked log-densities of G fixed full-covariance Gaussians, fast for short sequences.
 
@@ -101,17 +112,19 @@ class GaussianScorer(nn.Module):
             c = torch.atan2(torch.sin(mu).mean(0), torch.cos(mu).mean(0))
             ref = torch.where(circular, c, torch.zeros_like(c))  # [D]
             mu = torch.where(circular, wrap_angle(mu - ref), mu)
-        L = cholesky_safe(covars.reshape(-1, D, D))
+        L = _cholesky(covars.reshape(-1, D, D))
         P = torch.cholesky_inverse(L)
+        # exactly symmetric as it comes (then its transpose is the same matrix, laid out row-major)
+        P = P.transpose(-1, -2) if torch.equal(P, P.transpose(-1, -2)) else 0.5 * (P + P.transpose(-1, -2))
         self.register_buffer("mu", mu)                                     # [G, D]
-        self.register_buffer("P", 0.5 * (P + P.transpose(-1, -2)))        # [G, D, D]
+        self.register_buffer("P", P.contiguous())                          # [G, D, D]
         self.register_buffer("logdet", 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1))
         self.register_buffer("circular", circular)                         # [D] bool or None
         self.register_buffer("ref", ref)                                   # [D] or None
         self.mask_cache_numel = mask_cache_numel
         self._mask_cache: dict = {}
         self._mask_cache_numel = 0
-        self._decoupled = None
+        self._decoupled = self._base = None
 
     def clear_cache(self) -> None:
         """Forget the per-mask factors (they are rebuilt on the next call)."""
@@ -134,7 +147,7 @@ class GaussianScorer(nn.Module):
     def _apply(self, fn, *args, **kwargs):
         # the cached per-mask factors live on the old device / dtype
         self.clear_cache()
-        self._decoupled = None
+        self._decoupled = self._base = None
         return super()._apply(fn, *args, **kwargs)
 
     def extra_repr(self) -> str:
@@ -144,6 +157,15 @@ class GaussianScorer(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         """:meth:`component_log_prob` with ``missing="marginal"``: ``[B, T, D]`` -> ``[B, T, ...]``."""
         return self.component_log_prob(x, mask)
+
+    def _mask_base(self):
+        """``(P mu [G, D], log P_ii [G, D])`` of every component, kept for the per-mask factors: a
+        mask's ``P mu_o`` is ``P mu`` less its hidden columns' share, and a hidden decoupled
+        dimension's factor is ``sqrt(P_ii)``."""
+        if getattr(self, "_base", None) is None:
+            Pmu = torch.bmm(self.P, self.mu.unsqueeze(-1)).squeeze(-1)
+            self._base = (Pmu, torch.log(torch.diagonal(self.P, dim1=-2, dim2=-1)))
+        return self._base
 
     def _mask_factors(self, m_g: Tensor, missing: str):
         """(hidden coupled dims, W, P mu_o, mu_o^T P mu_o, constant, W mu_o) of one mask ``m_g [D]``."""
@@ -161,27 +183,32 @@ class GaussianScorer(nn.Module):
         else:
             zero = torch.zeros((), dtype=self.mu.dtype, device=self.mu.device)
             mu_o = torch.where(m_g, self.mu, zero)  # [G, D]
-            Pmu = torch.einsum("gde,ge->gd", self.P, mu_o)  # [G, D]
+            Pmu_all, logPd = self._mask_base()
+            # P_mm is block diagonal: the hidden dimensions coupled to others, and the decoupled
+            # ones (their own 1x1 blocks, whose factor is sqrt(P_ii), whose columns of P are zero
+            # off the diagonal and whose rows of W meet only zeroed residuals)
+            dec = self._decoupled_dims().index_select(0, miss)
+            cm = miss[~dec]
+            # P mu_o on the observed rows: P mu less the coupled hidden columns' share, P_m.^T mu_m
+            # (P symmetric; the hidden rows meet zeroed x and mu_o only, and are set to zero)
+            Pmu = Pmu_all
+            if cm.numel():
+                P_m = self.P.index_select(1, cm)  # [G, dc, D]
+                Pmu = Pmu - torch.bmm(self.mu.index_select(1, cm).unsqueeze(1), P_m).squeeze(1)
+            Pmu = torch.where(m_g, Pmu, zero)  # [G, D]
             c_mu = (Pmu * mu_o).sum(-1)  # [G]
             if miss.numel() and missing == "marginal":
-                # P_mm is block diagonal: the hidden dimensions coupled to others, and the
-                # decoupled ones (their own 1x1 blocks, whose factor is sqrt(P_ii) and whose rows
-                # of W meet only zeroed residuals); only the coupled block is factorized
-                dec = self._decoupled_dims().index_select(0, miss)
-                cm = miss[~dec]
-                diag = torch.empty(self.P.shape[0], miss.numel(), dtype=self.P.dtype, device=self.P.device)
+                # only the coupled block is factorized; the decoupled ones add their log P_ii
+                logdet_oo = self.logdet
                 if bool(dec.any()):
-                    dm_ = miss[dec]
-                    diag[:, dec] = torch.sqrt(self.P[:, dm_, dm_])
+                    logdet_oo = logdet_oo + logPd.index_select(1, miss[dec]).sum(-1)
                 if cm.numel():
-                    P_m = self.P[:, cm, :]  # [G, dc, D]
-                    Pmm_L = torch.linalg.cholesky(P_m[:, :, cm])  # [G, dc, dc]
+                    Pmm_L = torch.linalg.cholesky(P_m.index_select(2, cm))  # [G, dc, dc]
                     # W = L_mm^-1 P_m. (r_m = 0 drops the hidden columns): the correction is |W r|^2
                     W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dc, D]
-                    Wmu = torch.einsum("gad,gd->ga", W, mu_o)  # [G, dc]
-                    diag[:, ~dec] = torch.diagonal(Pmm_L, dim1=-2, dim2=-1)
+                    Wmu = torch.bmm(W, mu_o.unsqueeze(-1)).squeeze(-1)  # [G, dc]
+                    logdet_oo = logdet_oo + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
                 miss = cm
-                logdet_oo = self.logdet + 2.0 * torch.log(diag).sum(-1)
                 const = logdet_oo + n_obs * _LOG2PI
             else:
                 const = self.logdet + (D if missing == "paper" else n_obs) * _LOG2PI
