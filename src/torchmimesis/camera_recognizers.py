@@ -99,7 +99,14 @@ class _CameraScoring(_Scoring):
                                       torch.zeros(1, dtype=torch.float64), dtype=dt)
         _Scoring.__init__(self, placeholder, torch.log(mim.cartesian.weights), hmm, None, dt, mixture=False)
         f64 = dict(dtype=torch.float64, device=cache.x_D.device)
-        self.register_buffer("x_D", cache.x_D.to(**f64).reshape(G, S, n, 3).clone())  # [G, S, n, 3]
+        # the sigma points' markers: the static ones (on the trunk, {D}'s own frame) sit at one point
+        # in every sigma point of every Gaussian, so only the moving ones are kept per point
+        from .cached_moments import marker_split
+        moving, static = marker_split(cache.x_D)
+        x4 = cache.x_D.to(**f64).reshape(G, S, n, 3)
+        self.register_buffer("x_moving", x4.index_select(2, moving).contiguous())  # [G, S, n_moving, 3]
+        self.register_buffer("x_static", x4[0, 0].index_select(0, static).contiguous())  # [n_static, 3]
+        self.register_buffer("marker_order", torch.argsort(torch.cat([moving, static])))  # -> the markers' order
         wm = cache.wm.to(**f64).clone()
         wc = cache.wc.to(**f64).clone()
         self.register_buffer("wm", wm)
@@ -137,15 +144,20 @@ class _CameraScoring(_Scoring):
             pts, caps = _visibility_samples(mim, humanoid)
             scale = float(caps.get("scale", 1.0))  # the margins are sized like the body, as in the library's test
             self.margin, self.tol = float(SIGHT_MARGIN) * scale, float(OCCLUSION_TOL) * scale
-            self.register_buffer("vis_points", pts.contiguous())  # [G S, n, 3] float32
+            same = (pts == pts[:1]).all(-1).all(0)  # the static markers: one point in every sample
+            mov, sta = (~same).nonzero().squeeze(1), same.nonzero().squeeze(1)
+            self.register_buffer("vis_points", pts.index_select(1, mov).contiguous())  # [G S, n_moving, 3] float32
+            self.register_buffer("vis_static", pts[0].index_select(0, sta).contiguous())  # [n_static, 3]
+            self.register_buffer("vis_order", torch.argsort(torch.cat([mov, sta])))
             self.register_buffer("cap_a", caps["a"].clone())
             self.register_buffer("cap_b", caps["b"].clone())
             self.register_buffer("cap_radius", caps["radius"].to(f32).clone())
             self.register_buffer("cap_free", (~caps["attached"]).clone())
             self.register_buffer("cap_extra", caps["extra_D"].to(f32).clone())
         else:
-            for name in ("vis_points", "cap_a", "cap_b", "cap_radius", "cap_free", "cap_extra"):
-                self.register_buffer(name, torch.zeros(1, dtype=f32 if name in ("vis_points", "cap_radius",
+            for name in ("vis_points", "vis_static", "vis_order", "cap_a", "cap_b", "cap_radius", "cap_free",
+                         "cap_extra"):
+                self.register_buffer(name, torch.zeros(1, dtype=f32 if name in ("vis_points", "vis_static", "cap_radius",
                                                                                 "cap_extra") else torch.long))
         self.register_buffer("vfocal", self.focal.to(f32).clone())
         self.register_buffer("vpixel_size", self.pixel_size.to(f32).clone())
@@ -166,7 +178,9 @@ class _CameraScoring(_Scoring):
             raise ValueError("T_CD contains NaN or inf")
         if self.circular:
             return
-        z = torch.einsum("bj,gsnj->bgsn", T[:, 2, :3], self.x_D) + T[:, 2, 3][:, None, None, None]
+        z = torch.einsum("bj,gsnj->bgsn", T[:, 2, :3], self.x_moving) + T[:, 2, 3][:, None, None, None]
+        zs = torch.einsum("bj,nj->bn", T[:, 2, :3], self.x_static) + T[:, 2, 3][:, None]
+        z = torch.cat([z.flatten(1), zs], 1)
         if not bool((z > 0).all()):
             raise ValueError(f"T_CD: {int((z <= 0).sum())} marker position(s) of the symbols' sigma points lie "
                              f"on or behind the camera plane (z <= 0); the view must put the demonstrator in "
@@ -178,7 +192,10 @@ class _CameraScoring(_Scoring):
         (the circular mean of the view's mean longitudes; 0 elsewhere)."""
         T = T_CD.to(torch.float64)
         R, t = T[:, :3, :3], T[:, :3, 3]
-        xc = torch.einsum("bij,gsnj->bgsni", R, self.x_D) + t[:, None, None, None, :]  # [U, G, S, n, 3]
+        xm = torch.einsum("bij,gsnj->bgsni", R, self.x_moving) + t[:, None, None, None, :]
+        xs = torch.einsum("bij,nj->bni", R, self.x_static) + t[:, None, :]
+        U, G, S = xm.shape[0], xm.shape[1], xm.shape[2]
+        xc = torch.cat([xm, xs[:, None, None].expand(U, G, S, xs.shape[1], 3)], 3).index_select(3, self.marker_order)
         if self.strategy == "I":
             y = project(xc, self.focal, self.pixel_size, self.center, self.kappa)
         elif self.strategy == "ray":
@@ -227,12 +244,14 @@ class _CameraScoring(_Scoring):
         """``T_CD [U, 4, 4]`` -> the views' visibility evidence ``(vis_w [U, n, G], vis_c [U, G])``
         float64 (a frame's is ``seen [n] @ vis_w + vis_c``): the samples tested in a fixed number
         of chunks (a few thousand configurations each), all views at once."""
-        pts = self.vis_points
-        P = pts.shape[0]
+        mov = self.vis_points
+        P = mov.shape[0]
         step = -(-P // max(1, -(-P // 2048)))  # chunks of at most 2048, a fixed count
         parts = []
         for s0 in range(0, P, step):
-            parts.append(sight_visibility(pts[s0:s0 + step], T_CD, self.vfocal, self.vpixel_size, self.vcenter,
+            p = mov[s0:s0 + step]
+            p = torch.cat([p, self.vis_static.unsqueeze(0).expand(p.shape[0], self.vis_static.shape[0], 3)], 1)
+            parts.append(sight_visibility(p.index_select(1, self.vis_order), T_CD, self.vfocal, self.vpixel_size, self.vcenter,
                                           self.vkappa, self.image_wh, self.cap_a, self.cap_b, self.cap_radius,
                                           self.cap_free, self.cap_extra, self.margin, self.tol))
         return visibility_weights(torch.cat(parts, 1), self.K * self.N * self.M, 0.5, self.vis_dtype)

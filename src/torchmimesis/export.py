@@ -209,10 +209,37 @@ def _sidecar(module, kind: str, fmt: str, blob: bytes, path: Path) -> dict:
     return info
 
 
+def unused_buffers(module, ep) -> list:
+    """The buffers of ``module`` that its exported program ``ep`` never reads (no placeholder of
+    the tensor, under any of its names where a submodule is shared, has a user)."""
+    used_names = {n.name for n in ep.graph.nodes if n.op == "placeholder" and len(n.users) > 0}
+    by_name = dict(module.named_buffers(remove_duplicate=False))
+    used = {id(by_name[b]) for p, b in ep.graph_signature.inputs_to_buffers.items() if p in used_names and b in by_name}
+    return sorted(n for n, t in by_name.items() if id(t) not in used)
+
+
+def _without(module, names: list):
+    """A copy of ``module`` whose buffers ``names`` are empty tensors of their dtype."""
+    import copy
+    out = copy.deepcopy(module)
+    for name in names:
+        owner, _, leaf = name.rpartition(".")
+        sub = out.get_submodule(owner) if owner else out
+        old = getattr(sub, leaf)
+        sub.register_buffer(leaf, torch.zeros(0, dtype=old.dtype, device=old.device))
+    return out
+
+
 def _serialize(module, kind: str, fmt: str, example: tuple) -> bytes:
+    """The file's bytes. A ``.pt2`` is exported, then exported again without the buffers its graph
+    never reads (the forms' other paths keep weights the exported one does not use), so the file
+    holds only what it runs."""
     buf = io.BytesIO()
     if fmt == "export":
         ep = torch.export.export(module, example, dynamic_shapes=_dynamic_shapes(kind))
+        unused = unused_buffers(module, ep)
+        if unused:
+            ep = torch.export.export(_without(module, unused), example, dynamic_shapes=_dynamic_shapes(kind))
         torch.export.save(ep, buf)
     else:
         torch.jit.save(torch.jit.script(module), buf)
