@@ -37,6 +37,7 @@ from .export_camera import pixels_to_features, project
 from .export_forward import HMMForward
 from .export_mixture import fold_mixture, mixture_block, mixture_blocks
 from .export_schur import partial_schur, partial_schur_graph
+from .export_checks import kernel_check
 
 __all__ = ["MaskedGaussians", "MixtureEmissions", "HMMForward", "pixels_to_features", "project", "wrap_angle",
            "quad_weights", "fold_mixture", "mixture_block", "mixture_blocks", "partial_schur", "partial_schur_graph",
@@ -51,6 +52,8 @@ LOG_ZERO = -1e30
 
 def wrap_angle(a: Tensor) -> Tensor:
     """Angles wrapped into ``[-pi, pi)`` (any shape)."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("wrap_angle", a=a)
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
@@ -58,6 +61,8 @@ def quad_weights(mu: Tensor, P: Tensor, logdet: Tensor, iu0: Tensor, iu1: Tensor
     """``(Wq [..., F, G], centre [..., D])`` with ``phi(x - centre) @ Wq`` the log-density of a
     fully observed frame under each Gaussian (``mu [..., G, D]``, ``P [..., G, D, D]``,
     ``logdet [..., G]``; ``phi`` the features ``[x_i x_j (i <= j), x_i, 1]``)."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("quad_weights", mu=mu, P=P, logdet=logdet, iu0=iu0, iu1=iu1)
     D = mu.shape[-1]
     centre = mu.mean(-2)
     mc = mu - centre.unsqueeze(-2)
@@ -71,6 +76,8 @@ def quad_weights(mu: Tensor, P: Tensor, logdet: Tensor, iu0: Tensor, iu1: Tensor
 
 def features(xc: Tensor, iu0: Tensor, iu1: Tensor) -> Tensor:
     """``[..., R, D] -> [..., R, D(D+1)/2 + D + 1]``: ``[x_i x_j (i <= j), x_i, 1]``."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("features", xc=xc, iu0=iu0, iu1=iu1)
     ones = torch.ones(xc.shape[:-1], dtype=xc.dtype, device=xc.device).unsqueeze(-1)
     return torch.cat([xc.index_select(-1, iu0) * xc.index_select(-1, iu1), xc, ones], dim=-1)
 
@@ -78,6 +85,8 @@ def features(xc: Tensor, iu0: Tensor, iu1: Tensor) -> Tensor:
 def residuals(x: Tensor, m: Tensor, mu: Tensor, circular: Optional[Tensor]) -> Tensor:
     """``x, m [R, D]``, ``mu [R or 1, G, D]`` -> ``[R, G, D]`` residuals of the observed dims (0
     where hidden), longitudes (``circular [D]``) wrapped into ``[-pi, pi)``."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("residuals", x=x, m=m, mu=mu, circular=circular)
     r = x.unsqueeze(1) - mu
     if circular is not None:
         r = torch.where(circular, wrap_angle(r), r)
@@ -93,6 +102,9 @@ def partial_embedded(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor
     of Gaussians per row) -> ``[R, G]``. ``stand_in`` (for a data-dependent ``R`` that may be
     zero): one fully observed row is factorized with them and dropped, so the graph never
     factorizes an empty batch."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("partial_embedded", x=x, m=m, mu=mu, P=P, logdet=logdet, circular=circular, log2pi=log2pi,
+                     per_row=per_row)
     if not stand_in:
         return _embedded(x, m, mu, P, logdet, circular, log2pi)
     x = torch.cat([x, torch.zeros(1, x.shape[1], dtype=x.dtype, device=x.device)], 0)
@@ -128,6 +140,8 @@ def partial_grouped(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
     """As :func:`partial_embedded` for one set of Gaussians (``mu [1, G, D]``, ``P [1, G, D, D]``,
     ``logdet [1, G]``), the rows grouped by their mask: one small Cholesky of the hidden block
     per distinct mask (loops, so eager and TorchScript only): ``[R, G]``."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("partial_grouped", x=x, m=m, mu=mu, P=P, logdet=logdet, circular=circular, log2pi=log2pi)
     out = torch.zeros(x.shape[0], mu.shape[1], dtype=P.dtype, device=x.device)
     uniq, inv = torch.unique(m, dim=0, return_inverse=True)
     P0, ld0 = P[0], logdet[0]
@@ -153,6 +167,8 @@ def partial_rows(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
                  circular: Optional[Tensor], log2pi: float) -> Tensor:
     """:func:`partial_grouped` eagerly and in TorchScript, :func:`partial_embedded` in a
     ``torch.export`` graph (which cannot loop over the distinct masks)."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("partial_rows", x=x, m=m, mu=mu, P=P, logdet=logdet, circular=circular, log2pi=log2pi)
     if torch.jit.is_scripting():
         return partial_grouped(x, m, mu, P, logdet, circular, log2pi)
     if torch.compiler.is_compiling():
@@ -176,6 +192,8 @@ class MaskedGaussians(nn.Module):
 
     def __init__(self, mu: Tensor, P: Tensor, logdet: Tensor, circular: Optional[Tensor] = None,
                  ref: Optional[Tensor] = None, dtype: torch.dtype = torch.float64):
+        if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+            kernel_check("MaskedGaussians", mu=mu, P=P, logdet=logdet, circular=circular, ref=ref)
         super().__init__()
         G, D = mu.shape
         f64 = dict(dtype=torch.float64, device=mu.device)
@@ -211,6 +229,8 @@ class MaskedGaussians(nn.Module):
 
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         """``x [R, D]``, ``mask [R, D]`` bool -> component log-densities ``[R, G]``."""
+        if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+            kernel_check("MaskedGaussians.forward", x=x, mask=mask, D=self.D)
         if self.has_circular:  # wrapped residuals: no quadratic-feature form
             xf = self._prep(x, mask)
             full = torch.ones_like(mask)
@@ -249,6 +269,8 @@ class MixtureEmissions(nn.Module):
 
     def __init__(self, gauss: MaskedGaussians, log_w: Tensor, vis: Optional[Tuple[Tensor, Tensor]],
                  dtype: torch.dtype):
+        if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+            kernel_check("MixtureEmissions", gauss=gauss, log_w=log_w, vis=vis)
         super().__init__()
         self.gauss = gauss
         K, N, M = log_w.shape
@@ -384,6 +406,8 @@ class MixtureEmissions(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         """``x [R, D]`` (or ``[T, B, D]``: frames time-major), ``mask`` of x's shape, bool ->
         state log-emissions ``[R, K N]`` (``R = T B``)."""
+        if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+            kernel_check("MixtureEmissions.forward", x=x, mask=mask, D=self.gauss.D)
         g = self.gauss
         D = x.shape[-1]
         if g.has_circular:  # wrapped residuals: no quadratic-feature form

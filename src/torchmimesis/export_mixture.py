@@ -12,6 +12,7 @@ from typing import Optional
 
 import torch
 from torch import Tensor
+from .export_checks import kernel_check
 
 __all__ = ["fold_mixture", "mixture_block", "mixture_blocks"]
 
@@ -26,6 +27,8 @@ def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
     to (M, K N): ``[F (+ n), M K N]``. One product of a frame's features with it gives every
     weighted component log-density (visibility evidence included), each mixture slot one
     contiguous block of ``K N`` columns."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("fold_mixture", Wq=Wq, log_w=log_w, vis_w=vis_w, vis_c=vis_c)
     G = Wq.shape[1]
     K, N, M = log_w.shape
     W = Wq.to(torch.float64).clone()
@@ -50,6 +53,8 @@ def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, i
     TorchScript, not in an exported graph) the features and the result are written in place.
     The feature rows are ordered ``[x_i x_j (i <= j, row-major), x_i, 1, extra]`` (the order of
     ``iu0, iu1``, :func:`torch.triu_indices`)."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("mixture_block", xc=xc, extra=extra, W=W, iu0=iu0, iu1=iu1, M=M, cut=cut, out=out)
     r, D = xc.shape
     xt = xc.t().contiguous()  # [D, r]
     if out is None:
@@ -88,6 +93,8 @@ def mixture_blocks(xc: Tensor, vis: Optional[Tensor], W: Tensor, iu0: Tensor, iu
                    cut: float) -> Tensor:
     """:func:`mixture_block` over ``xc [R, D]`` (``vis [R, n]`` or None) in blocks of 1024 rows
     (65536 on a GPU), so each block's product and logsumexp stay in cache -> ``[R, K N]``."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("mixture_blocks", xc=xc, extra=vis, W=W, iu0=iu0, iu1=iu1, M=M, cut=cut)
     R = xc.shape[0]
     step = 65536 if xc.is_cuda else 1024
     if R <= step:

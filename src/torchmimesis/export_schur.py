@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from .export_mixture import mixture_block
+from .export_checks import kernel_check
 
 __all__ = ["schur_layout", "schur_group", "partial_schur", "partial_schur_graph"]
 
@@ -120,6 +121,9 @@ def partial_schur(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor, l
     ``mu [G, D]``, ``P [G, D, D]``, ``logdet [G]``, the log weights ``log_w [K, N, M]`` (all
     float64) and the visibility evidence ``vis_w [n, G]``, ``vis_c [G]`` or None ->
     ``[r, K N]`` in ``dtype``: one :func:`schur_group` per distinct mask."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("partial_schur", x=x, m=m, mu=mu, P=P, logdet=logdet, log_w=log_w, vis_w=vis_w, vis_c=vis_c,
+                     cut=cut)
     K, N, M = log_w.shape
     G, D = mu.shape
     KN = K * N
@@ -161,6 +165,9 @@ def partial_schur_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Ten
     carried output is one window's rows, so no per-mask copy of the whole result is made.
     One stand-in row (its first dim hidden) is scored with the rows and dropped, so the graph
     never meets an empty batch; rows with nothing observed are scored apart (their constant)."""
+    if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
+        kernel_check("partial_schur", x=x, m=m, mu=mu, P=P, logdet=logdet, log_w=log_w, vis_w=vis_w, vis_c=vis_c,
+                     cut=cut)
     from torch._higher_order_ops.scan import scan_op
     from torch._higher_order_ops.while_loop import while_loop
 
