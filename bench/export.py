@@ -12,8 +12,8 @@ One table, every row measured in the same run (median of --repeats), the bundled
   ``.pt``; then the 2D observations of the same motions seen from the paper's first view
   (self-occlusion hides markers): the library's view path (the cached view model's scorer and
   the forward pass) beside the ViewRecognizer forms.
-- The CameraRecognizer (the view an input, converted inside the graph) beside a ViewRecognizer
-  whose conversion is cached, on 64 of the sequences.
+- The CameraRecognizer (the view an input, converted inside the graph; module, .pt and .pt2)
+  beside a ViewRecognizer whose conversion is cached, on 64 of the sequences of one view.
 - Streaming: one frame (B = 1) through the StreamingRecognizer (.pt2 and .pt) on one thread,
   p50 / p99 per frame, fully observed and with 3 joint angles hidden.
 - Online recognition at the paper's views: for each held-out test sequence, the first frame
@@ -156,7 +156,7 @@ def main(argv=None):
     T_key = mim_u.views.key_matrix(mim_u.views.key(T0))
     vr_u = ex.ViewRecognizer(syms64, h, cam, T0, "I", dtype=torch.float32, conversion="unscented",
                              visibility_evidence=False).to(dev)
-    cr = ex.CameraRecognizer(syms64, h, cam, "I", dtype=torch.float32).to(dev)
+    cr = ex.CameraRecognizer(syms64, h, cam, "I", dtype=torch.float32, visibility_evidence=False).to(dev)
     Tb = T_key.float().expand(nb, 4, 4).contiguous().to(dev)
     t_view = timed(lambda: vr_u(uvf[:nb], visd[:nb], L[:nb]), reps, dev)
     row(f"ViewRecognizer (cached conversion), {nb}x60", t_view, t_view)
@@ -165,6 +165,10 @@ def main(argv=None):
     cpt = save_load(cr.cpu(), tmp / "camera.pt", "torchscript",
                     (uvf[:2].cpu(), visd[:2].cpu(), L[:2].cpu(), Tb[:2].cpu())).to(dev)
     row("CameraRecognizer .pt", timed(lambda: cpt(uvf[:nb], visd[:nb], L[:nb], Tb), reps, dev), t_view)
+    ex2 = (uvf[:2, :3], visd[:2, :3], L[:2].clamp(max=3), Tb[:2])  # a .pt2 keeps the device it was exported on
+    cpt2 = save_load(cr.to(dev), tmp / "camera.pt2", "export", tuple(t.to(dev) for t in ex2))
+    row("CameraRecognizer .pt2 (the distinct views found in the graph)",
+        timed(lambda: cpt2(uvf[:nb], visd[:nb], L[:nb], Tb), reps, dev), t_view)
 
     # -- streaming, one frame, B = 1, one thread
     threads = torch.get_num_threads()

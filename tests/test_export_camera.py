@@ -190,3 +190,17 @@ def test_sidecar_records_the_options_and_load_checks_them(cam_setup, tmp_path):
     side.write_text(json.dumps(dict(info, recognizer="Nope")))
     with pytest.raises(ValueError, match="recognizer 'Nope'"):
         ex.read_sidecar(p)
+
+
+def test_cli_exports_a_camera_recognizer_with_its_options(tmp_path):
+    from torchmimesis.cli import main
+    from torchmimesis.training import bundled_symbols_path
+
+    out = tmp_path / "camera.pt"
+    assert main(["export", str(bundled_symbols_path()), str(out), "--recognizer", "camera", "--strategy", "II",
+                 "--noise-px", "2", "--no-visibility-evidence"]) == 0
+    info = json.loads((tmp_path / "camera.pt.json").read_text())
+    assert info["strategy"] == "II" and info["options"]["noise_px"] == 2.0
+    assert info["options"]["visibility_evidence"] is False
+    m, _ = ex.load(out, strategy="II", noise_px=2.0, visibility_evidence=False)
+    assert m is not None

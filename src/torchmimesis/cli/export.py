@@ -44,6 +44,8 @@ def add_parser(sub) -> None:
                    help="dtype of the recognizer's inputs and scores (default float32)")
     p.add_argument("--noise-px", type=number(0.0), default=1.0,
                    help="pixel noise std assumed when scoring 2D markers (default 1.0)")
+    p.add_argument("--no-visibility-evidence", action="store_true",
+                   help="view and camera forms: do not score which markers are hidden (the visibility model)")
     p.set_defaults(run=run)
 
 
@@ -64,7 +66,8 @@ def _parse_view(text: str):
     return pose_to_matrix(torch.tensor(vals, dtype=torch.float64))
 
 
-def build_recognizer(symbols, kind: str, view_text: str, strategy: str, dtype, noise_px: float, device):
+def build_recognizer(symbols, kind: str, view_text: str, strategy: str, dtype, noise_px: float, device,
+                     visibility_evidence: bool = True):
     """``(module, example or None)`` for ``--recognizer kind``."""
     from .. import recognizers
     from ..camera import Camera
@@ -78,9 +81,11 @@ def build_recognizer(symbols, kind: str, view_text: str, strategy: str, dtype, n
     cam = Camera.default(device=device)
     if kind in ("camera", "streaming-camera"):
         from ..export import example_inputs
-        module = cls(symbols, h, cam, strategy, dtype=dtype, noise_px=noise_px)
+        module = cls(symbols, h, cam, strategy, dtype=dtype, noise_px=noise_px,
+                     visibility_evidence=visibility_evidence)
         return module, example_inputs(module, T_CD=T_CD.to(device))
-    return cls(symbols, h, cam, T_CD.to(device), strategy, dtype=dtype, noise_px=noise_px), None
+    return cls(symbols, h, cam, T_CD.to(device), strategy, dtype=dtype, noise_px=noise_px,
+               visibility_evidence=visibility_evidence), None
 
 
 def run(args) -> int:
@@ -105,7 +110,7 @@ def run(args) -> int:
         torch.manual_seed(args.seed)
         dtype = getattr(torch, args.dtype)
         module, example = build_recognizer(symbols.to(device), args.recognizer, args.view, args.strategy, dtype,
-                                           args.noise_px, device)
+                                           args.noise_px, device, not args.no_visibility_evidence)
         fmt = "export" if out.suffix == ".pt2" else "torchscript"
         path, side = save(module, out, format=fmt, example=example)
         res = {"path": str(path), "sidecar": str(side), "recognizer": type(module).__name__, "format": fmt,
