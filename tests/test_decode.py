@@ -223,3 +223,33 @@ def test_decoder_inputs_of_the_wrong_kind():
                covars=None, cross=None, joint_means=None, log_weights=None, joint_state_means=None)
     with pytest.raises(ValueError, match="smoothing"):
         Decoder(None, torch.zeros(1, 1), torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), smoothing=-1.0)
+
+
+@pytest.mark.parametrize("circular", [False, True])
+def test_conditioned_joints_from_the_scorer_factors_equal_the_per_frame_factorization(circular):
+    """The conditioned generation from the scorer's per-mask factors (decoupled dims, wrapped
+    longitudes, empty frames) equals condition_gaussian's factorization per frame and component."""
+    from torchmimesis.decode import conditioned_joints
+    from torchmimesis.gaussian_scorer import GaussianScorer
+
+    g = torch.Generator().manual_seed(6)
+    B, T, K, N, M, D, J = 2, 6, 2, 3, 2, 6, 3
+    dec = torch.tensor([False, False, True, False, False, True])
+    A = torch.randn(K, N, M, D, D, generator=g, dtype=F64)
+    S = A @ A.mT + 0.5 * torch.eye(D, dtype=F64)
+    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+    S = torch.where(keep, S, torch.zeros_like(S))
+    circ = torch.tensor([True, False] * 3) if circular else None
+    kw = dict(means=torch.randn(K, N, M, D, generator=g, dtype=F64), covars=S,
+              cross=torch.randn(K, N, M, J, D, generator=g, dtype=F64),
+              joint_means=torch.randn(K, N, M, J, generator=g, dtype=F64),
+              log_weights=torch.log_softmax(torch.randn(K, N, M, generator=g, dtype=F64), -1), circular=circ)
+    x = 3.0 * torch.randn(B, T, D, generator=g, dtype=F64)
+    mask = torch.rand(B, T, D, generator=g) > 0.3
+    mask[0, 0], mask[0, 1], mask[1, 2] = False, ~dec, dec
+    comp = torch.randn(B, T, K, N, M, generator=g, dtype=F64)
+    index, states = torch.tensor([1, 0]), torch.randint(0, N, (B, T), generator=g)
+    scorer = GaussianScorer(kw["means"], S, circular=circ)
+    got = conditioned_joints(x, mask, comp, index, states, scorer=scorer, **kw)
+    want = conditioned_joints(x, mask, comp, index, states, **kw)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)

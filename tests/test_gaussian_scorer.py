@@ -257,3 +257,49 @@ def test_scorer_of_unsymmetric_or_singular_covariances_equals_numpy_of_the_facto
     got = GaussianScorer(mu, cov + E).component_log_prob(x, mask, missing=missing)
     ref = _np_scorer_reference(x.numpy(), mu.numpy(), sym.numpy(), mask.numpy(), missing)
     np.testing.assert_allclose(got.numpy(), ref, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_solve_observed_equals_numpy_sub_block_solves(dtype):
+    """S_oo^-1 r_o from the per-mask factors, decoupled dimensions among the hidden ones or not,
+    equals NumPy's solve on the observed sub-block (zero on the hidden dims and empty masks)."""
+    g = torch.Generator().manual_seed(8)
+    G, D, F = 5, 7, 30
+    dec = torch.tensor([False, True, False, False, True, False, False])
+    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
+    S = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
+    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+    S = torch.where(keep, S, torch.zeros_like(S))
+    mu = torch.randn(G, D, generator=g, dtype=torch.float64)
+    r = torch.randn(F, D, generator=g, dtype=torch.float64)
+    mask = torch.rand(F, D, generator=g) > 0.4
+    mask[0], mask[1], mask[2] = False, ~dec, dec
+    comps = torch.randint(0, G, (F,), generator=g)
+    scorer = GaussianScorer(mu.to(dtype), S.to(dtype))
+    r_bad = torch.where(mask, r, torch.full_like(r, float("nan")))  # hidden entries are never read
+    got = scorer.solve_observed(r_bad.to(dtype), mask, comps).double().numpy()
+    for f in range(F):
+        o = np.flatnonzero(mask[f].numpy())
+        want = np.zeros(D)
+        if o.size:
+            want[o] = np.linalg.solve(S[comps[f]].numpy()[np.ix_(o, o)], r[f].numpy()[o])
+        tol = 1e-10 if dtype == torch.float64 else 2e-3
+        np.testing.assert_allclose(got[f], want, rtol=tol, atol=tol)
+
+
+def test_solve_observed_bad_input():
+    s = GaussianScorer(torch.zeros(2, 3, dtype=torch.float64), torch.eye(3, dtype=torch.float64).expand(2, 3, 3))
+    r, m, c = torch.zeros(4, 3, dtype=torch.float64), torch.ones(4, 3, dtype=torch.bool), torch.zeros(4, dtype=torch.long)
+    assert s.solve_observed(r, m, c).shape == (4, 3)
+    with pytest.raises(ValueError, match="D = 2"):
+        s.solve_observed(r[:, :2], m[:, :2], c)
+    with pytest.raises(TypeError, match="mask"):
+        s.solve_observed(r, m.double(), c)
+    with pytest.raises(TypeError, match="comps"):
+        s.solve_observed(r, m, c.double())
+    with pytest.raises(ValueError, match="comps"):
+        s.solve_observed(r, m, c + 2)
+    with pytest.raises(ValueError, match="NaN"):
+        s.solve_observed(torch.full_like(r, float("nan")), m, c)
+    with pytest.raises(TypeError, match="r"):
+        s.solve_observed(r.numpy(), m, c)

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from .checks import check_bool_tensor, check_float_tensor, check_lengths, check_number, check_tensor
 from .gaussian import condition_gaussian, wrap_angle
+from .gaussian_scorer import GaussianScorer
 from .inference import viterbi
 
 __all__ = ["recognized_path", "conditioned_joints", "state_means", "gaussian_smooth", "decode", "Decoder",
@@ -89,7 +90,7 @@ def recognized_path(log_b: Tensor, index: Tensor, log_pi: Tensor, log_A: Tensor,
 
 def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, states: Tensor, *, means: Tensor,
                        covars: Tensor, cross: Tensor, joint_means: Tensor, log_weights: Tensor,
-                       circular: Tensor | None = None) -> Tensor:
+                       circular: Tensor | None = None, scorer=None) -> Tensor:
     """E[theta_t | observed x_t] under each frame's path state: the components' conditional means
     weighted by their responsibilities.
 
@@ -99,6 +100,10 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
         means ``[K, N, M, D]``, covars ``[K, N, M, D, D]`` (noise included), cross
             ``[K, N, M, J, D]``, joint_means ``[K, N, M, J]``, log_weights ``[K, N, M]``: the view's
             moments; circular: bool ``[D]`` longitude dims or None.
+        scorer: None, or the :class:`~torchmimesis.gaussian_scorer.GaussianScorer` of these
+            ``means`` / ``covars`` that scored ``x``: the observed blocks' solves then come from
+            its per-mask factors (:meth:`~torchmimesis.gaussian_scorer.GaussianScorer.solve_observed`)
+            instead of one factorization per frame and component.
 
     Returns:
         ``[B, T, J]`` joint angles.
@@ -123,13 +128,18 @@ def conditioned_joints(x: Tensor, mask: Tensor, comp: Tensor, index: Tensor, sta
     cc = cross[kk, s]  # [B, T, M, J, D]: the path states' parameters, gathered per frame
     jm = joint_means[kk, s]  # [B, T, M, J]
     mx = means[kk, s]  # [B, T, M, D]
-    Sx = covars[kk, s]  # [B, T, M, D, D]
     M_ = mx.shape[2]
     xb = x.unsqueeze(2).expand(B, T, M_, D)
     if circular is not None:  # longitudes: the observation taken on the branch nearest each mean
         xb = torch.where(circular, mx + wrap_angle(xb - mx), xb)
     mb = mask.unsqueeze(2).expand(B, T, M_, D)
-    cond, _ = condition_gaussian(jm, mx, cc, Sx, xb, mb)
+    if scorer is None:
+        cond, _ = condition_gaussian(jm, mx, cc, covars[kk, s], xb, mb)
+    else:
+        N = means.shape[1]
+        flat = (kk * N + s).unsqueeze(-1) * M_ + torch.arange(M_, device=x.device)  # [B, T, M]
+        v = scorer.solve_observed((xb - mx).reshape(-1, D), mb.reshape(-1, D), flat.reshape(-1))
+        cond = jm + (cc @ v.reshape(B, T, M_, D, 1)).squeeze(-1)  # the hidden dims' v is zero
     comp_path = comp[torch.arange(B, device=x.device)[:, None], t_idx[None, :], kk, s]  # [B, T, M]
     resp = torch.softmax(comp_path + log_weights[kk, s], dim=-1)  # [B, T, M]
     return (resp.unsqueeze(-1) * cond).sum(-2)
@@ -148,14 +158,15 @@ def state_means(joint_means: Tensor, weights: Tensor) -> Tensor:
 def decode(x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor, loglik: Tensor, *,
            log_pi: Tensor, log_A: Tensor, means: Tensor, covars: Tensor, cross: Tensor, joint_means: Tensor,
            log_weights: Tensor, joint_state_means: Tensor, circular: Tensor | None = None,
-           smoothing: float = 0.0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+           smoothing: float = 0.0, scorer=None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Recognize, find the path and generate: the whole decoder as one pure function.
 
     Args:
         x, mask: ``[B, T, D]``; lengths: ``[B]``; comp: ``[B, T, K, N, M]``; log_b: ``[B, T, K, N]``;
         loglik: ``[B, K]`` the symbols' log-likelihoods; log_pi ``[K, N]``, log_A ``[K, N, N]``;
         the view's moments as :func:`conditioned_joints`; joint_state_means: ``[K, N, J]``;
-        smoothing: std (frames) of the temporal smoothing of the conditioned generation.
+        smoothing: std (frames) of the temporal smoothing of the conditioned generation;
+        scorer: as :func:`conditioned_joints`.
 
     Returns:
         ``(index [B], states [B, T], joints [B, T, J], joints_paper [B, T, J])``.
@@ -166,7 +177,7 @@ def decode(x: Tensor, mask: Tensor, lengths: Tensor, comp: Tensor, log_b: Tensor
     index = loglik.argmax(-1)
     states = recognized_path(log_b, index, log_pi, log_A, lengths)
     theta = conditioned_joints(x, mask, comp, index, states, means=means, covars=covars, cross=cross,
-                               joint_means=joint_means, log_weights=log_weights, circular=circular)
+                               joint_means=joint_means, log_weights=log_weights, circular=circular, scorer=scorer)
     B, T = states.shape
     theta_paper = joint_state_means[index.view(B, 1).expand(B, T), states.clamp_min(0)]
     return index, states, gaussian_smooth(theta, lengths, smoothing), theta_paper
@@ -194,4 +205,5 @@ class Decoder(nn.Module):
         v = self.view
         return decode(x, mask, lengths, comp, log_b, loglik, log_pi=self.log_pi, log_A=self.log_A, means=v.means,
                       covars=v.covars, cross=v.cross, joint_means=v.joint_means, log_weights=v.log_weights,
-                      joint_state_means=self.joint_state_means, circular=v.circular, smoothing=self.smoothing)
+                      joint_state_means=self.joint_state_means, circular=v.circular, smoothing=self.smoothing,
+                      scorer=v.scorer if isinstance(getattr(v, "scorer", None), GaussianScorer) else None)

@@ -219,6 +219,62 @@ class GaussianScorer(nn.Module):
             self._mask_cache_numel -= _entry_numel(self._mask_cache.pop(next(iter(self._mask_cache))))
         return entry
 
+    def solve_observed(self, r: Tensor, mask: Tensor, comps: Tensor) -> Tensor:
+        """``S_oo^-1 r_o`` of residuals under given components, from the cached per-mask factors
+        (no factorization where the mask was scored): ``P r - W^T (W r)`` on the observed rows
+        (``W = L_mm^-1 P_m.`` of the hidden coupled dims; a hidden decoupled dim's column of ``P``
+        meets only its own, zeroed, residual).
+
+        Args:
+            r: ``[F, D]`` residuals ``x - mu`` (anything where hidden: set to zero).
+            mask: ``[F, D]`` bool, True = observed.
+            comps: ``[F]`` long, each row's component (flat index into the leading shape).
+
+        Returns:
+            ``[F, D]``, zero on the hidden dims (and on rows with nothing observed).
+
+        Raises:
+            ValueError / TypeError: wrong shapes, dtypes or devices, NaN where observed,
+            components out of range.
+        """
+        _check_float("r", r, 2)
+        D, G = self.D, self.mu.shape[0]
+        if r.shape[-1] != D:
+            raise ValueError(f"r has D = {r.shape[-1]} dimensions but the scorer has D = {D}")
+        if r.device != self.mu.device:
+            raise ValueError(f"r is on {r.device} but the scorer is on {self.mu.device}")
+        if not isinstance(mask, Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != tuple(r.shape):
+            raise TypeError(f"mask must be a bool tensor of r's shape {list(r.shape)}, got "
+                            f"{getattr(mask, 'dtype', type(mask).__name__)} {list(getattr(mask, 'shape', []))}")
+        if (not isinstance(comps, Tensor) or comps.is_floating_point() or comps.dtype == torch.bool
+                or tuple(comps.shape) != (r.shape[0],)):
+            raise TypeError(f"comps must be an integer tensor [F] = [{r.shape[0]}], got "
+                            f"{getattr(comps, 'dtype', type(comps).__name__)} {list(getattr(comps, 'shape', []))}")
+        if comps.numel() and (int(comps.min()) < 0 or int(comps.max()) >= G):
+            raise ValueError(f"comps must hold components in [0, {G}), got {int(comps.min())}..{int(comps.max())}")
+        zero = torch.zeros((), dtype=self.mu.dtype, device=self.mu.device)
+        r = torch.where(mask, r.to(self.mu.dtype), zero)
+        if not bool(torch.isfinite(r).all()):
+            raise ValueError("r contains NaN or inf where the mask says observed")
+        out = torch.zeros_like(r)
+        if r.shape[0] == 0:
+            return out
+        unique, order, counts = group_masks(mask)
+        start = 0
+        for g, n in enumerate(counts.tolist()):
+            rows = order[start:start + n]
+            start += n
+            _, W, _, _, const, _ = self._mask_factors(unique[g], "marginal")
+            if const is None:  # nothing observed
+                continue
+            rg, cg = r.index_select(0, rows).unsqueeze(-1), comps.index_select(0, rows)
+            v = torch.bmm(self.P.index_select(0, cg), rg)  # [n, D, 1]
+            if W is not None:
+                Wg = W.index_select(0, cg)  # [n, dc, D]
+                v = v - torch.bmm(Wg.transpose(-1, -2), torch.bmm(Wg, rg))
+            out[rows] = torch.where(unique[g], v.squeeze(-1), zero)
+        return out
+
     def component_log_prob(self, x: Tensor, mask: Optional[Tensor] = None,
                            missing: str = "marginal", chunk_frames: int = 256) -> Tensor:
         """Log-density of every frame under every component.
