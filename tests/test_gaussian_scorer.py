@@ -303,3 +303,27 @@ def test_solve_observed_bad_input():
         s.solve_observed(torch.full_like(r, float("nan")), m, c)
     with pytest.raises(TypeError, match="r"):
         s.solve_observed(r.numpy(), m, c)
+
+
+def test_scorer_of_diagonal_and_run_decoupled_covariances_equals_numpy():
+    """Covariances whose decoupled dimensions are all of them (diagonal) or leave one run of
+    coupled ones (as a view's moving markers) are factorized block by block: the densities equal
+    NumPy's sub-block solves, and the precision's decoupled rows are exact zeros off the diagonal
+    (the scorer moved to another dtype finds the same dimensions in its precision)."""
+    g = torch.Generator().manual_seed(9)
+    G, D = 4, 6
+    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
+    full = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
+    x = torch.randn(2, 12, D, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 12, D, generator=g) > 0.4
+    mu = torch.randn(G, D, generator=g, dtype=torch.float64)
+    for dec in (torch.ones(D, dtype=torch.bool), torch.tensor([True, True, False, False, False, False])):
+        keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+        S = torch.where(keep, full, torch.zeros_like(full))
+        scorer = GaussianScorer(mu, S)
+        for missing in ("marginal", "paper"):
+            ref = _np_scorer_reference(x.numpy(), mu.numpy(), S.numpy(), mask.numpy(), missing)
+            np.testing.assert_allclose(scorer.component_log_prob(x, mask, missing=missing).numpy(), ref,
+                                       rtol=1e-10, atol=1e-10)
+        assert scorer._decoupled_dims().tolist() == dec.tolist()
+        assert scorer.float()._decoupled_dims().tolist() == dec.tolist()

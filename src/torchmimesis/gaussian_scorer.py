@@ -30,15 +30,50 @@ def _entry_numel(entry) -> int:
     return sum(0 if t is None else t.numel() for t in (entry[1], entry[2], entry[5]))
 
 
-def _cholesky(S: Tensor) -> Tensor:
-    """:func:`cholesky_safe` of ``S [G, D, D]`` without its symmetrizing copy and full finiteness
-    test where they change nothing: finite entries (one sum tells), exactly symmetric (a view's
-    conversion forms its covariances so) and positive definite as they are."""
-    if bool(torch.isfinite(S.sum())) and torch.equal(S, S.transpose(-1, -2)):
-        L, info = torch.linalg.cholesky_ex(S)
-        if not bool((info != 0).any()):
-            return L
-    return cholesky_safe(S)
+def _precision(S: Tensor) -> tuple[Tensor, Tensor, Optional[Tensor]]:
+    """``(P = S^-1 [G, D, D], log det S [G], decoupled dims [D] bool or None)`` of ``S [G, D, D]``.
+
+    Where every entry is finite (one sum tells) and the dimensions whose rows and columns are zero
+    off the diagonal in every component (a view's static marker images: their noise alone) leave
+    an exactly symmetric, positive definite block of the others, only that block is factorized
+    (their 1x1 blocks invert as they are; P is block diagonal the same way, exact zeros) and the
+    decoupled dimensions are returned; otherwise the whole of :func:`cholesky_safe` (symmetrized,
+    jitter where needed) and None."""
+    G, D, _ = S.shape
+    if G and D and bool(torch.isfinite(S.sum())):
+        nz = (S != 0).any(0)  # [D, D]: nonzero in some component
+        nz = nz | nz.T
+        nz.fill_diagonal_(False)
+        dec = ~nz.any(-1)
+        c = (~dec).nonzero().squeeze(-1)
+        lo = int(c[0]) if c.numel() else 0
+        run = bool((c == torch.arange(lo, lo + c.numel(), device=c.device)).all())
+        cc = slice(lo, lo + c.numel()) if run else c
+        S_cc = S[:, cc, cc] if run else S[:, c[:, None], c[None, :]]
+        var = torch.diagonal(S, dim1=-2, dim2=-1)[:, dec]  # [G, Dd]
+        if torch.equal(S_cc, S_cc.transpose(-1, -2)) and bool((var > 0).all()):
+            L, info = torch.linalg.cholesky_ex(S_cc)
+            if not bool((info != 0).any()):
+                P_cc = torch.cholesky_inverse(L)
+                # exactly symmetric as it comes on the CPU (its transpose is then row-major)
+                P_cc = (P_cc.transpose(-1, -2) if torch.equal(P_cc, P_cc.transpose(-1, -2))
+                        else 0.5 * (P_cc + P_cc.transpose(-1, -2)))
+                if not bool(dec.any()):
+                    P = P_cc.contiguous()
+                else:
+                    P = torch.zeros_like(S)
+                    if run:
+                        P[:, cc, cc] = P_cc
+                    else:
+                        P[:, c[:, None], c[None, :]] = P_cc
+                    d = dec.nonzero().squeeze(-1)
+                    P[:, d, d] = 1.0 / var
+                logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + torch.log(var).sum(-1)
+                return P, logdet, dec
+    L = cholesky_safe(S)
+    P = torch.cholesky_inverse(L)
+    P = 0.5 * (P + P.transpose(-1, -2))
+    return P, 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1), None
 
 
 class GaussianScorer(nn.Module):
@@ -112,19 +147,16 @@ class GaussianScorer(nn.Module):
             c = torch.atan2(torch.sin(mu).mean(0), torch.cos(mu).mean(0))
             ref = torch.where(circular, c, torch.zeros_like(c))  # [D]
             mu = torch.where(circular, wrap_angle(mu - ref), mu)
-        L = _cholesky(covars.reshape(-1, D, D))
-        P = torch.cholesky_inverse(L)
-        # exactly symmetric as it comes (then its transpose is the same matrix, laid out row-major)
-        P = P.transpose(-1, -2) if torch.equal(P, P.transpose(-1, -2)) else 0.5 * (P + P.transpose(-1, -2))
+        P, logdet, dec = _precision(covars.reshape(-1, D, D))
         self.register_buffer("mu", mu)                                     # [G, D]
-        self.register_buffer("P", P.contiguous())                          # [G, D, D]
-        self.register_buffer("logdet", 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1))
+        self.register_buffer("P", P)                                       # [G, D, D]
+        self.register_buffer("logdet", logdet)                             # [G]
         self.register_buffer("circular", circular)                         # [D] bool or None
         self.register_buffer("ref", ref)                                   # [D] or None
         self.mask_cache_numel = mask_cache_numel
         self._mask_cache: dict = {}
         self._mask_cache_numel = 0
-        self._decoupled = self._base = None
+        self._decoupled, self._base = dec, None
 
     def clear_cache(self) -> None:
         """Forget the per-mask factors (they are rebuilt on the next call)."""
