@@ -194,7 +194,9 @@ class ViewModel(nn.Module):
         if self.space == "spherical":
             # rho is never observed: marginalize it out once (the theta/phi sub-block, exact)
             keep = torch.tensor([d for d in range(D0) if d % 3 != 0], device=means.device)
-            means, S, cross = means[..., keep], S[..., keep[:, None], keep], cross[..., keep]
+            # (two index_selects: half the time of one advanced index of rows and columns)
+            means, cross = means.index_select(-1, keep), cross.index_select(-1, keep)
+            S = S.index_select(-2, keep).index_select(-1, keep)
             circular = torch.zeros(keep.numel(), dtype=torch.bool, device=means.device)
             circular[0::2] = True  # (theta, phi) per marker: the longitudes wrap
         self.register_buffer("means", means)
