@@ -100,7 +100,8 @@ def test_grouped_marginal_in_an_exported_graph_equals_the_observed_block_density
     """The grouped Schur-complement scoring as a torch.export program (windows of 3 rows, runs
     of one mask across windows, a row with nothing observed, another row count than the
     example's) against the density of the observed block of each covariance, mixed by
-    logsumexp; and it refuses masks too wide for an integer key."""
+    logsumexp, and the residual form's component densities (a while_loop over the distinct
+    masks) against the same; the grouped form refuses masks too wide for an integer key."""
     from torchmimesis.export_schur import partial_schur_graph
 
     K, N, M, D = 2, 3, 2, 4
@@ -118,13 +119,21 @@ def test_grouped_marginal_in_an_exported_graph_equals_the_observed_block_density
     ep = torch.export.export(mod, (x[:5], m[:5]), dynamic_shapes=({0: torch.export.Dim("R")},) * 2)
     got = ep.module()(x, m)
     want = torch.empty(17, K * N, dtype=F64)
+    comps = torch.empty(17, K * N * M, dtype=F64)
     mus, lw = s.means.reshape(-1, D), torch.log(s.weights).reshape(-1)
     for i in range(17):
         o = m[i].nonzero().squeeze(1)
         comp = torch.stack([torch.distributions.MultivariateNormal(mus[j, o], S[j][o][:, o]).log_prob(x[i, o])
                             if o.numel() else torch.zeros((), dtype=F64) for j in range(S.shape[0])])
+        comps[i] = comp
         want[i] = torch.logsumexp((comp + lw).view(K * N, M), -1)
     assert torch.allclose(got, want, rtol=1e-9, atol=1e-9), (got - want).abs().max()
+    # the residual form (one Cholesky of the hidden block per distinct mask in a while_loop)
+    from torchmimesis.export_kernels import MaskedGaussians
+    gauss = MaskedGaussians(mus, P, logdet)
+    ep = torch.export.export(gauss, (x[:5], m[:5]), dynamic_shapes=({0: torch.export.Dim("R")},) * 2)
+    got = ep.module()(x, m)
+    assert torch.allclose(got, comps, rtol=1e-9, atol=1e-9), (got - comps).abs().max()
     wide = torch.zeros(2, 63, dtype=F64)
     with pytest.raises(ValueError, match="m must have at most 62 dims"):
         partial_schur_graph(wide, wide > 0, torch.zeros(2, 63, dtype=F64), torch.eye(63, dtype=F64).expand(2, 63, 63),

@@ -42,7 +42,7 @@ from .export_checks import kernel_check
 __all__ = ["MaskedGaussians", "MixtureEmissions", "HMMForward", "pixels_to_features", "project", "wrap_angle",
            "quad_weights", "fold_mixture", "mixture_block", "mixture_blocks", "partial_schur", "partial_schur_graph",
            "features",
-           "residuals", "partial_embedded", "partial_grouped", "partial_rows"]
+           "residuals", "partial_embedded", "partial_grouped", "partial_grouped_graph", "partial_rows"]
 
 _LOG2PI = math.log(2.0 * math.pi)
 #: a zero mixture weight in the folded weight matrix: its component then contributes below the
@@ -163,16 +163,66 @@ def partial_grouped(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
     return out
 
 
+@torch.jit.unused
+def partial_grouped_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
+                          circular: Optional[Tensor], log2pi: float) -> Tensor:
+    """:func:`partial_grouped` as a ``torch.export`` graph (``D <= 62``): a ``while_loop`` over
+    the distinct masks of the rows (as integer keys, any number, zero included), carrying the
+    ``[R, G]`` result; every row must have a hidden dim. One small Cholesky of the hidden block
+    per distinct mask, as eagerly."""
+    from torch._higher_order_ops.while_loop import while_loop
+
+    R, D = x.shape
+    G = mu.shape[1]
+    if D > 62:
+        raise ValueError(f"m must have at most 62 dims (masks are integer keys), got {D}")
+    P0, ld0 = P[0], logdet[0]
+    Pf = P0.reshape(G, D * D)
+    bit = torch.pow(2, torch.arange(D, device=x.device, dtype=torch.long))
+    key = (m.long() * bit).sum(-1)
+    ukey = torch.unique(key)
+    cols = torch.arange(D, device=x.device)
+
+    def more(i: Tensor, out: Tensor):
+        return i < ukey.shape[0]
+
+    def one_mask(i: Tensor, out: Tensor):
+        k = ukey.index_select(0, i.view(1))
+        sel = (key == k).nonzero().squeeze(1)
+        mk = (torch.div(k, bit, rounding_mode="floor") % 2) == 1  # [D]
+        hid = (~mk).nonzero().squeeze(1)
+        torch._check(hid.shape[0] >= 1)
+        h = hid.shape[0]
+        r = residuals(x.index_select(0, sel), m.index_select(0, sel), mu, circular)
+        q = (torch.einsum("rgd,gde->rge", r, P0) * r).sum(-1)
+        # gathers from the flat precision (no chained gathers on two dims of one tensor)
+        P_m = Pf.index_select(1, (hid.unsqueeze(1) * D + cols.unsqueeze(0)).reshape(-1)).view(G, h, D)
+        L = torch.linalg.cholesky(Pf.index_select(1, (hid.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1))
+                                  .view(G, h, h))
+        W = torch.linalg.solve_triangular(L, P_m, upper=False)  # [G, h, D]
+        z = torch.einsum("rgd,ghd->rgh", r, W)
+        ld = ld0 + 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        n_obs = mk.to(P.dtype).sum()
+        val = -0.5 * (q - z.square().sum(-1) + ld + n_obs * log2pi)
+        return i + 1, out.index_copy(0, sel, torch.where(n_obs > 0, val, torch.zeros_like(val)))
+
+    _, out = while_loop(more, one_mask, (torch.zeros((), dtype=torch.long, device=x.device),
+                                         torch.zeros(R, G, dtype=P.dtype, device=x.device)))
+    return out
+
+
 def partial_rows(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Tensor,
                  circular: Optional[Tensor], log2pi: float) -> Tensor:
-    """:func:`partial_grouped` eagerly and in TorchScript, :func:`partial_embedded` in a
-    ``torch.export`` graph (which cannot loop over the distinct masks)."""
+    """:func:`partial_grouped` eagerly and in TorchScript, :func:`partial_grouped_graph` in a
+    ``torch.export`` graph (:func:`partial_embedded` for masks of more than 62 dims)."""
     if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
         kernel_check("partial_rows", x=x, m=m, mu=mu, P=P, logdet=logdet, circular=circular, log2pi=log2pi)
     if torch.jit.is_scripting():
         return partial_grouped(x, m, mu, P, logdet, circular, log2pi)
     if torch.compiler.is_compiling():
-        return partial_embedded(x, m, mu, P, logdet, circular, log2pi)
+        if x.shape[1] > 62:
+            return partial_embedded(x, m, mu, P, logdet, circular, log2pi)
+        return partial_grouped_graph(x, m, mu, P, logdet, circular, log2pi)
     return partial_grouped(x, m, mu, P, logdet, circular, log2pi)
 
 
@@ -445,8 +495,13 @@ class MixtureEmissions(nn.Module):
         full = torch.logsumexp(torch.addmm(W[F0], phi, Wr).view(B, self.M, self.K * self.N), 1)
 
         def with_hidden(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:
-            part = partial_embedded(g._prep(x_, m_), m_, g.mu, g.P, g.logdet, g._circ(), g.log2pi, stand_in=False)
-            return torch.where((~m_).any(-1, keepdim=True), self.mix(part.to(dt), m_), full_)
+            hidden = (~m_).any(-1, keepdim=True)
+            if g.D > 62:
+                part = partial_embedded(g._prep(x_, m_), m_, g.mu, g.P, g.logdet, g._circ(), g.log2pi, stand_in=False)
+            else:  # fully observed rows take a stand-in mask (their scores are not used)
+                ms = torch.where(hidden, m_, (torch.arange(g.D, device=m_.device) > 0).unsqueeze(0))
+                part = partial_grouped_graph(g._prep(x_, ms), ms, g.mu, g.P, g.logdet, g._circ(), g.log2pi)
+            return torch.where(hidden, self.mix(part.to(dt), m_), full_)
 
         def observed(x_: Tensor, m_: Tensor, full_: Tensor) -> Tensor:
             return full_.clone()
