@@ -466,9 +466,24 @@ class MixtureEmissions(nn.Module):
         if x.dim() == 2 and not torch.jit.is_scripting() and torch.compiler.is_compiling():
             return self._frame_cond(x, mask)
         xc, vis = self.prepare(x, mask)
-        out = self.full_rows(xc, vis)
         rows, part = self.partial(x.reshape(-1, D), mask.reshape(-1, D))
+        if torch.jit.is_scripting() or not torch.compiler.is_compiling():
+            if rows.shape[0] > 0:  # only the fully observed rows go through the full product
+                return self._observed_rows(xc.reshape(-1, D), vis, mask.reshape(-1, D), rows, part)
+        out = self.full_rows(xc, vis)
         return out.index_put((rows,), part)
+
+    def _observed_rows(self, xc: Tensor, vis: Optional[Tensor], mask: Tensor, rows: Tensor, part: Tensor) -> Tensor:
+        """Eagerly and in TorchScript: ``[R, K N]`` from the partly observed rows' scores ``part``
+        at ``rows`` and the product of the fully observed rows alone (a partly observed row's
+        full product would be overwritten)."""
+        full = mask.all(-1).nonzero().squeeze(1)
+        v: Optional[Tensor] = None
+        if vis is not None:
+            v = vis.reshape(-1, vis.shape[-1]).index_select(0, full)
+        out = torch.empty(xc.shape[0], part.shape[1], dtype=part.dtype, device=part.device)
+        out.index_copy_(0, full, self._blocks(xc.index_select(0, full), v))
+        return out.index_copy_(0, rows, part)
 
     @torch.jit.unused
     def _frame_cond(self, x: Tensor, mask: Tensor) -> Tensor:
