@@ -163,8 +163,9 @@ def partial_schur_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Ten
     iteration per run of rows of one mask, each a :func:`schur_group`. A mask is factorized once
     per window it appears in (the distinct masks plus at most one per window), and each loop's
     carried output is one window's rows, so no per-mask copy of the whole result is made.
-    One stand-in row (its first dim hidden) is scored with the rows and dropped, so the graph
-    never meets an empty batch; rows with nothing observed are scored apart (their constant)."""
+    One stand-in row, sorted last and repeated to fill the last window, is never scored, so the
+    graph never meets an empty batch and no padding row costs a product; rows with nothing
+    observed are scored apart (their constant)."""
     if not torch.jit.is_scripting():  # eager only: a graph checks its own inputs
         kernel_check("partial_schur", x=x, m=m, mu=mu, P=P, logdet=logdet, log_w=log_w, vis_w=vis_w, vis_c=vis_c,
                      cut=cut)
@@ -187,10 +188,10 @@ def partial_schur_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Ten
                                M, dtype)
     if D == 1:  # no row is partly observed
         return lb_none.unsqueeze(0).expand(r, KN).clone()
-    stand = (torch.arange(D, device=dev) > 0).unsqueeze(0)  # [1, D]
+    stand = (torch.arange(D, device=dev) > 0).unsqueeze(0)  # [1, D]: any valid mask
     xs = torch.cat([x, torch.zeros(1, D, dtype=x.dtype, device=dev)], 0)
-    ms = torch.cat([torch.where(none, stand, m), stand], 0)
-    key = (ms.long() * bit).sum(-1)  # [r + 1]
+    pad_key = 2 ** D  # above every mask's key: the stand-in sorts last and pads each window's end
+    key = torch.cat([(torch.where(none, stand, m).long() * bit).sum(-1), bit.new_full((1,), pad_key)])  # [r + 1]
     order = torch.argsort(key, stable=True)
     # (sizes are taken from tensors and index ranges built from them, so the graph holds no
     # arithmetic on data-dependent sizes, which the program's serializer cannot write)
@@ -213,7 +214,7 @@ def partial_schur_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: Ten
         vc = cs[11] if has_vis else None
         first = torch.cat([torch.ones(1, dtype=torch.bool, device=dev), k_w[1:] != k_w[:-1]])
         run = first.long().cumsum(0) - 1  # [window]: each row's run
-        n_run = run[-1:] + 1
+        n_run = run[-1:] + 1 - (k_w[-1:] == pad_key).long()  # the padding run is not scored
         bits = (torch.div(k_w.unsqueeze(1), bit, rounding_mode="floor") % 2) == 1  # [window, D]: the masks
 
         def more(i: Tensor, o: Tensor):
