@@ -1,11 +1,11 @@
 """Benchmark: the deployment recognizers (torchmimesis.export) beside the library's eager stages.
 
     python bench/export.py                 # full run
-    python bench/export.py --quick         # fewer repeats and a smaller subset for the slow rows
+    python bench/export.py --quick         # one repeat, fewer streamed frames and test sequences
     python bench/export.py --device cuda   # on a GPU (the card is named in the table)
 
-One table, every row measured in the same run (median of --repeats), the bundled symbols
-(9 symbols x 20 states x 3 mixtures), float32:
+One table, every row measured in the same run (median of --repeats after two warm-up calls),
+the bundled symbols (9 symbols x 20 states x 3 mixtures), float32:
 
 - Scoring 900 sequences x 60 frames: eager ``ProtoSymbols.log_likelihood`` (the reference) beside
   the JointRecognizer as a module, as the loaded ``.pt2`` program and as the loaded TorchScript
@@ -34,7 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from emissions import median_time  # noqa: E402  (bench/emissions.py, beside this file)
+from emissions import median_time, sync  # noqa: E402  (bench/emissions.py, beside this file)
 
 from torchmimesis import export as ex  # noqa: E402
 from torchmimesis.camera import Camera  # noqa: E402
@@ -48,9 +48,24 @@ from torchmimesis.viewpoints import paper_views  # noqa: E402
 
 
 def timed(fn, repeats, device):
-    """Median seconds of ``fn()`` over ``repeats`` runs (after one warm-up), without autograd."""
+    """Median seconds of ``fn()`` over ``repeats`` runs after two warm-up calls, without autograd:
+    a loaded TorchScript file profiles its first call and optimizes its graph during the second
+    (about 0.3 s for the joint recognizer), so only the third call on shows its steady speed."""
     with torch.no_grad():
+        fn()
         return median_time(fn, device, repeats)
+
+
+def first_calls(fn, device, n=2):
+    """Seconds of each of the first ``n`` calls of ``fn()`` (a fresh loaded file's warm-up)."""
+    out = []
+    with torch.no_grad():
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            out.append(time.perf_counter() - t0)
+    return out
 
 
 def batch_900x60(test: dict, train: dict, B=900, T=60, seed=0):
@@ -120,7 +135,9 @@ def main(argv=None):
         if m is None:  # a .pt2 program keeps the device it was exported on: export on the device
             m = save_load(joint.to(dev), tmp / f"joint{ex.FORMATS[fmt]}", fmt,
                           tuple(t.to(dev) for t in ex.example_inputs(joint)))
-        row(f"JointRecognizer {ex.FORMATS[fmt]}", timed(lambda: m(x, mask, L), reps, dev), t_ref)
+        c1, c2 = first_calls(lambda: m(x, mask, L), dev)
+        row(f"JointRecognizer {ex.FORMATS[fmt]}", timed(lambda: m(x, mask, L), reps, dev), t_ref,
+            f"first two calls {c1:.3f} / {c2:.3f} s")
 
     # -- 2D markers at the paper's first view, 900 x 60
     h, cam = Humanoid.default(), Camera.default()
