@@ -327,3 +327,21 @@ def test_scorer_of_diagonal_and_run_decoupled_covariances_equals_numpy():
                                        rtol=1e-10, atol=1e-10)
         assert scorer._decoupled_dims().tolist() == dec.tolist()
         assert scorer.float()._decoupled_dims().tolist() == dec.tolist()
+
+
+def test_scorer_loaded_state_dict_scores_with_the_loaded_factors():
+    """A scorer that has scored (its per-mask factors, P mu and decoupled dimensions cached) and
+    then loads another scorer's state dict scores as that one (its NumPy reference)."""
+    _, mu_a, cov_a = _params(1, 2, 2, 4, 1)
+    _, mu_b, cov_b = _params(1, 2, 2, 4, 2)
+    cov_a = cov_a.clone()
+    cov_a[..., 0, 1:] = 0.0
+    cov_a[..., 1:, 0] = 0.0  # dim 0 decoupled in a only
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(1, 10, 4, generator=g, dtype=torch.float64)
+    mask = torch.rand(1, 10, 4, generator=g) > 0.3
+    a, b = GaussianScorer(mu_a, cov_a), GaussianScorer(mu_b, cov_b)
+    a(x, mask)
+    a.load_state_dict(b.state_dict())
+    ref = _np_scorer_reference(x.numpy(), mu_b.numpy(), cov_b.numpy(), mask.numpy(), "marginal")
+    np.testing.assert_allclose(a(x, mask).numpy(), ref, rtol=1e-9, atol=1e-9)

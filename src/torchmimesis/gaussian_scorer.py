@@ -176,6 +176,12 @@ class GaussianScorer(nn.Module):
             self._decoupled = ~nz.any(-1)
         return self._decoupled
 
+    def _load_from_state_dict(self, *args, **kwargs):
+        # the per-mask factors, P mu and the decoupled dimensions derive from the old buffers
+        self.clear_cache()
+        self._decoupled = self._base = None
+        return super()._load_from_state_dict(*args, **kwargs)
+
     def _apply(self, fn, *args, **kwargs):
         # the cached per-mask factors live on the old device / dtype
         self.clear_cache()
