@@ -476,7 +476,9 @@ class CameraRecognizer(_CameraScoring):
 
 class StreamingCameraRecognizer(_CameraScoring):
     """:class:`CameraRecognizer` one frame at a time: ``forward(uv_t [B, K_m, 2], visible_t [B, K_m],
-    T_CD [B, 4, 4], state) -> (scores [B, K], state)`` (the view is converted every call)."""
+    T_CD [B, 4, 4], state) -> (scores [B, K], state)`` (the view is converted, and with visibility
+    evidence tested against the visibility samples, every call: about a third of a second per
+    distinct view for the bundled symbols; ``visibility_evidence=False`` for a fast stream)."""
 
     def __init__(self, symbols, humanoid, camera, strategy: str = "I", dtype: Optional[torch.dtype] = None,
                  **options):
