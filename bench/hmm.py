@@ -3,6 +3,7 @@
     python bench/hmm.py            # full run (hmmlearn rows take minutes)
     python bench/hmm.py --quick    # a few minutes: the slow peers run on a subsample and are
                                    # extrapolated linearly (rows marked "extrapolated")
+    python bench/hmm.py --quick --scoring-only   # the scoring rows and pomegranate's only
 
 One table, every row measured side by side in the same run, medians of --repeats runs:
 
@@ -10,7 +11,8 @@ One table, every row measured side by side in the same run, medians of --repeats
   3 mixtures, full covariance. torchmimesis unmasked and with occlusion masks (about 20% of
   the 16 markers hidden, a few dozen distinct masks); hmmlearn ``score`` and pomegranate
   ``DenseHMM.log_probability`` cannot mask, so they score the unmasked batch (pomegranate's
-  -inf scores are counted).
+  -inf scores are counted). Beside our float32 row, the same scores the unfused way: the
+  ``[B, T, K, N]`` emission tensor from ``gmm_log_prob``, then ``inference.log_likelihood``.
 - Training: 9 symbols, 20 sequences each, 60-100 frames, D = 20, 20 EM iterations (no early
   stop), 20 states x 3 full-covariance components: torchmimesis (all 9 symbols in one
   batched pass) vs hmmlearn GMMHMM and pomegranate DenseHMM (one model per symbol; pomegranate
@@ -34,6 +36,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from torchmimesis.gaussian import gmm_log_prob  # noqa: E402
+from torchmimesis.inference import log_likelihood  # noqa: E402
 from torchmimesis.symbols import ProtoSymbols  # noqa: E402
 
 K, N, M = 9, 20, 3
@@ -225,6 +229,13 @@ def main(argv=None):
     x32 = x_d.float()
     score(ps32, x32[:10])
     t32, ll32 = timed(lambda: score(ps32, x32), R)
+
+    def unfused(ps_, x_):  # the emission tensor [B, T, K, N], then the forward pass on it
+        lb = gmm_log_prob(x_, ps_.weights, ps_.means, ps_.scoring_covars())
+        out = log_likelihood(lb, torch.log(ps_.startprob), torch.log(ps_.transmat))
+        sync()
+        return out
+    tu32, llu32 = timed(lambda: unfused(ps32, x32), R)
     xm = torch.where(mask, x, torch.full_like(x, float("nan"))).to(dev)
     mask_d = mask.to(dev)
     tm64, llm64 = timed(lambda: score(ps_d, xm, mask_d), R)
@@ -236,6 +247,9 @@ def main(argv=None):
              ("scoring", "torchmimesis float32, unmasked", t32,
               f"finite {int(torch.isfinite(ll32).sum())}/{ll32.numel()}, max rel diff to f64 "
               f"{rel32:.1e}"),
+             ("scoring", "torchmimesis float32, unmasked, unfused (gmm_log_prob, then "
+              "inference.log_likelihood)", tu32,
+              f"max rel diff to the fused {float(((llu32 - ll32) / ll32.abs()).abs().max()):.1e}"),
              ("scoring", f"torchmimesis float64, masked ({n_masks} masks, "
               f"{1 - mask.float().mean():.0%} dims hidden)", tm64,
               f"finite {int(torch.isfinite(llm64).sum())}/{llm64.numel()}, acc {acc(llm64):.3f}"),
@@ -244,7 +258,6 @@ def main(argv=None):
     print(f"scoring: torchmimesis done ({t64:.2f} s f64, {t32:.2f} s f32)", flush=True)
 
     # emission stage GFLOP/s
-    from torchmimesis.gaussian import gmm_log_prob
     cov32 = ps32.covars
     flops = 2.0 * B * T * K * N * M * D * D
 
@@ -308,7 +321,7 @@ def main(argv=None):
     tt = float("nan")
     if not args.scoring_only:
         tt = training_rows(args, rows, dev, sync, R)
-    table(rows, R, t64, t32, tm64, te, tt, t_pg, B)
+    table(rows, R, t64, t32, tu32, tm64, te, tt, t_pg, B)
 
 
 def training_rows(args, rows, dev, sync, R):
@@ -382,7 +395,7 @@ def training_rows(args, rows, dev, sync, R):
     return tt
 
 
-def table(rows, R, t64, t32, tm64, te, tt, t_pg, B):
+def table(rows, R, t64, t32, tu32, tm64, te, tt, t_pg, B):
     ref = {"scoring": t64, "training": tt, "emission": te}
     print()
     print(f"| section | implementation | seconds (median of {R}) | vs torchmimesis f64 | notes |")
@@ -397,7 +410,7 @@ def table(rows, R, t64, t32, tm64, te, tt, t_pg, B):
           f"{B / tm64:.0f} (f64) = {tm64 / t64:.2f}x the unmasked time")
     if math.isfinite(t_pg):
         print(f"unmasked scoring, pomegranate's time over ours: {t_pg / t32:.2f}x (float32), "
-              f"{t_pg / t64:.2f}x (float64)")
+              f"{t_pg / t64:.2f}x (float64); over the unfused float32 scorer's: {t_pg / tu32:.2f}x")
 
 
 if __name__ == "__main__":
