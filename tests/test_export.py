@@ -134,6 +134,11 @@ def test_grouped_marginal_in_an_exported_graph_equals_the_observed_block_density
     ep = torch.export.export(gauss, (x[:5], m[:5]), dynamic_shapes=({0: torch.export.Dim("R")},) * 2)
     got = ep.module()(x, m)
     assert torch.allclose(got, comps, rtol=1e-9, atol=1e-9), (got - comps).abs().max()
+    circ = torch.tensor([True, False, False, False])  # a wrapped longitude (Strategy II's form)
+    gauss = MaskedGaussians(mus, P, logdet, circular=circ, ref=torch.zeros(D, dtype=F64))
+    ep = torch.export.export(gauss, (x[:5], m[:5]), dynamic_shapes=({0: torch.export.Dim("R")},) * 2)
+    want_c = gauss(x, m)  # eagerly: one Cholesky per distinct mask, residuals wrapped
+    assert torch.allclose(ep.module()(x, m), want_c, rtol=1e-9, atol=1e-9)
     wide = torch.zeros(2, 63, dtype=F64)
     with pytest.raises(ValueError, match="m must have at most 62 dims"):
         partial_schur_graph(wide, wide > 0, torch.zeros(2, 63, dtype=F64), torch.eye(63, dtype=F64).expand(2, 63, 63),
@@ -389,6 +394,10 @@ def test_exported_files_run_without_torchmimesis(tmp_path, view_setup):
     v_want = [(_library_view_scores(mim, T0, "I", *a),) for a in v_in]
     p, _ = ex.save(view_r, tmp_path / "view.pt2", format="export", example=(uv[:2, :3], vis[:2, :3], L[:2].clamp(max=3)))
     cases["view-export"] = {"path": str(p), "streaming": False, "inputs": v_in, "expected": v_want}
+    view_2 = ex.ViewRecognizer(v["symbols"], v["h"], v["cam"], T0, "II")  # wrapped longitudes
+    p, _ = ex.save(view_2, tmp_path / "view2.pt2", format="export", example=(uv[:2, :3], vis[:2, :3], L[:2].clamp(max=3)))
+    cases["view-II-export"] = {"path": str(p), "streaming": False, "inputs": v_in[1:],
+                               "expected": [(_library_view_scores(mim, T0, "II", *v_in[1]),)]}
     mim_u = Mimesis(v["symbols"], v["h"], v["cam"], conversion="unscented", visibility_evidence=False)
     cam_r = ex.CameraRecognizer(v["symbols"], v["h"], v["cam"], "I", visibility_evidence=False)
     c_in, c_want = [], []

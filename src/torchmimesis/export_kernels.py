@@ -176,8 +176,8 @@ def partial_grouped_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: T
     G = mu.shape[1]
     if D > 62:
         raise ValueError(f"m must have at most 62 dims (masks are integer keys), got {D}")
-    P0, ld0 = P[0], logdet[0]
-    Pf = P0.reshape(G, D * D)
+    ld0 = logdet[0]
+    Pf = P[0].reshape(G, D * D).clone()  # the loop's only view of P (two closure inputs may not alias)
     bit = torch.pow(2, torch.arange(D, device=x.device, dtype=torch.long))
     key = (m.long() * bit).sum(-1)
     ukey = torch.unique(key)
@@ -194,7 +194,7 @@ def partial_grouped_graph(x: Tensor, m: Tensor, mu: Tensor, P: Tensor, logdet: T
         torch._check(hid.shape[0] >= 1)
         h = hid.shape[0]
         r = residuals(x.index_select(0, sel), m.index_select(0, sel), mu, circular)
-        q = (torch.einsum("rgd,gde->rge", r, P0) * r).sum(-1)
+        q = (torch.einsum("rgd,gde->rge", r, Pf.view(G, D, D)) * r).sum(-1)
         # gathers from the flat precision (no chained gathers on two dims of one tensor)
         P_m = Pf.index_select(1, (hid.unsqueeze(1) * D + cols.unsqueeze(0)).reshape(-1)).view(G, h, D)
         L = torch.linalg.cholesky(Pf.index_select(1, (hid.unsqueeze(1) * D + hid.unsqueeze(0)).reshape(-1))
