@@ -6,7 +6,7 @@
 Writes, each with its JSON sidecar (OUT.json): ``joint_recognizer.pt2`` / ``.pt`` (scores
 joint-space frames), ``streaming_recognizer.pt2`` / ``.pt`` (the same one frame per call) and
 ``camera_recognizer.pt2`` (2D markers of any view, the view ``T_CD`` an input; Strategy I,
-unscented conversion, 1 px noise). A thin wrapper around ``torchmimesis export`` (src/torchmimesis/
+unscented conversion, 1 px noise, visibility evidence). A thin wrapper around ``torchmimesis export`` (src/torchmimesis/
 cli/export.py), so the script and the subcommand cannot drift apart. The export is deterministic:
 the graphs and weights depend only on the bundled symbols.
 """

@@ -240,10 +240,38 @@ def _serialize(module, kind: str, fmt: str, example: tuple) -> bytes:
         unused = unused_buffers(module, ep)
         if unused:
             ep = torch.export.export(_without(module, unused), example, dynamic_shapes=_dynamic_shapes(kind))
+        _drop_source_locations(ep)
         torch.export.save(ep, buf)
     else:
         torch.jit.save(torch.jit.script(module), buf)
+        return _without_debug_records(buf.getvalue())
     return buf.getvalue()
+
+
+def _drop_source_locations(ep) -> None:
+    """Remove the nodes' ``stack_trace`` (absolute paths of the exporting source files) from an
+    exported program, in place: the file then depends neither on where the library is
+    installed nor on the source lines of its graph, and tells no reader about the exporting
+    machine's file system."""
+    for gm in ep.graph_module.modules():
+        graph = getattr(gm, "graph", None)
+        if graph is None:
+            continue
+        for node in graph.nodes:
+            node.meta.pop("stack_trace", None)
+
+
+def _without_debug_records(blob: bytes) -> bytes:
+    """A TorchScript archive without its ``*.debug_pkl`` records (source ranges for error messages,
+    holding absolute paths of the exporting source files); ``torch.jit.load`` does not need them."""
+    import zipfile
+    src = zipfile.ZipFile(io.BytesIO(blob))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as z:
+        for info in src.infolist():
+            if not info.filename.endswith(".debug_pkl"):
+                z.writestr(info, src.read(info.filename))
+    return out.getvalue()
 
 
 def _deserialize(blob: bytes, fmt: str):
