@@ -8,8 +8,8 @@ Every operation is the one of :func:`~torchmimesis.sight_culling.sight_culled_vi
 same order and dtype (float32), evaluated on every (marker, capsule) pair instead of the pairs
 its bound lets through (the bound is applied too), its dot products read from one batched matmul
 (whose bits the library's test reproduces), and the sight margin and tolerance sized by the body
-as there, so the booleans are bit for bit those of the library's visibility model; :func:`closest_parameters` is
-:func:`~torchmimesis.occlusion._closest_parameters` written so that TorchScript compiles it.
+as there, so the booleans are bit for bit those of the library's visibility model; the segments'
+closest points are :func:`~torchmimesis.occlusion.closest_parameters`, the library's own.
 
 Shapes: ``P`` configurations (``G`` Gaussians of ``S`` samples each), ``n`` markers, ``C``
 capsules, ``E`` extra capsule points.
@@ -22,36 +22,10 @@ import torch
 from torch import Tensor
 
 from .export_camera import project
+from .occlusion import closest_parameters
 
-__all__ = ["closest_parameters", "sight_visibility", "visibility_weights"]
+__all__ = ["sight_visibility", "visibility_weights"]
 
-
-
-def closest_parameters(a: Tensor, b: Tensor, c: Tensor, e: Tensor, f: Tensor, rr: Tensor,
-                       eps: float, tiny: float) -> Tuple[Tensor, Tensor]:
-    """Ericson's closest-point parameters ``(s, t)`` of two segments from their dot products
-    (as :func:`~torchmimesis.occlusion._closest_parameters`; ``tiny`` the dtype's smallest normal
-    number)."""
-    scale = torch.maximum(torch.maximum(a, e), rr)
-    thr = torch.clamp(eps * scale, min=tiny)
-    seg_p = a > thr
-    seg_q = e > thr
-    one = torch.ones((), dtype=scale.dtype, device=scale.device)
-    a_safe = torch.where(seg_p, a, one)
-    e_safe = torch.where(seg_q, e, one)
-    denom = a * e - b * b
-    denom_ok = denom > eps * a * e
-    s = torch.where(denom_ok, ((b * f - c * e) / torch.where(denom_ok, denom, one)).clamp(0, 1), 0.0 * denom)
-    t = (b * s + f) / e_safe
-    s_t0 = (-c / a_safe).clamp(0, 1)
-    s_t1 = ((b - c) / a_safe).clamp(0, 1)
-    s = torch.where(t < 0, s_t0, torch.where(t > 1, s_t1, s))
-    t = t.clamp(0, 1)
-    s = torch.where(seg_q, s, s_t0)
-    t = torch.where(seg_q, t, 0.0 * t)
-    t = torch.where(seg_p, t, (f / e_safe).clamp(0, 1) * seg_q)
-    s = torch.where(seg_p, s, 0.0 * s)
-    return s, t
 
 
 def sight_visibility(p_D: Tensor, T: Tensor, focal: Tensor, pixel_size: Tensor, center: Tensor, kappa: Tensor,

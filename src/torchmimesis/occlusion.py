@@ -25,6 +25,8 @@ the chest marker is seen from behind as well.
 """
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 from torch import Tensor
 
@@ -92,14 +94,21 @@ def _check_points(x, name: str, fn: str) -> Tensor:
 
 
 def _closest_parameters(a: Tensor, b: Tensor, c: Tensor, e: Tensor, f: Tensor, rr: Tensor, eps: float):
+    """:func:`closest_parameters` with ``tiny`` the smallest normal number of the inputs' dtype."""
+    return closest_parameters(a, b, c, e, f, rr, eps, torch.finfo(a.dtype).tiny)
+
+
+def closest_parameters(a: Tensor, b: Tensor, c: Tensor, e: Tensor, f: Tensor, rr: Tensor, eps: float,
+                       tiny: float) -> Tuple[Tensor, Tensor]:
     """Ericson's closest-point parameters ``(s, t)`` of segments ``p0 + s d1`` and ``q0 + t d2`` from
     their dot products: ``a = d1.d1``, ``b = d1.d2``, ``c = d1.r``, ``e = d2.d2``, ``f = d2.r``,
     ``rr = r.r`` with ``r = p0 - q0`` (broadcasting), branch-free; degenerate (point) and parallel
-    segments handled."""
+    segments handled. ``tiny``: the floor of the point-segment threshold (the dtype's smallest
+    normal number). Tensor-only, so TorchScript and ``torch.export`` compile it too."""
     # a segment is a point when its squared length is below eps times the squared scale of the
     # configuration (relative, so sub-micron segments far from anything else are still segments)
     scale = torch.maximum(torch.maximum(a, e), rr)
-    thr = torch.clamp(eps * scale, min=torch.finfo(scale.dtype).tiny)
+    thr = torch.clamp(eps * scale, min=tiny)
     seg_p = a > thr
     seg_q = e > thr
     one = torch.ones((), dtype=scale.dtype, device=scale.device)
