@@ -42,7 +42,7 @@ def test_side_views_are_within_20_degrees_of_a_side(model):
         assert abs(math.degrees(math.asin(abs(float(x @ ray))))) < 20.0 + 12.0
     seen = {round(_yaw_deg(T) / 180.0) % 2 for T in V}
     assert seen == {0, 1}                                                   # both sides drawn
-    # the default views are drawn as before: the same random numbers, any yaw
+    # the default views (side=False): the same random numbers, any yaw
     torch.testing.assert_close(random_views(3, model, cam, seed=0), random_views(3, model, cam, seed=0, side=False))
     T, name = parse_views("side:2", model, cam, seed=0)
     assert T.shape == (2, 4, 4) and name == "side:2"
