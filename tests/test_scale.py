@@ -400,7 +400,9 @@ def test_no_host_sync_per_frame_with_the_dense_kernel(device, tiny):
     with _Reruns() as reruns:
         short, long = _sync_counts(10, "ergodic", device, tiny), _sync_counts(40, "ergodic", device, tiny)
     assert short == long, (short, long)
-    bound = 24 if tiny else 20                      # checks, kernel detection (+ the flag reads)
+    # checks, kernel detection (scoring detects it twice: the fused scorer's band test and the
+    # recursion's), plus the flag reads
+    bound = 25 if tiny else 21
     assert long[0] <= bound and long[1] <= bound, long
     assert reruns.any() == tiny                     # the underflowing model takes the rerun path
 

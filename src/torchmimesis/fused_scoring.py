@@ -100,12 +100,13 @@ class ScoringModel:
         self.dtype, self.device = means.dtype, means.device
         self.usable = False
         params = (startprob, transmat, weights, means, covars)
-        if any(p.dtype != self.dtype or p.device != self.device for p in params) or \
-                not all(bool(torch.isfinite(p).all()) for p in params) or \
-                bool((weights < 0).any()):
+        if any(p.dtype != self.dtype or p.device != self.device for p in params):
             return
-        op = _Trans(torch.log(transmat))
+        op = _Trans(torch.log(transmat))  # the band first: a dense model costs one host read here
         if op.mode != "band":
+            return
+        ok = torch.stack([torch.isfinite(p).all() for p in params] + [(weights >= 0).all()]).all()
+        if not bool(ok):                  # one host read for every check
             return
         pd = _param_dtype(self.dtype)
         C = K * N * M
