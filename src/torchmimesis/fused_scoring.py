@@ -42,7 +42,7 @@ from torch import Tensor
 from .checks import check_float_tensor
 from .chunking import SCORING_BLOCK_FRAMES, SCORING_BLOCK_FRAMES_ACCELERATOR
 from .gaussian import _LOG2PI, _chol_inverse, _features_t, _lse_slabs, _param_dtype, _quad_weights
-from .transitions import _Trans, _cut
+from .transitions import _Trans, _cut, band_logsumexp
 
 __all__ = ["ScoringModel", "cached_scoring_model"]
 
@@ -200,15 +200,7 @@ class ScoringModel:
                     torch.add(d.add_(1.0).log_(), mx, out=a)
                     a[:, :n].add_(lbv[i])
                 else:
-                    ys = [ap[:, q:q + N] + band[q] for q in range(Wd)]
-                    mx = ys[0]
-                    for y in ys[1:]:
-                        mx = torch.maximum(mx, y)
-                    mx = mx.clamp_(min=lo)
-                    s_ = ys[0].sub_(mx).clamp_(min=-cut).exp_()
-                    for y in ys[1:]:
-                        s_ = s_.add_(y.sub_(mx).clamp_(min=-cut).exp_())
-                    torch.add(s_.log_(), mx, out=a)
+                    band_logsumexp(ap, band, N, 1, lo, cut, out=a)
                     a[:, :n].add_(lbv[i])
                 m = a.amax(1, keepdim=True).clamp_(min=lo)                 # [B, 1, K]
                 a.sub_(m)

@@ -50,8 +50,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .checks import LengthsLike, check_float_tensor, check_lengths
-from .transitions import (KERNELS, _check_kernel, _cut, _exp0, _lse, _shift, _Trans, band_offsets,
-                          band_weights, normalize_step, transition_band, transition_dense)
+from .transitions import (KERNELS, _check_kernel, _cut, _exp0, _lse, _shift, _Trans, band_logsumexp,
+                          band_offsets, band_weights, normalize_step, transition_band, transition_dense)
 
 __all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS",
            "band_offsets", "band_weights", "transition_band", "transition_dense", "normalize_step"]
@@ -274,15 +274,7 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
         ll = read(ll, 0, a, C)
     for t in range(1, T):
         ap = F.pad(a, (op.dmax, -op.dmin), value=lo)
-        ys = [ap[..., q:q + N] + band[q] for q in range(op.W)]
-        mx = ys[0]
-        for y in ys[1:]:
-            mx = torch.maximum(mx, y)
-        mx = mx.clamp_(min=lo)
-        s = ys[0].sub_(mx).clamp_(min=-cut).exp_()
-        for y in ys[1:]:
-            s = s.add_(y.sub_(mx).clamp_(min=-cut).exp_())
-        a = s.log_().add_(mx).add_(lbt[t])
+        a = band_logsumexp(ap, band, N, -1, lo, cut).add_(lbt[t])
         m = a.amax(-1, keepdim=True).clamp_(min=lo)
         a = a.sub_(m)
         C = C + m.squeeze(-1)

@@ -66,6 +66,24 @@ def _cut(dtype: torch.dtype) -> float:
     return 700.0 if dtype == torch.float64 else 80.0
 
 
+def band_logsumexp(ap: Tensor, band, n: int, dim: int, lo: float, cut: float,
+                   out: Optional[Tensor] = None) -> Tensor:
+    """One step of the band recursion: ``logsumexp_q (ap.narrow(dim, q, n) + band[q])`` over the
+    ``len(band)`` diagonals, in place on its temporaries (no autograd), written into ``out`` when
+    given. ``ap`` is the padded forward variable, ``lo`` the most negative finite float standing
+    for -inf (every slab's shift is at least ``lo``), ``cut`` the floor of the exponents."""
+    ys = [ap.narrow(dim, q, n) + band[q] for q in range(len(band))]
+    mx = ys[0]
+    for y in ys[1:]:
+        mx = torch.maximum(mx, y)
+    mx = mx.clamp_(min=lo)
+    s = ys[0].sub_(mx).clamp_(min=-cut).exp_()
+    for y in ys[1:]:
+        s = s.add_(y.sub_(mx).clamp_(min=-cut).exp_())
+    s = s.log_()
+    return s.add_(mx) if out is None else torch.add(s, mx, out=out)
+
+
 def _expc(z: Tensor) -> Tensor:
     """``exp(max(z, -cut))``: exact to ``exp(-cut)`` absolute, never denormal."""
     return torch.exp(z.clamp(min=-_cut(z.dtype)))
