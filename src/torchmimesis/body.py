@@ -186,6 +186,17 @@ def _link_origins(model):
     return {k: v[1] for k, v in out.items()}
 
 
+def check_segments(table, name: str, unit: str) -> dict:
+    """``table``: a dict ``{segment: positive finite number}`` over :data:`SEGMENTS` (lengths or
+    ratios); returned with float values. TypeError / ValueError naming ``name`` otherwise."""
+    if not isinstance(table, dict):
+        raise TypeError(f"{name}: expected a dict {{segment: {unit}}}, got {type(table).__name__}")
+    for k in table:
+        if k not in SEGMENTS:
+            raise ValueError(f"{name}: unknown segment {k!r}; expected one of {list(SEGMENTS)}")
+    return {k: check_number(v, f"{name}[{k!r}]", low=0.0, low_open=True) for k, v in table.items()}
+
+
 def segment_urdf(humanoid, lengths: dict) -> bytes:
     """The URDF of ``humanoid`` with the named segments set to ``lengths`` (metres).
 
@@ -198,12 +209,7 @@ def segment_urdf(humanoid, lengths: dict) -> bytes:
         TypeError: ``lengths`` not a dict; ValueError: an unknown segment name, a length that is
         not a positive finite number, a segment the humanoid's markers do not define.
     """
-    if not isinstance(lengths, dict):
-        raise TypeError(f"lengths: expected a dict {{segment: metres}}, got {type(lengths).__name__}")
-    for k in lengths:
-        if k not in SEGMENTS:
-            raise ValueError(f"lengths: unknown segment {k!r}; expected one of {list(SEGMENTS)}")
-    lengths = {k: check_number(v, f"lengths[{k!r}]", low=0.0, low_open=True) for k, v in lengths.items()}
+    lengths = check_segments(lengths, "lengths", "metres")
     model = humanoid._urdf
     now = segment_lengths(humanoid)
     frames = _link_origins(model)

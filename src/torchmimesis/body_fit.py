@@ -23,7 +23,7 @@ import math
 import torch
 from torch import Tensor
 
-from .body import SEGMENTS, segment_lengths
+from .body import SEGMENTS, check_segments, segment_lengths
 from .checks import check_float_tensor, check_int, check_number
 from .observations import check_pose_matrix, check_sequence
 from .rigid import make_transform, nearest_rotation, skew
@@ -74,12 +74,7 @@ def body_from_ratios(humanoid, ratios: dict):
         TypeError: ``ratios`` not a dict; ValueError: an unknown segment name, a ratio that is not
         a positive finite number.
     """
-    if not isinstance(ratios, dict):
-        raise TypeError(f"ratios: expected a dict {{segment: ratio}}, got {type(ratios).__name__}")
-    for k in ratios:
-        if k not in SEGMENTS:
-            raise ValueError(f"ratios: unknown segment {k!r}; expected one of {list(SEGMENTS)}")
-    ratios = {k: check_number(v, f"ratios[{k!r}]", low=0.0, low_open=True) for k, v in ratios.items()}
+    ratios = check_segments(ratios, "ratios", "ratio")
     now = segment_lengths(humanoid)
     return humanoid.with_segment_lengths(**{k: now[k] * v for k, v in ratios.items() if v != 1.0})
 
