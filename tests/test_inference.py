@@ -395,6 +395,42 @@ def test_bad_kernel():
             fn(*args, kernel="banded")
 
 
+@pytest.mark.parametrize("mode", MODES, ids=["auto", "band", "dense"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_viterbi_ties_and_padding_against_enumeration(mode, seed):
+    """Six states on a band of offsets -1..1 (the automatic kernel: band), small integer scores so
+    that many paths tie exactly: the best score equals the enumeration's and the path is the best
+    path that is smallest read from its last frame back (lowest last state, then lowest
+    predecessor), which is what lowest-index ties in the recursion and the backtrack give."""
+    g = torch.Generator().manual_seed(seed)
+    K, N, B, T = 2, 6, 3, 5
+    off = torch.arange(N)[None, :] - torch.arange(N)[:, None]
+    log_A = torch.where((off >= -1) & (off <= 1), -torch.randint(0, 2, (K, N, N), generator=g).double(), NINF)
+    log_pi = -torch.randint(0, 2, (K, N), generator=g).double()
+    log_pi[1, 3:] = NINF
+    log_b = torch.randint(-2, 1, (B, T, K, N), generator=g).double()
+    log_b[1, 2, 1] = NINF  # model 1 cannot produce sequence 1: path arbitrary but in range
+    lengths = torch.tensor([T, 3, 1])
+    log_b[1, 3:] = float("nan")  # padding is ignored
+    path, best = viterbi(log_b, log_pi, log_A, lengths, kernel=mode)
+    for b in range(B):
+        L = int(lengths[b])
+        assert torch.all(path[b, :, L:] == -1)
+        for k in range(K):
+            top, arg = NINF, None
+            for p in itertools.product(range(N), repeat=L):
+                s = float(log_pi[k, p[0]] + log_b[b, 0, k, p[0]])
+                for t in range(1, L):
+                    s += float(log_A[k, p[t - 1], p[t]] + log_b[b, t, k, p[t]])
+                if s > top or (s == top and s > NINF and p[::-1] < arg[::-1]):
+                    top, arg = s, p
+            assert float(best[b, k]) == top
+            got = path[b, k, :L]
+            assert bool(((got >= 0) & (got < N)).all())
+            if top > NINF:
+                assert tuple(got.tolist()) == arg
+
+
 # ----------------------------------------------------------------------------- tensor-only kernels
 def _brute_step(a, log_A):
     """``logsumexp_i(a[k, b, i] + log_A[k, i, j])`` term by term (float64)."""

@@ -486,6 +486,39 @@ def _xi_dense(a: Tensor, v: Tensor, log_A: Tensor, A: Tensor, chunk_elems: int) 
     return acc
 
 
+
+def _viterbi_pointers(lb: Tensor, log_pi: Tensor, op: _Trans) -> Tuple[Tensor, Tensor]:
+    """The max-plus recursion on ``lb [T, K, B, N]``: ``(delta [T, K, B, N], psi [T - 1, K, B, N])``
+    with ``psi[t - 1]`` the best source state of each state at frame ``t`` (lowest index on ties;
+    int16 below 2^15 states). Every delta lies in one buffer written in place, so a step is one
+    sum of the candidates and one max into that buffer (the band kernel: the ``W`` diagonals as
+    one strided window of the padded previous delta)."""
+    T, K, B, N = lb.shape
+    idx_dtype = torch.int16 if N < 2 ** 15 else torch.int64
+    psi = torch.empty((max(T - 1, 0), K, B, N), dtype=idx_dtype, device=lb.device)
+    band = op.mode == "band"
+    lpad, rpad = (op.dmax, -op.dmin) if band else (0, 0)
+    buf = torch.full((T, K, B, lpad + N + rpad), -math.inf, dtype=lb.dtype, device=lb.device)
+    deltas = buf[..., lpad:lpad + N]
+    torch.add(log_pi.unsqueeze(1), lb[0], out=deltas[0])
+    if band:
+        w = op.Dfw.permute(1, 2, 0, 3)  # [K, 1, W, N]: window q of state j holds source j - dmax + q
+    idx = torch.empty((K, B, N), dtype=torch.long, device=lb.device)
+    for t in range(1, T):
+        if band:
+            cand = buf[t - 1].unfold(-1, N, 1) + w  # [K, B, W, N]
+        else:
+            cand = deltas[t - 1].unsqueeze(-1) + op.log_A.unsqueeze(1)  # [K, B, N(from), N(to)]
+        torch.max(cand, dim=-2, out=(deltas[t], idx))
+        deltas[t].add_(lb[t])
+        psi[t - 1].copy_(idx)
+    if band and T > 1:
+        # window -> source state; a state no source reaches (all -inf) points at a valid one
+        src = torch.arange(N, device=lb.device, dtype=idx_dtype) - op.dmax
+        psi = (psi + src).clamp_(0, N - 1)
+    return deltas, psi
+
+
 def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
             lengths: LengthsLike = None, *, kernel: Optional[str] = None) -> Tuple[Tensor, Tensor]:
     """Most likely state path (max-plus recursion) for every sequence against every model.
@@ -506,24 +539,22 @@ def viterbi(log_b: Tensor, log_pi: Tensor, log_A: Tensor,
     B, T, K, N = _check_model(log_b, log_pi, log_A)
     _check_kernel(kernel)
     lb, lengths, valid = _prepare(log_b, lengths)
-    device = log_b.device
-    idx_dtype = torch.int16 if N < 2 ** 15 else torch.int64
-    delta = log_pi.unsqueeze(1) + lb[0]  # [K, B, N]
     op = _Trans(log_A, kernel)
-    last = (lengths - 1)  # [B]
-    final = torch.where((last == 0)[None, :, None], delta, torch.zeros_like(delta))
-    psis = []
-    for t in range(1, T):
-        best, arg = op.vit(delta)
-        psis.append(arg.to(idx_dtype))
-        delta = best + lb[t]
-        final = torch.where((last == t)[None, :, None], delta, final)
+    deltas, psi = _viterbi_pointers(lb, log_pi, op)
+    last = lengths - 1  # [B]
+    short = not bool(valid.all())
+    if short and T > 1:
+        # past a sequence's last frame its back-pointers are the identity: the backtrack then
+        # carries the argmax of the last frame's delta back to that frame
+        stay = (torch.arange(1, T, device=lb.device) > last[:, None]).T[:, None, :, None]  # [T-1, 1, B, 1]
+        psi = torch.where(stay, torch.arange(N, device=lb.device, dtype=psi.dtype), psi)
+    # each sequence's delta at its last frame
+    final = deltas.permute(2, 0, 1, 3)[torch.arange(B, device=lb.device), last].transpose(0, 1)  # [K, B, N]
     best_log_prob, state = final.max(dim=-1)  # [K, B]
-    path = torch.full((T, K, B), -1, dtype=torch.long, device=device)
-    for t in range(T - 1, -1, -1):
-        # before a sequence's last frame follow the back-pointers; at or after it keep the argmax
-        if t < T - 1:
-            prev = psis[t].gather(-1, state.unsqueeze(-1)).squeeze(-1).long()  # [K, B]
-            state = torch.where((t < last)[None, :], prev, state)
-        path[t] = torch.where((t <= last)[None, :], state, torch.full_like(state, -1))
+    path = torch.empty((T, K, B), dtype=torch.long, device=lb.device)
+    path[T - 1] = state
+    for t in range(T - 2, -1, -1):
+        path[t] = psi[t].gather(-1, path[t + 1].unsqueeze(-1)).squeeze(-1)
+    if short:
+        path = path.masked_fill(~valid.T[:, None, :], -1)
     return path.permute(2, 1, 0).contiguous(), best_log_prob.transpose(0, 1).contiguous()

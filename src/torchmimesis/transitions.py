@@ -214,21 +214,6 @@ class _Trans:
             return transition_dense(v, self.log_A.transpose(1, 2)), None
         return self._dense(v, transpose=True)
 
-    def vit(self, delta: Tensor) -> Tuple[Tensor, Tensor]:
-        """``max_i(delta_i + log_A[i, j])`` and the argmax ``i`` (lowest index on ties)."""
-        if self.mode == "band":
-            ys = self._slabs_fw(delta)  # q ascending = source ascending
-            best = ys[0]
-            q = torch.zeros(best.shape, dtype=torch.long, device=delta.device)
-            for k, y in enumerate(ys[1:], 1):
-                better = y > best
-                best = torch.where(better, y, best)
-                q = torch.where(better, torch.full_like(q, k), q)
-            src = torch.arange(self.N, device=delta.device) - self.dmax + q
-            return best, src
-        scores = delta.unsqueeze(-1) + self.log_A.unsqueeze(1)  # [K, B, N(from), N(to)]
-        return scores.max(dim=-2)
-
     def xi_terms(self, a: Tensor, v: Tensor) -> Tensor:
         """Band kernel: ``exp(a_i + log_A_ij + v_j)`` summed over the leading (time) axis of
         ``a, v [c, K, B, N]``, returned as ``[K, B, N, N]``."""
