@@ -16,6 +16,10 @@
 5. decoding: the Viterbi path under the recognized symbol and the generated joint angles
    (:mod:`torchmimesis.decode`).
 
+Its parts: the options (:mod:`torchmimesis.mimesis_config`), the pose candidates, their scoring
+and the mirror screen (:mod:`torchmimesis.pose_candidates`), the result and its diagnostics
+(:mod:`torchmimesis.imitation`).
+
 Strategies (``strategy=``): ``"I"`` (image space, the paper's Strategy I), ``"II"`` (camera
 spherical coordinates of eq 8, the paper's Strategy II) and ``"ray"`` (the well-conditioned
 ``(x/z, y/z)`` form of the rays).
@@ -31,173 +35,19 @@ import torch
 from torch import Tensor
 
 from .body_pose import poses_or_whole_body
+from .checks import check_bool_tensor, check_float_tensor, check_int
 from .chunking import rows_per_chunk, scoring_bytes_per_frame, scoring_fixed_bytes
-from .checks import check_bool_tensor, check_choice, check_float_tensor, check_int, check_number
-from .decode import MAX_SMOOTHING, Decoder, state_means
-from .inference import log_likelihood
+from .decode import MAX_SMOOTHING, state_means
+from .imitation import Imitation, _imitations
+from .mimesis_config import FIELDS, MAX_NOISE_PX, MAX_SAMPLES, MimesisConfig
 from .observations import check_batch, check_camera, check_humanoid, check_observation, check_poses
-from .sequence_pose import mirror_hypotheses, sequence_poses
-from .view import (RESOLUTION_RANGE, STRATEGIES, ViewCache, ViewModel, _resolution, check_strategy,
-                   observation_features)
+from .pose_candidates import (_bag_lower_bound, _candidates, _forward_all, _score_candidates, bag_of_frames,
+                              emissions)
+from .sequence_pose import sequence_poses
+from .view import RESOLUTION_RANGE, STRATEGIES, ViewCache, ViewModel, check_strategy, observation_features
 
 __all__ = ["Mimesis", "MimesisConfig", "Imitation", "STRATEGIES", "MAX_SAMPLES", "MAX_NOISE_PX", "MAX_SMOOTHING",
            "RESOLUTION_RANGE"]
-
-#: The largest ``noise_px`` and ``min_noise_px`` (pixels; a std far beyond any image's size).
-MAX_NOISE_PX = 1e4
-
-#: The largest ``n_particles`` and ``visibility_samples`` (samples per Gaussian; beyond this the
-#: conversion's memory, not its accuracy, is what grows).
-MAX_SAMPLES = 1_000_000
-
-
-@dataclasses.dataclass(frozen=True)
-class MimesisConfig:
-    """The options of :class:`Mimesis` (frozen; every option is checked on construction, so a bad
-    one raises there, never later: ``TypeError`` for the wrong kind of value (a bool where a
-    number is expected, a float seed, a string flag), ``ValueError`` for a value out of range;
-    the message names the option and what it takes).
-
-    Attributes:
-        strategy: default strategy: "I", "II" or "ray".
-        noise_px: pixel noise std of the observations (0 to ``MAX_NOISE_PX``; 0 for noiseless
-            observations); scoring assumes at least ``min_noise_px`` so every emission is a proper
-            density (in spherical and ray space it is converted to radians by the focal length).
-        conversion: the joint-to-Cartesian conversion: "jacobian" (eq 9-11), "monte_carlo"
-            (eq 12-14) or "unscented". After "monte_carlo" / "unscented" each view projects the
-            cached particles / sigma points (no forward kinematics per view).
-        n_particles: particles per Gaussian of a Monte Carlo conversion (1 to ``MAX_SAMPLES``).
-        smoothing: std (frames, 0 to ``MAX_SMOOTHING``) of the temporal smoothing of the conditioned
-            generation (0: off).
-        pose_method: "planar" (the static markers' pixels averaged over the sequence, a
-            homography and Gauss-Newton; ``estimate_pose`` where fewer than four static markers
-            were seen), "refined" or "paper" (``estimate_pose``'s methods).
-        missing: "marginal" (exact marginal of the observed dims) or "paper" (missing residuals
-            set to zero, the paper's rule).
-        cache_size: number of views (and visibility models) kept (an int >= 1).
-        cache_resolution: ``(metres, degrees)``: the view key rounds the estimated pose to this
-            (each in ``RESOLUTION_RANGE``, degrees at most 360).
-        min_noise_px: the smallest pixel noise std assumed when scoring (> 0, at most
-            ``MAX_NOISE_PX``).
-        pose_hypotheses: also try the mirrored solution of the planar pose ambiguity where it
-            reprojects the static markers about as well, and keep the pose under which the best
-            symbol explains the observation better.
-        mirror_screen_stride: a mirrored pose is scored in full only when, on every
-            ``mirror_screen_stride``-th frame, the sum of each frame's best log emission over all
-            symbols and states (in the strategy's space; ray space for "II", whose longitude cut
-            makes a wrong pose's per-frame scores unreliable) is at least the kept pose's
-            (0: no screen).
-        visibility_evidence: also score which markers are hidden (the visibility model of each
-            view); turn it off for data whose gaps come from tracking failures rather than
-            self-occlusion.
-        visibility_samples: joint-space samples per Gaussian for the visibility model.
-        visibility_resolution: ``(metres, degrees)``: a view within this distance of a modelled
-            view reuses its visibility model.
-        seed: seed of the Monte Carlo conversions (views: ``seed + 1``; visibility samples:
-            ``seed + 2``).
-        progress: tqdm bar on the joint-to-Cartesian conversion.
-        body_fit: estimate each demonstrator's segment lengths with the pose, imitate through the
-            fitted body and refine the joint angles through it (:mod:`torchmimesis.body_fit`;
-            ``Imitation.body``); needs joint-space symbols.
-    """
-
-    strategy: str = "I"
-    noise_px: float = 1.0
-    conversion: str = "jacobian"
-    n_particles: int = 2000
-    smoothing: float = 0.0
-    pose_method: str = "planar"
-    missing: str = "marginal"
-    cache_size: int = 64
-    cache_resolution: tuple = (5e-4, 0.02)
-    min_noise_px: float = 0.5
-    pose_hypotheses: bool = True
-    mirror_screen_stride: int = 4
-    visibility_evidence: bool = True
-    visibility_samples: int = 16
-    visibility_resolution: tuple = (0.03, 3.0)
-    seed: int = 0
-    progress: bool = False
-    body_fit: bool = False
-
-    def __post_init__(self):
-        check_strategy(self.strategy)
-        check_choice(self.conversion, "conversion", ("jacobian", "monte_carlo", "unscented"))
-        check_choice(self.pose_method, "pose_method", ("planar", "refined", "paper"))
-        check_choice(self.missing, "missing", ("marginal", "paper"))
-        check_number(self.noise_px, "noise_px", low=0.0, high=MAX_NOISE_PX)
-        check_number(self.smoothing, "smoothing", low=0.0, high=MAX_SMOOTHING)
-        check_number(self.min_noise_px, "min_noise_px", low=0.0, high=MAX_NOISE_PX, low_open=True)
-        for name, low, high in (("n_particles", 1, MAX_SAMPLES), ("cache_size", 1, None),
-                                ("visibility_samples", 1, MAX_SAMPLES), ("mirror_screen_stride", 0, None),
-                                ("seed", 0, 2 ** 63 - 1)):
-            check_int(getattr(self, name), name, low=low, high=high)
-        for name in ("cache_resolution", "visibility_resolution"):
-            object.__setattr__(self, name, _resolution(getattr(self, name), name))
-        for name in ("pose_hypotheses", "visibility_evidence", "progress", "body_fit"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
-
-    @property
-    def scoring_noise_px(self) -> float:
-        """The pixel noise std the scorer assumes: ``max(noise_px, min_noise_px)``."""
-        return max(float(self.noise_px), float(self.min_noise_px))
-
-
-_FIELDS = frozenset(f.name for f in dataclasses.fields(MimesisConfig))
-
-
-@dataclasses.dataclass
-class Imitation:
-    """The result of :meth:`Mimesis.imitate` for one sequence.
-
-    Attributes:
-        label: name of the recognized proto-symbol.
-        index: its index in ``symbols.names``.
-        scores: ``[K]`` log-likelihood of the observation under every symbol.
-        states: ``[T]`` Viterbi state path under the recognized symbol.
-        joint_angles: ``[T, J]`` generated joint angles: the conditional mean given the observed
-            markers (per mixture component, responsibility-weighted), optionally smoothed.
-        joint_angles_paper: ``[T, J]`` the paper's output: each path state's joint-space
-            mixture mean.
-        T_CD: ``[4, 4]`` the demonstrator pose estimated from the static markers.
-        diagnostics: dict (strategy, frames used by the pose, reprojection RMS, cache hit,
-            what became of the mirrored pose, timings).
-        body: the demonstrator's estimated body (``body_fit``, or a known height:
-            :func:`torchmimesis.body_fit.estimate_bodies`): ``humanoid``, ``segments``,
-            ``ratios``, ``fitted``, ``scale``, ``height_m``, ``from``, ...; one camera cannot tell
-            scale from distance, so ``scale`` is None and ``humanoid`` and ``T_CD`` are in units
-            of the body divided by its unknown scale unless a height is known. None without
-            either (the model body, and ``T_CD`` in its units).
-    """
-
-    label: str
-    index: int
-    scores: Tensor
-    states: Tensor
-    joint_angles: Tensor
-    joint_angles_paper: Tensor
-    T_CD: Tensor
-    diagnostics: dict = dataclasses.field(default_factory=dict)
-    body: dict | None = None
-
-
-@dataclasses.dataclass
-class _Scored:
-    """The candidates of one view scored together: what the decoder reuses for the winners."""
-
-    key: tuple
-    members: list
-    view: ViewModel
-    hit: bool
-    t_conv: float
-    x: Tensor
-    mask: Tensor
-    lengths: Tensor
-    comp: Tensor
-    log_b: Tensor
-    loglik: Tensor | None = None
-    t_score: float = 0.0
 
 
 # ------------------------------------------------------------------------------ checks
@@ -247,10 +97,10 @@ class Mimesis:
     view_model_class = ViewModel
 
     def __init__(self, symbols, humanoid, camera, config: MimesisConfig | None = None, **options):
-        unknown = sorted(set(options) - _FIELDS)
+        unknown = sorted(set(options) - FIELDS)
         if unknown:
             raise TypeError(f"Mimesis: unknown option(s) {unknown}: no such option exists; the options are "
-                            f"{sorted(_FIELDS)}")
+                            f"{sorted(FIELDS)}")
         if config is None:
             config = MimesisConfig(**options)
         elif not isinstance(config, MimesisConfig):
@@ -292,7 +142,7 @@ class Mimesis:
 
     def __getattr__(self, name):
         config = self.__dict__.get("config")
-        if config is not None and name in _FIELDS:
+        if config is not None and name in FIELDS:
             return getattr(config, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
@@ -355,11 +205,6 @@ class Mimesis:
         return poses_or_whole_body(uv, visible, static, imitate, self.joint_state_means.mean((0, 1)), self.humanoid,
                                    self.camera, noise_px=self.config.noise_px)
 
-    def _emissions(self, view: ViewModel, x: Tensor, mask: Tensor, lengths: Tensor):
-        x, mask = view.select(x, mask)
-        comp, log_b = view(x, mask, lengths)
-        return x, mask, comp, log_b
-
     def bag_score(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str, visibility: bool = True) -> float:
         """``sum_t max_{k, n} log b_{k,n}(x_t)`` of features ``x`` / ``mask [T, D]`` in ``space``
         under the view ``T_CD`` (the mirror screen's score, nats). ``visibility=False`` leaves
@@ -374,8 +219,8 @@ class Mimesis:
             raise TypeError(f"visibility must be True or False, got {visibility!r}")
         view, _, _ = self.views.get(T_CD, check_strategy(space), visibility)
         L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
-        _, _, _, log_b = self._emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
-        return float(log_b[0].flatten(1).max(-1).values.sum())
+        _, _, _, log_b = emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
+        return bag_of_frames(log_b[0])
 
     def mirror_screen_scores(self, uv: Tensor, visible: Tensor, T_CD: Tensor, T_mirror: Tensor,
                              strategy: str | None = None, stride: int | None = None) -> tuple[float, float]:
@@ -397,96 +242,15 @@ class Mimesis:
         x, m = self.observation_features(uv[::stride].to(self.device), visible[::stride].to(self.device), space)
         return self.bag_score(x, m, T_CD, space), self.bag_score(x, m, T_mirror, space)
 
-    def _score(self, cands: list, members: Sequence[int], feats: list, strategy: str, out: list, where: dict) -> None:
-        """Emissions of the candidates ``members`` (``(sequence, T_CD)`` pairs), those that share a
-        view in one batch, appended to ``out`` as :class:`_Scored` (``where``: candidate -> (entry,
-        row)). The forward pass runs later, once for every view."""
-        by_view: dict = {}
-        for c in members:
-            by_view.setdefault(self.views.key(cands[c][1]), []).append(c)
-        for key, group in by_view.items():
-            t1 = time.perf_counter()
-            view, _, hit = self.view(cands[group[0]][1], strategy)
-            t_conv = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            fm = [feats[cands[c][0]] for c in group]
-            Lm = torch.tensor([f[0].shape[0] for f in fm], dtype=torch.long, device=self.device)
-            x = torch.zeros(len(group), int(Lm.max()), fm[0][0].shape[-1], dtype=self.dtype, device=self.device)
-            m = torch.zeros(x.shape, dtype=torch.bool, device=self.device)
-            for j, (xf, mf) in enumerate(fm):
-                x[j, : xf.shape[0]] = xf
-                m[j, : mf.shape[0]] = mf
-            x, m, comp, log_b = self._emissions(view, x, m, Lm)
-            for j, c in enumerate(group):
-                where[c] = (len(out), j)
-            out.append(_Scored(key, group, view, hit, t_conv, x, m, Lm, comp, log_b,
-                               t_score=time.perf_counter() - t2))
-
-    def _screen(self, cands: list, mirrors: list, seqs: list, feats: list, poses: list, strategy: str,
-                scored: list, where: dict) -> tuple[list, set]:
-        """The mirrors that pass the bag-of-frames screen, and the sequences whose mirror did not."""
-        st = self.config.mirror_screen_stride
-        if st == 0 or not mirrors:
-            return mirrors, set()
-        space = "ray" if strategy == "II" else strategy
-        keep, screened_out = [], set()
-        for c in mirrors:
-            i, T1 = cands[c]
-            if space == strategy:  # the kept pose's every st-th frame, from its full scoring
-                e, j = where[i]
-                s0 = float(scored[e].log_b[j, : int(scored[e].lengths[j]): st].flatten(1).max(-1).values.sum())
-                xs, ms = feats[i][0][::st], feats[i][1][::st]
-            else:
-                u, v = seqs[i]
-                xs, ms = self.observation_features(u[::st].to(self.device), v[::st].to(self.device), space)
-                s0 = None
-            # first the score without the mirror's visibility model, an upper bound (by more than
-            # the round-off of the visibility term): below the kept pose's, the mirror is out
-            # without building that model
-            bound = self.bag_score(xs, ms, T1, space, visibility=False)
-            if s0 is None:
-                # the kept pose in the screen's space: first a lower bound from the states that
-                # explain its frames best in the strategy's own scoring, converted alone
-                e, j = where[i]
-                lb = self._bag_lower_bound(xs, ms, poses[i], space, scored[e].log_b[j, : int(scored[e].lengths[j]): st])
-                if lb is not None and bound + 1e-6 * (1.0 + abs(lb)) < lb - 1e-6 * (1.0 + abs(lb)):
-                    screened_out.add(i)
-                    continue
-                s0 = self.bag_score(xs, ms, poses[i], space)
-            if bound + 1e-6 * (1.0 + abs(s0)) < s0 or self.bag_score(xs, ms, T1, space) < s0:
-                screened_out.add(i)
-            else:
-                keep.append(c)
-        return keep, screened_out
-
     def _bag_lower_bound(self, x: Tensor, mask: Tensor, T_CD: Tensor, space: str, log_b: Tensor) -> float | None:
-        """A lower bound of :meth:`bag_score` ``(x, mask [T, D], T_CD, space)``: each frame's best
-        state among the states that are best on some frame of ``log_b [T, K, N]`` (the same
-        frames scored in another space), those states' Gaussians converted alone (None where
-        they cannot be: :meth:`~torchmimesis.view.ViewCache.state_model`)."""
-        states = torch.unique(log_b.flatten(1).argmax(-1))
-        view = self.views.state_model(T_CD, space, states)
-        if view is None:
-            return None
-        L = torch.tensor([x.shape[0]], dtype=torch.long, device=self.device)
-        _, _, _, lb = self._emissions(view, x.unsqueeze(0), mask.unsqueeze(0), L)
-        return float(lb[0].flatten(1).max(-1).values.sum())
+        """A lower bound of :meth:`bag_score` ``(x, mask [T, D], T_CD, space)`` from the states best
+        on some frame of ``log_b [T, K, N]`` (:func:`~torchmimesis.pose_candidates._bag_lower_bound`)."""
+        return _bag_lower_bound(self.views, x, mask, T_CD, space, log_b)
 
     def _forward_all(self, scored: list) -> float:
-        """One forward pass (log-likelihoods only) over every scored view's candidates; returns
-        the seconds per candidate."""
-        t2 = time.perf_counter()
-        pending = [e for e in scored if e.loglik is None]
-        if pending:
-            Tm = max(e.log_b.shape[1] for e in pending)
-            lb_all = torch.cat([torch.nn.functional.pad(e.log_b, (0, 0, 0, 0, 0, Tm - e.log_b.shape[1]))
-                                for e in pending])
-            ll_all = log_likelihood(lb_all, self.log_pi, self.log_A, torch.cat([e.lengths for e in pending]))
-            start = 0
-            for e in pending:
-                e.loglik = ll_all[start:start + e.log_b.shape[0]]
-                start += e.log_b.shape[0]
-        return (time.perf_counter() - t2) / max(sum(len(e.members) for e in scored), 1)
+        """One forward pass over every scored view's candidates
+        (:func:`~torchmimesis.pose_candidates._forward_all`); the seconds per candidate."""
+        return _forward_all(scored, self.log_pi, self.log_A)
 
     # ---------------------------------------------------------------------------- imitate
     def imitate(self, uv: Tensor, visible: Tensor, strategy: str | None = None, camera_height: float | None = None,
@@ -584,63 +348,8 @@ class Mimesis:
         t_pose = time.perf_counter() - t0
         # candidates: each sequence's estimate, plus the mirrored pose where it is plausible; every
         # candidate is only scored, the Viterbi path and the generation run for the winners alone
-        cands = [(i, poses[i]) for i in range(B)]
-        static_rms: dict = {}
-        if self.config.pose_hypotheses and (T_CD is None or T_CD_estimated):
-            hyps, rms = mirror_hypotheses(poses, [u for u, _ in seqs], [v for _, v in seqs], self.humanoid,
-                                          self.camera, noise_px=self.config.noise_px)
-            cands += hyps
-            static_rms = dict(enumerate(rms))
+        cand = _candidates(poses, seqs, self.config.pose_hypotheses and (T_CD is None or T_CD_estimated),
+                          self.humanoid, self.camera, self.config.noise_px)
         feats = [self.observation_features(u.to(self.device), v.to(self.device), strategy) for u, v in seqs]
-        scored: list = []
-        where: dict = {}
-        self._score(cands, range(B), feats, strategy, scored, where)  # the mirror screen reads these
-        plausible = {cands[c][0] for c in range(B, len(cands))}
-        mirrors, screened_out = self._screen(cands, list(range(B, len(cands))), seqs, feats, poses, strategy,
-                                             scored, where)
-        self._score(cands, mirrors, feats, strategy, scored, where)
-        t_fw = self._forward_all(scored)
-        best = {}
-        for e in scored:
-            e.t_score += t_fw * len(e.members)
-            for c, ll in zip(e.members, e.loglik.max(-1).values.tolist()):
-                best[c] = ll
-        chosen = list(range(B))  # the candidate kept for each sequence
-        for c in mirrors:
-            i = cands[c][0]
-            if best[c] > best[chosen[i]]:
-                chosen[i] = c
-        chosen_set = set(chosen)
-        results: list = [None] * B
-        for e in scored:
-            rows = [j for j, c in enumerate(e.members) if c in chosen_set]
-            if not rows:
-                continue
-            t2 = time.perf_counter()
-            sel = torch.tensor(rows, dtype=torch.long, device=self.device)
-            decoder = Decoder(e.view, self.log_pi, self.log_A, self.joint_state_means, self.config.smoothing)
-            loglik = e.loglik[sel]
-            index, states, th_c, th_p = decoder(e.x[sel], e.mask[sel], e.lengths[sel], e.comp[sel], e.log_b[sel],
-                                                loglik)
-            t_run = e.t_score + time.perf_counter() - t2
-            for j, r_ in enumerate(rows):
-                c = e.members[r_]
-                i, Tp = cands[c]
-                L = int(e.lengths[r_])
-                d = dict(diags[i])
-                d.update({"strategy": strategy, "view_key": e.key, "cache_hit": e.hit, "space": e.view.space,
-                          "seconds_pose": t_pose / B, "seconds_conversion": e.t_conv,
-                          "seconds_recognition_generation": t_run / len(e.members),
-                          "log_likelihood": float(loglik[j, index[j]])})
-                if i in static_rms:
-                    d["pose_rms_px"] = static_rms[i]
-                if i in plausible:
-                    d["pose_mirror_tried"] = True
-                if i in screened_out:
-                    d["pose_mirror_screened_out"] = True
-                if c >= B:
-                    d["pose_mirror_chosen"] = True
-                results[i] = Imitation(label=self.names[int(index[j])], index=int(index[j]), scores=loglik[j],
-                                       states=states[j, :L], joint_angles=th_c[j, :L],
-                                       joint_angles_paper=th_p[j, :L], T_CD=Tp, diagnostics=d)
-        return results
+        scored = _score_candidates(self, cand, seqs, feats, strategy)
+        return _imitations(self, scored, cand, diags, strategy, t_pose)
