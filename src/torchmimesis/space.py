@@ -26,9 +26,9 @@ Each proto-symbol (one HMM) becomes a point (Inamura, Tanie and Nakamura, 2003):
    motion along the median state of its state distribution
    (:func:`~torchmimesis.space_math.median_state_path`).
 
-File format (:meth:`SymbolSpace.save`): one safetensors file whose ``__metadata__`` holds
-``format = "torchmimesis.SymbolSpace"``, the names, the options and the fingerprint of the symbols
-it was built from; :meth:`SymbolSpace.load` refuses other symbols.
+File format (:meth:`SymbolSpace.save`, :mod:`torchmimesis.space_file`): one safetensors file whose
+``__metadata__`` holds ``format = "torchmimesis.SymbolSpace"``, the names, the options and the
+fingerprint of the symbols it was built from; :meth:`SymbolSpace.load` refuses other symbols.
 """
 from __future__ import annotations
 
@@ -39,8 +39,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from . import space_file
 from . import space_math as sm
-from . import symbol_file
 from .checks import check_choice, check_finite, check_float_tensor, check_int, check_lengths, check_number
 from .files import atomic_write
 from .hmm import GaussianMixtureHMM, score
@@ -50,8 +50,7 @@ __all__ = ["SymbolSpace", "DISTANCES", "stack_symbols", "symbols_fingerprint", "
            "draw_map"]
 
 DISTANCES = ("kl", "bhattacharyya")
-FORMAT = "torchmimesis.SymbolSpace"
-FORMAT_VERSION = 1
+FORMAT, FORMAT_VERSION = space_file.FORMAT, space_file.FORMAT_VERSION
 
 
 # ----------------------------------------------------------------------------- the symbols
@@ -381,15 +380,10 @@ class SymbolSpace(nn.Module):
     def save(self, path) -> Path:
         """Write one safetensors file atomically (the map; the symbols stay in their own file), in
         the canonical byte layout of :mod:`torchmimesis.symbol_file` (sorted tensors and metadata,
-        a SHA-256 of the tensor bytes): the same space always gives the same bytes."""
-        t = {"distances": self.distances, "coordinates": self.coordinates, "eigenvalues": self.eigenvalues,
-             "b": self.b}
-        if self.standard_errors is not None:
-            t["standard_errors"] = self.standard_errors
-        t = {k: v.detach().to("cpu").contiguous() for k, v in t.items()}
-        md = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "names": json.dumps(self.names),
-              "options": json.dumps(self.options), "fingerprint": self.fingerprint}
-        return atomic_write(path, symbol_file.encode(t, md))
+        a SHA-256 of the tensor bytes): the same space always gives the same bytes
+        (:func:`torchmimesis.space_file.write`)."""
+        t = {k: getattr(self, k) for k in space_file.TENSORS + ("standard_errors",)}
+        return space_file.write(path, t, self.names, self.options, self.fingerprint)
 
     @classmethod
     def load(cls, path, symbols) -> "SymbolSpace":
@@ -397,37 +391,15 @@ class SymbolSpace(nn.Module):
 
         Raises:
             ValueError: not a SymbolSpace file, corrupt, or built from other symbols (names or
-                parameters differ: the fingerprints do not match).
+                parameters differ: the fingerprints do not match); see
+                :func:`torchmimesis.space_file.read`.
         """
-        from safetensors.torch import load as st_load
-
         stacked, n_states, n_mix = stack_symbols(symbols)
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"space file {str(path)!r} not found")
-        blob = path.read_bytes()
+        t, options = space_file.read(path, symbols_fingerprint(stacked, n_states, n_mix), stacked.names,
+                                     stacked.means.dtype, stacked.means.device)
         try:
-            tensors = st_load(blob)
-            md = json.loads(blob[8:8 + int.from_bytes(blob[:8], "little")]).get("__metadata__") or {}
-        except Exception as e:  # safetensors raises its own error types
-            raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {e})") from None
-        digest = md.get("data_sha256")
-        if digest is not None and hashlib.sha256(symbol_file.data_section(blob)).hexdigest() != digest:
-            raise ValueError(f"{path}: corrupt file (tensor data checksum mismatch)")
-        if md.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a torchmimesis SymbolSpace file (metadata format = {md.get('format')!r})")
-        if int(md.get("format_version", "0")) > FORMAT_VERSION:
-            raise ValueError(f"{path}: format version {md['format_version']} is newer than this torchmimesis reads")
-        want = symbols_fingerprint(stacked, n_states, n_mix)
-        if md.get("fingerprint") != want:
-            raise ValueError(f"symbols: the space {path} was built from other symbols (names "
-                             f"{json.loads(md.get('names', '[]'))}, fingerprint {md.get('fingerprint')}; these: "
-                             f"{stacked.names}, {want})")
-        f = dict(dtype=stacked.means.dtype, device=stacked.means.device)
-        try:
-            t = {k: v.to(**f) for k, v in tensors.items()}
             return cls(stacked, t["distances"], t["coordinates"], t["eigenvalues"], t["b"],
-                       t.get("standard_errors"), n_states, n_mix, json.loads(md["options"]))
+                       t.get("standard_errors"), n_states, n_mix, options)
         except (KeyError, ValueError) as e:
             raise ValueError(f"{path}: corrupt file ({e})") from None
 
