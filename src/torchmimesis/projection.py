@@ -31,12 +31,14 @@ from torch import Tensor
 
 from .checks import check_choice, check_float_tensor
 from .conversion_cache import get_cache
+from .linearized_moments import (_all_finite, _image_linearization, _linearized_moments, _ray_linearization,
+                                 _spherical_linearization)
 from .conversion_steps import (DEFAULT_NOISE_M, DEFAULT_NOISE_PX, DEFAULT_NOISE_RAD, _check_sampling,
                                _check_symbols, _emit, _joint_params, _noise, _noise_repr)
 from .marker_maps import (_check_in_front, _in_front, _ray_planes, _rigid_points, _spherical_planes, markers_to_ray,
                           markers_to_spherical, rigid_transform_moments)
-from .propagate import (DEFAULT_CHUNK, METHODS, _check_method, _psd_project, _symmetrize, sample_gaussians,
-                        sigma_points, weighted_moments)
+from .propagate import (DEFAULT_CHUNK, METHODS, _check_method, _psd_project, sample_gaussians, sigma_points,
+                        weighted_moments)
 
 __all__ = ["symbols_to_image", "symbols_to_spherical", "wrap_spherical", "longitude_center"]
 
@@ -84,51 +86,12 @@ def _particle_moments(theta: Tensor, x: Tensor, g: Callable, wm, wc, theta_mean,
     return weighted_moments(theta, ok, w, w, theta_mean=None), n_bad
 
 
-def _marker_jacobians(g: Callable, x0: Tensor, d_out: int) -> Tensor:
-    """Per-marker Jacobians of a marker-wise map: ``g [G, 1, 3K] -> [G, 1, d_out K]`` whose marker
-    k output depends on marker k's input only (a projection, eq 8, the ray slopes) ->
-    ``[G, K, d_out, 3]``. One backward pass per output coordinate (all markers at once: the
-    cross-marker derivatives are zero), instead of one per output dimension; undefined
-    derivatives (the longitude of a marker exactly on the optical axis, e.g. a static trunk
-    marker in a centred view) count as zero."""
-    G, D = x0.shape
-    K = D // 3
-    xs = x0.detach().clone().requires_grad_(True)
-    rows = []
-    with torch.enable_grad():
-        y = g(xs[:, None, :])[:, 0].unflatten(-1, (K, d_out))            # [G, K, d_out]
-        for a in range(d_out):
-            (ga,) = torch.autograd.grad(y[..., a].sum(), xs, retain_graph=a < d_out - 1, allow_unused=True)
-            rows.append(torch.zeros_like(xs) if ga is None else ga)
-    P = torch.stack(rows, -2).unflatten(-1, (K, 3)).detach()               # [G, d_out, K, 3]
-    return torch.nan_to_num(P.transpose(1, 2), nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def _block_sandwich(A: Tensor, Sigma: Tensor, cross: Tensor) -> tuple[Tensor, Tensor]:
-    """``A Sigma A^T`` and ``cross A^T`` for a block-diagonal ``A = blockdiag(A_1, ..., A_K)``
-    (``A [G, K, d, 3]``, ``Sigma [G, 3K, 3K]``, ``cross [G, J, 3K]``): a marker-wise map's
-    linearization, with no dense ``[dK, 3K]`` product."""
-    G, K, d, _ = A.shape
-    J = cross.shape[1]
-    S5 = Sigma.reshape(G, K, 3, K, 1, 3)
-    Ar = A.reshape(G, 1, 1, K, d, 3)
-    # three-term contractions as broadcast products (a batched matmul of 3-wide blocks is slow)
-    right = S5[..., 0] * Ar[..., 0] + S5[..., 1] * Ar[..., 1] + S5[..., 2] * Ar[..., 2]   # [G, K, 3, K, d]
-    Al = A.reshape(G, K, d, 3, 1, 1)
-    right = right.unsqueeze(2)                                                           # [G, K, 1, 3, K, d]
-    out = (Al[:, :, :, 0] * right[:, :, :, 0] + Al[:, :, :, 1] * right[:, :, :, 1]
-           + Al[:, :, :, 2] * right[:, :, :, 2]).reshape(G, K * d, K * d)               # [G, K, d, K, d]
-    c4 = cross.reshape(G, J, K, 1, 3)
-    Ac = A.reshape(G, 1, K, d, 3)
-    cr = c4[..., 0] * Ac[..., 0] + c4[..., 1] * Ac[..., 1] + c4[..., 2] * Ac[..., 2]      # [G, J, K, d]
-    return _symmetrize(out), cr.reshape(G, cross.shape[1], K * d)
-
-
 def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samples: int,
                   generator, chunk_size: int, progress: bool, what: str, needs_front: bool,
                   max_dropped: float = 0.05, moment_match: bool = True,
                   alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None,
-                  d_out: int, T: Optional[Tensor] = None, planes: Optional[Callable] = None):
+                  d_out: int, linearize: Callable, T: Optional[Tensor] = None,
+                  planes: Optional[Callable] = None):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
     ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
@@ -144,10 +107,14 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
       ``z -> g(x)`` with ``method`` (default: the method of the set's ``to_cartesian``); the
       first J rows of the resulting cross-covariance are ``Cov(theta, y)``. ``"jacobian"``
       linearizes ``g`` at ``mu_C``: ``P Sigma_C P^T`` and ``cross P^T`` with ``P`` (and the
-      rotation) block-diagonal per marker.
+      rotation) block-diagonal per marker, every Gaussian at once
+      (:func:`~torchmimesis.linearized_moments._linearized_moments`).
 
     ``planes``: the same map on coordinate planes (see
     :func:`~torchmimesis.cached_moments._cached_view_moments`), used with the particle cache.
+    ``linearize``: the map and its per-marker Jacobian in closed form on coordinate planes, ``p [3,
+    ...]`` camera-frame points -> ``(y [d_out, ...], P [d_out, 3, ...])`` (e.g.
+    :func:`~torchmimesis.linearized_moments._ray_linearization`), used by ``"jacobian"``.
 
     Returns:
         ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
@@ -186,7 +153,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
         S = 2 * (J + D) + 1
     group = max(1, chunk_size // S)
     starts = range(0, G, group)
-    if progress:
+    if progress and not (method == "jacobian" and not use_cache):     # (the linearization: one step)
         from tqdm.auto import tqdm
         starts = tqdm(starts, desc=what, unit="group", leave=False)
     mm = moment_match and n_samples > J + D
@@ -207,6 +174,9 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                                       planes=planes)
             if res is not None:   # moments of finite images (checked there)
                 return (res[0], res[1], res[2] if has_joint else None), method, True, 0
+        if method == "jacobian" and not use_cache:
+            res = _linearized(symbols, linearize, mu_C, Sig_C, cr, R, d_out, what)
+            return (res[0], res[1], res[2] if has_joint else None), method, False, 0
         for s in starts:
             sl = slice(s, s + group)
             g = g_factory(mu_C[sl])
@@ -218,13 +188,6 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                                             unscented=cache.method == "unscented")
                 dropped += nb
                 w0 = cache.wc
-            elif method == "jacobian":
-                x0 = mu_C[sl]
-                y = g(x0[:, None, :])[:, 0]
-                A = _marker_jacobians(g, x0, d_out)                      # [g, K, d_out, 3]
-                if R is not None:                                         # the chain rule through x_C = R x_D + t
-                    A = A @ R
-                res = (y,) + _block_sandwich(A, Sig_C[sl], cr[sl])
             else:
                 z_mean = torch.cat([jm[sl], mu_C[sl]], -1)
                 z_cov = torch.cat([torch.cat([jc[sl], cr[sl]], -1),
@@ -249,6 +212,26 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
             mus.append(res[0]); Sigmas.append(res[1]); crosses.append(res[2])
     cross = torch.cat(crosses) if has_joint else None
     return (torch.cat(mus), torch.cat(Sigmas), cross), method, use_cache, dropped
+
+
+def _linearized(symbols, linearize: Callable, mu_C: Tensor, Sig: Tensor, cross: Tensor, R: Optional[Tensor],
+                d_out: int, what: str) -> tuple[Tensor, Tensor, Tensor]:
+    """The ``"jacobian"`` moments of every Gaussian: the map at the means ``mu_C [G, 3K]`` (in {C})
+    and the blocks ``(P_k R) Sigma[k, l] (P_l R)^T``, ``cross[:, k] (P_k R)^T`` (``Sig [G, 3K, 3K]``
+    and ``cross [G, J, 3K]`` in {D} with ``R`` the view's rotation, or in {C} with ``R`` None).
+    Undefined derivatives (the longitude of a marker on the optical axis) count as zero."""
+    G, K = mu_C.shape[0], mu_C.shape[-1] // 3
+    y, P = linearize(mu_C.reshape(G, K, 3).permute(2, 1, 0).contiguous())       # [d, K, G], [d, 3, K, G]
+    y = y.permute(2, 1, 0).reshape(G, K * d_out)
+    P = P.permute(2, 0, 1, 3)                                                    # [K, d, 3, G]
+    A = torch.nan_to_num(P, nan=0.0, posinf=0.0, neginf=0.0)
+    if R is not None:                                                            # the chain rule through x_C = R x_D + t
+        A = torch.matmul(R.mT, A)                                                # (P_k R)[a, j] = sum_i P_k[a, i] R[i, j]
+    Sigma_y, cross_y, finite = _linearized_moments(symbols, A.contiguous(), Sig, cross)
+    if not (finite and _all_finite(y)):
+        raise ValueError(f"{what}: the map gave non-finite values (points outside the "
+                         f"camera's valid domain, e.g. beyond the distortion's limit)")
+    return y, Sigma_y, cross_y
 
 
 def _source_method(symbols) -> str:
@@ -329,7 +312,7 @@ def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
         chunk_size=chunk_size, progress=progress, what="to_image", needs_front=True,
-        max_dropped=max_dropped, d_out=2, T=T, planes=_image_planes(camera))
+        max_dropped=max_dropped, d_out=2, T=T, planes=_image_planes(camera), linearize=_image_linearization(camera))
     (jm, jc, _), lead = _joint_params(symbols)
     noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
     step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px),
@@ -405,7 +388,8 @@ def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, 
         symbols, factory, method, n_samples=n_samples, generator=generator, chunk_size=chunk_size,
         progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
         max_dropped=max_dropped, d_out=2 if param == "ray" else 3, T=T,
-        planes=_ray_planes if param == "ray" else _spherical_planes)
+        planes=_ray_planes if param == "ray" else _spherical_planes,
+        linearize=_ray_linearization if param == "ray" else _spherical_linearization)
     center = None
     if param == "spherical":
         # one longitude window per marker for the whole set: centred on the circular mean of the
