@@ -111,6 +111,95 @@ def _offset(urdf, ln):
     return d
 
 
+def _check_markers(urdf: _Model, markers, static_markers, head) -> tuple[list, list]:
+    """``(markers, static_markers)`` as lists of link names of ``urdf``, checked: distinct known
+    links, at least one marker, every static marker one of them and rigid with the root link, a
+    known ``head`` link (TypeError / ValueError naming the argument)."""
+    if isinstance(markers, str) or not all(isinstance(m, str) for m in markers):
+        raise TypeError("markers: expected a sequence of link names (str)")
+    if isinstance(static_markers, str) or not all(isinstance(m, str) for m in static_markers):
+        raise TypeError("static_markers: expected a sequence of link names (str)")
+    markers, static_markers = list(markers), list(static_markers)
+    if not markers:
+        raise ValueError("markers: expected at least one marker link name")
+    for m in markers:
+        if m not in urdf.links:
+            raise ValueError(f"markers: unknown link {m!r}; the URDF declares {urdf.links}")
+    if len(set(markers)) != len(markers):
+        raise ValueError("markers: names must be distinct")
+    for m in static_markers:
+        if m not in markers:
+            raise ValueError(f"static_markers: {m!r} is not one of markers")
+        cur = m
+        while cur in urdf.parent_joint:
+            j = urdf.parent_joint[cur]
+            if j.type in _MOVABLE:
+                raise ValueError(f"static_markers: {m!r} moves with joint {j.name!r}; static markers "
+                                 "must be rigidly attached to the root link")
+            cur = j.parent
+    if head is not None and head not in urdf.links:
+        raise ValueError(f"head: unknown link {head!r}")
+    return markers, static_markers
+
+
+def _check_theta(h: "Humanoid", theta, argname="theta") -> None:
+    """``theta [..., J]`` joint angles for the humanoid ``h``: a real floating tensor of its dtype
+    and device, finite (TypeError / ValueError naming ``argname``)."""
+    if not isinstance(theta, torch.Tensor):
+        raise TypeError(f"{argname}: expected a torch.Tensor, got {type(theta).__name__}")
+    if not theta.is_floating_point():
+        raise TypeError(f"{argname}: expected a real floating-point tensor ({h.dtype}), got dtype "
+                        f"{theta.dtype} (complex, integer and bool joint angles are refused)")
+    if theta.dim() == 0 or theta.shape[-1] != h.n_joints:
+        raise ValueError(f"{argname}: expected shape [..., {h.n_joints}] (one column per joint), "
+                         f"got {list(theta.shape)}")
+    if theta.dtype != h.dtype:
+        raise TypeError(f"{argname}: dtype {theta.dtype} does not match the model's {h.dtype} "
+                        "(use Humanoid.to(dtype=...) or theta.to(...))")
+    if theta.device.type != h.device.type or (
+            h.device.index is not None and theta.device.index != h.device.index):
+        raise ValueError(f"{argname}: device {theta.device} does not match the model's {h.device}")
+    if not bool(torch.isfinite(theta).all()):
+        raise ValueError(f"{argname}: contains NaN or inf joint angles")
+
+
+def _analytic_jacobian(ft: _FastTree, th: torch.Tensor, n_joints: int, n_markers: int) -> torch.Tensor:
+    """Unchecked joint-axis Jacobian through the fast FK ``ft``: th [B, J] -> [B, 3K, J].
+
+    Column j of marker m is w_j x (p_m - o_j) (revolute) or w_j (prismatic) when joint j is an
+    ancestor of m, zero otherwise; w_j, o_j are the joint's world axis and origin."""
+    B, J, K = th.shape[0], n_joints, n_markers
+    chunk = _CPU_CHUNK if th.device.type == "cpu" else _CUDA_CHUNK
+    outs = []
+    for i in range(0, max(B, 1), chunk):
+        q = th[i:i + chunk].transpose(0, 1)
+        b = q.shape[1]
+        p, w, o = ft.marker_positions_fm(q, frames=True)           # [K,3,b], [J,3,b], [J,3,b]
+        wj = w[ft.pair_joint]
+        col = torch.linalg.cross(wj, p[ft.pair_marker] - o[ft.pair_joint], dim=1)   # [P, 3, b]
+        if ft.pair_prismatic is not None:
+            col = torch.where(ft.pair_prismatic, wj, col)
+        Jm = torch.zeros(K * J, 3, b, dtype=th.dtype, device=th.device)
+        Jm = Jm.index_put((ft.pair_marker * J + ft.pair_joint,), col)
+        outs.append(Jm.reshape(K, J, 3, b).permute(3, 0, 2, 1).reshape(b, 3 * K, J))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
+
+
+def _fixed_origin(urdf: _Model, link: str) -> torch.Tensor:
+    """``[3]`` float64 origin of ``link`` in the root frame, through fixed joints only
+    (ValueError naming ``head`` when a movable joint is on the way)."""
+    t = torch.zeros(3, dtype=torch.float64)
+    cur = link
+    while cur in urdf.parent_joint:
+        j = urdf.parent_joint[cur]
+        if j.type in _MOVABLE:
+            raise ValueError(f"head: link {link!r} moves with joint {j.name!r}")
+        Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
+        t = torch.tensor(j.xyz, dtype=torch.float64) + Rj @ t
+        cur = j.parent
+    return t
+
+
 class Humanoid:
     """A kinematic tree with named point markers; the demonstrator model of the paper (Fig. 2).
 
@@ -142,30 +231,7 @@ class Humanoid:
             raise ValueError(f"device: cannot use {device!r} ({exc})") from None
         urdf = _read_urdf(urdf_text, _argname)
         self._urdf = urdf
-        if isinstance(markers, str) or not all(isinstance(m, str) for m in markers):
-            raise TypeError("markers: expected a sequence of link names (str)")
-        if isinstance(static_markers, str) or not all(isinstance(m, str) for m in static_markers):
-            raise TypeError("static_markers: expected a sequence of link names (str)")
-        markers, static_markers = list(markers), list(static_markers)
-        if not markers:
-            raise ValueError("markers: expected at least one marker link name")
-        for m in markers:
-            if m not in urdf.links:
-                raise ValueError(f"markers: unknown link {m!r}; the URDF declares {urdf.links}")
-        if len(set(markers)) != len(markers):
-            raise ValueError("markers: names must be distinct")
-        for m in static_markers:
-            if m not in markers:
-                raise ValueError(f"static_markers: {m!r} is not one of markers")
-            cur = m
-            while cur in urdf.parent_joint:
-                j = urdf.parent_joint[cur]
-                if j.type in _MOVABLE:
-                    raise ValueError(f"static_markers: {m!r} moves with joint {j.name!r}; static markers "
-                                     "must be rigidly attached to the root link")
-                cur = j.parent
-        if head is not None and head not in urdf.links:
-            raise ValueError(f"head: unknown link {head!r}")
+        markers, static_markers = _check_markers(urdf, markers, static_markers, head)
         self._head = head
         self.joint_names = [j.name for j in urdf.joints if j.type in _MOVABLE]
         if not self.joint_names:
@@ -291,25 +357,6 @@ class Humanoid:
             self._pk = (chain, perm, frames)
         return self._pk[0]
 
-    # ---------------------------------------------------------------- checks
-    def _check_theta(self, theta, argname="theta"):
-        if not isinstance(theta, torch.Tensor):
-            raise TypeError(f"{argname}: expected a torch.Tensor, got {type(theta).__name__}")
-        if not theta.is_floating_point():
-            raise TypeError(f"{argname}: expected a real floating-point tensor ({self.dtype}), got dtype "
-                            f"{theta.dtype} (complex, integer and bool joint angles are refused)")
-        if theta.dim() == 0 or theta.shape[-1] != self.n_joints:
-            raise ValueError(f"{argname}: expected shape [..., {self.n_joints}] (one column per joint), "
-                             f"got {list(theta.shape)}")
-        if theta.dtype != self.dtype:
-            raise TypeError(f"{argname}: dtype {theta.dtype} does not match the model's {self.dtype} "
-                            "(use Humanoid.to(dtype=...) or theta.to(...))")
-        if theta.device.type != self.device.type or (
-                self.device.index is not None and theta.device.index != self.device.index):
-            raise ValueError(f"{argname}: device {theta.device} does not match the model's {self.device}")
-        if not bool(torch.isfinite(theta).all()):
-            raise ValueError(f"{argname}: contains NaN or inf joint angles")
-
     # ---------------------------------------------------------------- kinematics
     def _positions_fast(self, theta):
         """Unchecked fast FK: theta [..., J] -> [..., K, 3].
@@ -334,28 +381,6 @@ class Humanoid:
                 for i in range(0, B, chunk)]                            # [J, b] in, [K, 3, b] out
         return torch.cat(outs, 0).reshape(*lead, self.n_markers, 3)
 
-    def _jacobian_analytic(self, th):
-        """Unchecked joint-axis Jacobian through the fast FK: th [B, J] -> [B, 3K, J].
-
-        Column j of marker m is w_j x (p_m - o_j) (revolute) or w_j (prismatic) when joint j is an
-        ancestor of m, zero otherwise; w_j, o_j are the joint's world axis and origin."""
-        B, J, K = th.shape[0], self.n_joints, self.n_markers
-        chunk = _CPU_CHUNK if th.device.type == "cpu" else _CUDA_CHUNK
-        outs = []
-        ft = self._fast
-        for i in range(0, max(B, 1), chunk):
-            q = th[i:i + chunk].transpose(0, 1)
-            b = q.shape[1]
-            p, w, o = ft.marker_positions_fm(q, frames=True)           # [K,3,b], [J,3,b], [J,3,b]
-            wj = w[ft.pair_joint]
-            col = torch.linalg.cross(wj, p[ft.pair_marker] - o[ft.pair_joint], dim=1)   # [P, 3, b]
-            if ft.pair_prismatic is not None:
-                col = torch.where(ft.pair_prismatic, wj, col)
-            Jm = torch.zeros(K * J, 3, b, dtype=th.dtype, device=th.device)
-            Jm = Jm.index_put((ft.pair_marker * J + ft.pair_joint,), col)
-            outs.append(Jm.reshape(K, J, 3, b).permute(3, 0, 2, 1).reshape(b, 3 * K, J))
-        return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
-
     def _positions_pk(self, theta):
         """Unchecked pytorch-kinematics FK: theta [..., J] -> [..., K, 3]."""
         chain = self.chain
@@ -376,7 +401,7 @@ class Humanoid:
         Returns:
             [..., K, 3] marker positions in metres; differentiable.
         """
-        self._check_theta(theta)
+        _check_theta(self, theta)
         if method == "fast":
             return self._positions_fast(theta)
         if method == "pytorch_kinematics":
@@ -397,7 +422,7 @@ class Humanoid:
         Returns:
             [..., 3K, J].
         """
-        self._check_theta(theta)
+        _check_theta(self, theta)
         lead = theta.shape[:-1]
         th = theta.reshape(-1, self.n_joints)
         K3 = 3 * self.n_markers
@@ -409,7 +434,7 @@ class Humanoid:
             J = (jf(th) if th.shape[0] <= _JAC_CHUNK else
                  torch.cat([jf(th[i:i + _JAC_CHUNK]) for i in range(0, th.shape[0], _JAC_CHUNK)]))   # [B, 3K, J]
         elif method == "analytic":
-            J = self._jacobian_analytic(th)
+            J = _analytic_jacobian(self._fast, th, self.n_joints, self.n_markers)
         elif method == "pytorch_kinematics":
             def g(q):                                                  # [B, J] -> [3K, B]; samples independent
                 return self._positions_pk(q).reshape(-1, K3).transpose(0, 1)
@@ -434,13 +459,4 @@ class Humanoid:
         when the model has no head link."""
         if self._head is None:
             return None
-        t = torch.zeros(3, dtype=torch.float64)
-        cur = self._head
-        while cur in self._urdf.parent_joint:
-            j = self._urdf.parent_joint[cur]
-            if j.type in _MOVABLE:
-                raise ValueError(f"head: link {self._head!r} moves with joint {j.name!r}")
-            Rj = torch.tensor(_rpy_matrix(j.rpy), dtype=torch.float64)
-            t = torch.tensor(j.xyz, dtype=torch.float64) + Rj @ t
-            cur = j.parent
-        return t.to(dtype=self.dtype, device=self.device)
+        return _fixed_origin(self._urdf, self._head).to(dtype=self.dtype, device=self.device)
