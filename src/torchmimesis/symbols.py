@@ -11,7 +11,6 @@ File format (:meth:`ProtoSymbols.save`, :mod:`torchmimesis.symbol_file`): one sa
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Sequence
 
@@ -19,19 +18,45 @@ import torch
 from torch import Tensor, nn
 
 from .checks import check_choice
-from .chunking import rows_per_chunk, score_in_chunks, scoring_bytes_per_frame, scoring_fixed_bytes
+from . import symbol_file, symbol_scoring
 from .conversion_steps import SPACES
 from .em_fit import fit_symbols
-from . import symbol_file
-from .fused_scoring import ScoringModel, cached_scoring_model
+from .fused_scoring import ScoringModel
 from .gaussian import gmm_log_prob
 from .generation import (check_method, emitted_moments, expected_trajectory,
                          generate_along_path, sample_hmm, sampling_moments)
-from .hmm import GaussianMixtureHMM, check_observations, decode, score, unobserved
+from .hmm import GaussianMixtureHMM
 from .validate import name_index, symbol_indices, validate_symbol_params
 
 FORMAT, FORMAT_VERSION = symbol_file.FORMAT, symbol_file.FORMAT_VERSION
 _OPTIONAL = symbol_file.OPTIONAL
+
+
+def stack_hmms(hmms: Sequence[GaussianMixtureHMM], meta: dict | None = None) -> tuple[tuple, dict]:
+    """The parameters of K HMMs of one shape (n_states, n_mix, dim), stacked: ``((startprob [K, N],
+    transmat [K, N, N], weights [K, N, M], means [K, N, M, D], covars [K, N, M, D, D]), meta)``,
+    ``meta`` with the first HMM's ``topology`` and ``max_jump`` where it has none.
+
+    Raises:
+        TypeError: an item that is not a GaussianMixtureHMM. ValueError: no HMM, or HMMs of
+            different shapes (the message names the item).
+    """
+    hmms = list(hmms)
+    if not hmms:
+        raise ValueError("hmms is empty: expected at least one GaussianMixtureHMM")
+    for i, h in enumerate(hmms):
+        if not isinstance(h, GaussianMixtureHMM):
+            raise TypeError(f"hmms[{i}] must be a GaussianMixtureHMM, got {type(h).__name__}")
+    shape = (hmms[0].n_states, hmms[0].n_mix, hmms[0].dim)
+    for i, h in enumerate(hmms):
+        if (h.n_states, h.n_mix, h.dim) != shape:
+            raise ValueError(f"hmms[{i}] has (n_states, n_mix, dim) = "
+                             f"{(h.n_states, h.n_mix, h.dim)}, expected {shape}")
+    meta = dict(meta or {})
+    meta.setdefault("topology", hmms[0].topology)
+    meta.setdefault("max_jump", hmms[0].max_jump)
+    return tuple(torch.stack([getattr(h, a) for h in hmms])
+                 for a in ("startprob", "transmat", "weights", "means", "covars")), meta
 
 
 class ProtoSymbols(nn.Module):
@@ -53,18 +78,14 @@ class ProtoSymbols(nn.Module):
     are the pure functions of :mod:`torchmimesis.hmm` and :mod:`torchmimesis.generation`; training
     is :mod:`torchmimesis.em_fit` over :mod:`torchmimesis.em`.
 
-    Every parameter is validated here (and by :meth:`load` and ``load_state_dict``): float32 or
-    float64 tensors of one dtype and device, finite, K, N, M, D >= 1, stochastic ``startprob``,
-    ``transmat`` rows and ``weights``; ``covars`` symmetric and positive definite, or, with a
-    ``noise_covar``, positive semi-definite with ``covars + noise_covar`` positive definite (a
-    converted set's covariances are singular where markers depend on fewer joints than their
-    coordinates); ``noise_covar`` symmetric positive semi-definite; ``joint_covars`` symmetric
-    positive definite; names distinct non-empty strings.
+    Every parameter is validated here, by :meth:`load` and by ``load_state_dict``
+    (:func:`~torchmimesis.validate.validate_symbol_params`: one float dtype and device, finite,
+    stochastic ``startprob``, ``transmat`` rows and ``weights``, positive definite covariances, or
+    with a ``noise_covar`` semi-definite ones whose sum with it is definite, as a converted set's
+    are where markers depend on fewer joints than their coordinates).
 
     Raises:
-        TypeError: a parameter that is not a tensor, of another dtype or of an integer,
-            complex or half dtype; names that are not strings.
-        ValueError: the first other check that fails, naming the parameter.
+        TypeError / ValueError: the first check that fails, naming the parameter.
     """
 
     def __init__(self, startprob: Tensor, transmat: Tensor, weights: Tensor, means: Tensor,
@@ -131,23 +152,10 @@ class ProtoSymbols(nn.Module):
     @classmethod
     def from_hmms(cls, hmms: Sequence[GaussianMixtureHMM], names: Sequence[str],
                   space: str = "joint", meta: dict | None = None) -> "ProtoSymbols":
-        """Stack K HMMs of one shape (n_states, n_mix, dim) into one ProtoSymbols."""
-        hmms = list(hmms)
-        if not hmms:
-            raise ValueError("hmms is empty: expected at least one GaussianMixtureHMM")
-        shape = (hmms[0].n_states, hmms[0].n_mix, hmms[0].dim)
-        for i, h in enumerate(hmms):
-            if not isinstance(h, GaussianMixtureHMM):
-                raise TypeError(f"hmms[{i}] must be a GaussianMixtureHMM, got {type(h).__name__}")
-            if (h.n_states, h.n_mix, h.dim) != shape:
-                raise ValueError(f"hmms[{i}] has (n_states, n_mix, dim) = "
-                                 f"{(h.n_states, h.n_mix, h.dim)}, expected {shape}")
-        st = lambda a: torch.stack([getattr(h, a) for h in hmms])  # noqa: E731
-        meta = dict(meta or {})
-        meta.setdefault("topology", hmms[0].topology)
-        meta.setdefault("max_jump", hmms[0].max_jump)
-        return cls(st("startprob"), st("transmat"), st("weights"), st("means"), st("covars"),
-                   names, space=space, meta=meta)
+        """Stack K HMMs of one shape (n_states, n_mix, dim) into one ProtoSymbols
+        (:func:`stack_hmms`)."""
+        params, meta = stack_hmms(hmms, meta)
+        return cls(*params, names, space=space, meta=meta)
 
     def index(self, name: str) -> int:
         """Index of a symbol name (ValueError listing the names when unknown)."""
@@ -199,10 +207,6 @@ class ProtoSymbols(nn.Module):
         return out
 
     # ------------------------------------------------------------------ scoring
-    def _check_obs(self, x: Tensor, mask: Tensor | None, lengths):
-        return check_observations(x, mask, lengths, self.dim, self.means,
-                                  owner=f"the symbols (space {self.space!r})")
-
     def log_emissions(self, x: Tensor, mask: Tensor | None = None, symbols: Tensor | None = None,
                       missing: str = "marginal") -> Tensor:
         """Log output densities ``[B, T, K, N]`` (or ``[B, T, K', N]`` for a subset ``symbols``)."""
@@ -214,102 +218,33 @@ class ProtoSymbols(nn.Module):
 
     def log_likelihood(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                        missing: str = "marginal", max_memory=None) -> Tensor:
-        """Masked forward algorithm against every symbol.
-
-        Args:
-            x: ``[B, T, D]``; entries where ``mask`` is False may be anything (NaN included).
-            mask: ``[B, T, D]`` bool, True = observed; missing dims are marginalized out exactly
-                (``missing="paper"``: the paper's x - mu = 0 rule). A frame with every dimension
-                masked contributes log-probability 0.
-            lengths: ``[B]`` in ``[1, T]``; frames beyond are padding and ignored.
-            max_memory: working-memory budget (bytes, or a string such as ``"512MB"``; default
-                512 MiB, see :mod:`torchmimesis.chunking`): a larger batch is scored in chunks of
-                sequences, with the results of one batch.
-
-        Returns:
-            ``[B, K]`` log p(x | lambda_k); exactly 0 for every symbol on a sequence with no
-            observed value (the probability of observing nothing is 1).
-
-        Raises:
-            ValueError: also a ``max_memory`` too small for one sequence (errors found in a chunk
-                name it, ``x[i:j]: ...``).
-        """
-        rows = self._chunk_rows(x, max_memory)
-        if rows is not None:
-            return score_in_chunks(lambda a, b, c: self.log_likelihood(a, b, c, missing, math.inf),
-                                   x, mask, lengths, rows)
-        x, mask, lengths = self._check_obs(x, mask, lengths)
-        return score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
-                     self.scoring_covars(), missing=missing, model=self._scoring_model)
+        """``[B, K]`` log p(x | lambda_k): the masked forward algorithm of ``x [B, T, D]`` (``mask
+        [B, T, D]`` True = observed, ``lengths [B]``) against every symbol, in chunks of sequences
+        within ``max_memory``; the arguments and errors are those of
+        :func:`torchmimesis.symbol_scoring.log_likelihood`."""
+        return symbol_scoring.log_likelihood(self, x, mask, lengths, missing, max_memory)
 
     def _scoring_model(self) -> ScoringModel:
-        """The parameter work of scoring (factorizations, quadratic weights), kept until a
-        parameter is replaced or changed in place (:func:`cached_scoring_model`)."""
-        return cached_scoring_model(
-            self, (self.startprob, self.transmat, self.weights, self.means, self.covars,
-                   self.noise_covar),
-            lambda: ScoringModel(self.startprob, self.transmat, self.weights, self.means,
-                                 self.scoring_covars()))
+        """The kept parameter work of scoring (:func:`torchmimesis.symbol_scoring.scoring_model`)."""
+        return symbol_scoring.scoring_model(self)
 
     def _chunk_rows(self, x, max_memory) -> int | None:
-        """Sequences per chunk when ``x [B, T, D]`` exceeds ``max_memory``, else None."""
-        batch = isinstance(x, Tensor) and x.dim() == 3
-        shape = (self.n_symbols, self.n_states, self.n_mix, self.dim)
-        itemsize = self.means.element_size()
-        rows = rows_per_chunk(scoring_bytes_per_frame(*shape, itemsize) * (x.shape[1] if batch else 1),
-                              max_memory, fixed_bytes=scoring_fixed_bytes(*shape, itemsize, self.means.device))
-        return rows if batch and x.shape[0] > rows else None
+        """Sequences per chunk of ``x [B, T, D]`` (:func:`torchmimesis.symbol_scoring.chunk_rows`)."""
+        return symbol_scoring.chunk_rows(self, x, max_memory)
 
     def recognize(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                   missing: str = "marginal", max_memory=None) -> tuple[Tensor, Tensor]:
-        """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods.
-
-        Args: as :meth:`log_likelihood` (``max_memory`` included).
-
-        Raises:
-            ValueError: a sequence with no observed value inside its length (mask False
-                everywhere): every symbol explains it equally, so no symbol can be recognized;
-                the message lists those sequences.
-        """
-        rows = self._chunk_rows(x, max_memory)
-        if rows is not None:
-            scores = score_in_chunks(lambda a, b, c: self.recognize(a, b, c, missing, math.inf)[1],
-                                     x, mask, lengths, rows)
-            return scores.argmax(-1), scores
-        x, mask, lengths = self._check_obs(x, mask, lengths)
-        none = unobserved(mask, lengths, x.shape[0], x.shape[1])
-        if none is not None:
-            idx = none.nonzero().squeeze(-1).tolist()
-            shown = ", ".join(f"x[{i}]" for i in idx[:10]) + (" ..." if len(idx) > 10 else "")
-            raise ValueError(f"{len(idx)} sequence(s) have no observed value (mask is False on "
-                             f"every frame inside lengths): {shown}; a wholly unobserved "
-                             f"sequence cannot be recognized")
-        scores = score(x, mask, lengths, self.startprob, self.transmat, self.weights, self.means,
-                       self.scoring_covars(), missing=missing, model=self._scoring_model)
-        return scores.argmax(-1), scores
+        """``(index [B], scores [B, K])``: the most likely symbol (eq 26) and all log-likelihoods;
+        the arguments as :meth:`log_likelihood`, a sequence with no observed value refused
+        (:func:`torchmimesis.symbol_scoring.recognize`)."""
+        return symbol_scoring.recognize(self, x, mask, lengths, missing, max_memory)
 
     def viterbi(self, x: Tensor, mask: Tensor | None = None, lengths: Tensor | None = None,
                 symbol=None, missing: str = "marginal") -> Tensor:
-        """Most likely state path of each sequence under one symbol.
-
-        Args:
-            x, mask, lengths: as :meth:`log_likelihood`.
-            symbol: ``[B]`` indices (or one index / name, or a list of names); None = the
-                recognized symbol of each sequence.
-
-        Returns:
-            ``[B, T]`` long state indices, -1 on padding.
-        """
-        return self._viterbi(x, mask, lengths, symbol, missing)[0]
-
-    def _viterbi(self, x, mask, lengths, symbol, missing):
-        x, mask, lengths = self._check_obs(x, mask, lengths)
-        if symbol is None:
-            symbol = self.recognize(x, mask, lengths, missing=missing)[0]
-        symbol = symbol_indices(symbol, self.names, x.shape[0], x.device)
-        path = decode(x, mask, lengths, symbol, self.startprob, self.transmat, self.weights,
-                      self.means, self.scoring_covars(), missing=missing)
-        return path, symbol, x, mask, lengths
+        """``[B, T]`` most likely state path (long, -1 on padding) of each sequence under one
+        symbol: ``symbol`` ``[B]`` indices, one index or name, a list of names, or None (the
+        recognized one); see :func:`torchmimesis.symbol_scoring.viterbi`."""
+        return symbol_scoring.viterbi(self, x, mask, lengths, symbol, missing)[0]
 
     # ------------------------------------------------------------------ generation
     def sample(self, symbol, n_frames: int, generator: torch.Generator | None = None,
@@ -368,7 +303,7 @@ class ProtoSymbols(nn.Module):
             ``(y [B, T, D'], states [B, T])``; padded frames are NaN and -1.
         """
         check_method(method)
-        path, sym, x, mask, lengths = self._viterbi(x, mask, lengths, symbol, missing)
+        path, sym, x, mask, lengths = symbol_scoring.viterbi(self, x, mask, lengths, symbol, missing)
         mu_y, _, cross = emitted_moments(self, emit, means, None, cross_covars)
         y = generate_along_path(x, mask, lengths, path, sym, self.weights, self.means,
                                 self.scoring_covars(), mu_y, cross, method=method,
