@@ -633,13 +633,20 @@ def _np_psd(S):
     return torch.from_numpy(out)
 
 
+@pytest.mark.parametrize("blocks", ["one", "several"])
 @pytest.mark.parametrize("space", ["image", "spherical", "ray"])
-def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space):
+def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space, blocks, monkeypatch):
     # unscented: the central weight is negative, so the covariances are PSD-projected where needed
+    from torchmimesis import cached_moments
+
     sym = joint_symbols(humanoid, K=2, N=2, var=0.05, seed=11)
     cart = symbols_to_cartesian(sym, humanoid, "unscented")
     cache = get_cache(cart)
     assert float(cache.wc[0]) < 0
+    G, S = cache.x_D.shape[:2]
+    if blocks == "several":   # blocks of 3 Gaussians (the last one shorter) instead of one block
+        monkeypatch.setattr(cached_moments, "_BLOCK_POINTS", 3 * S * 10)
+        assert G % 3 and G > 3
     T = view(yaw=0.5, dist=3.0)
     out = view_emissions(cart, T, camera, space)
     # reference: every marker of every sigma point moved and mapped, moments by the formulas

@@ -26,9 +26,16 @@ import torch
 from torch import Tensor
 
 from .checks import check_float_tensor
-from .propagate import _psd_project, weighted_moments
+from .linearized_moments import _all_finite
+from .propagate import _psd_project, _symmetrize
 
 __all__ = ["marker_split", "psd_project_checked"]
+
+#: At most this many moving-marker points (Gaussians x particles x moving markers) per block of
+#: Gaussians: a block's coordinate planes and images (about 350 KB each in float64) then stay
+#: in a core's cache through the rigid map, the projection and the moments, which on one CPU
+#: thread takes about two thirds of the time of one block of every Gaussian.
+_BLOCK_POINTS = 40960
 
 
 def marker_split(x_D: Tensor) -> tuple[Tensor, Tensor]:
@@ -111,6 +118,35 @@ def _moving_planes(cache) -> Tensor:
     return planes
 
 
+def _centered_theta(cache) -> Tensor:
+    """The particles' offsets from the mean they are centred on, transposed: ``(theta -
+    theta_mean)^T [G, J, S]`` (computed once per cache; what every view's ``Cov(theta, y)``
+    multiplies)."""
+    tc = getattr(cache, "centered_theta", None)
+    if tc is None:
+        tc = (cache.theta - cache.theta_mean[:, None, :]).mT.contiguous()
+        cache.centered_theta = tc
+    return tc
+
+
+def _block_moments(tcT: Tensor, y: Tensor, wm: Optional[Tensor], wc: Optional[Tensor]):
+    """:func:`~torchmimesis.propagate.weighted_moments` of a block of Gaussians with the centred
+    particles given (``tcT [g, J, S]``, :func:`_centered_theta`): ``y [g, S, D]`` -> ``(mu [g, D],
+    Sigma [g, D, D], cross [g, J, D])``, the same mean and covariance operations."""
+    G, S = y.shape[:2]
+    if wm is None:
+        wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
+    if wc is None:
+        wc = wm
+    wm, wc = wm.expand(G, S), wc.expand(G, S)
+    y0 = y[:, :1, :]                       # shift by a point (as weighted_moments)
+    ys = y - y0
+    mus = torch.einsum("gs,gsd->gd", wm, ys)
+    yc = ys - mus[:, None, :]
+    ycw = yc * wc[..., None]
+    return y0[:, 0] + mus, _symmetrize(ycw.mT @ yc), torch.bmm(tcT, ycw)
+
+
 def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
                          needs_front: bool, group: int, psd: bool, rows: Optional[Tensor] = None,
                          planes: Optional[Callable] = None):
@@ -132,7 +168,8 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             round-off with a third of the elementwise work; None: ``g_factory``'s map on the
             marker-major particles.
         needs_front: every particle's markers must lie in front of the camera (z > 0).
-        group: Gaussians per block.
+        group: Gaussians per block (at most; fewer where a block would exceed
+            :data:`_BLOCK_POINTS` points).
         psd: project the covariances onto the PSD cone (a negative central weight).
 
     Returns:
@@ -144,14 +181,14 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     moving, static, xs = _split_of(cache)
     if moving.numel() == 0:
         return None
-    theta, theta_mean = cache.theta, cache.theta_mean
+    tcT = _centered_theta(cache)                                              # [G, J, S]
     if planes is None:
         xm = _moving_points(cache)
     if rows is not None:
-        theta, theta_mean = theta.index_select(0, rows), theta_mean.index_select(0, rows)
+        tcT = tcT.index_select(0, rows)
         if planes is None:
             xm = xm.index_select(0, rows)
-    G, K = theta.shape[0], cache.x_D.shape[-1] // 3
+    G, K = tcT.shape[0], cache.x_D.shape[-1] // 3
     Km, d = moving.numel(), d_out
     dt, dev = cache.x_D.dtype, cache.x_D.device
     if T is not None:
@@ -169,7 +206,7 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     lo = int(mov_dims[0])
     if bool((mov_dims == torch.arange(lo, lo + mov_dims.numel(), device=dev)).all()):
         mov_dims = slice(lo, lo + mov_dims.numel())       # the moving markers in one run: plain slices
-    J = theta.shape[-1]
+    J = tcT.shape[1]
     mu = torch.empty(G, K, d, dtype=dt, device=dev)
     Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
     cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
@@ -179,6 +216,7 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         X = _moving_planes(cache)
         if rows is not None:
             X = X.index_select(1, rows)
+    group = max(1, min(group, _BLOCK_POINTS // (cache.x_D.shape[1] * Km)))
     for s in range(0, G, group):
         sl = slice(s, s + group)
         mu_m = mu3[sl].index_select(1, moving)                                # [g, Km, 3]
@@ -196,9 +234,9 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             if needs_front and not bool((p[..., 2] > 0).all()):
                 return None
             y = g_factory(mu_m.flatten(-2))(p.flatten(-2))                    # [g, S, d Km]
-        if not bool(torch.isfinite(y).all()):
+        if not _all_finite(y):
             return None
-        m_, S_, c_ = weighted_moments(theta[sl], y, cache.wm, cache.wc, theta_mean=theta_mean[sl])
+        m_, S_, c_ = _block_moments(tcT[sl], y, cache.wm, cache.wc)
         if not bool(torch.isfinite(S_.diagonal(dim1=-2, dim2=-1)).all()):   # overflow (|S_ij| <= sqrt(S_ii S_jj))
             return None
         if psd:
