@@ -124,6 +124,7 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     R = 0.5 * e.sqrt() + rad + (2e-3 * scale + 6e-5 * mm)
     inside = mm <= R * R                                                      # the camera within reach
     thr = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max), (mm - R * R).clamp_min(0.0).sqrt())
+    neg_thr = -thr
     near = mm.sqrt() - R
     len_end = a.sqrt()
     reach = torch.where(vis, len_end, float("-inf"))                          # hidden by the image: no pair
@@ -141,8 +142,8 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
         x = torch.empty(n, C, t_, dtype=a.dtype, device=a.device)
         y = torch.empty_like(x)
         z = torch.empty_like(x)
-        torch.mul(uu[0], m[0, :, s0:s1], out=x)                               # sphere: u . m - thr
-        x.addcmul_(uu[1], m[1, :, s0:s1]).addcmul_(uu[2], m[2, :, s0:s1]).sub_(thr[:, s0:s1]).sub_(pen)
+        torch.addcmul(neg_thr[:, s0:s1], uu[0], m[0, :, s0:s1], out=x)        # sphere: u . m - thr
+        x.addcmul_(uu[1], m[1, :, s0:s1]).addcmul_(uu[2], m[2, :, s0:s1]).sub_(pen)
         torch.sub(reach[:, s0:s1].unsqueeze(1), near[:, s0:s1], out=y)        # depth: |end| - (|m| - R)
         torch.minimum(x, y, out=x)
         torch.mul(uu[0], N[0, :, s0:s1], out=y)                               # line: u . N / rho
@@ -169,12 +170,13 @@ def _exact(p, end, a, qa, d2, e, qq, f, radius, tol: float, kt: Tensor, ct: Tens
     n, P = a.shape
     fused = _fma_dots_match(a.dtype, a.device)
     ev, pv, dv, qv = end.reshape(3, -1), p.reshape(3, -1), d2.reshape(3, -1), qa.reshape(3, -1)
-    E = [ev[i].take(kt) for i in range(3)]
+    E = [ev[i].take(kt).double() for i in range(3)] if fused else None
     D = [dv[i].take(ct) for i in range(3)]
     A = [qv[i].take(ct) for i in range(3)]
     a_ = a.reshape(-1).take(kt)
     e_, qq_, f_ = e.reshape(-1).take(ct), qq.reshape(-1).take(ct), f.reshape(-1).take(ct)
     if fused:
+        D, A = [x.double() for x in D], [x.double() for x in A]
         b_, c_ = _fma_dot(E, D), -_fma_dot(E, A)
     else:
         prod, rows = _pair_products(end, p, d2, qa, kt, ct)
@@ -188,8 +190,9 @@ def _exact(p, end, a, qa, d2, e, qq, f, radius, tol: float, kt: Tensor, ct: Tens
     kt, e_, qq_, f_, r_ = kt[keep], e_[keep], qq_[keep], f_[keep], r_[keep]
     pk = [pv[i].take(kt) for i in range(3)]
     if fused:
-        pq = _fma_dot(pk, [x[keep] for x in A])                                # p . qa
-        rd = _fma_dot(pk, [x[keep] for x in D]) + f_                           # p . d2 + f
+        pd = [x.double() for x in pk]
+        pq = _fma_dot(pd, [x[keep] for x in A])                                # p . qa
+        rd = _fma_dot(pd, [x[keep] for x in D]) + f_                           # p . d2 + f
     else:
         rows = rows[keep]
         pq, rd = prod.take(rows + 3), prod.take(rows + 2) + f_
@@ -217,12 +220,12 @@ def _pair_products(end, p, d2, qa, kt: Tensor, ct: Tensor):
 
 
 def _fma_dot(x: list, y: list) -> Tensor:
-    """``x . y`` of float32 planes (three ``[Q]`` tensors each) as the batched matmul forms it on
-    the CPU: fused multiply-adds in coordinate order (each float32 product exact in float64, each
-    sum rounded once to float32)."""
-    acc = (x[0].double() * y[0].double()).float()
-    acc = (acc.double() + x[1].double() * y[1].double()).float()
-    return (acc.double() + x[2].double() * y[2].double()).float()
+    """``x . y`` of float32 planes (three ``[Q]`` tensors each, given in float64) as the batched
+    matmul forms it on the CPU in float32: fused multiply-adds in coordinate order (each float32
+    product exact in float64, each sum rounded once to float32)."""
+    acc = (x[0] * y[0]).float()
+    acc = (acc.double() + x[1] * y[1]).float()
+    return (acc.double() + x[2] * y[2]).float()
 
 
 _FMA_MATCH: dict = {}
@@ -245,7 +248,7 @@ def _fma_dots_match(dtype, device) -> bool:
             ref = torch.bmm(x, y.transpose(1, 2))
             xs = x.unsqueeze(2).expand(-1, -1, 14, -1).reshape(-1, 3).t()
             ys = y.unsqueeze(1).expand(-1, 16, -1, -1).reshape(-1, 3).t()
-            got = _fma_dot(list(xs), list(ys))
+            got = _fma_dot(list(xs.double()), list(ys.double()))
             ok = bool(torch.equal(got, ref.reshape(-1)))
         _FMA_MATCH[key] = ok
     return _FMA_MATCH[key]
