@@ -25,7 +25,8 @@ def scene():
     g = torch.Generator().manual_seed(0)
     p = h.marker_positions(0.6 * torch.randn(500, h.n_joints, generator=g, dtype=F64))
     near = random_views(4, h, cam, seed=3, distance=(0.4, 1.2), min_visible=4)   # the camera inside some bounds
-    views = torch.cat([paper_views(), random_views(6, h, cam, seed=11), near])
+    far = random_views(2, h, cam, seed=5, distance=(12.0, 25.0), min_visible=4)  # the round-off grown with distance
+    views = torch.cat([paper_views(), random_views(6, h, cam, seed=11), near, far])
     return h, cam, p, body_capsules(h), views
 
 
@@ -36,7 +37,7 @@ def _of(caps, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 def test_the_same_booleans_as_every_pair_tested(scene, dtype):
     """Every boolean equals occlusion.visibility's (each pair through the exact test), in float32
-    and float64, over paper, random and near views, in chunks that do not divide the set."""
+    and float64, over paper, random, near and far views, in chunks that do not divide the set."""
     h, cam, p, caps, views = scene
     p, caps, camd = p.to(dtype), _of(caps, dtype), cam.to(dtype=dtype)
     n_hidden = 0

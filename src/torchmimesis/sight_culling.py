@@ -113,9 +113,10 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     (``u . m >= sqrt(|m|^2 - R^2)`` unless the camera lies within ``R`` of ``m``) and the segment
     must reach ``|m| - R``. The line bound: the sight line and the axis' line come within
     ``|u . N| / |u x d2|`` with ``N = d2 x qa``, which must not exceed the radius:
-    ``(u . N / rho)^2 + (u . d2)^2 <= |d2|^2``. ``R`` and ``rho`` are widened by 1 mm (and ``R``
-    by ``3e-5 |m|^2``, ``|d2|^2`` by ``1e-4 + 1e-5 |qa| / rho`` relative) past the float32
-    round-off of these tests and of the exact test's distance."""
+    ``(u . N / rho)^2 + (u . d2)^2 <= |d2|^2``. ``R`` and ``rho`` are widened by 1 mm and by
+    ``3e-5`` times the squared distance (``R`` twice that; ``|d2|^2`` by ``1e-4 + 1e-5 |qa| / rho``
+    relative) past the float32 round-off of these tests and of the exact test's distance, whose
+    expanded squares lose about ``1e-7`` of the squared distance from the camera."""
     n, P = a.shape
     C = qa.shape[1]
     rad = radius.unsqueeze(1)                                                 # [C, 1]
@@ -129,7 +130,7 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     len_end = a.sqrt()
     reach = torch.where(vis, len_end, float("-inf"))                          # hidden by the image: no pair
     u = end / len_end.clamp_min(torch.finfo(a.dtype).tiny)                    # [3, n, P] (0 at the camera)
-    rho = rad + 1e-3 * scale
+    rho = rad + (1e-3 * scale + 3e-5 * qq)                                   # [C, P]
     N = torch.stack([d2[1] * qa[2] - d2[2] * qa[1], d2[2] * qa[0] - d2[0] * qa[2],
                      d2[0] * qa[1] - d2[1] * qa[0]]) / rho                    # [3, C, P]
     e_slack = e * (1.0 + 1e-4 + 1e-5 * qq.sqrt() / rho)
