@@ -635,20 +635,17 @@ def _np_psd(S):
 
 @pytest.mark.parametrize("blocks", ["one", "several"])
 @pytest.mark.parametrize("space", ["image", "spherical", "ray"])
-def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space, blocks, monkeypatch):
+def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space, blocks):
     # unscented: the central weight is negative, so the covariances are PSD-projected where needed
-    from torchmimesis import cached_moments
-
     sym = joint_symbols(humanoid, K=2, N=2, var=0.05, seed=11)
     cart = symbols_to_cartesian(sym, humanoid, "unscented")
     cache = get_cache(cart)
     assert float(cache.wc[0]) < 0
     G, S = cache.x_D.shape[:2]
-    if blocks == "several":   # blocks of 3 Gaussians (the last one shorter) instead of one block
-        monkeypatch.setattr(cached_moments, "_BLOCK_POINTS", 3 * S * 10)
-        assert G % 3 and G > 3
+    assert G % 3 and G > 3
     T = view(yaw=0.5, dist=3.0)
-    out = view_emissions(cart, T, camera, space)
+    # one block of every Gaussian, or blocks of 3 (the last one shorter)
+    out = view_emissions(cart, T, camera, space, chunk_size=3 * S if blocks == "several" else 1 << 15)
     # reference: every marker of every sigma point moved and mapped, moments by the formulas
     x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
     if space == "image":

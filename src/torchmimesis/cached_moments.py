@@ -27,15 +27,17 @@ from torch import Tensor
 
 from .checks import check_float_tensor
 from .linearized_moments import _all_finite
-from .propagate import _psd_project, _symmetrize
+from .propagate import _psd_project
 
 __all__ = ["marker_split", "psd_project_checked"]
 
 #: At most this many moving-marker points (Gaussians x particles x moving markers) per block of
-#: Gaussians: a block's coordinate planes and images (about 350 KB each in float64) then stay
-#: in a core's cache through the rigid map, the projection and the moments, which on one CPU
-#: thread takes about two thirds of the time of one block of every Gaussian.
-_BLOCK_POINTS = 40960
+#: Gaussians: a block's coordinate planes and images (about 650 KB each in float64) are mapped
+#: and reduced while in a core's cache. Measured on one CPU thread, views alternating with other
+#: work as in a first call: 0.6-0.7 of the time of one block of every Gaussian (3 blocks for
+#: the bundled symbols' 540 Gaussians x 41 sigma points x 10 moving markers; 131072 points per
+#: block took about as long, 40960 a little longer).
+_BLOCK_POINTS = 81920
 
 
 def marker_split(x_D: Tensor) -> tuple[Tensor, Tensor]:
@@ -129,10 +131,12 @@ def _centered_theta(cache) -> Tensor:
     return tc
 
 
-def _block_moments(tcT: Tensor, y: Tensor, wm: Optional[Tensor], wc: Optional[Tensor]):
+def _block_moments(tcT: Tensor, y: Tensor, wm: Optional[Tensor], wc: Optional[Tensor], mu: Tensor, Sigma: Tensor,
+                   cross: Tensor) -> None:
     """:func:`~torchmimesis.propagate.weighted_moments` of a block of Gaussians with the centred
-    particles given (``tcT [g, J, S]``, :func:`_centered_theta`): ``y [g, S, D]`` -> ``(mu [g, D],
-    Sigma [g, D, D], cross [g, J, D])``, the same mean and covariance operations."""
+    particles given (``tcT [g, J, S]``, :func:`_centered_theta`), the same operations for the
+    mean and covariance: ``y [g, S, D]`` -> ``mu [g, D]``, ``Sigma [g, D, D]`` (symmetric),
+    ``cross [g, J, D]``, written into those (contiguous) tensors."""
     G, S = y.shape[:2]
     if wm is None:
         wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
@@ -142,9 +146,12 @@ def _block_moments(tcT: Tensor, y: Tensor, wm: Optional[Tensor], wc: Optional[Te
     y0 = y[:, :1, :]                       # shift by a point (as weighted_moments)
     ys = y - y0
     mus = torch.einsum("gs,gsd->gd", wm, ys)
+    torch.add(y0[:, 0], mus, out=mu)
     yc = ys - mus[:, None, :]
     ycw = yc * wc[..., None]
-    return y0[:, 0] + mus, _symmetrize(ycw.mT @ yc), torch.bmm(tcT, ycw)
+    A = ycw.mT @ yc
+    torch.add(A, A.mT, out=Sigma).mul_(0.5)
+    torch.bmm(tcT, ycw, out=cross)
 
 
 def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
@@ -207,11 +214,10 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     if bool((mov_dims == torch.arange(lo, lo + mov_dims.numel(), device=dev)).all()):
         mov_dims = slice(lo, lo + mov_dims.numel())       # the moving markers in one run: plain slices
     J = tcT.shape[1]
-    mu = torch.empty(G, K, d, dtype=dt, device=dev)
-    Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
-    cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
-    if ys is not None:
-        mu[:, static] = ys.reshape(-1, d)
+    Dm = Km * d
+    mu_m = torch.empty(G, Dm, dtype=dt, device=dev)       # the moving markers' moments, block by block
+    Sigma_m = torch.empty(G, Dm, Dm, dtype=dt, device=dev)
+    cross_m = torch.empty(G, J, Dm, dtype=dt, device=dev)
     if planes is not None:
         X = _moving_planes(cache)
         if rows is not None:
@@ -219,32 +225,37 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     group = max(1, min(group, _BLOCK_POINTS // (cache.x_D.shape[1] * Km)))
     for s in range(0, G, group):
         sl = slice(s, s + group)
-        mu_m = mu3[sl].index_select(1, moving)                                # [g, Km, 3]
+        mu_b = mu3[sl].index_select(1, moving)                                # [g, Km, 3]
         if planes is not None:
             P = X[:, sl]
             if T is not None:
                 P = torch.addmm(t[:, None], R, P.reshape(3, -1)).reshape(P.shape)   # [3, g, S, Km]
             if needs_front and not bool((P[2] > 0).all()):
                 return None
-            y = planes(P, mu_m.permute(2, 0, 1)).permute(1, 2, 3, 0).flatten(2)      # [g, S, Km d]
+            y = planes(P, mu_b.permute(2, 0, 1)).permute(1, 2, 3, 0).flatten(2)      # [g, S, Km d]
         else:
             p = xm[sl]
             if T is not None:
                 p = p @ R.mT + t                                              # [g, S, Km, 3]
             if needs_front and not bool((p[..., 2] > 0).all()):
                 return None
-            y = g_factory(mu_m.flatten(-2))(p.flatten(-2))                    # [g, S, d Km]
+            y = g_factory(mu_b.flatten(-2))(p.flatten(-2))                    # [g, S, d Km]
         if not _all_finite(y):
             return None
-        m_, S_, c_ = _block_moments(tcT[sl], y, cache.wm, cache.wc)
-        if not bool(torch.isfinite(S_.diagonal(dim1=-2, dim2=-1)).all()):   # overflow (|S_ij| <= sqrt(S_ii S_jj))
-            return None
-        if psd:
-            S_ = _psd_project_checked(S_)
-        mu[sl, moving] = m_.unflatten(-1, (Km, d))
-        if isinstance(mov_dims, slice):
-            Sigma[sl, mov_dims, mov_dims] = S_
-        else:
-            Sigma[sl, mov_dims[:, None], mov_dims[None, :]] = S_
-        cross[sl, :, mov_dims] = c_
+        _block_moments(tcT[sl], y, cache.wm, cache.wc, mu_m[sl], Sigma_m[sl], cross_m[sl])
+    if not bool(torch.isfinite(Sigma_m.diagonal(dim1=-2, dim2=-1)).all()):   # overflow (|S_ij| <= sqrt(S_ii S_jj))
+        return None
+    if psd:
+        Sigma_m = _psd_project_checked(Sigma_m)
+    mu = torch.empty(G, K, d, dtype=dt, device=dev)
+    if ys is not None:
+        mu[:, static] = ys.reshape(-1, d)
+    mu[:, moving] = mu_m.unflatten(-1, (Km, d))
+    Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
+    cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
+    if isinstance(mov_dims, slice):
+        Sigma[:, mov_dims, mov_dims] = Sigma_m
+    else:
+        Sigma[:, mov_dims[:, None], mov_dims[None, :]] = Sigma_m
+    cross[:, :, mov_dims] = cross_m
     return mu.flatten(1), Sigma, cross
