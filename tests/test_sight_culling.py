@@ -123,3 +123,11 @@ def test_no_configurations_and_a_camera_of_another_dtype(scene):
     assert sight_culled_visibility(p[:0], views[0], cam, caps).shape == (0, 16)
     with pytest.raises(TypeError, match="camera"):
         sight_culled_visibility(p.float(), views[0].float(), cam, _of(caps, torch.float32))
+
+
+@pytest.mark.parametrize("shape", [(16, 14, 96), (3, 5, 7), (0, 8)])
+def test_flat_nonzero_by_words_equals_nonzero(shape):
+    g = torch.Generator().manual_seed(sum(shape))
+    for density in (0.0, 0.03, 0.5, 1.0):
+        mask = torch.rand(shape, generator=g) < density
+        assert torch.equal(sight_culling._flat_nonzero(mask), mask.reshape(-1).nonzero().squeeze(1))

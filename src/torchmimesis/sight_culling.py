@@ -112,8 +112,8 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     of the axis midpoint ``m``, so the sight ray (unit ``u``) must pass within ``R`` of ``m``
     (``u . m >= sqrt(|m|^2 - R^2)`` unless the camera lies within ``R`` of ``m``) and the segment
     must reach ``|m| - R``. The line bound: the sight line and the axis' line come within
-    ``|u . N| / |u x d2|`` with ``N = d2 x qa``, which must not exceed the radius:
-    ``(u . N / rho)^2 + (u . d2)^2 <= |d2|^2``. ``R`` and ``rho`` are widened by 1 mm and by
+    ``|u . N| / |u x d2|`` with ``N = d2 x qa``, at least ``|u . N| / |d2|``, which must not exceed
+    the radius: ``(u . N / rho)^2 <= |d2|^2``. ``R`` and ``rho`` are widened by 1 mm and by
     ``3e-5`` times the squared distance (``R`` twice that; ``|d2|^2`` by ``1e-4 + 1e-5 |qa| / rho``
     relative) past the float32 round-off of these tests and of the exact test's distance, whose
     expanded squares lose about ``1e-7`` of the squared distance from the camera."""
@@ -142,24 +142,32 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
         uu = [u[i, :, s0:s1].unsqueeze(1) for i in range(3)]                  # [n, 1, t]
         x = torch.empty(n, C, t_, dtype=a.dtype, device=a.device)
         y = torch.empty_like(x)
-        z = torch.empty_like(x)
         torch.addcmul(neg_thr[:, s0:s1], uu[0], m[0, :, s0:s1], out=x)        # sphere: u . m - thr
         x.addcmul_(uu[1], m[1, :, s0:s1]).addcmul_(uu[2], m[2, :, s0:s1]).sub_(pen)
         torch.sub(reach[:, s0:s1].unsqueeze(1), near[:, s0:s1], out=y)        # depth: |end| - (|m| - R)
         torch.minimum(x, y, out=x)
         torch.mul(uu[0], N[0, :, s0:s1], out=y)                               # line: u . N / rho
         y.addcmul_(uu[1], N[1, :, s0:s1]).addcmul_(uu[2], N[2, :, s0:s1])
-        torch.mul(uu[0], d2[0, :, s0:s1], out=z)                              # u . d2
-        z.addcmul_(uu[1], d2[1, :, s0:s1]).addcmul_(uu[2], d2[2, :, s0:s1])
-        y.mul_(y).addcmul_(z, z).sub_(e_slack[:, s0:s1])
+        y.mul_(y).sub_(e_slack[:, s0:s1])
         torch.minimum(x, y.neg_(), out=x)
-        idx = (x >= 0).view(-1).nonzero().squeeze(1)                          # (k, c, t) in [n, C, t]
+        idx = _flat_nonzero(x >= 0)                                           # (k, c, t) in [n, C, t]
         kc = idx // t_
         ti = idx - kc * t_ + s0
         k = kc // C
         kts.append(k * P + ti)
         cts.append((kc - k * C) * P + ti)
     return torch.cat(kts), torch.cat(cts)
+
+
+def _flat_nonzero(mask: Tensor) -> Tensor:
+    """``mask.view(-1).nonzero()`` as ``[Q]``: the words of eight booleans that hold one first (a
+    scan of an eighth as many elements), then the booleans of those words."""
+    flat = mask.reshape(-1)
+    if flat.numel() % 8:
+        return flat.nonzero().squeeze(1)
+    w = flat.view(torch.int64).nonzero().squeeze(1)
+    j = flat.view(-1, 8).index_select(0, w).view(-1).nonzero().squeeze(1)
+    return w.index_select(0, j >> 3) * 8 + (j & 7)
 
 
 def _exact(p, end, a, qa, d2, e, qq, f, radius, tol: float, kt: Tensor, ct: Tensor) -> Tensor:
