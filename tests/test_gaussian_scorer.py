@@ -9,6 +9,7 @@ from hypothesis import given, settings, strategies as st
 
 from torchmimesis.gaussian import cholesky_safe, gmm_component_log_prob, wrap_angle
 from torchmimesis.gaussian_scorer import GaussianScorer
+from torchmimesis.scorer_factors import quadratic_pairs, wrap_shifts
 
 from test_gaussian import _params  # the random mixtures both files score
 
@@ -345,3 +346,45 @@ def test_scorer_loaded_state_dict_scores_with_the_loaded_factors():
     a.load_state_dict(b.state_dict())
     ref = _np_scorer_reference(x.numpy(), mu_b.numpy(), cov_b.numpy(), mask.numpy(), "marginal")
     np.testing.assert_allclose(a(x, mask).numpy(), ref, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("block", [False, True])
+def test_quadratic_pairs_equal_the_dense_form(block):
+    """The packed form (pairs i <= j, off-diagonal weights doubled) is x^T P x of the dense P, with
+    the pairs read from the decoupled dims (a block diagonal P) or from P's nonzeros."""
+    g = torch.Generator().manual_seed(3)
+    G, D = 5, 7
+    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
+    P = A @ A.mT + torch.eye(D, dtype=torch.float64)
+    dec = torch.tensor([False, True, False, False, True, False, False]) if block else torch.zeros(D, dtype=torch.bool)
+    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+    P = torch.where(keep, P, torch.zeros_like(P))
+    x = 10.0 * torch.randn(9, D, generator=g, dtype=torch.float64)
+    dense = torch.einsum("fd,gde,fe->fg", x, P, x)
+    for d in (dec if block else None, None):
+        pairs, w = quadratic_pairs(P, d)
+        assert pairs.numel() == (D - int(dec.sum())) * (D - int(dec.sum()) + 1) // 2 + int(dec.sum())
+        feats = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(9, D * D)[:, pairs]
+        torch.testing.assert_close(feats @ w.T, dense, rtol=1e-12, atol=1e-9)
+
+
+def test_wrap_shifts_take_far_longitude_residuals_into_the_cut():
+    """r + d equals wrap_angle(r) on the longitudes returned, d is 0 where hidden, and the
+    longitudes left out hold no residual at least pi from a mean."""
+    g = torch.Generator().manual_seed(8)
+    G, D, f = 6, 6, 11
+    circ = torch.tensor([True, False, True, False, True, False])
+    mu = wrap_angle(3.0 * torch.randn(G, D, generator=g, dtype=torch.float64))
+    mu[:, 4] = 0.1 * torch.randn(G, generator=g, dtype=torch.float64)
+    xm = wrap_angle(3.0 * torch.randn(f, D, generator=g, dtype=torch.float64))
+    xm[:, 4] = 0.1 * torch.randn(f, generator=g, dtype=torch.float64)  # near every mean
+    ms = torch.rand(f, D, generator=g) > 0.3
+    xm = torch.where(ms, xm, torch.zeros((), dtype=xm.dtype))
+    d, wd = wrap_shifts(xm, ms, mu, circ)
+    assert wd.tolist() == [0, 2]
+    r = xm[:, wd].unsqueeze(1) - mu[:, wd]
+    obs = ms[:, wd].unsqueeze(1).expand_as(r)
+    torch.testing.assert_close((r + d)[obs], wrap_angle(r)[obs], rtol=0, atol=1e-12)
+    assert torch.all(d[~obs] == 0) and torch.all(d.abs()[obs] <= 2 * math.pi + 1e-12)
+    assert ((xm[:, 4, None] - mu[:, 4]).abs() < math.pi).all()
+    assert wrap_shifts(xm[:, [4]], ms[:, [4]], mu[:, [4]], circ[[4]]) == (None, None)

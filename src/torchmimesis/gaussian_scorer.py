@@ -12,15 +12,14 @@ Shapes: ``means [..., D]`` (any leading shape, e.g. ``[K, N, M]``), ``covars [..
 """
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import torch
 from torch import Tensor, nn
 
 from .checks import check_int
-from .gaussian import (_LOG2PI, _check_float, _check_mask, _check_same, cholesky_safe, group_masks,
-                       wrap_angle)
+from .gaussian import _check_float, _check_mask, _check_same, group_masks, wrap_angle
+from .scorer_factors import mask_factors, precision_factors, quadratic_pairs, residual_chunk, wrap_shifts
 
 __all__ = ["GaussianScorer"]
 
@@ -30,50 +29,25 @@ def _entry_numel(entry) -> int:
     return sum(0 if t is None else t.numel() for t in (entry[1], entry[2], entry[5]))
 
 
-def _precision(S: Tensor) -> tuple[Tensor, Tensor, Optional[Tensor]]:
-    """``(P = S^-1 [G, D, D], log det S [G], decoupled dims [D] bool or None)`` of ``S [G, D, D]``.
-
-    Where every entry is finite (one sum tells) and the dimensions whose rows and columns are zero
-    off the diagonal in every component (a view's static marker images: their noise alone) leave
-    an exactly symmetric, positive definite block of the others, only that block is factorized
-    (their 1x1 blocks invert as they are; P is block diagonal the same way, exact zeros) and the
-    decoupled dimensions are returned; otherwise the whole of :func:`cholesky_safe` (symmetrized,
-    jitter where needed) and None."""
-    G, D, _ = S.shape
-    if G and D and bool(torch.isfinite(S.sum())):
-        nz = (S != 0).any(0)  # [D, D]: nonzero in some component
-        nz = nz | nz.T
-        nz.fill_diagonal_(False)
-        dec = ~nz.any(-1)
-        c = (~dec).nonzero().squeeze(-1)
-        lo = int(c[0]) if c.numel() else 0
-        run = bool((c == torch.arange(lo, lo + c.numel(), device=c.device)).all())
-        cc = slice(lo, lo + c.numel()) if run else c
-        S_cc = S[:, cc, cc] if run else S[:, c[:, None], c[None, :]]
-        var = torch.diagonal(S, dim1=-2, dim2=-1)[:, dec]  # [G, Dd]
-        if torch.equal(S_cc, S_cc.transpose(-1, -2)) and bool((var > 0).all()):
-            L, info = torch.linalg.cholesky_ex(S_cc)
-            if not bool((info != 0).any()):
-                P_cc = torch.cholesky_inverse(L)
-                # exactly symmetric as it comes on the CPU (its transpose is then row-major)
-                P_cc = (P_cc.transpose(-1, -2) if torch.equal(P_cc, P_cc.transpose(-1, -2))
-                        else 0.5 * (P_cc + P_cc.transpose(-1, -2)))
-                if not bool(dec.any()):
-                    P = P_cc.contiguous()
-                else:
-                    P = torch.zeros_like(S)
-                    if run:
-                        P[:, cc, cc] = P_cc
-                    else:
-                        P[:, c[:, None], c[None, :]] = P_cc
-                    d = dec.nonzero().squeeze(-1)
-                    P[:, d, d] = 1.0 / var
-                logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + torch.log(var).sum(-1)
-                return P, logdet, dec
-    L = cholesky_safe(S)
-    P = torch.cholesky_inverse(L)
-    P = 0.5 * (P + P.transpose(-1, -2))
-    return P, 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1), None
+def _check_params(means: Tensor, covars: Tensor, circular: Optional[Tensor]) -> None:
+    """The ValueError / TypeError of :class:`GaussianScorer`'s bad ``means``, ``covars`` or ``circular``."""
+    _check_float("means", means)
+    if means.dim() < 1 or means.shape[-1] < 1:
+        raise ValueError(f"means must be [..., D] with D >= 1, got shape {tuple(means.shape)}")
+    _check_float("covars", covars)
+    D = means.shape[-1]
+    if tuple(covars.shape) != tuple(means.shape) + (D,):
+        raise ValueError(f"covars must have shape {list(means.shape) + [D]} (means' shape "
+                         f"+ [D]), got {list(covars.shape)}")
+    _check_same("covars", covars, means, "means")
+    if not bool(torch.isfinite(means).all()):
+        raise ValueError("means contains NaN or inf")
+    if circular is not None:
+        if not isinstance(circular, Tensor) or circular.dtype != torch.bool:
+            raise TypeError(f"circular must be a bool tensor [D] or None, got "
+                            f"{getattr(circular, 'dtype', type(circular).__name__)}")
+        if tuple(circular.shape) != (D,):
+            raise ValueError(f"circular must have shape [{D}], got {list(circular.shape)}")
 
 
 class GaussianScorer(nn.Module):
@@ -117,23 +91,8 @@ class GaussianScorer(nn.Module):
     def __init__(self, means: Tensor, covars: Tensor, circular: Optional[Tensor] = None, *,
                  mask_cache_numel: int = 1 << 22):
         super().__init__()
-        _check_float("means", means)
-        if means.dim() < 1 or means.shape[-1] < 1:
-            raise ValueError(f"means must be [..., D] with D >= 1, got shape {tuple(means.shape)}")
-        _check_float("covars", covars)
+        _check_params(means, covars, circular)
         D = means.shape[-1]
-        if tuple(covars.shape) != tuple(means.shape) + (D,):
-            raise ValueError(f"covars must have shape {list(means.shape) + [D]} (means' shape "
-                             f"+ [D]), got {list(covars.shape)}")
-        _check_same("covars", covars, means, "means")
-        if not bool(torch.isfinite(means).all()):
-            raise ValueError("means contains NaN or inf")
-        if circular is not None:
-            if not isinstance(circular, Tensor) or circular.dtype != torch.bool:
-                raise TypeError(f"circular must be a bool tensor [D] or None, got "
-                                f"{getattr(circular, 'dtype', type(circular).__name__)}")
-            if tuple(circular.shape) != (D,):
-                raise ValueError(f"circular must have shape [{D}], got {list(circular.shape)}")
         mask_cache_numel = check_int(mask_cache_numel, "mask_cache_numel", low=0)
         self.lead = tuple(means.shape[:-1])
         self.D = D
@@ -147,7 +106,7 @@ class GaussianScorer(nn.Module):
             c = torch.atan2(torch.sin(mu).mean(0), torch.cos(mu).mean(0))
             ref = torch.where(circular, c, torch.zeros_like(c))  # [D]
             mu = torch.where(circular, wrap_angle(mu - ref), mu)
-        P, logdet, dec = _precision(covars.reshape(-1, D, D))
+        P, logdet, dec = precision_factors(covars.reshape(-1, D, D))
         self.register_buffer("mu", mu)                                     # [G, D]
         self.register_buffer("P", P)                                       # [G, D, D]
         self.register_buffer("logdet", logdet)                             # [G]
@@ -197,60 +156,25 @@ class GaussianScorer(nn.Module):
         return self.component_log_prob(x, mask)
 
     def _mask_base(self):
-        """``(P mu [G, D], log P_ii [G, D])`` of every component, kept for the per-mask factors: a
-        mask's ``P mu_o`` is ``P mu`` less its hidden columns' share, and a hidden decoupled
-        dimension's factor is ``sqrt(P_ii)``."""
+        """``(P mu [G, D], log P_ii [G, D], (pairs, w))`` of every component, kept for the per-mask
+        factors (a mask's ``P mu_o`` is ``P mu`` less its hidden columns' share, a hidden decoupled
+        dimension's factor ``sqrt(P_ii)``) and the packed quadratic form
+        (:func:`~torchmimesis.scorer_factors.quadratic_pairs`)."""
         if getattr(self, "_base", None) is None:
             Pmu = torch.bmm(self.P, self.mu.unsqueeze(-1)).squeeze(-1)
-            self._base = (Pmu, torch.log(torch.diagonal(self.P, dim1=-2, dim2=-1)))
+            self._base = (Pmu, torch.log(torch.diagonal(self.P, dim1=-2, dim2=-1)),
+                          quadratic_pairs(self.P, self._decoupled_dims()))
         return self._base
 
     def _mask_factors(self, m_g: Tensor, missing: str):
-        """(hidden coupled dims, W, P mu_o, mu_o^T P mu_o, constant, W mu_o) of one mask ``m_g [D]``."""
+        """:func:`~torchmimesis.scorer_factors.mask_factors` of one mask ``m_g [D]``, cached (LRU)."""
         mkey = (missing, tuple(m_g.tolist()))
         hit = self._mask_cache.get(mkey)
         if hit is not None:  # scored this mask before: reuse its factors
             self._mask_cache[mkey] = self._mask_cache.pop(mkey)  # LRU
             return hit
-        D = self.D
-        n_obs = int(m_g.sum())
-        miss = (~m_g).nonzero().squeeze(-1)
-        W = Pmu = c_mu = Wmu = None
-        if n_obs == 0:
-            const = None
-        else:
-            zero = torch.zeros((), dtype=self.mu.dtype, device=self.mu.device)
-            mu_o = torch.where(m_g, self.mu, zero)  # [G, D]
-            Pmu_all, logPd = self._mask_base()
-            # P_mm is block diagonal: the hidden dimensions coupled to others, and the decoupled
-            # ones (their own 1x1 blocks, whose factor is sqrt(P_ii), whose columns of P are zero
-            # off the diagonal and whose rows of W meet only zeroed residuals)
-            dec = self._decoupled_dims().index_select(0, miss)
-            cm = miss[~dec]
-            # P mu_o on the observed rows: P mu less the coupled hidden columns' share, P_m.^T mu_m
-            # (P symmetric; the hidden rows meet zeroed x and mu_o only, and are set to zero)
-            Pmu = Pmu_all
-            if cm.numel():
-                P_m = self.P.index_select(1, cm)  # [G, dc, D]
-                Pmu = Pmu - torch.bmm(self.mu.index_select(1, cm).unsqueeze(1), P_m).squeeze(1)
-            Pmu = torch.where(m_g, Pmu, zero)  # [G, D]
-            c_mu = (Pmu * mu_o).sum(-1)  # [G]
-            if miss.numel() and missing == "marginal":
-                # only the coupled block is factorized; the decoupled ones add their log P_ii
-                logdet_oo = self.logdet
-                if bool(dec.any()):
-                    logdet_oo = logdet_oo + logPd.index_select(1, miss[dec]).sum(-1)
-                if cm.numel():
-                    Pmm_L = torch.linalg.cholesky(P_m.index_select(2, cm))  # [G, dc, dc]
-                    # W = L_mm^-1 P_m. (r_m = 0 drops the hidden columns): the correction is |W r|^2
-                    W = torch.linalg.solve_triangular(Pmm_L, P_m, upper=False)  # [G, dc, D]
-                    Wmu = torch.bmm(W, mu_o.unsqueeze(-1)).squeeze(-1)  # [G, dc]
-                    logdet_oo = logdet_oo + 2.0 * torch.log(torch.diagonal(Pmm_L, dim1=-2, dim2=-1)).sum(-1)
-                miss = cm
-                const = logdet_oo + n_obs * _LOG2PI
-            else:
-                const = self.logdet + (D if missing == "paper" else n_obs) * _LOG2PI
-        entry = (miss, W, Pmu, c_mu, const, Wmu)
+        Pmu, logPd, _ = self._mask_base()
+        entry = mask_factors(self.P, self.mu, self.logdet, Pmu, logPd, self._decoupled_dims(), m_g, missing)
         self._mask_cache[mkey] = entry
         self._mask_cache_numel += _entry_numel(entry)
         while self._mask_cache_numel > self.mask_cache_numel and len(self._mask_cache) > 1:
@@ -319,11 +243,13 @@ class GaussianScorer(nn.Module):
 
         With ``x_o = m * x`` and ``mu_o = m * mu`` (the frame's mask m), the quadratic form is
         ``x_o^T P x_o - 2 x_o^T (P mu_o) + mu_o^T P mu_o``: the first term of every frame and
-        component is one GEMM (``[F, D^2] @ [D^2, G]``), the other two one GEMM per distinct mask
-        with factors cached per mask, so no ``[F, G, D]`` residual is formed (float64 only: below
-        it the expanded form cancels, and every component takes the residual path). Longitude
-        residuals need wrapping only for the components with an observed longitude at least pi
-        from their mean; those take the residual path.
+        component is one GEMM over the pairs ``i <= j`` that ``P`` couples (``[F, pairs] @
+        [pairs, G]``), the other two one GEMM per distinct mask with factors cached per mask, so no
+        ``[F, G, D]`` residual is formed (float64 only: below it the expanded form cancels, and
+        every component takes the residual path). A longitude residual at least pi from its mean
+        is wrapped by a shift ``d`` of a multiple of 2 pi, which adds ``2 d^T P r + d^T P d`` to
+        the form and ``W d`` to the correction's ``W r``, on the few longitudes where some
+        residual needs it.
 
         Args:
             x: ``[B, T, D]`` (masked entries may hold anything, NaN included); cast to the
@@ -370,10 +296,7 @@ class GaussianScorer(nn.Module):
         for g, n in enumerate(counts.tolist()):
             groups.append((start, start + n) + self._mask_factors(unique[g], missing))
             start += n
-        if self.circular is not None:
-            mu_c = self.mu[:, self.circular]  # [G, Dc]
-        Pflat = self.P.reshape(G, D * D)  # x^T P_g x of every g in one GEMM
-        every = torch.arange(G, device=xr.device)
+        pairs, Wq = self._mask_base()[2]  # x^T P_g x of every g in one GEMM over the pairs i <= j
         for s in range(0, F, chunk_frames):
             e = min(s + chunk_frames, F)
             sel = order[s:e]
@@ -382,17 +305,12 @@ class GaussianScorer(nn.Module):
             if xm.dtype != torch.float64:
                 # below float64 the expanded form x^T P x - 2 x^T P mu + mu^T P mu cancels
                 # catastrophically on pixel-scale data: residuals first, per component
-                self._chunk_residual(xm, ms, sel, s, e, groups, out, every)
+                residual_chunk(xm, ms, sel, s, e, groups, out, self.mu, self.P, self.circular)
                 continue
-            wrap = None
-            if self.circular is not None:  # components with |x - mu| >= pi on an observed longitude
-                xc, mc = xm[:, self.circular], ms[:, self.circular]
-                big = torch.finfo(xm.dtype).max
-                x_hi = torch.where(mc, xc, torch.full_like(xc, -big)).max(0).values  # [Dc]
-                x_lo = torch.where(mc, xc, torch.full_like(xc, big)).min(0).values
-                far = torch.maximum(x_hi - mu_c, mu_c - x_lo) >= math.pi  # [G, Dc] (unseen: False)
-                wrap = far.any(-1).nonzero().squeeze(-1)
-            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D) @ Pflat.T  # [f, G]
+            delta = None
+            if self.circular is not None:  # longitudes at least pi from some component's mean
+                delta, wd = wrap_shifts(xm, ms, self.mu, self.circular)
+            q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D).index_select(1, pairs) @ Wq.T
             for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
@@ -406,33 +324,17 @@ class GaussianScorer(nn.Module):
                 if W is not None:
                     dm = miss.numel()
                     z = (xg @ W.reshape(G * dm, D).T).reshape(b - a, G, dm) - Wmu  # L_mm^-1 P_mo r_o
+                if delta is not None:
+                    # the wrapped residual r + d (d: -2 pi k on the longitudes wd): r^T P r gains
+                    # 2 d^T P r + d^T P d, and z = W r gains W d
+                    dg = delta[a - s:b - s]  # [f, G, nw]
+                    Pw = self.P.index_select(1, wd)  # [G, nw, D]
+                    Pr = (xg @ Pw.reshape(-1, D).T).reshape(b - a, G, -1) - Pmu.index_select(1, wd)
+                    Pww = Pw.index_select(2, wd)  # [G, nw, nw]
+                    qg = qg + (dg * (2.0 * Pr + (dg.unsqueeze(-1) * Pww).sum(-2))).sum(-1)
+                    if W is not None:
+                        z = z + (dg.unsqueeze(-2) * W.index_select(2, wd)).sum(-1)
+                if W is not None:
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)
-            if wrap is not None and wrap.numel():
-                self._chunk_residual(xm, ms, sel, s, e, groups, out, wrap)
         return out.reshape(B, T, *self.lead)
-
-    def _chunk_residual(self, xm, ms, sel, s, e, groups, out, comps):
-        """The per-component residual path for the components ``comps`` of a chunk of frames (those
-        with an observed longitude at least pi from their mean; all of them below float64), with
-        wrapped longitude residuals. Laid out ``[Gw, f, D]`` so every product is one batched GEMM."""
-        zero = torch.zeros((), dtype=xm.dtype, device=xm.device)
-        mu, P = self.mu[comps], self.P[comps]
-        r = torch.where(ms.unsqueeze(0), xm.unsqueeze(0) - mu.unsqueeze(1), zero)  # [Gw, f, D]
-        if self.circular is not None:
-            r = torch.where(self.circular, wrap_angle(r), r)
-        Pr = torch.bmm(r, P)  # (P r)^T, P symmetric
-        q = (Pr * r).sum(-1)  # [Gw, f]
-        for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
-            a, b = max(g0, s), min(g1, e)
-            if a >= b:
-                continue
-            rows = sel[a - s:b - s]
-            if const is None:  # every dimension masked: log-probability 0
-                out[rows[:, None], comps[None, :]] = 0.0
-                continue
-            qg = q[:, a - s:b - s]  # [Gw, fg]
-            if W is not None:
-                z = torch.bmm(r[:, a - s:b - s], W[comps].transpose(-1, -2))  # [Gw, fg, dm]
-                qg = qg - z.square().sum(-1)
-            out[rows[:, None], comps[None, :]] = -0.5 * (qg.transpose(0, 1) + const[comps])
