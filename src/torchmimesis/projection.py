@@ -281,11 +281,16 @@ def _image_planes(camera) -> Callable:
     0); NaN outside the projectable disc (kappa > 0). ``mu`` is unused (the plane maps' signature,
     :func:`~torchmimesis.cached_moments._cached_view_moments`)."""
     def planes(p: Tensor, mu=None) -> Tensor:
-        dxy = p[:2] * (camera.focal / p[2:3])                             # eq 2, metres on the plane
-        q = torch.sqrt(1 - 4 * camera.kappa * (dxy[0] * dxy[0] + dxy[1] * dxy[1]))   # NaN outside the disc
-        scale = 2.0 / (1 + q)
-        return dxy * scale / camera.pixel_size.reshape(2, *([1] * (p.dim() - 1))) \
-            + camera.center.reshape(2, *([1] * (p.dim() - 1)))            # eq 3-4
+        fz = camera.focal / p[2]
+        dx, dy = p[0] * fz, p[1] * fz                                     # eq 2, metres on the plane
+        q = dx * dx + dy * dy
+        q.mul_(-4 * camera.kappa).add_(1).sqrt_()                         # NaN outside the disc
+        scale = 2.0 / q.add_(1)
+        uv = torch.empty((2,) + dx.shape, dtype=dx.dtype, device=dx.device)
+        torch.mul(dx, scale, out=uv[0])
+        torch.mul(dy, scale, out=uv[1])
+        shape = (2,) + (1,) * dx.dim()
+        return uv.div_(camera.pixel_size.reshape(shape)).add_(camera.center.reshape(shape))   # eq 3-4
     return planes
 
 
