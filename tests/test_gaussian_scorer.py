@@ -229,7 +229,7 @@ def test_scorer_with_decoupled_dimensions_equals_numpy(dtype):
     m = torch.ones(D, dtype=torch.bool)
     m[[0, 1, 4]] = False
     entry = scorer._mask_factors(m, "marginal")
-    assert entry[0].tolist() == [0] and entry[1].shape == (G, 1, D)
+    assert entry[0].tolist() == [0] and entry[1].shape == (G, 1, 3) and entry[6].tolist() == [2, 3, 6]
 
 
 @pytest.mark.parametrize("missing", ["marginal", "paper"])

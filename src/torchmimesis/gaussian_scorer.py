@@ -226,14 +226,14 @@ class GaussianScorer(nn.Module):
         for g, n in enumerate(counts.tolist()):
             rows = order[start:start + n]
             start += n
-            _, W, _, _, const, _ = self._mask_factors(unique[g], "marginal")
+            _, W, _, _, const, _, cols = self._mask_factors(unique[g], "marginal")
             if const is None:  # nothing observed
                 continue
             rg, cg = r.index_select(0, rows).unsqueeze(-1), comps.index_select(0, rows)
             v = torch.bmm(self.P.index_select(0, cg), rg)  # [n, D, 1]
             if W is not None:
-                Wg = W.index_select(0, cg)  # [n, dc, D]
-                v = v - torch.bmm(Wg.transpose(-1, -2), torch.bmm(Wg, rg))
+                Wg = W.index_select(0, cg)  # [n, dc, n_cols]
+                v[:, cols] -= torch.bmm(Wg.transpose(-1, -2), torch.bmm(Wg, rg.index_select(1, cols)))
             out[rows] = torch.where(unique[g], v.squeeze(-1), zero)
         return out
 
@@ -311,7 +311,7 @@ class GaussianScorer(nn.Module):
             if self.circular is not None:  # longitudes at least pi from some component's mean
                 delta, wd = wrap_shifts(xm, ms, self.mu, self.circular)
             q_all = (xm.unsqueeze(-1) * xm.unsqueeze(-2)).reshape(e - s, D * D).index_select(1, pairs) @ Wq.T
-            for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
+            for g0, g1, miss, W, Pmu, c_mu, const, Wmu, cols in groups:
                 a, b = max(g0, s), min(g1, e)
                 if a >= b:
                     continue
@@ -323,7 +323,8 @@ class GaussianScorer(nn.Module):
                 qg = q_all[a - s:b - s] - 2.0 * (xg @ Pmu.T) + c_mu  # [f, G]
                 if W is not None:
                     dm = miss.numel()
-                    z = (xg @ W.reshape(G * dm, D).T).reshape(b - a, G, dm) - Wmu  # L_mm^-1 P_mo r_o
+                    xc = xg.index_select(1, cols)  # the observed coupled dims
+                    z = (xc @ W.reshape(G * dm, -1).T).reshape(b - a, G, dm) - Wmu  # L_mm^-1 P_mo r_o
                 if delta is not None:
                     # the wrapped residual r + d (d: -2 pi k on the longitudes wd): r^T P r gains
                     # 2 d^T P r + d^T P d, and z = W r gains W d
@@ -332,8 +333,9 @@ class GaussianScorer(nn.Module):
                     Pr = (xg @ Pw.reshape(-1, D).T).reshape(b - a, G, -1) - Pmu.index_select(1, wd)
                     Pww = Pw.index_select(2, wd)  # [G, nw, nw]
                     qg = qg + (dg * (2.0 * Pr + (dg.unsqueeze(-1) * Pww).sum(-2))).sum(-1)
-                    if W is not None:
-                        z = z + (dg.unsqueeze(-2) * W.index_select(2, wd)).sum(-1)
+                    if W is not None:  # W's columns of wd (0 for a longitude not among cols)
+                        Wd = W @ (cols.unsqueeze(0) == wd.unsqueeze(1)).T.to(W.dtype)  # [G, dm, nw]
+                        z = z + (dg.unsqueeze(-2) * Wd).sum(-1)
                 if W is not None:
                     qg = qg - z.square().sum(-1)
                 out[rows] = -0.5 * (qg + const)

@@ -88,24 +88,26 @@ def quadratic_pairs(P: Tensor, dec: Optional[Tensor] = None) -> tuple[Tensor, Te
 
 def mask_factors(P: Tensor, mu: Tensor, logdet: Tensor, Pmu: Tensor, logPd: Tensor, dec: Tensor,
                  m: Tensor, missing: str) -> tuple:
-    """``(hidden coupled dims [dc], W [G, dc, D], P mu_o [G, D], mu_o^T P mu_o [G], constant [G],
-    W mu_o [G, dc])`` of one mask ``m [D]``, from the precisions ``P [G, D, D]``, the means ``mu
-    [G, D]``, ``log det S [G]``, ``P mu [G, D]``, ``log P_ii [G, D]`` and the decoupled dimensions
-    ``dec [D]``.
+    """``(hidden coupled dims [dc], W [G, dc, n], P mu_o [G, D], mu_o^T P mu_o [G], constant [G],
+    W mu_o [G, dc], observed coupled dims [n])`` of one mask ``m [D]``, from the precisions ``P [G,
+    D, D]``, the means ``mu [G, D]``, ``log det S [G]``, ``P mu [G, D]``, ``log P_ii [G, D]`` and the
+    decoupled dimensions ``dec [D]``.
 
     With the hidden residuals set to zero, the quadratic form of the observed block is ``x_o^T P
     x_o - 2 x_o^T (P mu_o) + mu_o^T P mu_o - |W x_o - W mu_o|^2`` with ``W = L_mm^-1 P_m.``
     (``L_mm`` the Cholesky factor of the hidden coupled block ``P_mm``) and ``log det S_oo = log
-    det S + log det P_mm``. A hidden decoupled dimension needs no factor: its column of ``P`` is
-    zero off the diagonal and its row of ``W`` would meet only its own, zeroed, residual, so it
-    only adds ``log P_ii``. ``W`` and ``W mu_o`` are None without hidden coupled dims (or with
-    ``missing="paper"``: no correction, the full ``log det S`` and ``D``); every entry but the dims
-    is None when nothing is observed."""
+    det S + log det P_mm``. ``W`` keeps only its columns of observed coupled dims (a hidden dim's
+    column meets a zeroed residual, a decoupled one's column of ``P_m.`` is zero): ``W x_o`` reads
+    ``x`` on those. A hidden decoupled dimension needs no factor: its column of ``P`` is zero off
+    the diagonal and its row of ``W`` would meet only its own, zeroed, residual, so it only adds
+    ``log P_ii``. ``W`` and ``W mu_o`` are None where the correction is zero (no hidden coupled
+    dim, or none observed; or ``missing="paper"``: no correction, the full ``log det S`` and
+    ``D``); every entry but the dims is None when nothing is observed."""
     G, D = mu.shape
     n_obs = int(m.sum())
     miss = (~m).nonzero().squeeze(-1)
     if n_obs == 0:
-        return miss, None, None, None, None, None
+        return miss, None, None, None, None, None, None
     zero = torch.zeros((), dtype=mu.dtype, device=mu.device)
     mu_o = torch.where(m, mu, zero)  # [G, D]
     hdec = dec.index_select(0, miss)
@@ -114,24 +116,28 @@ def mask_factors(P: Tensor, mu: Tensor, logdet: Tensor, Pmu: Tensor, logPd: Tens
     # symmetric); the hidden rows meet zeroed x and mu_o only, and are set to zero
     if cm.numel():
         P_m = P.index_select(1, cm)  # [G, dc, D]
-        Pmu = Pmu - torch.bmm(mu.index_select(1, cm).unsqueeze(1), P_m).squeeze(1)
+        Pmu = Pmu - (mu.index_select(1, cm).unsqueeze(-1) * P_m).sum(1)  # (elementwise: G small bmm's are slower)
     Pmu = torch.where(m, Pmu, zero)  # [G, D]
     c_mu = (Pmu * mu_o).sum(-1)  # [G]
-    W = Wmu = None
+    W = Wmu = cols = None
     if miss.numel() and missing == "marginal":
         logdet_oo = logdet
         if bool(hdec.any()):
             logdet_oo = logdet_oo + logPd.index_select(1, miss[hdec]).sum(-1)
         if cm.numel():
             L = torch.linalg.cholesky(P_m.index_select(2, cm))  # [G, dc, dc]
-            W = torch.linalg.solve_triangular(L, P_m, upper=False)  # [G, dc, D]
-            Wmu = torch.bmm(W, mu_o.unsqueeze(-1)).squeeze(-1)  # [G, dc]
             logdet_oo = logdet_oo + 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+            cols = (m & ~dec).nonzero().squeeze(-1)
+            if cols.numel():
+                W = torch.linalg.solve_triangular(L, P_m.index_select(2, cols), upper=False)  # [G, dc, n]
+                Wmu = (W * mu.index_select(1, cols).unsqueeze(1)).sum(-1)  # [G, dc]
+            else:
+                cols = None
         miss = cm
         const = logdet_oo + n_obs * _LOG2PI
     else:
         const = logdet + (D if missing == "paper" else n_obs) * _LOG2PI
-    return miss, W, Pmu, c_mu, const, Wmu
+    return miss, W, Pmu, c_mu, const, Wmu, cols
 
 
 def wrap_shifts(xm: Tensor, ms: Tensor, mu: Tensor, circular: Tensor):
@@ -166,7 +172,7 @@ def residual_chunk(xm: Tensor, ms: Tensor, sel: Tensor, s: int, e: int, groups: 
     if circular is not None:
         r = torch.where(circular, wrap_angle(r), r)
     q = (torch.bmm(r, P) * r).sum(-1)  # [G, f] ((P r)^T, P symmetric)
-    for g0, g1, miss, W, Pmu, c_mu, const, Wmu in groups:
+    for g0, g1, miss, W, Pmu, c_mu, const, Wmu, cols in groups:
         a, b = max(g0, s), min(g1, e)
         if a >= b:
             continue
@@ -176,6 +182,6 @@ def residual_chunk(xm: Tensor, ms: Tensor, sel: Tensor, s: int, e: int, groups: 
             continue
         qg = q[:, a - s:b - s]  # [G, fg]
         if W is not None:
-            z = torch.bmm(r[:, a - s:b - s], W.transpose(-1, -2))  # [G, fg, dm]
+            z = torch.bmm(r[:, a - s:b - s].index_select(2, cols), W.transpose(-1, -2))  # [G, fg, dm]
             qg = qg - z.square().sum(-1)
         out[rows] = -0.5 * (qg.transpose(0, 1) + const)
