@@ -356,7 +356,16 @@ def _site_dir() -> str:
     return str(Path(torch.__file__).resolve().parents[1])
 
 
-def test_exported_files_run_without_torchmimesis(tmp_path, view_setup):
+@pytest.fixture(scope="module")
+def joint_pt2(tmp_path_factory):
+    """The float32 joint recognizer of ``_symbols`` saved as a ``.pt2`` once for this module (an
+    export costs seconds): the deployment check and the input-shape check load the same file."""
+    p, _ = ex.save(ex.JointRecognizer(_symbols(dtype=torch.float32)), tmp_path_factory.mktemp("joint") / "joint.pt2",
+                   format="export")
+    return p
+
+
+def test_exported_files_run_without_torchmimesis(tmp_path, view_setup, joint_pt2):
     """Each format of each recognizer, loaded by plain torch in a fresh interpreter that cannot
     import torchmimesis (isolated mode, no site processing: the editable install's finder is
     never installed), on batch sizes and lengths other than the example's, against the library."""
@@ -372,9 +381,9 @@ def test_exported_files_run_without_torchmimesis(tmp_path, view_setup):
         x, mask, L = _frames(B, T, 5, torch.float32, seed=B + T)
         inputs.append((x, mask, L))
         expected.append((s64.log_likelihood(x.double(), mask, L),))
-    for fmt in ("export", "torchscript"):
-        p, _ = ex.save(joint, tmp_path / f"joint{ex.FORMATS[fmt]}", format=fmt)
-        cases[f"joint-{fmt}"] = {"path": str(p), "streaming": False, "inputs": inputs, "expected": expected}
+    p, _ = ex.save(joint, tmp_path / "joint.pt", format="torchscript")
+    for fmt, path in (("export", joint_pt2), ("torchscript", p)):
+        cases[f"joint-{fmt}"] = {"path": str(path), "streaming": False, "inputs": inputs, "expected": expected}
     stream = ex.StreamingRecognizer(s32)
     s_in, s_want = [], []
     for B in (1, 7, 64):
@@ -527,10 +536,8 @@ def test_save_and_load_reject_bad_arguments(tmp_path):
         ex.load(p)
 
 
-def test_exported_program_checks_input_shapes(tmp_path):
-    r = ex.JointRecognizer(_symbols(dtype=torch.float32))
-    p, _ = ex.save(r, tmp_path / "j.pt2", format="export")
-    m, info = ex.load(p)
+def test_exported_program_checks_input_shapes(joint_pt2):
+    m, info = ex.load(joint_pt2)
     assert info["dynamic"] == ["B", "T"] and info["dims"]["D"] == 5
     x, mask, L = _frames(3, 4, 5, torch.float32)
     with pytest.raises(Exception, match="shape|size|dim|rank"):
