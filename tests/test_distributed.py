@@ -149,6 +149,7 @@ def _worker(rank, world, store, out_dir, with_bad):
             res["hmm"] = {p: getattr(h, p).clone() for p in PARAMS}
         # an explicitly local fit under the initialised group
         res["local"] = ProtoSymbols.fit(toy_dataset(), process_group=False, **OPTS).means.clone()
+        res["continued"] = _continue(rank, world)
     finally:
         dist.destroy_process_group()
     with open(os.path.join(out_dir, f"rank{rank}.pkl"), "wb") as f:
@@ -164,6 +165,19 @@ def run_ranks(tmp_path, world, with_bad=False):
         with open(tmp_path / f"rank{r}.pkl", "rb") as f:
             out.append(pickle.load(f))
     return out
+
+
+@pytest.fixture(scope="module")
+def ranks(tmp_path_factory):
+    """``ranks(world)``: every rank's results of :func:`_worker` (the bad inputs on 2 ranks), its
+    processes spawned once per world size for this module (a spawned rank imports torch anew)."""
+    done = {}
+
+    def get(world):
+        if world not in done:
+            done[world] = run_ranks(tmp_path_factory.mktemp(f"world{world}"), world, with_bad=world == 2)
+        return done[world]
+    return get
 
 
 def max_diff(a: dict, b) -> float:
@@ -190,8 +204,8 @@ def check_parity(results, world):
     return ref_cache
 
 
-def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(tmp_path):
-    results = run_ranks(tmp_path, 2, with_bad=True)
+def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(ranks):
+    results = ranks(2)
     check_parity(results, 2)
     expect = {
         "no data on rank 1": "rank 1 of 2 holds no sequence at all",
@@ -222,8 +236,8 @@ def test_two_ranks_equal_single_process_and_bad_inputs_raise_everywhere(tmp_path
         assert torch.equal(results[r]["local"], ref.means)     # process_group=False: local fit
 
 
-def test_three_ranks_equal_single_process(tmp_path):
-    check_parity(run_ranks(tmp_path, 3), 3)
+def test_three_ranks_equal_single_process(ranks):
+    check_parity(ranks(3), 3)
 
 
 # ----------------------------------------------------------------------------- continuing a fit
@@ -261,44 +275,32 @@ def hmm_parts(world, counts):
     return [a[pos[r]:pos[r + 1]] for r in range(world)]
 
 
-def _continue_worker(rank, world, store, out_dir):
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world,
-                            timeout=TIMEOUT)
+def _continue(rank, world):
+    """This rank's fits continued from given parameters, under the initialised process group."""
     res = {"hmm": {}, "symbols": {}}
-    try:
-        for counts in HMM_SPLITS[world]:
-            for update in ("stmcw", "mc"):
-                # only rank 0's starting parameters count: the others start elsewhere on purpose
-                h = start_hmm(seed=0 if rank == 0 else 1 + rank)
-                h.fit(hmm_parts(world, counts)[rank], n_iter=4, tol=float("-inf"), init=False,
-                      update=update, progress=False)
-                res["hmm"][(tuple(counts), update)] = {p: getattr(h, p).clone() for p in PARAMS}
-        for name, shards in gapped_splits(world).items():
-            state = mid_run_state(union(shards))
-            sym = ProtoSymbols.fit(shards[rank], resume=state, **CONT_OPTS)
-            res["symbols"][name] = ({p: getattr(sym, p).clone() for p in PARAMS},
-                                    list(sym.fit_history))
-    finally:
-        dist.destroy_process_group()
-    with open(os.path.join(out_dir, f"rank{rank}.pkl"), "wb") as f:
-        pickle.dump(res, f)
+    for counts in HMM_SPLITS[world]:
+        for update in ("stmcw", "mc"):
+            # only rank 0's starting parameters count: the others start elsewhere on purpose
+            h = start_hmm(seed=0 if rank == 0 else 1 + rank)
+            h.fit(hmm_parts(world, counts)[rank], n_iter=4, tol=float("-inf"), init=False,
+                  update=update, progress=False)
+            res["hmm"][(tuple(counts), update)] = {p: getattr(h, p).clone() for p in PARAMS}
+    for name, shards in gapped_splits(world).items():
+        state = mid_run_state(union(shards))
+        sym = ProtoSymbols.fit(shards[rank], resume=state, **CONT_OPTS)
+        res["symbols"][name] = ({p: getattr(sym, p).clone() for p in PARAMS},
+                                list(sym.fit_history))
+    return res
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("world", [2, 3])
-def test_continuing_from_given_parameters_equals_single_process(tmp_path, world):
+def test_continuing_from_given_parameters_equals_single_process(ranks, world):
     """``GaussianMixtureHMM.fit(init=False)`` on uneven shards and ``ProtoSymbols.fit(resume=)``
     on shards where a rank holds no sequence of some symbol equal the single-process fit of the
     union from the same parameters (rank 0's, broadcast) to 1e-10, with the same bits on every
     rank."""
-    mp.start_processes(_continue_worker, args=(world, str(tmp_path / "store"), str(tmp_path)),
-                       nprocs=world, join=True, start_method="spawn")
-    results = []
-    for r in range(world):
-        with open(tmp_path / f"rank{r}.pkl", "rb") as f:
-            results.append(pickle.load(f))
+    results = [r["continued"] for r in ranks(world)]
     a = toy_dataset()["a"]
     for counts in HMM_SPLITS[world]:
         for update in ("stmcw", "mc"):
