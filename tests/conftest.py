@@ -61,6 +61,44 @@ def small_setup():
     return {"symbols": syms, "humanoid": h, "camera": cam, "mim": mim, "test": test, "train": train}
 
 
+# The wheel of this checkout, built and installed once per run (pip builds it in a few seconds of
+# a subprocess each time): test_packaging reads the archive, it and test_kinematics run the
+# installed copy in a fresh interpreter.
+_NOT_BUILT = {".git", ".venv", "build", "dist", "out", "__pycache__", ".pytest_cache", ".hypothesis"}
+
+
+@pytest.fixture(scope="session")
+def wheel(tmp_path_factory):
+    """The wheel built offline (no build isolation, no index) from a copy of the checkout, so that
+    setuptools' build/ and *.egg-info never land in the checkout itself."""
+    import shutil
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("wheel")
+    src = root / "src"
+    shutil.copytree(REPO, src, ignore=lambda d, names: [n for n in names if n in _NOT_BUILT or n.endswith(".egg-info")])
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
+                          "-w", str(root / "dist"), str(src)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    wheels = list((root / "dist").glob("torchmimesis-*.whl"))
+    assert len(wheels) == 1, wheels
+    return wheels[0]
+
+
+@pytest.fixture(scope="session")
+def installed_wheel(wheel, tmp_path_factory):
+    """The folder the wheel is installed in (``pip install --target``): the ``PYTHONPATH`` of a
+    process that must run the installed copy, not the source tree."""
+    import subprocess
+    import sys
+
+    site = tmp_path_factory.mktemp("site")
+    out = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(site),
+                          str(wheel)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return site
+
 
 # Property-based tests: the same examples on every run (derandomized: a fixed seed per test), no
 # per-example deadline (a shared CI machine is slow at times), no example database on disk.

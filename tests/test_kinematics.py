@@ -10,7 +10,6 @@ References, all independent of the code under test:
 """
 import math
 import os
-import shutil
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -658,17 +657,6 @@ def test_model_agrees_with_the_pytorch_kinematics_chain(hum, arm, which):
 
 
 # ----------------------------------------------------------------------------- installed wheel
-def _no_isolation_flags():
-    import importlib.util
-    if importlib.util.find_spec("setuptools") is None:
-        return []
-    import setuptools
-    major, minor = (int(x) for x in setuptools.__version__.split(".")[:2])
-    if (major, minor) >= (70, 1) or importlib.util.find_spec("wheel") is not None:
-        return ["--no-build-isolation", "--no-index"]
-    return []
-
-
 def _run(cmd, **kw):
     r = subprocess.run(cmd, capture_output=True, text=True, **kw)
     assert r.returncode == 0, f"{cmd} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
@@ -676,23 +664,10 @@ def _run(cmd, **kw):
 
 
 @pytest.mark.slow
-def test_installed_wheel_finds_the_urdf(tmp_path):
-    # build from a copy so that setuptools' build/ and *.egg-info never land in the checkout
-    src = tmp_path / "src_copy"
-    shutil.copytree(REPO / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
-    for name in ("pyproject.toml", "README.md", "LICENSE"):
-        if (REPO / name).exists():
-            shutil.copy(REPO / name, src / name)
-    if (REPO / "models").is_dir():                   # the trained artefacts the wheel ships
-        shutil.copytree(REPO / "models", src / "models", ignore=shutil.ignore_patterns("__pycache__"))
-    wheels = tmp_path / "wheels"
-    # without build isolation when this environment can build (setuptools >= 70.1 has bdist_wheel,
-    # older ones need `wheel`): no index needed; otherwise pip's isolated build (fetches the backend)
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", *_no_isolation_flags(), "-w", str(wheels), str(src)],
-         cwd=tmp_path)
-    (whl,) = wheels.glob("torchmimesis-*.whl")
-    target = tmp_path / "site"
-    _run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(target), str(whl)])
+def test_installed_wheel_finds_the_urdf(installed_wheel, tmp_path):
+    """The wheel of the checkout (built from a copy of it and installed with pip --target once per
+    run: the fixtures of tests/conftest.py) loads its URDF in a fresh interpreter."""
+    target = installed_wheel
     code = ("import torchmimesis, torch; from torchmimesis import Humanoid; h = Humanoid.default(); "
             "p = h.marker_positions(torch.zeros(20, dtype=torch.float64)); "
             "print(torchmimesis.__file__); print(h.n_joints, h.n_markers, tuple(p.shape))")

@@ -2,7 +2,6 @@
 CLI package, and an installed copy finds the bundled file from any directory."""
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -12,27 +11,13 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = "synthetic_symbols.safetensors"
-SKIP = {".git", ".venv", "build", "dist", "out", "__pycache__", ".pytest_cache", ".hypothesis"}
 
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory):
-    """A wheel built offline from a copy of the checkout (the checkout itself is left untouched)."""
-    root = tmp_path_factory.mktemp("wheel")
-    src = root / "src"
-    shutil.copytree(REPO, src, ignore=lambda d, names: [n for n in names if n in SKIP or n.endswith(".egg-info")])
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                          "-w", str(root / "dist"), str(src)], capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    wheels = list((root / "dist").glob("torchmimesis-*.whl"))
-    assert len(wheels) == 1, wheels
-    return wheels[0]
-
-
+# the fixtures `wheel` and `installed_wheel` (tests/conftest.py): built and installed once per run
 @pytest.mark.slow
 def test_wheel_ships_the_bundled_symbols(wheel):
     with zipfile.ZipFile(wheel) as z:
@@ -49,11 +34,8 @@ def test_wheel_ships_the_bundled_symbols(wheel):
 
 
 @pytest.mark.slow
-def test_installed_wheel_finds_the_bundled_symbols_anywhere(wheel, tmp_path):
-    site = tmp_path / "site"
-    out = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(site),
-                          str(wheel)], capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+def test_installed_wheel_finds_the_bundled_symbols_anywhere(installed_wheel, tmp_path):
+    site = installed_wheel
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     code = ("import torchmimesis.simulate as s; p = s.bundled_symbols_path(); "
