@@ -266,30 +266,36 @@ def test_load_beh_float32_is_rounded_float64(c, tmp_path):
     assert torch.equal(load_beh(p, dtype=torch.float32)[1], load_beh(p)[1].float())
 
 
-@pytest.mark.parametrize("what", ["beh", "motion-subfolder", "symbols"])
-def test_unreadable_file_is_named(c, tmp_path, what):
-    """An unreadable file or sub-folder is an error naming it (never skipped in silence)."""
+def test_unreadable_file_is_named(c, tmp_path):
+    """An unreadable file or sub-folder (a .beh file, a motion sub-folder, a symbol file) is an
+    error naming it (never skipped in silence); the three cases, each in its own folder, run in
+    one unprivileged process (a process imports torch anew: seconds each)."""
     uid = unprivileged()
     if uid is None:
         pytest.skip("no unprivileged process to read with")
-    write_beh(tmp_path / "mdb" / "squat" / "squat1.beh", c.ds["squat"][0][:5])
-    write_beh(tmp_path / "mdb" / "punch" / "punch1.beh", c.ds["punch"][0][:5])
-    c.syms.save(tmp_path / "s.safetensors")
-    if what == "beh":
-        target, code = tmp_path / "mdb" / "squat" / "squat1.beh", "load_beh('mdb/squat/squat1.beh')"
-        os.chmod(target, 0)
-    elif what == "motion-subfolder":
-        target, code = tmp_path / "mdb" / "punch", "load_motion_dir('mdb')"
-        os.chmod(target, 0)
-    else:
-        target, code = tmp_path / "s.safetensors", "ProtoSymbols.load('s.safetensors')"
-        os.chmod(target, 0)
-    prog = ("import sys\nfrom torchmimesis import load_beh, load_motion_dir, ProtoSymbols\n"
-            f"try:\n    {code}\nexcept (ValueError, TypeError, PermissionError) as e:\n"
-            "    print(type(e).__name__, e)\n    sys.exit(3)\nprint('no error')\n")
+    calls, targets = {}, {}
+    for what in ("beh", "motion-subfolder", "symbols"):
+        d = tmp_path / what
+        write_beh(d / "mdb" / "squat" / "squat1.beh", c.ds["squat"][0][:5])
+        write_beh(d / "mdb" / "punch" / "punch1.beh", c.ds["punch"][0][:5])
+        c.syms.save(d / "s.safetensors")
+        if what == "beh":
+            targets[what], calls[what] = d / "mdb" / "squat" / "squat1.beh", f"load_beh('{what}/mdb/squat/squat1.beh')"
+        elif what == "motion-subfolder":
+            targets[what], calls[what] = d / "mdb" / "punch", f"load_motion_dir('{what}/mdb')"
+        else:
+            targets[what], calls[what] = d / "s.safetensors", f"ProtoSymbols.load('{what}/s.safetensors')"
+        os.chmod(targets[what], 0)
+    prog = ("import json\nfrom torchmimesis import load_beh, load_motion_dir, ProtoSymbols\nout = {}\n"
+            + "".join(f"try:\n    {code}\n    out[{what!r}] = 'no error'\n"
+                      f"except (ValueError, TypeError, PermissionError) as e:\n"
+                      f"    out[{what!r}] = type(e).__name__ + ' ' + str(e)\n" for what, code in calls.items())
+            + "print(json.dumps(out))\n")
     r = run_as(uid, prog, tmp_path)
-    assert r.returncode == 3, (r.stdout, r.stderr)
-    assert target.name in r.stdout
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for what, target in targets.items():
+        assert out[what] != "no error" and target.name in out[what], (what, out[what])
 
 
 # ------------------------------------------------------------------------------ URDF files
