@@ -72,6 +72,99 @@ def test_static_refinement_equals_full_least_squares_over_every_frame(camera):
     q_t = np.concatenate([Rotation.from_matrix(T_true[:3, :3].numpy()).as_rotvec(), T_true[:3, 3].numpy()])
     assert abs(rms_t - math.sqrt(np.mean(resid(q_t).reshape(-1, 2).__pow__(2).sum(-1)))) < 1e-10
 
+def test_so3_exp_equals_the_matrix_exponential_and_refuses_bad_input():
+    """Rodrigues' closed form against torch.matrix_exp of the skew matrix, float64, from the
+    Taylor branch (|w| < 1e-8) to angles near pi, batched."""
+    from torchmimesis.rigid import skew, so3_exp
+
+    g = torch.Generator().manual_seed(5)
+    d = torch.randn(7, 3, generator=g, dtype=F64)
+    d = d / d.norm(dim=-1, keepdim=True)
+    mags = torch.tensor([0.0, 1e-12, 3e-9, 2e-8, 1e-4, 0.7, 3.1], dtype=F64)
+    w = (d * mags[:, None]).reshape(7, 1, 3).expand(7, 2, 3) * torch.tensor([1.0, -1.0], dtype=F64)[:, None]
+    got = so3_exp(w)
+    assert got.shape == (7, 2, 3, 3)
+    torch.testing.assert_close(got, torch.matrix_exp(skew(w)), atol=2e-15, rtol=0)
+    torch.testing.assert_close(got[0, 0], torch.eye(3, dtype=F64), atol=0, rtol=0)
+    with pytest.raises(TypeError, match="w"):
+        so3_exp(torch.zeros(3, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"w: expected shape \[\.\.\., 3\]"):
+        so3_exp(torch.zeros(2, 4, dtype=F64))
+
+
+def test_refinement_jacobian_matches_autograd_and_central_differences(camera):
+    """The analytic Jacobian of the weighted reprojection residuals with respect to the
+    left-multiplied pose increment, against autograd through so3_exp and the projection, and
+    against central differences, float64."""
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.rigid import so3_exp
+    from torchmimesis.sequence_pose import _residual_jacobian
+
+    h = Humanoid.default()
+    T = view(yaw_deg=-35.0, t=(0.3, -0.2, 3.0))
+    g = torch.Generator().manual_seed(2)
+    P = h.marker_positions(0.3 * torch.randn(1, h.n_joints, generator=g, dtype=F64))[0]  # [K, 3]
+    U = camera.project(P @ T[:3, :3].T + T[:3, 3]) + torch.randn(P.shape[0], 2, generator=g, dtype=F64)
+    w = torch.rand(P.shape[0], generator=g, dtype=F64) + 0.5
+    R, t = T[:3, :3], T[:3, 3]
+
+    def resid(xi):
+        pc = P @ (so3_exp(xi[:3]) @ R).T + t + xi[3:]
+        return ((camera.project(pc, check=False) - U) * w[:, None]).reshape(-1)
+
+    pr = P @ R.T
+    J = _residual_jacobian(camera, pr, pr + t, w)
+    assert J.shape == (2 * P.shape[0], 6)
+    xi0 = torch.full((6,), 1e-30, dtype=F64)  # off the exact zero, where |w| has no derivative
+    torch.testing.assert_close(J, torch.autograd.functional.jacobian(resid, xi0), atol=1e-9, rtol=1e-9)
+    eps = 1e-6
+    E = torch.eye(6, dtype=F64) * eps
+    J_fd = torch.stack([(resid(E[i]) - resid(-E[i])) / (2 * eps) for i in range(6)], -1)
+    torch.testing.assert_close(J, J_fd, atol=1e-5, rtol=1e-6)
+
+
+def test_motion_refinement_is_a_stationary_point_of_its_weighted_least_squares(camera):
+    """With a motion, the limb markers' weights follow the pose (their depth); the refined pose
+    must be where scipy's least squares with those weights held fixed stays."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from torchmimesis.kinematics import Humanoid
+    from torchmimesis.rigid import pose_to_matrix
+    from torchmimesis.sequence_pose import refine_pose_with_motion
+
+    h = Humanoid.default()
+    T_true = pose_to_matrix(torch.tensor([0.1, 0.2, 3.0, -20.0, 5.0, 2.0], dtype=F64))
+    g = torch.Generator().manual_seed(4)
+    Tn = 12
+    theta = 0.4 * torch.randn(Tn, h.n_joints, generator=g, dtype=F64)
+    p_D = h.marker_positions(theta)
+    uv = camera.project(p_D @ T_true[:3, :3].T + T_true[:3, 3]) + torch.randn(Tn, h.n_markers, 2, generator=g,
+                                                                             dtype=F64)
+    vis = torch.rand(Tn, h.n_markers, generator=g) > 0.2
+    T0 = pose_to_matrix(torch.tensor([0.13, 0.17, 3.1, -26.0, 7.0, 0.0], dtype=F64))
+    T_got = refine_pose_with_motion(T0, uv, vis, theta, h, camera, noise_px=1.0, iterations=40)
+    static = torch.zeros(h.n_markers, dtype=torch.bool)
+    static[h.static_marker_indices] = True
+    P, U = p_D[vis].numpy(), uv[vis].numpy()
+    is_static = static.expand_as(vis)[vis].numpy()
+    f_px = float(camera.focal) / float(camera.pixel_size.reshape(-1)[0])
+    z = (P @ T_got[:3, :3].numpy().T + T_got[:3, 3].numpy())[:, 2]
+    w = np.where(is_static, 1.0, 1.0 / np.sqrt(1.0 + (f_px * 0.03 / z) ** 2))
+
+    def resid(q):
+        pc = torch.from_numpy(P @ Rotation.from_rotvec(q[:3]).as_matrix().T + q[3:])
+        return ((camera.project(pc).numpy() - U) * w[:, None]).ravel()
+
+    q0 = np.concatenate([Rotation.from_matrix(T_got[:3, :3].numpy()).as_rotvec(), T_got[:3, 3].numpy()])
+    ref = least_squares(resid, q0, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    T_ref = np.eye(4)
+    T_ref[:3, :3] = Rotation.from_rotvec(ref.x[:3]).as_matrix()
+    T_ref[:3, 3] = ref.x[3:]
+    np.testing.assert_allclose(T_got.numpy(), T_ref, atol=1e-8)
+    assert float(position_error_mm(T_got, T_true)) < 50.0
+
+
 def test_planar_pose_recovers_noise_free_views_and_matches_estimate_pose(camera):
     from torchmimesis.kinematics import Humanoid
     from torchmimesis.sequence_pose import mirror_pose, planar_pose

@@ -13,18 +13,7 @@ import torch
 
 from .camera import project_points
 from .pose_frame import kabsch
-from .rigid import skew
-
-
-def _so3_exp(w):
-    th = torch.linalg.vector_norm(w, dim=-1)
-    small = th < 1e-8
-    ths = torch.where(small, torch.ones_like(th), th)
-    A = torch.where(small, 1 - th ** 2 / 6, torch.sin(ths) / ths)
-    Bc = torch.where(small, 0.5 - th ** 2 / 24, (1 - torch.cos(ths)) / ths ** 2)
-    K = skew(w)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    return eye + A[..., None, None] * K + Bc[..., None, None] * (K @ K)
+from .rigid import skew, so3_exp
 
 
 def _residuals(R, t, model, uv, w, camera):
@@ -58,7 +47,7 @@ def _lm(R, t, model, uv, w, camera, iterations):
         sol, info = torch.linalg.solve_ex(Hd, g[..., None])
         step = -sol[..., 0]
         step = torch.where(torch.isfinite(step) & (info == 0)[:, None], step, torch.zeros_like(step))
-        Rn = R @ _so3_exp(step[:, :3])
+        Rn = R @ so3_exp(step[:, :3])
         tn = t + (R @ step[:, 3:, None])[..., 0]
         pn, rn, cn = _residuals(Rn, tn, model, uv, w, camera)
         acc = torch.isfinite(cn) & (cn < cost)

@@ -49,7 +49,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["pose_to_matrix", "matrix_to_pose", "transform_points", "invert_transform",
-           "check_rigid", "skew", "yaw_error_deg", "position_error", "position_error_mm",
+           "check_rigid", "skew", "so3_exp", "yaw_error_deg", "position_error", "position_error_mm",
            "nearest_rotation", "make_transform",
            "R0_PROFILE", "PAPER_VIEWS"]
 
@@ -229,6 +229,30 @@ def skew(w: torch.Tensor) -> torch.Tensor:
     o = torch.zeros_like(x)
     return torch.stack([torch.stack([o, -z, y], -1), torch.stack([z, o, -x], -1),
                         torch.stack([-y, x, o], -1)], -2)
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """The rotation of each rotation vector, in closed form (Rodrigues): ``exp(skew(w))``.
+
+    ``I + sin(th)/th K + (1 - cos(th))/th^2 K^2`` with ``K = skew(w)``, ``th = |w|``; below
+    ``th = 1e-8`` the two coefficients are their Taylor series (``1 - th^2/6``, ``1/2 - th^2/24``),
+    exact to rounding there.
+
+    Args:
+        w: ``[..., 3]`` rotation vectors (radians).
+
+    Returns:
+        ``[..., 3, 3]`` rotations; differentiable.
+    """
+    _check_tensor(w, "w", (3,))
+    th = torch.linalg.vector_norm(w, dim=-1)
+    small = th < 1e-8
+    ths = torch.where(small, torch.ones_like(th), th)
+    A = torch.where(small, 1 - th ** 2 / 6, torch.sin(ths) / ths)
+    Bc = torch.where(small, 0.5 - th ** 2 / 24, (1 - torch.cos(ths)) / ths ** 2)
+    K = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + A[..., None, None] * K + Bc[..., None, None] * (K @ K)
 
 
 def nearest_rotation(M: torch.Tensor) -> torch.Tensor:

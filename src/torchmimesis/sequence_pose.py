@@ -25,7 +25,7 @@ from torch import Tensor
 from .checks import check_choice, check_float_dtype, check_float_tensor, check_int, check_number
 from .observations import check_pose_matrix, check_sequence
 from .p3p import p3p_poses
-from .rigid import check_rigid, make_transform, nearest_rotation, skew, yaw_error_deg
+from .rigid import check_rigid, make_transform, nearest_rotation, skew, so3_exp, yaw_error_deg
 
 __all__ = ["sequence_poses", "mirror_hypotheses", "planar_pose", "three_marker_pose", "mirror_pose", "refine_pose_with_motion",
            "robust_mean_pose", "PoseEstimator"]
@@ -75,6 +75,15 @@ def _static_mean_pixels(uv: Tensor, visible: Tensor, humanoid, dtype=None):
     return cnt, mean_uv, ss_within
 
 
+def _residual_jacobian(camera, pr: Tensor, pc: Tensor, w: Tensor) -> Tensor:
+    """``[2n, 6]`` Jacobian of the weighted residuals ``(project(exp(skew(a)) R P + t + b) - U) w``
+    with respect to the pose increment ``(a, b)`` at zero, from ``pr = R P [n, 3]`` (the markers
+    turned into {C}), ``pc = pr + t [n, 3]`` and ``w [n]``: ``d pc / d(a, b) = [-skew(pr), I]``,
+    and ``j^T (-skew(pr)) = (pr x j)^T`` for each row ``j`` of the projection's Jacobian."""
+    Jp = camera.project_jacobian(pc) * w[:, None, None]  # [n, 2, 3]
+    return torch.cat([torch.linalg.cross(pr.unsqueeze(-2).expand_as(Jp), Jp, dim=-1), Jp], -1).reshape(-1, 6)
+
+
 def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tensor | None, humanoid, camera,
                             noise_px: float = 1.0, limb_sigma_m: float = 0.03, iterations: int = 8,
                             return_rms: bool = False):
@@ -110,66 +119,84 @@ def refine_pose_with_motion(T0: Tensor, uv: Tensor, visible: Tensor, theta: Tens
         raise TypeError(f"return_rms must be True or False, got {return_rms!r}")
     dt = T0.dtype
     uv, visible = uv.to(T0.device), visible.to(T0.device)
-    ss_within, n_obs = 0.0, None
-    if theta is None:
-        # only the static markers, which are fixed in {D} and seen by a camera that does not move:
-        # sum_t |u_t - f|^2 = sum_t |u_t - u_mean|^2 + n |u_mean - f|^2 per marker, so the least
-        # squares over all frames is the one over the per-marker mean pixels weighted by sqrt(n)
-        # (same minimizer, same RMS), at the cost of one frame
-        cnt, mean_uv, ss_within = _static_mean_pixels(uv, visible, humanoid, dt)
-        seen = cnt > 0
-        n_obs = int(cnt.sum())
-        P = humanoid.static_marker_positions().to(dt)[seen]  # [n, 3]
-        U = mean_uv[seen]
-        count_w = cnt[seen].to(dt).sqrt()
-        is_static = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
-    else:
-        p = humanoid.marker_positions(theta.to(dtype=humanoid.dtype)).to(dt)  # [T, K, 3]
-        static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
-        static[humanoid.static_marker_indices.to(p.device)] = True
-        vis = visible.to(p.device)
-        P = p[vis]  # [n, 3]
-        U = uv.to(dt)[vis]
-        is_static = static.unsqueeze(0).expand_as(vis)[vis]
-        count_w = torch.ones(P.shape[0], dtype=dt, device=P.device)
+    prob = _static_problem(uv, visible, humanoid, dt) if theta is None else _motion_problem(uv, visible, theta, humanoid,
+                                                                                              dt)
+    return _refine(T0, prob, camera, noise_px, limb_sigma_m, iterations, return_rms)
+
+
+def _static_problem(uv: Tensor, visible: Tensor, humanoid, dt) -> tuple:
+    """The least squares over the static markers of ``uv [T, K, 2]`` / ``visible [T, K]``:
+    ``(P [n, 3], U [n, 2], is_static [n], count_w [n], ss_within, n_obs)``.
+
+    The static markers are fixed in {D} and seen by a camera that does not move:
+    ``sum_t |u_t - f|^2 = sum_t |u_t - u_mean|^2 + n |u_mean - f|^2`` per marker, so the least
+    squares over all frames is the one over the per-marker mean pixels weighted by ``sqrt(n)``
+    (same minimizer, same RMS), at the cost of one frame.
+    """
+    cnt, mean_uv, ss_within = _static_mean_pixels(uv, visible, humanoid, dt)
+    seen = cnt > 0
+    P = humanoid.static_marker_positions().to(dt)[seen]  # [n, 3]
+    is_static = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
+    return P, mean_uv[seen], is_static, cnt[seen].to(dt).sqrt(), ss_within, int(cnt.sum())
+
+
+def _motion_problem(uv: Tensor, visible: Tensor, theta: Tensor, humanoid, dt) -> tuple:
+    """The least squares over every visible marker of the motion ``theta [T, J]``, as
+    :func:`_static_problem`'s tuple (unit counts, no within-marker scatter)."""
+    p = humanoid.marker_positions(theta.to(dtype=humanoid.dtype)).to(dt)  # [T, K, 3]
+    static = torch.zeros(p.shape[1], dtype=torch.bool, device=p.device)
+    static[humanoid.static_marker_indices.to(p.device)] = True
+    vis = visible.to(p.device)
+    P = p[vis]  # [n, 3]
+    is_static = static.unsqueeze(0).expand_as(vis)[vis]
+    return P, uv.to(dt)[vis], is_static, torch.ones(P.shape[0], dtype=dt, device=P.device), 0.0, None
+
+
+def _refine(T0: Tensor, prob: tuple, camera, noise_px: float, limb_sigma_m: float, iterations: int,
+            return_rms: bool):
+    """:func:`refine_pose_with_motion` on a checked ``T0 [4, 4]`` and the least squares ``prob``
+    (:func:`_static_problem`, :func:`_motion_problem`)."""
+    P, U, is_static, count_w, ss_within, n_obs = prob
+    dt = T0.dtype
     f_px = float(camera.focal) / float(camera.pixel_size.reshape(-1)[0]) if isinstance(camera.pixel_size, Tensor) \
         else float(camera.focal) / float(camera.pixel_size[0])
     sig = max(float(noise_px), 0.5)
     R, t = T0[:3, :3].clone(), T0[:3, 3].clone()
+    fixed_w = bool(is_static.all())  # static markers only: the weights do not depend on the pose
 
-    def residuals(xi, R, t, w):
-        """``xi [B, 6]`` pose increments -> ``[B, 2n]`` weighted residuals, all in one batch."""
-        Rn = torch.matrix_exp(skew(xi[:, :3])) @ R  # [B, 3, 3]
-        pc = P.unsqueeze(0) @ Rn.transpose(-1, -2) + (t + xi[:, 3:]).unsqueeze(-2)  # [B, n, 3]
-        return ((camera.project(pc, check=False) - U) * w.unsqueeze(-1)).reshape(xi.shape[0], -1)
+    def weights(z):
+        s_limb = f_px * limb_sigma_m / z.clamp_min(1e-3)
+        return torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2)) * count_w
 
     lam = 1e-3
-    eps = 1e-6
-    E = torch.eye(6, dtype=dt, device=P.device) * eps
-    # the unperturbed pose and the 12 central-difference probes, evaluated together
-    probes = torch.cat([torch.zeros(1, 6, dtype=dt, device=P.device), E, -E])  # [13, 6]
     eye6 = torch.eye(6, dtype=dt, device=P.device)
+    pr = P @ R.T  # [n, 3] the markers turned into {C}
+    pc = pr + t
+    e0 = camera.project(pc, check=False) - U  # [n, 2] pixel residuals of the current pose
+    w = weights(pc[:, 2])
     for _ in range(iterations):
-        z = (P @ R.T + t)[:, 2].clamp_min(1e-3)
-        s_limb = f_px * limb_sigma_m / z
-        w = torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2)) * count_w
-        rr = residuals(probes, R, t, w)
-        r0 = rr[0]
-        Jm = ((rr[1:7] - rr[7:13]) / (2 * eps)).T  # [2n, 6]
+        if not fixed_w:
+            w = weights(pc[:, 2])
+        r0 = (e0 * w.unsqueeze(-1)).reshape(-1)  # [2n]
+        Jm = _residual_jacobian(camera, pr, pc, w)
         H = Jm.T @ Jm
         g = Jm.T @ r0
         step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * eye6, g)
-        if not bool(torch.isfinite(step).all()):
+        Rn = so3_exp(step[:3]) @ R
+        prn = P @ Rn.T
+        pcn = prn + (t + step[3:])
+        e1 = camera.project(pcn, check=False) - U
+        # one host read per step: finite, the step's size, the trial and the current cost
+        fin, smax, c1, c0 = torch.stack([torch.isfinite(step).all().to(dt), step.abs().max(),
+                                         (e1 * w.unsqueeze(-1)).square().sum(), r0.square().sum()]).tolist()
+        if not fin:
             break
-        small = float(step.abs().max()) < 1e-10  # converged (radians, metres)
-        r1 = residuals(step.unsqueeze(0), R, t, w)[0]
-        if float(r1.square().sum()) < float(r0.square().sum()):
-            R = torch.matrix_exp(skew(step[:3].unsqueeze(0)))[0] @ R
-            t = t + step[3:]
+        if c1 < c0:
+            R, t, pr, pc, e0 = Rn, t + step[3:], prn, pcn, e1
             lam = max(lam / 3, 1e-6)
-            if float(step.abs().max()) < 1e-9:
+            if smax < 1e-9:
                 break
-        elif small or lam > 1e8:  # at the rounding floor: no step lowers the cost any more
+        elif smax < 1e-10 or lam > 1e8:  # converged (radians, metres): at the rounding floor, no step lowers the cost
             break
         else:
             lam *= 10
@@ -192,6 +219,11 @@ def mirror_pose(T: Tensor) -> Tensor:
     equally well.
     """
     check_pose_matrix(T, "T")
+    return _mirror_pose(T)
+
+
+def _mirror_pose(T: Tensor) -> Tensor:
+    """:func:`mirror_pose` of a checked ``T [4, 4]``."""
     R, t = T[:3, :3], T[:3, 3]
     v = t / t.norm()
     n = R[:, 0]
@@ -233,6 +265,11 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     """
     check_sequence(uv, visible, humanoid.n_markers)
     check_int(iterations, "iterations", low=0)
+    return _planar_pose(uv, visible, humanoid, camera, iterations)
+
+
+def _planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int):
+    """:func:`planar_pose` of a checked sequence."""
     model = humanoid.static_marker_positions().to(uv.dtype)  # [S, 3]
     cnt, mean_uv, _ = _static_mean_pixels(uv, visible, humanoid)
     seen = cnt > 0
@@ -282,7 +319,7 @@ def planar_pose(uv: Tensor, visible: Tensor, humanoid, camera, iterations: int =
     T0[:3, :3] = R
     T0[:3, 3] = t - R @ c0
     # Gauss-Newton on every frame's static pixels (reduced to the count-weighted means)
-    T1 = refine_pose_with_motion(T0, uv, visible, None, humanoid, camera, noise_px=1.0, iterations=iterations)
+    T1 = _refine(T0, _static_problem(uv, visible, humanoid, uv.dtype), camera, 1.0, 0.03, iterations, False)
     return T1 if bool(torch.isfinite(T1).all()) else None
 
 
@@ -473,7 +510,7 @@ def sequence_poses(uv: list, visible: list, humanoid, camera, method: str = "pla
         for b in range(B):
             if n_good[b] == 0:
                 continue
-            Tp = planar_pose(U[b], V[b], h, camera)
+            Tp = _planar_pose(U[b], V[b], h, camera, 30)
             if Tp is not None:
                 poses[b] = Tp.to(dtype)
                 diags[b] = {"pose_frames": n_good[b], "pose_frames_skipped": int(uv[b].shape[0]) - n_good[b],
@@ -534,10 +571,11 @@ def mirror_hypotheses(poses: list, uv: list, visible: list, humanoid, camera, no
     check_int(iterations, "iterations", low=0)
     hyps, rms = [], []
     for b, (T0, u, v) in enumerate(zip(poses, uv, visible)):
-        _, rms0 = refine_pose_with_motion(T0, u, v, None, humanoid, camera, noise_px=noise_px, iterations=0,
-                                          return_rms=True)
-        T1, rms1 = refine_pose_with_motion(mirror_pose(T0), u, v, None, humanoid, camera, noise_px=noise_px,
-                                           iterations=iterations, return_rms=True)
+        check_pose_matrix(T0, "T0")
+        check_sequence(u, v, humanoid.n_markers)
+        prob = _static_problem(u.to(T0.device), v.to(T0.device), humanoid, T0.dtype)
+        _, rms0 = _refine(T0, prob, camera, noise_px, 0.03, 0, True)
+        T1, rms1 = _refine(_mirror_pose(T0), prob, camera, noise_px, 0.03, iterations, True)
         rms.append(rms0)
         if rms1 < 1.5 * rms0 + 2.0 * max(noise_px, 0.1) and float(yaw_error_deg(T1, T0)) > 2.0:
             hyps.append((b, T1))
