@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .checks import LengthsLike, check_float_tensor, check_lengths
-from .transitions import (KERNELS, _check_kernel, _cut, _exp0, _lse, _shift, _Trans, band_logsumexp,
+from .transitions import (KERNELS, _check_kernel, _cut, _exp0, _lse, _shift, _Trans,
                           band_offsets, band_weights, normalize_step, transition_band, transition_dense)
 
 __all__ = ["forward", "backward", "log_likelihood", "posteriors", "viterbi", "check_lengths", "KERNELS",
@@ -249,8 +249,8 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
     (any strides; time-major, so ``lbt[t]`` is one frame of every sequence). Returns ``[B, K]``.
 
     The same recursion as :func:`_forward_loglik`, in place and with -inf carried as the most
-    negative finite float ``lo``: a slab whose terms are all -inf then needs no mask (its shift is
-    ``lo``, its sum ``W exp(-cut)``, its log ``lo`` again), and a sentinel term next to a finite
+    negative finite float ``lo``: a window whose terms are all -inf then needs no mask (its shift
+    is ``lo``, its sum ``W exp(-cut)``, its log ``lo`` again), and a sentinel term next to a finite
     one is floored at ``exp(-cut)`` like every other negligible term. A log-likelihood at or below
     ``lo / 2`` (a sequence that no path explains) is returned as -inf.
     """
@@ -258,12 +258,16 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
     dtype = lbt.dtype
     lo = torch.finfo(dtype).min
     cut = _cut(dtype)
-    band = op.Dfw.transpose(1, 2)  # [W, 1, K, N]: broadcasts over [B, K, N]
+    band = op.Dfw[:, :, 0].transpose(0, 1)  # [K, W, N]: window q of state j holds source j - dmax + q
     last = (lengths - 1)[:, None]  # [B, 1]
     ends = set((lengths - 1).tolist())
-    a = log_pi + lbt[0]                                                    # [B, K, N]
-    m = a.amax(-1, keepdim=True).clamp_(min=lo)
-    a = a - m
+    # the carried a in the middle of a buffer padded with lo: the band's W diagonals are one
+    # strided window of it ([B, K, W, N]), so a step is one sum, one max and one exp over the window
+    buf = torch.full((B, K, op.dmax + N - op.dmin), lo, dtype=dtype, device=lbt.device)
+    a = buf[..., op.dmax:op.dmax + N]
+    a0 = log_pi + lbt[0]                                                   # [B, K, N]
+    m = a0.amax(-1, keepdim=True).clamp_(min=lo)
+    torch.sub(a0, m, out=a)
     C = m.squeeze(-1).to(_acc_dtype(dtype))                                # [B, K]
     ll = torch.zeros((B, K), dtype=dtype, device=lbt.device)
 
@@ -273,10 +277,11 @@ def _band_loglik(lbt: Tensor, log_pi: Tensor, op: _Trans, lengths: Tensor) -> Te
     if 0 in ends:
         ll = read(ll, 0, a, C)
     for t in range(1, T):
-        ap = F.pad(a, (op.dmax, -op.dmin), value=lo)
-        a = band_logsumexp(ap, band, N, -1, lo, cut).add_(lbt[t])
-        m = a.amax(-1, keepdim=True).clamp_(min=lo)
-        a = a.sub_(m)
+        y = buf.unfold(-1, N, 1) + band                                    # [B, K, W, N]
+        mx = y.amax(-2, keepdim=True).clamp_(min=lo)
+        s = y.sub_(mx).clamp_(min=-cut).exp_().sum(-2).log_().add_(mx.squeeze(-2)).add_(lbt[t])
+        m = s.amax(-1, keepdim=True).clamp_(min=lo)
+        torch.sub(s, m, out=a)
         C = C + m.squeeze(-1)
         if t in ends:
             ll = read(ll, t, a, C)
