@@ -124,16 +124,17 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     mm = _dot(m, m)
     R = 0.5 * e.sqrt() + rad + (2e-3 * scale + 6e-5 * mm)
     inside = mm <= R * R                                                      # the camera within reach
-    thr = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max), (mm - R * R).clamp_min(0.0).sqrt())
-    neg_thr = -thr
-    near = mm.sqrt() - R
+    thr1 = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max),
+                       (mm - R * R).clamp_min(0.0).sqrt() + 1.0)              # 1 + thr
+    near1 = (mm.sqrt() - R) + 1.0
     len_end = a.sqrt()
     reach = torch.where(vis, len_end, float("-inf"))                          # hidden by the image: no pair
     u = end / len_end.clamp_min(torch.finfo(a.dtype).tiny)                    # [3, n, P] (0 at the camera)
     rho = rad + (1e-3 * scale + 3e-5 * qq)                                   # [C, P]
     N = torch.stack([d2[1] * qa[2] - d2[2] * qa[1], d2[2] * qa[0] - d2[0] * qa[2],
-                     d2[0] * qa[1] - d2[1] * qa[0]]) / rho                    # [3, C, P]
+                     d2[0] * qa[1] - d2[1] * qa[0]])                          # [3, C, P]
     e_slack = e * (1.0 + 1e-4 + 1e-5 * qq.sqrt() / rho)
+    N = N / torch.where(e_slack > 0, rho * e_slack.sqrt(), torch.ones_like(e_slack))   # 0 for a sphere
     pen = torch.where(attached, float("inf"), 0.0).to(a).unsqueeze(2)         # [n, C, 1]: attached pairs out
     kts, cts = [], []
     for s0 in range(0, P, chunk):
@@ -142,15 +143,14 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
         uu = [u[i, :, s0:s1].unsqueeze(1) for i in range(3)]                  # [n, 1, t]
         x = torch.empty(n, C, t_, dtype=a.dtype, device=a.device)
         y = torch.empty_like(x)
-        torch.addcmul(neg_thr[:, s0:s1], uu[0], m[0, :, s0:s1], out=x)        # sphere: u . m - thr
-        x.addcmul_(uu[1], m[1, :, s0:s1]).addcmul_(uu[2], m[2, :, s0:s1]).sub_(pen)
-        torch.sub(reach[:, s0:s1].unsqueeze(1), near[:, s0:s1], out=y)        # depth: |end| - (|m| - R)
-        torch.minimum(x, y, out=x)
-        torch.mul(uu[0], N[0, :, s0:s1], out=y)                               # line: u . N / rho
-        y.addcmul_(uu[1], N[1, :, s0:s1]).addcmul_(uu[2], N[2, :, s0:s1])
-        y.mul_(y).sub_(e_slack[:, s0:s1])
-        torch.minimum(x, y.neg_(), out=x)
-        idx = _flat_nonzero(x >= 0)                                           # (k, c, t) in [n, C, t]
+        torch.addcmul(thr1[:, s0:s1], uu[0], m[0, :, s0:s1], value=-1, out=x)   # sphere: 1 + thr - u . m
+        x.addcmul_(uu[1], m[1, :, s0:s1], value=-1).addcmul_(uu[2], m[2, :, s0:s1], value=-1)
+        torch.sub(near1[:, s0:s1], reach[:, s0:s1].unsqueeze(1), out=y)       # depth: 1 + |m| - R - |end|
+        torch.maximum(x, y, out=x)
+        torch.addcmul(pen, uu[0], N[0, :, s0:s1], out=y)                      # line: |u . N| / (rho |d2|)
+        y.addcmul_(uu[1], N[1, :, s0:s1]).addcmul_(uu[2], N[2, :, s0:s1]).abs_()
+        torch.maximum(x, y, out=x)
+        idx = _flat_nonzero(x <= 1.0)                                         # (k, c, t) in [n, C, t]
         kc = idx // t_
         ti = idx - kc * t_ + s0
         k = kc // C
@@ -179,32 +179,32 @@ def _exact(p, end, a, qa, d2, e, qq, f, radius, tol: float, kt: Tensor, ct: Tens
     n, P = a.shape
     fused = _fma_dots_match(a.dtype, a.device)
     ev, pv, dv, qv = end.reshape(3, -1), p.reshape(3, -1), d2.reshape(3, -1), qa.reshape(3, -1)
-    E = [ev[i].take(kt).double() for i in range(3)] if fused else None
-    D = [dv[i].take(ct) for i in range(3)]
-    A = [qv[i].take(ct) for i in range(3)]
-    a_ = a.reshape(-1).take(kt)
-    e_, qq_, f_ = e.reshape(-1).take(ct), qq.reshape(-1).take(ct), f.reshape(-1).take(ct)
+    E = [ev[i].index_select(0, kt).double() for i in range(3)] if fused else None
+    D = [dv[i].index_select(0, ct) for i in range(3)]
+    A = [qv[i].index_select(0, ct) for i in range(3)]
+    a_ = a.reshape(-1).index_select(0, kt)
+    e_, qq_, f_ = (x.reshape(-1).index_select(0, ct) for x in (e, qq, f))
     if fused:
         D, A = [x.double() for x in D], [x.double() for x in A]
         b_, c_ = _fma_dot(E, D), -_fma_dot(E, A)
     else:
         prod, rows = _pair_products(end, p, d2, qa, kt, ct)
-        b_, c_ = prod.take(rows), -prod.take(rows + 1)
+        b_, c_ = prod.index_select(0, rows), -prod.index_select(0, rows + 1)
     s, t = _closest_parameters(a_, b_, c_, e_, f_, qq_, 1e-12)
     dd = s * s * a_ + qq_ + t * t * e_ + 2.0 * s * c_ - 2.0 * s * t * b_ - 2.0 * t * f_
-    r_ = radius.take(ct // P)
+    r_ = radius.index_select(0, ct // P)
     blocked = dd.clamp_min(0.0).sqrt() < (r_ - tol)
     # of those, the capsules that do not contain the marker hide it
     keep = blocked.nonzero().squeeze(-1)
-    kt, e_, qq_, f_, r_ = kt[keep], e_[keep], qq_[keep], f_[keep], r_[keep]
-    pk = [pv[i].take(kt) for i in range(3)]
+    kt, e_, qq_, f_, r_ = (x.index_select(0, keep) for x in (kt, e_, qq_, f_, r_))
+    pk = [pv[i].index_select(0, kt) for i in range(3)]
     if fused:
         pd = [x.double() for x in pk]
-        pq = _fma_dot(pd, [x[keep] for x in A])                                # p . qa
-        rd = _fma_dot(pd, [x[keep] for x in D]) + f_                           # p . d2 + f
+        pq = _fma_dot(pd, [x.index_select(0, keep) for x in A])               # p . qa
+        rd = _fma_dot(pd, [x.index_select(0, keep) for x in D]) + f_          # p . d2 + f
     else:
-        rows = rows[keep]
-        pq, rd = prod.take(rows + 3), prod.take(rows + 2) + f_
+        rows = rows.index_select(0, keep)
+        pq, rd = prod.index_select(0, rows + 3), prod.index_select(0, rows + 2) + f_
     rr = (_dot(pk, pk) - 2.0 * pq + qq_).clamp_min(0.0)
     tiny = torch.finfo(a_.dtype).tiny
     seg = e_ > torch.clamp(1e-12 * torch.maximum(e_, rr), min=tiny)
