@@ -131,3 +131,32 @@ def test_flat_nonzero_by_words_equals_nonzero(shape):
     for density in (0.0, 0.03, 0.5, 1.0):
         mask = torch.rand(shape, generator=g) < density
         assert torch.equal(sight_culling._flat_nonzero(mask), mask.reshape(-1).nonzero().squeeze(1))
+
+
+def test_pairs_the_same_in_every_configuration_are_tested_once(scene):
+    """The static markers (one point in every configuration) against the capsules whose ends are
+    static (trunk, head) are found bit for bit, and a marker moved by 1 mm in one configuration
+    leaves them; the booleans equal visibility's, with static markers the trunk hides in every
+    configuration."""
+    h, cam, p, caps, views = scene
+    p, caps, cam32 = p.float(), _of(caps, torch.float32), cam.to(dtype=torch.float32)
+    n = p.shape[1]
+    static = (p == p[:1]).all(2).all(0)                                       # [n]
+    assert 0 < int(static.sum()) < n
+    ends = torch.cat([static, torch.ones(caps["extra_D"].shape[0], dtype=torch.bool)])
+    expect = static[:, None] & (ends[caps["a"]] & ends[caps["b"]])[None, :] & ~caps["attached"]
+    assert bool(expect.any())
+    moved = p.clone()
+    k = int(static.nonzero()[0])
+    moved[7, k, 0] += 1e-3
+    n_hidden_static = 0
+    for T in views.float():
+        for q, want in ((p, expect), (moved, expect & (torch.arange(n) != k)[:, None])):
+            planes, rows = sight_culling._camera_planes(T, q)
+            end = planes * (1.0 - SIGHT_MARGIN / rows.norm(dim=-1).clamp_min(1e-12).t()).clamp_min(0.0)
+            assert torch.equal(sight_culling._constant_pairs(planes, end, caps), want)
+            got = sight_culled_visibility(q, T, cam32, caps)
+            assert torch.equal(got, visibility(q, T, cam32, capsules=caps))
+        seen = cam32.in_view(transform_points(T, p))
+        n_hidden_static += int((seen & ~got)[:, static].all(0).sum())
+    assert n_hidden_static > 0

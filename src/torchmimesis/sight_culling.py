@@ -21,7 +21,9 @@ are formed for the pairs that pass only, with the bits of its batched matmul: on
 float32 that matmul forms a 3-term dot product as fused multiply-adds in coordinate order, which
 :func:`_fma_dot` repeats in float64 (each float32 product is exact there); where a check finds the
 matmul forming them otherwise (float64, another device or library) they are read from one batched
-matmul of every pair instead.
+matmul of every pair instead. With :func:`_fma_dot`, whose operations are elementwise, a pair
+whose inputs hold the same bits in every configuration (a static marker against the trunk or the
+head) is tested in configuration 0 only (:func:`_constant_pairs`).
 """
 from __future__ import annotations
 
@@ -93,9 +95,33 @@ def sight_culled_visibility(p_D: Tensor, T: Tensor, camera, capsules: dict, chun
     qa, qb = pts.index_select(1, capsules["a"]), pts.index_select(1, capsules["b"])   # [3, C, P]
     d2 = qb - qa
     e, qq, f = _dot(d2, d2), _dot(qa, qa), -_dot(d2, qa)                      # [C, P]
-    kt, ct = _candidates(end, a, vis, qa, d2, e, qq, radius, capsules["attached"], scale, chunk)
-    hidden = _exact(p, end, a, qa, d2, e, qq, f, radius, tol, kt, ct)
-    return (vis & ~hidden.view(n, P)).t().contiguous()
+    same = _constant_pairs(p, end, capsules) if _fma_dots_match(a.dtype, a.device) else None
+    skip = capsules["attached"] if same is None else capsules["attached"] | same
+    kt, ct = _candidates(end, a, vis, qa, d2, e, qq, radius, skip, scale, chunk)
+    hidden = _exact(p, end, a, qa, d2, e, qq, f, radius, tol, kt, ct).view(n, P)
+    if same is not None and bool(same.any()):                               # tested in configuration 0 only
+        k0, c0 = same.nonzero().unbind(1)
+        hidden0 = _exact(p, end, a, qa, d2, e, qq, f, radius, tol, k0 * P, c0 * P).view(n, P)[:, 0]
+        hidden[hidden0] = True
+    return (vis & ~hidden).t().contiguous()
+
+
+def _constant_pairs(p: Tensor, end: Tensor, capsules: dict) -> Tensor:
+    """The pairs not attached whose every input to the exact test is the same in every
+    configuration -> bool ``[n, C]``: the marker's planes and sight segment end hold one value
+    along the configurations (the static markers, compared bit for bit) and so do both ends of
+    the capsule's axis (static markers or extra points). The exact test's operations are
+    elementwise (:func:`_fma_dot`'s products included), so such a pair's decision in
+    configuration 0 is its decision in every configuration."""
+    const = None
+    for x in (p, end):                                                       # bits: the largest word is the smallest
+        w = x.view(torch.int32) if x.dtype == torch.float32 else x.view(torch.int64)
+        c = (w.amax(2) == w.amin(2)).all(0)
+        const = c if const is None else const & c                             # [n]
+    E = capsules["extra_D"].shape[0]
+    pts = torch.cat([const, torch.ones(E, dtype=torch.bool, device=const.device)])
+    fixed = pts.index_select(0, capsules["a"]) & pts.index_select(0, capsules["b"])   # [C]
+    return const.unsqueeze(1) & fixed.unsqueeze(0) & ~capsules["attached"]
 
 
 def _dot(x: Tensor, y: Tensor) -> Tensor:
@@ -113,10 +139,13 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     (``u . m >= sqrt(|m|^2 - R^2)`` unless the camera lies within ``R`` of ``m``) and the segment
     must reach ``|m| - R``. The line bound: the sight line and the axis' line come within
     ``|u . N| / |u x d2|`` with ``N = d2 x qa``, at least ``|u . N| / |d2|``, which must not exceed
-    the radius: ``(u . N / rho)^2 <= |d2|^2``. ``R`` and ``rho`` are widened by 1 mm and by
-    ``3e-5`` times the squared distance (``R`` twice that; ``|d2|^2`` by ``1e-4 + 1e-5 |qa| / rho``
-    relative) past the float32 round-off of these tests and of the exact test's distance, whose
-    expanded squares lose about ``1e-7`` of the squared distance from the camera."""
+    the radius: ``|u . N| / (rho |d2|) <= 1`` (0 for the head's sphere, ``d2 = 0``). ``R`` and
+    ``rho`` are widened by 1 mm and by ``3e-5`` times the squared distance (``R`` twice that;
+    ``|d2|^2`` by ``1e-4 + 1e-5 |qa| / rho`` relative) past the float32 round-off of these tests and
+    of the exact test's distance, whose expanded squares lose about ``1e-7`` of the squared distance
+    from the camera. A pair passes where the maximum of ``1 + thr - u . m``, ``1 + |m| - R - |end|``
+    and the line bound is at most 1 (the added 1 rounds by under ``1e-7 (|m| + 1)``, far inside
+    the 2 mm of ``R``; an attached pair's line bound is infinite, a NaN fails)."""
     n, P = a.shape
     C = qa.shape[1]
     rad = radius.unsqueeze(1)                                                 # [C, 1]
