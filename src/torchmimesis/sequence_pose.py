@@ -174,13 +174,15 @@ def _refine(T0: Tensor, prob: tuple, camera, noise_px: float, limb_sigma_m: floa
     pc = pr + t
     e0 = camera.project(pc, check=False) - U  # [n, 2] pixel residuals of the current pose
     w = weights(pc[:, 2])
+    moved = True
     for _ in range(iterations):
-        if not fixed_w:
-            w = weights(pc[:, 2])
-        r0 = (e0 * w.unsqueeze(-1)).reshape(-1)  # [2n]
-        Jm = _residual_jacobian(camera, pr, pc, w)
-        H = Jm.T @ Jm
-        g = Jm.T @ r0
+        if moved:  # a rejected step leaves the pose, its weights, residuals and normal equations as they were
+            if not fixed_w:
+                w = weights(pc[:, 2])
+            r0 = (e0 * w.unsqueeze(-1)).reshape(-1)  # [2n]
+            Jm = _residual_jacobian(camera, pr, pc, w)
+            H = Jm.T @ Jm
+            g = Jm.T @ r0
         step = -torch.linalg.solve(H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * eye6, g)
         Rn = so3_exp(step[:3]) @ R
         prn = P @ Rn.T
@@ -191,7 +193,8 @@ def _refine(T0: Tensor, prob: tuple, camera, noise_px: float, limb_sigma_m: floa
                                          (e1 * w.unsqueeze(-1)).square().sum(), r0.square().sum()]).tolist()
         if not fin:
             break
-        if c1 < c0:
+        moved = c1 < c0
+        if moved:
             R, t, pr, pc, e0 = Rn, t + step[3:], prn, pcn, e1
             lam = max(lam / 3, 1e-6)
             if smax < 1e-9:
