@@ -229,3 +229,29 @@ def test_scale_imitation_from_a_known_height(model):
         scale_imitation(im, model)
     with pytest.raises(ValueError, match="height"):
         scale_imitation(im, model, height=-1.0)
+
+
+def test_estimate_height_closed_form_and_refusals(model):
+    """A body s times the model seen as the model at 1/s the distance: the known camera height
+    gives back s and the body's height; a pose that puts the camera at or near the floor is refused
+    rather than scaled into a giant."""
+    from torchmimesis.body import camera_height, estimate_height
+
+    T = random_views(1, model, Camera.default(), seed=4)[0]
+    s = 0.9
+    body = model.scaled(s)
+    T_model = T.clone()
+    T_model[:3, 3] /= s
+    got_s, got_h = estimate_height(T_model, model, camera_height(T, body))
+    assert got_s == pytest.approx(s) and got_h == pytest.approx(body_height(body))
+    hc = camera_height(T_model, model)
+    for bad in (0.45 * hc, 2.1 * hc):
+        with pytest.raises(ValueError, match="known_camera_height"):
+            estimate_height(T_model, model, bad)
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="known_camera_height"):
+            estimate_height(T_model, model, bad)
+    low = T_model.clone()
+    low[:3, 3] += low[:3, :3] @ torch.tensor([0.0, 0.0, hc + 0.1], dtype=low.dtype)  # camera below the floor
+    with pytest.raises(ValueError, match="T_CD"):
+        estimate_height(low, model, 1.2)

@@ -234,3 +234,34 @@ def test_a_sequence_that_cannot_be_fitted_keeps_the_model_body(fitted):
     out = estimate_bodies(f["mim"], [(f["uv"], f["vis"])], [bad], "I")[0]
     assert out.body["fitted"] is False and "behind the camera" in out.diagnostics["body_fit_error"]
     assert torch.equal(out.joint_angles, bad.joint_angles) and out.body["scale"] is None
+
+
+def test_height_from_a_known_camera_height_against_the_drawn_bodies(bundled, model):
+    """Drawn demonstrators (scale 0.85-1.15, 5 % segment jitter) seen from random views: the height
+    a known camera height gives through the fitted body, against each drawn body's own height.
+    The model body's pose (static markers) is the reference the fitted path must not fall behind."""
+    from torchmimesis.body import estimate_height, random_body
+
+    cam = bundled["camera"]
+    mim = Mimesis(bundled["symbols"], model, cam, noise_px=1.0, body_fit=True)
+    plain = Mimesis(bundled["symbols"], model, cam, noise_px=1.0)
+    views = [_view(yaw, dist) for yaw, dist in ((-20.0, 3.2), (-70.0, 4.0), (-130.0, 3.6), (25.0, 4.4), (160.0, 3.0),
+                                                (-95.0, 3.8))]
+    g, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(6)
+    fit_err, model_err = [], []
+    for motion, T in zip(("walk", "kick", "punch", "squat", "raise_arms", "throw"), views):
+        body, _ = random_body(model, (0.85, 1.15), 0.05, generator=gb)
+        uv, vis = observe(body, bundled["test"][motion][0], T, cam, noise_px=1.0, generator=g)
+        hc = camera_height(T, body)
+        r = mim.imitate(uv, vis, camera_height=hc)
+        assert r.body["from"] == "camera_height"
+        fit_err.append(abs(r.body["height_m"] - body_height(body)) / body_height(body))
+        # the metric pose puts the camera at the known height above the fitted body's floor
+        assert camera_height(r.T_CD, r.body["humanoid"]) == pytest.approx(hc, rel=1e-9)
+        p = plain.imitate(uv, vis)
+        model_err.append(abs(estimate_height(p.T_CD, model, hc)[1] - body_height(body)) / body_height(body))
+    fit_err, model_err = torch.tensor(fit_err), torch.tensor(model_err)
+    # the camera's height error is the pose's tilt times the distance, magnified by body height /
+    # camera height (about 2 for a camera at the waist): a few per cent typically, 20-30 % at worst
+    assert float(fit_err.median()) < 0.04 and float(fit_err.mean()) < 0.1
+    assert float(fit_err.mean()) <= float(model_err.mean()) and float(fit_err.median()) <= float(model_err.median())

@@ -288,7 +288,9 @@ def estimate_height(T_CD, humanoid, known_camera_height: float) -> tuple:
 
     Raises:
         ValueError: ``known_camera_height`` not positive and finite; a pose that puts the camera
-        at or below the floor (nothing to scale).
+        at or below the floor (nothing to scale), or so near it that the known height makes the
+        demonstrator less than half or more than twice ``humanoid`` (the pose, not the body, is
+        wrong: the same bounds as a known height in ``Mimesis.imitate``).
     """
     known_camera_height = check_number(known_camera_height, "known_camera_height", low=0.0, low_open=True)
     h = camera_height(T_CD, humanoid)
@@ -296,6 +298,10 @@ def estimate_height(T_CD, humanoid, known_camera_height: float) -> tuple:
         raise ValueError(f"T_CD: the pose puts the camera {h:.3f} m above the floor; a known camera height "
                          f"cannot scale it")
     s = known_camera_height / h
+    if not 0.5 < s < 2.0:
+        raise ValueError(f"known_camera_height: {known_camera_height:.3f} m against the {h:.3f} m the pose puts the "
+                         f"camera above the floor makes the demonstrator {s:.2f} times the body; expected within "
+                         f"(0.5, 2)")
     return s, s * body_height(humanoid)
 
 

@@ -183,10 +183,11 @@ def fit_segments(uv: Tensor, visible: Tensor, theta: Tensor, humanoid, camera, T
     Dz = torch.stack([b.marker_positions(zero_th) - floor0 for b in segment_basis(h)])
 
     def cam_height(x):
-        """The camera's height above the body's floor under the increments ``x [12]``."""
+        """The camera's height above the floor of the returned body (the supported ratios; the
+        others 1) under the increments ``x [12]``."""
         Rn = torch.matrix_exp(skew(x[:3].unsqueeze(0)))[0] @ R
         c = -Rn.T @ (t + x[3:6])
-        zero = floor0 + torch.einsum("k,knc->nc", r + x[6:] - 1.0, Dz)
+        zero = floor0 + torch.einsum("k,knc->nc", torch.where(supported, r + x[6:], 1.0) - 1.0, Dz)
         return float(c[2] - zero[:, 2].min())
 
     g = torch.tensor([(cam_height(e) - cam_height(-e)) / (2 * eps) for e in E], dtype=dt)
@@ -350,8 +351,10 @@ def estimate_bodies(mim, seqs: list, results: list, strategy: str, camera_height
     """
     import dataclasses
 
+    from .body import camera_height as _camera_height
     from .body_refine import refine_joint_angles
     from .decode import gaussian_smooth
+    from .sequence_pose import refine_pose_with_motion
 
     cams, heights = check_known_heights(camera_height, height, len(seqs))
     model, camera = mim.humanoid, mim.camera
@@ -376,10 +379,16 @@ def estimate_bodies(mim, seqs: list, results: list, strategy: str, camera_height
                                     noise_px=noise)
         if mim.config.smoothing > 0:
             th = gaussian_smooth(th.unsqueeze(0), [th.shape[0]], mim.config.smoothing)[0]
+        # the pose again under the refined joint angles: the fit's pose took the model-body
+        # imitation's joint angles, whose errors tilt it, and the tilt times the distance is the
+        # camera's error in height (the scale a known camera height gives)
+        T1 = refine_pose_with_motion(T1, u, v, th.to(model.dtype), body, camera, noise_px=noise)
         rms = _reprojection_rms(u, v, th, body, camera, T1)
         rms0 = _reprojection_rms(u, v, r0.joint_angles, model, camera, r0.T_CD)
         accepted = rms < rms0
-        if not accepted:
+        if accepted:
+            fit = dict(fit, camera_height=_camera_height(T1, body))
+        else:
             body, r1, T1, th, rms = model, r0, r0.T_CD, r0.joint_angles, rms0
         info = {"ratios": dict(zip(SEGMENTS, fit["ratios"].tolist())),
                 "ratio_std": dict(zip(SEGMENTS, fit["ratio_std"].tolist())),
