@@ -678,6 +678,67 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
     assert bool((out.cross_covars.reshape(-1, 20, D)[..., static] == 0).all())
 
 
+@pytest.mark.parametrize("space", ["image", "spherical", "ray"])
+def test_a_view_left_without_its_cross_covariances_computes_them_on_first_use(humanoid, camera, space):
+    """view_emissions(cross=False) of cached sigma points: the same means and covariances bit for
+    bit, Cov(theta, y) left out until asked for (by the emissions or the view model), then the
+    eager values bit for bit and the weighted sums of the sigma points."""
+    from torchmimesis.view import ViewModel
+
+    cart = symbols_to_cartesian(joint_symbols(humanoid, K=2, N=2, var=0.05, seed=11), humanoid, "unscented")
+    cache = get_cache(cart)
+    T = view(yaw=0.5, dist=3.0)
+    eager = view_emissions(cart, T, camera, space, chunk_size=3 * cache.x_D.shape[1])
+    lazy = view_emissions(cart, T, camera, space, chunk_size=3 * cache.x_D.shape[1], cross=False)
+    assert lazy.cross_covars is None and lazy.lazy_cross is not None
+    assert torch.equal(lazy.means, eager.means) and torch.equal(lazy.covars, eager.covars)
+    model, ref_model = ViewModel(lazy), ViewModel(eager)
+    assert model._buffers["cross"] is None
+    assert torch.equal(model.cross, ref_model.cross)
+    assert model._buffers["cross"] is model.cross                        # computed once
+    assert torch.equal(lazy.cross_covariances(), eager.cross_covars)
+    # reference: every marker of every sigma point moved and mapped, Cov(theta, y) by the formula
+    x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
+    if space == "image":
+        y = camera.project(x).flatten(-2)
+    elif space == "ray":
+        y = (x[..., :2] / x[..., 2:3]).flatten(-2)
+    else:
+        from torchmimesis.camera import cartesian_to_spherical
+        s = cartesian_to_spherical(x)
+        ref = cartesian_to_spherical(cart.means.reshape(-1, 16, 3) @ T[:3, :3].T + T[:3, 3])[..., 1]
+        lon = ref[:, None] + torch.remainder(s[..., 1] - ref[:, None] + math.pi, 2 * math.pi) - math.pi
+        y = torch.stack([s[..., 0], lon, s[..., 2]], -1).flatten(-2)
+    r = y - (cache.wm[None, :, None] * y).sum(1)[:, None]
+    cr = torch.einsum("s,gsj,gsd->gjd", cache.wc, cache.theta - cache.theta_mean[:, None], r)
+    D = y.shape[-1]
+    torch.testing.assert_close(lazy.cross_covars.reshape(-1, 20, D), cr, rtol=1e-9, atol=1e-10 * float(cr.abs().max()))
+    # a linearized view computes Cov(theta, y) all the same
+    lin = view_emissions(cart, T, camera, space, method="jacobian", cross=False)
+    assert lin.cross_covars is not None and lin.lazy_cross is None
+    with pytest.raises(TypeError, match="cross"):
+        view_emissions(cart, T, camera, space, cross="no")
+
+
+def test_cached_moments_without_cross_covariances_keep_the_rest_bit_for_bit(humanoid, camera):
+    from torchmimesis.cached_moments import _cached_view_moments
+    from torchmimesis.projection import _image_planes
+
+    cart = symbols_to_cartesian(joint_symbols(humanoid, K=2, N=2, var=0.05, seed=5), humanoid, "unscented")
+    cache = get_cache(cart)
+    T = view(yaw=-0.4, dist=3.2)
+    mu_C = (cart.means.reshape(-1, 48).unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]).flatten(-2)
+
+    def factory(mu):
+        return lambda x: camera.project(x.unflatten(-1, (x.shape[-1] // 3, 3)), check=False).flatten(-2)
+    for planes in (None, _image_planes(camera)):
+        kw = dict(needs_front=True, group=4, psd=True, planes=planes)
+        full = _cached_view_moments(cache, T, factory, mu_C, 2, **kw)
+        part = _cached_view_moments(cache, T, factory, mu_C, 2, cross=False, **kw)
+        assert part[2] is None and full[2] is not None
+        assert torch.equal(part[0], full[0]) and torch.equal(part[1], full[1])
+
+
 @pytest.mark.parametrize("distortion", ["barrel", "none", "pincushion"])
 def test_the_plane_maps_equal_the_marker_maps(camera, distortion):
     """The coordinate-plane forms of the projection, eq 8 and the ray slopes (the particle

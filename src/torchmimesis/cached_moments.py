@@ -132,31 +132,35 @@ def _centered_theta(cache) -> Tensor:
 
 
 def _block_moments(tcT: Tensor, y: Tensor, wm: Optional[Tensor], wc: Optional[Tensor], mu: Tensor, Sigma: Tensor,
-                   cross: Tensor) -> None:
+                   cross: Optional[Tensor]) -> None:
     """:func:`~torchmimesis.propagate.weighted_moments` of a block of Gaussians with the centred
     particles given (``tcT [g, J, S]``, :func:`_centered_theta`), the same operations for the
     mean and covariance: ``y [g, S, D]`` -> ``mu [g, D]``, ``Sigma [g, D, D]`` (symmetric),
-    ``cross [g, J, D]``, written into those (contiguous) tensors."""
+    ``cross [g, J, D]`` (None: not computed), written into those (contiguous) tensors. ``y`` (the block's images,
+    made for this call) is overwritten: it is shifted and centred in place, the same
+    operations as into new tensors, so the same moments bit for bit with two passes' fewer
+    buffers."""
     G, S = y.shape[:2]
     if wm is None:
         wm = torch.full((S,), 1.0 / S, dtype=y.dtype, device=y.device)
     if wc is None:
         wc = wm
     wm, wc = wm.expand(G, S), wc.expand(G, S)
-    y0 = y[:, :1, :]                       # shift by a point (as weighted_moments)
-    ys = y - y0
+    y0 = y[:, 0, :].clone()                # shift by a point (as weighted_moments)
+    ys = y.sub_(y0[:, None, :])
     mus = torch.einsum("gs,gsd->gd", wm, ys)
-    torch.add(y0[:, 0], mus, out=mu)
-    yc = ys - mus[:, None, :]
+    torch.add(y0, mus, out=mu)
+    yc = ys.sub_(mus[:, None, :])
     ycw = yc * wc[..., None]
     A = ycw.mT @ yc
     torch.add(A, A.mT, out=Sigma).mul_(0.5)
-    torch.bmm(tcT, ycw, out=cross)
+    if cross is not None:
+        torch.bmm(tcT, ycw, out=cross)
 
 
 def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: Tensor, d_out: int, *,
                          needs_front: bool, group: int, psd: bool, rows: Optional[Tensor] = None,
-                         planes: Optional[Callable] = None):
+                         planes: Optional[Callable] = None, cross: bool = True):
     """Moments of ``y = g(R x + t)`` over the cached particles, the static markers mapped once.
 
     Args:
@@ -164,8 +168,8 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             [G, S, J]``, weights and ``theta_mean``); its ``split`` is filled on first use.
         T: ``[4, 4]`` rigid map {D} -> {C} (None: the identity).
         g_factory: ``mu [g, 3k] -> g`` as in :func:`~torchmimesis.projection._view_moments` (``g``
-            maps ``[g, S, 3k] -> [g, S, d_out k]`` marker by marker; ``mu`` the Gaussians' mean
-            marker positions in {C}).
+            maps ``[g, S, 3k] -> [g, S, d_out k]`` marker by marker, into a new tensor that is then
+            centred in place; ``mu`` the Gaussians' mean marker positions in {C}).
         mu_C: ``[G, 3K]`` the Gaussians' mean marker positions in {C}.
         rows: ``[G']`` the Gaussians to convert (default: all); ``mu_C`` then holds theirs.
         planes: the same map on coordinate planes, ``(p [3, g, S, k], mu [3, g, k]) -> [d_out,
@@ -178,6 +182,8 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         group: Gaussians per block (at most; fewer where a block would exceed
             :data:`_BLOCK_POINTS` points).
         psd: project the covariances onto the PSD cone (a negative central weight).
+        cross: compute ``Cov(theta, y)`` (False: None in its place, one product per block
+            fewer; mean and covariance the same bit for bit).
 
     Returns:
         ``(mu [G, d K], Sigma [G, d K, d K], cross [G, J, d K])`` (finite), or None where a
@@ -217,7 +223,7 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
     Dm = Km * d
     mu_m = torch.empty(G, Dm, dtype=dt, device=dev)       # the moving markers' moments, block by block
     Sigma_m = torch.empty(G, Dm, Dm, dtype=dt, device=dev)
-    cross_m = torch.empty(G, J, Dm, dtype=dt, device=dev)
+    cross_m = torch.empty(G, J, Dm, dtype=dt, device=dev) if cross else None
     if planes is not None:
         X = _moving_planes(cache)
         if rows is not None:
@@ -242,7 +248,7 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
             y = g_factory(mu_b.flatten(-2))(p.flatten(-2))                    # [g, S, d Km]
         if not _all_finite(y):
             return None
-        _block_moments(tcT[sl], y, cache.wm, cache.wc, mu_m[sl], Sigma_m[sl], cross_m[sl])
+        _block_moments(tcT[sl], y, cache.wm, cache.wc, mu_m[sl], Sigma_m[sl], None if cross_m is None else cross_m[sl])
     if not bool(torch.isfinite(Sigma_m.diagonal(dim1=-2, dim2=-1)).all()):   # overflow (|S_ij| <= sqrt(S_ii S_jj))
         return None
     if psd:
@@ -252,10 +258,12 @@ def _cached_view_moments(cache, T: Optional[Tensor], g_factory: Callable, mu_C: 
         mu[:, static] = ys.reshape(-1, d)
     mu[:, moving] = mu_m.unflatten(-1, (Km, d))
     Sigma = torch.zeros(G, K * d, K * d, dtype=dt, device=dev)
-    cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
     if isinstance(mov_dims, slice):
         Sigma[:, mov_dims, mov_dims] = Sigma_m
     else:
         Sigma[:, mov_dims[:, None], mov_dims[None, :]] = Sigma_m
+    if cross_m is None:
+        return mu.flatten(1), Sigma, None
+    cross = torch.zeros(G, J, K * d, dtype=dt, device=dev)
     cross[:, :, mov_dims] = cross_m
     return mu.flatten(1), Sigma, cross

@@ -91,7 +91,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
                   max_dropped: float = 0.05, moment_match: bool = True,
                   alpha: float = 1.0, beta: float = 2.0, kappa: Optional[float] = None,
                   d_out: int, linearize: Callable, T: Optional[Tensor] = None,
-                  planes: Optional[Callable] = None):
+                  planes: Optional[Callable] = None, cross: bool = True):
     """Moments of ``y = g(x_C)`` for camera-space symbols, Gaussian group by Gaussian group.
 
     ``g_factory(mu_C [g, D]) -> g`` builds the map for a group of Gaussians from their mean marker
@@ -115,6 +115,8 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
     ``linearize``: the map and its per-marker Jacobian in closed form on coordinate planes, ``p [3,
     ...]`` camera-frame points -> ``(y [d_out, ...], P [d_out, 3, ...])`` (e.g.
     :func:`~torchmimesis.linearized_moments._ray_linearization`), used by ``"jacobian"``.
+    ``cross=False``: with the particle cache, ``Cov(theta, y)`` is not computed (None); the
+    other paths compute it all the same.
 
     Returns:
         ``(mu [G, D'], Sigma [G, D', D'], cross [G, J, D'])``, the method used, whether the cache
@@ -171,7 +173,7 @@ def _view_moments(symbols, g_factory: Callable, method: Optional[str], *, n_samp
 
             res = _cached_view_moments(stored, cache.T, g_factory, mu_C, d_out, needs_front=needs_front,
                                       group=group, psd=cache.wc is not None and float(cache.wc[0]) < 0,
-                                      planes=planes)
+                                      planes=planes, cross=cross)
             if res is not None:   # moments of finite images (checked there)
                 return (res[0], res[1], res[2] if has_joint else None), method, True, 0
         if method == "jacobian" and not use_cache:
@@ -295,8 +297,9 @@ def _image_planes(camera) -> Callable:
 
 
 def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_size, progress, max_dropped,
-                 T: Optional[Tensor] = None):
-    """What :func:`symbols_to_image` emits, for camera-space symbols or (with ``T``) {D} ones."""
+                 T: Optional[Tensor] = None, cross: bool = True):
+    """What :func:`symbols_to_image` emits, for camera-space symbols or (with ``T``) {D} ones
+    (``cross``: as :func:`_view_moments`)."""
     if not hasattr(camera, "project"):
         raise TypeError(f"camera must be a Camera (with project), got {type(camera).__name__}")
     if method is not None:
@@ -317,7 +320,8 @@ def _image_parts(symbols, camera, method, noise_px, n_samples, generator, chunk_
     (mu, Sigma, cross), used, cached, dropped = _view_moments(
         symbols, lambda mu_C: proj, method, n_samples=n_samples, generator=generator,
         chunk_size=chunk_size, progress=progress, what="to_image", needs_front=True,
-        max_dropped=max_dropped, d_out=2, T=T, planes=_image_planes(camera), linearize=_image_linearization(camera))
+        max_dropped=max_dropped, d_out=2, T=T, planes=_image_planes(camera), linearize=_image_linearization(camera),
+        cross=cross)
     (jm, jc, _), lead = _joint_params(symbols)
     noise = _noise(noise_px, 2 * (D // 3), mu.dtype, mu.device, "noise_px")
     step = {"to": "image", "method": used, "cached": cached, "noise_px": _noise_repr(noise_px),
@@ -359,8 +363,9 @@ def symbols_to_spherical(symbols, param: str = "spherical", method: Optional[str
 
 
 def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, generator, chunk_size, progress,
-                     max_dropped, T: Optional[Tensor] = None):
-    """What :func:`symbols_to_spherical` emits, for camera-space symbols or (with ``T``) {D} ones."""
+                     max_dropped, T: Optional[Tensor] = None, cross: bool = True):
+    """What :func:`symbols_to_spherical` emits, for camera-space symbols or (with ``T``) {D} ones
+    (``cross``: as :func:`_view_moments`)."""
     check_choice(param, "param", ("spherical", "ray"))
     if method is not None:
         _check_method(method)
@@ -394,7 +399,7 @@ def _spherical_parts(symbols, param, method, noise_rad, noise_rho_m, n_samples, 
         progress=progress, what=f"to_spherical({param!r})", needs_front=param == "ray",
         max_dropped=max_dropped, d_out=2 if param == "ray" else 3, T=T,
         planes=_ray_planes if param == "ray" else _spherical_planes,
-        linearize=_ray_linearization if param == "ray" else _spherical_linearization)
+        linearize=_ray_linearization if param == "ray" else _spherical_linearization, cross=cross)
     center = None
     if param == "spherical":
         # one longitude window per marker for the whole set: centred on the circular mean of the

@@ -173,7 +173,8 @@ class ViewModel(nn.Module):
         if getattr(symbols, "space", None) not in ("image", "spherical", "ray"):
             raise ValueError(f"symbols must be ProtoSymbols in an observation space ('image', 'spherical' or 'ray'), got "
                              f"space {getattr(symbols, 'space', type(symbols).__name__)!r}")
-        for attr in ("cross_covars", "joint_means"):
+        lazy = isinstance(symbols, ViewEmissions) and symbols.cross_covars is None and symbols.lazy_cross is not None
+        for attr in ("joint_means",) + (() if lazy else ("cross_covars",)):
             if getattr(symbols, attr, None) is None:
                 raise ValueError(f"symbols: the converted symbols lack {attr} (the decoder conditions on it)")
         if visibility is not None and (not isinstance(visibility, (tuple, list)) or len(visibility) != 2):
@@ -187,7 +188,7 @@ class ViewModel(nn.Module):
         dt = symbols.means.dtype
         means = symbols.means
         S = symbols.scoring_covars()
-        cross = symbols.cross_covars.to(dt)
+        cross = None if lazy else symbols.cross_covars.to(dt)
         D0 = means.shape[-1]
         keep = torch.arange(D0, device=means.device)
         circular = None
@@ -195,13 +196,14 @@ class ViewModel(nn.Module):
             # rho is never observed: marginalize it out once (the theta/phi sub-block, exact)
             keep = torch.tensor([d for d in range(D0) if d % 3 != 0], device=means.device)
             # (two index_selects: half the time of one advanced index of rows and columns)
-            means, cross = means.index_select(-1, keep), cross.index_select(-1, keep)
+            means = means.index_select(-1, keep)
+            cross = None if cross is None else cross.index_select(-1, keep)
             S = S.index_select(-2, keep).index_select(-1, keep)
             circular = torch.zeros(keep.numel(), dtype=torch.bool, device=means.device)
             circular[0::2] = True  # (theta, phi) per marker: the longitudes wrap
         self.register_buffer("means", means)
         self.register_buffer("covars", S)
-        self.register_buffer("cross", cross)
+        self._buffers["cross"] = cross        # None: computed on first use (the property cross)
         self.register_buffer("joint_means", symbols.joint_means.to(dt))
         self.register_buffer("log_weights", torch.log(symbols.weights.to(dt)))
         self.register_buffer("keep", keep)
@@ -212,6 +214,18 @@ class ViewModel(nn.Module):
         else:
             self.log_seen = self.log_hidden = None
         self.scorer = GaussianScorer(means, S, circular=circular)
+
+    @property
+    def cross(self) -> Tensor:
+        """``Cov(theta, y)`` ``[K, N, M, J, D]`` (a buffer), computed on first use where the
+        conversion left it out (a view built for a bound, perhaps never decoded)."""
+        cross = self._buffers.get("cross")
+        if cross is None:
+            cross = self._emissions.cross_covariances().to(device=self.means.device, dtype=self.means.dtype)
+            if self.space == "spherical":
+                cross = cross.index_select(-1, self.keep)
+            self._buffers["cross"] = cross
+        return cross
 
     @property
     def symbols(self):
@@ -425,8 +439,10 @@ class ViewCache:
         noise = noise_for_strategy(strategy, self.noise_px, self.camera)
         gen = torch.Generator(device=self.device).manual_seed(self.seed + 1)
         space = {"I": "image", "II": "spherical"}.get(strategy, "ray")
+        # a model built for a bound (visibility=False: the mirror screen's) leaves Cov(theta, y)
+        # to its first use: the screen reads the means and covariances only
         out = view_emissions(self.cartesian, T_view, self.camera, space, method=self.method, noise=noise,
-                             n_samples=self.n_particles, generator=gen)
+                             n_samples=self.n_particles, generator=gen, cross=visibility)
         vis = self.visibility_model(T_view) if self.visibility_evidence and visibility else None
         return self.model_class(out, vis, missing=self.missing)
 

@@ -8,7 +8,7 @@ observation space.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor
@@ -34,6 +34,8 @@ class ViewEmissions:
         cross_covars ``[K, N, M, J, D]``, joint_means ``[K, N, M, J]``, joint_covars
         ``[K, N, M, J, J]`` (None where the {D} set has no joint moments), weights ``[K, N, M]``.
         source: the {D} symbols; steps: the two ``meta["conversions"]`` records.
+        lazy_cross: where ``cross_covars`` was left out (``view_emissions(cross=False)``), what
+            computes it (:meth:`cross_covariances`); None otherwise.
     """
     space: str
     means: Tensor
@@ -45,6 +47,14 @@ class ViewEmissions:
     weights: Tensor
     source: object = field(repr=False)
     steps: list = field(default_factory=list, repr=False)
+    lazy_cross: Optional[Callable[[], Tensor]] = field(default=None, repr=False)
+
+    def cross_covariances(self) -> Optional[Tensor]:
+        """``cross_covars`` ``[K, N, M, J, D]``, computed (once) where it was left out."""
+        if self.cross_covars is None and self.lazy_cross is not None:
+            self.cross_covars = self.lazy_cross()
+            self.lazy_cross = None
+        return self.cross_covars
 
     def scoring_covars(self) -> Tensor:
         """``covars + noise_covar`` ``[K, N, M, D, D]``."""
@@ -52,7 +62,8 @@ class ViewEmissions:
 
     def to_symbols(self):
         """The ``ProtoSymbols`` in :attr:`space` (validated; meta records both steps)."""
-        joint = dict(joint_means=self.joint_means, joint_covars=self.joint_covars, cross_covars=self.cross_covars)
+        joint = dict(joint_means=self.joint_means, joint_covars=self.joint_covars,
+                     cross_covars=self.cross_covariances())
         meta = dict(getattr(self.source, "meta", None) or {})
         meta["conversions"] = list(meta.get("conversions", [])) + list(self.steps)
         return self.source.with_emissions(means=self.means, covars=self.covars, space=self.space,
@@ -62,7 +73,7 @@ class ViewEmissions:
 def view_emissions(cartesian_symbols, T_CD, camera, space: str = "image", method: Optional[str] = None, *,
                    noise=None, noise_rho_m=DEFAULT_NOISE_M, n_samples: int = 1000,
                    generator: Optional[torch.Generator] = None, chunk_size: int = DEFAULT_CHUNK,
-                   max_dropped: float = 0.05) -> ViewEmissions:
+                   max_dropped: float = 0.05, cross: bool = True) -> ViewEmissions:
     """{D} symbols converted for the view ``T_CD`` in one step: the moments of
     ``transform(T_CD)`` then ``to_image(camera)`` (``space="image"``) or
     ``to_spherical(space)`` (``"spherical"``, ``"ray"``), without the camera-space set.
@@ -80,6 +91,10 @@ def view_emissions(cartesian_symbols, T_CD, camera, space: str = "image", method
         noise: pixel noise for ``"image"`` (default ``DEFAULT_NOISE_PX``), angle / slope noise
             otherwise (default ``DEFAULT_NOISE_RAD``): a std, ``[D]`` stds or a ``[D, D]``
             covariance; noise_rho_m: the std of rho (metres) in the spherical form.
+        cross: False: with the particle cache, ``Cov(theta, y)`` is left out and computed on
+            first use (:meth:`ViewEmissions.cross_covariances`: the same conversion again, the
+            same values bit for bit), for a view that is scored but perhaps never decoded;
+            the means and covariances are the same either way.
 
     Returns:
         :class:`ViewEmissions`.
@@ -92,19 +107,28 @@ def view_emissions(cartesian_symbols, T_CD, camera, space: str = "image", method
     T = _view_transform(means, T_CD)
     if method is not None:
         _check_method(method)
+    if not isinstance(cross, bool):
+        raise TypeError(f"cross must be True or False, got {cross!r}")
     if space == "image":
         parts = _image_parts(cartesian_symbols, camera, method, DEFAULT_NOISE_PX if noise is None else noise,
-                             n_samples, generator, chunk_size, False, max_dropped, T=T)
+                             n_samples, generator, chunk_size, False, max_dropped, T=T, cross=cross)
     else:
         parts = _spherical_parts(cartesian_symbols, space, method, DEFAULT_NOISE_RAD if noise is None else noise,
-                                 noise_rho_m, n_samples, generator, chunk_size, False, max_dropped, T=T)
-    lead, mu, Sigma, cross, jm, jc, sp, noise_covar, step = parts
+                                 noise_rho_m, n_samples, generator, chunk_size, False, max_dropped, T=T, cross=cross)
+    lead, mu, Sigma, cr, jm, jc, sp, noise_covar, step = parts
     D = mu.shape[-1]
-    if jm is None or cross is None:
+    later = None
+    if jm is None or (cr is None and cross):
         jm_, jc_, cr_ = None, None, None
     else:
         J = jm.shape[-1]
-        jm_, jc_, cr_ = jm.reshape(*lead, J), jc.reshape(*lead, J, J), cross.reshape(*lead, J, D)
+        jm_, jc_, cr_ = jm.reshape(*lead, J), jc.reshape(*lead, J, J), None if cr is None else cr.reshape(*lead, J, D)
+        if cr is None:
+            def later():
+                return view_emissions(cartesian_symbols, T_CD, camera, space, method, noise=noise, noise_rho_m=noise_rho_m,
+                                      n_samples=n_samples, generator=generator, chunk_size=chunk_size,
+                                      max_dropped=max_dropped).cross_covars
     steps = [{"to": "camera", "T_CD": T.tolist()}, step]
     return ViewEmissions(sp, mu.reshape(*lead, D), Sigma.reshape(*lead, D, D), noise_covar, cr_, jm_, jc_,
-                         cartesian_symbols.weights.to(dtype=mu.dtype, device=mu.device), cartesian_symbols, steps)
+                         cartesian_symbols.weights.to(dtype=mu.dtype, device=mu.device), cartesian_symbols, steps,
+                         lazy_cross=later)
