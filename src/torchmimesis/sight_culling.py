@@ -114,7 +114,7 @@ def _constant_pairs(p: Tensor, end: Tensor, capsules: dict) -> Tensor:
     elementwise (:func:`_fma_dot`'s products included), so such a pair's decision in
     configuration 0 is its decision in every configuration."""
     const = None
-    for x in (p, end):                                                       # bits: the largest word is the smallest
+    for x in (p, end):                                 # the same bits: the largest word is the smallest
         w = x.view(torch.int32) if x.dtype == torch.float32 else x.view(torch.int64)
         c = (w.amax(2) == w.amin(2)).all(0)
         const = c if const is None else const & c                             # [n]
@@ -149,21 +149,22 @@ def _candidates(end, a, vis, qa, d2, e, qq, radius, attached, scale: float, chun
     n, P = a.shape
     C = qa.shape[1]
     rad = radius.unsqueeze(1)                                                 # [C, 1]
-    m = qa + 0.5 * d2
+    m = torch.add(qa, d2, alpha=0.5)
     mm = _dot(m, m)
     R = 0.5 * e.sqrt() + rad + (2e-3 * scale + 6e-5 * mm)
-    inside = mm <= R * R                                                      # the camera within reach
-    thr1 = torch.where(inside, torch.full_like(mm, -torch.finfo(mm.dtype).max),
-                       (mm - R * R).clamp_min(0.0).sqrt() + 1.0)              # 1 + thr
-    near1 = (mm.sqrt() - R) + 1.0
+    RR = R * R
+    inside = mm <= RR                                                         # the camera within reach
+    thr1 = (mm - RR).clamp_min_(0.0).sqrt_().add_(1.0).masked_fill_(inside, -torch.finfo(mm.dtype).max)   # 1 + thr
+    near1 = mm.sqrt().sub_(R).add_(1.0)
     len_end = a.sqrt()
     reach = torch.where(vis, len_end, float("-inf"))                          # hidden by the image: no pair
     u = end / len_end.clamp_min(torch.finfo(a.dtype).tiny)                    # [3, n, P] (0 at the camera)
     rho = rad + (1e-3 * scale + 3e-5 * qq)                                   # [C, P]
-    N = torch.stack([d2[1] * qa[2] - d2[2] * qa[1], d2[2] * qa[0] - d2[0] * qa[2],
-                     d2[0] * qa[1] - d2[1] * qa[0]])                          # [3, C, P]
     e_slack = e * (1.0 + 1e-4 + 1e-5 * qq.sqrt() / rho)
-    N = N / torch.where(e_slack > 0, rho * e_slack.sqrt(), torch.ones_like(e_slack))   # 0 for a sphere
+    inv = torch.where(e_slack > 0, (rho * e_slack.sqrt()).reciprocal_(), 0.0)   # 0 for a sphere
+    N = torch.empty_like(qa)                                           # [3, C, P]: d2 x qa / (rho |d2|)
+    for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
+        torch.mul(d2[j], qa[k], out=N[i]).addcmul_(d2[k], qa[j], value=-1).mul_(inv)
     pen = torch.where(attached, float("inf"), 0.0).to(a).unsqueeze(2)         # [n, C, 1]: attached pairs out
     kts, cts = [], []
     for s0 in range(0, P, chunk):
