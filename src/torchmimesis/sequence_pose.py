@@ -169,11 +169,12 @@ def _refine(T0: Tensor, prob: tuple, camera, noise_px: float, limb_sigma_m: floa
         return torch.where(is_static, torch.full_like(z, 1.0 / sig), 1.0 / torch.sqrt(sig ** 2 + s_limb ** 2)) * count_w
 
     lam = 1e-3
-    eye6 = torch.eye(6, dtype=dt, device=P.device)
-    pr = P @ R.T  # [n, 3] the markers turned into {C}
-    pc = pr + t
-    e0 = camera.project(pc, check=False) - U  # [n, 2] pixel residuals of the current pose
-    w = weights(pc[:, 2])
+    if iterations:
+        eye6 = torch.eye(6, dtype=dt, device=P.device)
+        pr = P @ R.T  # [n, 3] the markers turned into {C}
+        pc = pr + t
+        e0 = camera.project(pc, check=False) - U  # [n, 2] pixel residuals of the current pose
+        w = weights(pc[:, 2])
     moved = True
     for _ in range(iterations):
         if moved:  # a rejected step leaves the pose, its weights, residuals and normal equations as they were
