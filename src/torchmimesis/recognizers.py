@@ -28,9 +28,10 @@ from __future__ import annotations
 from typing import Optional, Tuple
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from .camera_recognizers import CameraRecognizer, StreamingCameraRecognizer
+from .export_fused import FusedScores, fused_applies
 from .export_kernels import HMMForward, MaskedGaussians, pixels_to_features
 from .inference import band_offsets
 from .recognizer_base import State, _camera_buffers, _check_symbols, _dtype, _hmm, _Scoring, symbols_fingerprint
@@ -63,7 +64,11 @@ class JointRecognizer(_Scoring):
             ``symbols.log_likelihood(x, mask, lengths)``).
         dtype: of the scores and inputs (default: the symbols').
 
-    ``forward(x [B, T, D], mask [B, T, D] bool, lengths [B] long) -> scores [B, K]``.
+    ``forward(x [B, T, D], mask [B, T, D] bool, lengths [B] long) -> scores [B, K]``. With a
+    banded transition matrix (left-to-right models) the scores come from
+    :class:`~torchmimesis.export_fused.FusedScores` (the library's fused scorer: no emission
+    tensor, the states no model can occupy yet skipped), else from the emissions of every frame
+    and the forward recursion.
     """
 
     def __init__(self, symbols, dtype: Optional[torch.dtype] = None):
@@ -71,8 +76,13 @@ class JointRecognizer(_Scoring):
         dt = _dtype(dtype, symbols)
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
         _describe(self, symbols)
+        self.fused_scoring = fused_applies(self.emit, self.hmm)
+        # the dense case keeps an empty stand-in (one module type for TorchScript)
+        self.fused = FusedScores(self.emit, self.hmm) if self.fused_scoring else nn.Identity()
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
+        if self.fused_scoring:
+            return self.fused(x, mask, lengths)
         return self.scores(x, mask, lengths)
 
 
