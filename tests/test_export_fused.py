@@ -66,6 +66,8 @@ def test_fused_scores_reject_bad_arguments():
     band = ex.JointRecognizer(_symbols())
     dense = ex.JointRecognizer(_symbols(left_to_right=False))
     assert not dense.fused_scoring
+    with pytest.raises(ValueError, match="does not take"):
+        dense.fused(*_frames(2, 3, 5))
     with pytest.raises(TypeError, match="emit"):
         FusedScores(band.gauss, band.hmm)
     with pytest.raises(TypeError, match="hmm"):

@@ -39,7 +39,7 @@ from .export_forward import HMMForward
 from .export_kernels import MixtureEmissions
 from .recognizer_base import _check_frames
 
-__all__ = ["FusedScores", "fused_applies"]
+__all__ = ["FusedScores", "NoFusedScores", "fused_applies"]
 
 
 def fused_applies(emit: MixtureEmissions, hmm: HMMForward) -> bool:
@@ -56,6 +56,15 @@ def _frame_widths(log_pi: Tensor, log_A: Tensor) -> List[int]:
     q = -(-N // 4)
     reach = _reach_widths(torch.isfinite(log_pi).to(torch.float32), torch.isfinite(log_A).to(torch.float32))
     return [min(N, -(-w // q) * q) for w in reach]
+
+
+class NoFusedScores(nn.Module):
+    """The stand-in of :class:`FusedScores` in a recognizer whose models it does not take (a
+    module of the same signature, for TorchScript); never called."""
+
+    def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
+        raise ValueError("the fused scorer does not take these models (a dense transition matrix, wrapped "
+                         "dims or visibility evidence)")
 
 
 class FusedScores(nn.Module):

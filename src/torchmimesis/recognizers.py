@@ -28,10 +28,10 @@ from __future__ import annotations
 from typing import Optional, Tuple
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .camera_recognizers import CameraRecognizer, StreamingCameraRecognizer
-from .export_fused import FusedScores, fused_applies
+from .export_fused import FusedScores, NoFusedScores, fused_applies
 from .export_kernels import HMMForward, MaskedGaussians, pixels_to_features
 from .inference import band_offsets
 from .recognizer_base import State, _camera_buffers, _check_symbols, _dtype, _hmm, _Scoring, symbols_fingerprint
@@ -77,8 +77,8 @@ class JointRecognizer(_Scoring):
         super().__init__(_joint_gaussians(symbols, dt), torch.log(symbols.weights), _hmm(symbols, dt), None, dt)
         _describe(self, symbols)
         self.fused_scoring = fused_applies(self.emit, self.hmm)
-        # the dense case keeps an empty stand-in (one module type for TorchScript)
-        self.fused = FusedScores(self.emit, self.hmm) if self.fused_scoring else nn.Identity()
+        # the dense case keeps a stand-in of the same signature (TorchScript compiles both branches)
+        self.fused = FusedScores(self.emit, self.hmm) if self.fused_scoring else NoFusedScores()
 
     def forward(self, x: Tensor, mask: Tensor, lengths: Tensor) -> Tensor:
         if self.fused_scoring:
