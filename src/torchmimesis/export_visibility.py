@@ -4,11 +4,13 @@ set's sampled configurations show each marker to the camera (the self-occlusion 
 per-marker Bernoulli log-probabilities of :func:`~torchmimesis.occlusion.visibility_log_probs`
 folded into the weights the scorers add (``vis_w [n, G]``, ``vis_c [G]``).
 
-Every operation is the one of :func:`~torchmimesis.sight_culling.sight_culled_visibility`, in the
-same order and dtype (float32), evaluated on every (marker, capsule) pair instead of the pairs
-its bound lets through (the bound is applied too), its dot products read from one batched matmul
-(whose bits the library's test reproduces), and the sight margin and tolerance sized by the body
-as there, so the booleans are bit for bit those of the library's visibility model; the segments'
+Every (marker, capsule) pair is decided by the exact test that
+:func:`~torchmimesis.sight_culling.sight_culled_visibility` applies to the pairs its bounds let
+through (the operations of the simulator's occlusion test, in the same order and dtype, float32),
+here on every pair: the library's bounds only skip pairs that test cannot block, so the booleans
+are bit for bit those of the library's visibility model (the camera recognizer's tests compare
+them). The dot products are read from one batched matmul (whose bits the library's test
+reproduces), the sight margin and tolerance are sized by the body as there, and the segments'
 closest points are :func:`~torchmimesis.occlusion.closest_parameters`, the library's own.
 
 Shapes: ``P`` configurations (``G`` Gaussians of ``S`` samples each), ``n`` markers, ``C``
