@@ -633,6 +633,24 @@ def _np_psd(S):
     return torch.from_numpy(out)
 
 
+def _sigma_point_images(cache, cart, T, camera, space):
+    """Reference images of a set's cached sigma points: every marker of every sigma point moved by
+    ``T`` and mapped into ``space`` (longitudes unwrapped around each Gaussian's mean marker's) ->
+    ``[G, S, D]``."""
+    x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
+    if space == "image":
+        y = camera.project(x).flatten(-2)
+    elif space == "ray":
+        y = (x[..., :2] / x[..., 2:3]).flatten(-2)
+    else:
+        from torchmimesis.camera import cartesian_to_spherical
+        s = cartesian_to_spherical(x)
+        ref = cartesian_to_spherical(cart.means.reshape(-1, 16, 3) @ T[:3, :3].T + T[:3, 3])[..., 1]
+        lon = ref[:, None] + torch.remainder(s[..., 1] - ref[:, None] + math.pi, 2 * math.pi) - math.pi
+        y = torch.stack([s[..., 0], lon, s[..., 2]], -1).flatten(-2)
+    return y
+
+
 @pytest.mark.parametrize("blocks", ["one", "several"])
 @pytest.mark.parametrize("space", ["image", "spherical", "ray"])
 def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, camera, space, blocks):
@@ -647,17 +665,7 @@ def test_a_view_of_the_sigma_points_equals_their_weighted_moments(humanoid, came
     # one block of every Gaussian, or blocks of 3 (the last one shorter)
     out = view_emissions(cart, T, camera, space, chunk_size=3 * S if blocks == "several" else 1 << 15)
     # reference: every marker of every sigma point moved and mapped, moments by the formulas
-    x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
-    if space == "image":
-        y = camera.project(x).flatten(-2)
-    elif space == "ray":
-        y = (x[..., :2] / x[..., 2:3]).flatten(-2)
-    else:
-        from torchmimesis.camera import cartesian_to_spherical
-        s = cartesian_to_spherical(x)
-        ref = cartesian_to_spherical(cart.means.reshape(-1, 16, 3) @ T[:3, :3].T + T[:3, 3])[..., 1]
-        lon = ref[:, None] + torch.remainder(s[..., 1] - ref[:, None] + math.pi, 2 * math.pi) - math.pi
-        y = torch.stack([s[..., 0], lon, s[..., 2]], -1).flatten(-2)
+    y = _sigma_point_images(cache, cart, T, camera, space)                 # [G, S, D]
     wm, wc = cache.wm, cache.wc
     mu = (wm[None, :, None] * y).sum(1)
     r = y - mu[:, None]
@@ -698,17 +706,7 @@ def test_a_view_left_without_its_cross_covariances_computes_them_on_first_use(hu
     assert model._buffers["cross"] is model.cross                        # computed once
     assert torch.equal(lazy.cross_covariances(), eager.cross_covars)
     # reference: every marker of every sigma point moved and mapped, Cov(theta, y) by the formula
-    x = cache.x_D.unflatten(-1, (16, 3)) @ T[:3, :3].T + T[:3, 3]            # [G, S, 16, 3]
-    if space == "image":
-        y = camera.project(x).flatten(-2)
-    elif space == "ray":
-        y = (x[..., :2] / x[..., 2:3]).flatten(-2)
-    else:
-        from torchmimesis.camera import cartesian_to_spherical
-        s = cartesian_to_spherical(x)
-        ref = cartesian_to_spherical(cart.means.reshape(-1, 16, 3) @ T[:3, :3].T + T[:3, 3])[..., 1]
-        lon = ref[:, None] + torch.remainder(s[..., 1] - ref[:, None] + math.pi, 2 * math.pi) - math.pi
-        y = torch.stack([s[..., 0], lon, s[..., 2]], -1).flatten(-2)
+    y = _sigma_point_images(cache, cart, T, camera, space)                 # [G, S, D]
     r = y - (cache.wm[None, :, None] * y).sum(1)[:, None]
     cr = torch.einsum("s,gsj,gsd->gjd", cache.wc, cache.theta - cache.theta_mean[:, None], r)
     D = y.shape[-1]
