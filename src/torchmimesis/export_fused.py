@@ -58,6 +58,115 @@ def _frame_widths(log_pi: Tensor, log_A: Tensor) -> List[int]:
     return [min(N, -(-w // q) * q) for w in reach]
 
 
+def _mixture_lse_into(Z: Tensor, out: Tensor, cut: float) -> None:
+    """Mixture logsumexp of ``Z [r, M, c]`` (M slabs, in place on ``Z``) into ``out [r, c]``, each
+    term's exponent clamped at ``-cut`` (the maximum by pairs of slabs: faster than a reduction
+    over the middle dim)."""
+    M = Z.shape[1]
+    if M == 1:
+        out.copy_(Z[:, 0])
+        return
+    m = torch.maximum(Z[:, 0], Z[:, 1])
+    for j in range(2, M):
+        torch.maximum(m, Z[:, j], out=m)
+    e = Z.sub_(m.unsqueeze(1)).clamp_(min=-cut).exp_()
+    torch.add(e[:, 0], e[:, 1], out=out)
+    for j in range(2, M):
+        out.add_(e[:, j])
+    out.log_().add_(m)
+
+
+def _mixture_lse(Z: Tensor, cut: float) -> Tensor:
+    """Mixture logsumexp of ``Z [r, M, c]`` (in place on ``Z``) -> ``[r, c]``, as
+    :func:`_mixture_lse_into` computes it, each operation a fresh tensor or in place (the form a
+    ``torch.export`` graph keeps)."""
+    M = Z.shape[1]
+    if M == 1:
+        return Z[:, 0]
+    m = torch.maximum(Z[:, 0], Z[:, 1])
+    for j in range(2, M):
+        m = torch.maximum(m, Z[:, j])
+    e = Z.sub_(m.unsqueeze(1)).clamp_(min=-cut).exp_()
+    lb = e[:, 0] + e[:, 1]
+    for j in range(2, M):
+        lb.add_(e[:, j])
+    return lb.log_().add_(m)
+
+
+def _quad_features_into(xb: Tensor, ph: Tensor) -> None:
+    """The quadratic features ``[x_i x_j (i <= j), x_i, 1]`` of the rows ``xb [D, R]``
+    (feature-major) into ``ph [D (D + 1) / 2 + D + 1, R]``."""
+    D = xb.shape[0]
+    o = 0
+    for i in range(D):
+        torch.mul(xb[i:i + 1], xb[i:], out=ph[o:o + D - i])
+        o += D - i
+    ph[o:o + D] = xb
+    ph[o + D] = 1.0
+
+
+def _band_step_into(ap: Tensor, a: Tensor, ys: List[Tensor], band: Tensor, pair: bool, lo: float,
+                   cut: float) -> None:
+    """The band transition of the padded forward variable ``ap [B, N + Wd - 1, K]`` into its
+    window ``a [B, N, K]``, in place: ``band [Wd, 1, N, K]`` the band of ``log A``, ``ys``: ``Wd``
+    scratch tensors of ``a``'s shape, ``pair``: the two-term step (every term ``>= lo / 2``),
+    ``lo`` the dtype's lowest value, exponents clamped at ``-cut``."""
+    N = a.shape[1]
+    n_band = band.shape[0]
+    for q in range(n_band):
+        torch.add(ap[:, q:q + N], band[q], out=ys[q])
+    if pair:
+        # logsumexp(y0, y1) = max + log(1 + exp(min - max)); every term >= lo / 2
+        y0, y1 = ys[0], ys[1]
+        mx = torch.maximum(y0, y1, out=a)
+        d = torch.minimum(y0, y1, out=y0).sub_(mx).clamp_(min=-cut).exp_().log1p_()
+        a.add_(d)
+        return
+    if n_band == 1:
+        a.copy_(ys[0])
+        return
+    mx = torch.maximum(ys[0], ys[1], out=a)
+    for y in ys[2:]:
+        torch.maximum(mx, y, out=mx)
+    mx.clamp_(min=lo)
+    s = ys[0].sub_(mx).clamp_(min=-cut).exp_()
+    for y in ys[1:]:
+        s.add_(y.sub_(mx).clamp_(min=-cut).exp_())
+    a.add_(s.log_())
+
+
+def _band_advance(a: Tensor, lb: Tensor, band: Tensor, dmax: int, pair: bool, lo: float, cut: float) -> Tensor:
+    """One step of the forward variable ``a [B, N, K]`` (not written) with the frame's
+    log-emissions ``lb [B, N, K]`` (written) -> ``[B, N, K]``: the band transition of
+    :func:`_band_step_into` (``dmax`` the band's largest offset) with fresh tensors, in place where
+    it can be (the form a ``torch.export`` graph keeps)."""
+    B, N, K = a.shape
+    n_band = band.shape[0]
+    S = 0.25 * lo if pair else lo
+    parts = []
+    if dmax > 0:
+        parts.append(torch.full((B, dmax, K), S, dtype=a.dtype, device=a.device))
+    parts.append(a)
+    if n_band - 1 - dmax > 0:
+        parts.append(torch.full((B, n_band - 1 - dmax, K), S, dtype=a.dtype, device=a.device))
+    ap = torch.cat(parts, 1)
+    ys = [ap[:, q:q + N] + band[q] for q in range(n_band)]
+    if n_band == 1:
+        return ys[0].add_(lb)
+    mx = torch.maximum(ys[0], ys[1])
+    for y in ys[2:]:
+        mx = torch.maximum(mx, y)
+    if pair:
+        # the two terms less their maximum: one is 0, so their sum is min - max exactly
+        d = ys[0].sub_(mx).add_(ys[1].sub_(mx)).clamp_(min=-cut).exp_().log1p_()
+        return d.add_(mx).add_(lb)
+    mx = mx.clamp_(min=lo)
+    s = ys[0].sub_(mx).clamp_(min=-cut).exp_()
+    for y in ys[1:]:
+        s.add_(y.sub_(mx).clamp_(min=-cut).exp_())
+    return s.log_().add_(mx).add_(lb)
+
+
 class NoFusedScores(nn.Module):
     """The stand-in of :class:`FusedScores` in a recognizer whose models it does not take (a
     module of the same signature, for TorchScript); never called."""
@@ -189,47 +298,6 @@ class FusedScores(nn.Module):
         return self._loop(x, mask, lengths)
 
     # ------------------------------------------------------------------ eager and TorchScript
-    def _lse_into(self, Z: Tensor, out: Tensor) -> None:
-        """Mixture logsumexp of ``Z [r, M, n K]`` (M slabs, in place on ``Z``) into ``out [r, n K]``
-        (the maximum by pairs of slabs: faster than a reduction over the middle dim)."""
-        M = self.M
-        if M == 1:
-            out.copy_(Z[:, 0])
-            return
-        m = torch.maximum(Z[:, 0], Z[:, 1])
-        for j in range(2, M):
-            torch.maximum(m, Z[:, j], out=m)
-        e = Z.sub_(m.unsqueeze(1)).clamp_(min=-self.cut).exp_()
-        torch.add(e[:, 0], e[:, 1], out=out)
-        for j in range(2, M):
-            out.add_(e[:, j])
-        out.log_().add_(m)
-
-    def _step(self, ap: Tensor, a: Tensor, ys: List[Tensor]) -> None:
-        """The band transition of the padded forward variable ``ap [B, N + Wd - 1, K]`` into its
-        window ``a [B, N, K]``, in place (``ys``: ``Wd`` scratch tensors of ``a``'s shape)."""
-        N = self.N
-        for q in range(self.n_band):
-            torch.add(ap[:, q:q + N], self.band[q], out=ys[q])
-        if self.pair:
-            # logsumexp(y0, y1) = max + log(1 + exp(min - max)); every term >= lo / 2
-            y0, y1 = ys[0], ys[1]
-            mx = torch.maximum(y0, y1, out=a)
-            d = torch.minimum(y0, y1, out=y0).sub_(mx).clamp_(min=-self.cut).exp_().log1p_()
-            a.add_(d)
-            return
-        if self.n_band == 1:
-            a.copy_(ys[0])
-            return
-        mx = torch.maximum(ys[0], ys[1], out=a)
-        for y in ys[2:]:
-            torch.maximum(mx, y, out=mx)
-        mx.clamp_(min=self.lo)
-        s = ys[0].sub_(mx).clamp_(min=-self.cut).exp_()
-        for y in ys[1:]:
-            s.add_(y.sub_(mx).clamp_(min=-self.cut).exp_())
-        a.add_(s.log_())
-
     def _stage(self, t: int) -> Tuple[int, int, int]:
         """``(n, offset, columns)`` of frame ``t``: its width and its weights' block."""
         if t < len(self.widths):
@@ -275,17 +343,12 @@ class FusedScores(nn.Module):
             xb = xt[:, t0:t1].reshape(D, -1)  # [D, (t1 - t0) B], time-major
             R = xb.shape[1]
             ph = phi[:, :R]
-            o = 0
-            for i in range(D):  # the features [x_i x_j (i <= j), x_i, 1], feature-major
-                torch.mul(xb[i:i + 1], xb[i:], out=ph[o:o + D - i])
-                o += D - i
-            ph[o:o + D] = xb
-            ph[o + D] = 1.0
+            _quad_features_into(xb, ph)
             lb = buf[:R * n * K].view(R, n * K)
             for s in range(0, R, chunk):
                 r = min(chunk, R - s)
                 Z = torch.mm(ph[:, s:s + r].t(), Wn, out=zbuf[:r * cols].view(r, cols))
-                self._lse_into(Z[:, :M * n * K].view(r, M, n * K), lb[s:s + r])
+                _mixture_lse_into(Z[:, :M * n * K].view(r, M, n * K), lb[s:s + r], self.cut)
             lbv = lb.view(t1 - t0, B, n, K)
             for t in range(t0, t1):
                 lb_t = lbv[t - t0]
@@ -298,7 +361,7 @@ class FusedScores(nn.Module):
                     a[:, :n].add_(lb_t)
                     a.clamp_(min=S)
                 else:
-                    self._step(ap, a, ys)
+                    _band_step_into(ap, a, ys, self.band, self.pair, self.lo, self.cut)
                     a[:, :n].add_(lb_t)
                 m = a.amax(1, keepdim=True).clamp_(min=self.lo)  # [B, 1, K]
                 a.sub_(m)
@@ -320,58 +383,19 @@ class FusedScores(nn.Module):
         phi = torch.cat([xt.index_select(0, self.iu0) * xt.index_select(0, self.iu1), xt,
                          torch.ones(1, B, dtype=xt.dtype, device=xt.device)], 0)
         Z = torch.mm(phi.t(), self._weights(off, cols))[:, :M * n * K].view(B, M, n * K)
-        if M == 1:
-            lb = Z[:, 0]
-        else:
-            m = torch.maximum(Z[:, 0], Z[:, 1])
-            for j in range(2, M):
-                m = torch.maximum(m, Z[:, j])
-            e = Z.sub_(m.unsqueeze(1)).clamp_(min=-self.cut).exp_()
-            lb = e[:, 0] + e[:, 1]
-            for j in range(2, M):
-                lb.add_(e[:, j])
-            lb.log_().add_(m)
-        lb = lb.view(B, n, K)
+        lb = _mixture_lse(Z, self.cut).view(B, n, K)
         lb = torch.where((s_t > 0).view(B, 1, 1), table.index_select(0, s_t)[:, :n], lb)
         if n < N:
             lb = torch.cat([lb, torch.zeros(B, N - n, K, dtype=lb.dtype, device=lb.device)], 1)
         return lb
 
     @torch.jit.unused
-    def _advance(self, a: Tensor, lb: Tensor) -> Tensor:
-        """One step of the forward variable ``a [B, N, K]`` (not written) with ``lb [B, N, K]``
-        (written)."""
-        B, N, K = a.shape
-        S = self._fill()
-        parts = []
-        if self.dmax > 0:
-            parts.append(torch.full((B, self.dmax, K), S, dtype=a.dtype, device=a.device))
-        parts.append(a)
-        if self.n_band - 1 - self.dmax > 0:
-            parts.append(torch.full((B, self.n_band - 1 - self.dmax, K), S, dtype=a.dtype, device=a.device))
-        ap = torch.cat(parts, 1)
-        ys = [ap[:, q:q + N] + self.band[q] for q in range(self.n_band)]
-        if self.n_band == 1:
-            return ys[0].add_(lb)
-        mx = torch.maximum(ys[0], ys[1])
-        for y in ys[2:]:
-            mx = torch.maximum(mx, y)
-        if self.pair:
-            # the two terms less their maximum: one is 0, so their sum is min - max exactly
-            d = ys[0].sub_(mx).add_(ys[1].sub_(mx)).clamp_(min=-self.cut).exp_().log1p_()
-            return d.add_(mx).add_(lb)
-        mx = mx.clamp_(min=self.lo)
-        s = ys[0].sub_(mx).clamp_(min=-self.cut).exp_()
-        for y in ys[1:]:
-            s.add_(y.sub_(mx).clamp_(min=-self.cut).exp_())
-        return s.log_().add_(mx).add_(lb)
-
-    @torch.jit.unused
     def _graph_step(self, a: Tensor, c: Tensor, x_t: Tensor, s_t: Tensor, t: Tensor, table: Tensor,
                     last: Tensor, n: int, off: int, cols: int) -> Tuple[Tensor, Tensor]:
         """Frame ``t`` into the carried ``(a [B, N, K], c [B, K] float64)``; a sequence's state
         stops at its last frame (``last [B, 1]``)."""
-        a2 = self._advance(a, self._frame(x_t, s_t, table, n, off, cols))
+        a2 = _band_advance(a, self._frame(x_t, s_t, table, n, off, cols), self.band, self.dmax, self.pair,
+                          self.lo, self.cut)
         m = a2.amax(1, keepdim=True).clamp_(min=self.lo)
         live = last >= t  # [B, 1]
         return (torch.where(live.unsqueeze(-1), a2.sub_(m), a),
