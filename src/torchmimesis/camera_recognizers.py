@@ -64,6 +64,102 @@ def _visibility_samples(mim, humanoid) -> Tuple[Tensor, dict]:
     return pts, body_capsules(h)
 
 
+def _unscented_moments(y: Tensor, wm: Tensor, wc: Tensor, psd: bool, eps: float) -> Tuple[Tensor, Tensor]:
+    """The weighted moments of the sigma points' images ``y [U, G, S, D]`` with the mean and
+    covariance weights ``wm, wc [S]`` -> ``(mu [U, G, D], Sig [U, G, D, D])`` (the residuals taken
+    from the first sigma point, the covariance symmetrized); with ``psd`` (a negative central
+    weight, which can make the covariance indefinite) an indefinite covariance (an eigenvalue
+    below ``-1e3 eps`` times the largest magnitude) is replaced by its PSD projection."""
+    y0 = y[:, :, :1]
+    ys = y - y0
+    mus = torch.einsum("s,bgsd->bgd", wm, ys)
+    mu = y0[:, :, 0] + mus
+    yc = ys - mus.unsqueeze(2)
+    Sig = (yc * wc[:, None]).transpose(-1, -2) @ yc
+    Sig = 0.5 * (Sig + Sig.transpose(-1, -2))
+    if psd:
+        w, V = torch.linalg.eigh(Sig)
+        tol = 1e3 * eps * w.abs().amax(-1)
+        bad = w.amin(-1) < -tol
+        rec = (V * w.clamp_min(0).unsqueeze(-2)) @ V.transpose(-1, -2)
+        rec = 0.5 * (rec + rec.transpose(-1, -2))
+        Sig = torch.where(bad[..., None, None], rec, Sig)
+    return mu, Sig
+
+
+def _noisy_precision(Sig: Tensor, noise_var: float) -> Tuple[Tensor, Tensor]:
+    """Covariances ``Sig [..., D, D]`` plus the measurement noise ``noise_var I`` -> their
+    precisions ``[..., D, D]`` (symmetrized) and log-determinants ``[...]``, by one Cholesky
+    factorization each."""
+    D = Sig.shape[-1]
+    Sig = Sig + noise_var * torch.eye(D, dtype=Sig.dtype, device=Sig.device)
+    L = torch.linalg.cholesky(0.5 * (Sig + Sig.transpose(-1, -2)))
+    P = torch.cholesky_inverse(L)
+    P = 0.5 * (P + P.transpose(-1, -2))
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    return P, logdet
+
+
+def _spherical_unwrapped(xc: Tensor, mc: Tensor) -> Tensor:
+    """Eq 8 of the camera-frame marker positions ``xc [U, G, S, n, 3]`` -> ``[U, G, S, n, 3]``
+    ``(rho, longitude, colatitude)``, each longitude unwrapped around the longitude of its
+    Gaussian's mean marker position ``mc [U, G, n, 3]`` (within pi of it)."""
+    lon0 = torch.atan2(mc[..., 1], mc[..., 0]).unsqueeze(2)  # [U, G, 1, n]
+    px, py, pz = xc[..., 0], xc[..., 1], xc[..., 2]
+    lon = torch.atan2(py, px)
+    lon = lon0 + torch.remainder(lon - lon0 + math.pi, 2 * math.pi) - math.pi
+    return torch.stack([torch.linalg.vector_norm(xc, dim=-1), lon, torch.atan2(torch.hypot(px, py), pz)], -1)
+
+
+def _hidden_correction(out: Tensor, xc: Tensor, m: Tensor, slot: Tensor, Pmc: Tensor, P_u: Tensor,
+                       log2pi: float) -> Tensor:
+    """The exact marginal of partly observed frames from the joint density at the centre:
+    ``log N_O(x_O) = log N(x_O, c_H) - log N(c_H | x_O)``, the conditional's precision the
+    hidden block ``P_HH`` and its residual ``P_HH (c_H - m_H|O) = (P e)_H`` with ``e`` the frame
+    (hidden dims at the centre ``c``) minus the mean. ``out [B, T, G]`` the joint log-densities
+    of the centred frames ``xc [B, T, D]`` (0 where hidden), ``slot [B]`` each sequence's view,
+    ``Pmc [U, G, D]`` the views' precisions times their centred means and ``P_u [U, G, D, D]``
+    the views' precisions (float64), ``log2pi`` ``log(2 pi)`` -> ``out`` with its partly observed
+    rows replaced.
+
+    ``P e`` is one batched product per sequence in the scores' dtype (``O(G D^2)`` per frame;
+    ``out`` carries that dtype's error already); the rows are then
+    taken by their number ``h`` of hidden dims (a fixed loop over ``h = 2, 4, ..., D``: a marker
+    hides both its coordinates), so each row factorizes only its own ``h x h`` hidden block
+    per Gaussian, ``O(G h^3)``, with no loop over the data-dependent masks."""
+    B, T, D = xc.shape
+    G = P_u.shape[1]
+    f64 = torch.float64
+    mf = m.flatten(0, 1)
+    n_hid = (~mf).sum(-1)  # [B T]
+    flat = out.flatten(0, 1)
+    Pt = P_u.to(xc.dtype).reshape(-1, G * D, D).transpose(1, 2).index_select(0, slot)  # [B, D, G D]
+    Pe = torch.bmm(xc, Pt).view(B * T, G, D)
+    slot_t = slot.repeat_interleave(T) if torch.jit.is_scripting() else \
+        slot.unsqueeze(1).expand(B, T).reshape(-1)  # each row's view
+    ga = torch.arange(G, device=xc.device).view(1, G, 1)
+    hid_all = torch.argsort(mf.to(torch.int8), dim=1, stable=True)  # hidden dims first, in order
+    for h in range(2, D + 1, 2):
+        rows = (n_hid == h).nonzero().squeeze(1)
+        u_of = slot_t.index_select(0, rows)
+        hid = hid_all.index_select(0, rows)[:, :h]  # [R, h]
+        hi = hid.unsqueeze(1)
+        v = Pe[rows.view(-1, 1, 1), ga, hi].to(f64) - Pmc[u_of.view(-1, 1, 1), ga, hi]  # [R, G, h]
+        Q = P_u[u_of.view(-1, 1, 1), :, hid.unsqueeze(2), hid.unsqueeze(1)].permute(0, 3, 1, 2)  # [R, G, h, h]
+        # one identity block joins (the graph never factorizes an empty batch) and is dropped
+        Q = torch.cat([Q, torch.eye(h, dtype=f64, device=xc.device).expand(1, G, h, h)], 0)
+        v = torch.cat([v, torch.zeros(1, G, h, dtype=f64, device=xc.device)], 0)
+        L = torch.linalg.cholesky(Q)
+        y = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
+        logdet_hh = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        corr = (0.5 * (y.square().sum(-1) - logdet_hh + h * log2pi))[:-1]
+        val = flat.index_select(0, rows).to(f64) + corr
+        if h == D:  # nothing observed: density 1
+            val = torch.zeros_like(val)
+        flat = flat.index_put((rows,), val.to(flat.dtype))
+    return flat.view(B, T, G)
+
+
 class _CameraScoring(_Scoring):
     """The {D}-space unscented sigma points of every Gaussian baked in; each call converts them for
     the given views (rigid map, the strategy's map, weighted moments, the PSD projection of the
@@ -202,37 +298,15 @@ class _CameraScoring(_Scoring):
             y = xc[..., :2] / xc[..., 2:3]
         else:  # eq 8, each longitude unwrapped around its Gaussian's mean marker position's
             mc = torch.einsum("bij,gnj->bgni", R, self.mean_D) + t[:, None, None, :]  # [U, G, n, 3]
-            lon0 = torch.atan2(mc[..., 1], mc[..., 0]).unsqueeze(2)  # [U, G, 1, n]
-            px, py, pz = xc[..., 0], xc[..., 1], xc[..., 2]
-            lon = torch.atan2(py, px)
-            lon = lon0 + torch.remainder(lon - lon0 + math.pi, 2 * math.pi) - math.pi
-            y = torch.stack([torch.linalg.vector_norm(xc, dim=-1), lon, torch.atan2(torch.hypot(px, py), pz)], -1)
-        y = y.flatten(-2)  # [U, G, S, d n]
-        y0 = y[:, :, :1]
-        ys = y - y0
-        mus = torch.einsum("s,bgsd->bgd", self.wm, ys)
-        mu = y0[:, :, 0] + mus
-        yc = ys - mus.unsqueeze(2)
-        Sig = (yc * self.wc[:, None]).transpose(-1, -2) @ yc
-        Sig = 0.5 * (Sig + Sig.transpose(-1, -2))
-        if self.psd:  # a negative central weight can make the covariance indefinite
-            w, V = torch.linalg.eigh(Sig)
-            tol = 1e3 * self.eps * w.abs().amax(-1)
-            bad = w.amin(-1) < -tol
-            rec = (V * w.clamp_min(0).unsqueeze(-2)) @ V.transpose(-1, -2)
-            rec = 0.5 * (rec + rec.transpose(-1, -2))
-            Sig = torch.where(bad[..., None, None], rec, Sig)
+            y = _spherical_unwrapped(xc, mc)
+        mu, Sig = _unscented_moments(y.flatten(-2), self.wm, self.wc, self.psd, self.eps)  # y: [U, G, S, d n]
         if self.circular:  # rho is never observed: its marginal drops its rows and columns
             keep = torch.arange(Sig.shape[-1], device=Sig.device)
             keep = keep[keep % 3 != 0]
             mu = mu.index_select(-1, keep)
             Sig = Sig.index_select(-2, keep).index_select(-1, keep)
         D = Sig.shape[-1]
-        Sig = Sig + self.noise_var * torch.eye(D, dtype=Sig.dtype, device=Sig.device)
-        L = torch.linalg.cholesky(0.5 * (Sig + Sig.transpose(-1, -2)))
-        P = torch.cholesky_inverse(L)
-        P = 0.5 * (P + P.transpose(-1, -2))
-        logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        P, logdet = _noisy_precision(Sig, self.noise_var)
         ref = torch.zeros(mu.shape[0], D, dtype=mu.dtype, device=mu.device)
         if self.circular:
             c = torch.atan2(torch.sin(mu).mean(1), torch.cos(mu).mean(1))  # [U, D]
@@ -290,7 +364,7 @@ class _CameraScoring(_Scoring):
         visibility evidence included): each distinct view converted once, its Gaussians gathered
         per sequence, with no loop over views or masks (the ``torch.export`` form, and the
         streaming one). Strategies I and ray: every frame by one product of its features (hidden
-        dims at the centre), a partly observed one then corrected by :meth:`_hidden_correction`;
+        dims at the centre), a partly observed one then corrected by :func:`_hidden_correction`;
         Strategy II: by wrapped residuals, partly observed frames by one factorization each."""
         B, T, D = x.shape
         uidx, slot = distinct_views(T_CD)
@@ -322,59 +396,12 @@ class _CameraScoring(_Scoring):
                                                                                    device=x.device)).to(dt)
             out = torch.bmm(features(xc, self.iu0, self.iu1), Wq_u.to(dt).index_select(0, slot))  # [B, T, G]
             Pmc_u = (P_u @ (mu_u - centre_u.unsqueeze(1)).unsqueeze(-1)).squeeze(-1)  # [U, G, D]
-            out = self._hidden_correction(out, xc, m, slot, Pmc_u, P_u)
+            out = _hidden_correction(out, xc, m, slot, Pmc_u, P_u, g.log2pi)
         if self.visibility:
             vw, vc = self.views_visibility(Tu)
             out = out.to(torch.float64) + torch.bmm(m[:, :, 0::2].to(torch.float64), vw.index_select(0, slot)) \
                 + vc.index_select(0, slot).unsqueeze(1)
         return out.to(dt).reshape(B, T, self.K, self.N, self.M)
-
-    def _hidden_correction(self, out: Tensor, xc: Tensor, m: Tensor, slot: Tensor, Pmc: Tensor,
-                           P_u: Tensor) -> Tensor:
-        """The exact marginal of partly observed frames from the joint density at the centre:
-        ``log N_O(x_O) = log N(x_O, c_H) - log N(c_H | x_O)``, the conditional's precision the
-        hidden block ``P_HH`` and its residual ``P_HH (c_H - m_H|O) = (P e)_H`` with ``e`` the frame
-        (hidden dims at the centre ``c``) minus the mean. ``out [B, T, G]`` the joint log-densities
-        of the centred frames ``xc [B, T, D]`` (0 where hidden), ``slot [B]`` each sequence's view,
-        ``Pmc [U, G, D]`` the views' precisions times their centred means and ``P_u [U, G, D, D]``
-        the views' precisions (float64) -> ``out`` with its partly observed rows replaced.
-
-        ``P e`` is one batched product per sequence in the scores' dtype (``O(G D^2)`` per frame;
-        ``out`` carries that dtype's error already); the rows are then
-        taken by their number ``h`` of hidden dims (a fixed loop over ``h = 2, 4, ..., D``: a marker
-        hides both its coordinates), so each row factorizes only its own ``h x h`` hidden block
-        per Gaussian, ``O(G h^3)``, with no loop over the data-dependent masks."""
-        B, T, D = xc.shape
-        G = P_u.shape[1]
-        f64 = torch.float64
-        mf = m.flatten(0, 1)
-        n_hid = (~mf).sum(-1)  # [B T]
-        flat = out.flatten(0, 1)
-        Pt = P_u.to(xc.dtype).reshape(-1, G * D, D).transpose(1, 2).index_select(0, slot)  # [B, D, G D]
-        Pe = torch.bmm(xc, Pt).view(B * T, G, D)
-        slot_t = slot.repeat_interleave(T) if torch.jit.is_scripting() else \
-            slot.unsqueeze(1).expand(B, T).reshape(-1)  # each row's view
-        ga = torch.arange(G, device=xc.device).view(1, G, 1)
-        hid_all = torch.argsort(mf.to(torch.int8), dim=1, stable=True)  # hidden dims first, in order
-        for h in range(2, D + 1, 2):
-            rows = (n_hid == h).nonzero().squeeze(1)
-            u_of = slot_t.index_select(0, rows)
-            hid = hid_all.index_select(0, rows)[:, :h]  # [R, h]
-            hi = hid.unsqueeze(1)
-            v = Pe[rows.view(-1, 1, 1), ga, hi].to(f64) - Pmc[u_of.view(-1, 1, 1), ga, hi]  # [R, G, h]
-            Q = P_u[u_of.view(-1, 1, 1), :, hid.unsqueeze(2), hid.unsqueeze(1)].permute(0, 3, 1, 2)  # [R, G, h, h]
-            # one identity block joins (the graph never factorizes an empty batch) and is dropped
-            Q = torch.cat([Q, torch.eye(h, dtype=f64, device=xc.device).expand(1, G, h, h)], 0)
-            v = torch.cat([v, torch.zeros(1, G, h, dtype=f64, device=xc.device)], 0)
-            L = torch.linalg.cholesky(Q)
-            y = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
-            logdet_hh = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-            corr = (0.5 * (y.square().sum(-1) - logdet_hh + h * self.gauss.log2pi))[:-1]
-            val = flat.index_select(0, rows).to(f64) + corr
-            if h == D:  # nothing observed: density 1
-                val = torch.zeros_like(val)
-            flat = flat.index_put((rows,), val.to(flat.dtype))
-        return flat.view(B, T, G)
 
     def scores_by_view(self, x: Tensor, m: Tensor, lengths: Tensor, T_CD: Tensor) -> Tensor:
         """Eagerly and in TorchScript: ``x, m [B, T, D]``, ``lengths [B]``, ``T_CD [B, 4, 4]`` ->
