@@ -536,6 +536,76 @@ def test_save_and_load_reject_bad_arguments(tmp_path):
         ex.load(p)
 
 
+class _SpareBuffers(torch.nn.Module):
+    """Buffers the graph never reads (of two dtypes, under a shared submodule's two names) beside
+    read ones, and a read tensor under a second, unread name."""
+
+    def __init__(self):
+        super().__init__()
+        self.inner = torch.nn.Module()
+        self.inner.register_buffer("w", torch.arange(3.0, dtype=F64))
+        self.inner.register_buffer("spare", torch.ones(5, dtype=F64))
+        self.alias = self.inner
+        self.register_buffer("other_path", torch.randn(4, 3, dtype=F64))
+        self.register_buffer("idx", torch.arange(6))
+        self.register_buffer("same", self.inner.w)
+
+    def forward(self, x):
+        return (x * self.alias.w).sum(-1)
+
+
+def test_emptied_buffers_equal_the_export_of_the_module_without_them():
+    """A program whose unread buffers are emptied in place against the export of the module with
+    those buffers emptied: the same signature, weights (shapes, dtypes, values), placeholder
+    shapes and output, and it saves and loads back."""
+    import io
+
+    m = _SpareBuffers().eval()
+    x = torch.randn(2, 3, 3, dtype=F64)
+    dyn = ({0: torch.export.Dim("B", min=1)},)
+    ep = torch.export.export(m, (x,), dynamic_shapes=dyn)
+    unused = ex.unused_buffers(m, ep)
+    assert unused == ["alias.spare", "idx", "inner.spare", "other_path"]
+    ref = torch.export.export(ex._without(m, unused), (x,), dynamic_shapes=dyn)
+    assert ex._empty_unused_buffers(ep) == ["alias.spare", "idx", "inner.spare", "other_path"]
+    assert ep.graph_signature.input_specs == ref.graph_signature.input_specs
+    assert sorted(ep.state_dict) == sorted(ref.state_dict)
+    for k, v in ref.state_dict.items():
+        assert ep.state_dict[k].dtype == v.dtype and torch.equal(ep.state_dict[k], v), k
+    shapes = [(n.name, tuple(n.meta["val"].shape), tuple(n.meta["tensor_meta"].shape))
+              for n in ep.graph.nodes if n.op == "placeholder"]
+    assert shapes == [(n.name, tuple(n.meta["val"].shape), tuple(n.meta["tensor_meta"].shape))
+                      for n in ref.graph.nodes if n.op == "placeholder"]
+    buf = io.BytesIO()
+    torch.export.save(ep, buf)
+    back = torch.export.load(io.BytesIO(buf.getvalue()))
+    assert {k: v.numel() for k, v in back.state_dict.items()} == {k: v.numel() for k, v in ref.state_dict.items()}
+    x5 = torch.randn(5, 3, 3, dtype=F64)
+    assert torch.equal(back.module()(x5), m(x5))
+    assert ex._empty_unused_buffers(ep) == []  # nothing left to empty
+    with pytest.raises(TypeError, match="ep must be"):
+        ex._empty_unused_buffers(m)
+
+
+def test_saved_program_holds_exactly_the_buffers_it_reads(joint_pt2):
+    """In a saved joint recognizer every buffer its graph reads keeps its weights and every other
+    one is empty, unless it holds a read buffer's tensor (a submodule shared under two names)."""
+    from torch.export.graph_signature import InputKind
+
+    ep = torch.export.load(str(joint_pt2))
+    users = {n.name: len(n.users) for n in ep.graph.nodes if n.op == "placeholder"}
+    specs = [s for s in ep.graph_signature.input_specs if s.kind == InputKind.BUFFER]
+    read = {s.target for s in specs if users[s.arg.name] > 0}
+    assert read and len(read) < len(specs)
+    sd = ep.state_dict
+    for s in specs:
+        t = sd[s.target]
+        if s.target in read:
+            assert t.numel() > 0, s.target
+        elif t.numel() > 0:
+            assert any(sd[r].shape == t.shape and torch.equal(sd[r], t) for r in read), s.target
+
+
 def test_exported_program_checks_input_shapes(joint_pt2):
     m, info = ex.load(joint_pt2)
     assert info["dynamic"] == ["B", "T"] and info["dims"]["D"] == 5

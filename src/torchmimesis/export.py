@@ -230,16 +230,48 @@ def _without(module, names: list):
     return out
 
 
+def _empty_unused_buffers(ep) -> list:
+    """Replace, in place, each buffer of the exported program ``ep`` that its graph never reads
+    (a buffer placeholder with no user) by an empty tensor of its dtype and device, in the
+    program's weights and in its placeholder's metadata: the program then equals the export of
+    the module with those buffers emptied (what :func:`_without` makes), without exporting it
+    again. A tensor that a read placeholder also holds is kept. Returns the emptied buffers'
+    names."""
+    from torch.export.graph_signature import InputKind
+    from torch.fx.passes.shape_prop import _extract_tensor_metadata
+    if not isinstance(ep, torch.export.ExportedProgram):
+        raise TypeError(f"ep must be a torch.export.ExportedProgram, got {type(ep).__name__}")
+    nodes = {n.name: n for n in ep.graph.nodes if n.op == "placeholder"}
+    specs = [s for s in ep.graph_signature.input_specs if s.kind == InputKind.BUFFER]
+
+    def store(target):
+        return ep.state_dict if target in ep.state_dict else ep.constants
+
+    used = {id(store(s.target)[s.target]) for s in specs if len(nodes[s.arg.name].users) > 0}
+    emptied = []
+    for s in specs:
+        node = nodes[s.arg.name]
+        weights = store(s.target)
+        old = weights[s.target]
+        if len(node.users) > 0 or id(old) in used or old.numel() == 0:
+            continue
+        weights[s.target] = torch.zeros(0, dtype=old.dtype, device=old.device)
+        val = node.meta["val"]
+        with val.fake_mode:
+            node.meta["val"] = torch.empty(0, dtype=val.dtype, device=val.device)
+        node.meta["tensor_meta"] = _extract_tensor_metadata(node.meta["val"])
+        emptied.append(s.target)
+    return sorted(emptied)
+
+
 def _serialize(module, kind: str, fmt: str, example: tuple) -> bytes:
-    """The file's bytes. A ``.pt2`` is exported, then exported again without the buffers its graph
-    never reads (the forms' other paths keep weights the exported one does not use), so the file
-    holds only what it runs."""
+    """The file's bytes. A ``.pt2`` is exported once and the buffers its graph never reads (the
+    forms' other paths keep weights the exported one does not use) are emptied in the program,
+    so the file holds only what it runs."""
     buf = io.BytesIO()
     if fmt == "export":
         ep = torch.export.export(module, example, dynamic_shapes=_dynamic_shapes(kind))
-        unused = unused_buffers(module, ep)
-        if unused:
-            ep = torch.export.export(_without(module, unused), example, dynamic_shapes=_dynamic_shapes(kind))
+        _empty_unused_buffers(ep)
         _drop_source_locations(ep)
         torch.export.save(ep, buf)
     else:
