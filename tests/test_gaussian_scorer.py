@@ -201,6 +201,15 @@ def test_scorer_bad_input():
     assert torch.isfinite(s(x_bad, m2)).all()  # masked NaN is never read
 
 
+def _decoupled_covariances(G: int, D: int, dec, g):
+    """``[G, D, D]`` random SPD covariances whose ``dec`` dimensions carry only their own variance
+    (zero off the diagonal, as a view's static marker images)."""
+    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
+    S = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
+    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
+    return torch.where(keep, S, torch.zeros_like(S))
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_scorer_with_decoupled_dimensions_equals_numpy(dtype):
     """Covariances whose some dimensions carry only their own variance (as a view's static marker
@@ -209,10 +218,7 @@ def test_scorer_with_decoupled_dimensions_equals_numpy(dtype):
     g = torch.Generator().manual_seed(5)
     G, D = 4, 7
     dec = torch.tensor([False, True, False, False, True, True, False])
-    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
-    S = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
-    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
-    S = torch.where(keep, S, torch.zeros_like(S))
+    S = _decoupled_covariances(G, D, dec, g)
     mu = torch.randn(G, D, generator=g, dtype=torch.float64)
     x = torch.randn(2, 40, D, generator=g, dtype=torch.float64)
     mask = torch.rand(2, 40, D, generator=g) > 0.4
@@ -267,10 +273,7 @@ def test_solve_observed_equals_numpy_sub_block_solves(dtype):
     g = torch.Generator().manual_seed(8)
     G, D, F = 5, 7, 30
     dec = torch.tensor([False, True, False, False, True, False, False])
-    A = torch.randn(G, D, D, generator=g, dtype=torch.float64)
-    S = A @ A.mT + 0.5 * torch.eye(D, dtype=torch.float64)
-    keep = (~dec[:, None] & ~dec[None, :]) | torch.eye(D, dtype=torch.bool)
-    S = torch.where(keep, S, torch.zeros_like(S))
+    S = _decoupled_covariances(G, D, dec, g)
     mu = torch.randn(G, D, generator=g, dtype=torch.float64)
     r = torch.randn(F, D, generator=g, dtype=torch.float64)
     mask = torch.rand(F, D, generator=g) > 0.4

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 
 from .export_forward import HMMForward
 from .export_kernels import MixtureEmissions
+from .export_mixture import _quad_features_into
 from .recognizer_base import _check_frames
 
 __all__ = ["FusedScores", "NoFusedScores", "fused_applies"]
@@ -91,18 +92,6 @@ def _mixture_lse(Z: Tensor, cut: float) -> Tensor:
     for j in range(2, M):
         lb.add_(e[:, j])
     return lb.log_().add_(m)
-
-
-def _quad_features_into(xb: Tensor, ph: Tensor) -> None:
-    """The quadratic features ``[x_i x_j (i <= j), x_i, 1]`` of the rows ``xb [D, R]``
-    (feature-major) into ``ph [D (D + 1) / 2 + D + 1, R]``."""
-    D = xb.shape[0]
-    o = 0
-    for i in range(D):
-        torch.mul(xb[i:i + 1], xb[i:], out=ph[o:o + D - i])
-        o += D - i
-    ph[o:o + D] = xb
-    ph[o + D] = 1.0
 
 
 def _band_step_into(ap: Tensor, a: Tensor, ys: List[Tensor], band: Tensor, pair: bool, lo: float,

@@ -17,6 +17,19 @@ from .export_checks import kernel_check
 __all__ = ["fold_mixture", "mixture_block", "mixture_blocks"]
 
 
+def _quad_features_into(xb: Tensor, ph: Tensor) -> None:
+    """The quadratic features ``[x_i x_j (i <= j), x_i, 1]`` of the rows ``xb [D, R]``
+    (feature-major) written into ``ph [D (D + 1) / 2 + D + 1, R]``, one product block at a time
+    (no gathered copies of the rows)."""
+    D = xb.shape[0]
+    o = 0
+    for i in range(D):
+        torch.mul(xb[i:i + 1], xb[i:], out=ph[o:o + D - i])
+        o += D - i
+    ph[o:o + D] = xb
+    ph[o + D] = 1.0
+
+
 def fold_mixture(Wq: Tensor, log_w: Tensor, vis_w: Optional[Tensor] = None,
                  vis_c: Optional[Tensor] = None) -> Tensor:
     """The weight matrix of :func:`mixture_block`, float64: ``Wq [F, G]`` (the quadratic-form
@@ -65,14 +78,10 @@ def mixture_block(xc: Tensor, extra: Optional[Tensor], W: Tensor, iu0: Tensor, i
     else:  # eagerly and in TorchScript: each product block written in place
         n = 0 if extra is None else extra.shape[1]
         phi = torch.empty(W.shape[0], r, dtype=xc.dtype, device=xc.device)
-        off = 0
-        for i in range(D):
-            torch.mul(xt[i:i + 1], xt[i:], out=phi[off:off + D - i])
-            off += D - i
-        phi[off:off + D] = xt
-        phi[off + D] = 1.0
+        nq = D * (D + 1) // 2 + D + 1
+        _quad_features_into(xt, phi[:nq])
         if extra is not None:
-            phi[off + D + 1:off + D + 1 + n] = extra.t()
+            phi[nq:nq + n] = extra.t()
     Z = torch.mm(phi.t(), W)  # [r, M K N]
     if M == 1:
         return Z if out is None else out.copy_(Z)
