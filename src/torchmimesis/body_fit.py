@@ -26,7 +26,7 @@ from torch import Tensor
 from .body import SEGMENTS, check_segments, segment_lengths
 from .checks import check_float_tensor, check_int, check_number
 from .observations import check_pose_matrix, check_sequence
-from .rigid import make_transform, nearest_rotation, skew
+from .rigid import make_transform, nearest_rotation, so3_exp
 
 __all__ = ["segment_basis", "body_markers", "fit_segments", "body_from_ratios", "check_known_heights",
            "estimate_bodies", "imitate_through_bodies", "RATIO_SIGMA", "SUPPORT_FRACTION",
@@ -135,7 +135,7 @@ def fit_segments(uv: Tensor, visible: Tensor, theta: Tensor, humanoid, camera, T
 
     def residuals(x, R, t, r):
         """``x [B, 12]`` increments (rotation, translation, ratios) -> ``[B, 2n + 6]``."""
-        Rn = torch.matrix_exp(skew(x[:, :3])) @ R
+        Rn = so3_exp(x[:, :3]) @ R
         rr = r + x[:, 6:]                                                    # [B, 6]
         P = P0 + torch.einsum("bk,knc->bnc", rr - 1.0, Dv)                   # [B, n, 3]
         pc = P @ Rn.transpose(-1, -2) + (t + x[:, 3:6]).unsqueeze(-2)
@@ -159,7 +159,7 @@ def fit_segments(uv: Tensor, visible: Tensor, theta: Tensor, humanoid, camera, T
             break
         r1 = residuals(step.unsqueeze(0), R, t, r)[0]
         if float(r1.square().sum()) < float(r0.square().sum()):
-            R = torch.matrix_exp(skew(step[:3].unsqueeze(0)))[0] @ R
+            R = so3_exp(step[:3]) @ R
             t = t + step[3:6]
             r = r + step[6:]
             lam = max(lam / 3, 1e-6)
@@ -185,7 +185,7 @@ def fit_segments(uv: Tensor, visible: Tensor, theta: Tensor, humanoid, camera, T
     def cam_height(x):
         """The camera's height above the floor of the returned body (the supported ratios; the
         others 1) under the increments ``x [12]``."""
-        Rn = torch.matrix_exp(skew(x[:3].unsqueeze(0)))[0] @ R
+        Rn = so3_exp(x[:3]) @ R
         c = -Rn.T @ (t + x[3:6])
         zero = floor0 + torch.einsum("k,knc->nc", torch.where(supported, r + x[6:], 1.0) - 1.0, Dz)
         return float(c[2] - zero[:, 2].min())
